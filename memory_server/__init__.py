@@ -1,0 +1,1 @@
+"""skillmemo.memory_server"""

@@ -1,0 +1,1 @@
+"""skillmemo.policy_client"""

@@ -1,0 +1,62 @@
+"""Error codes carried on the wire and the typed client-side exception hierarchy.
+
+The server answers a bad request with ``reply_err`` whose payload is ``{"code", "message"}``
+(see :mod:`skillmemo.protocol.codec`).  The client maps it back to :class:`MemoryRejected`;
+no answer by the deadline, or no server at all, is :class:`MemoryUnavailable`.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class ErrorCode(str, enum.Enum):
+    """Stable, machine-readable reasons a request was refused."""
+
+    BAD_PAYLOAD = "bad_payload"  # not decodable: garbage, truncated, wrong schema version
+    BAD_REQUEST = "bad_request"  # decodable but a field is missing or of the wrong type/range
+    TOO_LARGE = "too_large"  # payload, batch or top_n beyond the limits in limits.py
+    UNKNOWN_BANK = "unknown_bank"
+    BANK_EXISTS = "bank_exists"  # create with a different schema than the existing bank
+    DIM_MISMATCH = "dim_mismatch"  # key/value shape does not fit the bank schema
+    NOT_FINITE = "not_finite"  # NaN or Inf in a key, query or value
+    FEATURE_SPACE_MISMATCH = "feature_space_mismatch"
+    NOT_FOUND = "not_found"  # an entry id that is not in the bank
+    CLOSED = "closed"  # the server or store is shutting down
+    INTERNAL = "internal"  # a bug on the server; the message says what
+
+
+class SkillMemoError(Exception):
+    """Base of every error this package raises about the memory."""
+
+
+class MemoryUnavailable(SkillMemoError):
+    """No server answered by the deadline, or no server is reachable."""
+
+
+class MemoryRejected(SkillMemoError):
+    """The memory refused the request; nothing was changed.
+
+    ``code`` is an :class:`ErrorCode`, ``message`` names what was wrong.
+    """
+
+    def __init__(self, code: ErrorCode | str, message: str):
+        self.code = ErrorCode(code)
+        self.message = message
+        super().__init__(f"[{self.code.value}] {message}")
+
+    def to_wire(self) -> dict:
+        return {"code": self.code.value, "message": self.message}
+
+    @classmethod
+    def from_wire(cls, payload: dict) -> "MemoryRejected":
+        try:
+            code = ErrorCode(payload.get("code", ErrorCode.INTERNAL.value))
+        except ValueError:
+            code = ErrorCode.INTERNAL
+        return cls(code, str(payload.get("message", "")))
+
+
+def reject(code: ErrorCode, message: str) -> MemoryRejected:
+    """Shorthand used by the bank and the server: ``raise reject(ErrorCode.X, "...")``."""
+    return MemoryRejected(code, message)

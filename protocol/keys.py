@@ -1,0 +1,80 @@
+"""Every Zenoh key expression SkillMemo uses, built from one versioned prefix.
+
+Server, client and CLI all import this module; nothing else spells a key.
+
+Layout (``<bank>`` matches ``[A-Za-z0-9_.-]{1,64}``)::
+
+    skillmemo/v1/_admin/banks            GET  list banks          PUT-like: create bank
+    skillmemo/v1/_admin/create           GET  create a bank
+    skillmemo/v1/_admin/stats            GET  stats of every bank (JSON, readable by any Zenoh tool)
+    skillmemo/v1/<bank>/insert           GET  insert a batch of entries
+    skillmemo/v1/<bank>/retrieve         GET  top-N retrieval with reliability gate
+    skillmemo/v1/<bank>/feedback         GET  episode outcome against entry ids
+    skillmemo/v1/<bank>/prune            GET  prune by criteria (or dry run)
+    skillmemo/v1/<bank>/delete           GET  delete entries by id
+    skillmemo/v1/<bank>/stats            GET  stats of one bank (JSON)
+    skillmemo/v1/<bank>/entries          GET  page through entry metadata
+    skillmemo/v1/<bank>/entry            GET  one entry with its arrays
+    skillmemo/v1/_alive/memd/<server_id> liveliness token of a running memd
+"""
+
+from __future__ import annotations
+
+import re
+
+from .errors import ErrorCode, reject
+
+PROTOCOL_VERSION = 1
+PREFIX = f"skillmemo/v{PROTOCOL_VERSION}"
+
+ADMIN = "_admin"
+ALIVE = "_alive"
+BANK_OPS = ("insert", "retrieve", "feedback", "prune", "delete", "stats", "entries", "entry")
+ADMIN_OPS = ("create", "banks", "stats")
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+
+def check_name(name: str, what: str = "bank") -> str:
+    """Validate a bank name (also used for feature-space ids); raise MemoryRejected if bad."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise reject(
+            ErrorCode.BAD_REQUEST,
+            f"{what} name {name!r} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}",
+        )
+    return name
+
+
+def bank_key(bank: str, op: str) -> str:
+    if op not in BANK_OPS:
+        raise ValueError(f"unknown bank op {op!r}")
+    return f"{PREFIX}/{check_name(bank)}/{op}"
+
+
+def admin_key(op: str) -> str:
+    if op not in ADMIN_OPS:
+        raise ValueError(f"unknown admin op {op!r}")
+    return f"{PREFIX}/{ADMIN}/{op}"
+
+
+def bank_wildcard(op: str) -> str:
+    """The key expression a server declares a queryable on for one op across all banks."""
+    if op not in BANK_OPS:
+        raise ValueError(f"unknown bank op {op!r}")
+    return f"{PREFIX}/*/{op}"
+
+
+def parse_bank_key(key: str) -> tuple[str, str]:
+    """Split ``skillmemo/v1/<bank>/<op>`` into (bank, op)."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or "/".join(parts[:2]) != PREFIX:
+        raise reject(ErrorCode.BAD_REQUEST, f"not a skillmemo v{PROTOCOL_VERSION} key: {key!r}")
+    return parts[2], parts[3]
+
+
+def memd_liveliness(server_id: str) -> str:
+    return f"{PREFIX}/{ALIVE}/memd/{server_id}"
+
+
+def memd_liveliness_wildcard() -> str:
+    return f"{PREFIX}/{ALIVE}/memd/*"

@@ -1,0 +1,292 @@
+"""Request and reply schemas shared by server and client.
+
+Every message is a msgpack map (see :mod:`skillmemo.protocol.codec`) with ``"v": SCHEMA_VERSION``.
+The dataclasses below are the typed views; ``to_wire`` gives the map, ``from_wire`` validates one.
+Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
+
+Shapes, for a bank with key dim d, N experts and segment length L:
+
+* key            (d,)        float32    mean of h_t over the segment
+* value          (L, N)      float32    gate g(h_t) for each step of the segment
+* insert keys    (B, d)      values (B, L, N)
+* queries        (Q, d)
+* result values  (n, L, N)   only when ``reliable``
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import limits
+from .errors import ErrorCode, reject
+from .keys import check_name
+
+SCHEMA_VERSION = 1
+
+
+def _req(d: dict, name: str, types: type | tuple[type, ...], what: str) -> Any:
+    if not isinstance(d, dict):
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} must be a map, got {type(d).__name__}")
+    if name not in d:
+        raise reject(ErrorCode.BAD_REQUEST, f"{what}: missing field {name!r}")
+    val = d[name]
+    if isinstance(val, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise reject(ErrorCode.BAD_REQUEST, f"{what}.{name} must be {types}, got bool")
+    if not isinstance(val, types):
+        raise reject(ErrorCode.BAD_REQUEST, f"{what}.{name} must be {types}, got {type(val).__name__}")
+    return val
+
+
+def _opt(d: dict, name: str, types, what: str, default=None):
+    if d.get(name) is None:
+        return default
+    return _req(d, name, types, what)
+
+
+def _tag(value: Any, name: str) -> str:
+    if not isinstance(value, str):
+        raise reject(ErrorCode.BAD_REQUEST, f"provenance.{name} must be a string, got {type(value).__name__}")
+    if len(value) > limits.MAX_TAG_LEN:
+        raise reject(ErrorCode.TOO_LARGE, f"provenance.{name} longer than {limits.MAX_TAG_LEN} chars")
+    return value
+
+
+@dataclass(frozen=True)
+class BankSchema:
+    """The fixed shape of a bank. Everything inserted or queried must fit it."""
+
+    name: str
+    key_dim: int  # d
+    n_experts: int  # N
+    segment_len: int  # L
+    feature_space: str  # fingerprint of the encoder that produced the keys
+    capacity: int = 1000  # M_max
+    delta: float = 0.5  # reliability threshold on the mean top-N cosine similarity
+
+    def __post_init__(self):
+        check_name(self.name, "bank")
+        check_name(self.feature_space, "feature_space")
+        for fname, hi in (
+            ("key_dim", limits.MAX_KEY_DIM),
+            ("n_experts", limits.MAX_EXPERTS),
+            ("segment_len", limits.MAX_SEGMENT_LEN),
+            ("capacity", limits.MAX_CAPACITY),
+        ):
+            v = getattr(self, fname)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= int(v) <= hi:
+                raise reject(ErrorCode.BAD_REQUEST, f"schema.{fname}={v!r} must be an integer in [1, {hi}]")
+            object.__setattr__(self, fname, int(v))
+        d = self.delta
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or not -1.0 <= d <= 1.0:
+            raise reject(ErrorCode.BAD_REQUEST, f"schema.delta={d!r} must be a finite number in [-1, 1]")
+        object.__setattr__(self, "delta", float(d))
+
+    def to_wire(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "BankSchema":
+        w = "schema"
+        return cls(
+            name=_req(d, "name", str, w),
+            key_dim=_req(d, "key_dim", int, w),
+            n_experts=_req(d, "n_experts", int, w),
+            segment_len=_req(d, "segment_len", int, w),
+            feature_space=_req(d, "feature_space", str, w),
+            capacity=_opt(d, "capacity", int, w, 1000),
+            delta=_opt(d, "delta", (int, float), w, 0.5),
+        )
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where an entry came from. ``created`` is Unix seconds; 0 means "stamp on insert"."""
+
+    robot_id: str = ""
+    task: str = ""
+    episode: str = ""
+    created: float = 0.0
+
+    def __post_init__(self):
+        for n in ("robot_id", "task", "episode"):
+            _tag(getattr(self, n), n)
+        c = self.created
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c < 0:
+            raise reject(ErrorCode.BAD_REQUEST, f"provenance.created={c!r} must be a finite number >= 0")
+        object.__setattr__(self, "created", float(c))
+
+    def stamped(self, now: float | None = None) -> "Provenance":
+        if self.created > 0:
+            return self
+        return Provenance(self.robot_id, self.task, self.episode, time.time() if now is None else now)
+
+    def to_wire(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "Provenance":
+        if not isinstance(d, dict):
+            raise reject(ErrorCode.BAD_REQUEST, "provenance must be a map")
+        return cls(
+            robot_id=d.get("robot_id", ""),
+            task=d.get("task", ""),
+            episode=d.get("episode", ""),
+            created=d.get("created", 0.0),
+        )
+
+
+@dataclass
+class RetrievalResult:
+    """The answer for one query.
+
+    ``ids`` (n,) int64 and ``similarities`` (n,) float32 are sorted by similarity, descending
+    (ties broken by the lower id); n = min(top_n, entries in the bank).  ``values`` (n, L, N)
+    float32 is present only when ``reliable`` is true.
+    """
+
+    ids: np.ndarray
+    similarities: np.ndarray
+    mean_similarity: float
+    reliable: bool
+    delta: float
+    values: np.ndarray | None = None
+
+    def to_wire(self) -> dict:
+        return {
+            "ids": self.ids,
+            "sims": self.similarities,
+            "mean": float(self.mean_similarity),
+            "reliable": bool(self.reliable),
+            "delta": float(self.delta),
+            "values": self.values,
+        }
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "RetrievalResult":
+        w = "result"
+        vals = _opt(d, "values", np.ndarray, w)
+        return cls(
+            ids=_req(d, "ids", np.ndarray, w),
+            similarities=_req(d, "sims", np.ndarray, w),
+            mean_similarity=float(_req(d, "mean", (int, float), w)),
+            reliable=bool(_req(d, "reliable", bool, w)),
+            delta=float(_req(d, "delta", (int, float), w)),
+            values=vals,
+        )
+
+
+@dataclass(frozen=True)
+class PruneCriteria:
+    """Explicit prune. An entry is removed if it matches ANY of the given criteria.
+
+    * ``older_than_s``: created more than this many seconds ago;
+    * ``unused_for_s``: not used (reliably retrieved) for this long — entries never used count
+      from their creation;
+    * ``min_failure_ratio``: failures / (uses + failures) >= this, among entries with at least
+      ``min_lookups`` lookups;
+    * ``keep``: after the above, keep at most this many entries, removing the lowest utility
+      first (see :func:`skillmemo.memory_server.bank.utility`).
+    """
+
+    older_than_s: float | None = None
+    unused_for_s: float | None = None
+    min_failure_ratio: float | None = None
+    min_lookups: int = 1
+    keep: int | None = None
+
+    def __post_init__(self):
+        for n in ("older_than_s", "unused_for_s", "min_failure_ratio"):
+            v = getattr(self, n)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise reject(ErrorCode.BAD_REQUEST, f"prune.{n}={v!r} must be a finite number >= 0")
+            object.__setattr__(self, n, float(v))
+        if self.min_failure_ratio is not None and self.min_failure_ratio > 1:
+            raise reject(ErrorCode.BAD_REQUEST, f"prune.min_failure_ratio={self.min_failure_ratio} must be <= 1")
+        for n in ("min_lookups", "keep"):
+            v = getattr(self, n)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise reject(ErrorCode.BAD_REQUEST, f"prune.{n}={v!r} must be an integer >= 0")
+            object.__setattr__(self, n, int(v))
+
+    def is_empty(self) -> bool:
+        return all(getattr(self, n) is None for n in ("older_than_s", "unused_for_s", "min_failure_ratio", "keep"))
+
+    def to_wire(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "PruneCriteria":
+        if not isinstance(d, dict):
+            raise reject(ErrorCode.BAD_REQUEST, "prune criteria must be a map")
+        known = {"older_than_s", "unused_for_s", "min_failure_ratio", "min_lookups", "keep"}
+        extra = set(d) - known
+        if extra:
+            raise reject(ErrorCode.BAD_REQUEST, f"unknown prune criteria {sorted(extra)}")
+        return cls(**{k: v for k, v in d.items() if v is not None})
+
+
+@dataclass
+class PruneReport:
+    """What a prune removed (or, for a dry run, would remove): ids and reason per id."""
+
+    dry_run: bool
+    ids: list[int] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)  # "age" | "unused" | "failure" | "keep"
+
+    def to_wire(self) -> dict:
+        return {"dry_run": self.dry_run, "ids": list(map(int, self.ids)), "reasons": list(self.reasons)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "PruneReport":
+        return cls(dry_run=bool(d.get("dry_run")), ids=[int(i) for i in d.get("ids", [])], reasons=list(d.get("reasons", [])))
+
+
+@dataclass
+class EntryInfo:
+    """One entry's metadata and usage, optionally with its arrays."""
+
+    id: int
+    provenance: Provenance
+    uses: int
+    failures: int
+    last_used: float  # 0 = never used
+    successes: int  # outcomes reported back through feedback
+    outcome_failures: int
+    key: np.ndarray | None = None  # (d,)
+    value: np.ndarray | None = None  # (L, N)
+
+    def to_wire(self) -> dict:
+        return {
+            "id": int(self.id),
+            "prov": self.provenance.to_wire(),
+            "uses": int(self.uses),
+            "failures": int(self.failures),
+            "last_used": float(self.last_used),
+            "successes": int(self.successes),
+            "outcome_failures": int(self.outcome_failures),
+            "key": self.key,
+            "value": self.value,
+        }
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "EntryInfo":
+        return cls(
+            id=int(d["id"]),
+            provenance=Provenance.from_wire(d["prov"]),
+            uses=int(d["uses"]),
+            failures=int(d["failures"]),
+            last_used=float(d["last_used"]),
+            successes=int(d["successes"]),
+            outcome_failures=int(d["outcome_failures"]),
+            key=d.get("key"),
+            value=d.get("value"),
+        )

@@ -1,0 +1,1 @@
+"""skillmemo.sim_bridge"""
