@@ -1,0 +1,168 @@
+"""Seed-reproducible trainer: DDPM loss + load balancing + router z-loss + PID synergy, EMA.
+
+Loss of one step::
+
+    L = MSE(eps, eps_hat) + lb_weight * L_lb(g) + z_weight * L_z(logits) + pid_weight * L_PID(g, task)
+
+all auxiliary terms on the pre-fusion gate ``g`` (B, H, N).  The same ``TrainConfig.seed`` gives
+the same initial weights (via :func:`build_policy`), the same batches and the same diffusion noise,
+hence bit-identical weights on CPU with a fixed thread count.
+
+EMA: ``shadow = d * shadow + (1 - d) * weights`` with ``d = min(ema_decay, (1 + s) / (10 + s))``;
+the EMA copy is the one used for inference, memory building and checkpoints.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .config import ModelConfig, TrainConfig
+from .dataset import EpisodeDataset
+from .model import EGTSPolicy
+from .moe import expert_load
+from .pid import expert_pairs, pid_synergy_loss
+
+log = logging.getLogger(__name__)
+
+
+def build_policy(cfg: ModelConfig, dataset: EpisodeDataset | None = None, seed: int = 0) -> EGTSPolicy:
+    """A freshly initialised policy (seeded), with normalisers fitted on ``dataset`` if given."""
+    torch.manual_seed(seed)
+    policy = EGTSPolicy(cfg)
+    if dataset is not None:
+        if (dataset.obs_dim, dataset.action_dim) != (cfg.obs_dim, cfg.action_dim):
+            raise ValueError(
+                f"dataset obs/action dims ({dataset.obs_dim}, {dataset.action_dim}) != "
+                f"ModelConfig ({cfg.obs_dim}, {cfg.action_dim})"
+            )
+        if dataset.n_slots != len(cfg.task_vocab) or any(v > c for v, c in zip(dataset.task_vocab(), cfg.task_vocab)):
+            raise ValueError(f"dataset task tokens need vocab {dataset.task_vocab()}, ModelConfig.task_vocab={cfg.task_vocab}")
+        if (dataset.obs_steps, dataset.horizon) != (cfg.obs_steps, cfg.horizon):
+            raise ValueError(
+                f"dataset windows (To={dataset.obs_steps}, H={dataset.horizon}) != model (To={cfg.obs_steps}, H={cfg.horizon})"
+            )
+        policy.encoder.obs_norm.fit(dataset.obs)
+        policy.action_norm.fit(dataset.action)
+    return policy
+
+
+class EMA:
+    """Exponential moving average of a module's parameters (buffers are copied)."""
+
+    def __init__(self, model: torch.nn.Module, max_decay: float):
+        self.max_decay = max_decay
+        self.shadow = copy.deepcopy(model).eval()
+        for p in self.shadow.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> float:
+        d = min(self.max_decay, (1 + step) / (10 + step))
+        for ps, p in zip(self.shadow.parameters(), model.parameters()):
+            ps.mul_(d).add_(p.detach(), alpha=1 - d)
+        for bs, b in zip(self.shadow.buffers(), model.buffers()):
+            bs.copy_(b)
+        return d
+
+
+@dataclass
+class TrainResult:
+    policy: EGTSPolicy  # the EMA weights (or the raw ones when ema_decay == 0), eval mode
+    raw: EGTSPolicy  # the optimised weights
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    samples_per_s: float = 0.0
+
+
+class Trainer:
+    def __init__(self, policy: EGTSPolicy, dataset: EpisodeDataset, cfg: TrainConfig):
+        self.policy, self.dataset, self.cfg = policy, dataset, cfg
+        self.n_tasks = max(dataset.n_tasks, 1)
+        self.pairs = expert_pairs(policy.cfg.n_experts)
+
+    def _lr(self, step: int) -> float:
+        c = self.cfg
+        if step < c.warmup_steps:
+            return c.lr * (step + 1) / c.warmup_steps
+        frac = (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps)
+        return c.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+
+    def train(self) -> TrainResult:
+        c, policy, ds = self.cfg, self.policy, self.dataset
+        if c.num_threads:
+            torch.set_num_threads(c.num_threads)
+        rng = np.random.default_rng(c.seed)
+        gen = torch.Generator().manual_seed(c.seed)
+        opt = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        ema = EMA(policy, c.ema_decay) if c.ema_decay > 0 else None
+        history: list[dict] = []
+        policy.train()
+        t0 = time.perf_counter()
+        bar = tqdm(range(c.steps), desc="train", disable=not c.progress, dynamic_ncols=True)
+        n = len(ds)
+        for step in bar:
+            for g in opt.param_groups:
+                g["lr"] = self._lr(step)
+            idx = rng.integers(0, n, size=c.batch_size)
+            b = ds.batch(idx)
+            obs = torch.from_numpy(b["obs"])
+            act = torch.from_numpy(b["action"])
+            tok = torch.from_numpy(b["tokens"])
+            task = torch.from_numpy(b["task"])
+            mse, plan = policy.loss(obs, act, tok, generator=gen)
+            aux = policy.moe.aux_losses(plan.gate)
+            loss = mse + c.lb_weight * aux["lb"] + c.z_weight * aux["z"]
+            pid = mse.new_zeros(())
+            if c.pid_weight > 0 and self.pairs:
+                pairs = self.pairs
+                if len(pairs) > c.pid_max_pairs:
+                    sel = rng.choice(len(pairs), size=c.pid_max_pairs, replace=False)
+                    pairs = [pairs[i] for i in sorted(sel)]
+                pid = pid_synergy_loss(plan.gate.probs, task, self.n_tasks, pairs)
+                loss = loss + c.pid_weight * pid
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if c.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), c.grad_clip)
+            opt.step()
+            if ema is not None:
+                ema.update(policy, step)
+            if step % c.log_every == 0 or step == c.steps - 1:
+                with torch.no_grad():
+                    load = expert_load(policy.moe.weights_for(plan.gate))
+                rec = {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "mse": float(mse.detach()),
+                    "lb": float(aux["lb"].detach()),
+                    "z": float(aux["z"].detach()),
+                    "pid": float(pid.detach()),
+                    "max_load": float(load.max()),
+                    "lr": opt.param_groups[0]["lr"],
+                }
+                history.append(rec)
+                bar.set_postfix(mse=f"{rec['mse']:.4f}", lb=f"{rec['lb']:.3f}", pid=f"{rec['pid']:.3f}")
+        secs = time.perf_counter() - t0
+        policy.eval()
+        final = ema.shadow if ema is not None else policy
+        final.eval()
+        return TrainResult(
+            policy=final, raw=policy, history=history, seconds=secs, samples_per_s=c.steps * c.batch_size / max(secs, 1e-9)
+        )
+
+
+def train_policy(
+    episodes, model_cfg: ModelConfig, train_cfg: TrainConfig, task_names=None
+) -> tuple[TrainResult, EpisodeDataset]:
+    """Convenience: dataset from episodes (or a path), seeded policy, train."""
+    ds = EpisodeDataset(episodes, model_cfg.obs_steps, model_cfg.horizon, task_names=task_names)
+    policy = build_policy(model_cfg, ds, seed=train_cfg.seed)
+    return Trainer(policy, ds, train_cfg).train(), ds

@@ -1,0 +1,117 @@
+"""Backbone: shapes, gradient flow, gate independence from diffusion noise, baseline mode."""
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import ACT_DIM, OBS_DIM  # noqa: E402
+
+from skillmemo.policy_client.config import ModelConfig  # noqa: E402
+from skillmemo.policy_client.diffusion import NoiseSchedule  # noqa: E402
+from skillmemo.policy_client.model import EGTSPolicy, Normalizer  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def tiny(**kw):
+    base = dict(obs_dim=OBS_DIM, action_dim=ACT_DIM, task_vocab=(2, 2), latent_dim=32, encoder_hidden=32,
+                channels=16, expert_hidden=16, router_hidden=16, task_embed_dim=4, diffusion_steps=20, ddim_steps=5)
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def _inputs(b=3, cfg=None):
+    cfg = cfg or tiny()
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(b, cfg.obs_steps, cfg.obs_dim, generator=g)
+    act = torch.randn(b, cfg.horizon, cfg.action_dim, generator=g)
+    tok = torch.randint(0, 2, (b, 2), generator=g)
+    return obs, act, tok
+
+
+def test_shapes_and_gradients():
+    torch.manual_seed(0)
+    cfg = tiny()
+    pol = EGTSPolicy(cfg)
+    obs, act, tok = _inputs(cfg=cfg)
+    plan = pol.plan(obs, tok)
+    assert plan.h.shape == (3, 32)
+    assert plan.gate.probs.shape == (3, cfg.horizon, 5)
+    loss, plan = pol.loss(obs, act, tok, generator=torch.Generator().manual_seed(1))
+    aux = pol.moe.aux_losses(plan.gate)
+    (loss + 0.01 * aux["lb"] + 0.001 * aux["z"]).backward()
+    no_grad = [n for n, p in pol.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert no_grad == []
+    pol.eval()
+    out = pol.sample(pol.plan(obs, tok), generator=torch.Generator().manual_seed(2))
+    assert out.shape == (3, cfg.horizon, cfg.action_dim)
+    assert torch.isfinite(out).all()
+
+
+def test_gate_is_independent_of_noise_and_computed_once():
+    torch.manual_seed(0)
+    pol = EGTSPolicy(tiny()).eval()
+    obs, _, tok = _inputs()
+    p1, p2 = pol.plan(obs, tok), pol.plan(obs, tok)
+    assert torch.equal(p1.gate.probs, p2.gate.probs)
+    # different sampling noise, same gate; fused weights change the actions
+    a1 = pol.sample(p1, generator=torch.Generator().manual_seed(5))
+    a2 = pol.sample(p1, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a1, a2)
+    w = torch.zeros_like(p1.gate.probs)
+    w[..., 4] = 1.0
+    a3 = pol.sample(p1, weights=w, generator=torch.Generator().manual_seed(5))
+    assert not torch.allclose(a1, a3)
+
+
+def test_baseline_single_expert():
+    torch.manual_seed(0)
+    cfg = tiny(n_experts=1, top_k=1)
+    pol = EGTSPolicy(cfg)
+    obs, act, tok = _inputs(cfg=cfg)
+    plan = pol.plan(obs, tok)
+    assert torch.equal(plan.gate.probs, torch.ones(3, cfg.horizon, 1))
+    assert pol.moe.router is None
+    loss, _ = pol.loss(obs, act, tok)
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
+def test_unseen_token_combination_and_bad_tokens():
+    pol = EGTSPolicy(tiny()).eval()
+    obs, _, _ = _inputs(b=1)
+    h = pol.encode(obs, torch.tensor([[0, 1]]))  # a combination never trained is still representable
+    assert h.shape == (1, 32)
+    with pytest.raises(ValueError, match="slot 1 out of range"):
+        pol.encode(obs, torch.tensor([[0, 2]]))
+
+
+def test_normalizer_round_trip_and_constant_dims():
+    x = torch.tensor([[0.0, 5.0, 1.0], [2.0, 5.0, 3.0], [1.0, 5.0, 2.0]])
+    n = Normalizer(3).fit(x.numpy())
+    y = n.normalize(x)
+    assert torch.allclose(y[:, 0], torch.tensor([-1.0, 1.0, 0.0]))
+    assert torch.allclose(y[:, 1], torch.zeros(3))
+    assert torch.allclose(n.unnormalize(y), x, atol=1e-6)
+
+
+def test_ddim_recovers_clean_sample_with_oracle():
+    s = NoiseSchedule(50)
+    x0 = torch.rand(2, 4, 3) * 2 - 1
+    noise = torch.randn(2, 4, 3)
+    ks = s.ddim_timesteps(8)
+    assert ks[0] == 49 and ks[-1] == 0 and ks == sorted(ks, reverse=True)
+    x = s.add_noise(x0, noise, torch.tensor([ks[0]] * 2))
+    for i, k in enumerate(ks):  # the exact noise as "prediction" walks back to x0
+        eps = (x - s.alphas_cumprod[k].sqrt() * x0) / (1 - s.alphas_cumprod[k]).sqrt()
+        x = s.ddim_step(x, eps, k, ks[i + 1] if i + 1 < len(ks) else -1)
+    assert torch.allclose(x, x0, atol=1e-4)
+
+
+def test_config_validation_names_field():
+    with pytest.raises(ValueError, match=r"ModelConfig.top_k=9"):
+        tiny(top_k=9)
+    with pytest.raises(ValueError, match=r"ModelConfig.horizon=0"):
+        tiny(horizon=0)
+    with pytest.raises(ValueError, match=r"ModelConfig.beta_schedule='cosine'"):
+        tiny(beta_schedule="cosine")
