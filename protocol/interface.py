@@ -70,8 +70,8 @@ class Memory(abc.ABC):
         """Stats of one bank, or ``{"banks": {name: stats}}`` for all."""
 
     @abc.abstractmethod
-    def entries(self, bank: str, offset: int = 0, limit: int = 100) -> list[EntryInfo]:
-        """Metadata of entries ordered by id, without arrays."""
+    def entries(self, bank: str, offset: int = 0, limit: int = 100, with_arrays: bool = False) -> list[EntryInfo]:
+        """Entries ordered by id, a page at a time; keys and values only ``with_arrays``."""
 
     @abc.abstractmethod
     def entry(self, bank: str, entry_id: int) -> EntryInfo:

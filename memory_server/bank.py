@@ -1,0 +1,533 @@
+"""One skill-memory bank in RAM: exact cosine search, the reliability gate, usage, pruning.
+
+A bank holds up to ``capacity`` entries.  Entry ``m`` is
+
+* key   ``k_m``  (d,)    the centroid of the latent features h_t over a skill segment;
+* value ``v_m``  (L, N)  the gate g(h_t) of each of the segment's L steps;
+* provenance (robot id, task, episode, created) and usage (uses, failures, last_used,
+  reported successes and outcome failures).
+
+Search keeps the keys L2-normalised in one contiguous ``(M, d)`` float32 array, so the
+similarities of a batch of queries are one matrix product ``Q_unit @ K_unit.T`` followed by a
+partial sort.  Rows are dense: a delete moves the last row into the hole.
+
+Thread safety: every public method takes the bank's lock.  Persistence is not done here; the
+bank returns what changed (:class:`WriteOp`) and the caller makes it durable.
+
+Utility (what capacity pruning removes first, lowest first)::
+
+    last_active = max(created, last_used)
+    recency     = 0.5 ** ((now - last_active) / half_life_s)        in (0, 1]
+    reliability = (uses + 1) / (uses + failures + 2)                Laplace; 0.5 if never looked up
+    outcome     = (successes + 1) / (successes + outcome_fails + 2) 0.5 without feedback
+    utility     = recency * (1 + log1p(uses)) * reliability * outcome
+
+So, at equal age, an entry that keeps failing the reliability check goes before one never
+retrieved, which goes before one that is used; and every entry fades with time unless it is
+used.  The reason recorded for a capacity prune is ``failure`` if the entry failed more often
+than it was used, else ``unused`` if it was never used, else ``age``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from skillmemo.protocol import limits
+from skillmemo.protocol.errors import ErrorCode, reject
+from skillmemo.protocol.schema import (
+    BankSchema,
+    EntryInfo,
+    PruneCriteria,
+    PruneReport,
+    Provenance,
+    RetrievalResult,
+)
+
+GATE_SUM_TOL = 1e-3  # each value row must be a distribution over experts, up to this
+LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
+PRUNE_REASONS = ("age", "unused", "failure", "keep")
+
+
+def utility(
+    now: float,
+    created: np.ndarray,
+    last_used: np.ndarray,
+    uses: np.ndarray,
+    failures: np.ndarray,
+    successes: np.ndarray,
+    outcome_failures: np.ndarray,
+    half_life_s: float,
+) -> np.ndarray:
+    """Vectorised utility of entries (see the module docstring); higher is kept longer."""
+    last_active = np.maximum(created, last_used)
+    recency = np.power(0.5, np.maximum(now - last_active, 0.0) / half_life_s)
+    reliability = (uses + 1.0) / (uses + failures + 2.0)
+    outcome = (successes + 1.0) / (successes + outcome_failures + 2.0)
+    return recency * (1.0 + np.log1p(uses)) * reliability * outcome
+
+
+@dataclass
+class EntryRow:
+    """One entry as the store persists it."""
+
+    id: int
+    key: np.ndarray  # (d,) float32, as inserted (not normalised)
+    value: np.ndarray  # (L, N) float32
+    prov: Provenance
+    uses: int = 0
+    failures: int = 0
+    last_used: float = 0.0
+    successes: int = 0
+    outcome_failures: int = 0
+
+
+@dataclass
+class WriteOp:
+    """What one mutation changed, for the durable store: rows added, ids removed."""
+
+    bank: str
+    inserts: list[EntryRow] = field(default_factory=list)
+    deletes: list[int] = field(default_factory=list)
+    next_id: int = 0
+
+
+class Bank:
+    def __init__(self, schema: BankSchema, half_life_s: float = 7 * 86400.0, next_id: int = 1):
+        if not (half_life_s > 0 and math.isfinite(half_life_s)):
+            raise ValueError(f"half_life_s={half_life_s!r} must be a positive number")
+        self.schema = schema
+        self.half_life_s = float(half_life_s)
+        self.lock = threading.Lock()
+        d, L, N = schema.key_dim, schema.segment_len, schema.n_experts
+        cap0 = min(schema.capacity, 1024)
+        self.n = 0
+        self._keys = np.zeros((cap0, d), np.float32)  # raw keys
+        self._unit = np.zeros((cap0, d), np.float32)  # L2-normalised keys, the search matrix
+        self._values = np.zeros((cap0, L, N), np.float32)
+        self._ids = np.zeros(cap0, np.int64)
+        self._created = np.zeros(cap0, np.float64)
+        self._last_used = np.zeros(cap0, np.float64)
+        self._uses = np.zeros(cap0, np.int64)
+        self._failures = np.zeros(cap0, np.int64)
+        self._succ = np.zeros(cap0, np.int64)
+        self._ofail = np.zeros(cap0, np.int64)
+        self._robot = np.empty(cap0, object)
+        self._task = np.empty(cap0, object)
+        self._episode = np.empty(cap0, object)
+        self._slot: dict[int, int] = {}
+        self.next_id = int(next_id)
+        # usage dirtied since the last flush (ids), and counters
+        self._dirty: set[int] = set()
+        self.counters: dict[str, float] = {
+            "inserts": 0,
+            "retrievals": 0,
+            "reliable": 0,
+            "similarity_sum": 0.0,
+            "feedback": 0,
+            **{f"prunes.{r}": 0 for r in PRUNE_REASONS},
+        }
+        self._counters_dirty = False
+        self._latency = deque(maxlen=LATENCY_WINDOW)  # seconds
+
+    # ------------------------------------------------------------------ storage
+    _ARRAYS = (
+        "_keys", "_unit", "_values", "_ids", "_created", "_last_used", "_uses",
+        "_failures", "_succ", "_ofail", "_robot", "_task", "_episode",
+    )
+
+    def _reserve(self, rows: int) -> None:
+        cap = self._ids.shape[0]
+        if rows <= cap:
+            return
+        new = min(max(rows, 2 * cap), max(self.schema.capacity, rows))
+        for name in self._ARRAYS:
+            old = getattr(self, name)
+            arr = np.zeros((new,) + old.shape[1:], old.dtype) if old.dtype != object else np.empty(new, object)
+            arr[: self.n] = old[: self.n]
+            setattr(self, name, arr)
+
+    def _append(self, row: EntryRow) -> None:
+        s = self.n
+        self._keys[s] = row.key
+        norm = float(np.linalg.norm(row.key))
+        self._unit[s] = row.key / norm
+        self._values[s] = row.value
+        self._ids[s] = row.id
+        self._created[s] = row.prov.created
+        self._last_used[s] = row.last_used
+        self._uses[s] = row.uses
+        self._failures[s] = row.failures
+        self._succ[s] = row.successes
+        self._ofail[s] = row.outcome_failures
+        self._robot[s] = row.prov.robot_id
+        self._task[s] = row.prov.task
+        self._episode[s] = row.prov.episode
+        self._slot[row.id] = s
+        self.n += 1
+
+    def _remove(self, entry_id: int) -> None:
+        s = self._slot.pop(entry_id)
+        last = self.n - 1
+        if s != last:
+            for name in self._ARRAYS:
+                arr = getattr(self, name)
+                arr[s] = arr[last]
+            self._slot[int(self._ids[s])] = s
+        self._robot[last] = self._task[last] = self._episode[last] = None
+        self.n -= 1
+        self._dirty.discard(entry_id)
+
+    def load(self, rows: Sequence[EntryRow]) -> None:
+        """Bulk-load persisted rows at start-up (no validation beyond shapes)."""
+        with self.lock:
+            self._reserve(self.n + len(rows))
+            for r in rows:
+                self._append(r)
+            if rows:
+                self.next_id = max(self.next_id, max(r.id for r in rows) + 1)
+
+    def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode):
+        """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays."""
+        m = len(ids)
+        with self.lock:
+            self._reserve(self.n + m)
+            a, b = self.n, self.n + m
+            self._keys[a:b] = keys
+            norms = np.linalg.norm(keys, axis=1, keepdims=True)
+            self._unit[a:b] = keys / norms
+            self._values[a:b] = values
+            self._ids[a:b] = ids
+            self._created[a:b] = created
+            self._last_used[a:b] = last_used
+            self._uses[a:b] = uses
+            self._failures[a:b] = failures
+            self._succ[a:b] = succ
+            self._ofail[a:b] = ofail
+            self._robot[a:b] = robot
+            self._task[a:b] = task
+            self._episode[a:b] = episode
+            for i, eid in enumerate(ids.tolist()):
+                self._slot[eid] = a + i
+            self.n = b
+            if m:
+                self.next_id = max(self.next_id, int(ids.max()) + 1)
+
+    # ------------------------------------------------------------------ validation
+    def _check_space(self, feature_space: str) -> None:
+        if feature_space != self.schema.feature_space:
+            raise reject(
+                ErrorCode.FEATURE_SPACE_MISMATCH,
+                f"bank {self.schema.name!r} holds keys of feature space {self.schema.feature_space!r}, "
+                f"request is in {feature_space!r}",
+            )
+
+    def validate_insert(self, keys, values, provenance, feature_space: str):
+        """Check an insert against the schema; returns (keys (B,d), values (B,L,N), [Provenance])."""
+        sc = self.schema
+        self._check_space(feature_space)
+        k = _as_float_array(keys, "keys")
+        v = _as_float_array(values, "values")
+        if k.ndim == 1:
+            k = k[None]
+        if v.ndim == 2:
+            v = v[None]
+        if k.ndim != 2 or k.shape[1] != sc.key_dim:
+            raise reject(ErrorCode.DIM_MISMATCH, f"keys of shape {tuple(np.shape(keys))} do not fit bank {sc.name!r}: need (B, {sc.key_dim})")
+        B = k.shape[0]
+        if v.shape != (B, sc.segment_len, sc.n_experts):
+            raise reject(
+                ErrorCode.DIM_MISMATCH,
+                f"values of shape {tuple(np.shape(values))} do not fit bank {sc.name!r}: need ({B}, {sc.segment_len}, {sc.n_experts})",
+            )
+        if B == 0:
+            raise reject(ErrorCode.BAD_REQUEST, "insert of zero entries")
+        if B > limits.MAX_INSERT_BATCH:
+            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds {limits.MAX_INSERT_BATCH}")
+        if B > sc.capacity:
+            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds bank capacity {sc.capacity}")
+        if not np.isfinite(k).all():
+            raise reject(ErrorCode.NOT_FINITE, "keys contain NaN or Inf")
+        if not np.isfinite(v).all():
+            raise reject(ErrorCode.NOT_FINITE, "values contain NaN or Inf")
+        norms = np.linalg.norm(k, axis=1)
+        if (norms <= 1e-12).any() or not np.isfinite(norms).all():
+            raise reject(ErrorCode.BAD_REQUEST, f"key {int(np.argmin(norms))} has zero (or overflowing) norm; cosine similarity is undefined")
+        if (v < 0).any() or np.abs(v.sum(axis=2) - 1.0).max() > GATE_SUM_TOL:
+            raise reject(ErrorCode.BAD_REQUEST, "values must be gate distributions: non-negative, each step summing to 1 over experts")
+        if isinstance(provenance, Provenance):
+            provs = [provenance] * B
+        else:
+            provs = list(provenance)
+            if len(provs) != B:
+                raise reject(ErrorCode.BAD_REQUEST, f"{len(provs)} provenance records for {B} entries")
+            if not all(isinstance(p, Provenance) for p in provs):
+                raise reject(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
+        return k, v, provs
+
+    def validate_queries(self, queries, top_n, feature_space: str, delta):
+        self._check_space(feature_space)
+        q = _as_float_array(queries, "queries")
+        if q.ndim == 1:
+            q = q[None]
+        if q.ndim != 2 or q.shape[1] != self.schema.key_dim:
+            raise reject(
+                ErrorCode.DIM_MISMATCH,
+                f"queries of shape {tuple(np.shape(queries))} do not fit bank {self.schema.name!r}: need (Q, {self.schema.key_dim})",
+            )
+        if q.shape[0] == 0:
+            raise reject(ErrorCode.BAD_REQUEST, "retrieve with zero queries")
+        if q.shape[0] > limits.MAX_QUERY_BATCH:
+            raise reject(ErrorCode.TOO_LARGE, f"{q.shape[0]} queries exceed the batch limit {limits.MAX_QUERY_BATCH}")
+        if not np.isfinite(q).all():
+            raise reject(ErrorCode.NOT_FINITE, "queries contain NaN or Inf")
+        norms = np.linalg.norm(q, axis=1)
+        if (norms <= 1e-12).any() or not np.isfinite(norms).all():
+            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
+        if isinstance(top_n, bool) or not isinstance(top_n, (int, np.integer)) or not 1 <= top_n <= limits.MAX_TOP_N:
+            raise reject(ErrorCode.BAD_REQUEST if not isinstance(top_n, (int, np.integer)) or top_n < 1 else ErrorCode.TOO_LARGE,
+                         f"top_n={top_n!r} must be an integer in [1, {limits.MAX_TOP_N}]")
+        if delta is None:
+            delta = self.schema.delta
+        elif isinstance(delta, bool) or not isinstance(delta, (int, float)) or not math.isfinite(delta) or not -1 <= delta <= 1:
+            raise reject(ErrorCode.BAD_REQUEST, f"delta={delta!r} must be a finite number in [-1, 1]")
+        return (q / norms[:, None]).astype(np.float32, copy=False), int(top_n), float(delta)
+
+    # ------------------------------------------------------------------ mutations
+    def plan_insert(self, k: np.ndarray, v: np.ndarray, provs: list[Provenance], now: float) -> tuple[list[int], WriteOp]:
+        """Apply a validated insert to RAM (pruning to capacity first); return ids and the WriteOp.
+
+        Call with ``self.lock`` held.
+        """
+        B = k.shape[0]
+        op = WriteOp(self.schema.name)
+        overflow = self.n + B - self.schema.capacity
+        if overflow > 0:
+            victims, reasons = self._lowest_utility(overflow, now)
+            for eid, why in zip(victims, reasons):
+                self._remove(eid)
+                self.counters[f"prunes.{why}"] += 1
+            op.deletes.extend(victims)
+            self._counters_dirty = True
+        self._reserve(self.n + B)
+        ids = list(range(self.next_id, self.next_id + B))
+        self.next_id += B
+        for i, eid in enumerate(ids):
+            row = EntryRow(eid, k[i].copy(), v[i].copy(), provs[i].stamped(now))
+            self._append(row)
+            op.inserts.append(row)
+        self.counters["inserts"] += B
+        self._counters_dirty = True
+        op.next_id = self.next_id
+        return ids, op
+
+    def _lowest_utility(self, count: int, now: float) -> tuple[list[int], list[str]]:
+        n = self.n
+        u = utility(
+            now, self._created[:n], self._last_used[:n], self._uses[:n], self._failures[:n],
+            self._succ[:n], self._ofail[:n], self.half_life_s,
+        )
+        order = np.lexsort((self._ids[:n], u))[:count]  # lowest utility first, then oldest id
+        victims = self._ids[order].tolist()
+        reasons = []
+        for s in order.tolist():
+            if self._failures[s] > self._uses[s]:
+                reasons.append("failure")
+            elif self._uses[s] == 0:
+                reasons.append("unused")
+            else:
+                reasons.append("age")
+        return victims, reasons
+
+    def plan_prune(self, crit: PruneCriteria, now: float) -> tuple[list[int], list[str]]:
+        """Which entries an explicit prune removes, in removal order, with reasons. Lock held."""
+        n = self.n
+        ids = self._ids[:n]
+        reason = np.full(n, "", dtype=object)
+        if crit.older_than_s is not None:
+            reason[(now - self._created[:n]) > crit.older_than_s] = "age"
+        if crit.unused_for_s is not None:
+            ref = np.where(self._last_used[:n] > 0, self._last_used[:n], self._created[:n])
+            reason[(now - ref) > crit.unused_for_s] = "unused"
+        if crit.min_failure_ratio is not None:
+            look = self._uses[:n] + self._failures[:n]
+            ratio = np.where(look > 0, self._failures[:n] / np.maximum(look, 1), 0.0)
+            hit = (look >= max(crit.min_lookups, 1)) & (ratio >= crit.min_failure_ratio)
+            reason[hit] = "failure"
+        matched = np.nonzero(reason != "")[0]
+        matched = matched[np.argsort(ids[matched], kind="stable")]
+        out_ids = ids[matched].tolist()
+        out_reasons = reason[matched].tolist()
+        if crit.keep is not None:
+            alive = np.nonzero(reason == "")[0]
+            extra = len(alive) - crit.keep
+            if extra > 0:
+                u = utility(
+                    now, self._created[alive], self._last_used[alive], self._uses[alive], self._failures[alive],
+                    self._succ[alive], self._ofail[alive], self.half_life_s,
+                )
+                order = alive[np.lexsort((ids[alive], u))[:extra]]
+                out_ids += ids[order].tolist()
+                out_reasons += ["keep"] * extra
+        return out_ids, out_reasons
+
+    def apply_prune(self, victims: list[int], reasons: list[str]) -> WriteOp:
+        """Remove pruned entries from RAM. Lock held."""
+        for eid, why in zip(victims, reasons):
+            self._remove(eid)
+            self.counters[f"prunes.{why}"] += 1
+        self._counters_dirty = True
+        return WriteOp(self.schema.name, deletes=list(victims), next_id=self.next_id)
+
+    def apply_delete(self, ids: Sequence[int]) -> tuple[int, WriteOp]:
+        """Remove entries by id (unknown ids are ignored and not counted). Lock held."""
+        found = [int(i) for i in dict.fromkeys(ids) if int(i) in self._slot]
+        for eid in found:
+            self._remove(eid)
+        return len(found), WriteOp(self.schema.name, deletes=found, next_id=self.next_id)
+
+    # ------------------------------------------------------------------ queries
+    def retrieve(self, q_unit: np.ndarray, top_n: int, delta: float, now: float) -> list[RetrievalResult]:
+        """Top-N by cosine for each (already validated, normalised) query; updates usage. Lock held.
+
+        Ties in similarity are broken by the lower entry id, so results are deterministic.
+        """
+        n = self.n
+        out: list[RetrievalResult] = []
+        if n == 0:
+            empty_i, empty_f = np.zeros(0, np.int64), np.zeros(0, np.float32)
+            for _ in range(q_unit.shape[0]):
+                out.append(RetrievalResult(empty_i, empty_f, 0.0, False, delta, None))
+            self.counters["retrievals"] += q_unit.shape[0]
+            self._counters_dirty = True
+            return out
+        sims = q_unit @ self._unit[:n].T  # (Q, n)
+        k = min(top_n, n)
+        ids_all = self._ids[:n]
+        if k < n:
+            part = np.argpartition(-sims, k - 1, axis=1)[:, :k]  # (Q, k) unordered
+        for qi in range(sims.shape[0]):
+            row = sims[qi]
+            if k < n:
+                thr = row[part[qi]].min()
+                cand = np.nonzero(row >= thr)[0]  # k, or more when the k-th value is tied
+            else:
+                cand = np.arange(n)
+            order = cand[np.lexsort((ids_all[cand], -row[cand]))[:k]]  # sim desc, id asc
+            s = row[order].astype(np.float32)
+            mean = float(s.mean())
+            reliable = mean >= delta
+            if reliable:
+                self._uses[order] += 1
+                self._last_used[order] = now
+                self.counters["reliable"] += 1
+                vals = self._values[order].copy()  # (n, L, N)
+            else:
+                self._failures[order] += 1
+                vals = None
+            self._dirty.update(ids_all[order].tolist())
+            self.counters["similarity_sum"] += mean
+            out.append(RetrievalResult(ids_all[order].copy(), s, mean, reliable, delta, vals))
+        self.counters["retrievals"] += sims.shape[0]
+        self._counters_dirty = True
+        return out
+
+    def feedback(self, ids: Sequence[int], success: bool) -> int:
+        found = 0
+        for eid in dict.fromkeys(int(i) for i in ids):
+            s = self._slot.get(eid)
+            if s is None:
+                continue
+            if success:
+                self._succ[s] += 1
+            else:
+                self._ofail[s] += 1
+            self._dirty.add(eid)
+            found += 1
+        self.counters["feedback"] += 1
+        self._counters_dirty = True
+        return found
+
+    def record_latency(self, seconds: float) -> None:
+        self._latency.append(seconds)
+
+    def info(self, eid: int, with_arrays: bool) -> EntryInfo:
+        s = self._slot.get(int(eid))
+        if s is None:
+            raise reject(ErrorCode.NOT_FOUND, f"bank {self.schema.name!r} has no entry {eid}")
+        return EntryInfo(
+            id=int(eid),
+            provenance=Provenance(self._robot[s], self._task[s], self._episode[s], float(self._created[s])),
+            uses=int(self._uses[s]),
+            failures=int(self._failures[s]),
+            last_used=float(self._last_used[s]),
+            successes=int(self._succ[s]),
+            outcome_failures=int(self._ofail[s]),
+            key=self._keys[s].copy() if with_arrays else None,
+            value=self._values[s].copy() if with_arrays else None,
+        )
+
+    def list_ids(self, offset: int, limit: int) -> list[int]:
+        ids = np.sort(self._ids[: self.n])
+        return ids[offset : offset + limit].tolist()
+
+    def stats(self) -> dict:
+        c = self.counters
+        n = self.n
+        robots, counts = np.unique(self._robot[:n].astype(str), return_counts=True) if n else ([], [])
+        lat = np.asarray(self._latency, dtype=np.float64)
+        retr = int(c["retrievals"])
+        return {
+            "name": self.schema.name,
+            "schema": self.schema.to_wire(),
+            "entries": n,
+            "capacity": self.schema.capacity,
+            "inserts": int(c["inserts"]),
+            "retrievals": retr,
+            "reliable": int(c["reliable"]),
+            "reliable_fraction": (c["reliable"] / retr) if retr else None,
+            "mean_similarity": (c["similarity_sum"] / retr) if retr else None,
+            "feedback": int(c["feedback"]),
+            "prunes": {r: int(c[f"prunes.{r}"]) for r in PRUNE_REASONS},
+            "robots": {str(r): int(k) for r, k in zip(robots, counts)},
+            "latency_us": {
+                "p50": float(np.percentile(lat, 50) * 1e6) if lat.size else None,
+                "p99": float(np.percentile(lat, 99) * 1e6) if lat.size else None,
+                "window": int(lat.size),
+            },
+        }
+
+    # ------------------------------------------------------------------ persistence hooks
+    def take_dirty(self) -> tuple[list[tuple], dict | None]:
+        """Usage rows and counters changed since the last call, as absolute values. Lock held."""
+        rows = []
+        for eid in self._dirty:
+            s = self._slot.get(eid)
+            if s is None:
+                continue
+            rows.append((int(self._uses[s]), int(self._failures[s]), float(self._last_used[s]),
+                         int(self._succ[s]), int(self._ofail[s]), self.schema.name, eid))
+        self._dirty.clear()
+        counters = dict(self.counters) if self._counters_dirty else None
+        self._counters_dirty = False
+        return rows, counters
+
+
+def _as_float_array(x, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} is not an array: {exc}") from None
+    if arr.dtype.kind not in "fiu" or arr.dtype.kind == "b":
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
+    return arr.astype(np.float32, copy=False)
+
+
+def now_s() -> float:
+    return time.time()

@@ -1,0 +1,228 @@
+"""The Zenoh face of a :class:`~.local.LocalMemory`: one queryable, worker threads, errors as data.
+
+One queryable on ``skillmemo/v1/**`` receives every request.  Its callback only stamps the
+query and puts it on a queue; ``workers`` threads decode, call the memory, encode and reply, and
+every query is finished (``with query:``) whatever happens, so no client waits for its timeout.
+A bad request is answered with ``reply_err`` carrying ``{"code", "message"}``; the memory
+validates before it changes anything, so a rejected request changes nothing.
+
+Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
+
+    z_get -s 'skillmemo/v1/_admin/stats'     # every bank
+    z_get -s 'skillmemo/v1/*/stats'          # one reply per bank, on its own key
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+
+import numpy as np
+import zenoh
+
+from skillmemo.protocol import codec, keys
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
+from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
+
+from .local import LocalMemory
+
+log = logging.getLogger("skillmemo.memd")
+
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+def _field(msg: dict, name: str, types, default=...):
+    if name not in msg or msg[name] is None:
+        if default is ...:
+            raise reject(ErrorCode.BAD_REQUEST, f"request is missing field {name!r}")
+        return default
+    v = msg[name]
+    if not isinstance(v, types) or (isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,))):
+        raise reject(ErrorCode.BAD_REQUEST, f"field {name!r} has type {type(v).__name__}")
+    return v
+
+
+def _provenance(p) -> Provenance | list[Provenance]:
+    if isinstance(p, dict):
+        return Provenance.from_wire(p)
+    if isinstance(p, list):
+        return [Provenance.from_wire(x) for x in p]
+    raise reject(ErrorCode.BAD_REQUEST, "field 'prov' must be a map or a list of maps")
+
+
+class MemoryService:
+    def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = 4, server_id: str | None = None):
+        if workers < 1:
+            raise ValueError(f"workers={workers} must be >= 1")
+        self.memory = memory
+        self.session = session
+        self.server_id = server_id or uuid.uuid4().hex[:12]
+        self._queue: queue.Queue = queue.Queue()
+        self._threads = [threading.Thread(target=self._work, name=f"memd-worker-{i}", daemon=True) for i in range(workers)]
+        self._queryable = None
+        self._token = None
+        self.handled = 0
+
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+        self._queryable = self.session.declare_queryable(f"{keys.PREFIX}/**", self._on_query)
+        self._token = self.session.liveliness().declare_token(keys.memd_liveliness(self.server_id))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Runs on a Zenoh thread: stamp and hand over, nothing else.
+        self._queue.put((time.perf_counter(), query))
+
+    def stop(self) -> None:
+        """Stop taking queries, finish the queued ones, and join the workers."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        for _ in self._threads:
+            self._queue.put(None)
+        for t in self._threads:
+            t.join()
+
+    # ------------------------------------------------------------------ workers
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            t0, query = item
+            with query:
+                self._handle(t0, query)
+            self.handled += 1
+
+    def _handle(self, t0: float, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            parts = key.split("/")
+            if len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
+                self._stats_wildcard(query, parts[2])
+                return
+            bank, op = keys.parse_bank_key(key)
+            if bank == keys.ADMIN:
+                if op not in keys.ADMIN_OPS:
+                    raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
+                reply_key, body, enc = key, getattr(self, f"_admin_{op}")(query), None
+            else:
+                if op not in keys.BANK_OPS:
+                    raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
+                keys.check_name(bank, "bank")
+                reply_key, body, enc = key, getattr(self, f"_op_{op}")(query, bank), None
+            if isinstance(body, str):
+                query.reply(reply_key, body, encoding=_JSON)
+            else:
+                query.reply(reply_key, body, encoding=enc or _MSGPACK)
+            if op == "retrieve":
+                self.memory.bank(bank).record_latency(time.perf_counter() - t0)
+        except MemoryRejected as err:
+            log.info("rejected %s: %s", key, err)
+            query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
+        except Exception as exc:  # a bug: report it as data, keep serving
+            log.exception("internal error on %s", key)
+            query.reply_err(codec.encode_error(MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")), encoding=_MSGPACK)
+
+    @staticmethod
+    def _msg(query: zenoh.Query) -> dict:
+        p = query.payload
+        return codec.decode(p.to_bytes() if p is not None else None)
+
+    # ------------------------------------------------------------------ admin
+    def _admin_create(self, query):
+        m = self._msg(query)
+        schema = BankSchema.from_wire(_field(m, "schema", dict))
+        out = self.memory.create_bank(schema, exist_ok=_field(m, "exist_ok", bool, False))
+        log.info("bank %s created: %s", out.name, out.to_wire())
+        return codec.encode({"schema": out.to_wire()})
+
+    def _admin_banks(self, query):
+        return codec.encode({"banks": [s.to_wire() for s in self.memory.list_banks()]})
+
+    def _admin_stats(self, query):
+        st = self.memory.stats()
+        st["server"] = {"id": self.server_id, "handled": self.handled, "queued": self._queue.qsize()}
+        return json.dumps(st)
+
+    def _stats_wildcard(self, query, pattern: str):
+        ke = zenoh.KeyExpr(f"{keys.PREFIX}/{pattern}/stats")
+        for b in self.memory.list_banks():
+            k = zenoh.KeyExpr(keys.bank_key(b.name, "stats"))
+            if ke.intersects(k):
+                query.reply(k, json.dumps(self.memory.stats(b.name)), encoding=_JSON)
+
+    # ------------------------------------------------------------------ bank ops
+    def _op_insert(self, query, bank):
+        m = self._msg(query)
+        ids = self.memory.insert(
+            bank,
+            _field(m, "keys", np.ndarray),
+            _field(m, "values", np.ndarray),
+            _provenance(_field(m, "prov", (dict, list))),
+            _field(m, "feature_space", str),
+        )
+        return codec.encode({"ids": np.asarray(ids, np.int64)})
+
+    def _op_retrieve(self, query, bank):
+        m = self._msg(query)
+        b = self.memory.bank(bank)
+        res = self.memory.retrieve_unrecorded(
+            b, _field(m, "q", np.ndarray), _field(m, "top_n", int), _field(m, "feature_space", str),
+            _field(m, "delta", (int, float), None),
+        )
+        return codec.encode({"results": [r.to_wire() for r in res]})
+
+    def _op_feedback(self, query, bank):
+        m = self._msg(query)
+        return codec.encode({"found": self.memory.feedback(bank, _field(m, "ids", list), _field(m, "success", bool))})
+
+    def _op_prune(self, query, bank):
+        m = self._msg(query)
+        crit = PruneCriteria.from_wire(_field(m, "criteria", dict))
+        rep = self.memory.prune(bank, crit, dry_run=_field(m, "dry_run", bool, False))
+        if rep.ids and not rep.dry_run:
+            log.info("bank %s pruned %d entries (%s)", bank, len(rep.ids), _count(rep.reasons))
+        return codec.encode(rep.to_wire())
+
+    def _op_delete(self, query, bank):
+        m = self._msg(query)
+        return codec.encode({"deleted": self.memory.delete(bank, _field(m, "ids", list))})
+
+    def _op_stats(self, query, bank):
+        return json.dumps(self.memory.stats(bank))
+
+    def _op_entries(self, query, bank):
+        m = self._msg(query)
+        es = self.memory.entries(
+            bank, _field(m, "offset", int, 0), _field(m, "limit", int, 100), _field(m, "with_arrays", bool, False)
+        )
+        return codec.encode({"entries": [e.to_wire() for e in es]})
+
+    def _op_entry(self, query, bank):
+        m = self._msg(query)
+        return codec.encode({"entry": self.memory.entry(bank, _field(m, "id", int)).to_wire()})
+
+
+def _count(reasons) -> str:
+    c: dict[str, int] = {}
+    for r in reasons:
+        c[r] = c.get(r, 0) + 1
+    return ", ".join(f"{k}={v}" for k, v in sorted(c.items()))
+
+
+def bank_summary(stats: dict) -> str:
+    """One line per bank, as memd logs it on start."""
+    s = stats["schema"]
+    return (
+        f"bank {stats['name']}: {stats['entries']}/{stats['capacity']} entries, d={s['key_dim']} N={s['n_experts']} "
+        f"L={s['segment_len']} delta={s['delta']} feature_space={s['feature_space']} robots={len(stats['robots'])}"
+    )

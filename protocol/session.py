@@ -1,0 +1,91 @@
+"""The Zenoh flags shared by ``skillmemo-memd``, ``skillmemo-mem`` and robot clients.
+
+``--mode``, ``--connect``, ``--listen`` and ``--config`` mean what they mean in zenoh's own
+tools.  ``--config`` is a Zenoh JSON5 file passed through untouched, so TLS, user/password
+authentication and access control come from Zenoh itself; the other flags are applied on top
+of it.  Multicast scouting is off unless the config file turns it on: endpoints are explicit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+MODES = ("peer", "router", "client")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class ZenohArgs:
+    mode: str | None = field(default="peer", metadata={"help": "zenoh mode: peer, router or client; None keeps the config file's"})
+    connect: list[str] = field(default_factory=list, metadata={"help": "endpoints to connect to, e.g. tcp/127.0.0.1:7447"})
+    listen: list[str] = field(default_factory=list, metadata={"help": "endpoints to listen on, e.g. tcp/127.0.0.1:7447"})
+    config: str | None = field(default=None, metadata={"help": "Zenoh JSON5 config file (TLS, auth, access control)"})
+    retry_max_ms: int = field(default=1000, metadata={"help": "longest wait between reconnection attempts, ms"})
+
+    def __post_init__(self):
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} must be one of {MODES}")
+        if isinstance(self.connect, str):
+            self.connect = [self.connect]
+        if isinstance(self.listen, str):
+            self.listen = [self.listen]
+        for name in ("connect", "listen"):
+            for ep in getattr(self, name):
+                if "/" not in ep:
+                    raise ValueError(f"{name} endpoint {ep!r} must look like tcp/HOST:PORT")
+        if self.config is not None and not Path(self.config).is_file():
+            raise ValueError(f"config={self.config!r} is not a file")
+        if self.retry_max_ms < 10:
+            raise ValueError(f"retry_max_ms={self.retry_max_ms} must be >= 10")
+
+    def to_config(self) -> zenoh.Config:
+        """Build the zenoh.Config: the file (if any), then these flags on top."""
+        conf = zenoh.Config.from_file(self.config) if self.config else zenoh.Config()
+        if self.mode is not None:
+            conf.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        if not self.config:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("scouting/delay", "0")  # nothing to scout for: endpoints are explicit
+        # Never fail to open because the server is not up yet: keep retrying in the background,
+        # so a robot started before memd (or across a memd restart) connects on its own.
+        conf.insert_json5("connect/exit_on_failure", "false")
+        # (connect/timeout_ms keeps its mode default)
+        conf.insert_json5(
+            "connect/retry",
+            json.dumps({"period_init_ms": 50, "period_max_ms": self.retry_max_ms, "period_increase_factor": 2}),
+        )
+        return conf
+
+    def open(self) -> zenoh.Session:
+        return zenoh.open(self.to_config())
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str, default_connect=(), default_listen=()) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help=f"zenoh mode (default {default_mode}, or the config file's)")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to; repeatable (default {list(default_connect) or 'none'})")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on; repeatable (default {list(default_listen) or 'none'})")
+    g.add_argument("--config", "-c", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config file, passed through (TLS, auth, access control)")
+    parser.set_defaults(_zenoh_defaults=(default_mode, list(default_connect), list(default_listen)))
+
+
+def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
+    dm, dc, dl = ns._zenoh_defaults
+    # A config file is not overridden by our defaults, only by explicit flags.
+    mode = ns.mode if ns.mode is not None else (None if ns.config else dm)
+    connect = ns.connect if ns.connect is not None else ([] if ns.config else dc)
+    listen = ns.listen if ns.listen is not None else ([] if ns.config else dl)
+    return ZenohArgs(mode=mode, connect=connect, listen=listen, config=ns.config)
