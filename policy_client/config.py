@@ -179,7 +179,7 @@ class MemoryBuildConfig(_Config):
 
     bank: str = opt("skills", "bank name", name=True)
     segment_len: int = opt(16, "L: steps per skill segment", min=1, max=1024)
-    stride: int = opt(16, "steps between segment starts (= L for non-overlapping segments)", min=1)
+    stride: int = opt(0, "steps between segment starts (0 = L: non-overlapping segments)", min=0)
     capacity: int = opt(1000, "M_max when the bank is created here", min=1)
     delta: float = opt(0.5, "bank's default reliability threshold when created here", min=-1.0, max=1.0, float=True)
     robot_id: str = opt("demo", "provenance robot id")

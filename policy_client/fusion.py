@@ -1,0 +1,66 @@
+"""Memory fusion math: align retrieved gating profiles to the chunk and mix them with the gate.
+
+    g'_j = lambda * g_j + (1 - lambda) * (1/n) * sum_n v_n[t'(j)]          j = 0 .. H-1
+
+Time alignment (chunk-wise query at the start of each action chunk)::
+
+    control step      t0     t0+1    t0+2   ...  t0+Ta-1 | t0+Ta  ...        t0+H-1
+    chunk step j      0      1       2      ...  Ta-1    | Ta     ...        H-1
+                      ^ query q = h(o_{t0-To+1..t0}) sent here, once per chunk
+                      |                          executed | predicted, not executed
+    retrieved v_n     v_n[0] v_n[1]  v_n[2] ...                         v_n[L-1]
+                      (segment step t' = 0 is the segment's first step)
+
+    align="resample" (default):  t'(j) = j * (L-1)/(H-1), linear interpolation between the two
+                                 neighbouring segment steps; L == H gives t'(j) = j exactly, i.e.
+                                 step j of the chunk fuses with v_n[j].
+    align="index":               t'(j) = min(j, L-1); keeps the time scale of the segment and
+                                 holds its last gate when the chunk is longer than L.
+
+    next chunk: t1 = t0 + Ta, a new query, a new alignment starting again at t'(0).
+
+Each value row is a gate distribution; interpolation and the convex mix keep rows on the
+simplex, so ``g'`` is still a distribution.  Top-k and renormalisation follow (moe.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def align_values(values: np.ndarray, horizon: int, align: str = "resample") -> np.ndarray:
+    """values (n, L, N) -> (n, H, N) aligned to the chunk steps j = 0..H-1."""
+    v = np.asarray(values, dtype=np.float32)
+    if v.ndim != 3:
+        raise ValueError(f"values must be (n, L, N), got {v.shape}")
+    n, L, N = v.shape
+    if align == "index":
+        return v[:, np.minimum(np.arange(horizon), L - 1)]  # (n, H, N)
+    if align != "resample":
+        raise ValueError(f"align={align!r} must be 'resample' or 'index'")
+    if L == horizon:
+        return v
+    if horizon == 1 or L == 1:
+        return np.repeat(v[:, :1], horizon, axis=1)
+    tp = np.arange(horizon) * (L - 1) / (horizon - 1)  # (H,) segment positions t'(j)
+    lo = np.floor(tp).astype(np.int64)
+    hi = np.minimum(lo + 1, L - 1)
+    frac = (tp - lo).astype(np.float32)[None, :, None]  # (1, H, 1)
+    return (1 - frac) * v[:, lo] + frac * v[:, hi]  # (n, H, N)
+
+
+def memory_prior(values: np.ndarray, horizon: int, align: str = "resample") -> np.ndarray:
+    """mean_n v_n[t'(j)]: (n, L, N) -> (H, N)."""
+    return align_values(values, horizon, align).mean(axis=0)
+
+
+def fuse(gate, prior, lam: float):
+    """g' = lam * gate + (1 - lam) * prior.  Works on numpy arrays and torch tensors alike.
+
+    gate (B, H, N) or (H, N); prior (H, N) broadcast over the batch.
+    """
+    if not 0.0 <= lam <= 1.0:
+        raise ValueError(f"lam={lam!r} must be in [0, 1]")
+    if tuple(gate.shape[-2:]) != tuple(prior.shape[-2:]):
+        raise ValueError(f"prior shape {tuple(prior.shape)} does not match gate steps x experts {tuple(gate.shape[-2:])}")
+    return lam * gate + (1.0 - lam) * prior

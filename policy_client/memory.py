@@ -1,0 +1,150 @@
+"""Skill-memory building: run the policy over trajectories, cut segments, insert key/value entries.
+
+For a trajectory of T steps with task tokens ``tok``::
+
+    h_t  = encoder(o_{t-To+1..t}, tok)                 (T, d)   start padded with o_0
+    g_t  = gate(h_t)[chunk position 0]                 (T, N)   the gate that governs action a_t
+                                                                when the chunk is planned at t
+    segment m = steps [s_m, s_m + L),  s_m = m * stride        (tails shorter than L are dropped)
+    key   k_m = (1/L) * sum_{t in segment} h_t         (d,)
+    value v_m = [g_t for t in segment]                 (L, N)
+
+so the value is the expert activation over time along the trajectory, as in the paper, and at
+inference chunk step j is fused with v[t'(j)] (see fusion.py for the alignment).
+
+The bank's ``feature_space`` is :meth:`EGTSPolicy.feature_space`, a fingerprint of the encoder's
+weights and observation normaliser: a bank built by another checkpoint has another id, so the
+memory refuses its inserts and queries (``feature_space_mismatch``) instead of mixing spaces.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from skillmemo.protocol.episodes import Episode
+from skillmemo.protocol.interface import Memory
+from skillmemo.protocol.schema import BankSchema, Provenance
+
+from .config import MemoryBuildConfig
+from .dataset import load_episodes, window_indices
+from .model import EGTSPolicy
+
+log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def trajectory_features(
+    policy: EGTSPolicy, obs: np.ndarray, tokens: np.ndarray, batch_size: int = 1024
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step latents and gates of one trajectory: obs (T, D_obs) -> h (T, d), g (T, N)."""
+    obs = np.asarray(obs, dtype=np.float32)
+    T = obs.shape[0]
+    o_idx, _ = window_indices(T, np.arange(T), policy.cfg.obs_steps, 1)  # (T, To)
+    tok = torch.as_tensor(np.asarray(tokens, dtype=np.int64).reshape(1, -1))
+    hs, gs = [], []
+    for s in range(0, T, batch_size):
+        o = torch.from_numpy(obs[o_idx[s : s + batch_size]])  # (b, To, D_obs)
+        h = policy.encode(o, tok.expand(o.shape[0], -1))  # (b, d)
+        g = policy.moe.gate(h).probs[:, 0, :]  # (b, N)
+        hs.append(h.numpy())
+        gs.append(g.numpy())
+    return np.concatenate(hs).astype(np.float32), np.concatenate(gs).astype(np.float32)
+
+
+def segment(h: np.ndarray, g: np.ndarray, segment_len: int, stride: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut (T, d) latents and (T, N) gates into segments.
+
+    Returns keys (S, d) = segment means of h, values (S, L, N) = the gates, starts (S,).
+    """
+    stride = stride or segment_len
+    T = h.shape[0]
+    starts = np.arange(0, T - segment_len + 1, stride, dtype=np.int64)  # (S,)
+    if starts.size == 0:
+        return np.zeros((0, h.shape[1]), np.float32), np.zeros((0, segment_len, g.shape[1]), np.float32), starts
+    idx = starts[:, None] + np.arange(segment_len)[None]  # (S, L)
+    keys = h[idx].mean(axis=1)  # (S, d)
+    values = g[idx]  # (S, L, N)
+    return keys.astype(np.float32), values.astype(np.float32), starts
+
+
+@dataclass
+class SegmentBatch:
+    keys: np.ndarray  # (S, d)
+    values: np.ndarray  # (S, L, N)
+    provenance: list[Provenance] = field(default_factory=list)
+    starts: np.ndarray | None = None  # (S,) segment start step within its episode
+
+
+def episode_segments(
+    policy: EGTSPolicy, episode: Episode, segment_len: int, stride: int, robot_id: str, batch_size: int = 1024
+) -> SegmentBatch:
+    h, g = trajectory_features(policy, episode.obs, episode.task_tokens, batch_size)
+    keys, values, starts = segment(h, g, segment_len, stride)
+    ep = episode.episode_id or uuid.uuid4().hex[:12]
+    now = time.time()
+    prov = [Provenance(robot_id=robot_id, task=episode.task[:256], episode=f"{ep}@{int(s)}"[:256], created=now) for s in starts]
+    return SegmentBatch(keys, values, prov, starts)
+
+
+def bank_schema(policy: EGTSPolicy, cfg: MemoryBuildConfig) -> BankSchema:
+    return BankSchema(
+        name=cfg.bank,
+        key_dim=policy.cfg.latent_dim,
+        n_experts=policy.cfg.n_experts,
+        segment_len=cfg.segment_len,
+        feature_space=policy.feature_space(),
+        capacity=cfg.capacity,
+        delta=cfg.delta,
+    )
+
+
+@dataclass
+class BuildReport:
+    bank: BankSchema
+    ids: list[int]
+    n_episodes: int
+    n_segments: int
+    seconds: float
+
+
+def insert_segments(memory: Memory, bank: str, feature_space: str, seg: SegmentBatch, insert_batch: int = 512) -> list[int]:
+    ids: list[int] = []
+    for s in range(0, seg.keys.shape[0], insert_batch):
+        ids += memory.insert(bank, seg.keys[s : s + insert_batch], seg.values[s : s + insert_batch], seg.provenance[s : s + insert_batch], feature_space)
+    return ids
+
+
+def build_memory(policy: EGTSPolicy, episodes, memory: Memory, cfg: MemoryBuildConfig | None = None) -> BuildReport:
+    """Create (or reuse, same schema) the bank and insert the segments of every demonstration.
+
+    ``episodes``: a list of :class:`Episode` or a recording path.  The bank must have this
+    policy's feature-space id; an existing bank with another id is refused by the memory
+    (``bank_exists``), as is an insert into it (``feature_space_mismatch``).
+    """
+    cfg = cfg or MemoryBuildConfig()
+    t0 = time.perf_counter()
+    was_training = policy.training
+    policy.eval()
+    schema = memory.create_bank(bank_schema(policy, cfg), exist_ok=True)
+    eps: Sequence[Episode] = load_episodes(episodes)
+    if cfg.only_successful:
+        eps = [e for e in eps if e.success]
+    ids: list[int] = []
+    n_seg = 0
+    fs = policy.feature_space()
+    for e in eps:
+        seg = episode_segments(policy, e, schema.segment_len, cfg.stride or schema.segment_len, cfg.robot_id, cfg.batch_size)
+        n_seg += seg.keys.shape[0]
+        if seg.keys.shape[0]:
+            ids += insert_segments(memory, schema.name, fs, seg, cfg.insert_batch)
+    policy.train(was_training)
+    rep = BuildReport(schema, ids, len(eps), n_seg, time.perf_counter() - t0)
+    log.info("built bank %r: %d segments from %d episodes in %.2fs (feature space %s)", schema.name, n_seg, len(eps), rep.seconds, fs)
+    return rep
