@@ -1,0 +1,451 @@
+"""The pybullet UR5e tabletop environment: "put X in/on Y" with distractors.
+
+It implements :class:`skillmemo.policy_client.env.ManipulationEnv`.
+
+Control (10 Hz by default, 240 Hz physics, so 24 physics steps per control step)::
+
+    action (5,) float32 in [-1, 1]:
+        [0:3]  dx, dy, dz   end-effector (TCP) translation, times ``max_dpos`` metres
+        [3]    dyaw         rotation about the world z axis, times ``max_dyaw`` radians
+        [4]    grip         > 0 closes the gripper (force-limited, friction grasp), <= 0 opens it
+
+The deltas move a *commanded* TCP target (clipped to ``WORKSPACE``), not the measured pose,
+so tracking lag does not accumulate.  The gripper always points straight down; only its yaw
+turns.  Each control step solves IK for the target (pybullet's damped least squares, seeded
+with the previous solution; the target is expressed in the robot base frame, as pybullet's IK
+expects when ``currentPositions`` is given), then drives the arm joints with high-gain
+position control along a linear joint-space interpolation over the physics substeps.
+
+Observation (62,) float32, in the world frame, names in :data:`OBS_NAMES`::
+
+    [0:3]    ee_x, ee_y, ee_z            measured TCP position (m)
+    [3:5]    ee_sin_yaw, ee_cos_yaw      gripper yaw
+    [5]      gripper_opening             finger gap / MAX_OPENING, 0 closed .. 1 open
+    [6:46]   5 object slots, in OBJECTS order, 8 each:
+             present, x, y, z, qx, qy, qz, qw   (quaternion with qw >= 0; zeros when absent)
+    [46:62]  4 receptacle slots, in RECEPTACLES order, 4 each:
+             present, x, y, z                 (the centre of its base on the table; zeros when absent)
+
+Objects absent from a scene are parked off the table and their slots read zero, so a slot's
+meaning never changes: the task tokens say which slots matter.
+
+An episode ends (``done``) when the success predicate (see :mod:`.scene`) has held for
+``success_hold_steps`` consecutive control steps, when the target object falls off the table,
+or at ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from skillmemo.policy_client.env import StepResult
+
+from . import robot as R
+from .scene import (
+    OBJECT_SPECS,
+    RECEPTACLE_SPECS,
+    Layout,
+    Placement,
+    create_object,
+    create_receptacle,
+    create_table,
+    evaluate_placement,
+    sample_layout,
+)
+from .tasks import NUM_OBJECTS, NUM_RECEPTACLES, OBJECTS, RECEPTACLES, Task, parse_task
+
+ACTION_DIM = 5
+ACTION_NAMES = ("dx", "dy", "dz", "dyaw", "grip")
+OBS_NAMES: tuple[str, ...] = (
+    ("ee_x", "ee_y", "ee_z", "ee_sin_yaw", "ee_cos_yaw", "gripper_opening")
+    + tuple(f"{o}_{k}" for o in OBJECTS for k in ("present", "x", "y", "z", "qx", "qy", "qz", "qw"))
+    + tuple(f"{r}_{k}" for r in RECEPTACLES for k in ("present", "x", "y", "z"))
+)
+OBS_DIM = len(OBS_NAMES)  # 62
+EE_SLICE = slice(0, 6)
+OBJ_OFFSET, OBJ_STRIDE = 6, 8
+REC_OFFSET, REC_STRIDE = OBJ_OFFSET + NUM_OBJECTS * OBJ_STRIDE, 4
+
+WORKSPACE = np.array([[0.20, -0.45, 0.012], [0.80, 0.45, 0.35]])  # (2, 3) lower, upper TCP bounds (m)
+YAW_LIMIT = math.pi  # rad, |commanded yaw| bound
+CAMERA_EYE = (1.15, 0.0, 0.75)
+CAMERA_TARGET = (0.48, 0.0, 0.0)
+
+
+def obj_slot(name: str) -> slice:
+    i = OBJ_OFFSET + OBJECTS.index(name) * OBJ_STRIDE
+    return slice(i, i + OBJ_STRIDE)
+
+
+def rec_slot(name: str) -> slice:
+    i = REC_OFFSET + RECEPTACLES.index(name) * REC_STRIDE
+    return slice(i, i + REC_STRIDE)
+
+
+@dataclass
+class TabletopConfig:
+    """Settings of :class:`TabletopEnv`; validated on construction."""
+
+    task: str = field(default="strawberry->bowl", metadata={"help": "instruction: 'put X in/on Y' or 'X->Y'"})
+    control_hz: float = field(default=10.0, metadata={"help": "control rate (Hz); must divide physics_hz; 10-20"})
+    physics_hz: float = field(default=240.0, metadata={"help": "physics rate (Hz)"})
+    max_steps: int = field(default=120, metadata={"help": "control steps before an episode times out"})
+    n_distractor_objects: int = field(default=2, metadata={"help": "objects besides the target (0-4)"})
+    n_distractor_receptacles: int = field(default=1, metadata={"help": "receptacles besides the target (0-3)"})
+    max_dpos: float = field(default=0.04, metadata={"help": "TCP translation per control step at |action|=1 (m)"})
+    max_dyaw: float = field(default=0.3, metadata={"help": "yaw change per control step at |action|=1 (rad)"})
+    gripper_force: float = field(default=40.0, metadata={"help": "force limit of each finger motor (N)"})
+    success_hold_steps: int = field(default=3, metadata={"help": "control steps the success predicate must hold to end the episode"})
+    randomize_start: bool = field(default=True, metadata={"help": "randomise the initial TCP pose by the seed"})
+    solver_iterations: int = field(default=30, metadata={"help": "pybullet constraint solver iterations"})
+    ik_iterations: int = field(default=100, metadata={"help": "max IK iterations per control step"})
+    camera: bool = field(default=False, metadata={"help": "render an RGB image into info['rgb'] every step (TinyRenderer)"})
+    camera_width: int = field(default=96, metadata={"help": "camera image width (px)"})
+    camera_height: int = field(default=96, metadata={"help": "camera image height (px)"})
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"TabletopConfig.{name}={getattr(self, name)!r}: {why}")
+
+        try:
+            parse_task(self.task)
+        except ValueError as e:
+            bad("task", str(e))
+        if not (1.0 <= self.control_hz <= 60.0):
+            bad("control_hz", "must be in [1, 60]")
+        if not (60.0 <= self.physics_hz <= 2000.0):
+            bad("physics_hz", "must be in [60, 2000]")
+        ratio = self.physics_hz / self.control_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            bad("control_hz", f"must divide physics_hz={self.physics_hz}")
+        if self.max_steps < 1:
+            bad("max_steps", "must be >= 1")
+        if not (0 <= self.n_distractor_objects <= NUM_OBJECTS - 1):
+            bad("n_distractor_objects", f"must be in [0, {NUM_OBJECTS - 1}]")
+        if not (0 <= self.n_distractor_receptacles <= NUM_RECEPTACLES - 1):
+            bad("n_distractor_receptacles", f"must be in [0, {NUM_RECEPTACLES - 1}]")
+        for name in ("max_dpos", "max_dyaw", "gripper_force"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                bad(name, "must be a positive finite number")
+        if self.success_hold_steps < 1:
+            bad("success_hold_steps", "must be >= 1")
+        if self.solver_iterations < 1:
+            bad("solver_iterations", "must be >= 1")
+        if self.ik_iterations < 1:
+            bad("ik_iterations", "must be >= 1")
+        for name in ("camera_width", "camera_height"):
+            if not (8 <= getattr(self, name) <= 1024):
+                bad(name, "must be in [8, 1024]")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.physics_hz / self.control_hz))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def help(cls) -> dict[str, str]:
+        return {f.name: f.metadata.get("help", "") for f in fields(cls)}
+
+
+def topdown_quat(yaw: float) -> tuple:
+    """Quaternion (x, y, z, w) of the TCP pointing straight down, turned by ``yaw`` about world z.
+
+    R = Rz(yaw) * Rx(pi) = [[cy, sy, 0], [sy, -cy, 0], [0, 0, -1]], quaternion (cos(yaw/2), sin(yaw/2), 0, 0).
+    """
+    return (math.cos(yaw / 2.0), math.sin(yaw / 2.0), 0.0, 0.0)
+
+
+def yaw_of_topdown(quat) -> float:
+    """Yaw of a (roughly) top-down TCP orientation: the angle of its x axis in the world xy plane."""
+    x, y, z, w = quat
+    # first column of the rotation matrix
+    c0x = 1 - 2 * (y * y + z * z)
+    c0y = 2 * (x * y + z * w)
+    return math.atan2(c0y, c0x)
+
+
+class TabletopEnv:
+    """UR5e + parallel gripper, pybullet DIRECT. See the module docstring for spaces and timing."""
+
+    obs_dim: int = OBS_DIM
+    action_dim: int = ACTION_DIM
+
+    def __init__(self, config: TabletopConfig | None = None, **overrides: Any):
+        import pybullet as p
+
+        self._pb = p
+        if config is None:
+            config = TabletopConfig(**overrides)
+        elif overrides:
+            config = TabletopConfig(**{**config.to_dict(), **overrides})
+        self.config = config
+        self.control_hz = float(config.control_hz)
+        self.max_steps = int(config.max_steps)
+        self._task = parse_task(config.task)
+        self.render_count = 0  # how many camera images were rendered (tests check it stays 0 by default)
+
+        self.client = p.connect(p.DIRECT)
+        c = self.client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / config.physics_hz, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            numSolverIterations=config.solver_iterations, deterministicOverlappingPairs=1, physicsClientId=c
+        )
+        self.table = create_table(c)
+        self.robot = p.loadURDF(R.urdf_path(), [0, 0, 0], [0, 0, 0, 1], useFixedBase=True,
+                                flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        joints = {p.getJointInfo(self.robot, i, physicsClientId=c)[1].decode(): i for i in range(p.getNumJoints(self.robot, physicsClientId=c))}
+        links = {p.getJointInfo(self.robot, i, physicsClientId=c)[12].decode(): i for i in range(p.getNumJoints(self.robot, physicsClientId=c))}
+        self._arm = [joints[j] for j in R.ARM_JOINTS]
+        self._fingers = [joints[j] for j in R.FINGER_JOINTS]
+        self._tcp = links[R.TCP_LINK]
+        self._movable = [i for i in range(p.getNumJoints(self.robot, physicsClientId=c))
+                         if p.getJointInfo(self.robot, i, physicsClientId=c)[2] != p.JOINT_FIXED]
+        self._arm_in_movable = [self._movable.index(j) for j in self._arm]
+        self._arm_forces = [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]
+        for f in self._fingers:
+            p.changeDynamics(self.robot, f, lateralFriction=1.5, spinningFriction=0.01, frictionAnchor=1, physicsClientId=c)
+        # Parking: absent items wait off the table (objects on a shelf of their own).
+        shelf = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.2, 1.0, 0.02], physicsClientId=c)
+        p.createMultiBody(0, shelf, -1, [-1.5, 0, -0.02], physicsClientId=c)
+        self._park_obj = {o: (-1.5, -0.8 + 0.4 * i, OBJECT_SPECS[o].half_height + 0.001) for i, o in enumerate(OBJECTS)}
+        self._park_rec = {r: (-2.5, -0.9 + 0.6 * i, 0.0) for i, r in enumerate(RECEPTACLES)}
+        self.objects = {o: create_object(c, o, self._park_obj[o]) for o in OBJECTS}
+        self.receptacles = {r: create_receptacle(c, r, self._park_rec[r]) for r in RECEPTACLES}
+        self._rec_collidable = [self.receptacles[r] for r in RECEPTACLES if RECEPTACLE_SPECS[r].kind != "spot"]
+        self._home = self._solve_home()
+        self._state0 = p.saveState(physicsClientId=c)
+        self._seed_rng = np.random.default_rng()
+        self.layout: Layout | None = None
+        self.seed: int | None = None
+        self._view = p.computeViewMatrix(CAMERA_EYE, CAMERA_TARGET, [0, 0, 1], physicsClientId=c)
+        self._proj = p.computeProjectionMatrixFOV(55, config.camera_width / config.camera_height, 0.05, 4.0, physicsClientId=c)
+        self._steps = 0
+        self._hold = 0
+        self._closed = False
+
+    # ----------------------------------------------------------------- task
+    @property
+    def task(self) -> str:
+        return self._task.text
+
+    @property
+    def task_tokens(self) -> np.ndarray:
+        return self._task.tokens
+
+    @property
+    def task_spec(self) -> Task:
+        return self._task
+
+    def set_task(self, task: "str | Task") -> None:
+        """Change the instruction; takes effect at the next :meth:`reset`."""
+        self._task = parse_task(task)
+
+    # ----------------------------------------------------------------- kinematics
+    def _solve_home(self) -> list[float]:
+        p, c = self._pb, self.client
+        for j, q in zip(self._arm, R.HOME_JOINTS):
+            p.resetJointState(self.robot, j, q, physicsClientId=c)
+        return [p.getJointState(self.robot, j, physicsClientId=c)[0] for j in self._movable]
+
+    def _ik(self, pos, yaw, seed_q) -> list[float]:
+        p, c = self._pb, self.client
+        # pybullet's IK with currentPositions reads the target in the *base* frame: transform it.
+        bpos, born = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        ipos, iorn = p.invertTransform(bpos, born)
+        lpos, lorn = p.multiplyTransforms(ipos, iorn, list(pos), topdown_quat(yaw))
+        q = p.calculateInverseKinematics(
+            self.robot, self._tcp, lpos, lorn, currentPositions=list(seed_q),
+            maxNumIterations=self.config.ik_iterations, residualThreshold=1e-5, physicsClientId=c,
+        )
+        return list(q)
+
+    def ee_pose(self) -> tuple[np.ndarray, float]:
+        """Measured TCP position (3,) and yaw."""
+        ls = self._pb.getLinkState(self.robot, self._tcp, computeForwardKinematics=True, physicsClientId=self.client)
+        return np.asarray(ls[4], dtype=np.float64), yaw_of_topdown(ls[5])
+
+    def gripper_opening(self) -> float:
+        """Gap between the finger pads (m)."""
+        st = self._pb.getJointStates(self.robot, self._fingers, physicsClientId=self.client)
+        return float(st[0][0] + st[1][0])
+
+    # ----------------------------------------------------------------- reset / step
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Lay out a new scene (deterministic by ``seed``) and return the first observation (62,)."""
+        p, c, cfg = self._pb, self.client, self.config
+        if seed is None:
+            seed = int(self._seed_rng.integers(0, 2**31 - 1))
+        self.seed = int(seed)
+        rng = np.random.default_rng(self.seed)
+        p.restoreState(self._state0, physicsClientId=c)
+        task = self._task
+        self.layout = sample_layout(rng, task.obj, task.receptacle, cfg.n_distractor_objects, cfg.n_distractor_receptacles)
+        for name, (x, y) in self.layout.receptacles.items():
+            p.resetBasePositionAndOrientation(self.receptacles[name], [x, y, 0.0], [0, 0, 0, 1], physicsClientId=c)
+        for name, (x, y, yaw) in self.layout.objects.items():
+            z = OBJECT_SPECS[name].half_height + 0.0005
+            p.resetBasePositionAndOrientation(self.objects[name], [x, y, z], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
+        if cfg.randomize_start:
+            start = np.array([rng.uniform(0.38, 0.5), rng.uniform(-0.12, 0.12), rng.uniform(0.2, 0.28)])
+            start_yaw = float(rng.uniform(-0.4, 0.4))
+        else:
+            start, start_yaw = np.array([0.45, 0.0, 0.25]), 0.0
+        q = self._home
+        for _ in range(3):  # a few IK rounds from home: exact start pose
+            q = self._ik(start, start_yaw, q)
+        q[-2:] = [R.MAX_OPENING / 2, R.MAX_OPENING / 2]
+        for j, v in zip(self._movable, q):
+            p.resetJointState(self.robot, j, v, 0.0, physicsClientId=c)
+        self._q_cmd = list(q)
+        self._target = start.copy()
+        self._target_yaw = start_yaw
+        self._closed = False
+        self._drive(self._q_cmd, self._q_cmd, steps=max(1, cfg.substeps // 2))  # let objects settle
+        self._steps = 0
+        self._hold = 0
+        return self._obs()
+
+    def _drive(self, q_from, q_to, steps: int) -> None:
+        p, c = self._pb, self.client
+        arm_from = np.asarray([q_from[i] for i in self._arm_in_movable])
+        arm_to = np.asarray([q_to[i] for i in self._arm_in_movable])
+        finger_target = 0.0 if self._closed else R.MAX_OPENING / 2
+        p.setJointMotorControlArray(self.robot, self._fingers, p.POSITION_CONTROL,
+                                    targetPositions=[finger_target] * 2, forces=[self.config.gripper_force] * 2,
+                                    physicsClientId=c)
+        for k in range(steps):
+            qk = arm_from + (arm_to - arm_from) * ((k + 1) / steps)
+            p.setJointMotorControlArray(self.robot, self._arm, p.POSITION_CONTROL, targetPositions=qk.tolist(),
+                                        forces=self._arm_forces, positionGains=[0.3] * 6, physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        cfg = self.config
+        if self.layout is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) = {ACTION_NAMES}, got {np.shape(action)}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action has NaN or Inf: {a.tolist()}")
+        a = np.clip(a, -1.0, 1.0)
+        self._target = np.clip(self._target + a[:3] * cfg.max_dpos, WORKSPACE[0], WORKSPACE[1])
+        self._target_yaw = float(np.clip(self._target_yaw + a[3] * cfg.max_dyaw, -YAW_LIMIT, YAW_LIMIT))
+        self._closed = bool(a[4] > 0.0)
+        q_new = self._ik(self._target, self._target_yaw, self._q_cmd)
+        self._drive(self._q_cmd, q_new, cfg.substeps)
+        self._q_cmd = q_new
+        self._steps += 1
+
+        obs = self._obs()
+        placement = self.placement()
+        success = placement.success
+        self._hold = self._hold + 1 if success else 0
+        obj_pos = obs[obj_slot(self._task.obj)][1:4]
+        fell = bool(obj_pos[2] < -0.05)
+        done = self._hold >= cfg.success_hold_steps or fell or self._steps >= self.max_steps
+        info: dict[str, Any] = {"step": self._steps, "fell": fell, "placement": placement}
+        if cfg.camera:
+            info["rgb"] = self.render()
+        return StepResult(obs=obs, done=bool(done), success=bool(success), info=info)
+
+    # ----------------------------------------------------------------- state
+    def _obs(self) -> np.ndarray:
+        p, c = self._pb, self.client
+        o = np.zeros(OBS_DIM, dtype=np.float32)
+        pos, yaw = self.ee_pose()
+        o[0:3] = pos
+        o[3], o[4] = math.sin(yaw), math.cos(yaw)
+        o[5] = self.gripper_opening() / R.MAX_OPENING
+        for name in self.layout.objects:
+            bpos, q = p.getBasePositionAndOrientation(self.objects[name], physicsClientId=c)
+            s = obj_slot(name).start
+            o[s] = 1.0
+            o[s + 1 : s + 4] = bpos
+            q = np.asarray(q)
+            o[s + 4 : s + 8] = -q if q[3] < 0 else q
+        for name, (x, y) in self.layout.receptacles.items():
+            s = rec_slot(name).start
+            o[s : s + 4] = (1.0, x, y, 0.0)
+        return o
+
+    def placement(self, obj: str | None = None, receptacle: str | None = None) -> Placement:
+        """The success predicate's parts for ``obj`` in/on ``receptacle`` (default: the task's)."""
+        obj = obj or self._task.obj
+        receptacle = receptacle or self._task.receptacle
+        if self.layout is None or obj not in self.layout.objects or receptacle not in self.layout.receptacles:
+            return Placement(False, True, True, False, False, False)
+        return evaluate_placement(
+            self.client, self.objects[obj], obj, self.receptacles[receptacle], receptacle,
+            self.layout.receptacles[receptacle], self.table, self.robot, self._rec_collidable,
+        )
+
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        pos, q = self._pb.getBasePositionAndOrientation(self.objects[name], physicsClientId=self.client)
+        return np.asarray(pos), np.asarray(q)
+
+    def receptacle_xy(self, name: str) -> np.ndarray:
+        return np.asarray(self.layout.receptacles[name])
+
+    def place_object(self, name: str, pos, yaw: float = 0.0) -> None:
+        """Teleport an object (tests and tools); it must be present in the current layout."""
+        if self.layout is None or name not in self.layout.objects:
+            raise ValueError(f"object {name!r} is not in the current scene")
+        p = self._pb
+        p.resetBasePositionAndOrientation(self.objects[name], list(pos), p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=self.client)
+        p.resetBaseVelocity(self.objects[name], [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+
+    def settle(self, seconds: float = 1.0) -> None:
+        """Advance physics with the arm holding its command (tests and tools)."""
+        n = max(1, int(round(seconds * self.config.physics_hz)))
+        self._drive(self._q_cmd, self._q_cmd, n)
+
+    def body_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """World poses of the robot links, present objects and receptacles, for visualisation."""
+        p, c = self._pb, self.client
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for name in self.layout.objects:
+            out[f"objects/{name}"] = self.object_pose(name)
+        for name, (x, y) in self.layout.receptacles.items():
+            out[f"receptacles/{name}"] = (np.array([x, y, 0.0]), np.array([0, 0, 0, 1.0]))
+        for i in range(p.getNumJoints(self.robot, physicsClientId=c)):
+            ls = p.getLinkState(self.robot, i, physicsClientId=c)
+            out[f"robot/{i}"] = (np.asarray(ls[4]), np.asarray(ls[5]))
+        return out
+
+    def render(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image from the fixed scene camera (TinyRenderer, CPU)."""
+        p = self._pb
+        w, h = self.config.camera_width, self.config.camera_height
+        img = p.getCameraImage(w, h, self._view, self._proj, renderer=p.ER_TINY_RENDERER,
+                               flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+        self.render_count += 1
+        rgba = np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)
+        return rgba[:, :, :3].copy()
+
+    def close(self) -> None:
+        if self.client is not None and self.client >= 0:
+            try:
+                self._pb.disconnect(physicsClientId=self.client)
+            except Exception:  # already disconnected
+                pass
+            self.client = -1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
