@@ -6,7 +6,7 @@ import pytest
 torch = pytest.importorskip("torch")
 local = pytest.importorskip("skillmemo.memory_server.local")
 
-from conftest import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
+from policy_synth import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
 
 from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig  # noqa: E402
 from skillmemo.policy_client.memory import build_memory, segment, trajectory_features  # noqa: E402

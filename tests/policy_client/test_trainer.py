@@ -4,7 +4,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
+from policy_synth import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
 
 from skillmemo.policy_client.config import ModelConfig, TrainConfig  # noqa: E402
 from skillmemo.policy_client.dataset import EpisodeDataset  # noqa: E402

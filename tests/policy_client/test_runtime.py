@@ -1,0 +1,145 @@
+"""Runtime policy against the in-process LocalMemory: exact fusion, fallbacks, lifelong use."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+local = pytest.importorskip("skillmemo.memory_server.local")
+
+from policy_synth import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
+
+from skillmemo.policy_client.config import FusionConfig, MemoryBuildConfig, ModelConfig  # noqa: E402
+from skillmemo.policy_client.fusion import fuse, memory_prior  # noqa: E402
+from skillmemo.policy_client.memory import bank_schema, build_memory  # noqa: E402
+from skillmemo.policy_client.model import ChunkPlan, EGTSPolicy  # noqa: E402
+from skillmemo.policy_client.moe import combine_weights  # noqa: E402
+from skillmemo.protocol.schema import Provenance  # noqa: E402
+
+torch.set_num_threads(1)
+
+CFG = dict(obs_dim=OBS_DIM, action_dim=ACT_DIM, task_vocab=(2, 2), latent_dim=24, encoder_hidden=32,
+           channels=16, expert_hidden=16, router_hidden=16, task_embed_dim=4, diffusion_steps=20, ddim_steps=4,
+           horizon=8, action_steps=4)
+
+
+def _policy(seed=0):
+    torch.manual_seed(seed)
+    return EGTSPolicy(ModelConfig(**CFG)).eval()
+
+
+def _own(pol, obs_win, tok):
+    with torch.no_grad():
+        h = pol.encode(torch.from_numpy(obs_win[None]), torch.from_numpy(tok[None]))
+        return h, pol.moe.gate(h)
+
+
+def test_fused_chunk_is_exact():
+    pol = _policy()
+    mem = local.LocalMemory()
+    schema = mem.create_bank(bank_schema(pol, MemoryBuildConfig(bank="b", segment_len=4)))
+    e = make_episodes(1)[0]
+    h, gate = _own(pol, np.stack([e.obs[0], e.obs[0]]), e.task_tokens)
+    # two entries right at the query, with hand-made gating profiles (L=4 != H=8: resampled)
+    v = np.zeros((2, 4, 5), np.float32)
+    v[0, :, 4] = 1.0
+    v[1, :, 3] = 1.0
+    v[1, 3] = [0.2, 0.2, 0.2, 0.2, 0.2]
+    q = h[0].numpy()
+    mem.insert("b", np.stack([q, q * 1.01]), v, [Provenance("r")] * 2, schema.feature_space)
+    mem.insert("b", -q, np.full((4, 5), 0.2, np.float32), Provenance("r"), schema.feature_space)  # far away
+
+    rt = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", lam=0.3, top_n=2, deadline_s=0.5, seed=7))
+    rt.reset(e.task, e.task_tokens)
+    a0 = rt.act(e.obs[0])
+    tel = rt.telemetry()
+    assert tel["memory_used"] and tel["reliable"] and tel["memory_status"] == "ok"
+    assert tel["similarity"] == pytest.approx(1.0, abs=1e-5)
+    prior = memory_prior(v, 8)  # (H, N)
+    # by hand, step 7 of the chunk sits at t' = 3 of the segments
+    np.testing.assert_allclose(prior[7], 0.5 * v[0, 3] + 0.5 * v[1, 3], atol=1e-6)
+    want = fuse(gate.probs[0].numpy(), prior, 0.3)
+    np.testing.assert_allclose(rt._chunk_gate, want, atol=1e-6)
+    np.testing.assert_allclose(tel["gates"], want[0], atol=1e-6)
+    w = combine_weights(torch.from_numpy(want), 2).numpy()
+    np.testing.assert_allclose(rt._chunk_weights, w, atol=1e-6)
+    assert (w[:, 4] > 0).all()  # memory steered routing onto expert 4
+    # the actions are the DDIM sample with exactly these weights and the same noise
+    with torch.no_grad():
+        plan = ChunkPlan(h=h, cond=h, gate=gate)
+        ref = pol.sample(plan, torch.from_numpy(w)[None], torch.Generator().manual_seed(7))[0].numpy()
+    np.testing.assert_allclose(a0, ref[0], atol=1e-6)
+    for j in range(1, 4):
+        np.testing.assert_allclose(rt.act(e.obs[j]), ref[j], atol=1e-6)
+        assert rt.telemetry()["step_in_chunk"] == j
+        np.testing.assert_allclose(rt.telemetry()["gates"], want[j], atol=1e-6)
+    rt.act(e.obs[4])
+    assert rt.telemetry()["chunk"] == 1 and rt.counters["ok"] == 2
+    # lifelong: feedback reaches the entries used
+    out = rt.end_episode(success=True)
+    assert out["feedback"] == 2 and out["inserted"] == []
+    info = {i.id: i for i in mem.entries("b")}
+    assert info[1].successes == 1 and info[3].successes == 0
+    rt.close()
+
+
+from skillmemo.policy_client.runtime import SkillMemoPolicy as SkillMemoPolicyT  # noqa: E402
+
+
+def _run(rt, e, steps):
+    rt.reset(e.task, e.task_tokens)
+    return np.stack([rt.act(e.obs[t]) for t in range(steps)])
+
+
+def test_unreliable_and_off_fall_back_to_policy_gating():
+    pol = _policy()
+    mem = local.LocalMemory()
+    eps = make_episodes(1)
+    build_memory(pol, eps, mem, MemoryBuildConfig(bank="b", segment_len=8))
+    e = eps[0]
+    off = _run(SkillMemoPolicyT(pol, None, FusionConfig(seed=3)), e, 12)
+    rt = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=1.0, lam=0.0, seed=3, deadline_s=0.5))
+    unrel = _run(rt, e, 12)
+    assert rt.counters["unreliable"] == 3 and not rt.telemetry()["memory_used"]
+    np.testing.assert_array_equal(unrel, off)  # policy-only gating, same noise -> same actions
+    rt2 = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=-1.0, lam=0.0, seed=3, deadline_s=0.5))
+    fused = _run(rt2, e, 12)
+    assert rt2.counters["ok"] == 3 and not np.allclose(fused, off)
+    # a wrong bank name is a rejection: logged, counted, policy-only
+    rt3 = SkillMemoPolicyT(pol, mem, FusionConfig(bank="nope", seed=3, deadline_s=0))
+    np.testing.assert_array_equal(_run(rt3, e, 12), off)
+    assert rt3.counters["rejected"] == 3
+    for r in (rt, rt2, rt3):
+        r.close()
+
+
+def test_other_checkpoint_is_refused_at_runtime():
+    mem = local.LocalMemory()
+    eps = make_episodes(1)
+    build_memory(_policy(0), eps, mem, MemoryBuildConfig(bank="b", segment_len=8))
+    rt = SkillMemoPolicyT(_policy(1), mem, FusionConfig(bank="b", delta=-1.0, deadline_s=0.5))
+    _run(rt, eps[0], 8)
+    assert rt.counters["rejected"] == 2 and rt.counters["ok"] == 0
+    rt.close()
+
+
+def test_lifelong_insert_after_success():
+    pol = _policy()
+    mem = local.LocalMemory()
+    eps = make_episodes(1)
+    rep = build_memory(pol, eps[:1], mem, MemoryBuildConfig(bank="b", segment_len=8))
+    n0 = mem.stats("b")["entries"]
+    rt = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=-1.0, insert_on_success=True, robot_id="r7", deadline_s=0.5))
+    e = eps[1]
+    _run(rt, e, 20)
+    out = rt.end_episode(success=True)
+    assert len(out["inserted"]) == 2  # 20 executed steps, L = 8
+    assert mem.stats("b")["entries"] == n0 + 2
+    ent = mem.entry("b", out["inserted"][0])
+    assert ent.provenance.robot_id == "r7" and ent.provenance.task == e.task
+    # failure: no insert, outcome reported as a failure
+    _run(rt, e, 8)
+    out = rt.end_episode(success=False)
+    assert out["inserted"] == [] and out["feedback"] >= 1
+    assert sum(i.outcome_failures for i in mem.entries("b")) >= 1
+    assert len(rep.ids) == 5
+    rt.close()
