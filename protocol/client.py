@@ -54,6 +54,7 @@ class MemoryClient(Memory):
         self.timeout = float(timeout)
         self._own_session = session is None
         self._closed = False
+        self._connected = threading.Event()
         self.session: zenoh.Session | None = session
         if session is None:
             if zenoh_args is None:
@@ -82,6 +83,7 @@ class MemoryClient(Memory):
                 s.close()
             else:
                 self.session = s
+                self._connected.set()
                 log.info("memory client connected")
 
     # ------------------------------------------------------------------ transport
@@ -89,8 +91,8 @@ class MemoryClient(Memory):
         if self._closed:
             raise MemoryRejected(ErrorCode.CLOSED, "client is closed")
         t = self.timeout if timeout is None else float(timeout)
-        if self.session is None:
-            raise MemoryUnavailable("not connected to a skillmemo-memd yet (retrying in the background)")
+        if self.session is None and not self._connected.wait(t):
+            raise MemoryUnavailable(f"not connected to a skillmemo-memd within {t * 1e3:.0f} ms (retrying in the background)")
         payload = codec.encode(msg or {})
         if len(payload) > limits.MAX_PAYLOAD_BYTES:
             raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {len(payload)} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")

@@ -33,7 +33,7 @@ def _default(obj: Any):
         dt = obj.dtype.newbyteorder("<") if obj.dtype.byteorder == ">" else obj.dtype
         if dt.str not in ALLOWED_DTYPES:
             raise TypeError(f"cannot encode array of dtype {obj.dtype}")
-        arr = np.ascontiguousarray(obj, dtype=dt)
+        arr = obj.astype(dt, order="C", copy=False)  # (ascontiguousarray would make 0-d arrays 1-d)
         return msgpack.ExtType(ARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), arr.tobytes()], use_bin_type=True))
     if isinstance(obj, np.generic):
         return obj.item()
@@ -62,6 +62,8 @@ def _ext_hook(code: int, data: bytes):
 
 def encode(msg: dict) -> bytes:
     """Encode one message map (the version field is added)."""
+    if "v" in msg:
+        raise ValueError("'v' is the reserved version field of every message")
     body = dict(msg)
     body["v"] = SCHEMA_VERSION
     return msgpack.packb(body, default=_default, use_bin_type=True)

@@ -1,0 +1,233 @@
+"""skillmemo-mem: inspect and administer a running skillmemo-memd.
+
+Examples (memd on the default endpoint, tcp/127.0.0.1:7447)::
+
+    skillmemo-mem stats                       # a table of every bank
+    skillmemo-mem stats --json                # the same as JSON
+    skillmemo-mem create skills --dim 256 --experts 5 --segment-len 16 --feature-space enc-1a2b
+    skillmemo-mem banks
+    skillmemo-mem ls skills --limit 20
+    skillmemo-mem show skills 42
+    skillmemo-mem prune skills --unused-for 3d --failure-ratio 0.8 --dry-run
+    skillmemo-mem delete skills 42 43
+    skillmemo-mem export skills skills.mcap
+    skillmemo-mem import skills.mcap --as skills-copy
+
+Exit status: 0 on success, 1 when the server refused the request, 2 on bad usage, 3 when no
+server answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from skillmemo.protocol.client import MemoryClient
+from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.schema import BankSchema, PruneCriteria
+from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
+
+_DUR = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$")
+_UNIT = {"": 1, "s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
+
+
+def duration(text: str) -> float:
+    """'90', '90s', '15m', '12h', '3d', '2w' -> seconds."""
+    m = _DUR.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a duration like 90s, 15m, 12h, 3d or 2w")
+    return float(m.group(1)) * _UNIT[m.group(2)]
+
+
+def _fmt(v, nd=3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def stats_table(stats: dict) -> str:
+    """The readable table ``skillmemo-mem stats`` prints."""
+    cols = ["bank", "entries", "inserts", "retrievals", "reliable", "mean_sim", "prunes a/u/f/k", "robots", "p50_us", "p99_us"]
+    rows = []
+    for name, s in stats["banks"].items():
+        p = s["prunes"]
+        lat = s["latency_us"]
+        rows.append([
+            name,
+            f"{s['entries']}/{s['capacity']}",
+            str(s["inserts"]),
+            str(s["retrievals"]),
+            _fmt(s["reliable_fraction"]),
+            _fmt(s["mean_similarity"]),
+            f"{p['age']}/{p['unused']}/{p['failure']}/{p['keep']}",
+            ",".join(f"{r or '?'}:{c}" for r, c in s["robots"].items()) or "-",
+            _fmt(lat["p50"], 0),
+            _fmt(lat["p99"], 0),
+        ])
+    if not rows:
+        return "no banks"
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    line = lambda r: "  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip()  # noqa: E731
+    return "\n".join([line(cols), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def _ts(t: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t)) if t > 0 else "never"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="skillmemo-mem", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_zenoh_args(p, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each reply (default 5)")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("stats", help="per-bank statistics")
+    s.add_argument("bank", nargs="?", help="one bank (default: all)")
+    s.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    sub.add_parser("banks", help="list banks and their schemas")
+
+    c = sub.add_parser("create", help="create a bank")
+    c.add_argument("name")
+    c.add_argument("--dim", type=int, required=True, help="key dimension d")
+    c.add_argument("--experts", type=int, required=True, help="number of experts N")
+    c.add_argument("--segment-len", type=int, required=True, help="segment length L")
+    c.add_argument("--feature-space", required=True, help="fingerprint of the encoder producing the keys")
+    c.add_argument("--capacity", type=int, default=1000, help="M_max (default 1000)")
+    c.add_argument("--delta", type=float, default=0.5, help="reliability threshold (default 0.5)")
+    c.add_argument("--exist-ok", action="store_true", help="succeed if an identical bank exists")
+
+    ls = sub.add_parser("ls", help="list entries of a bank")
+    ls.add_argument("bank")
+    ls.add_argument("--offset", type=int, default=0)
+    ls.add_argument("--limit", type=int, default=50)
+    ls.add_argument("--json", action="store_true")
+
+    sh = sub.add_parser("show", help="one entry with its key and gating profile")
+    sh.add_argument("bank")
+    sh.add_argument("id", type=int)
+    sh.add_argument("--json", action="store_true")
+
+    pr = sub.add_parser("prune", help="prune entries by criteria (any criterion matching removes)")
+    pr.add_argument("bank")
+    pr.add_argument("--older-than", type=duration, help="created longer ago than this (e.g. 30d)")
+    pr.add_argument("--unused-for", type=duration, help="not reliably retrieved for this long (e.g. 7d)")
+    pr.add_argument("--failure-ratio", type=float, help="failures/(uses+failures) at least this")
+    pr.add_argument("--min-lookups", type=int, default=1, help="lookups needed before --failure-ratio applies")
+    pr.add_argument("--keep", type=int, help="then keep at most this many, lowest utility removed first")
+    pr.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    pr.add_argument("--json", action="store_true")
+
+    d = sub.add_parser("delete", help="delete entries by id")
+    d.add_argument("bank")
+    d.add_argument("ids", type=int, nargs="+")
+
+    ex = sub.add_parser("export", help="write a bank to an MCAP file")
+    ex.add_argument("bank")
+    ex.add_argument("file")
+
+    im = sub.add_parser("import", help="create a bank from an MCAP export and insert its entries")
+    im.add_argument("file")
+    im.add_argument("--as", dest="rename", help="import under another bank name")
+    return p
+
+
+def run(args, mem: MemoryClient, out=sys.stdout) -> int:
+    pr = lambda *a: print(*a, file=out)  # noqa: E731
+    if args.cmd == "stats":
+        st = mem.stats(args.bank)
+        if args.bank:
+            st = {"banks": {args.bank: st}}
+        pr(json.dumps(st, indent=2) if args.json else stats_table(st))
+    elif args.cmd == "banks":
+        for s in mem.list_banks():
+            pr(f"{s.name}  d={s.key_dim} N={s.n_experts} L={s.segment_len} capacity={s.capacity} delta={s.delta} feature_space={s.feature_space}")
+    elif args.cmd == "create":
+        s = mem.create_bank(
+            BankSchema(args.name, args.dim, args.experts, args.segment_len, args.feature_space, args.capacity, args.delta),
+            exist_ok=args.exist_ok,
+        )
+        pr(f"created {s.name}: {s.to_wire()}")
+    elif args.cmd == "ls":
+        es = mem.entries(args.bank, args.offset, args.limit)
+        if args.json:
+            pr(json.dumps([{k: v for k, v in e.to_wire().items() if k not in ("key", "value")} for e in es], indent=2))
+        else:
+            pr(f"{'id':>8}  {'robot':<12} {'task':<28} {'episode':<14} {'created':<19}  uses  fails  succ/fail  last_used")
+            for e in es:
+                p = e.provenance
+                pr(f"{e.id:>8}  {p.robot_id[:12]:<12} {p.task[:28]:<28} {p.episode[:14]:<14} {_ts(p.created):<19}  "
+                   f"{e.uses:>4}  {e.failures:>5}  {e.successes:>4}/{e.outcome_failures:<4}  {_ts(e.last_used)}")
+    elif args.cmd == "show":
+        e = mem.entry(args.bank, args.id)
+        if args.json:
+            w = e.to_wire()
+            w["key"], w["value"] = e.key.tolist(), e.value.tolist()
+            pr(json.dumps(w, indent=2))
+        else:
+            p = e.provenance
+            pr(f"entry {e.id} of {args.bank}: robot={p.robot_id!r} task={p.task!r} episode={p.episode!r} created={_ts(p.created)}")
+            pr(f"usage: uses={e.uses} failures={e.failures} last_used={_ts(e.last_used)} outcomes={e.successes} ok / {e.outcome_failures} failed")
+            pr(f"key (d={e.key.shape[0]}): norm={np.linalg.norm(e.key):.4f} first={np.array2string(e.key[:6], precision=3)}")
+            pr(f"gating profile (L={e.value.shape[0]} x N={e.value.shape[1]}), dominant expert per step: {e.value.argmax(axis=1).tolist()}")
+            with np.printoptions(precision=3, suppress=True):
+                pr(e.value)
+    elif args.cmd == "prune":
+        crit = PruneCriteria(args.older_than, args.unused_for, args.failure_ratio, args.min_lookups, args.keep)
+        rep = mem.prune(args.bank, crit, dry_run=args.dry_run)
+        if args.json:
+            pr(json.dumps(rep.to_wire(), indent=2))
+        else:
+            verb = "would remove" if rep.dry_run else "removed"
+            pr(f"{verb} {len(rep.ids)} entries")
+            for i, r in zip(rep.ids, rep.reasons):
+                pr(f"  {i}  {r}")
+    elif args.cmd == "delete":
+        n = mem.delete(args.bank, args.ids)
+        pr(f"deleted {n} of {len(args.ids)} ids")
+    elif args.cmd == "export":
+        from .bank_io import export_bank
+
+        with tqdm(desc=f"export {args.bank}", unit="entry", file=sys.stderr) as bar:
+            n = export_bank(mem, args.bank, args.file, progress=bar.update)
+        pr(f"exported {n} entries of {args.bank} to {args.file}")
+    elif args.cmd == "import":
+        from .bank_io import import_bank
+
+        with tqdm(desc="import", unit="entry", file=sys.stderr) as bar:
+            schema, ids = import_bank(mem, args.file, rename=args.rename, progress=bar.update)
+        pr(f"imported {len(ids)} entries into {schema.name}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        zargs = zenoh_args_from(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        with MemoryClient(zenoh_args=zargs, timeout=args.timeout) as mem:
+            return run(args, mem)
+    except MemoryRejected as exc:
+        print(f"skillmemo-mem: refused: {exc}", file=sys.stderr)
+        return 1
+    except MemoryUnavailable as exc:
+        print(f"skillmemo-mem: {exc} (is skillmemo-memd running and reachable at {zargs.connect}?)", file=sys.stderr)
+        return 3
+    except ValueError as exc:  # e.g. a bank export that does not read (BankFileError)
+        print(f"skillmemo-mem: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

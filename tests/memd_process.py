@@ -1,0 +1,94 @@
+"""A real ``skillmemo-memd`` subprocess on a free loopback port, for tests and benchmarks."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from skillmemo.protocol.client import MemoryClient
+from skillmemo.protocol.errors import MemoryUnavailable
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class MemdProcess:
+    """Start, stop, kill and restart a memd on ``tcp/127.0.0.1:<port>`` with data in ``data_dir``."""
+
+    def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None):
+        self.data_dir = Path(data_dir)
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.extra_args = tuple(extra_args)
+        self.log_path = Path(log_path) if log_path else self.data_dir.with_name(self.data_dir.name + ".log")
+        self.proc: subprocess.Popen | None = None
+        self._clients: list[MemoryClient] = []
+
+    def command(self) -> list[str]:
+        return [sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(self.data_dir),
+                "--listen", self.endpoint, *self.extra_args]
+
+    def start(self, wait: float = 20.0) -> "MemdProcess":
+        self.log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT)
+        probe = MemoryClient(self.endpoint, mode="peer", timeout=0.5)
+        try:
+            deadline = time.monotonic() + wait
+            while True:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"memd exited with {self.proc.returncode}: {self.read_log()[-2000:]}")
+                try:
+                    probe.list_banks()
+                    return self
+                except MemoryUnavailable:
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"memd not ready after {wait}s: {self.read_log()[-2000:]}") from None
+                    time.sleep(0.05)
+        finally:
+            probe.close()
+
+    def client(self, timeout: float = 5.0, mode: str = "peer") -> MemoryClient:
+        c = MemoryClient(self.endpoint, mode=mode, timeout=timeout)
+        self._clients.append(c)
+        return c
+
+    def read_log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        rc = self.proc.returncode
+        self.proc = None
+        self.log.close()
+        return rc
+
+    def kill(self) -> None:
+        """SIGKILL: no flush, no clean shutdown (a crash)."""
+        self.stop(signal.SIGKILL)
+
+    def restart(self) -> "MemdProcess":
+        self.stop()
+        return self.start()
+
+    def close(self) -> None:
+        for c in self._clients:
+            c.close()
+        self._clients.clear()
+        self.stop()
+
+

@@ -1,0 +1,121 @@
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from skillmemo.protocol import codec, limits
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected
+from skillmemo.protocol.schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
+
+rng = np.random.default_rng(0)
+
+ROUND_TRIP = [
+    ("empty", {}),
+    ("scalars", {"a": 1, "b": -2.5, "c": "text", "d": None, "e": True, "f": [1, 2, 3]}),
+    ("f32 vector", {"q": rng.normal(size=256).astype(np.float32)}),
+    ("f32 batch", {"q": rng.normal(size=(7, 256)).astype(np.float32)}),
+    ("f64", {"x": rng.normal(size=(3, 4))}),
+    ("i64 ids", {"ids": np.arange(10, dtype=np.int64)}),
+    ("i32", {"x": np.arange(-5, 5, dtype=np.int32)}),
+    ("u8", {"x": np.arange(256, dtype=np.uint8)}),
+    ("bool", {"x": np.array([True, False, True])}),
+    ("f16", {"x": np.linspace(0, 1, 5, dtype=np.float16)}),
+    ("3-d gates", {"gates": rng.dirichlet(np.ones(5), size=(8, 16)).astype(np.float32)}),
+    ("zero-size", {"x": np.zeros((0, 256), np.float32)}),
+    ("0-d", {"x": np.array(3.5, np.float32)}),
+    ("big-endian in", {"x": np.arange(4, dtype=">f4")}),
+    ("non-contiguous", {"x": np.arange(20, dtype=np.float32).reshape(4, 5)[:, ::2]}),
+    ("nested", {"results": [{"ids": np.arange(3), "sims": np.ones(3, np.float32), "values": None}]}),
+    ("nan passes codec", {"x": np.array([np.nan, np.inf], np.float32)}),
+]
+
+
+@pytest.mark.parametrize("name,msg", ROUND_TRIP, ids=[r[0] for r in ROUND_TRIP])
+def test_round_trip(name, msg):
+    out = codec.decode(codec.encode(msg))
+    assert set(out) == set(msg)
+    for k, v in msg.items():
+        _assert_same(out[k], v)
+
+
+def _assert_same(a, b):
+    if isinstance(b, np.ndarray):
+        assert isinstance(a, np.ndarray)
+        assert a.shape == b.shape
+        assert a.dtype == b.dtype.newbyteorder("<") or a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    elif isinstance(b, list):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _assert_same(x, y)
+    elif isinstance(b, dict):
+        assert set(a) == set(b)
+        for k in b:
+            _assert_same(a[k], b[k])
+    elif isinstance(b, float) and math.isnan(b):
+        assert math.isnan(a)
+    else:
+        assert a == b
+
+
+def test_schema_types_round_trip():
+    s = BankSchema("b1", 8, 3, 4, "fs", capacity=10, delta=0.25)
+    assert BankSchema.from_wire(codec.decode(codec.encode(s.to_wire()))) == s
+    p = Provenance("r", "put x in y", "ep1", 12.5)
+    assert Provenance.from_wire(codec.decode(codec.encode(p.to_wire()))) == p
+    c = PruneCriteria(older_than_s=5, min_failure_ratio=0.5, keep=3)
+    assert PruneCriteria.from_wire(codec.decode(codec.encode(c.to_wire()))) == c
+    r = PruneReport(True, [1, 2], ["age", "keep"])
+    assert PruneReport.from_wire(codec.decode(codec.encode(r.to_wire()))) == r
+    res = RetrievalResult(np.arange(2), np.ones(2, np.float32), 1.0, True, 0.5, np.ones((2, 4, 3), np.float32) / 3)
+    back = RetrievalResult.from_wire(codec.decode(codec.encode(res.to_wire())))
+    np.testing.assert_array_equal(back.values, res.values)
+    assert back.reliable and back.mean_similarity == 1.0
+    e = EntryInfo(3, p, 1, 2, 3.0, 4, 5, np.ones(8, np.float32), None)
+    eb = EntryInfo.from_wire(codec.decode(codec.encode(e.to_wire())))
+    assert eb.provenance == p and eb.value is None and eb.key.tolist() == [1.0] * 8
+
+
+def _ext(dtype, shape, raw):
+    return msgpack.packb({"v": 1, "x": msgpack.ExtType(codec.ARRAY_EXT, msgpack.packb([dtype, shape, raw]))})
+
+
+BAD = [
+    ("empty", b""),
+    ("garbage", b"\xc1\xff\x00garbage"),
+    ("truncated", codec.encode({"q": np.ones(256, np.float32)})[:-7]),
+    ("not a map", msgpack.packb([1, 2, 3])),
+    ("no version", msgpack.packb({"a": 1})),
+    ("future version", msgpack.packb({"v": 99})),
+    ("object dtype", _ext("|O", [1], b"\x00" * 8)),
+    ("short array data", _ext("<f4", [4], b"\x00" * 15)),
+    ("long array data", _ext("<f4", [4], b"\x00" * 17)),
+    ("negative shape", _ext("<f4", [-1], b"")),
+    ("too many dims", _ext("<f4", [1] * 9, b"\x00" * 4)),
+    ("unknown ext", msgpack.packb({"v": 1, "x": msgpack.ExtType(42, b"abc")})),
+    ("trailing bytes", codec.encode({}) + b"\x00"),
+    ("int map key", msgpack.packb({1: 2, "v": 1})),
+]
+
+
+@pytest.mark.parametrize("name,data", BAD, ids=[b[0] for b in BAD])
+def test_bad_payloads_are_refused(name, data):
+    with pytest.raises(MemoryRejected) as ei:
+        codec.decode(data)
+    assert ei.value.code is ErrorCode.BAD_PAYLOAD
+    assert ei.value.message
+
+
+def test_oversized_payload_is_too_large(monkeypatch):
+    monkeypatch.setattr(limits, "MAX_PAYLOAD_BYTES", 1000)
+    with pytest.raises(MemoryRejected) as ei:
+        codec.decode(codec.encode({"x": np.zeros(1000, np.float32)}))
+    assert ei.value.code is ErrorCode.TOO_LARGE
+
+
+def test_error_payload_round_trip():
+    err = MemoryRejected(ErrorCode.DIM_MISMATCH, "keys (3,) need (B, 8)")
+    back = codec.decode_error(codec.encode_error(err))
+    assert back.code is ErrorCode.DIM_MISMATCH and back.message == err.message
+    assert codec.decode_error(b"junk").code is ErrorCode.INTERNAL
