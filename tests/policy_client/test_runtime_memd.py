@@ -1,0 +1,155 @@
+"""Memory-fused inference against a real skillmemo-memd on loopback, with fallbacks.
+
+The server is frozen (SIGSTOP: it accepts nothing and answers nothing) and later stopped
+(SIGTERM) in the middle of a run; the control loop must keep its pace, fall back to
+policy-only gating (the very actions a memory-less policy produces with the same noise), and
+use the memory again once the server answers.
+"""
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("zenoh")
+
+from policy_synth import ACT_DIM, OBS_DIM, make_episodes  # noqa: E402
+
+from skillmemo.policy_client.config import FusionConfig, MemoryBuildConfig, ModelConfig  # noqa: E402
+from skillmemo.policy_client.fusion import fuse, memory_prior  # noqa: E402
+from skillmemo.policy_client.memory import build_memory  # noqa: E402
+from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
+from skillmemo.policy_client.runtime import SkillMemoPolicy  # noqa: E402
+from skillmemo.protocol.errors import MemoryUnavailable  # noqa: E402
+
+torch.set_num_threads(1)
+
+CFG = dict(obs_dim=OBS_DIM, action_dim=ACT_DIM, task_vocab=(2, 2), latent_dim=24, encoder_hidden=32,
+           channels=16, expert_hidden=16, router_hidden=16, task_embed_dim=4, diffusion_steps=20, ddim_steps=4,
+           horizon=8, action_steps=4)
+DEADLINE = 0.25  # generous: three agents share two cores
+
+
+def _ready(client, wait=10.0):
+    """A new MemoryClient may answer MemoryUnavailable at once until Zenoh has the route."""
+    t_end = time.monotonic() + wait
+    while True:
+        try:
+            client.list_banks()
+            return client
+        except MemoryUnavailable:
+            if time.monotonic() > t_end:
+                raise
+            time.sleep(0.05)
+
+
+def _chunks(rt, obs, n_chunks, ta=4):
+    """Run n_chunks chunks; return per-chunk (actions (Ta, D), status, seconds of the planning step)."""
+    out = []
+    for c in range(n_chunks):
+        acts, t_plan = [], 0.0
+        for j in range(ta):
+            t0 = time.perf_counter()
+            acts.append(rt.act(obs[(c * ta + j) % len(obs)]))
+            if j == 0:
+                t_plan = time.perf_counter() - t0
+        out.append((np.stack(acts), rt.telemetry()["memory_status"], t_plan, rt.telemetry()))
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_fused_inference_with_memd_and_fallback(memd):
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**CFG)).eval()
+    eps = make_episodes(2)
+    client = _ready(memd.client(timeout=1.0))
+    rep = build_memory(pol, eps, client, MemoryBuildConfig(bank="fleet", segment_len=8, robot_id="demo"))
+    assert len(rep.ids) == 20
+    assert client.stats("fleet")["entries"] == 20
+
+    e = eps[0]
+    fc = dict(bank="fleet", delta=-1.0, lam=0.25, top_n=3, deadline_s=DEADLINE, seed=11, log_every_s=0.0)
+    rt = SkillMemoPolicy(pol, client, FusionConfig(**fc))
+    ref = SkillMemoPolicy(pol, None, FusionConfig(**fc))  # same noise, no memory
+    rt.reset(e.task, e.task_tokens)
+    ref.reset(e.task, e.task_tokens)
+    try:
+        # 1. server up: every chunk fused, exactly as the retrieval says
+        up = _chunks(rt, e.obs, 3)
+        base = _chunks(ref, e.obs, 3)
+        assert [s for _, s, _, _ in up] == ["ok"] * 3
+        assert all(t["memory_used"] and t["reliable"] for *_, t in up)
+        assert not np.allclose(up[0][0], base[0][0])
+        # the last chunk's gate equals the hand fusion of what the server returns for that query
+        with torch.no_grad():
+            win = np.stack([e.obs[7], e.obs[8]])
+            h = pol.encode(torch.from_numpy(win[None]), torch.from_numpy(e.task_tokens[None]))
+            g = pol.moe.gate(h).probs[0].numpy()
+        [res] = client.retrieve("fleet", h[0].numpy(), 3, pol.feature_space(), -1.0)
+        np.testing.assert_allclose(rt._chunk_gate, fuse(g, memory_prior(res.values, 8), 0.25), atol=1e-5)
+
+        # 2. server frozen: late answers are dropped, no chunk waits past the deadline
+        memd.proc.send_signal(signal.SIGSTOP)
+        try:
+            frozen = _chunks(rt, e.obs, 4)
+            base = _chunks(ref, e.obs, 4)
+        finally:
+            memd.proc.send_signal(signal.SIGCONT)
+        assert {s for _, s, _, _ in frozen} <= {"late", "busy", "unavailable"}
+        assert frozen[0][1] == "late"
+        assert max(t for _, _, t, _ in frozen) < DEADLINE + 0.5
+        for (a, *_), (b, *_) in zip(frozen, base):
+            np.testing.assert_array_equal(a, b)  # policy-only gating, same actions as no memory
+        assert all(not t["memory_used"] for *_, t in frozen)
+
+        # 3. server back: the memory is used again
+        time.sleep(1.2)  # let the client's in-flight call finish or time out
+        back = _chunks(rt, e.obs, 3)
+        _chunks(ref, e.obs, 3)
+        assert back[-1][1] == "ok" and back[-1][3]["memory_used"]
+
+        # 4. server stopped mid-run: fall back, never stall, and the episode end degrades quietly
+        memd.stop()
+        t0 = time.perf_counter()
+        gone = _chunks(rt, e.obs, 3)
+        base = _chunks(ref, e.obs, 3)
+        assert time.perf_counter() - t0 < 3 * (DEADLINE + 0.5)
+        assert {s for _, s, _, _ in gone} <= {"late", "busy", "unavailable"}
+        for (a, *_), (b, *_) in zip(gone, base):
+            np.testing.assert_array_equal(a, b)
+        out = rt.end_episode(success=True)
+        assert out["feedback"] is None and out["inserted"] == []
+        assert rt.counters["ok"] >= 4 and rt.counters["late"] >= 1
+    finally:
+        rt.close()
+        ref.close()
+
+
+@pytest.mark.timeout(120)
+def test_lifelong_two_robots_grow_one_memory(memd):
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**CFG)).eval()
+    eps = make_episodes(1)
+    build_memory(pol, eps[:1], _ready(memd.client(timeout=2.0)), MemoryBuildConfig(bank="fleet", segment_len=8))
+    robots = [
+        SkillMemoPolicy(pol, _ready(memd.client(timeout=2.0)), FusionConfig(bank="fleet", delta=-1.0, robot_id=f"r{i}",
+                                                                    insert_on_success=True, deadline_s=DEADLINE))
+        for i in range(2)
+    ]
+    try:
+        for rt, e in zip(robots, eps):
+            rt.reset(e.task, e.task_tokens)
+            for t in range(16):
+                rt.act(e.obs[t])
+            out = rt.end_episode(success=True)
+            assert len(out["inserted"]) == 2 and out["feedback"] >= 1
+        c = _ready(memd.client())
+        ents = c.entries("fleet", limit=100)
+        assert len(ents) == 5 + 4
+        assert {x.provenance.robot_id for x in ents} == {"demo", "r0", "r1"}
+        assert sum(x.successes for x in ents) >= 2
+    finally:
+        for rt in robots:
+            rt.close()
