@@ -53,3 +53,238 @@ class Episode:
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
+
+
+# --------------------------------------------------------------------------------------------
+# MCAP recording format
+#
+# One file holds any number of episodes.  Per episode, in write order:
+#
+#   /skillmemo/episode   one header message (JSON, schema ``skillmemo.EpisodeHeader``):
+#                        index in file, episode_id, task, task_tokens, success, length T,
+#                        obs_dim, action_dim, meta
+#   /skillmemo/step      T messages (JSON, schema ``skillmemo.EpisodeStep``): index, step k,
+#                        t (seconds since the episode start), obs (D_obs floats), action (D_act)
+#
+# Log times are nanoseconds: episode start + t.  Each episode starts after the previous one
+# ended, so a generic viewer (Foxglove, ``mcap cat``) plays a file as one monotonic timeline.
+# float32 values round-trip exactly (a float32 printed as a double is exact).  The header's
+# ``length`` lets the reader detect missing steps; a missing MCAP footer means a truncated file.
+# --------------------------------------------------------------------------------------------
+
+import json as _json
+import os as _os
+import time as _time
+from pathlib import Path as _Path
+
+EPISODE_TOPIC = "/skillmemo/episode"
+STEP_TOPIC = "/skillmemo/step"
+MCAP_PROFILE = "skillmemo"
+
+EPISODE_HEADER_SCHEMA = {
+    "title": "skillmemo.EpisodeHeader",
+    "type": "object",
+    "properties": {
+        "format": {"type": "string", "const": RECORDING_FORMAT},
+        "version": {"type": "integer"},
+        "index": {"type": "integer", "description": "episode index within this file"},
+        "episode_id": {"type": "string"},
+        "task": {"type": "string"},
+        "task_tokens": {"type": "array", "items": {"type": "integer"}},
+        "success": {"type": "boolean"},
+        "length": {"type": "integer", "description": "number of steps T"},
+        "obs_dim": {"type": "integer"},
+        "action_dim": {"type": "integer"},
+        "meta": {"type": "object"},
+    },
+    "required": ["format", "version", "index", "episode_id", "task", "task_tokens", "success", "length", "obs_dim", "action_dim"],
+}
+EPISODE_STEP_SCHEMA = {
+    "title": "skillmemo.EpisodeStep",
+    "type": "object",
+    "properties": {
+        "index": {"type": "integer", "description": "episode index within this file"},
+        "step": {"type": "integer"},
+        "t": {"type": "number", "description": "seconds since the episode started"},
+        "obs": {"type": "array", "items": {"type": "number"}},
+        "action": {"type": "array", "items": {"type": "number"}},
+    },
+    "required": ["index", "step", "t", "obs", "action"],
+}
+
+
+class EpisodeFormatError(ValueError):
+    """A recording is not a readable SkillMemo episode file (garbage, truncated, wrong schema)."""
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating):
+        return float(x)
+    return x
+
+
+class EpisodeWriter:
+    """Write episodes to one MCAP file: ``with EpisodeWriter(path) as w: w.write(ep)``."""
+
+    def __init__(self, path: "str | _os.PathLike", compression: str = "zstd"):
+        from mcap.writer import CompressionType, Writer
+
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in comp:
+            raise ValueError(f"compression={compression!r} is not one of {sorted(comp)}")
+        self.path = _Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f, compression=comp[compression])
+        self._w.start(profile=MCAP_PROFILE, library=f"skillmemo/{RECORDING_FORMAT}.v{RECORDING_VERSION}")
+        hs = self._w.register_schema("skillmemo.EpisodeHeader", "jsonschema", _json.dumps(EPISODE_HEADER_SCHEMA).encode())
+        ss = self._w.register_schema("skillmemo.EpisodeStep", "jsonschema", _json.dumps(EPISODE_STEP_SCHEMA).encode())
+        self._hc = self._w.register_channel(EPISODE_TOPIC, "json", hs)
+        self._sc = self._w.register_channel(STEP_TOPIC, "json", ss)
+        self._w.add_metadata("skillmemo", {"format": RECORDING_FORMAT, "version": str(RECORDING_VERSION)})
+        self._next_ns = _time.time_ns()
+        self.count = 0
+        self._closed = False
+
+    def write(self, episode: Episode) -> None:
+        if self._closed:
+            raise ValueError(f"EpisodeWriter({self.path}) is closed")
+        if not isinstance(episode, Episode):
+            raise TypeError(f"expected an Episode, got {type(episode).__name__}")
+        T = len(episode)
+        start = max(self._next_ns, _time.time_ns())
+        header = {
+            "format": RECORDING_FORMAT,
+            "version": RECORDING_VERSION,
+            "index": self.count,
+            "episode_id": episode.episode_id,
+            "task": episode.task,
+            "task_tokens": episode.task_tokens.tolist(),
+            "success": bool(episode.success),
+            "length": T,
+            "obs_dim": int(episode.obs.shape[1]),
+            "action_dim": int(episode.action.shape[1]),
+            "meta": _jsonable(episode.meta),
+        }
+        self._w.add_message(self._hc, start, _json.dumps(header).encode(), start, self.count)
+        obs, act, ts = episode.obs.tolist(), episode.action.tolist(), episode.timestamps.tolist()
+        last = start
+        for k in range(T):
+            t_ns = start + max(0, int(round(ts[k] * 1e9)))
+            last = max(last, t_ns)
+            msg = {"index": self.count, "step": k, "t": ts[k], "obs": obs[k], "action": act[k]}
+            self._w.add_message(self._sc, last, _json.dumps(msg, separators=(",", ":")).encode(), last, k)
+        self._next_ns = last + 1_000_000  # the next episode starts 1 ms after this one ended
+        self.count += 1
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self._w.finish()
+            finally:
+                self._f.close()
+
+    def __enter__(self) -> "EpisodeWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_episodes(path: "str | _os.PathLike", episodes) -> int:
+    """Write ``episodes`` to one MCAP file; returns how many were written."""
+    with EpisodeWriter(path) as w:
+        for ep in episodes:
+            w.write(ep)
+        return w.count
+
+
+def _episode_files(path: "str | _os.PathLike") -> list[_Path]:
+    p = _Path(path)
+    if p.is_dir():
+        files = sorted(p.glob("*.mcap"))
+        if not files:
+            raise EpisodeFormatError(f"{p}: directory holds no .mcap files")
+        return files
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such episode file or directory")
+    return [p]
+
+
+def _iter_file(path: _Path):
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    headers: dict[int, dict] = {}
+    steps: dict[int, list] = {}
+    order: list[int] = []
+    saw_footer = False
+    try:
+        with open(path, "rb") as f:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = channels.get(rec.channel_id)
+                    if topic == EPISODE_TOPIC:
+                        h = _json.loads(rec.data)
+                        if h.get("format") != RECORDING_FORMAT or int(h.get("version", -1)) > RECORDING_VERSION:
+                            raise EpisodeFormatError(f"{path}: episode header has format {h.get('format')!r} version {h.get('version')!r}")
+                        headers[int(h["index"])] = h
+                        steps[int(h["index"])] = []
+                        order.append(int(h["index"]))
+                    elif topic == STEP_TOPIC:
+                        m = _json.loads(rec.data)
+                        idx = int(m["index"])
+                        if idx not in steps:
+                            raise EpisodeFormatError(f"{path}: step message for episode {idx} before its header")
+                        steps[idx].append(m)
+                elif isinstance(rec, Footer):
+                    saw_footer = True
+                elif isinstance(rec, Schema):
+                    pass
+    except EpisodeFormatError:
+        raise
+    except Exception as e:  # mcap raises several types for garbage and truncation
+        raise EpisodeFormatError(f"{path}: not a readable MCAP episode file ({type(e).__name__}: {e})") from e
+    if not saw_footer:
+        raise EpisodeFormatError(f"{path}: truncated MCAP file (no footer); was the writer closed?")
+    if not headers:
+        raise EpisodeFormatError(f"{path}: MCAP file holds no {EPISODE_TOPIC} messages")
+    for idx in order:
+        h = headers[idx]
+        st = sorted(steps[idx], key=lambda m: m["step"])
+        if len(st) != h["length"]:
+            raise EpisodeFormatError(f"{path}: episode {idx} ({h['episode_id']!r}) has {len(st)} steps, header says {h['length']}")
+        try:
+            obs = np.asarray([m["obs"] for m in st], dtype=np.float32).reshape(len(st), h["obs_dim"])
+            act = np.asarray([m["action"] for m in st], dtype=np.float32).reshape(len(st), h["action_dim"])
+            ep = Episode(obs=obs, action=act, task=h["task"], task_tokens=np.asarray(h["task_tokens"], dtype=np.int64),
+                         success=bool(h["success"]), timestamps=np.asarray([m["t"] for m in st], dtype=np.float64),
+                         episode_id=h["episode_id"], meta=h.get("meta") or {})
+        except (KeyError, ValueError, TypeError) as e:
+            raise EpisodeFormatError(f"{path}: episode {idx} ({h.get('episode_id')!r}) is malformed: {e}") from e
+        yield ep
+
+
+def iter_episodes(path: "str | _os.PathLike"):
+    """Yield the episodes of an MCAP file, or of every ``*.mcap`` in a directory (sorted by name)."""
+    for f in _episode_files(path):
+        yield from _iter_file(f)
+
+
+def read_episodes(path: "str | _os.PathLike") -> list[Episode]:
+    """All episodes of an MCAP file or a directory of them; :class:`EpisodeFormatError` if unreadable."""
+    return list(iter_episodes(path))

@@ -95,7 +95,7 @@ class TabletopConfig:
     physics_hz: float = field(default=240.0, metadata={"help": "physics rate (Hz)"})
     max_steps: int = field(default=120, metadata={"help": "control steps before an episode times out"})
     n_distractor_objects: int = field(default=2, metadata={"help": "objects besides the target (0-4)"})
-    n_distractor_receptacles: int = field(default=1, metadata={"help": "receptacles besides the target (0-3)"})
+    n_distractor_receptacles: int = field(default=2, metadata={"help": "receptacles besides the target (0-3)"})
     max_dpos: float = field(default=0.04, metadata={"help": "TCP translation per control step at |action|=1 (m)"})
     max_dyaw: float = field(default=0.3, metadata={"help": "yaw change per control step at |action|=1 (rad)"})
     gripper_force: float = field(default=40.0, metadata={"help": "force limit of each finger motor (N)"})
