@@ -278,3 +278,29 @@ class SkillMemoPolicy:
         if seg.keys.shape[0] == 0:
             return []
         return insert_segments(self.memory, self.cfg.bank, self.feature_space, seg)
+
+
+def load_policy(
+    ckpt: str,
+    connect: str | None = None,
+    memory_timeout: float = 1.0,
+    mode: str = "client",
+    memory: Memory | None = None,
+    **fusion: object,
+) -> SkillMemoPolicy:
+    """Factory for ``skillmemo-sim eval --policy skillmemo.policy_client.runtime:load_policy``.
+
+    ``ckpt``: checkpoint path.  ``connect``: a memd endpoint (e.g. ``tcp/127.0.0.1:7447``) to use
+    a remote memory through :class:`~skillmemo.protocol.client.MemoryClient`; or pass ``memory``
+    (any :class:`Memory`).  Without either, memory is off.  Remaining keyword arguments are
+    :class:`FusionConfig` fields (``lam``, ``delta``, ``top_n``, ``bank``, ``deadline_s`` ...).
+    """
+    from .checkpoint import load_checkpoint
+
+    policy, _ = load_checkpoint(ckpt)
+    if memory is None and connect is not None:
+        from skillmemo.protocol.client import MemoryClient
+
+        memory = MemoryClient(connect, mode=mode, timeout=memory_timeout)
+    cfg = FusionConfig(**({"use_memory": memory is not None} | dict(fusion)))  # type: ignore[arg-type]
+    return SkillMemoPolicy(policy, memory, cfg)
