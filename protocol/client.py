@@ -96,20 +96,28 @@ class MemoryClient(Memory):
         payload = codec.encode(msg or {})
         if len(payload) > limits.MAX_PAYLOAD_BYTES:
             raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {len(payload)} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")
-        try:
-            replies = self.session.get(key, payload=payload, timeout=t)
-        except zenoh.ZError as exc:
-            raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
-        for reply in replies:
-            if reply.ok is not None:
-                data = reply.ok.payload.to_bytes()
-                if json_reply:
-                    return json.loads(data)
-                try:
-                    return codec.decode(data)
-                except MemoryRejected as exc:
-                    raise MemoryRejected(ErrorCode.INTERNAL, f"server reply does not decode: {exc.message}") from None
-            raise codec.decode_error(reply.err.payload.to_bytes())
+        deadline = time.monotonic() + t
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                replies = self.session.get(key, payload=payload, timeout=remaining)
+            except zenoh.ZError as exc:
+                raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
+            for reply in replies:
+                if reply.ok is not None:
+                    data = reply.ok.payload.to_bytes()
+                    if json_reply:
+                        return json.loads(data)
+                    try:
+                        return codec.decode(data)
+                    except MemoryRejected as exc:
+                        raise MemoryRejected(ErrorCode.INTERNAL, f"server reply does not decode: {exc.message}") from None
+                raise codec.decode_error(reply.err.payload.to_bytes())
+            # No reply and the deadline not reached: Zenoh had no route to a server (not
+            # connected yet, or its declarations not propagated).  Try again until the deadline.
+            time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
         raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
 
     # ------------------------------------------------------------------ Memory
@@ -169,14 +177,20 @@ class MemoryClient(Memory):
         return EntryInfo.from_wire(self._call(keys.bank_key(bank, "entry"), {"id": entry_id})["entry"])
 
     def servers(self, timeout: float | None = None) -> list[str]:
-        """Ids of the memd servers whose liveliness token is visible."""
-        out: list[str] = []
-        if self.session is None:
-            return out
-        for reply in self.session.liveliness().get(keys.memd_liveliness_wildcard(), timeout=timeout or self.timeout):
-            if reply.ok is not None:
-                out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        return out
+        """Ids of the memd servers whose liveliness token is visible (waits up to ``timeout``
+        for a first one, since a fresh session may not have heard of any yet)."""
+        t = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + t
+        while True:
+            out: list[str] = []
+            if self.session is not None:
+                remaining = max(deadline - time.monotonic(), 0.001)
+                for reply in self.session.liveliness().get(keys.memd_liveliness_wildcard(), timeout=remaining):
+                    if reply.ok is not None:
+                        out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+            if out or time.monotonic() >= deadline:
+                return sorted(out)
+            time.sleep(0.01)
 
     def close(self) -> None:
         if self._closed:
