@@ -1,0 +1,179 @@
+"""``skillmemo-sim``: collect demonstrations, evaluate a policy, view recordings (pybullet UR5e suite).
+
+Example (runs as is, in about a minute on two cores)::
+
+    skillmemo-sim collect --tasks comp1:train --episodes 5 --out /tmp/demos
+    skillmemo-sim eval --policy expert --split comp1 --episodes 5 --out /tmp/eval --mcap --rrd
+    skillmemo-sim view /tmp/eval/episodes.mcap --rrd /tmp/eval/view.rrd
+
+(Before the console script is registered: ``python -m skillmemo.sim_bridge.cli ...``.)
+
+Tasks are given as a split name (``single``, ``comp1``, ``comp2``, ``all_pairs``: its eval tasks),
+``<split>:train`` (its training tasks), or a comma list such as ``"strawberry->plate,lemon->bowl"``.
+Seeds: ``collect`` uses the train range, ``eval`` the test range unless ``--seeds val``.
+A learned policy plugs into ``eval`` as ``--policy package.module:factory`` with
+``--policy-arg key=value`` pairs passed to the factory (see ``sim_bridge/policy_api.py``).
+Environment settings (``TabletopConfig``) can be overridden with ``--env key=value``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+from .tasks import SPLITS, resolve_tasks
+
+
+def _env_overrides(pairs: list[str] | None) -> dict:
+    from .env import TabletopConfig
+
+    types = {f.name: f.type for f in fields(TabletopConfig)}
+    out = {}
+    for item in pairs or []:
+        if "=" not in item:
+            raise SystemExit(f"--env {item!r}: expected key=value")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if k not in types:
+            raise SystemExit(f"--env {k!r}: not a TabletopConfig field; fields: {sorted(types)}")
+        t = str(types[k])
+        if "bool" in t:
+            out[k] = v.lower() in ("1", "true", "yes", "on")
+        elif "int" in t:
+            out[k] = int(v)
+        elif "float" in t:
+            out[k] = float(v)
+        else:
+            out[k] = v
+    return out
+
+
+def cmd_collect(args) -> int:
+    from .collect import collect_demos
+
+    tasks = resolve_tasks(args.tasks)
+    stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise,
+                          env_overrides=_env_overrides(args.env), progress=not args.quiet)
+    for t, path in stats.files.items():
+        print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}")
+    print(f"{sum(stats.kept.values())} demos, {stats.steps} control steps, {stats.wall_time:.1f} s")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .evaluate import evaluate
+    from .policy_api import load_policy, parse_policy_args
+
+    overrides = _env_overrides(args.env)
+    pargs = parse_policy_args(args.policy_arg)
+    if args.policy == "expert":
+        from .env import TabletopConfig
+
+        cfg = TabletopConfig(**overrides)
+        pargs.setdefault("max_dpos", cfg.max_dpos)
+        pargs.setdefault("max_dyaw", cfg.max_dyaw)
+    policy = load_policy(args.policy, **pargs)
+    split = args.split or ""
+    tasks = resolve_tasks(args.tasks) if args.tasks else None
+    if tasks is None and not split:
+        raise SystemExit("eval: give --split or --tasks")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = evaluate(
+        policy, tasks, split=split, episodes=args.episodes, seeds=args.seeds, seed_offset=args.seed_offset,
+        policy_name=args.name or args.policy, env_overrides=overrides,
+        mcap_path=out / "episodes.mcap" if args.mcap else None,
+        rrd_path=out / "episodes.rrd" if args.rrd else None, rrd_episodes=args.rrd_episodes,
+        progress=not args.quiet,
+    )
+    jp, mp = rep.save(out)
+    print(rep.to_markdown())
+    print(f"wrote {jp} and {mp}" + (f", {out / 'episodes.mcap'}" if args.mcap else "") + (f", {out / 'episodes.rrd'}" if args.rrd else ""))
+    return 0
+
+
+def cmd_view(args) -> int:
+    from skillmemo.protocol.episodes import iter_episodes
+
+    eps = []
+    for ep in iter_episodes(args.path):
+        if args.task and ep.meta.get("task_short") != args.task and ep.task != args.task:
+            continue
+        eps.append(ep)
+        if args.limit and len(eps) >= args.limit:
+            break
+    print(f"{'episode':34s} {'task':28s} {'steps':>5s}  success")
+    for ep in eps:
+        print(f"{ep.episode_id[:34]:34s} {ep.task[:28]:28s} {len(ep):5d}  {ep.success}")
+    n = len(eps)
+    s = sum(e.success for e in eps)
+    print(f"{n} episodes, {s} successful")
+    if n and not args.no_rrd:
+        from .viz import episodes_to_rrd
+
+        src = Path(args.path)
+        rrd = Path(args.rrd) if args.rrd else (src.with_suffix(".rrd") if src.is_file() else src / "episodes.rrd")
+        episodes_to_rrd(eps, rrd)
+        print(f"wrote {rrd}  (open with: rerun {rrd})")
+        if args.spawn:
+            import subprocess
+
+            subprocess.Popen(["rerun", str(rrd)])
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    c = sub.add_parser("collect", help="scripted-expert demonstrations to MCAP (train seeds)")
+    c.add_argument("--tasks", default="single", help=f"split ({', '.join(SPLITS)}), '<split>:train' or 'a->b,c->d'")
+    c.add_argument("--episodes", type=int, default=50, help="successful demos per task")
+    c.add_argument("--out", required=True, help="output directory; one <object>-<receptacle>.mcap per task")
+    c.add_argument("--seed-offset", type=int, default=0, help="first train seed to use")
+    c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity)")
+    c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(fn=cmd_collect)
+
+    e = sub.add_parser("eval", help="success rates with 95%% CIs on held-out seeds")
+    e.add_argument("--policy", default="expert", help="'expert' or 'package.module:factory'")
+    e.add_argument("--policy-arg", action="append", metavar="KEY=VALUE", help="argument for the policy factory (repeatable)")
+    e.add_argument("--name", default="", help="policy name in the report")
+    e.add_argument("--split", choices=sorted(SPLITS), help="evaluate the split's seen and unseen tasks")
+    e.add_argument("--tasks", help="explicit tasks instead of (or restricting) a split")
+    e.add_argument("--episodes", type=int, default=20, help="episodes per task (K)")
+    e.add_argument("--seeds", default="test", choices=["val", "test"], help="seed range")
+    e.add_argument("--seed-offset", type=int, default=0, help="offset into the seed range")
+    e.add_argument("--out", required=True, help="output directory for eval.json / eval.md")
+    e.add_argument("--mcap", action="store_true", help="record every episode to OUT/episodes.mcap")
+    e.add_argument("--rrd", action="store_true", help="record to OUT/episodes.rrd (Rerun)")
+    e.add_argument("--rrd-episodes", type=int, default=1, help="episodes per task to put in the .rrd")
+    e.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(fn=cmd_eval)
+
+    v = sub.add_parser("view", help="summarise an episode MCAP (file or directory) and convert it to .rrd")
+    v.add_argument("path", help="episode .mcap file or a directory of them")
+    v.add_argument("--rrd", help="output .rrd (default: next to the input)")
+    v.add_argument("--task", help="only episodes of this task ('lemon->bowl' or the instruction)")
+    v.add_argument("--limit", type=int, default=0, help="at most this many episodes (0: all)")
+    v.add_argument("--no-rrd", action="store_true", help="only print the summary")
+    v.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the result (needs a display)")
+    v.set_defaults(fn=cmd_view)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"skillmemo-sim {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

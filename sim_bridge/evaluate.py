@@ -1,0 +1,196 @@
+"""Evaluation harness: K episodes per task on held-out seeds, success rates with 95% Wilson intervals.
+
+Seeds: episode i of every task uses seed ``SEED_RANGES[seeds].start + seed_offset + i``, by
+default from ``TEST_SEEDS`` (see :mod:`.tasks`), so methods and tasks meet the same layouts.
+The harness refuses training seeds unless asked (``allow_train_seeds``).
+
+Outputs: an :class:`EvalReport` with a per-task table (``to_markdown()``, ``to_json()``);
+optionally every episode to an MCAP file and the first ``rrd_episodes`` per task to a Rerun
+``.rrd`` (robot, objects, TCP trail, gate weights of each expert, retrieval similarity and
+reliability from the policy's telemetry).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from skillmemo.protocol.episodes import EpisodeWriter
+
+from .policy_api import Policy
+from .rollout import run_episode
+from .tasks import SEED_RANGES, Task, get_split, parse_task
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (``(0, 1)`` when ``n == 0``)."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not (0 <= successes <= n):
+        raise ValueError(f"successes={successes} not in [0, n={n}]")
+    ph = successes / n
+    den = 1 + z * z / n
+    centre = (ph + z * z / (2 * n)) / den
+    half = z * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass
+class TaskResult:
+    task: str  # short name, e.g. "strawberry->bowl"
+    instruction: str
+    group: str  # "seen", "unseen" or "" (no split given)
+    episodes: int
+    successes: int
+    rate: float
+    ci_low: float
+    ci_high: float
+    mean_steps: float
+    mean_wall_time: float  # s per episode
+    seeds: list[int] = field(default_factory=list)
+    failed_seeds: list[int] = field(default_factory=list)
+
+
+@dataclass
+class EvalReport:
+    policy: str
+    split: str
+    seed_range: str
+    seed_offset: int
+    tasks: list[TaskResult]
+    wall_time: float
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def group_summary(self) -> dict[str, dict]:
+        out = {}
+        groups = sorted({t.group for t in self.tasks} - {""}) + ["all"]
+        for g in groups:
+            rows = [t for t in self.tasks if g == "all" or t.group == g]
+            n = sum(r.episodes for r in rows)
+            s = sum(r.successes for r in rows)
+            lo, hi = wilson_interval(s, n)
+            out[g] = {"episodes": n, "successes": s, "rate": s / n if n else 0.0, "ci_low": lo, "ci_high": hi}
+        return out
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["summary"] = self.group_summary()
+        return d
+
+    def to_markdown(self) -> str:
+        lines = [
+            f"Policy `{self.policy}`, split `{self.split or '-'}`, seeds `{self.seed_range}` from offset {self.seed_offset}, "
+            f"success rate with 95% Wilson interval.",
+            "",
+            "| task | group | episodes | successes | success rate | 95% CI | mean steps |",
+            "|---|---|---:|---:|---:|---|---:|",
+        ]
+        for t in self.tasks:
+            lines.append(
+                f"| {t.task} | {t.group or '-'} | {t.episodes} | {t.successes} | {100 * t.rate:.1f}% | "
+                f"[{100 * t.ci_low:.1f}, {100 * t.ci_high:.1f}] | {t.mean_steps:.1f} |"
+            )
+        for g, s in self.group_summary().items():
+            lines.append(
+                f"| **{g}** | | {s['episodes']} | {s['successes']} | {100 * s['rate']:.1f}% | "
+                f"[{100 * s['ci_low']:.1f}, {100 * s['ci_high']:.1f}] | |"
+            )
+        return "\n".join(lines) + "\n"
+
+    def save(self, out_dir: "str | Path", stem: str = "eval") -> tuple[Path, Path]:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        jp, mp = out / f"{stem}.json", out / f"{stem}.md"
+        jp.write_text(json.dumps(self.to_json(), indent=2))
+        mp.write_text(self.to_markdown())
+        return jp, mp
+
+
+def evaluate(
+    policy: Policy,
+    tasks: "list[Task | str] | None" = None,
+    *,
+    split: str = "",
+    episodes: int = 20,
+    seeds: str = "test",
+    seed_offset: int = 0,
+    policy_name: str = "",
+    env_overrides: dict[str, Any] | None = None,
+    mcap_path: "str | Path | None" = None,
+    rrd_path: "str | Path | None" = None,
+    rrd_episodes: int = 1,
+    allow_train_seeds: bool = False,
+    progress: bool = True,
+    on_episode: Callable[..., Any] | None = None,
+) -> EvalReport:
+    """Run ``policy`` for ``episodes`` episodes on each task; see the module docstring."""
+    from tqdm import tqdm
+
+    from .env import TabletopEnv
+
+    if seeds not in SEED_RANGES:
+        raise ValueError(f"seeds={seeds!r} is not one of {sorted(SEED_RANGES)}")
+    if seeds == "train" and not allow_train_seeds:
+        raise ValueError("evaluating on training seeds: pass allow_train_seeds=True if you really mean it")
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    sp = get_split(split) if split else None
+    task_list = [parse_task(t) for t in (tasks if tasks is not None else (sp.eval_tasks if sp else []))]
+    if not task_list:
+        raise ValueError("no tasks to evaluate: give tasks or a split")
+    rng = SEED_RANGES[seeds]
+    seed_list = list(rng[seed_offset : seed_offset + episodes])
+    if len(seed_list) < episodes:
+        raise ValueError(f"seed_offset={seed_offset} + episodes={episodes} leaves the {seeds} range")
+
+    env = TabletopEnv(task=task_list[0].short, **(env_overrides or {}))
+    writer = EpisodeWriter(mcap_path) if mcap_path else None
+    viz = None
+    if rrd_path:
+        from .viz import RerunRecorder
+
+        viz = RerunRecorder(rrd_path, application_id="skillmemo_eval")
+    results: list[TaskResult] = []
+    t_start = time.perf_counter()
+    bar = tqdm(total=len(task_list) * episodes, desc=f"eval {policy_name or 'policy'}", disable=not progress, unit="ep")
+    try:
+        for task in task_list:
+            env.set_task(task)
+            succ, steps, walls, failed = 0, [], [], []
+            for i, seed in enumerate(seed_list):
+                on_step = None
+                if viz is not None and i < rrd_episodes:
+                    on_step = viz.begin_episode(f"{task.obj}-{task.receptacle}/{i}", env, task)
+                r = run_episode(env, policy, seed, policy_name=policy_name, on_step=on_step)
+                if viz is not None and i < rrd_episodes:
+                    viz.end_episode(r.success)
+                succ += int(r.success)
+                steps.append(r.steps)
+                walls.append(r.wall_time)
+                if not r.success:
+                    failed.append(seed)
+                if writer is not None:
+                    r.episode.meta["group"] = ("seen" if sp.is_seen(task) else "unseen") if sp else ""
+                    writer.write(r.episode)
+                if on_episode is not None:
+                    on_episode(task, seed, r)
+                bar.update(1)
+                bar.set_postfix_str(f"{task.short} {succ}/{i + 1}")
+            lo, hi = wilson_interval(succ, episodes)
+            group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
+            results.append(TaskResult(task.short, task.text, group, episodes, succ, succ / episodes, lo, hi,
+                                      float(np.mean(steps)), float(np.mean(walls)), seed_list, failed))
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        if viz is not None:
+            viz.close()
+        env.close()
+    return EvalReport(policy_name, split, seeds, seed_offset, results, time.perf_counter() - t_start, dict(env_overrides or {}))
