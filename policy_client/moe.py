@@ -112,25 +112,38 @@ class Router(nn.Module):
 
 
 class Experts(nn.Module):
-    """N two-layer FFN experts evaluated densely with stacked weights (cheap at these sizes)."""
+    """N two-layer FFN experts, evaluated densely as two wide matmuls (cheap at these sizes).
+
+    Expert i owns the column block ``w1[:, i*F:(i+1)*F]`` and the row block
+    ``w2[i*F:(i+1)*F, :]``.  Since the second layer is linear, weighting expert i's hidden
+    activation by w_i before it equals weighting its output::
+
+        y = sum_i w_i * (mish(x W1_i + b1_i) W2_i + b2_i)
+          = [w_1 a_1, ..., w_N a_N] W2 + w b2,     a_i = mish(x W1_i + b1_i)
+
+    so no per-expert gather or permute is needed; unselected experts get weight 0.
+    """
 
     def __init__(self, dim: int, hidden: int, n_experts: int):
         super().__init__()
-        self.n_experts = n_experts
-        self.w1 = nn.Parameter(torch.empty(n_experts, dim, hidden))
-        self.b1 = nn.Parameter(torch.zeros(n_experts, hidden))
-        self.w2 = nn.Parameter(torch.empty(n_experts, hidden, dim))
-        self.b2 = nn.Parameter(torch.zeros(n_experts, dim))
-        for i in range(n_experts):
-            nn.init.kaiming_uniform_(self.w1.data[i].T, a=5**0.5)
-            nn.init.kaiming_uniform_(self.w2.data[i].T, a=5**0.5)
+        self.n_experts, self.hidden = n_experts, hidden
+        self.w1 = nn.Parameter(torch.empty(dim, n_experts * hidden))  # (C, N*F)
+        self.b1 = nn.Parameter(torch.zeros(n_experts * hidden))  # (N*F,)
+        self.w2 = nn.Parameter(torch.empty(n_experts * hidden, dim))  # (N*F, C)
+        self.b2 = nn.Parameter(torch.zeros(n_experts, dim))  # (N, C)
+        b1, b2 = 1.0 / dim**0.5, 1.0 / hidden**0.5  # nn.Linear's default init range per expert
+        nn.init.uniform_(self.w1, -b1, b1)
+        nn.init.uniform_(self.w2, -b2, b2)
 
     def forward(self, x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         # x (B, L, C), weights (B, L, N)
-        a = torch.einsum("blc,nch->blnh", x, self.w1) + self.b1  # (B, L, N, F)
-        a = F.mish(a)
-        y = torch.einsum("blnh,nhc->blnc", a, self.w2) + self.b2  # (B, L, N, C)
-        return torch.einsum("blnc,bln->blc", y, weights)  # (B, L, C)
+        b, l, c = x.shape
+        n, f = self.n_experts, self.hidden
+        w = weights.reshape(b * l, n)  # (T, N)
+        a = F.mish(torch.addmm(self.b1, x.reshape(b * l, c), self.w1))  # (T, N*F)
+        a = (a.view(b * l, n, f) * w[:, :, None]).view(b * l, n * f)  # (T, N*F) gate-weighted
+        y = torch.addmm(w @ self.b2, a, self.w2)  # (T, C)
+        return y.view(b, l, c)  # (B, L, C)
 
 
 class EGTSMoE(nn.Module):

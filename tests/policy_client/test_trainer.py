@@ -64,3 +64,18 @@ def test_baseline_trains_with_same_trainer():
     pol = build_policy(ModelConfig(**{**CFG, "n_experts": 1, "top_k": 1}), ds)
     res = Trainer(pol, ds, TrainConfig(steps=20, batch_size=16, progress=False)).train()
     assert all(r["lb"] == 0 and r["pid"] == 0 for r in res.history)
+
+
+def test_dataset_loads_mcap_recordings(tmp_path):
+    from skillmemo.protocol.episodes import write_episodes
+
+    eps = make_episodes(2)
+    write_episodes(tmp_path / "demos.mcap", eps)
+    ds = EpisodeDataset(tmp_path / "demos.mcap", obs_steps=2, horizon=16)
+    ref = EpisodeDataset(eps, obs_steps=2, horizon=16)
+    assert len(ds) == len(ref) and ds.task_names == ref.task_names
+    b1, b2 = ds.batch([0, 7, 100]), ref.batch([0, 7, 100])
+    for k in b1:
+        assert (b1[k] == b2[k]).all(), k
+    ds_dir = EpisodeDataset(tmp_path, obs_steps=2, horizon=16)
+    assert len(ds_dir) == len(ref)

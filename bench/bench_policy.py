@@ -1,0 +1,212 @@
+"""Policy-side benchmarks: chunk inference latency, memory-fusion overhead, training throughput.
+
+Run: ``python bench/bench_policy.py`` (add ``--quick`` for a short smoke run).  Prints the figures
+and writes ``bench/results/policy.json``.
+
+* Chunk inference: one chunk = encode + gate + DDIM sampling (``ModelConfig.ddim_steps``) at the
+  default model size, batch 1, torch pinned to 1 thread; target p50 <= 20 ms.  Also for N in
+  {1, 2, 3, 5, 8} experts (N = 1 is the plain DP baseline).
+* Fusion overhead, excluding network, in the same run and interleaved with the memory-off chunk:
+  (a) the client-side fusion math alone (align + mean + convex mix + top-k renorm) on a
+      retrieval result already received;
+  (b) a whole runtime chunk with an in-process LocalMemory queried inline (bank M = 1000,
+      d = 256, N = 5, L = 16, top-4), minus the memory-off runtime chunk, so (b) includes the
+      bank's own search and validation; target <= 5 % of chunk inference.
+  (c) the same through the deadline worker thread (the path used for a remote memory), which
+      adds the thread hand-off.
+* Training throughput: samples/s of the full loss (DDPM + load balancing + z + PID) at the
+  default size, batch 64, 1 thread and 2 threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from skillmemo.memory_server.local import LocalMemory  # noqa: E402
+from skillmemo.policy_client.config import FusionConfig, ModelConfig, TrainConfig  # noqa: E402
+from skillmemo.policy_client.dataset import EpisodeDataset  # noqa: E402
+from skillmemo.policy_client.fusion import fuse, memory_prior  # noqa: E402
+from skillmemo.policy_client.runtime import SkillMemoPolicy  # noqa: E402
+from skillmemo.policy_client.trainer import Trainer, build_policy  # noqa: E402
+from skillmemo.protocol.episodes import Episode  # noqa: E402
+from skillmemo.protocol.schema import BankSchema, Provenance  # noqa: E402
+
+OBS_DIM, ACT_DIM, VOCAB = 62, 5, (6, 4)  # sim_bridge's observation and action sizes
+RESULTS = Path(__file__).parent / "results" / "policy.json"
+
+
+def pct(xs, q) -> float:
+    return float(np.percentile(np.asarray(xs) * 1e3, q))
+
+
+def summary(xs) -> dict:
+    return {"p50_ms": pct(xs, 50), "p90_ms": pct(xs, 90), "p99_ms": pct(xs, 99), "n": len(xs)}
+
+
+def synthetic_episodes(n: int, T: int = 60, seed: int = 0) -> list[Episode]:
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i in range(n):
+        obs = np.cumsum(rng.normal(0, 0.05, (T, OBS_DIM)), 0).astype(np.float32)
+        act = np.tanh(rng.normal(0, 1, (T, ACT_DIM))).astype(np.float32)
+        tok = np.array([i % VOCAB[0], (i // VOCAB[0]) % VOCAB[1]])
+        eps.append(Episode(obs, act, f"task{tok[0]}-{tok[1]}", tok, True, np.arange(T) * 0.1, f"e{i}"))
+    return eps
+
+
+def model_cfg(**kw) -> ModelConfig:
+    return ModelConfig(**{"obs_dim": OBS_DIM, "action_dim": ACT_DIM, "task_vocab": VOCAB, **kw})
+
+
+def time_runtime_chunk(rt: SkillMemoPolicy, obs: np.ndarray) -> float:
+    """Seconds for the act() that plans a new chunk (the first act after a reset)."""
+    rt.reset("t", np.zeros(len(VOCAB), np.int64))
+    t0 = time.perf_counter()
+    rt.act(obs)
+    return time.perf_counter() - t0
+
+
+def bench_inference(reps: int) -> dict:
+    out = {}
+    obs = np.zeros(OBS_DIM, np.float32)
+    for n in (1, 2, 3, 5, 8):
+        cfg = model_cfg(n_experts=n, top_k=min(2, n))
+        pol = build_policy(cfg, seed=0).eval()
+        rt = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
+        for _ in range(5):
+            time_runtime_chunk(rt, obs)
+        ts = [time_runtime_chunk(rt, obs) for _ in range(reps)]
+        out[f"N={n}"] = summary(ts) | {"params": sum(p.numel() for p in pol.parameters()), "ddim_steps": cfg.ddim_steps}
+        print(f"  chunk inference N={n}: p50 {out[f'N={n}']['p50_ms']:.2f} ms  p90 {out[f'N={n}']['p90_ms']:.2f} ms"
+              f"  ({out[f'N={n}']['params'] / 1e6:.2f} M params, {cfg.ddim_steps} DDIM steps)")
+    return out
+
+
+def bench_fusion(reps: int) -> dict:
+    cfg = model_cfg()
+    pol = build_policy(cfg, seed=0).eval()
+    fs = pol.feature_space()
+    mem = LocalMemory()
+    L, M = 16, 1000
+    mem.create_bank(BankSchema("bench", key_dim=cfg.latent_dim, n_experts=cfg.n_experts, segment_len=L, feature_space=fs, capacity=M))
+    rng = np.random.default_rng(0)
+    obs = np.zeros(OBS_DIM, np.float32)
+    with torch.no_grad():
+        q = pol.encode(torch.zeros(1, cfg.obs_steps, OBS_DIM), torch.zeros(1, len(VOCAB), dtype=torch.long))[0].numpy()
+    keys = (q[None] + rng.normal(0, 0.3, (M, cfg.latent_dim))).astype(np.float32)
+    vals = rng.dirichlet(np.ones(cfg.n_experts), (M, L)).astype(np.float32)
+    mem.insert("bench", keys, vals, [Provenance("bench")] * M, fs)
+
+    off = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
+    inline = SkillMemoPolicy(pol, mem, FusionConfig(bank="bench", delta=-1.0, top_n=4, deadline_s=0.0))
+    threaded = SkillMemoPolicy(pol, mem, FusionConfig(bank="bench", delta=-1.0, top_n=4, deadline_s=0.05))
+    for rt in (off, inline, threaded):
+        for _ in range(5):
+            time_runtime_chunk(rt, obs)
+    t_off, t_in, t_th = [], [], []
+    for _ in range(reps):  # interleaved, so machine load affects all three alike
+        t_off.append(time_runtime_chunk(off, obs))
+        t_in.append(time_runtime_chunk(inline, obs))
+        t_th.append(time_runtime_chunk(threaded, obs))
+    assert inline.counters["ok"] > 0 and threaded.counters["ok"] > 0, (inline.counters, threaded.counters)
+
+    # (a) client-side fusion math alone, on a result already received
+    [res] = mem.retrieve("bench", q, 4, fs, -1.0)
+    with torch.no_grad():
+        gate = pol.moe.gate(torch.from_numpy(q[None]))
+    t_math = []
+    for _ in range(reps * 20):
+        t0 = time.perf_counter()
+        prior = memory_prior(res.values, cfg.horizon)
+        fused = fuse(gate.probs, torch.from_numpy(prior), 0.5)
+        pol.moe.weights_for(gate, fused)
+        t_math.append(time.perf_counter() - t0)
+    # the bank's own retrieval (validation + search), for reference
+    t_ret = []
+    for _ in range(reps * 5):
+        t0 = time.perf_counter()
+        mem.retrieve("bench", q, 4, fs, -1.0)
+        t_ret.append(time.perf_counter() - t0)
+    p_off = pct(t_off, 50)
+    out = {
+        "chunk_memory_off": summary(t_off),
+        "chunk_inline_local_memory": summary(t_in),
+        "chunk_threaded_local_memory": summary(t_th),
+        "fusion_math": summary(t_math),
+        "local_retrieve": summary(t_ret),
+        "overhead_fusion_math_pct": 100 * pct(t_math, 50) / p_off,
+        "overhead_inline_pct": 100 * (pct(t_in, 50) - p_off) / p_off,
+        "overhead_threaded_pct": 100 * (pct(t_th, 50) - p_off) / p_off,
+        "bank": {"M": M, "d": cfg.latent_dim, "N": cfg.n_experts, "L": L, "top_n": 4},
+    }
+    print(f"  chunk, memory off:              p50 {p_off:.2f} ms")
+    print(f"  chunk, LocalMemory inline:      p50 {pct(t_in, 50):.2f} ms  overhead {out['overhead_inline_pct']:+.1f} %")
+    print(f"  chunk, LocalMemory via thread:  p50 {pct(t_th, 50):.2f} ms  overhead {out['overhead_threaded_pct']:+.1f} %")
+    print(f"  fusion math alone:              p50 {pct(t_math, 50) * 1e3:.1f} us  = {out['overhead_fusion_math_pct']:.2f} % of a chunk")
+    print(f"  LocalMemory.retrieve (M=1000):  p50 {pct(t_ret, 50) * 1e3:.1f} us")
+    for rt in (off, inline, threaded):
+        rt.close()
+    return out
+
+
+def bench_training(steps: int) -> dict:
+    eps = synthetic_episodes(24)
+    cfg = model_cfg()
+    ds = EpisodeDataset(eps, cfg.obs_steps, cfg.horizon)
+    out = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for n in (5, 1):
+            c = model_cfg(n_experts=n, top_k=min(2, n))
+            pol = build_policy(c, ds, seed=0)
+            Trainer(pol, ds, TrainConfig(steps=3, batch_size=64, progress=False)).train()  # warm-up
+            res = Trainer(pol, ds, TrainConfig(steps=steps, batch_size=64, progress=False)).train()
+            key = f"N={n},threads={threads}"
+            out[key] = {"samples_per_s": res.samples_per_s, "steps": steps, "batch_size": 64}
+            print(f"  training {key}: {res.samples_per_s:.0f} samples/s ({res.seconds / steps * 1e3:.1f} ms/step)")
+    torch.set_num_threads(1)
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    ap.add_argument("--out", default=str(RESULTS), help="where to write the JSON figures")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    reps = 30 if args.quick else 200
+    print(f"policy benchmarks (torch {torch.__version__}, {os.cpu_count()} CPUs, 1 torch thread unless noted)")
+    results = {
+        "machine": {"python": sys.version.split()[0], "torch": torch.__version__, "cpus": os.cpu_count(), "platform": platform.platform()},
+        "model": model_cfg().to_dict(),
+        "inference": bench_inference(reps),
+    }
+    results["fusion"] = bench_fusion(reps)
+    results["training"] = bench_training(10 if args.quick else 40)
+    p50 = results["inference"]["N=5"]["p50_ms"]
+    results["targets"] = {
+        "chunk_p50_le_20ms": p50 <= 20.0,
+        "fusion_overhead_le_5pct": results["fusion"]["overhead_inline_pct"] <= 5.0,
+    }
+    print(f"  targets: chunk p50 {p50:.2f} ms <= 20 ms: {results['targets']['chunk_p50_le_20ms']}; "
+          f"fusion overhead {results['fusion']['overhead_inline_pct']:.1f} % <= 5 %: {results['targets']['fusion_overhead_le_5pct']}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"  wrote {out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
