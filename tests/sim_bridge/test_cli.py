@@ -1,0 +1,79 @@
+"""skillmemo-sim collect / eval / view, run in-process with small counts; and the policy plug-in hook."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from skillmemo.protocol.episodes import read_episodes  # noqa: E402
+from skillmemo.sim_bridge.cli import main  # noqa: E402
+from skillmemo.sim_bridge.policy_api import Policy, load_policy, parse_policy_args  # noqa: E402
+
+
+class ConstantPolicy:
+    def __init__(self, grip: float = -1.0):
+        self.grip = grip
+        self.resets = 0
+
+    def reset(self, task, task_tokens):
+        self.resets += 1
+
+    def act(self, obs):
+        return np.array([0, 0, 0, 0, self.grip], dtype=np.float32)
+
+
+def make_policy(grip=-1.0):
+    return ConstantPolicy(grip)
+
+
+def not_a_policy():
+    return object()
+
+
+def test_load_policy_hook():
+    mod = sys.modules[__name__].__name__
+    p = load_policy(f"{mod}:make_policy", grip=1.0)
+    assert isinstance(p, Policy) and p.grip == 1.0
+    assert type(load_policy("expert")).__name__ == "ScriptedExpert"
+    with pytest.raises(ValueError, match="cannot import"):
+        load_policy("no_such_module_xyz:make")
+    with pytest.raises(ValueError, match="no callable"):
+        load_policy(f"{mod}:missing")
+    with pytest.raises(TypeError, match="lacks"):
+        load_policy(f"{mod}:not_a_policy")
+    assert parse_policy_args(["ckpt=a/b.pt", "lam=0.5", "flag=true"]) == {"ckpt": "a/b.pt", "lam": 0.5, "flag": True}
+
+
+def test_collect_eval_view(tmp_path, capsys):
+    demos, ev = tmp_path / "demos", tmp_path / "eval"
+    assert main(["collect", "--tasks", "lemon->bowl", "--episodes", "2", "--out", str(demos), "--quiet"]) == 0
+    assert len(read_episodes(demos)) == 2
+    assert main(["eval", "--policy", "expert", "--tasks", "lemon->bowl", "--episodes", "2", "--out", str(ev),
+                 "--mcap", "--rrd", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "| lemon->bowl | - | 2 | 2 | 100.0% |" in out
+    assert json.loads((ev / "eval.json").read_text())["tasks"][0]["successes"] == 2
+    assert (ev / "eval.md").exists() and (ev / "episodes.rrd").exists()
+    assert main(["view", str(ev / "episodes.mcap"), "--rrd", str(tmp_path / "v.rrd")]) == 0
+    out = capsys.readouterr().out
+    assert "2 episodes, 2 successful" in out and (tmp_path / "v.rrd").read_bytes()[:4] == b"RRF2"
+
+
+def test_eval_plugged_policy_and_env_override(tmp_path, capsys):
+    mod = sys.modules[__name__].__name__
+    rc = main(["eval", "--policy", f"{mod}:make_policy", "--policy-arg", "grip=1", "--tasks", "corn->pot",
+               "--episodes", "1", "--seeds", "val", "--env", "max_steps=5", "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "eval.json").read_text())
+    assert rep["tasks"][0]["successes"] == 0 and rep["tasks"][0]["mean_steps"] == 5
+    assert rep["seed_range"] == "val" and rep["env_overrides"] == {"max_steps": 5}
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    assert main(["view", str(tmp_path / "none.mcap")]) == 2
+    assert "no such episode file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--policy", "expert", "--out", str(tmp_path), "--env", "bogus=1", "--tasks", "corn->pot"])

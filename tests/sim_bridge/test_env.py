@@ -1,0 +1,178 @@
+"""TabletopEnv: spaces, determinism by seed, IK tracking, action validation, rendering on demand."""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from skillmemo.policy_client.env import ManipulationEnv  # noqa: E402
+from skillmemo.sim_bridge.env import (  # noqa: E402
+    ACTION_DIM,
+    OBS_DIM,
+    OBS_NAMES,
+    TabletopConfig,
+    TabletopEnv,
+    obj_slot,
+    rec_slot,
+)
+from skillmemo.sim_bridge.tasks import OBJECTS, RECEPTACLES  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = TabletopEnv(task="lemon->plate")
+    yield e
+    e.close()
+
+
+def _rollout(env, seed, actions):
+    obs = [env.reset(seed)]
+    for a in actions:
+        obs.append(env.step(a).obs)
+    return np.stack(obs)
+
+
+def test_implements_manipulation_env(env):
+    assert isinstance(env, ManipulationEnv)
+    assert env.obs_dim == OBS_DIM == len(OBS_NAMES) == 62
+    assert env.action_dim == ACTION_DIM == 5
+    assert env.control_hz == 10.0
+    assert env.task == "put lemon on plate"
+    assert env.task_tokens.tolist() == [OBJECTS.index("lemon"), RECEPTACLES.index("plate")]
+
+
+def test_observation_layout_matches_scene(env):
+    obs = env.reset(7)
+    assert obs.shape == (OBS_DIM,) and obs.dtype == np.float32
+    lay = env.layout
+    assert "lemon" in lay.objects and "plate" in lay.receptacles
+    assert len(lay.objects) == 3 and len(lay.receptacles) == 3  # defaults: 2 + 2 distractors
+    for name in OBJECTS:
+        s = obs[obj_slot(name)]
+        if name in lay.objects:
+            assert s[0] == 1.0
+            pos, _ = env.object_pose(name)
+            np.testing.assert_allclose(s[1:4], pos, atol=1e-6)
+            assert abs(np.linalg.norm(s[4:8]) - 1) < 1e-5 and s[7] >= 0
+        else:
+            assert np.all(s == 0)
+    for name in RECEPTACLES:
+        s = obs[rec_slot(name)]
+        if name in lay.receptacles:
+            np.testing.assert_allclose(s, [1.0, *lay.receptacles[name], 0.0], atol=1e-6)
+        else:
+            assert np.all(s == 0)
+    ee, yaw = env.ee_pose()
+    np.testing.assert_allclose(obs[0:3], ee, atol=1e-6)
+    assert abs(obs[5] - 1.0) < 0.02  # gripper starts open
+
+
+def test_reset_and_step_deterministic_by_seed(env):
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (25, ACTION_DIM)).astype(np.float32)
+    a = _rollout(env, 123, actions)
+    _rollout(env, 5, actions[:10])  # something else in between
+    b = _rollout(env, 123, actions)
+    np.testing.assert_array_equal(a, b)
+    fresh = TabletopEnv(task="lemon->plate")
+    try:
+        c = _rollout(fresh, 123, actions)
+    finally:
+        fresh.close()
+    np.testing.assert_array_equal(a, c)
+    d = _rollout(env, 124, actions)
+    assert not np.allclose(a[0], d[0])  # another seed, another layout
+
+
+def test_deltas_move_tcp_and_ik_tracks(env):
+    obs = env.reset(3)
+    start = obs[0:3].copy()
+    for _ in range(5):
+        obs = env.step(np.array([1.0, -0.5, -0.25, 0.0, -1.0])).obs
+    for _ in range(3):
+        obs = env.step(np.zeros(5)).obs  # let the arm settle on the target
+    expected = start + 5 * 0.04 * np.array([1.0, -0.5, -0.25])
+    np.testing.assert_allclose(obs[0:3], expected, atol=0.004)
+    y0 = math.atan2(obs[3], obs[4])
+    for _ in range(2):
+        obs = env.step(np.array([0, 0, 0, 1.0, -1.0])).obs
+    obs = env.step(np.zeros(5)).obs
+    assert abs(math.atan2(obs[3], obs[4]) - y0 - 0.6) < 0.03
+
+
+def test_gripper_closes_and_opens(env):
+    env.reset(3)
+    for _ in range(3):
+        obs = env.step(np.array([0, 0, 0, 0, 1.0])).obs
+    assert obs[5] < 0.05
+    for _ in range(3):
+        obs = env.step(np.array([0, 0, 0, 0, -1.0])).obs
+    assert obs[5] > 0.95
+
+
+def test_actions_validated(env):
+    env.reset(0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([0, np.nan, 0, 0, 0]))
+    env.step(np.full(5, 7.0))  # out of range is clipped, not an error
+    obs = env.step(np.zeros(5)).obs
+    assert np.isfinite(obs).all()
+
+
+def test_time_limit_ends_episode():
+    e = TabletopEnv(task="corn->pot", max_steps=4)
+    try:
+        e.reset(1)
+        dones = [e.step(np.zeros(5)).done for _ in range(4)]
+        assert dones == [False, False, False, True]
+    finally:
+        e.close()
+
+
+@pytest.mark.parametrize(
+    "kw, field_name",
+    [
+        ({"control_hz": 7.0}, "control_hz"),  # does not divide 240
+        ({"max_steps": 0}, "max_steps"),
+        ({"n_distractor_objects": 5}, "n_distractor_objects"),
+        ({"task": "put lemon in sink"}, "task"),
+        ({"max_dpos": -0.1}, "max_dpos"),
+        ({"camera_width": 2}, "camera_width"),
+    ],
+)
+def test_config_errors_name_field_and_value(kw, field_name):
+    with pytest.raises(ValueError) as ei:
+        TabletopConfig(**kw)
+    msg = str(ei.value)
+    assert f"TabletopConfig.{field_name}=" in msg and repr(next(iter(kw.values()))) in msg
+
+
+def test_config_help_covers_every_field():
+    h = TabletopConfig.help()
+    assert h and all(v for v in h.values())
+
+
+def test_rendering_off_by_default_and_on_when_asked(env):
+    env.reset(2)
+    r = env.step(np.zeros(5))
+    assert "rgb" not in r.info and env.render_count == 0
+    cam = TabletopEnv(task="lemon->plate", camera=True, camera_width=64, camera_height=48)
+    try:
+        cam.reset(2)
+        r = cam.step(np.zeros(5))
+        img = r.info["rgb"]
+        assert img.shape == (48, 64, 3) and img.dtype == np.uint8
+        assert cam.render_count == 1
+        assert img.std() > 5  # a real scene, not a blank frame
+        # the image shows the scene: moving the arm changes it
+        for _ in range(4):
+            r2 = cam.step(np.array([0, 0.8, -0.5, 0, 0]))
+        assert np.abs(r2.info["rgb"].astype(int) - img.astype(int)).sum() > 0
+    finally:
+        cam.close()
+    img = env.render()  # on demand, even with the camera off
+    assert img.shape == (96, 96, 3)

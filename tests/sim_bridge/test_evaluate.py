@@ -1,0 +1,87 @@
+"""Evaluation harness: Wilson intervals, per-task tables, held-out seeds, MCAP and Rerun output."""
+
+import json
+
+import numpy as np
+import pytest
+
+from skillmemo.sim_bridge.evaluate import wilson_interval
+
+
+@pytest.mark.parametrize(
+    "k, n, lo, hi",
+    [(0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (5, 10, 0.2366, 0.7634), (38, 40, 0.8349, 0.9862), (1, 1, 0.2065, 1.0)],
+)
+def test_wilson_interval_reference_values(k, n, lo, hi):
+    a, b = wilson_interval(k, n)
+    assert abs(a - lo) < 1e-3 and abs(b - hi) < 1e-3
+
+
+def test_wilson_interval_contains_estimate_and_narrows():
+    for n in (5, 20, 100):
+        for k in range(n + 1):
+            a, b = wilson_interval(k, n)
+            assert 0 <= a <= k / n <= b <= 1
+    assert np.diff(wilson_interval(50, 100)) < np.diff(wilson_interval(5, 10))
+    with pytest.raises(ValueError):
+        wilson_interval(11, 10)
+
+
+pb = pytest.importorskip("pybullet")
+
+from skillmemo.protocol.episodes import read_episodes  # noqa: E402
+from skillmemo.sim_bridge.evaluate import evaluate  # noqa: E402
+from skillmemo.sim_bridge.expert import ScriptedExpert  # noqa: E402
+
+
+class GatedExpert(ScriptedExpert):
+    """The expert with made-up MoE telemetry, to exercise the recording of gates and memory."""
+
+    def telemetry(self):
+        g = np.full(5, 0.05)
+        g[min(self.phase, 4)] = 0.8
+        return {**super().telemetry(), "gates": g, "similarity": 0.9 - 0.01 * self.phase, "reliable": self.phase < 4}
+
+
+class Idle:
+    def reset(self, task, task_tokens):
+        self.task = task
+
+    def act(self, obs):
+        return np.zeros(5, dtype=np.float32)
+
+
+def test_expert_report_with_recordings(tmp_path):
+    rep = evaluate(GatedExpert(), split="comp1", episodes=2, policy_name="expert", progress=False,
+                   mcap_path=tmp_path / "ep.mcap", rrd_path=tmp_path / "ep.rrd")
+    assert [t.task for t in rep.tasks] == ["strawberry->bowl", "lemon->plate", "strawberry->plate", "lemon->bowl"]
+    assert [t.group for t in rep.tasks] == ["seen", "seen", "unseen", "unseen"]
+    assert all(t.successes == 2 and t.rate == 1.0 for t in rep.tasks)
+    assert all(t.seeds == [2_000_000, 2_000_001] for t in rep.tasks)  # the same held-out layouts per task
+    summ = rep.group_summary()
+    assert summ["unseen"]["episodes"] == 4 and summ["all"]["successes"] == 8
+    md = rep.to_markdown()
+    assert "| strawberry->plate | unseen | 2 | 2 | 100.0% |" in md and "**all**" in md
+    jp, mp = rep.save(tmp_path)
+    data = json.loads(jp.read_text())
+    assert data["summary"]["all"]["rate"] == 1.0 and len(data["tasks"]) == 4
+    eps = read_episodes(tmp_path / "ep.mcap")
+    assert len(eps) == 8 and all(e.success for e in eps)
+    tel = eps[0].meta["telemetry"]
+    assert len(tel) == len(eps[0]) and len(tel[0]["gates"]) == 5 and tel[0]["reliable"] is True
+    rrd = (tmp_path / "ep.rrd").read_bytes()
+    assert rrd[:4] == b"RRF2" and len(rrd) > 10_000
+
+
+def test_idle_policy_scores_zero_with_interval():
+    rep = evaluate(Idle(), tasks=["butter->pot"], episodes=2, seeds="val", progress=False, env_overrides={"max_steps": 10})
+    (t,) = rep.tasks
+    assert t.successes == 0 and t.failed_seeds == [1_000_000, 1_000_001]
+    assert t.ci_low == 0.0 and 0.6 < t.ci_high < 0.7
+
+
+def test_training_seeds_refused():
+    with pytest.raises(ValueError, match="training seeds"):
+        evaluate(Idle(), tasks=["butter->pot"], episodes=1, seeds="train", progress=False)
+    with pytest.raises(ValueError, match="no tasks"):
+        evaluate(Idle(), episodes=1, progress=False)

@@ -1,0 +1,74 @@
+"""Scripted expert: succeeds on every object-receptacle pair, through the public action interface,
+with a real friction grasp (no constraint attaches the object)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from skillmemo.sim_bridge.env import TabletopEnv  # noqa: E402
+from skillmemo.sim_bridge.expert import PHASES, ScriptedExpert  # noqa: E402
+from skillmemo.sim_bridge.policy_api import Policy  # noqa: E402
+from skillmemo.sim_bridge.rollout import run_episode  # noqa: E402
+from skillmemo.sim_bridge.tasks import ALL_PAIRS, VAL_SEEDS  # noqa: E402
+
+EPISODES_PER_PAIR = 2  # small in CI; the full check is bench/bench_sim.py and `skillmemo-sim eval`
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = TabletopEnv()
+    yield e
+    e.close()
+
+
+def test_expert_is_a_policy():
+    assert isinstance(ScriptedExpert(), Policy)
+
+
+@pytest.mark.parametrize("task", ALL_PAIRS, ids=lambda t: t.short)
+def test_expert_succeeds_on_each_pair(env, task):
+    env.set_task(task)
+    expert = ScriptedExpert()
+    for i in range(EPISODES_PER_PAIR):
+        r = run_episode(env, expert, VAL_SEEDS.start + 100 * i + 7)
+        assert r.success, f"{task.short} seed {r.episode.meta['seed']}: ended in phase {PHASES[expert.phase]} after {r.steps} steps"
+        assert r.steps < env.max_steps
+        assert r.episode.obs.shape == (r.steps, env.obs_dim) and r.episode.action.shape == (r.steps, env.action_dim)
+
+
+def test_grasp_is_by_friction_and_lifts_the_object(env):
+    env.set_task("corn->pot")
+    p = env._pb
+    expert = ScriptedExpert()
+    obs = env.reset(VAL_SEEDS.start + 1)
+    expert.reset(env.task, env.task_tokens)
+    lifted = False
+    fingers = set(env._fingers)
+    for _ in range(env.max_steps):
+        res = env.step(expert.act(obs))
+        obs = res.obs
+        if PHASES[expert.phase] == "transport":
+            pos, _ = env.object_pose("corn")
+            links = {c[4] for c in p.getContactPoints(env.objects["corn"], env.robot, physicsClientId=env.client)}
+            if pos[2] > 0.1 and fingers <= links:
+                lifted = True
+        if res.done:
+            break
+    assert p.getNumConstraints(physicsClientId=env.client) == 0
+    assert lifted, "the corn was never carried between both fingers"
+    assert res.success
+
+
+def test_doing_nothing_never_succeeds(env):
+    class Idle:
+        def reset(self, task, tokens):
+            pass
+
+        def act(self, obs):
+            return np.zeros(5, dtype=np.float32)
+
+    for task in ("strawberry->bowl", "chip_bucket->table"):
+        env.set_task(task)
+        r = run_episode(env, Idle(), VAL_SEEDS.start + 3)
+        assert not r.success and r.steps == env.max_steps
