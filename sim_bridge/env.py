@@ -101,7 +101,7 @@ class TabletopConfig:
     gripper_force: float = field(default=40.0, metadata={"help": "force limit of each finger motor (N)"})
     success_hold_steps: int = field(default=3, metadata={"help": "control steps the success predicate must hold to end the episode"})
     randomize_start: bool = field(default=True, metadata={"help": "randomise the initial TCP pose by the seed"})
-    solver_iterations: int = field(default=30, metadata={"help": "pybullet constraint solver iterations"})
+    solver_iterations: int = field(default=15, metadata={"help": "pybullet constraint solver iterations"})
     ik_iterations: int = field(default=100, metadata={"help": "max IK iterations per control step"})
     camera: bool = field(default=False, metadata={"help": "render an RGB image into info['rgb'] every step (TinyRenderer)"})
     camera_width: int = field(default=96, metadata={"help": "camera image width (px)"})
@@ -217,6 +217,7 @@ class TabletopEnv:
         self._park_obj = {o: (-1.5, -0.8 + 0.4 * i, OBJECT_SPECS[o].half_height + 0.001) for i, o in enumerate(OBJECTS)}
         self._park_rec = {r: (-2.5, -0.9 + 0.6 * i, 0.0) for i, r in enumerate(RECEPTACLES)}
         self.objects = {o: create_object(c, o, self._park_obj[o]) for o in OBJECTS}
+        self._inertia = {o: p.getDynamicsInfo(b, -1, physicsClientId=c)[2] for o, b in self.objects.items()}
         self.receptacles = {r: create_receptacle(c, r, self._park_rec[r]) for r in RECEPTACLES}
         self._rec_collidable = [self.receptacles[r] for r in RECEPTACLES if RECEPTACLE_SPECS[r].kind != "spot"]
         self._home = self._solve_home()
@@ -289,6 +290,14 @@ class TabletopEnv:
         self.layout = sample_layout(rng, task.obj, task.receptacle, cfg.n_distractor_objects, cfg.n_distractor_receptacles)
         for name, (x, y) in self.layout.receptacles.items():
             p.resetBasePositionAndOrientation(self.receptacles[name], [x, y, 0.0], [0, 0, 0, 1], physicsClientId=c)
+        for name, body in self.objects.items():
+            # Absent objects wait on their parking shelf, static and without collisions: no physics cost.
+            present = name in self.layout.objects
+            p.setCollisionFilterGroupMask(body, -1, 1 if present else 0, -1 if present else 0, physicsClientId=c)
+            if present:  # mass 0 makes a body static; the original mass and inertia bring it back
+                p.changeDynamics(body, -1, mass=OBJECT_SPECS[name].mass, localInertiaDiagonal=self._inertia[name], physicsClientId=c)
+            else:
+                p.changeDynamics(body, -1, mass=0.0, physicsClientId=c)
         for name, (x, y, yaw) in self.layout.objects.items():
             z = OBJECT_SPECS[name].half_height + 0.0005
             p.resetBasePositionAndOrientation(self.objects[name], [x, y, z], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
