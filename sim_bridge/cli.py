@@ -81,13 +81,17 @@ def cmd_eval(args) -> int:
         raise SystemExit("eval: give --split or --tasks")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rep = evaluate(
-        policy, tasks, split=split, episodes=args.episodes, seeds=args.seeds, seed_offset=args.seed_offset,
-        policy_name=args.name or args.policy, env_overrides=overrides,
-        mcap_path=out / "episodes.mcap" if args.mcap else None,
-        rrd_path=out / "episodes.rrd" if args.rrd else None, rrd_episodes=args.rrd_episodes,
-        progress=not args.quiet,
-    )
+    try:
+        rep = evaluate(
+            policy, tasks, split=split, episodes=args.episodes, seeds=args.seeds, seed_offset=args.seed_offset,
+            policy_name=args.name or args.policy, env_overrides=overrides,
+            mcap_path=out / "episodes.mcap" if args.mcap else None,
+            rrd_path=out / "episodes.rrd" if args.rrd else None, rrd_episodes=args.rrd_episodes,
+            progress=not args.quiet,
+        )
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()
     jp, mp = rep.save(out)
     print(rep.to_markdown())
     print(f"wrote {jp} and {mp}" + (f", {out / 'episodes.mcap'}" if args.mcap else "") + (f", {out / 'episodes.rrd'}" if args.rrd else ""))

@@ -6,13 +6,18 @@
     loop every control step:
         action = policy.act(obs)          (obs_dim,) -> (action_dim,); the policy chunks internally
         tel = policy.telemetry()          optional: what happened inside the last act()
+    policy.end_episode(success)           optional: lifelong insert and outcome feedback
+    policy.close()                        optional: called by ``skillmemo-sim eval`` at the end
 
 ``telemetry()`` may return any of (all optional; extra keys are kept in recordings):
 
 * ``"gates"``: (N,) float, the gate weights of the N experts used for this step's action;
 * ``"similarity"``: float, the mean retrieval similarity of the chunk's memory query;
 * ``"reliable"``: bool, whether the memory passed the reliability check;
+* ``"weights"``: (N,) float, the top-k renormalised combine weights;
 * ``"memory_used"``: bool, whether fused gates were applied (False on fallback).
+
+Recordings store telemetry as strict JSON (arrays as lists, NaN as null).
 
 A checkpoint loader plugs into ``skillmemo-sim eval --policy module:factory``: the factory is
 called as ``factory(**policy_args)`` (``--policy-arg key=value`` pairs, values parsed as JSON

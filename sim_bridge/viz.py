@@ -8,7 +8,9 @@ Entity layout, one subtree per recorded episode ``<ep>`` (e.g. ``strawberry-bowl
     <ep>/world/receptacles/<r>  rim and base circles
     <ep>/policy/gates/expert_<i>  gate weight of expert i per step        (telemetry "gates")
     <ep>/policy/memory/similarity mean retrieval similarity per step      (telemetry "similarity")
+    <ep>/policy/weights/expert_<i>  top-k combine weight of expert i       (telemetry "weights")
     <ep>/policy/memory/reliable   1 when the memory passed the check      (telemetry "reliable")
+    <ep>/policy/memory/used       1 when fused gates were applied         (telemetry "memory_used")
     <ep>/policy/action/<name>     the 5 action components
     <ep>/task/success             the success predicate per step
 
@@ -91,15 +93,18 @@ class RerunRecorder:
         for name, v in zip(ACTION_NAMES, a):
             rec.log(f"{p}/policy/action/{name}", rr.Scalars(float(v)))
         tel = telemetry or {}
-        gates = tel.get("gates")
-        if gates is not None:
-            g = np.asarray(gates, dtype=np.float64).reshape(-1)
-            for i, v in enumerate(g):
-                rec.log(f"{p}/policy/gates/expert_{i}", rr.Scalars(float(v)))
+        for key in ("gates", "weights"):
+            if tel.get(key) is not None:
+                g = np.asarray([np.nan if v is None else v for v in np.ravel(tel[key])], dtype=np.float64)
+                for i, v in enumerate(g):
+                    if np.isfinite(v):
+                        rec.log(f"{p}/policy/{key}/expert_{i}", rr.Scalars(float(v)))
         if tel.get("similarity") is not None:
             rec.log(f"{p}/policy/memory/similarity", rr.Scalars(float(tel["similarity"])))
         if tel.get("reliable") is not None:
             rec.log(f"{p}/policy/memory/reliable", rr.Scalars(float(bool(tel["reliable"]))))
+        if tel.get("memory_used") is not None:
+            rec.log(f"{p}/policy/memory/used", rr.Scalars(float(bool(tel["memory_used"]))))
         if tel.get("phase") is not None:
             rec.log(f"{p}/policy/phase", rr.Scalars(float(tel["phase"])))
         if step_result is not None:

@@ -85,3 +85,28 @@ def test_training_seeds_refused():
         evaluate(Idle(), tasks=["butter->pot"], episodes=1, seeds="train", progress=False)
     with pytest.raises(ValueError, match="no tasks"):
         evaluate(Idle(), episodes=1, progress=False)
+
+
+class LifelongExpert(ScriptedExpert):
+    """Telemetry before any chunk is planned is NaN; end_episode gets the outcome."""
+
+    def __init__(self):
+        super().__init__()
+        self.outcomes = []
+
+    def telemetry(self):
+        return {"gates": np.full(3, np.nan, np.float32), "memory_status": "timeout", "chunk": np.int64(0)}
+
+    def end_episode(self, success):
+        self.outcomes.append(success)
+        return {"inserted": [1, 2], "feedback": None}
+
+
+def test_end_episode_called_and_telemetry_strict_json(tmp_path):
+    pol = LifelongExpert()
+    evaluate(pol, tasks=["corn->table"], episodes=2, seeds="val", progress=False, mcap_path=tmp_path / "e.mcap",
+             rrd_path=tmp_path / "e.rrd")
+    assert pol.outcomes == [True, True]
+    (e, _) = read_episodes(tmp_path / "e.mcap")
+    assert e.meta["telemetry"][0] == {"gates": [None, None, None], "memory_status": "timeout", "chunk": 0}
+    assert e.meta["end_episode"] == {"inserted": [1, 2], "feedback": None}
