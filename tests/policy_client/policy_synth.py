@@ -1,9 +1,12 @@
-"""Synthetic demonstrations for the policy tests (numpy only, no simulator).
+"""Synthetic demonstrations and a matching toy environment for the policy tests (numpy only).
 
-Each episode is a two-phase reach: the "gripper" moves to the object picked by task token 0,
-closes, then moves to the receptacle picked by token 1 and opens.  Observation: gripper xyz,
-grip, the two candidate object xyz and two candidate receptacle xyz (16 dims).  Action: xyz delta
-and grip command (4 dims).
+A two-phase, Markov pick-and-place "reach": the gripper moves to the object chosen by task
+token 0, closes (the object is now held), moves to the receptacle chosen by token 1 and opens.
+
+Observation (17): gripper xyz, grip (0/1), held (0/1), two candidate objects' xyz, two candidate
+receptacles' xyz.  Action (4): xyz delta (clipped to 0.15 per axis) and grip command (> 0.5 =
+close).  The scripted expert is a function of the observation and the task tokens only, so a
+policy can learn it; episodes are padded to a fixed length T with "stay" actions after release.
 """
 
 from __future__ import annotations
@@ -12,45 +15,29 @@ import numpy as np
 
 from skillmemo.protocol.episodes import Episode
 
-OBS_DIM, ACT_DIM = 16, 4
+OBS_DIM, ACT_DIM = 17, 4
 OBJECTS = ["strawberry", "lemon"]
 RECEPTACLES = ["bowl", "plate"]
+STEP = 0.15
 
 
-def make_episode(obj: int, rec: int, seed: int, T: int = 40) -> Episode:
-    rng = np.random.default_rng(seed)
-    objs = rng.uniform(-1, 1, (2, 3)).astype(np.float32)
-    recs = rng.uniform(-1, 1, (2, 3)).astype(np.float32)
-    pos = np.zeros(3, np.float32)
-    grip = 0.0
-    obs, act = [], []
-    for t in range(T):
-        target = objs[obj] if t < T // 2 else recs[rec]
-        delta = np.clip(target - pos, -0.15, 0.15)
-        g_cmd = 1.0 if T // 2 - 4 <= t < T - 4 else 0.0
-        obs.append(np.concatenate([pos, [grip], objs.ravel(), recs.ravel()[:6]]))
-        act.append(np.concatenate([delta, [g_cmd]]))
-        pos = pos + delta
-        grip = g_cmd
-    task = f"put {OBJECTS[obj]} in {RECEPTACLES[rec]}"
-    return Episode(
-        obs=np.array(obs, np.float32)[:, :OBS_DIM],
-        action=np.array(act, np.float32),
-        task=task,
-        task_tokens=np.array([obj, rec]),
-        success=True,
-        timestamps=np.arange(T) * 0.1,
-        episode_id=f"ep{obj}{rec}-{seed}",
-    )
+def _parse(obs):
+    return obs[:3], obs[3], obs[4], obs[5:11].reshape(2, 3), obs[11:17].reshape(2, 3)
 
 
-def make_episodes(n: int = 4, pairs=((0, 0), (1, 1)), T: int = 40) -> list[Episode]:
-    return [make_episode(o, r, seed=100 * i + 10 * o + r, T=T) for i in range(n) for (o, r) in pairs]
-
+def expert_action(obs: np.ndarray, obj: int, rec: int) -> np.ndarray:
+    pos, grip, held, objs, recs = _parse(obs)
+    if held > 0.5 and grip < 0.5:  # released: stay
+        return np.zeros(ACT_DIM, np.float32)
+    target = objs[obj] if held < 0.5 else recs[rec]
+    d = target - pos
+    if np.abs(d).max() < 1e-4:  # arrived: toggle the gripper
+        return np.array([0, 0, 0, 0.0 if held > 0.5 else 1.0], np.float32)
+    return np.concatenate([np.clip(d, -STEP, STEP), [1.0 if held > 0.5 else 0.0]]).astype(np.float32)
 
 
 class ReachEnv:
-    """The same two-phase reach as a ManipulationEnv (used to test the generic control loop)."""
+    """The toy task as a ManipulationEnv."""
 
     obs_dim, action_dim, control_hz, max_steps = OBS_DIM, ACT_DIM, 10.0, 40
 
@@ -66,27 +53,57 @@ class ReachEnv:
         return np.array([self.obj, self.rec], np.int64)
 
     def _obs(self) -> np.ndarray:
-        return np.concatenate([self.pos, [self.grip], self.objs.ravel(), self.recs.ravel()[:6]]).astype(np.float32)
+        return np.concatenate([self.pos, [self.grip, self.held], self.objs.ravel(), self.recs.ravel()]).astype(np.float32)
 
     def reset(self, seed=None):
         rng = np.random.default_rng(seed)
         self.objs = rng.uniform(-1, 1, (2, 3)).astype(np.float32)
         self.recs = rng.uniform(-1, 1, (2, 3)).astype(np.float32)
         self.pos = np.zeros(3, np.float32)
-        self.grip, self.t, self.held = 0.0, 0, False
+        self.grip, self.held, self.t = 0.0, 0.0, 0
         return self._obs()
 
-    def step(self, action):
+    def step(self, action, terminate: bool = True):
         from skillmemo.policy_client.env import StepResult
 
         a = np.asarray(action, np.float32)
-        self.pos = self.pos + np.clip(a[:3], -0.15, 0.15)
-        self.grip = float(a[3] > 0.5)
+        self.pos = (self.pos + np.clip(a[:3], -STEP, STEP)).astype(np.float32)
+        close = float(a[3] > 0.5)
+        if close and not self.grip and np.linalg.norm(self.pos - self.objs[self.obj]) < 0.1:
+            self.held = 1.0
+        released = self.grip and not close
+        self.grip = close
         self.t += 1
-        if self.grip and np.linalg.norm(self.pos - self.objs[self.obj]) < 0.2:
-            self.held = True
-        success = bool(self.held and not self.grip and np.linalg.norm(self.pos - self.recs[self.rec]) < 0.2)
-        return StepResult(self._obs(), success or self.t >= self.max_steps, success, {})
+        success = bool(self.held and released and np.linalg.norm(self.pos - self.recs[self.rec]) < 0.1)
+        self.success = getattr(self, "success", False) or success
+        done = (success and terminate) or self.t >= self.max_steps
+        return StepResult(self._obs(), done, success, {})
 
     def close(self):
         pass
+
+
+def make_episode(obj: int, rec: int, seed: int, T: int = 40) -> Episode:
+    env = ReachEnv(obj, rec)
+    env.max_steps = 10**6
+    o = env.reset(seed)
+    env.success = False
+    obs, act = [], []
+    for _ in range(T):
+        a = expert_action(o, obj, rec)
+        obs.append(o)
+        act.append(a)
+        o = env.step(a, terminate=False).obs
+    return Episode(
+        obs=np.array(obs, np.float32),
+        action=np.array(act, np.float32),
+        task=env.task,
+        task_tokens=np.array([obj, rec]),
+        success=bool(env.success),
+        timestamps=np.arange(T) * 0.1,
+        episode_id=f"ep{obj}{rec}-{seed}",
+    )
+
+
+def make_episodes(n: int = 4, pairs=((0, 0), (1, 1)), T: int = 40) -> list[Episode]:
+    return [make_episode(o, r, seed=100 * i + 10 * o + r, T=T) for i in range(n) for (o, r) in pairs]

@@ -1,0 +1,44 @@
+"""CLI: train -> build-memory -> info on recorded MCAP demonstrations."""
+
+import json
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("skillmemo.memory_server.local")
+
+from policy_synth import make_episodes  # noqa: E402
+
+from skillmemo.policy_client.cli import main  # noqa: E402
+from skillmemo.protocol.episodes import write_episodes  # noqa: E402
+
+torch.set_num_threads(1)
+
+TINY = ["--latent-dim", "16", "--encoder-hidden", "16", "--channels", "8", "--expert-hidden", "8",
+        "--router-hidden", "8", "--task-embed-dim", "2", "--diffusion-steps", "10", "--ddim-steps", "2",
+        "--horizon", "8", "--action-steps", "4"]
+
+
+def test_train_build_info(tmp_path, capsys):
+    write_episodes(tmp_path / "demos.mcap", make_episodes(2))
+    ck = tmp_path / "p.pt"
+    assert main(["train", "--demos", str(tmp_path / "demos.mcap"), "--out", str(ck), *TINY,
+                 "--steps", "5", "--batch-size", "8", "--no-progress", "--n-experts", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 4 and len(out["feature_space"]) == 16
+    assert main(["info", "--ckpt", str(ck)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["model_config"]["n_experts"] == 3 and info["model_config"]["obs_dim"] == 17
+    assert info["model_config"]["task_vocab"] == [2, 2] and info["feature_space"] == out["feature_space"]
+    assert main(["build-memory", "--ckpt", str(ck), "--demos", str(tmp_path / "demos.mcap"),
+                 "--data", str(tmp_path / "bank"), "--bank", "demo"]) == 0
+    built = json.loads(capsys.readouterr().out)
+    assert built["inserted"] == 4 * 5 and built["bank"]["segment_len"] == 8 and built["entries"] == 20
+    assert built["bank"]["feature_space"] == out["feature_space"]
+
+
+def test_bad_flag_values_are_one_line_errors(tmp_path, capsys):
+    write_episodes(tmp_path / "d.mcap", make_episodes(1))
+    rc = main(["train", "--demos", str(tmp_path / "d.mcap"), "--out", str(tmp_path / "p.pt"), "--top-k", "9"])
+    assert rc == 2
+    assert "ModelConfig.top_k=9" in capsys.readouterr().err
