@@ -7,7 +7,8 @@ geometry of the objects and receptacles (:mod:`.scene`).  It implements :class:`
 Phases (each ends on a reach test of the *measured* TCP, or after a fixed count)::
 
     approach   above the object at CARRY_Z, yaw turned so the fingers close across its long axis
-    descend    down to the grasp height (object centre; high enough that the palm clears a tall top)
+    descend    down to the grasp height (object centre; high enough that the palm clears a tall top);
+               a descent blocked for DESCEND_TIMEOUT steps retries turned by 90 degrees
     close      gripper closed, hold still for CLOSE_STEPS
     lift       up to CARRY_Z; a grasp that missed (fingers shut, or the object left behind) retries
     transport  above the receptacle, offset so the *object's* centre lands over the target
@@ -37,6 +38,7 @@ RELEASE_CLEARANCE = 0.012  # m
 REACH_TOL = 0.006  # m
 YAW_TOL = 0.05  # rad
 MAX_RETRIES = 3
+DESCEND_TIMEOUT = 15  # control steps: a descent that does not arrive is blocked
 PHASES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat")
 
 
@@ -77,6 +79,8 @@ class ScriptedExpert:
         self._yaw: float | None = None
         self._grasp_yaw: float | None = None
         self._hold_offset = np.zeros(3)
+        self._yaw_offset = 0.0
+        self._free_yaw: float | None = None
 
     def telemetry(self) -> dict:
         return {"phase": self.phase, "phase_name": PHASES[self.phase]}
@@ -90,6 +94,7 @@ class ScriptedExpert:
         opening = obs[5] * MAX_OPENING
         if self._target is None:
             self._target, self._yaw = ee.copy(), yaw_meas
+            self._free_yaw = yaw_meas  # yaw for round objects: keep the start yaw
         so = E.obj_slot(self.task.obj).start
         obj_pos = obs[so + 1 : so + 4]
         obj_q = obs[so + 4 : so + 8]
@@ -103,14 +108,22 @@ class ScriptedExpert:
         ph = PHASES[self.phase]
         if ph in ("approach", "descend"):
             if self._grasp_yaw is None or ph == "approach":
-                self._grasp_yaw = self._choose_yaw(obj_q) if ospec.yaw_sensitive else self._yaw
+                base = self._choose_yaw(obj_q) if ospec.yaw_sensitive else self._free_yaw
+                self._grasp_yaw = base + self._yaw_offset
+                if abs(self._grasp_yaw) > E.YAW_LIMIT:
+                    self._grasp_yaw -= math.copysign(math.pi, self._grasp_yaw)
             wyaw = self._grasp_yaw
             z = CARRY_Z if ph == "approach" else grasp_height(self.task.obj)
             wp = np.array([obj_pos[0], obj_pos[1], z])
             if ph == "approach" and self._near(ee, wp, xy_tol=0.01, z_tol=0.03) and abs(wrap_pi(yaw_meas - wyaw)) < YAW_TOL:
                 self._next()
-            elif ph == "descend" and self._near(ee, wp, xy_tol=REACH_TOL, z_tol=REACH_TOL):
-                self._next()
+            elif ph == "descend":
+                self.count += 1
+                if self._near(ee, wp, xy_tol=REACH_TOL, z_tol=REACH_TOL):
+                    self._next()
+                elif self.count > DESCEND_TIMEOUT:  # a finger is blocked: come again turned by 90 degrees
+                    self._yaw_offset = math.pi / 2 - self._yaw_offset
+                    self._retry()
         elif ph == "close":
             grip = 1.0
             self.count += 1

@@ -36,7 +36,11 @@ REST_ANG = 1.5  # rad/s
 LAYOUT_X = (0.32, 0.70)
 LAYOUT_Y = (-0.34, 0.34)
 LAYOUT_MAX_RADIUS = 0.74
-LAYOUT_GAP = 0.035  # m, free space between footprints (room for the open fingers)
+LAYOUT_GAP = 0.012  # m, free space left between the discs below
+# Radius around an object's centre that the open fingers sweep at any yaw (pad gap/2 + finger
+# thickness, and the finger's half width): neighbours must stay outside it, or a top-down grasp
+# lands a finger on them.
+FINGER_SWEEP = 0.058
 
 
 @dataclass(frozen=True)
@@ -80,7 +84,7 @@ class ReceptacleSpec:
 WALL_T = 0.008  # m, wall and floor thickness
 RECEPTACLE_SPECS: dict[str, ReceptacleSpec] = {
     "bowl": ReceptacleSpec("bowl", "container", 0.066, 0.05, WALL_T, 0.066 + WALL_T, (0.2, 0.42, 0.85, 1)),
-    "plate": ReceptacleSpec("plate", "dish", 0.078, 0.018, 0.012, 0.078 + WALL_T / 2, (0.93, 0.93, 0.9, 1)),
+    "plate": ReceptacleSpec("plate", "dish", 0.078, 0.018, 0.012, 0.078 + WALL_T, (0.93, 0.93, 0.9, 1)),
     "pot": ReceptacleSpec("pot", "container", 0.075, 0.085, WALL_T, 0.075 + WALL_T + 0.022, (0.32, 0.32, 0.36, 1)),
     "table": ReceptacleSpec("table", "spot", 0.07, 0.0, 0.0, 0.07, (0.3, 0.75, 0.35, 1)),
 }
@@ -220,18 +224,22 @@ def sample_layout(rng: np.random.Generator, target_obj: str, target_rec: str, n_
     others_r = [r for r in RECEPTACLES if r != target_rec]
     objs = [target_obj] + [others_o[i] for i in rng.permutation(len(others_o))[:n_distractor_objects]]
     recs = [target_rec] + [others_r[i] for i in rng.permutation(len(others_r))[:n_distractor_receptacles]]
-    items = [(r, RECEPTACLE_SPECS[r].footprint, True) for r in recs] + [(o, OBJECT_SPECS[o].footprint, False) for o in objs]
+    # (name, footprint, grasp sweep, is receptacle): two items i, j need a centre distance of
+    # max(sweep_i + fp_j, fp_i + sweep_j) + LAYOUT_GAP, so no neighbour sits where a finger goes.
+    items = [(r, RECEPTACLE_SPECS[r].footprint, RECEPTACLE_SPECS[r].footprint, True) for r in recs] + [
+        (o, OBJECT_SPECS[o].footprint, max(OBJECT_SPECS[o].footprint, FINGER_SWEEP), False) for o in objs
+    ]
     for _ in range(max_tries):
-        placed: list[tuple[float, float, float]] = []
+        placed: list[tuple[float, float, float, float]] = []
         ok = True
-        for name, fp, _is_rec in items:
+        for name, fp, sw, _is_rec in items:
             for _k in range(200):
                 x = rng.uniform(LAYOUT_X[0] + fp * 0.5, LAYOUT_X[1] - fp * 0.5)
                 y = rng.uniform(LAYOUT_Y[0] + fp * 0.5, LAYOUT_Y[1] - fp * 0.5)
                 if math.hypot(x, y) > LAYOUT_MAX_RADIUS - fp * 0.5:
                     continue
-                if all(math.hypot(x - px, y - py) >= fp + pf + LAYOUT_GAP for px, py, pf in placed):
-                    placed.append((x, y, fp))
+                if all(math.hypot(x - px, y - py) >= max(sw + pf, fp + ps) + LAYOUT_GAP for px, py, pf, ps in placed):
+                    placed.append((x, y, fp, sw))
                     break
             else:
                 ok = False
@@ -239,7 +247,7 @@ def sample_layout(rng: np.random.Generator, target_obj: str, target_rec: str, n_
         if ok:
             out_o = {}
             out_r = {}
-            for (name, _fp, is_rec), (x, y, _f) in zip(items, placed):
+            for (name, _fp, _sw, is_rec), (x, y, _f, _s) in zip(items, placed):
                 if is_rec:
                     out_r[name] = (float(x), float(y))
                 else:

@@ -72,3 +72,42 @@ def test_doing_nothing_never_succeeds(env):
         env.set_task(task)
         r = run_episode(env, Idle(), VAL_SEEDS.start + 3)
         assert not r.success and r.steps == env.max_steps
+
+
+def test_blocked_descent_retries_turned():
+    """The static plate's rim right where a finger would go: the expert notices and comes again at 90 degrees."""
+    import math
+
+    from skillmemo.sim_bridge.scene import OBJECT_SPECS, RECEPTACLE_SPECS
+
+    env = TabletopEnv(task="strawberry->bowl", n_distractor_receptacles=2, n_distractor_objects=0)
+    p = env._pb
+    try:
+        for seed in range(VAL_SEEDS.start + 500, VAL_SEEDS.start + 700):
+            obs = env.reset(seed)
+            if "plate" not in env.layout.receptacles:
+                continue
+            yaw = math.atan2(obs[3], obs[4])
+            s_xy = env.object_pose("strawberry")[0][:2]
+            line = np.array([math.sin(yaw), -math.cos(yaw)])  # the tool y axis: where the fingers go
+            plate_xy = s_xy + (0.0545 + RECEPTACLE_SPECS["plate"].footprint - 0.012) * line
+            others = [(xy, RECEPTACLE_SPECS[r].footprint) for r, xy in env.layout.receptacles.items() if r != "plate"]
+            if all(np.linalg.norm(plate_xy - np.asarray(xy)) > f + RECEPTACLE_SPECS["plate"].footprint + 0.01 for xy, f in others) \
+                    and 0.25 < plate_xy[0] < 0.75 and abs(plate_xy[1]) < 0.4:
+                break
+        else:
+            pytest.fail("no seed leaves room for the blocking plate")
+        p.resetBasePositionAndOrientation(env.receptacles["plate"], [*plate_xy, 0.0], [0, 0, 0, 1], physicsClientId=env.client)
+        env.layout.receptacles["plate"] = tuple(float(v) for v in plate_xy)
+        obs = env._obs()
+        expert = ScriptedExpert()
+        expert.reset(env.task, env.task_tokens)
+        for _ in range(env.max_steps):
+            res = env.step(expert.act(obs))
+            obs = res.obs
+            if res.done:
+                break
+        assert expert.retries >= 1, "the finger was not blocked: the test setup is wrong"
+        assert res.success
+    finally:
+        env.close()

@@ -9,6 +9,7 @@ pytest.importorskip("pybullet")
 
 from skillmemo.sim_bridge.env import TabletopEnv  # noqa: E402
 from skillmemo.sim_bridge.scene import (  # noqa: E402
+    FINGER_SWEEP,
     MAX_COMPOUND_SHAPES,
     OBJECT_SPECS,
     RECEPTACLE_SPECS,
@@ -91,13 +92,12 @@ def test_layouts_random_by_seed_and_non_overlapping():
         task = ALL_PAIRS[seed % len(ALL_PAIRS)]
         lay = sample_layout(np.random.default_rng(seed), task.obj, task.receptacle, 2, 2)
         assert task.obj in lay.objects and task.receptacle in lay.receptacles
-        items = [(xy[:2], OBJECT_SPECS[n].footprint) for n, xy in lay.objects.items()] + [
-            (xy, RECEPTACLE_SPECS[n].footprint) for n, xy in lay.receptacles.items()
-        ]
+        items = [(xy[:2], OBJECT_SPECS[n].footprint, max(FINGER_SWEEP, OBJECT_SPECS[n].footprint)) for n, xy in lay.objects.items()]
+        items += [(xy, RECEPTACLE_SPECS[n].footprint, RECEPTACLE_SPECS[n].footprint) for n, xy in lay.receptacles.items()]
         for i in range(len(items)):
             for j in range(i + 1, len(items)):
-                (a, ra), (b, rb) = items[i], items[j]
-                assert math.dist(a, b) >= ra + rb
+                (a, ra, sa), (b, rb, sb) = items[i], items[j]
+                assert math.dist(a, b) >= max(sa + rb, ra + sb)  # no neighbour where the open fingers go
         seen.add(tuple(sorted(lay.objects)))
         again = sample_layout(np.random.default_rng(seed), task.obj, task.receptacle, 2, 2)
         assert again == lay
