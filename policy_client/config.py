@@ -56,11 +56,13 @@ def validate(obj: Any) -> None:
                 raise ValueError(f"{where} must be a tuple of integers >= 1")
             continue
         default = f.default
+        if m.get("float"):
+            default = 0.0  # a float field, possibly nullable: check it as a number
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise ValueError(f"{where} must be a bool")
             continue
-        if isinstance(default, int) and not m.get("float"):
+        if isinstance(default, int) and not isinstance(default, float):
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{where} must be an integer")
         elif isinstance(default, (int, float)):
