@@ -19,7 +19,6 @@ Environment settings (``TabletopConfig``) can be overridden with ``--env key=val
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import fields
 from pathlib import Path

@@ -78,7 +78,7 @@ def test_blocked_descent_retries_turned():
     """The static plate's rim right where a finger would go: the expert notices and comes again at 90 degrees."""
     import math
 
-    from skillmemo.sim_bridge.scene import OBJECT_SPECS, RECEPTACLE_SPECS
+    from skillmemo.sim_bridge.scene import RECEPTACLE_SPECS
 
     env = TabletopEnv(task="strawberry->bowl", n_distractor_receptacles=2, n_distractor_objects=0)
     p = env._pb
