@@ -78,18 +78,25 @@ def time_runtime_chunk(rt: SkillMemoPolicy, obs: np.ndarray) -> float:
 
 
 def bench_inference(reps: int) -> dict:
-    out = {}
+    """Chunk latency for N in {1, 2, 3, 5, 8}, round-robin so machine load hits every N alike."""
     obs = np.zeros(OBS_DIM, np.float32)
+    runtimes, cfgs, params = {}, {}, {}
     for n in (1, 2, 3, 5, 8):
-        cfg = model_cfg(n_experts=n, top_k=min(2, n))
-        pol = build_policy(cfg, seed=0).eval()
-        rt = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
+        cfgs[n] = model_cfg(n_experts=n, top_k=min(2, n))
+        pol = build_policy(cfgs[n], seed=0).eval()
+        params[n] = sum(p.numel() for p in pol.parameters())
+        runtimes[n] = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
         for _ in range(5):
-            time_runtime_chunk(rt, obs)
-        ts = [time_runtime_chunk(rt, obs) for _ in range(reps)]
-        out[f"N={n}"] = summary(ts) | {"params": sum(p.numel() for p in pol.parameters()), "ddim_steps": cfg.ddim_steps}
-        print(f"  chunk inference N={n}: p50 {out[f'N={n}']['p50_ms']:.2f} ms  p90 {out[f'N={n}']['p90_ms']:.2f} ms"
-              f"  ({out[f'N={n}']['params'] / 1e6:.2f} M params, {cfg.ddim_steps} DDIM steps)")
+            time_runtime_chunk(runtimes[n], obs)
+    times: dict[int, list[float]] = {n: [] for n in runtimes}
+    for _ in range(reps):
+        for n, rt in runtimes.items():
+            times[n].append(time_runtime_chunk(rt, obs))
+    out = {}
+    for n in runtimes:
+        r = out[f"N={n}"] = summary(times[n]) | {"params": params[n], "ddim_steps": cfgs[n].ddim_steps}
+        print(f"  chunk inference N={n}: p50 {r['p50_ms']:.2f} ms  p90 {r['p90_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms"
+              f"  ({r['params'] / 1e6:.2f} M params, {r['ddim_steps']} DDIM steps)")
     return out
 
 
@@ -148,11 +155,16 @@ def bench_fusion(reps: int) -> dict:
         "overhead_fusion_math_pct": 100 * pct(t_math, 50) / p_off,
         "overhead_inline_pct": 100 * (pct(t_in, 50) - p_off) / p_off,
         "overhead_threaded_pct": 100 * (pct(t_th, 50) - p_off) / p_off,
+        # median of the paired differences (each rep runs off / inline / threaded back to back)
+        "overhead_inline_paired_pct": 100 * float(np.median(np.subtract(t_in, t_off))) * 1e3 / p_off,
+        "overhead_threaded_paired_pct": 100 * float(np.median(np.subtract(t_th, t_off))) * 1e3 / p_off,
         "bank": {"M": M, "d": cfg.latent_dim, "N": cfg.n_experts, "L": L, "top_n": 4},
     }
     print(f"  chunk, memory off:              p50 {p_off:.2f} ms")
-    print(f"  chunk, LocalMemory inline:      p50 {pct(t_in, 50):.2f} ms  overhead {out['overhead_inline_pct']:+.1f} %")
-    print(f"  chunk, LocalMemory via thread:  p50 {pct(t_th, 50):.2f} ms  overhead {out['overhead_threaded_pct']:+.1f} %")
+    print(f"  chunk, LocalMemory inline:      p50 {pct(t_in, 50):.2f} ms  overhead {out['overhead_inline_pct']:+.1f} %"
+          f" (paired median {out['overhead_inline_paired_pct']:+.1f} %)")
+    print(f"  chunk, LocalMemory via thread:  p50 {pct(t_th, 50):.2f} ms  overhead {out['overhead_threaded_pct']:+.1f} %"
+          f" (paired median {out['overhead_threaded_paired_pct']:+.1f} %)")
     print(f"  fusion math alone:              p50 {pct(t_math, 50) * 1e3:.1f} us  = {out['overhead_fusion_math_pct']:.2f} % of a chunk")
     print(f"  LocalMemory.retrieve (M=1000):  p50 {pct(t_ret, 50) * 1e3:.1f} us")
     for rt in (off, inline, threaded):
@@ -197,10 +209,10 @@ def main(argv: list[str] | None = None) -> dict:
     p50 = results["inference"]["N=5"]["p50_ms"]
     results["targets"] = {
         "chunk_p50_le_20ms": p50 <= 20.0,
-        "fusion_overhead_le_5pct": results["fusion"]["overhead_inline_pct"] <= 5.0,
+        "fusion_overhead_le_5pct": results["fusion"]["overhead_inline_paired_pct"] <= 5.0,
     }
     print(f"  targets: chunk p50 {p50:.2f} ms <= 20 ms: {results['targets']['chunk_p50_le_20ms']}; "
-          f"fusion overhead {results['fusion']['overhead_inline_pct']:.1f} % <= 5 %: {results['targets']['fusion_overhead_le_5pct']}")
+          f"fusion overhead (paired) {results['fusion']['overhead_inline_paired_pct']:.1f} % <= 5 %: {results['targets']['fusion_overhead_le_5pct']}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
