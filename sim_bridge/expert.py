@@ -38,6 +38,7 @@ RELEASE_CLEARANCE = 0.012  # m
 REACH_TOL = 0.006  # m
 YAW_TOL = 0.05  # rad
 MAX_RETRIES = 3
+NOISE_FADE = 0.06  # m
 DESCEND_TIMEOUT = 15  # control steps: a descent that does not arrive is blocked
 PHASES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat")
 
@@ -65,7 +66,10 @@ class ScriptedExpert:
     def __init__(self, max_dpos: float = 0.04, max_dyaw: float = 0.3, noise: float = 0.0, seed: int | None = None):
         self.max_dpos = float(max_dpos)
         self.max_dyaw = float(max_dyaw)
-        self.noise = float(noise)  # std of Gaussian noise added to the translation actions (demo diversity)
+        # Demo diversity (0 = the deterministic expert): Gaussian noise of this std on the
+        # translation actions, faded out within NOISE_FADE of each waypoint so the reach tests
+        # still pass, plus a per-episode carry height in CARRY_Z +- 0.04.
+        self.noise = float(noise)
         self._rng = np.random.default_rng(seed)
         self.task: Task | None = None
 
@@ -81,6 +85,7 @@ class ScriptedExpert:
         self._hold_offset = np.zeros(3)
         self._yaw_offset = 0.0
         self._free_yaw: float | None = None
+        self._carry_z = CARRY_Z + (float(self._rng.uniform(-0.04, 0.04)) if self.noise > 0 else 0.0)
 
     def telemetry(self) -> dict:
         return {"phase": self.phase, "phase_name": PHASES[self.phase]}
@@ -113,7 +118,7 @@ class ScriptedExpert:
                 if abs(self._grasp_yaw) > E.YAW_LIMIT:
                     self._grasp_yaw -= math.copysign(math.pi, self._grasp_yaw)
             wyaw = self._grasp_yaw
-            z = CARRY_Z if ph == "approach" else grasp_height(self.task.obj)
+            z = self._carry_z if ph == "approach" else grasp_height(self.task.obj)
             wp = np.array([obj_pos[0], obj_pos[1], z])
             if ph == "approach" and self._near(ee, wp, xy_tol=0.01, z_tol=0.03) and abs(wrap_pi(yaw_meas - wyaw)) < YAW_TOL:
                 self._next()
@@ -135,7 +140,7 @@ class ScriptedExpert:
                     self._next()
         elif ph == "lift":
             grip = 1.0
-            wp = np.array([self._target[0], self._target[1], CARRY_Z])
+            wp = np.array([self._target[0], self._target[1], self._carry_z])
             if opening < 0.25 * ospec.grasp_width or (ee[2] - obj_pos[2]) > self._hold_offset[2] + 0.03:
                 self._retry()  # dropped, or slipped out
             elif self._near(ee, wp, xy_tol=0.02, z_tol=0.02):
@@ -145,7 +150,7 @@ class ScriptedExpert:
             grip = 1.0
             xy = rec_xy + self._hold_offset[:2]
             if ph == "transport":
-                wp = np.array([xy[0], xy[1], CARRY_Z])
+                wp = np.array([xy[0], xy[1], self._carry_z])
                 if self._near(ee, wp, xy_tol=0.01, z_tol=0.03):
                     self._next()
             else:
@@ -160,7 +165,7 @@ class ScriptedExpert:
             if self.count >= RELEASE_STEPS:
                 self._next()
         else:  # retreat
-            wp = np.array([self._target[0], self._target[1], CARRY_Z])
+            wp = np.array([self._target[0], self._target[1], self._carry_z])
 
         return self._command(wp, wyaw, grip)
 
@@ -186,7 +191,8 @@ class ScriptedExpert:
     def _command(self, wp: np.ndarray, wyaw: float, grip: float) -> np.ndarray:
         d = np.clip((wp - self._target) / self.max_dpos, -1.0, 1.0)
         if self.noise > 0:
-            d = np.clip(d + self._rng.normal(0.0, self.noise, 3), -1.0, 1.0)
+            fade = min(1.0, float(np.linalg.norm(wp - self._target)) / NOISE_FADE)
+            d = np.clip(d + fade * self._rng.normal(0.0, self.noise, 3), -1.0, 1.0)
         dyaw = float(np.clip(wrap_pi(wyaw - self._yaw) / self.max_dyaw, -1.0, 1.0))
         new_t = np.clip(self._target + d * self.max_dpos, E.WORKSPACE[0], E.WORKSPACE[1])
         self._target = new_t

@@ -111,3 +111,15 @@ def test_blocked_descent_retries_turned():
         assert res.success
     finally:
         env.close()
+
+
+def test_noisy_expert_is_diverse_and_still_succeeds(env):
+    env.set_task("butter->plate")
+    seed = VAL_SEEDS.start + 42
+    clean = run_episode(env, ScriptedExpert(), seed)
+    noisy = [run_episode(env, ScriptedExpert(noise=0.2, seed=s), seed) for s in (1, 2)]
+    assert clean.success and all(r.success for r in noisy)
+    a0, a1, a2 = (r.episode.action for r in (clean, *noisy))
+    assert not np.array_equal(a1[: len(a0)], a0[: len(a1)]) and not np.array_equal(a1[: len(a2)], a2[: len(a1)])
+    again = run_episode(env, ScriptedExpert(noise=0.2, seed=1), seed)
+    np.testing.assert_array_equal(again.episode.action, a1)  # noise is seeded
