@@ -75,10 +75,12 @@ def collect_demos(
                 while kept < episodes_per_task and attempts < max_attempts:
                     seed = TRAIN_SEEDS.start + seed_offset + attempts
                     attempts += 1
+                    expert.seed([seed, int(task.tokens[0]), int(task.tokens[1])])  # noise depends on (task, seed) only
                     r = run_episode(env, expert, seed, policy_name="expert")
                     stats.steps += r.steps
                     if r.success:
                         r.episode.episode_id = f"{task.short}/train{seed}"
+                        r.episode.meta["expert_noise"] = noise
                         w.write(r.episode)
                         kept += 1
                         bar.update(1)

@@ -73,6 +73,10 @@ class ScriptedExpert:
         self._rng = np.random.default_rng(seed)
         self.task: Task | None = None
 
+    def seed(self, seed) -> None:
+        """Reseed the demo-diversity noise (collection does it per episode: reproducible per task and seed)."""
+        self._rng = np.random.default_rng(seed)
+
     # Policy API -----------------------------------------------------------
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
         self.task = Task.from_tokens(task_tokens)

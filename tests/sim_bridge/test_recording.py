@@ -138,3 +138,15 @@ def test_collected_demos_load_into_the_policy_dataset(tmp_path):
         pytest.skip("policy_client dataset not importable")
     ds = EpisodeDataset(tmp_path)
     assert ds.obs_dim == OBS_DIM and ds.action_dim == 5 and len(ds) == sum(len(e) for e in eps)
+
+
+def test_noisy_collection_reproducible_per_task_and_seed(tmp_path):
+    pytest.importorskip("pybullet")
+    from skillmemo.sim_bridge.collect import collect_demos
+
+    collect_demos(["corn->plate", "lemon->table"], 1, tmp_path / "a", noise=0.2, progress=False)
+    collect_demos(["lemon->table"], 1, tmp_path / "b", noise=0.2, progress=False)
+    (a,) = read_episodes(tmp_path / "a" / "lemon-table.mcap")
+    (b,) = read_episodes(tmp_path / "b" / "lemon-table.mcap")
+    np.testing.assert_array_equal(a.action, b.action)  # the same demo whatever was collected before
+    assert a.meta["expert_noise"] == 0.2
