@@ -84,6 +84,10 @@ def test_reset_and_step_deterministic_by_seed(env):
     np.testing.assert_array_equal(a, c)
     d = _rollout(env, 124, actions)
     assert not np.allclose(a[0], d[0])  # another seed, another layout
+    env.set_task("chip_bucket->pot")  # other objects present and parked in between
+    _rollout(env, 123, actions[:10])
+    env.set_task("lemon->plate")
+    np.testing.assert_array_equal(_rollout(env, 123, actions), a)
 
 
 def test_deltas_move_tcp_and_ik_tracks(env):
@@ -176,3 +180,19 @@ def test_rendering_off_by_default_and_on_when_asked(env):
         cam.close()
     img = env.render()  # on demand, even with the camera off
     assert img.shape == (96, 96, 3)
+
+
+def test_object_falling_off_the_table_ends_the_episode():
+    from skillmemo.sim_bridge.scene import TABLE_CENTER, TABLE_HALF
+
+    e = TabletopEnv(task="butter->bowl")
+    try:
+        e.reset(4)
+        e.place_object("butter", [TABLE_CENTER[0] + TABLE_HALF[0] + 0.1, 0.0, 0.05])
+        for _ in range(10):
+            r = e.step(np.zeros(5))
+            if r.done:
+                break
+        assert r.done and r.info["fell"] and not r.success and e._steps < 10
+    finally:
+        e.close()
