@@ -107,6 +107,8 @@ def bench_expert(episodes_per_pair: int) -> dict:
         "episode_cpu_s_median": statistics.median(cpus),
         "episode_steps_median": statistics.median(steps),
         "episode_steps_max": max(steps),
+        "expert_steps_per_s_wall": sum(steps) / sum(walls),
+        "expert_steps_per_s_cpu": sum(steps) / sum(cpus),
         "seeds": f"VAL_SEEDS[0:{episodes_per_pair}]",
     }
 
@@ -169,6 +171,7 @@ def main(argv=None) -> dict:
         "bench_wall_s": total,
     }
     print("sim_bridge benchmark (10 Hz control, 240 Hz physics, 1 thread)")
+    print("  (state-only and camera rows: random actions, the arm pushing into the table and objects)")
     print(f"  state-only : {state['steps_per_s_wall']:7.0f} steps/s wall, {state['steps_per_s_cpu']:7.0f} steps/s CPU "
           f"({state['ms_per_step_cpu']:.2f} ms/step; raw physics {state['raw_physics_ms_per_step_cpu']:.2f} ms, "
           f"x{state['overhead_ratio_vs_raw_physics']:.2f})")
@@ -181,7 +184,8 @@ def main(argv=None) -> dict:
           f"(95% CI {100 * expert['success_ci95'][0]:.1f}-{100 * expert['success_ci95'][1]:.1f}), worst pair "
           f"{100 * expert['min_pair_rate']:.0f}%")
     print(f"  episode    : median {expert['episode_wall_s_median']:.3f} s wall, p90 {expert['episode_wall_s_p90']:.3f} s, "
-          f"max {expert['episode_wall_s_max']:.3f} s, median {expert['episode_steps_median']:.0f} steps")
+          f"max {expert['episode_wall_s_max']:.3f} s, median {expert['episode_steps_median']:.0f} steps, "
+          f"{expert['expert_steps_per_s_cpu']:.0f} steps/s CPU")
     for k, v in res["targets"].items():
         print(f"  target {k:36s} {'met' if v else 'MISSED'}")
     out = Path(args.out)

@@ -164,6 +164,7 @@ def evaluate(
     try:
         for task in task_list:
             env.set_task(task)
+            group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
             succ, steps, walls, failed = 0, [], [], []
             for i, seed in enumerate(seed_list):
                 on_step = None
@@ -178,14 +179,13 @@ def evaluate(
                 if not r.success:
                     failed.append(seed)
                 if writer is not None:
-                    r.episode.meta["group"] = ("seen" if sp.is_seen(task) else "unseen") if sp else ""
+                    r.episode.meta["group"] = group
                     writer.write(r.episode)
                 if on_episode is not None:
                     on_episode(task, seed, r)
                 bar.update(1)
                 bar.set_postfix_str(f"{task.short} {succ}/{i + 1}")
             lo, hi = wilson_interval(succ, episodes)
-            group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
             results.append(TaskResult(task.short, task.text, group, episodes, succ, succ / episodes, lo, hi,
                                       float(np.mean(steps)), float(np.mean(walls)), seed_list, failed))
     finally:
