@@ -196,3 +196,24 @@ def test_object_falling_off_the_table_ends_the_episode():
         assert r.done and r.info["fell"] and not r.success and e._steps < 10
     finally:
         e.close()
+
+
+def test_deterministic_across_processes(env):
+    """The same seed and actions give bit-identical observations in a fresh interpreter."""
+    import hashlib
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np\n"
+        "from skillmemo.sim_bridge.env import TabletopEnv\n"
+        "e = TabletopEnv(task='lemon->plate')\n"
+        "acts = np.random.default_rng(1).uniform(-1, 1, (15, 5)).astype(np.float32)\n"
+        "o = [e.reset(77)] + [e.step(a).obs for a in acts]\n"
+        "print(hashlib.sha256(np.stack(o).tobytes()).hexdigest())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    acts = np.random.default_rng(1).uniform(-1, 1, (15, 5)).astype(np.float32)
+    env.set_task("lemon->plate")
+    mine = hashlib.sha256(_rollout(env, 77, acts).tobytes()).hexdigest()
+    assert out.strip().splitlines()[-1] == mine
