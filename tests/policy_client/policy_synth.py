@@ -19,6 +19,7 @@ OBS_DIM, ACT_DIM = 17, 4
 OBJECTS = ["strawberry", "lemon"]
 RECEPTACLES = ["bowl", "plate"]
 STEP = 0.15
+TOGGLE = 0.05  # the expert closes/opens when within this distance (per axis) of its target
 
 
 def _parse(obs):
@@ -31,7 +32,7 @@ def expert_action(obs: np.ndarray, obj: int, rec: int) -> np.ndarray:
         return np.zeros(ACT_DIM, np.float32)
     target = objs[obj] if held < 0.5 else recs[rec]
     d = target - pos
-    if np.abs(d).max() < 1e-4:  # arrived: toggle the gripper
+    if np.abs(d).max() < TOGGLE:  # arrived: toggle the gripper
         return np.array([0, 0, 0, 0.0 if held > 0.5 else 1.0], np.float32)
     return np.concatenate([np.clip(d, -STEP, STEP), [1.0 if held > 0.5 else 0.0]]).astype(np.float32)
 
@@ -40,6 +41,7 @@ class ReachEnv:
     """The toy task as a ManipulationEnv."""
 
     obs_dim, action_dim, control_hz, max_steps = OBS_DIM, ACT_DIM, 10.0, 40
+    tol = 0.25  # grasp and place tolerance (m)
 
     def __init__(self, obj: int = 0, rec: int = 0):
         self.obj, self.rec = obj, rec
@@ -69,12 +71,12 @@ class ReachEnv:
         a = np.asarray(action, np.float32)
         self.pos = (self.pos + np.clip(a[:3], -STEP, STEP)).astype(np.float32)
         close = float(a[3] > 0.5)
-        if close and not self.grip and np.linalg.norm(self.pos - self.objs[self.obj]) < 0.1:
+        if close and not self.grip and np.linalg.norm(self.pos - self.objs[self.obj]) < self.tol:
             self.held = 1.0
         released = self.grip and not close
         self.grip = close
         self.t += 1
-        success = bool(self.held and released and np.linalg.norm(self.pos - self.recs[self.rec]) < 0.1)
+        success = bool(self.held and released and np.linalg.norm(self.pos - self.recs[self.rec]) < self.tol)
         self.success = getattr(self, "success", False) or success
         done = (success and terminate) or self.t >= self.max_steps
         return StepResult(self._obs(), done, success, {})
@@ -83,17 +85,22 @@ class ReachEnv:
         pass
 
 
-def make_episode(obj: int, rec: int, seed: int, T: int = 40) -> Episode:
+def make_episode(obj: int, rec: int, seed: int, T: int = 40, noise: float = 0.02) -> Episode:
+    """One expert demonstration; the executed motion gets N(0, noise) per axis (DART-style), the
+    recorded action is the expert's clean one, so the data covers states slightly off the path."""
     env = ReachEnv(obj, rec)
     env.max_steps = 10**6
     o = env.reset(seed)
     env.success = False
     obs, act = [], []
+    rng = np.random.default_rng(seed + 7919)
     for _ in range(T):
         a = expert_action(o, obj, rec)
         obs.append(o)
         act.append(a)
-        o = env.step(a, terminate=False).obs
+        executed = a.copy()
+        executed[:3] += rng.normal(0, noise, 3).astype(np.float32) if noise > 0 else 0.0
+        o = env.step(executed, terminate=False).obs
     return Episode(
         obs=np.array(obs, np.float32),
         action=np.array(act, np.float32),

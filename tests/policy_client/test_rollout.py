@@ -40,7 +40,7 @@ class Replay:
 def test_env_contract_and_replayed_demo_succeeds():
     env = ReachEnv(1, 0)
     assert isinstance(env, ManipulationEnv)
-    ep = make_episode(1, 0, seed=5)
+    ep = make_episode(1, 0, seed=5, noise=0.0)
     res = rollout(env, Replay(ep), seed=5)
     assert res.success and res.steps <= 40
     np.testing.assert_allclose(res.obs[0], ep.obs[0])
