@@ -54,7 +54,7 @@ def cmd_collect(args) -> int:
 
     tasks = resolve_tasks(args.tasks)
     stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise,
-                          env_overrides=_env_overrides(args.env), progress=not args.quiet)
+                          env_overrides=_env_overrides(args.env), progress=not args.quiet, workers=args.workers)
     for t, path in stats.files.items():
         print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}")
     print(f"{sum(stats.kept.values())} demos, {stats.steps} control steps, {stats.wall_time:.1f} s")
@@ -73,7 +73,12 @@ def cmd_eval(args) -> int:
         cfg = TabletopConfig(**overrides)
         pargs.setdefault("max_dpos", cfg.max_dpos)
         pargs.setdefault("max_dyaw", cfg.max_dyaw)
-    policy = load_policy(args.policy, **pargs)
+    if args.workers > 1:
+        from .evaluate import PolicySpec
+
+        policy = PolicySpec(args.policy, pargs)  # each worker builds its own
+    else:
+        policy = load_policy(args.policy, **pargs)
     split = args.split or ""
     tasks = resolve_tasks(args.tasks) if args.tasks else None
     if tasks is None and not split:
@@ -86,7 +91,7 @@ def cmd_eval(args) -> int:
             policy_name=args.name or args.policy, env_overrides=overrides,
             mcap_path=out / "episodes.mcap" if args.mcap else None,
             rrd_path=out / "episodes.rrd" if args.rrd else None, rrd_episodes=args.rrd_episodes,
-            progress=not args.quiet,
+            progress=not args.quiet, workers=args.workers,
         )
     finally:
         if hasattr(policy, "close"):
@@ -138,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed-offset", type=int, default=0, help="first train seed to use")
     c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity)")
     c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    c.add_argument("--workers", type=int, default=1, help="tasks collected at once in separate processes")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=cmd_collect)
 
@@ -155,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rrd", action="store_true", help="record to OUT/episodes.rrd (Rerun)")
     e.add_argument("--rrd-episodes", type=int, default=1, help="episodes per task to put in the .rrd")
     e.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    e.add_argument("--workers", type=int, default=1, help="episodes in this many processes (one thread each)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(fn=cmd_eval)
 

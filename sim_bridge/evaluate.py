@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ import numpy as np
 
 from skillmemo.protocol.episodes import EpisodeWriter
 
-from .policy_api import Policy
+from .policy_api import Policy, load_policy
 from .rollout import run_episode
 from .tasks import SEED_RANGES, Task, get_split, parse_task
 
@@ -114,8 +115,54 @@ class EvalReport:
         return jp, mp
 
 
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy by name, rebuilt in each worker process: ``load_policy(spec, **kwargs)``."""
+
+    spec: str
+    kwargs: dict = field(default_factory=dict)
+
+    def build(self) -> Policy:
+        return load_policy(self.spec, **self.kwargs)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(policy_spec: PolicySpec, env_overrides: dict) -> None:
+    from threadpoolctl import threadpool_limits
+
+    from .env import TabletopEnv
+
+    _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
+    _WORKER["env"] = TabletopEnv(**env_overrides)
+    _WORKER["policy"] = policy_spec.build()
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+    from multiprocessing.util import Finalize
+
+    Finalize(None, _worker_close, exitpriority=10)  # runs when the pool closes this worker
+
+
+def _worker_close() -> None:
+    pol = _WORKER.pop("policy", None)
+    if pol is not None and hasattr(pol, "close"):
+        pol.close()
+    env = _WORKER.pop("env", None)
+    if env is not None:
+        env.close()
+
+
+def _worker_run(job):
+    task_short, seed, policy_name = job
+    env, policy = _WORKER["env"], _WORKER["policy"]
+    env.set_task(task_short)
+    return run_episode(env, policy, seed, policy_name=policy_name)
+
+
 def evaluate(
-    policy: Policy,
+    policy: "Policy | PolicySpec",
     tasks: "list[Task | str] | None" = None,
     *,
     split: str = "",
@@ -129,12 +176,19 @@ def evaluate(
     rrd_episodes: int = 1,
     allow_train_seeds: bool = False,
     progress: bool = True,
+    workers: int = 1,
     on_episode: Callable[..., Any] | None = None,
 ) -> EvalReport:
-    """Run ``policy`` for ``episodes`` episodes on each task; see the module docstring."""
-    from tqdm import tqdm
+    """Run ``policy`` for ``episodes`` episodes on each task; see the module docstring.
 
-    from .env import TabletopEnv
+    ``workers > 1`` runs episodes in that many processes (``spawn``), each with its own env and
+    its own policy built from a :class:`PolicySpec` (required then), one thread each.  Results
+    are identical to a serial run for a stateless policy, since each episode is fixed by its
+    seed; a policy that learns across episodes (lifelong memory) sees the episodes in another
+    order, as a fleet of robots would.  The .rrd of a parallel run shows the gripper, not the
+    arm links, which only the live env knows.
+    """
+    from tqdm import tqdm
 
     if seeds not in SEED_RANGES:
         raise ValueError(f"seeds={seeds!r} is not one of {sorted(SEED_RANGES)}")
@@ -142,6 +196,10 @@ def evaluate(
         raise ValueError("evaluating on training seeds: pass allow_train_seeds=True if you really mean it")
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1")
+    if workers > 1 and not isinstance(policy, PolicySpec):
+        raise ValueError("workers > 1 needs the policy as a PolicySpec, so each worker can build its own")
     sp = get_split(split) if split else None
     task_list = [parse_task(t) for t in (tasks if tasks is not None else (sp.eval_tasks if sp else []))]
     if not task_list:
@@ -150,49 +208,81 @@ def evaluate(
     seed_list = list(rng[seed_offset : seed_offset + episodes])
     if len(seed_list) < episodes:
         raise ValueError(f"seed_offset={seed_offset} + episodes={episodes} leaves the {seeds} range")
+    overrides = dict(env_overrides or {})
 
-    env = TabletopEnv(task=task_list[0].short, **(env_overrides or {}))
     writer = EpisodeWriter(mcap_path) if mcap_path else None
     viz = None
     if rrd_path:
         from .viz import RerunRecorder
 
         viz = RerunRecorder(rrd_path, application_id="skillmemo_eval")
-    results: list[TaskResult] = []
     t_start = time.perf_counter()
     bar = tqdm(total=len(task_list) * episodes, desc=f"eval {policy_name or 'policy'}", disable=not progress, unit="ep")
+    outcomes: dict[Task, list] = {t: [] for t in task_list}
+    env = pool = None
+    finished = False
     try:
-        for task in task_list:
-            env.set_task(task)
+        if workers == 1:
+            from .env import TabletopEnv
+
+            pol = policy.build() if isinstance(policy, PolicySpec) else policy
+            env = TabletopEnv(task=task_list[0].short, **overrides)
+
+            def results():
+                for task in task_list:
+                    env.set_task(task)
+                    for i, seed in enumerate(seed_list):
+                        live = viz is not None and i < rrd_episodes
+                        on_step = viz.begin_episode(f"{task.obj}-{task.receptacle}/{i}", env, task) if live else None
+                        r = run_episode(env, pol, seed, policy_name=policy_name, on_step=on_step)
+                        if live:
+                            viz.end_episode(r.success)
+                        yield task, i, seed, r
+        else:
+            import multiprocessing as mp
+
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, overrides))
+            jobs = [(t, i, s) for t in task_list for i, s in enumerate(seed_list)]
+
+            def results():
+                it = pool.imap(_worker_run, [(t.short, s, policy_name) for t, _i, s in jobs])
+                for (task, i, seed), r in zip(jobs, it):
+                    if viz is not None and i < rrd_episodes:
+                        viz.log_episode(r.episode, name=f"{task.obj}-{task.receptacle}/{i}")
+                    yield task, i, seed, r
+
+        for task, i, seed, r in results():
             group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
-            succ, steps, walls, failed = 0, [], [], []
-            for i, seed in enumerate(seed_list):
-                on_step = None
-                if viz is not None and i < rrd_episodes:
-                    on_step = viz.begin_episode(f"{task.obj}-{task.receptacle}/{i}", env, task)
-                r = run_episode(env, policy, seed, policy_name=policy_name, on_step=on_step)
-                if viz is not None and i < rrd_episodes:
-                    viz.end_episode(r.success)
-                succ += int(r.success)
-                steps.append(r.steps)
-                walls.append(r.wall_time)
-                if not r.success:
-                    failed.append(seed)
-                if writer is not None:
-                    r.episode.meta["group"] = group
-                    writer.write(r.episode)
-                if on_episode is not None:
-                    on_episode(task, seed, r)
-                bar.update(1)
-                bar.set_postfix_str(f"{task.short} {succ}/{i + 1}")
-            lo, hi = wilson_interval(succ, episodes)
-            results.append(TaskResult(task.short, task.text, group, episodes, succ, succ / episodes, lo, hi,
-                                      float(np.mean(steps)), float(np.mean(walls)), seed_list, failed))
+            outcomes[task].append((seed, r.success, r.steps, r.wall_time))
+            if writer is not None:
+                r.episode.meta["group"] = group
+                writer.write(r.episode)
+            if on_episode is not None:
+                on_episode(task, seed, r)
+            bar.update(1)
+            bar.set_postfix_str(f"{task.short} {sum(o[1] for o in outcomes[task])}/{i + 1}")
+        finished = True
     finally:
         bar.close()
+        if pool is not None:
+            if finished:
+                pool.close()  # workers close their policy and env on the way out
+            else:
+                pool.terminate()
+            pool.join()
         if writer is not None:
             writer.close()
         if viz is not None:
             viz.close()
-        env.close()
-    return EvalReport(policy_name, split, seeds, seed_offset, results, time.perf_counter() - t_start, dict(env_overrides or {}))
+        if env is not None:
+            env.close()
+    res: list[TaskResult] = []
+    for task in task_list:
+        o = outcomes[task]
+        succ = sum(x[1] for x in o)
+        lo, hi = wilson_interval(succ, len(o))
+        group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
+        res.append(TaskResult(task.short, task.text, group, len(o), succ, succ / len(o), lo, hi,
+                              float(np.mean([x[2] for x in o])), float(np.mean([x[3] for x in o])),
+                              [x[0] for x in o], [x[0] for x in o if not x[1]]))
+    return EvalReport(policy_name, split, seeds, seed_offset, res, time.perf_counter() - t_start, overrides)

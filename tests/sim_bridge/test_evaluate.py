@@ -110,3 +110,20 @@ def test_end_episode_called_and_telemetry_strict_json(tmp_path):
     (e, _) = read_episodes(tmp_path / "e.mcap")
     assert e.meta["telemetry"][0] == {"gates": [None, None, None], "memory_status": "timeout", "chunk": 0}
     assert e.meta["end_episode"] == {"inserted": [1, 2], "feedback": None}
+
+
+def test_parallel_workers_match_serial(tmp_path):
+    from skillmemo.sim_bridge.evaluate import PolicySpec
+
+    kw = dict(tasks=["lemon->pot", "corn->bowl"], episodes=2, seeds="val", seed_offset=10, progress=False)
+    serial = evaluate(PolicySpec("expert"), mcap_path=tmp_path / "s.mcap", **kw)
+    par = evaluate(PolicySpec("expert"), workers=2, mcap_path=tmp_path / "p.mcap", rrd_path=tmp_path / "p.rrd", **kw)
+    assert [(t.task, t.successes, t.seeds, t.mean_steps) for t in serial.tasks] == [
+        (t.task, t.successes, t.seeds, t.mean_steps) for t in par.tasks
+    ]
+    for a, b in zip(read_episodes(tmp_path / "s.mcap"), read_episodes(tmp_path / "p.mcap")):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.action, b.action)
+    assert (tmp_path / "p.rrd").read_bytes()[:4] == b"RRF2"
+    with pytest.raises(ValueError, match="PolicySpec"):
+        evaluate(ScriptedExpert(), workers=2, **kw)

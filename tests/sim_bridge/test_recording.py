@@ -150,3 +150,17 @@ def test_noisy_collection_reproducible_per_task_and_seed(tmp_path):
     (b,) = read_episodes(tmp_path / "b" / "lemon-table.mcap")
     np.testing.assert_array_equal(a.action, b.action)  # the same demo whatever was collected before
     assert a.meta["expert_noise"] == 0.2
+
+
+def test_parallel_collection_gives_the_same_files(tmp_path):
+    pytest.importorskip("pybullet")
+    from skillmemo.sim_bridge.collect import collect_demos
+
+    tasks = ["strawberry->table", "butter->bowl"]
+    collect_demos(tasks, 2, tmp_path / "s", noise=0.1, progress=False)
+    st = collect_demos(tasks, 2, tmp_path / "p", noise=0.1, progress=False, workers=2)
+    assert st.kept == {"strawberry->table": 2, "butter->bowl": 2}
+    for a, b in zip(read_episodes(tmp_path / "s"), read_episodes(tmp_path / "p")):
+        assert a.episode_id == b.episode_id
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.action, b.action)
