@@ -15,7 +15,12 @@ One chunk (every Ta control steps)::
     w = top-k renormalised g'                              (1, H, N)
     actions = DDIM(h, w)                                   (H, D_act); the first Ta are executed
 
-A late answer is dropped (the worker finishes it in the background and its result is ignored);
+Lifelong inserts store the policy's OWN gates g(h_t) of the executed steps (recomputed after the
+episode, exactly as for demonstrations), not the fused g': the memory then never feeds its own
+output back into itself, and entries from robots with and without memory stay comparable.
+
+A late answer is dropped (the worker finishes it in the background and its result is ignored;
+the server has still counted it as a use);
 while one retrieval is still in flight, the next chunk does not queue another ("busy"), so a
 hung server can never pile up work or stall the loop.  ``MemoryUnavailable`` and
 ``MemoryRejected`` are caught by name, logged with the bank, episode and chunk (rate-limited), and
@@ -74,7 +79,7 @@ class SkillMemoPolicy:
                 self._retrieve_takes_timeout = False
         self._last_log: dict[str, float] = {}
         self.counters: collections.Counter = collections.Counter()
-        self.latencies_s: list[float] = []  # retrieval round trips that answered in time
+        self.latencies_s: collections.deque = collections.deque(maxlen=100_000)  # round trips answered in time
         self.episode_index = -1
         self.reset("", np.zeros(len(pc.task_vocab), np.int64))
 
