@@ -114,7 +114,9 @@ def bench_expert(episodes_per_pair: int) -> dict:
 
 
 def bench_render(n: int = 20) -> dict:
-    import pybullet as p
+    from skillmemo.sim_bridge._pybullet import import_pybullet
+
+    p = import_pybullet()
 
     from skillmemo.sim_bridge import robot as R
     from skillmemo.sim_bridge.env import CAMERA_EYE, CAMERA_TARGET

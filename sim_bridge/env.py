@@ -177,8 +177,9 @@ class TabletopEnv:
     action_dim: int = ACTION_DIM
 
     def __init__(self, config: TabletopConfig | None = None, **overrides: Any):
-        import pybullet as p
+        from ._pybullet import import_pybullet
 
+        p = import_pybullet()
         self._pb = p
         if config is None:
             config = TabletopConfig(**overrides)
