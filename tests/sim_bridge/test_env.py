@@ -217,3 +217,25 @@ def test_deterministic_across_processes(env):
     env.set_task("lemon->plate")
     mine = hashlib.sha256(_rollout(env, 77, acts).tobytes()).hexdigest()
     assert out.strip().splitlines()[-1] == mine
+
+
+def test_random_actions_keep_the_simulation_sane(env):
+    """Flailing (arm into the table, receptacles and objects) never produces NaNs or launched objects."""
+    rng = np.random.default_rng(5)
+    env.set_task("chip_bucket->bowl")
+    for ep in range(4):
+        obs = env.reset(900 + ep)
+        for _ in range(120):
+            a = rng.uniform(-1, 1, 5)
+            a[2] -= 0.3  # biased down, into things
+            r = env.step(a)
+            obs = r.obs
+            assert np.isfinite(obs).all()
+            ee = obs[0:3]
+            assert -0.02 < ee[2] < 0.4 and abs(ee[1]) < 0.5 and 0.15 < ee[0] < 0.85
+            for name in env.layout.objects:
+                pos, _ = env.object_pose(name)
+                lin, _ = env._pb.getBaseVelocity(env.objects[name], physicsClientId=env.client)
+                assert np.linalg.norm(lin) < 5.0 and np.all(np.abs(pos) < 3.0), (name, pos, lin)
+            if r.done:
+                break
