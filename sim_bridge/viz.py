@@ -14,7 +14,8 @@ Entity layout, one subtree per recorded episode ``<ep>`` (e.g. ``strawberry-bowl
     <ep>/policy/action/<name>     the 5 action components
     <ep>/task/success             the success predicate per step
 
-Timelines: ``step`` (control steps) and ``sim_time`` (seconds).  Open with ``rerun FILE.rrd``.
+Timelines: ``step`` (control steps) and ``sim_time`` (seconds).  A default blueprint opens one tab
+per episode (scene, gates, memory signals, actions).  Open with ``rerun FILE.rrd``.
 """
 
 from __future__ import annotations
@@ -67,10 +68,12 @@ class RerunRecorder:
         self._trail: list = []
         self._env = None
         self._hz = 10.0
+        self._episodes: list[str] = []
 
     def begin_episode(self, name: str, env=None, task=None, control_hz: float | None = None):
         """Start episode ``name``; returns an ``on_step`` callback for :func:`.rollout.run_episode`."""
         self._prefix = name.strip("/")
+        self._episodes.append(self._prefix)
         self._trail = []
         self._env = env
         self._hz = float(control_hz or (env.control_hz if env is not None else 10.0))
@@ -151,8 +154,30 @@ class RerunRecorder:
             self.log_step(k, episode.obs[k], episode.action[k], tel[k] if k < len(tel) else None)
         self.end_episode(bool(episode.success))
 
+    def _blueprint(self):
+        """One tab per episode: the 3D scene beside the gates, the memory signals and the actions."""
+        import rerun.blueprint as rrb
+
+        tabs = []
+        for ep in self._episodes[:50]:  # the viewer gets slow with hundreds of tabs
+            tabs.append(
+                rrb.Horizontal(
+                    rrb.Spatial3DView(origin=f"/{ep}/world", name="scene"),
+                    rrb.Vertical(
+                        rrb.TimeSeriesView(origin=f"/{ep}/policy/gates", name="gates per expert"),
+                        rrb.TimeSeriesView(origin=f"/{ep}/policy/memory", name="memory: similarity, reliable, used"),
+                        rrb.TimeSeriesView(origin=f"/{ep}/policy/action", name="action"),
+                    ),
+                    name=ep,
+                )
+            )
+        return rrb.Blueprint(rrb.Tabs(*tabs)) if tabs else None
+
     def close(self) -> None:
         try:
+            bp = self._blueprint()
+            if bp is not None:
+                self.rec.send_blueprint(bp)
             self.rec.flush()
         finally:
             self.rec.disconnect()
