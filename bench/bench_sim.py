@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -159,7 +160,9 @@ def main(argv=None) -> dict:
         expert = bench_expert(args.episodes_per_pair)
         total = time.perf_counter() - t0
     res = {
-        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "benchmark": "sim",
+        "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         "config": {"control_hz": 10, "physics_hz": 240, "camera_px": 96},
         "state_only": state,
         "camera": cam,
