@@ -42,7 +42,7 @@ from skillmemo.policy_client.trainer import Trainer, build_policy  # noqa: E402
 from skillmemo.protocol.episodes import Episode  # noqa: E402
 from skillmemo.protocol.schema import BankSchema, Provenance  # noqa: E402
 
-OBS_DIM, ACT_DIM, VOCAB = 62, 5, (6, 4)  # sim_bridge's observation and action sizes
+OBS_DIM, ACT_DIM, VOCAB = 62, 5, (5, 4)  # sim_bridge's observation/action sizes and token vocabularies
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 
 

@@ -109,9 +109,9 @@ class _Config:
 class ModelConfig(_Config):
     """Architecture of the EGTS diffusion policy (stored in checkpoints)."""
 
-    obs_dim: int = opt(16, "observation vector size D_obs", min=1)
-    action_dim: int = opt(7, "action vector size D_act", min=1)
-    task_vocab: tuple = opt((8, 8), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", tuple_of_int=True)
+    obs_dim: int = opt(62, "observation vector size D_obs (default: sim_bridge tabletop state)", min=1)
+    action_dim: int = opt(5, "action vector size D_act (default: sim_bridge dx, dy, dz, dyaw, grip)", min=1)
+    task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", tuple_of_int=True)
     obs_steps: int = opt(2, "To: observations the policy conditions on", min=1, max=64)
     horizon: int = opt(16, "H: actions predicted per chunk", min=1, max=256)
     action_steps: int = opt(8, "Ta: actions executed per chunk before replanning", min=1)
