@@ -14,6 +14,7 @@ Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool ca
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -33,6 +34,7 @@ from .local import LocalMemory
 log = logging.getLogger("skillmemo.memd")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
+MAX_BATCH = 64  # queued requests one worker takes at once
 _MSGPACK = zenoh.Encoding("application/msgpack")
 
 
@@ -67,6 +69,7 @@ class MemoryService:
         self._queryable = None
         self._token = None
         self.handled = 0
+        self.batched = 0  # retrievals answered as part of a batch of several
 
     def start(self) -> None:
         for t in self._threads:
@@ -97,10 +100,81 @@ class MemoryService:
             item = self._queue.get()
             if item is None:
                 return
-            t0, query = item
-            with query:
-                self._handle(t0, query)
-            self.handled += 1
+            batch = [item]
+            stop = False
+            # Take whatever else is already waiting: concurrent retrievals from many robots are
+            # answered with one matrix product per (bank, top_n, delta) group.
+            while len(batch) < MAX_BATCH:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    stop = True
+                    break
+                batch.append(nxt)
+            retrieves = [(t0, q) for t0, q in batch if str(q.key_expr).endswith("/retrieve")]
+            others = [(t0, q) for t0, q in batch if not str(q.key_expr).endswith("/retrieve")]
+            for t0, query in others:
+                with query:
+                    self._handle(t0, query)
+            if len(retrieves) == 1:
+                t0, query = retrieves[0]
+                with query:
+                    self._handle(t0, query)
+            elif retrieves:
+                self._retrieve_batch(retrieves)
+                self.batched += len(retrieves)
+            self.handled += len(batch)
+            if stop:
+                self._queue.put(None)  # not ours to swallow: one sentinel per worker
+                return
+
+    def _retrieve_batch(self, items) -> None:
+        """Answer several retrieve queries with one search per (bank, top_n, delta) group."""
+        with contextlib.ExitStack() as stack:
+            groups: dict[tuple, list] = {}
+            for t0, query in items:
+                stack.enter_context(query)
+                key = str(query.key_expr)
+                try:
+                    bank, _ = keys.parse_bank_key(key)
+                    m = self._msg(query)
+                    b = self.memory.bank(bank)
+                    q, top_n, delta = b.validate_queries(
+                        _field(m, "q", np.ndarray), _field(m, "top_n", int), _field(m, "feature_space", str),
+                        _field(m, "delta", (int, float), None),
+                    )
+                except MemoryRejected as err:
+                    log.info("rejected %s: %s", key, err)
+                    query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
+                    continue
+                groups.setdefault((bank, top_n, delta), []).append((t0, query, key, q))
+            for (bank, top_n, delta), members in groups.items():
+                try:
+                    b = self.memory.bank(bank)
+                    qs = np.concatenate([mm[3] for mm in members])  # (sum Q_i, d)
+                    with b.lock:
+                        results = b.retrieve(qs, top_n, delta, time.time())
+                    replies = []
+                    at = 0
+                    for t0, query, key, q in members:
+                        replies.append(codec.encode({"results": [r.to_wire() for r in results[at : at + q.shape[0]]]}))
+                        at += q.shape[0]
+                except MemoryRejected as err:  # e.g. the server is closing
+                    replies = [codec.encode_error(err)] * len(members)
+                    for _, query, _, _ in members:
+                        query.reply_err(replies[0], encoding=_MSGPACK)
+                    continue
+                except Exception as exc:  # a bug: report it as data, keep serving
+                    log.exception("internal error on a batch of %d retrievals from %s", len(members), bank)
+                    err = codec.encode_error(MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
+                    for _, query, _, _ in members:
+                        query.reply_err(err, encoding=_MSGPACK)
+                    continue
+                for (t0, query, key, _), body in zip(members, replies):
+                    query.reply(key, body, encoding=_MSGPACK)
+                    b.record_latency(time.perf_counter() - t0)
 
     def _handle(self, t0: float, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -150,7 +224,8 @@ class MemoryService:
 
     def _admin_stats(self, query):
         st = self.memory.stats()
-        st["server"] = {"id": self.server_id, "handled": self.handled, "queued": self._queue.qsize()}
+        st["server"] = {"id": self.server_id, "handled": self.handled, "batched_retrievals": self.batched,
+                       "queued": self._queue.qsize()}
         return json.dumps(st)
 
     def _stats_wildcard(self, query, pattern: str):
