@@ -1,0 +1,51 @@
+"""The README's snippets are executed or checked, so they stay true."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+
+
+def blocks(lang):
+    return re.findall(rf"```{lang}\n(.*?)```", README, re.S)
+
+
+@pytest.mark.parametrize("code", blocks("python"))
+def test_python_snippets_run(code):
+    exec(compile(code, "README.md", "exec"), {})
+
+
+def test_fleet_config_is_valid_zenoh_config():
+    zenoh = pytest.importorskip("zenoh")
+    [conf] = blocks("json5")
+    zenoh.Config.from_json5(conf)
+
+
+def test_cli_lines_parse():
+    from skillmemo.memory_server.cli import build_parser
+    from skillmemo.memory_server.daemon import parse_args
+
+    p = build_parser()
+    seen = 0
+    for block in blocks("bash"):
+        for line in block.splitlines():
+            line = line.split("#")[0].strip()
+            if line.startswith("skillmemo-mem "):
+                p.parse_args(shlex.split(line)[1:])
+                seen += 1
+            elif line.startswith("skillmemo-memd"):
+                argv = shlex.split(line)[1:]
+                argv = [a if not a.endswith(".json5") else str(Path(__file__)) for a in argv]  # any existing file
+                parse_args(argv)
+                seen += 1
+    assert seen >= 10
+
+
+def test_fresh_machine_commands_point_at_real_files():
+    root = Path(__file__).resolve().parent.parent
+    assert "bash scripts/setup.sh && .venv/bin/python -m pytest -q" in README
+    assert (root / "scripts" / "setup.sh").is_file()
+    assert "bash scripts/setup.sh" in (root / ".ci" / "run").read_text()
