@@ -12,7 +12,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
-sys.path.insert(0, str(ROOT / "tests"))  # MemdProcess, free_port
 
 
 def pct(xs, q) -> float:

@@ -32,7 +32,7 @@ import numpy as np
 
 from _common import save, summary_us, verdict
 
-from memd_process import MemdProcess, free_port  # noqa: E402  (tests/ on sys.path via _common)
+from skillmemo.memory_server.process import MemdProcess, free_port
 from skillmemo.memory_server.local import LocalMemory
 from skillmemo.protocol import codec
 from skillmemo.protocol.client import MemoryClient

@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from memd_process import MemdProcess  # noqa: E402
+from skillmemo.memory_server.process import MemdProcess
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import numpy as np
 
 from skillmemo.protocol.schema import BankSchema, Provenance
 
-from memd_process import MemdProcess
+from skillmemo.memory_server.process import MemdProcess
 
 
 def test_sigint_and_sigterm_stop_cleanly_and_keep_data(tmp_path):

@@ -1,4 +1,13 @@
-"""A real ``skillmemo-memd`` subprocess on a free loopback port, for tests and benchmarks."""
+"""Run ``skillmemo-memd`` as a child process on a free loopback port.
+
+Used by the experiment runner, the tests and the benchmarks: the real daemon, started,
+waited for, and always stopped::
+
+    from skillmemo.memory_server.process import MemdProcess
+    with MemdProcess("/tmp/memd-data").start() as memd:
+        mem = memd.client()
+        print(mem.list_banks())
+"""
 
 from __future__ import annotations
 
@@ -90,5 +99,11 @@ class MemdProcess:
             c.close()
         self._clients.clear()
         self.stop()
+
+    def __enter__(self) -> "MemdProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
