@@ -57,9 +57,11 @@ STATUSES = ("off", "ok", "unreliable", "late", "busy", "unavailable", "rejected"
 class SkillMemoPolicy:
     """Memory-fused EGTS diffusion policy for a control loop (one robot)."""
 
-    def __init__(self, policy: EGTSPolicy, memory: Memory | None = None, cfg: FusionConfig | None = None):
+    def __init__(self, policy: EGTSPolicy, memory: Memory | None = None, cfg: FusionConfig | None = None, owns_memory: bool = False):
+        """``owns_memory``: close ``memory`` in :meth:`close` (for clients this object opened)."""
         self.policy = policy.eval()
         self.memory = memory
+        self.owns_memory = owns_memory
         self.cfg = cfg or FusionConfig()
         pc = policy.cfg
         self.horizon = pc.horizon
@@ -159,6 +161,9 @@ class SkillMemoPolicy:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
+        if self.owns_memory and self.memory is not None:
+            self.memory.close()
+            self.memory = None
 
     def __enter__(self):
         return self
@@ -303,9 +308,10 @@ def load_policy(
     from .checkpoint import load_checkpoint
 
     policy, _ = load_checkpoint(ckpt)
+    owns = False
     if memory is None and connect is not None:
         from skillmemo.protocol.client import MemoryClient
 
-        memory = MemoryClient(connect, mode=mode, timeout=memory_timeout)
+        memory, owns = MemoryClient(connect, mode=mode, timeout=memory_timeout), True
     cfg = FusionConfig(**({"use_memory": memory is not None} | dict(fusion)))  # type: ignore[arg-type]
-    return SkillMemoPolicy(policy, memory, cfg)
+    return SkillMemoPolicy(policy, memory, cfg, owns_memory=owns)

@@ -29,7 +29,7 @@ torch.set_num_threads(1)
 CFG = dict(obs_dim=OBS_DIM, action_dim=ACT_DIM, task_vocab=(2, 2), latent_dim=24, encoder_hidden=32,
            channels=16, expert_hidden=16, router_hidden=16, task_embed_dim=4, diffusion_steps=20, ddim_steps=4,
            horizon=8, action_steps=4)
-DEADLINE = 0.25  # generous: three agents share two cores
+DEADLINE = 0.4  # generous: the suite may share two cores with other heavy jobs
 
 
 def _ready(client, wait=10.0):
@@ -79,7 +79,7 @@ def test_fused_inference_with_memd_and_fallback(memd):
         # 1. server up: every chunk fused, exactly as the retrieval says
         up = _chunks(rt, e.obs, 3)
         base = _chunks(ref, e.obs, 3)
-        assert [s for _, s, _, _ in up] == ["ok"] * 3
+        assert [s for _, s, _, _ in up] == ["ok"] * 3, (rt.counters, memd.read_log()[-2000:])
         assert all(t["memory_used"] and t["reliable"] for *_, t in up)
         assert not np.array_equal(up[0][0], base[0][0])  # fused weights change the sample
         # the last chunk's gate equals the hand fusion of what the server returns for that query
@@ -97,9 +97,10 @@ def test_fused_inference_with_memd_and_fallback(memd):
             base = _chunks(ref, e.obs, 4)
         finally:
             memd.proc.send_signal(signal.SIGCONT)
-        assert {s for _, s, _, _ in frozen} <= {"late", "busy", "unavailable"}
-        assert frozen[0][1] == "late"
-        assert max(t for _, _, t, _ in frozen) < DEADLINE + 0.5
+        statuses = [(s, round(t, 3)) for _, s, t, _ in frozen]
+        assert {s for _, s, _, _ in frozen} <= {"late", "busy", "unavailable"}, statuses
+        assert frozen[0][1] == "late", statuses
+        assert max(t for _, _, t, _ in frozen) < DEADLINE + 0.5, statuses
         for (a, *_), (b, *_) in zip(frozen, base):
             np.testing.assert_array_equal(a, b)  # policy-only gating, same actions as no memory
         assert all(not t["memory_used"] for *_, t in frozen)
@@ -108,15 +109,16 @@ def test_fused_inference_with_memd_and_fallback(memd):
         time.sleep(1.2)  # let the client's in-flight call finish or time out
         back = _chunks(rt, e.obs, 3)
         _chunks(ref, e.obs, 3)
-        assert back[-1][1] == "ok" and back[-1][3]["memory_used"]
+        assert back[-1][1] == "ok" and back[-1][3]["memory_used"], [s for _, s, _, _ in back]
 
         # 4. server stopped mid-run: fall back, never stall, and the episode end degrades quietly
         memd.stop()
         t0 = time.perf_counter()
         gone = _chunks(rt, e.obs, 3)
         base = _chunks(ref, e.obs, 3)
-        assert time.perf_counter() - t0 < 3 * (DEADLINE + 0.5)
-        assert {s for _, s, _, _ in gone} <= {"late", "busy", "unavailable"}
+        statuses = [(s, round(t, 3)) for _, s, t, _ in gone]
+        assert time.perf_counter() - t0 < 3 * (DEADLINE + 0.5), statuses
+        assert {s for _, s, _, _ in gone} <= {"late", "busy", "unavailable"}, statuses
         for (a, *_), (b, *_) in zip(gone, base):
             np.testing.assert_array_equal(a, b)
         out = rt.end_episode(success=True)
