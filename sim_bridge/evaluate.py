@@ -219,13 +219,14 @@ def evaluate(
     t_start = time.perf_counter()
     bar = tqdm(total=len(task_list) * episodes, desc=f"eval {policy_name or 'policy'}", disable=not progress, unit="ep")
     outcomes: dict[Task, list] = {t: [] for t in task_list}
-    env = pool = None
+    env = pool = built = None
     finished = False
     try:
         if workers == 1:
             from .env import TabletopEnv
 
-            pol = policy.build() if isinstance(policy, PolicySpec) else policy
+            pol = built = policy.build() if isinstance(policy, PolicySpec) else None
+            pol = pol if pol is not None else policy
             env = TabletopEnv(task=task_list[0].short, **overrides)
 
             def results():
@@ -276,6 +277,8 @@ def evaluate(
             viz.close()
         if env is not None:
             env.close()
+        if built is not None and hasattr(built, "close"):
+            built.close()  # a policy this call built, this call closes
     res: list[TaskResult] = []
     for task in task_list:
         o = outcomes[task]

@@ -127,3 +127,28 @@ def test_parallel_workers_match_serial(tmp_path):
     assert (tmp_path / "p.rrd").read_bytes()[:4] == b"RRF2"
     with pytest.raises(ValueError, match="PolicySpec"):
         evaluate(ScriptedExpert(), workers=2, **kw)
+
+
+class ClosingIdle(Idle):
+    closed = 0
+
+    def close(self):
+        ClosingIdle.closed += 1
+
+
+def make_closing_idle():
+    return ClosingIdle()
+
+
+def test_policy_built_from_spec_is_closed():
+    import sys
+
+    from skillmemo.sim_bridge.evaluate import PolicySpec
+
+    ClosingIdle.closed = 0
+    evaluate(PolicySpec(f"{sys.modules[__name__].__name__}:make_closing_idle"), tasks=["lemon->bowl"], episodes=1,
+             seeds="val", progress=False, env_overrides={"max_steps": 3})
+    assert ClosingIdle.closed == 1
+    pol = ClosingIdle()
+    evaluate(pol, tasks=["lemon->bowl"], episodes=1, seeds="val", progress=False, env_overrides={"max_steps": 3})
+    assert ClosingIdle.closed == 1  # a policy passed in stays the caller's to close
