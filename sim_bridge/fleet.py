@@ -1,0 +1,103 @@
+"""One simulated robot of a lifelong fleet: its own process and robot id, one shared memd.
+
+Each robot runs episodes of a split's tasks with memory-fused gating, inserts the segments of
+its successful episodes into the shared bank, reports the outcome against the entries it used,
+and appends one JSON line per episode to ``--log`` (success, inserts, memory status counts, the
+retrieval round trips it saw).  The Zenoh flags are the same as memd's and skillmemo-mem's, so
+a fleet deployment passes ``--config robot.json5`` (client mode, TLS, user/password).
+
+Example (memd running on the default endpoint, a trained EGTS checkpoint at egts.pt)::
+
+    python -m skillmemo.sim_bridge.fleet --robot-id robot-1 --ckpt egts.pt --bank fleet \\
+        --split comp1 --episodes 20 --log robot-1.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
+
+    ap = argparse.ArgumentParser(prog="python -m skillmemo.sim_bridge.fleet", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robot-id", required=True)
+    ap.add_argument("--ckpt", required=True, help="EGTS policy checkpoint")
+    ap.add_argument("--bank", required=True)
+    ap.add_argument("--split", default="comp1", help="run this split's eval tasks, round robin")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed-offset", type=int, default=0, help="first test seed index (give each robot its own)")
+    ap.add_argument("--lam", type=float, default=0.5)
+    ap.add_argument("--delta", type=float, default=None)
+    ap.add_argument("--top-n", type=int, default=4)
+    ap.add_argument("--deadline", type=float, default=0.02, help="per-chunk retrieval deadline, s")
+    ap.add_argument("--no-insert", action="store_true", help="do not insert successful episodes")
+    ap.add_argument("--log", required=True, help="JSON lines, one per episode")
+    add_zenoh_args(ap, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
+    return ap
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    import torch
+    from tqdm import tqdm
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.config import FusionConfig
+    from skillmemo.policy_client.runtime import SkillMemoPolicy
+    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.protocol.session import zenoh_args_from
+
+    from .env import TabletopEnv
+    from .rollout import run_episode
+    from .tasks import get_split, seeds_for
+
+    torch.set_num_threads(1)
+    split = get_split(args.split)
+    tasks = split.eval_tasks
+    seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
+    mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(args.deadline, 0.05))
+    policy, _ = load_checkpoint(args.ckpt)
+    robot = SkillMemoPolicy(policy, mem, FusionConfig(
+        bank=args.bank, lam=args.lam, delta=args.delta, top_n=args.top_n, deadline_s=args.deadline,
+        robot_id=args.robot_id, insert_on_success=not args.no_insert, report_feedback=True), owns_memory=True)
+    env = TabletopEnv()
+    log_path = Path(args.log)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(log_path, "a") as f:
+            for i in tqdm(range(args.episodes), desc=args.robot_id, unit="ep"):
+                task = tasks[i % len(tasks)]
+                env.set_task(task)
+                n_lat = len(robot.latencies_s)
+                before = dict(robot.counters)
+                r = run_episode(env, robot, seeds[i], policy_name=args.robot_id, episode_id=f"{args.robot_id}-{i}")
+                lat = np.asarray(list(robot.latencies_s)[n_lat:], dtype=np.float64) * 1e3
+                end = r.end or {}
+                rec = {
+                    "robot": args.robot_id, "episode": i, "task": task.short, "group": "seen" if split.is_seen(task) else "unseen",
+                    "seed": seeds[i], "success": bool(r.success), "steps": r.steps, "t_end": time.time(),
+                    "inserted": len(end.get("inserted") or []), "feedback": end.get("feedback"),
+                    "status": {k: int(v - before.get(k, 0)) for k, v in robot.counters.items() if v - before.get(k, 0)},
+                    "latency_ms_p50": float(np.median(lat)) if lat.size else None,
+                    "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+                }
+                f.write(json.dumps(rec) + "\n")
+                f.flush()
+    finally:
+        robot.close()
+        env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""The whole study at its smallest: demos, training, a real memd, evaluation, fleet, report;
+then a rerun that resumes and redoes nothing."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("torch")
+
+TINY = ["--set", "train_steps=40", "--set", "eval_episodes=2", "--set", "val_episodes=1", "--set", "fleet_episodes=2",
+        "--set", "demos_per_task=4"]
+
+
+def run(out):
+    return subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "experiment", "--preset", "smoke", "--out", str(out), *TINY],
+                          capture_output=True, text=True, timeout=900)
+
+
+def test_smoke_experiment_end_to_end_and_resume(tmp_path):
+    out = tmp_path / "smoke"
+    p = run(out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = out / "results"
+    report = (res / "report.md").read_text()
+    assert "| skillmemo |" in report and "| dp |" in report and "| egts |" in report
+    for m in ("dp", "egts", "skillmemo"):
+        ev = json.loads((res / "eval" / "comp1" / f"{m}-s0.json").read_text())
+        assert ev["summary"]["all"]["episodes"] == 4 * 2  # comp1: 2 seen + 2 unseen tasks, 2 episodes each
+        assert {t["group"] for t in ev["tasks"]} == {"seen", "unseen"}
+    bank = json.loads((res / "memory" / "comp1-s0.json").read_text())
+    assert bank["entries"] > 0 and bank["bank"]["feature_space"] == bank["feature_space"]
+    fleet = json.loads((res / "fleet" / "fleet.json").read_text())
+    assert len(fleet["episodes"]) == 2 * 2 and fleet["final"]["retrievals"] > 0
+    assert {e["robot"] for e in fleet["episodes"]} == {"robot-0", "robot-1"}
+    # skillmemo really queried memd over Zenoh each chunk
+    assert sum(e["status"].get("ok", 0) + e["status"].get("unreliable", 0) for e in fleet["episodes"]) > 0
+    for png in ("success_rates.png", "gate_weights.png", "fleet.png"):
+        assert (res / png).stat().st_size > 1000
+    assert (res / "rrd" / "skillmemo.rrd").stat().st_size > 1000
+    before = {p: p.stat().st_mtime for p in res.rglob("*.json") if p.parent.name in ("eval", "comp1", "train", "memory")}
+    t = time.perf_counter()
+    p = run(out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert time.perf_counter() - t < 120  # nothing retrained or re-evaluated
+    after = {p: p.stat().st_mtime for p in before}
+    assert before == after
