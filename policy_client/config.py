@@ -129,7 +129,7 @@ class ModelConfig(_Config):
     expert_hidden: int = opt(256, "hidden width of each expert FFN", min=1)
     router_hidden: int = opt(128, "hidden width of the gating network", min=1)
     diffusion_steps: int = opt(100, "K: DDPM training timesteps", min=2, max=10000)
-    ddim_steps: int = opt(10, "DDIM sampling steps at inference", min=1)
+    ddim_steps: int = opt(8, "DDIM sampling steps at inference (8-16 is the useful range)", min=1)
     beta_schedule: str = opt("squaredcos_cap_v2", "DDPM noise schedule", choices=("squaredcos_cap_v2", "linear"))
     clip_sample: bool = opt(True, "clip the predicted clean action to [-1, 1] during sampling")
 
