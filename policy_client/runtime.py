@@ -96,6 +96,7 @@ class SkillMemoPolicy:
         self._queue: list[np.ndarray] = []
         self._chunk_gate = None  # (H, N) fused (or own) gate of the current chunk
         self._chunk_weights = None  # (H, N) top-k combine weights
+        self._chunk_own = None  # (H, N) the policy's own gate g, before fusion
         self._step_in_chunk = 0
         self._chunk_index = -1
         self._episode_obs: list[np.ndarray] = []
@@ -125,9 +126,11 @@ class SkillMemoPolicy:
         n = self.policy.cfg.n_experts
         gates = self._chunk_gate[j].copy() if self._chunk_gate is not None else np.full(n, np.nan, np.float32)
         weights = self._chunk_weights[j].copy() if self._chunk_weights is not None else np.full(n, np.nan, np.float32)
+        own = self._chunk_own[j].copy() if self._chunk_own is not None else np.full(n, np.nan, np.float32)
         return {
             "gates": gates,  # (N,) fused gate g' (or the policy's own g) of the current step
             "weights": weights,  # (N,) top-k renormalised combine weights actually used
+            "policy_gates": own,  # (N,) the policy's own gate g before fusion
             "similarity": float(self._last["similarity"]),
             "reliable": bool(self._last["reliable"]),
             "memory_used": bool(self._last["memory_used"]),
@@ -260,6 +263,7 @@ class SkillMemoPolicy:
         actions = pol.sample(ChunkPlan(h=h, cond=cond, gate=gate), w, self._gen, self.ddim_steps)[0].numpy()  # (H, D_act)
         self._chunk_gate = (fused if fused is not None else gate.probs)[0].numpy()
         self._chunk_weights = w[0].numpy()
+        self._chunk_own = gate.probs[0].numpy()
         self._last = {
             "similarity": float(res.mean_similarity) if res is not None else float("nan"),
             "reliable": bool(res.reliable) if res is not None else False,

@@ -60,6 +60,7 @@ def test_fused_chunk_is_exact():
     want = fuse(gate.probs[0].numpy(), prior, 0.3)
     np.testing.assert_allclose(rt._chunk_gate, want, atol=1e-6)
     np.testing.assert_allclose(tel["gates"], want[0], atol=1e-6)
+    np.testing.assert_allclose(tel["policy_gates"], gate.probs[0, 0].numpy(), atol=1e-6)
     w = combine_weights(torch.from_numpy(want), 2).numpy()
     np.testing.assert_allclose(rt._chunk_weights, w, atol=1e-6)
     assert (w[:, 4] > 0).all()  # memory steered routing onto expert 4
