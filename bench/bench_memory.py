@@ -96,6 +96,22 @@ def time_calls(fn, n, warm=50):
     return out
 
 
+def throughput(endpoint: str, dur: float, n_clients: int = 8) -> dict:
+    """Closed-loop retrievals from ``n_clients`` processes for ``dur`` seconds."""
+    procs = [subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, endpoint, str(dur), str(D), str(s)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for s in range(n_clients)]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    for p in procs:
+        p.stdin.write("go\n")
+        p.stdin.flush()
+    outs = [json.loads(p.communicate(timeout=120)[0]) for p in procs]
+    total = sum(o["n"] for o in outs)
+    el = max(o["elapsed"] for o in outs)
+    return {"qps": total / el, "client_p50_us": float(np.median([o["p50"] for o in outs]) * 1e6),
+            "client_p99_us": float(max(o["p99"] for o in outs) * 1e6)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
@@ -165,20 +181,7 @@ def main(argv=None) -> int:
         st = client.stats("bench")
         res["server_side_retrieve"] = st["latency_us"]
 
-        # throughput with 8 client processes
-        dur = 3.0 if args.quick else 6.0
-        procs = [subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, memd.endpoint, str(dur), str(D), str(s)],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for s in range(8)]
-        for p in procs:
-            assert p.stdout.readline().strip() == "ready"
-        for p in procs:
-            p.stdin.write("go\n")
-            p.stdin.flush()
-        outs = [json.loads(p.communicate(timeout=120)[0]) for p in procs]
-        total = sum(o["n"] for o in outs)
-        el = max(o["elapsed"] for o in outs)
-        res["throughput_8_clients"] = {"qps": total / el, "client_p50_us": float(np.median([o["p50"] for o in outs]) * 1e6),
-                                       "client_p99_us": float(max(o["p99"] for o in outs) * 1e6)}
+        res["throughput_8_clients"] = throughput(memd.endpoint, 3.0 if args.quick else 6.0)
 
         # durable single insert ack
         client.create_bank(BankSchema("ins", D, N, L, "fs", capacity=100_000))
@@ -194,6 +197,13 @@ def main(argv=None) -> int:
         client.close()
     finally:
         memd.close()
+
+    # --- BLAS threads: the same load against a memd allowed two BLAS threads ---------------
+    with MemdProcess(tmp / "memd", extra_args=("--blas-threads", "2")).start() as memd2:
+        c2 = memd2.client()
+        k2 = iter(range(10**9))
+        rt2 = time_calls(lambda: c2.retrieve("bench", queries[next(k2) % 64], TOP, "fs"), n_rt // 2, warm=20)
+        res["blas2"] = {"retrieve_roundtrip": summary_us(rt2), "throughput_8_clients": throughput(memd2.endpoint, 3.0 if args.quick else 6.0)}
 
     # --- start-up with 100k stored entries ----------------------------------------------
     big = tmp / "big"
@@ -227,6 +237,8 @@ def main(argv=None) -> int:
         f"durable single insert    p50 {res['single_insert_ack']['p50_us'] / 1e3:.2f} ms  p99 {res['single_insert_ack']['p99_us'] / 1e3:.2f} ms  "
         f"[target p50 <= 5 ms: {verdict(res['single_insert_ack']['p50_us'], 5000)}]",
         f"batched insert           {res['batch_insert_entries_per_s']:.0f} entries/s  [target >= 20000: {verdict(res['batch_insert_entries_per_s'], 20000, False)}]",
+        f"BLAS threads 2 vs 1      round trip p99 {res['blas2']['retrieve_roundtrip']['p99_us']:.0f} vs {rt['p99_us']:.0f} us, "
+        f"8-client {res['blas2']['throughput_8_clients']['qps']:.0f} vs {res['throughput_8_clients']['qps']:.0f} retrievals/s",
         f"start-up, 100k entries   {res['startup_100k_s']['process_to_ready']:.2f} s to ready (store load {res['startup_100k_s']['load_only']:.2f} s)  "
         f"[target <= 3 s: {verdict(res['startup_100k_s']['process_to_ready'], 3)}]",
     ]

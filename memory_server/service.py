@@ -64,7 +64,7 @@ class MemoryService:
         self.memory = memory
         self.session = session
         self.server_id = server_id or uuid.uuid4().hex[:12]
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # C-level: the cheapest hand-over
         self._threads = [threading.Thread(target=self._work, name=f"memd-worker-{i}", daemon=True) for i in range(workers)]
         self._queryable = None
         self._token = None
