@@ -33,7 +33,14 @@ def test_cli_lines_parse():
     for block in blocks("bash"):
         for line in block.splitlines():
             line = line.split("#")[0].strip()
-            if line.startswith("skillmemo-mem "):
+            if line.startswith(".venv/bin/"):
+                line = line[len(".venv/bin/"):]
+            if line.startswith("skillmemo-sim "):
+                from skillmemo.sim_bridge.cli import build_parser as sim_parser
+
+                sim_parser().parse_args(shlex.split(line)[1:])
+                seen += 1
+            elif line.startswith("skillmemo-mem "):
                 p.parse_args(shlex.split(line)[1:])
                 seen += 1
             elif line.startswith("skillmemo-memd"):
@@ -47,5 +54,6 @@ def test_cli_lines_parse():
 def test_fresh_machine_commands_point_at_real_files():
     root = Path(__file__).resolve().parent.parent
     assert "bash scripts/setup.sh && .venv/bin/python -m pytest -q" in README
+    assert "bash scripts/setup.sh && .venv/bin/skillmemo-sim experiment --out runs/smoke" in README
     assert (root / "scripts" / "setup.sh").is_file()
     assert "bash scripts/setup.sh" in (root / ".ci" / "run").read_text()
