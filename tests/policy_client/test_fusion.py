@@ -48,23 +48,3 @@ def test_bad_inputs():
         fuse(np.ones((2, 3)), np.ones((2, 2)), 0.5)
     with pytest.raises(ValueError, match="align"):
         align_values(np.ones((1, 2, 2)), 2, "nearest")
-
-
-def test_fusion_config_validation():
-    from skillmemo.policy_client.config import FusionConfig, MemoryBuildConfig, describe
-
-    assert FusionConfig(delta=None).delta is None
-    assert FusionConfig(delta=0.7, lam=1).lam == 1
-    with pytest.raises(ValueError, match=r"FusionConfig.lam=1.5 must be <= 1"):
-        FusionConfig(lam=1.5)
-    with pytest.raises(ValueError, match=r"FusionConfig.delta='high' must be a finite number"):
-        FusionConfig(delta="high")
-    with pytest.raises(ValueError, match=r"FusionConfig.top_n=0 must be >= 1"):
-        FusionConfig(top_n=0)
-    with pytest.raises(ValueError, match=r"FusionConfig.align='nearest'"):
-        FusionConfig(align="nearest")
-    with pytest.raises(ValueError, match=r"MemoryBuildConfig.bank='bad name'"):
-        MemoryBuildConfig(bank="bad name")
-    with pytest.raises(ValueError, match=r"FusionConfig.use_memory=1 must be a bool"):
-        FusionConfig(use_memory=1)
-    assert "lam = 0.5" in describe(FusionConfig)

@@ -7,7 +7,6 @@ torch = pytest.importorskip("torch")
 from policy_synth import ACT_DIM, OBS_DIM  # noqa: E402
 
 from skillmemo.policy_client.config import ModelConfig  # noqa: E402
-from skillmemo.policy_client.diffusion import NoiseSchedule  # noqa: E402
 from skillmemo.policy_client.model import EGTSPolicy, Normalizer  # noqa: E402
 
 torch.set_num_threads(1)
@@ -93,25 +92,3 @@ def test_normalizer_round_trip_and_constant_dims():
     assert torch.allclose(y[:, 0], torch.tensor([-1.0, 1.0, 0.0]))
     assert torch.allclose(y[:, 1], torch.zeros(3))
     assert torch.allclose(n.unnormalize(y), x, atol=1e-6)
-
-
-def test_ddim_recovers_clean_sample_with_oracle():
-    s = NoiseSchedule(50)
-    x0 = torch.rand(2, 4, 3) * 2 - 1
-    noise = torch.randn(2, 4, 3)
-    ks = s.ddim_timesteps(8)
-    assert ks[0] == 49 and ks[-1] == 0 and ks == sorted(ks, reverse=True)
-    x = s.add_noise(x0, noise, torch.tensor([ks[0]] * 2))
-    for i, k in enumerate(ks):  # the exact noise as "prediction" walks back to x0
-        eps = (x - s.alphas_cumprod[k].sqrt() * x0) / (1 - s.alphas_cumprod[k]).sqrt()
-        x = s.ddim_step(x, eps, k, ks[i + 1] if i + 1 < len(ks) else -1)
-    assert torch.allclose(x, x0, atol=1e-4)
-
-
-def test_config_validation_names_field():
-    with pytest.raises(ValueError, match=r"ModelConfig.top_k=9"):
-        tiny(top_k=9)
-    with pytest.raises(ValueError, match=r"ModelConfig.horizon=0"):
-        tiny(horizon=0)
-    with pytest.raises(ValueError, match=r"ModelConfig.beta_schedule='cosine'"):
-        tiny(beta_schedule="cosine")

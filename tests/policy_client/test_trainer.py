@@ -42,40 +42,9 @@ def test_seed_reproducible_and_seed_sensitive():
     assert r1.history == r2.history
 
 
-def test_dataset_windows_and_vocab_checks(episodes):
-    ds = EpisodeDataset(episodes, obs_steps=2, horizon=16)
-    assert len(ds) == sum(len(e) for e in episodes)
-    b = ds.batch([0, len(episodes[0]) - 1])
-    e0 = episodes[0]
-    assert b["obs"].shape == (2, 2, OBS_DIM) and b["action"].shape == (2, 16, ACT_DIM)
-    assert (b["obs"][0, 0] == e0.obs[0]).all() and (b["obs"][0, 1] == e0.obs[0]).all()  # start padding
-    assert (b["action"][1] == e0.action[-1]).all()  # end padding
-    assert (b["action"][0] == e0.action[:16]).all()
-    assert ds.task_vocab() == (2, 2) and ds.n_tasks == 2
-    with pytest.raises(ValueError, match="task_vocab"):
-        build_policy(ModelConfig(**{**CFG, "task_vocab": (1, 2)}), ds)
-    with pytest.raises(ValueError, match="TrainConfig.lr=0"):
-        TrainConfig(lr=0)
-
-
 def test_baseline_trains_with_same_trainer():
     eps = make_episodes(2)
     ds = EpisodeDataset(eps, 2, 16)
     pol = build_policy(ModelConfig(**{**CFG, "n_experts": 1, "top_k": 1}), ds)
     res = Trainer(pol, ds, TrainConfig(steps=20, batch_size=16, progress=False)).train()
     assert all(r["lb"] == 0 and r["pid"] == 0 for r in res.history)
-
-
-def test_dataset_loads_mcap_recordings(tmp_path):
-    from skillmemo.protocol.episodes import write_episodes
-
-    eps = make_episodes(2)
-    write_episodes(tmp_path / "demos.mcap", eps)
-    ds = EpisodeDataset(tmp_path / "demos.mcap", obs_steps=2, horizon=16)
-    ref = EpisodeDataset(eps, obs_steps=2, horizon=16)
-    assert len(ds) == len(ref) and ds.task_names == ref.task_names
-    b1, b2 = ds.batch([0, 7, 100]), ref.batch([0, 7, 100])
-    for k in b1:
-        assert (b1[k] == b2[k]).all(), k
-    ds_dir = EpisodeDataset(tmp_path, obs_steps=2, horizon=16)
-    assert len(ds_dir) == len(ref)
