@@ -1,8 +1,9 @@
-"""DDPM noise schedule for training and DDIM (eta = 0) sampling, epsilon prediction.
+"""DDPM noise schedule for training and DDIM (eta = 0) sampling; epsilon or sample prediction.
 
 Self-contained (no diffusers).  ``alphas_cumprod[k]`` is ``abar_k`` for k in [0, K).  Training::
 
     x_k = sqrt(abar_k) * x_0 + sqrt(1 - abar_k) * eps,   loss = |eps - eps_theta(x_k, k)|^2
+                                                         (or |x_0 - x0_theta(x_k, k)|^2, "sample")
 
 DDIM with S steps walks the timesteps ``K-1 = k_0 > k_1 > ... > k_{S-1} >= 0`` evenly spaced::
 
@@ -33,8 +34,11 @@ def make_betas(n_steps: int, schedule: str = "squaredcos_cap_v2") -> torch.Tenso
 class NoiseSchedule:
     """Holds abar_k (float32) and implements ``add_noise`` and the DDIM step."""
 
-    def __init__(self, n_steps: int, schedule: str = "squaredcos_cap_v2", clip_sample: bool = True):
+    def __init__(self, n_steps: int, schedule: str = "squaredcos_cap_v2", clip_sample: bool = True, prediction: str = "epsilon"):
+        if prediction not in ("epsilon", "sample"):
+            raise ValueError(f"prediction={prediction!r} must be 'epsilon' or 'sample'")
         self.n_steps = n_steps
+        self.prediction = prediction
         betas = make_betas(n_steps, schedule)
         self.alphas_cumprod = torch.cumprod(1.0 - betas, 0).float()  # (K,)
         self.clip_sample = clip_sample
@@ -52,11 +56,21 @@ class NoiseSchedule:
                 out.append(int(k))
         return out
 
-    def ddim_step(self, x: torch.Tensor, eps: torch.Tensor, k: int, k_prev: int) -> torch.Tensor:
+    def target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """What the denoiser is trained to output."""
+        return noise if self.prediction == "epsilon" else x0
+
+    def ddim_step(self, x: torch.Tensor, out: torch.Tensor, k: int, k_prev: int) -> torch.Tensor:
+        """One DDIM step from x_k given the denoiser output (eps_hat or x0_hat)."""
         ab = self.alphas_cumprod[k]
         ab_prev = self.alphas_cumprod[k_prev] if k_prev >= 0 else torch.tensor(1.0)
-        x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
-        if self.clip_sample:
-            x0 = x0.clamp(-1.0, 1.0)
+        if self.prediction == "epsilon":
+            eps = out
+            x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
+            if self.clip_sample:
+                x0 = x0.clamp(-1.0, 1.0)
+                eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+        else:
+            x0 = out.clamp(-1.0, 1.0) if self.clip_sample else out
             eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
         return ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps

@@ -205,7 +205,7 @@ class EGTSPolicy(nn.Module):
         cond_dim = cfg.latent_dim + (self.task.out_dim if self.task is not None else 0)
         self.denoiser = ConditionalDenoiser(cfg, cond_dim)
         self.action_norm = Normalizer(cfg.action_dim)
-        self.schedule = NoiseSchedule(cfg.diffusion_steps, cfg.beta_schedule, cfg.clip_sample)
+        self.schedule = NoiseSchedule(cfg.diffusion_steps, cfg.beta_schedule, cfg.clip_sample, cfg.prediction)
 
     # ----------------------------------------------------------------- once per chunk
     @property
@@ -229,14 +229,14 @@ class EGTSPolicy(nn.Module):
     def loss(
         self, obs: torch.Tensor, action: torch.Tensor, tokens: torch.Tensor, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, ChunkPlan]:
-        """Denoising MSE for a batch: obs (B, To, D_obs), action (B, H, D_act) raw."""
+        """Denoising MSE (on eps or x0, per ``cfg.prediction``): obs (B, To, D_obs), action (B, H, D_act) raw."""
         p = self.plan(obs, tokens)
         w = self.moe.weights_for(p.gate)  # (B, H, N)
         x0 = self.action_norm.normalize(action)  # (B, H, D_act)
         noise = torch.randn(x0.shape, generator=generator)
         k = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), generator=generator)
-        eps = self.denoiser(self.schedule.add_noise(x0, noise, k), k, p.cond, w)
-        return F.mse_loss(eps, noise), p
+        out = self.denoiser(self.schedule.add_noise(x0, noise, k), k, p.cond, w)  # (B, H, D_act)
+        return F.mse_loss(out, self.schedule.target(x0, noise)), p
 
     # ----------------------------------------------------------------- sampling
     @torch.no_grad()
@@ -258,6 +258,6 @@ class EGTSPolicy(nn.Module):
         ks = self.schedule.ddim_timesteps(ddim_steps or self.cfg.ddim_steps)
         for i, k in enumerate(ks):
             k_prev = ks[i + 1] if i + 1 < len(ks) else -1
-            eps = self.denoiser(x, torch.full((b,), k, dtype=torch.long), plan.cond, w)
-            x = self.schedule.ddim_step(x, eps, k, k_prev)
+            out = self.denoiser(x, torch.full((b,), k, dtype=torch.long), plan.cond, w)
+            x = self.schedule.ddim_step(x, out, k, k_prev)  # (B, H, D_act)
         return self.action_norm.unnormalize(x)

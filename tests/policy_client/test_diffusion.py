@@ -29,3 +29,16 @@ def test_schedules():
     assert NoiseSchedule(20, "linear").alphas_cumprod.shape == (20,)
     with pytest.raises(ValueError, match="unknown beta schedule"):
         make_betas(10, "cosine")
+
+
+def test_sample_prediction_oracle_and_training():
+    s = NoiseSchedule(50, prediction="sample")
+    x0 = torch.rand(2, 4, 3) * 2 - 1
+    ks = s.ddim_timesteps(6)
+    x = torch.randn(2, 4, 3)
+    for i, k in enumerate(ks):  # an oracle that outputs x0 lands exactly on it
+        x = s.ddim_step(x, x0, k, ks[i + 1] if i + 1 < len(ks) else -1)
+    assert torch.allclose(x, x0, atol=1e-5)
+    assert torch.equal(s.target(x0, x), x0) and torch.equal(NoiseSchedule(5).target(x0, x), x)
+    with pytest.raises(ValueError, match="prediction"):
+        NoiseSchedule(5, prediction="v")
