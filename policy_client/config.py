@@ -132,7 +132,7 @@ class ModelConfig(_Config):
     ddim_steps: int = opt(8, "DDIM sampling steps at inference (8-16 is the useful range)", min=1)
     beta_schedule: str = opt("squaredcos_cap_v2", "DDPM noise schedule", choices=("squaredcos_cap_v2", "linear"))
     clip_sample: bool = opt(True, "clip the predicted clean action to [-1, 1] during sampling")
-    prediction: str = opt("epsilon", "what the denoiser predicts: the noise ('epsilon', as Diffusion Policy) or the clean chunk ('sample')", choices=("epsilon", "sample"))
+    prediction: str = opt("sample", "what the denoiser predicts: the clean chunk ('sample': fits ~3x faster on CPU budgets) or the noise ('epsilon', as the Diffusion Policy paper)", choices=("epsilon", "sample"))
 
     def __post_init__(self):
         if isinstance(self.task_vocab, list):

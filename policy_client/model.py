@@ -9,8 +9,8 @@ Data flow of one chunk (B batch, To obs steps, H horizon, N experts, d latent)::
 
     DDIM loop over k:  x_k (B, H, D_act)
         cond = [h, (task emb if not in encoder), temb(k)]
-        x -> Linear -> FiLM conv blocks ... -> [+ MoE(x, w)] -> ... -> Linear -> eps_hat
-        x_{k-1} = DDIM(x_k, eps_hat)
+        x -> Linear -> FiLM conv blocks ... -> [+ MoE(x, w)] -> ... -> Linear -> x0_hat (or eps_hat)
+        x_{k-1} = DDIM(x_k, x0_hat)
 
 Task conditioning uses one embedding table per task-token slot (object, receptacle, ...), so an
 unseen combination of known slots has a well-defined embedding.  Observations and actions are
@@ -158,7 +158,7 @@ class FiLMBlock(nn.Module):
 
 
 class ConditionalDenoiser(nn.Module):
-    """eps_theta(x_k, k | cond, MoE weights) over the action chunk."""
+    """x0_theta or eps_theta(x_k, k | cond, MoE weights) over the action chunk (``cfg.prediction``)."""
 
     def __init__(self, cfg: ModelConfig, cond_dim: int):
         super().__init__()
