@@ -474,6 +474,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     from skillmemo.policy_client.checkpoint import load_checkpoint
     from skillmemo.policy_client.config import MemoryBuildConfig
     from skillmemo.policy_client.memory import build_memory
+    from skillmemo.protocol.episodes import read_episodes
     from skillmemo.protocol.schema import PruneCriteria
 
     cfg = exp.cfg
@@ -486,8 +487,19 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     policy, _ = load_checkpoint(exp.ckpt(split, "egts", seed))
     if bank in [b.name for b in mem.list_banks()]:
         mem.prune(bank, PruneCriteria(keep=0))  # a rerun starts from the demos again
-    build_memory(policy, str(exp.demos(split)), mem, MemoryBuildConfig(bank=bank, segment_len=policy.cfg.horizon,
-                                                                        capacity=cfg.fleet_capacity, delta=exp.delta))
+    # Seed the bank half full from the demos (tasks round robin), so the fleet's own successful
+    # episodes fill it and capacity pruning then has to choose what to keep.
+    by_task: dict[str, list] = {}
+    for e in read_episodes(exp.demos(split)):
+        by_task.setdefault(e.task, []).append(e)
+    seed_eps, segs, L = [], 0, policy.cfg.horizon
+    for group in zip(*by_task.values()):
+        if segs >= cfg.fleet_capacity // 2:
+            break
+        seed_eps += list(group)
+        segs += sum(len(e) // L for e in group)
+    build_memory(policy, seed_eps, mem, MemoryBuildConfig(bank=bank, segment_len=L, capacity=cfg.fleet_capacity,
+                                                          delta=exp.delta, robot_id="demos"))
     samples: list[dict] = []
     stop = threading.Event()
 
