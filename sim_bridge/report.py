@@ -130,6 +130,15 @@ def _claims(s: dict) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- plots
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plots(res: Path, s: dict) -> list[Path]:
     import matplotlib
 
@@ -158,11 +167,7 @@ def plots(res: Path, s: dict) -> list[Path]:
             ax.set_ylabel("success rate (%)")
         axes[0][0].legend(loc="lower left", fontsize=8)
         fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals")
-        fig.tight_layout()
-        p = res / "success_rates.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p)
+        made.append(_save(fig, res / "success_rates.png"))
     # gate trace
     tr = _load(res / "gates" / "trace.json")
     if tr:
@@ -180,11 +185,7 @@ def plots(res: Path, s: dict) -> list[Path]:
             ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'})", fontsize=9)
         axes[-1, 0].set_xlabel("control step")
         axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
-        fig.tight_layout()
-        p = res / "gate_weights.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p)
+        made.append(_save(fig, res / "gate_weights.png"))
     # expert ablation
     abl = s.get("ablation_experts") or {}
     if abl:
@@ -199,11 +200,7 @@ def plots(res: Path, s: dict) -> list[Path]:
         ax2 = ax.twinx()
         ax2.plot([int(n) for n in ns], [abl[n]["chunk_p50_ms"] or 0 for n in ns], "s--", color="#dd8452")
         ax2.set_ylabel("chunk inference p50 (ms)", color="#dd8452")
-        fig.tight_layout()
-        p = res / "ablation_experts.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p)
+        made.append(_save(fig, res / "ablation_experts.png"))
     # fleet
     f = _load(res / "fleet" / "fleet.json")
     if f and f["samples"]:
@@ -231,11 +228,7 @@ def plots(res: Path, s: dict) -> list[Path]:
         axes[1, 1].set_title("fleet success rate (%)")
         for ax in axes.flat:
             ax.set_xlabel("s")
-        fig.tight_layout()
-        p = res / "fleet.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p)
+        made.append(_save(fig, res / "fleet.png"))
     return made
 
 
