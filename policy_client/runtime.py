@@ -102,6 +102,7 @@ class SkillMemoPolicy:
         self._episode_obs: list[np.ndarray] = []
         self._used_ids: set[int] = set()
         self._last = {"similarity": float("nan"), "reliable": False, "memory_used": False, "status": "off"}
+        self.last_timing_ms: dict[str, float] = {}
         self.episode_index += 1
         self.episode_id = f"{self.cfg.robot_id}-{uuid.uuid4().hex[:10]}"
 
@@ -137,6 +138,7 @@ class SkillMemoPolicy:
             "memory_status": self._last["status"],
             "chunk": self._chunk_index,
             "step_in_chunk": self._step_in_chunk,
+            "chunk_ms": float(self.last_timing_ms.get("total", float("nan"))),  # planning time of the chunk
         }
 
     def end_episode(self, success: bool) -> dict:
@@ -247,12 +249,16 @@ class SkillMemoPolicy:
         self._chunk_index += 1
         self._step_in_chunk = 0
         pol = self.policy
+        t0 = time.perf_counter()
         obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
         h = pol.encode(obs, self._tok_t)  # (1, d)
         pending = self._submit(h[0].numpy().copy())
+        t1 = time.perf_counter()
         cond = h if pol.task is None else torch.cat([h, pol.task(self._tok_t)], dim=-1)
         gate = pol.moe.gate(h)  # probs (1, H, N)
+        t2 = time.perf_counter()
         status, res = self._wait(pending)
+        t3 = time.perf_counter()
         self.counters[status] += 1
         fused = None
         if status == "ok" and res is not None and res.values is not None and len(res.ids):
@@ -260,7 +266,9 @@ class SkillMemoPolicy:
             fused = fuse(gate.probs, torch.from_numpy(prior), self.cfg.lam)  # (1, H, N)
             self._used_ids.update(int(i) for i in res.ids)
         w = pol.moe.weights_for(gate, fused)  # (1, H, N)
+        t4 = time.perf_counter()
         actions = pol.sample(ChunkPlan(h=h, cond=cond, gate=gate), w, self._gen, self.ddim_steps)[0].numpy()  # (H, D_act)
+        t5 = time.perf_counter()
         self._chunk_gate = (fused if fused is not None else gate.probs)[0].numpy()
         self._chunk_weights = w[0].numpy()
         self._chunk_own = gate.probs[0].numpy()
@@ -269,6 +277,12 @@ class SkillMemoPolicy:
             "reliable": bool(res.reliable) if res is not None else False,
             "memory_used": fused is not None,
             "status": status,
+        }
+        # where the chunk's time went; "submit" holds an inline retrieval (deadline_s == 0),
+        # "wait" the time blocked on a threaded one (network + server), "fuse" the client-side math
+        self.last_timing_ms = {
+            "encode_submit": (t1 - t0) * 1e3, "gate": (t2 - t1) * 1e3, "wait": (t3 - t2) * 1e3,
+            "fuse": (t4 - t3) * 1e3, "sample": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3,
         }
         self._queue = [a for a in actions[: self.action_steps]]
 
