@@ -75,7 +75,10 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[EGTSPolicy, CheckpointMeta
         raise ValueError(f"{path}: not a {FORMAT} checkpoint")
     if blob.get("version") != VERSION:
         raise ValueError(f"{path}: checkpoint version {blob.get('version')!r}, this code reads {VERSION}")
-    cfg = ModelConfig.from_dict(blob["model_config"])
+    mc = dict(blob["model_config"])
+    # files written before ModelConfig.prediction existed were all epsilon-prediction models
+    mc.setdefault("prediction", "epsilon")
+    cfg = ModelConfig.from_dict(mc)
     policy = EGTSPolicy(cfg)
     policy.load_state_dict(blob["state_dict"], strict=True)
     policy.eval()

@@ -47,3 +47,13 @@ def test_refuses_tampered_and_foreign_files(tmp_path):
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a skillmemo.policy checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
+
+
+def test_files_without_prediction_field_load_as_epsilon(tmp_path):
+    pol = build_policy(ModelConfig(**{**CFG, "prediction": "epsilon"}), seed=0).eval()
+    save_checkpoint(tmp_path / "p.pt", pol)
+    blob = torch.load(tmp_path / "p.pt", weights_only=True)
+    del blob["model_config"]["prediction"]  # as written before the field existed
+    torch.save(blob, tmp_path / "old.pt")
+    old, _ = load_checkpoint(tmp_path / "old.pt")
+    assert old.cfg.prediction == "epsilon" and old.schedule.prediction == "epsilon"
