@@ -1,11 +1,9 @@
-"""Fusion math, exact against hand computation."""
+"""Fusion math, exact against hand computation (numpy; the torch check skips without torch)."""
 
 import numpy as np
 import pytest
 
-from skillmemo.policy_client.fusion import align_values, fuse, memory_prior
-
-torch = pytest.importorskip("torch")
+from skillmemo.policy_client.fusion import align_values, fuse, memory_prior  # numpy only
 
 
 def test_fuse_equal_lengths_by_hand():
@@ -22,6 +20,7 @@ def test_fuse_equal_lengths_by_hand():
     np.testing.assert_allclose(out, want, rtol=0, atol=1e-7)
     np.testing.assert_allclose(out.sum(-1), 1.0, atol=1e-6)
     # torch, batched, same numbers
+    torch = pytest.importorskip("torch")
     tout = fuse(torch.from_numpy(g)[None].repeat(3, 1, 1), torch.from_numpy(prior), 0.25)
     np.testing.assert_allclose(tout.numpy(), np.broadcast_to(want, (3, 2, 3)), atol=1e-7)
     assert np.array_equal(fuse(g, prior, 1.0), g)
