@@ -109,7 +109,7 @@ class _Config:
 class ModelConfig(_Config):
     """Architecture of the EGTS diffusion policy (stored in checkpoints)."""
 
-    obs_dim: int = opt(62, "observation vector size D_obs (default: sim_bridge tabletop state)", min=1)
+    obs_dim: int = opt(70, "observation vector size D_obs (default: sim_bridge tabletop state)", min=1)
     action_dim: int = opt(5, "action vector size D_act (default: sim_bridge dx, dy, dz, dyaw, grip)", min=1)
     task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", tuple_of_int=True)
     obs_steps: int = opt(2, "To: observations the policy conditions on", min=1, max=64)
@@ -207,7 +207,7 @@ class FusionConfig(_Config):
     align: str = opt("resample", "chunk step j -> segment step t': 'resample' (stretch L to H) or 'index' (t'=min(j, L-1))", choices=("resample", "index"))
     action_steps: int = opt(0, "Ta override: actions executed per chunk (0 = the model's)", min=0)
     ddim_steps: int = opt(0, "DDIM steps override (0 = the model's)", min=0)
-    seed: int = opt(0, "seed of the sampling noise", min=0)
+    seed: int = opt(0, "seed of the sampling noise; each episode reseeds from it, the task tokens and its first observation", min=0)
     robot_id: str = opt("robot0", "provenance robot id for lifelong inserts")
     insert_on_success: bool = opt(False, "after a successful episode, insert its segments (lifelong memory)")
     report_feedback: bool = opt(True, "after an episode, report its outcome against the entries used")

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures as cf
+import hashlib
 import inspect
 import logging
 import time
@@ -113,6 +114,7 @@ class SkillMemoPolicy:
         if not self._obs_hist:
             for _ in range(self.policy.cfg.obs_steps):
                 self._obs_hist.append(o)  # pad the start with the first observation
+            self._gen.manual_seed(self._episode_seed(o))
         else:
             self._obs_hist.append(o)
         self._episode_obs.append(o)
@@ -177,6 +179,16 @@ class SkillMemoPolicy:
         self.close()
 
     # ------------------------------------------------------------------ internals
+    def _episode_seed(self, first_obs: np.ndarray) -> int:
+        """Sampling noise seed of an episode: from FusionConfig.seed, the task tokens and the first
+        observation, so an episode's actions do not depend on which episodes ran before it in
+        this process (evaluations split over workers stay reproducible)."""
+        h = hashlib.sha256()
+        h.update(str(self.cfg.seed).encode())
+        h.update(self.tokens.tobytes())
+        h.update(np.ascontiguousarray(first_obs, dtype=np.float32).tobytes())
+        return int.from_bytes(h.digest()[:8], "little") & ((1 << 63) - 1)
+
     def _log(self, status: str, msg: str) -> None:
         now = time.monotonic()
         if now - self._last_log.get(status, -1e9) >= self.cfg.log_every_s:

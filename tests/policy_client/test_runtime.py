@@ -67,7 +67,7 @@ def test_fused_chunk_is_exact():
     # the actions are the DDIM sample with exactly these weights and the same noise
     with torch.no_grad():
         plan = ChunkPlan(h=h, cond=h, gate=gate)
-        ref = pol.sample(plan, torch.from_numpy(w)[None], torch.Generator().manual_seed(7))[0].numpy()
+        ref = pol.sample(plan, torch.from_numpy(w)[None], torch.Generator().manual_seed(rt._episode_seed(e.obs[0])))[0].numpy()
     np.testing.assert_allclose(a0, ref[0], atol=1e-6)
     for j in range(1, 4):
         np.testing.assert_allclose(rt.act(e.obs[j]), ref[j], atol=1e-6)
@@ -144,3 +144,17 @@ def test_lifelong_insert_after_success():
     assert sum(i.outcome_failures for i in mem.entries("b")) >= 1
     assert len(rep.ids) == 5
     rt.close()
+
+
+def test_episode_noise_does_not_depend_on_episode_order():
+    pol = _policy()
+    eps = make_episodes(1)
+    a, b = eps[0], eps[1]
+    r1 = SkillMemoPolicyT(pol, None, FusionConfig(seed=5))
+    r2 = SkillMemoPolicyT(pol, None, FusionConfig(seed=5))
+    first = _run(r1, a, 8)
+    _run(r2, b, 8)  # another episode before it
+    np.testing.assert_array_equal(_run(r2, a, 8), first)
+    np.testing.assert_array_equal(_run(r1, a, 8), first)  # and again in the same process
+    r3 = SkillMemoPolicyT(pol, None, FusionConfig(seed=6))
+    assert not np.array_equal(_run(r3, a, 8), first)
