@@ -21,6 +21,8 @@ import logging
 import sys
 from typing import Any
 
+from skillmemo.protocol.session import add_zenoh_args
+
 from .config import MemoryBuildConfig, ModelConfig, TrainConfig
 
 
@@ -81,10 +83,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _memory(args: argparse.Namespace):
-    if args.connect:
+    if args.connect or args.config:
         from skillmemo.protocol.client import MemoryClient
+        from skillmemo.protocol.session import zenoh_args_from
 
-        return MemoryClient(args.connect, mode=args.mode, timeout=args.timeout)
+        return MemoryClient(zenoh_args=zenoh_args_from(args), timeout=args.timeout)
     from skillmemo.memory_server.local import LocalMemory
 
     return LocalMemory(args.data)
@@ -129,9 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("build-memory", help="insert the skill segments of demonstrations into a bank")
     b.add_argument("--ckpt", required=True)
     b.add_argument("--demos", required=True)
-    b.add_argument("--connect", default=None, help="memd endpoint, e.g. tcp/127.0.0.1:7447 (else --data)")
-    b.add_argument("--data", default=None, help="in-process durable bank directory (when no --connect)")
-    b.add_argument("--mode", default="client", choices=("client", "peer"), help="Zenoh mode for --connect")
+    b.add_argument("--data", default=None, help="in-process durable bank directory (when neither --connect nor --config)")
+    # the same Zenoh flags as skillmemo-memd and skillmemo-mem: --connect, --mode, --listen, --config
+    add_zenoh_args(b, default_mode="client")
     b.add_argument("--timeout", type=float, default=10.0, help="per-call memory deadline in seconds")
     add_config_flags(b, MemoryBuildConfig, "memory building (MemoryBuildConfig)")
     b.set_defaults(fn=cmd_build_memory)

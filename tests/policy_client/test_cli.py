@@ -42,3 +42,17 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, capsys):
     rc = main(["train", "--demos", str(tmp_path / "d.mcap"), "--out", str(tmp_path / "p.pt"), "--top-k", "9"])
     assert rc == 2
     assert "ModelConfig.top_k=9" in capsys.readouterr().err
+
+
+def test_build_memory_into_a_live_memd_with_the_shared_zenoh_flags(tmp_path, capsys, memd):
+    write_episodes(tmp_path / "demos.mcap", make_episodes(2))
+    ck = tmp_path / "p.pt"
+    assert main(["train", "--demos", str(tmp_path / "demos.mcap"), "--out", str(ck), *TINY,
+                 "--steps", "3", "--batch-size", "8", "--no-progress"]) == 0
+    fs = json.loads(capsys.readouterr().out)["feature_space"]
+    assert main(["build-memory", "--ckpt", str(ck), "--demos", str(tmp_path / "demos.mcap"),
+                 "--connect", memd.endpoint, "--mode", "peer", "--bank", "remote"]) == 0
+    built = json.loads(capsys.readouterr().out)
+    assert built["entries"] == 20
+    st = memd.client().stats("remote")
+    assert st["entries"] == 20 and st["schema"]["feature_space"] == fs
