@@ -42,14 +42,25 @@ M, D, N, L, TOP = 1000, 256, 5, 16, 8
 
 ECHO_SERVER = textwrap.dedent(
     """
-    import sys, time, zenoh
+    import queue, sys, threading, zenoh
     from skillmemo.protocol.session import ZenohArgs
-    ep, size = sys.argv[1], int(sys.argv[2])
+    ep, size, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     reply = b"x" * size
     s = ZenohArgs(mode="router", listen=[ep]).open()
-    def cb(q):
-        with q:
-            q.reply(q.key_expr, reply)
+    if mode == "callback":          # the floor: reply from Zenoh's own thread
+        def cb(q):
+            with q:
+                q.reply(q.key_expr, reply)
+    else:                           # the same hand-over to a worker thread as memd
+        jobs = queue.SimpleQueue()
+        def work():
+            while True:
+                q = jobs.get()
+                with q:
+                    q.reply(q.key_expr, reply)
+        for _ in range(4):
+            threading.Thread(target=work, daemon=True).start()
+        cb = jobs.put
     qa = s.declare_queryable("echo/**", cb)
     print("ready", flush=True)
     sys.stdin.read()
@@ -147,36 +158,38 @@ def main(argv=None) -> int:
         rep_size = len(codec.encode({"results": [r.to_wire()]}))
         res["sizes"] = {"request_bytes": req_size, "reply_bytes": rep_size}
 
-        # bare echo with the same sizes, in its own process, measured now
-        eport = free_port()
-        echo = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, f"tcp/127.0.0.1:{eport}", str(rep_size)],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        assert echo.stdout.readline().strip() == "ready"
-        ec = MemoryClient(f"tcp/127.0.0.1:{eport}", mode="peer", timeout=5)
+        # bare echoes with the same sizes, in their own processes, measured now, interleaved with
+        # the retrievals so all three see the same machine state
+        echoes = {}
+        for mode in ("callback", "worker"):
+            eport = free_port()
+            proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, f"tcp/127.0.0.1:{eport}", str(rep_size), mode],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            assert proc.stdout.readline().strip() == "ready"
+            echoes[mode] = (proc, MemoryClient(f"tcp/127.0.0.1:{eport}", mode="peer", timeout=5))
         payload = b"q" * req_size
 
-        def echo_call():
-            for rep in ec.session.get("echo/bench", payload=payload, timeout=5):
-                return rep.ok.payload.to_bytes()
+        def echo_call(ec):
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                for rep in ec.session.get("echo/bench", payload=payload, timeout=5):
+                    return rep.ok.payload.to_bytes()
+                time.sleep(0.005)  # no route yet
             raise RuntimeError("no echo")
 
-        while True:
-            try:
-                echo_call()
-                break
-            except RuntimeError:
-                time.sleep(0.01)
-        # interleave echo and retrieval rounds so both see the same machine state
-        e_lat, r_lat = [], []
+        lat = {"callback": [], "worker": [], "retrieve": []}
         k = iter(range(10**9))
         for _ in range(5):
-            e_lat += time_calls(echo_call, n_rt // 5, warm=20)
-            r_lat += time_calls(lambda: client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=20)
-        ec.close()
-        echo.terminate()
-        echo.wait(10)
-        res["echo"] = summary_us(e_lat)
-        res["retrieve_roundtrip"] = summary_us(r_lat)
+            for mode, (_, ec) in echoes.items():
+                lat[mode] += time_calls(lambda: echo_call(ec), n_rt // 5, warm=20)
+            lat["retrieve"] += time_calls(lambda: client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=20)
+        for proc, ec in echoes.values():
+            ec.close()
+            proc.terminate()
+            proc.wait(10)
+        res["echo"] = summary_us(lat["callback"])
+        res["echo_worker_handover"] = summary_us(lat["worker"])
+        res["retrieve_roundtrip"] = summary_us(lat["retrieve"])
         res["roundtrip_ratio_p50"] = res["retrieve_roundtrip"]["p50_us"] / res["echo"]["p50_us"]
         st = client.stats("bench")
         res["server_side_retrieve"] = st["latency_us"]
@@ -229,6 +242,7 @@ def main(argv=None) -> int:
     rt, ec_ = res["retrieve_roundtrip"], res["echo"]
     lines = [
         f"bare zenoh echo ({res['sizes']['request_bytes']} B -> {res['sizes']['reply_bytes']} B)  p50 {ec_['p50_us']:.0f} us  p99 {ec_['p99_us']:.0f} us",
+        f"echo via worker thread   p50 {res['echo_worker_handover']['p50_us']:.0f} us  p99 {res['echo_worker_handover']['p99_us']:.0f} us  (memd's hand-over, no work)",
         f"retrieval round trip     p50 {rt['p50_us']:.0f} us  p99 {rt['p99_us']:.0f} us   ratio p50 {res['roundtrip_ratio_p50']:.2f}x echo  "
         f"[target <= 1.25x: {verdict(res['roundtrip_ratio_p50'], 1.25)}; p99 <= 2000 us: {verdict(rt['p99_us'], 2000)}]",
         f"server-side retrieval    p50 {res['server_side_retrieve']['p50']:.0f} us  p99 {res['server_side_retrieve']['p99']:.0f} us  "

@@ -74,26 +74,21 @@ def utility(
 
 
 @dataclass
-class EntryRow:
-    """One entry as the store persists it."""
+class InsertBatch:
+    """Entries added by one insert, as the store persists them (usage starts at zero)."""
 
-    id: int
-    key: np.ndarray  # (d,) float32, as inserted (not normalised)
-    value: np.ndarray  # (L, N) float32
-    prov: Provenance
-    uses: int = 0
-    failures: int = 0
-    last_used: float = 0.0
-    successes: int = 0
-    outcome_failures: int = 0
+    ids: np.ndarray  # (B,) int64
+    keys: np.ndarray  # (B, d) float32, as inserted (not normalised)
+    values: np.ndarray  # (B, L, N) float32
+    provenance: list[Provenance]  # B records, created stamped
 
 
 @dataclass
 class WriteOp:
-    """What one mutation changed, for the durable store: rows added, ids removed."""
+    """What one mutation changed, for the durable store: entries added, ids removed."""
 
     bank: str
-    inserts: list[EntryRow] = field(default_factory=list)
+    insert: InsertBatch | None = None
     deletes: list[int] = field(default_factory=list)
     next_id: int = 0
 
@@ -153,24 +148,26 @@ class Bank:
             arr[: self.n] = old[: self.n]
             setattr(self, name, arr)
 
-    def _append(self, row: EntryRow) -> None:
-        s = self.n
-        self._keys[s] = row.key
-        norm = float(np.linalg.norm(row.key))
-        self._unit[s] = row.key / norm
-        self._values[s] = row.value
-        self._ids[s] = row.id
-        self._created[s] = row.prov.created
-        self._last_used[s] = row.last_used
-        self._uses[s] = row.uses
-        self._failures[s] = row.failures
-        self._succ[s] = row.successes
-        self._ofail[s] = row.outcome_failures
-        self._robot[s] = row.prov.robot_id
-        self._task[s] = row.prov.task
-        self._episode[s] = row.prov.episode
-        self._slot[row.id] = s
-        self.n += 1
+    def _append_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode) -> None:
+        """Append aligned arrays of entries (room must be reserved). Lock held."""
+        m = len(ids)
+        a, b = self.n, self.n + m
+        self._keys[a:b] = keys
+        self._unit[a:b] = keys / np.linalg.norm(keys, axis=1, keepdims=True)
+        self._values[a:b] = values
+        self._ids[a:b] = ids
+        self._created[a:b] = created
+        self._last_used[a:b] = last_used
+        self._uses[a:b] = uses
+        self._failures[a:b] = failures
+        self._succ[a:b] = succ
+        self._ofail[a:b] = ofail
+        self._robot[a:b] = robot
+        self._task[a:b] = task
+        self._episode[a:b] = episode
+        for i, eid in enumerate(np.asarray(ids).tolist()):
+            self._slot[eid] = a + i
+        self.n = b
 
     def _remove(self, entry_id: int) -> None:
         s = self._slot.pop(entry_id)
@@ -184,40 +181,13 @@ class Bank:
         self.n -= 1
         self._dirty.discard(entry_id)
 
-    def load(self, rows: Sequence[EntryRow]) -> None:
-        """Bulk-load persisted rows at start-up (no validation beyond shapes)."""
-        with self.lock:
-            self._reserve(self.n + len(rows))
-            for r in rows:
-                self._append(r)
-            if rows:
-                self.next_id = max(self.next_id, max(r.id for r in rows) + 1)
-
     def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode):
         """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays."""
-        m = len(ids)
         with self.lock:
-            self._reserve(self.n + m)
-            a, b = self.n, self.n + m
-            self._keys[a:b] = keys
-            norms = np.linalg.norm(keys, axis=1, keepdims=True)
-            self._unit[a:b] = keys / norms
-            self._values[a:b] = values
-            self._ids[a:b] = ids
-            self._created[a:b] = created
-            self._last_used[a:b] = last_used
-            self._uses[a:b] = uses
-            self._failures[a:b] = failures
-            self._succ[a:b] = succ
-            self._ofail[a:b] = ofail
-            self._robot[a:b] = robot
-            self._task[a:b] = task
-            self._episode[a:b] = episode
-            for i, eid in enumerate(ids.tolist()):
-                self._slot[eid] = a + i
-            self.n = b
-            if m:
-                self.next_id = max(self.next_id, int(ids.max()) + 1)
+            self._reserve(self.n + len(ids))
+            self._append_arrays(ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode)
+            if len(ids):
+                self.next_id = max(self.next_id, int(np.max(ids)) + 1)
 
     # ------------------------------------------------------------------ validation
     def _check_space(self, feature_space: str) -> None:
@@ -316,16 +286,20 @@ class Bank:
             op.deletes.extend(victims)
             self._counters_dirty = True
         self._reserve(self.n + B)
-        ids = list(range(self.next_id, self.next_id + B))
+        ids = np.arange(self.next_id, self.next_id + B, dtype=np.int64)
         self.next_id += B
-        for i, eid in enumerate(ids):
-            row = EntryRow(eid, k[i].copy(), v[i].copy(), provs[i].stamped(now))
-            self._append(row)
-            op.inserts.append(row)
+        provs = [p.stamped(now) for p in provs]
+        zeros_i, zeros_f = np.zeros(B, np.int64), np.zeros(B, np.float64)
+        self._append_arrays(
+            ids, k, v, np.array([p.created for p in provs]), zeros_f, zeros_i, zeros_i, zeros_i, zeros_i,
+            np.array([p.robot_id for p in provs], dtype=object), np.array([p.task for p in provs], dtype=object),
+            np.array([p.episode for p in provs], dtype=object),
+        )
+        op.insert = InsertBatch(ids, k.copy(), v.copy(), provs)  # copies: the caller may reuse its arrays
         self.counters["inserts"] += B
         self._counters_dirty = True
         op.next_id = self.next_id
-        return ids, op
+        return ids.tolist(), op
 
     def _lowest_utility(self, count: int, now: float) -> tuple[list[int], list[str]]:
         n = self.n

@@ -212,16 +212,17 @@ class Store:
                     continue
                 if op.deletes:
                     cur.executemany("DELETE FROM entries WHERE bank=? AND id=?", [(op.bank, i) for i in op.deletes])
-                if op.inserts:
+                if op.insert is not None:
+                    ins = op.insert
+                    kb, vb = ins.keys.astype("<f4").tobytes(), ins.values.astype("<f4").tobytes()
+                    ks, vs = len(kb) // len(ins.ids), len(vb) // len(ins.ids)
                     cur.executemany(
-                        "INSERT INTO entries(bank, id, key, value, robot_id, task, episode, created,"
-                        " uses, failures, last_used, successes, outcome_failures)"
-                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        "INSERT INTO entries(bank, id, key, value, robot_id, task, episode, created)"
+                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                         [
-                            (op.bank, r.id, r.key.astype("<f4").tobytes(), r.value.astype("<f4").tobytes(),
-                             r.prov.robot_id, r.prov.task, r.prov.episode, r.prov.created,
-                             r.uses, r.failures, r.last_used, r.successes, r.outcome_failures)
-                            for r in op.inserts
+                            (op.bank, eid, kb[i * ks : (i + 1) * ks], vb[i * vs : (i + 1) * vs],
+                             p.robot_id, p.task, p.episode, p.created)
+                            for i, (eid, p) in enumerate(zip(ins.ids.tolist(), ins.provenance))
                         ],
                     )
                     cur.execute("UPDATE banks SET next_id=MAX(next_id, ?) WHERE name=?", (op.next_id, op.bank))
