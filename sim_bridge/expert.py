@@ -1,23 +1,35 @@
-"""Scripted expert for "put X in/on Y": a waypoint state machine on the observation vector.
+"""Scripted expert for "put X in/on Y": a reactive controller on the observation vector.
 
 It acts through the same 5-D action interface as any learned policy and reads only the
-observation (which holds every present object's pose) and the task tokens, plus the known
-geometry of the objects and receptacles (:mod:`.scene`).  It implements :class:`Policy`.
+observation (which holds every present object's pose, the TCP pose and the finger opening) and
+the task tokens, plus the known geometry of the objects and receptacles (:mod:`.scene`).  It
+implements :class:`Policy`.
 
-Phases (each ends on a reach test of the *measured* TCP, or after a fixed count)::
+Built to be *imitable*: each step's action is (almost) a function of the current observation
+alone, so a policy that sees the same observation can reproduce it.
 
-    approach   above the object at CARRY_Z, yaw turned so the fingers close across its long axis
-    descend    down to the grasp height (object centre; high enough that the palm clears a tall top);
-               a descent blocked for DESCEND_TIMEOUT steps retries turned by 90 degrees
-    close      gripper closed, hold still for CLOSE_STEPS
-    lift       up to CARRY_Z; a grasp that missed (fingers shut, or the object left behind) retries
-    transport  above the receptacle, offset so the *object's* centre lands over the target
-    lower      down until the object's bottom is RELEASE_CLEARANCE above the support surface
-    release    gripper open, hold still for RELEASE_STEPS
-    retreat    back up to CARRY_Z and wait for the episode to end
+* **Phase from the observation.** The phase is re-derived every step from what the observation
+  shows (no hidden counters)::
 
-The expert integrates its own copy of the commanded TCP target (the env clips it to the same
-workspace), so its deltas land the target exactly on each waypoint.
+      placed     the object sits at the release height over the receptacle -> open; once the
+                 fingers are clear, retreat up to CARRY_Z       (phases "release", "retreat")
+      held       fingers closed to about the object's width around it -> lift to CARRY_Z, carry
+                 over the receptacle (offset so the object's centre lands on it), lower
+                                                                ("lift", "transport", "lower")
+      at grasp   TCP within GRASP_TOL_XY / GRASP_TOL_Z of the grasp pose -> close ("close")
+      empty hand fingers shut on nothing (missed or dropped) -> open and back up ("lift")
+      otherwise  approach the object: xy towards it while the height follows a funnel from
+                 CARRY_Z down to the grasp height as the xy (and yaw) error shrinks
+                                                                ("approach", "descend")
+
+  The gripper command therefore has hysteresis through the physical state (closing fingers
+  keep the "at grasp" / "held" tests true), not through a timer.
+* **Proportional moves.** Translation is ``GAIN`` times the remaining error to the waypoint,
+  limited in norm (not per axis) to one full step; yaw likewise. Actions shrink smoothly near
+  each waypoint instead of bang-bang steps with a deadbeat last step.
+* **Rare recovery.** A descent that cannot reach the grasp height for DESCEND_TIMEOUT steps
+  (a finger blocked) backs up and retries turned by 90 degrees; this is the one piece of hidden
+  state (``retries``, the yaw offset).
 """
 
 from __future__ import annotations
@@ -32,10 +44,14 @@ from .scene import OBJECT_SPECS, RECEPTACLE_SPECS
 from .tasks import Task
 
 CARRY_Z = 0.22  # m, TCP height while moving between places (clears the pot rim with a chip bucket held)
-CLOSE_STEPS = 3
-RELEASE_STEPS = 3
-RELEASE_CLEARANCE = 0.012  # m
-REACH_TOL = 0.006  # m
+GAIN = 0.6  # fraction of the remaining translation error commanded per step (norm-limited to max_dpos)
+YAW_GAIN = 0.7  # fraction of the remaining yaw error commanded per step
+RELEASE_CLEARANCE = 0.012  # m, object bottom above the support surface when it is let go
+GRASP_TOL_XY = 0.012  # m, TCP-object xy distance within which the gripper closes
+GRASP_TOL_Z = 0.008  # m, TCP height above the grasp height within which the gripper closes
+LOWER_TOL = 0.012  # m, object-receptacle xy distance to start lowering (it goes on while within half the support radius)
+FUNNEL_XY = (0.006, 0.10)  # m, xy error range over which the approach height falls from CARRY_Z to the grasp height (a cone)
+FUNNEL_YAW = (0.04, 0.25)  # rad, same for the yaw error
 YAW_TOL = 0.05  # rad
 MAX_RETRIES = 3
 NOISE_FADE = 0.06  # m
@@ -81,12 +97,9 @@ class ScriptedExpert:
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
         self.task = Task.from_tokens(task_tokens)
         self.phase = 0
-        self.count = 0
         self.retries = 0
-        self._target: np.ndarray | None = None
-        self._yaw: float | None = None
-        self._grasp_yaw: float | None = None
-        self._hold_offset = np.zeros(3)
+        self._blocked = 0  # consecutive descent steps that did not arrive
+        self._backing_up = False  # retry: back up to CARRY_Z before coming again
         self._yaw_offset = 0.0
         self._free_yaw: float | None = None
         self._carry_z = CARRY_Z + (float(self._rng.uniform(-0.04, 0.04)) if self.noise > 0 else 0.0)
@@ -101,9 +114,8 @@ class ScriptedExpert:
         ee = obs[0:3]
         yaw_meas = math.atan2(obs[3], obs[4])
         opening = obs[5] * MAX_OPENING
-        if self._target is None:
-            self._target, self._yaw = ee.copy(), yaw_meas
-            self._free_yaw = yaw_meas  # yaw for round objects: keep the start yaw
+        if self._free_yaw is None:
+            self._free_yaw = yaw_meas
         so = E.obj_slot(self.task.obj).start
         obj_pos = obs[so + 1 : so + 4]
         obj_q = obs[so + 4 : so + 8]
@@ -111,94 +123,93 @@ class ScriptedExpert:
         rec_xy = obs[sr + 1 : sr + 3]
         ospec = OBJECT_SPECS[self.task.obj]
         rspec = RECEPTACLE_SPECS[self.task.receptacle]
+        gw = ospec.grasp_width
+        gz = grasp_height(self.task.obj)
+        rel_z = rspec.support_z + ospec.half_height + RELEASE_CLEARANCE  # object centre height at release
+        carry = self._carry_z
 
-        grip = -1.0
-        wp, wyaw = self._target.copy(), self._yaw
-        ph = PHASES[self.phase]
-        if ph in ("approach", "descend"):
-            if self._grasp_yaw is None or ph == "approach":
-                base = self._choose_yaw(obj_q) if ospec.yaw_sensitive else self._free_yaw
-                self._grasp_yaw = base + self._yaw_offset
-                if abs(self._grasp_yaw) > E.YAW_LIMIT:
-                    self._grasp_yaw -= math.copysign(math.pi, self._grasp_yaw)
-            wyaw = self._grasp_yaw
-            z = self._carry_z if ph == "approach" else grasp_height(self.task.obj)
-            wp = np.array([obj_pos[0], obj_pos[1], z])
-            if ph == "approach" and self._near(ee, wp, xy_tol=0.01, z_tol=0.03) and abs(wrap_pi(yaw_meas - wyaw)) < YAW_TOL:
-                self._next()
-            elif ph == "descend":
-                self.count += 1
-                if self._near(ee, wp, xy_tol=REACH_TOL, z_tol=REACH_TOL):
-                    self._next()
-                elif self.count > DESCEND_TIMEOUT:  # a finger is blocked: come again turned by 90 degrees
-                    self._yaw_offset = math.pi / 2 - self._yaw_offset
-                    self._retry()
-        elif ph == "close":
-            grip = 1.0
-            self.count += 1
-            if self.count >= CLOSE_STEPS:
-                if opening < 0.25 * ospec.grasp_width:  # closed on nothing
-                    self._retry()
-                else:
-                    self._hold_offset = ee - obj_pos
-                    self._next()
-        elif ph == "lift":
-            grip = 1.0
-            wp = np.array([self._target[0], self._target[1], self._carry_z])
-            if opening < 0.25 * ospec.grasp_width or (ee[2] - obj_pos[2]) > self._hold_offset[2] + 0.03:
-                self._retry()  # dropped, or slipped out
-            elif self._near(ee, wp, xy_tol=0.02, z_tol=0.02):
-                self._hold_offset = ee - obj_pos
-                self._next()
-        elif ph in ("transport", "lower"):
-            grip = 1.0
-            xy = rec_xy + self._hold_offset[:2]
-            if ph == "transport":
-                wp = np.array([xy[0], xy[1], self._carry_z])
-                if self._near(ee, wp, xy_tol=0.01, z_tol=0.03):
-                    self._next()
+        d_xy = float(np.hypot(*(obj_pos[:2] - ee[:2])))
+        grip_dz = ee[2] - obj_pos[2]  # TCP above the object centre
+        in_hand = d_xy < 0.03 and abs(grip_dz - (gz - ospec.half_height)) < 0.04
+        shut = opening < 0.25 * gw
+        held = in_hand and not shut and opening < gw + 0.003
+        placed = float(np.hypot(*(obj_pos[:2] - rec_xy))) < 0.5 * rspec.radius and obj_pos[2] < rel_z + 0.006
+
+        grip, wp, wyaw = -1.0, ee.copy(), yaw_meas
+        if placed:
+            if opening < gw + 0.015:  # let go and wait until the fingers are clear
+                ph = "release"
             else:
-                z_obj = rspec.support_z + ospec.half_height + RELEASE_CLEARANCE
-                wp = np.array([xy[0], xy[1], z_obj + self._hold_offset[2]])
-                if self._near(ee, wp, xy_tol=REACH_TOL, z_tol=REACH_TOL):
-                    self._next()
-            if opening < 0.25 * ospec.grasp_width:
-                self._retry()
-        elif ph == "release":
-            self.count += 1
-            if self.count >= RELEASE_STEPS:
-                self._next()
-        else:  # retreat
-            wp = np.array([self._target[0], self._target[1], self._carry_z])
-
-        return self._command(wp, wyaw, grip)
+                ph, wp = "retreat", np.array([ee[0], ee[1], carry])
+        elif held:
+            grip = 1.0
+            xy = ee[:2] + (rec_xy - obj_pos[:2])  # TCP xy that puts the object's centre over the receptacle
+            off = float(np.hypot(*(rec_xy - obj_pos[:2])))  # the object's centre from the receptacle's
+            if off < LOWER_TOL or (off < 0.5 * rspec.radius and ee[2] < carry - 0.02):
+                ph, wp = "lower", np.array([xy[0], xy[1], rel_z - 0.006 + grip_dz])
+            elif ee[2] < carry - 0.04:
+                ph, wp = "lift", np.array([ee[0], ee[1], carry])
+            else:
+                ph, wp = "transport", np.array([xy[0], xy[1], carry])
+        elif shut:  # closed on nothing: open and back up
+            ph, wp = "lift", np.array([ee[0], ee[1], ee[2] + 0.04])
+        else:
+            if ospec.yaw_sensitive:
+                wyaw = self._choose_yaw(obj_q, yaw_meas)
+            elif self._yaw_offset:
+                wyaw = self._wrap_limit(self._free_yaw + self._yaw_offset)
+            e_yaw = abs(wrap_pi(wyaw - yaw_meas))
+            at_grasp = d_xy < GRASP_TOL_XY and ee[2] < gz + GRASP_TOL_Z
+            if self._backing_up:
+                if ee[2] > carry - 0.03:
+                    self._backing_up = False
+                ph, wp = "approach", np.array([obj_pos[0], obj_pos[1], carry])
+            elif at_grasp and e_yaw < 2 * YAW_TOL:
+                grip = 1.0
+                ph, wp = "close", np.array([obj_pos[0], obj_pos[1], gz])
+                self._blocked = 0
+            else:
+                f = max(_ramp(d_xy, *FUNNEL_XY), _ramp(e_yaw, *FUNNEL_YAW))
+                ph = "approach" if f > 0.5 else "descend"
+                wp = np.array([obj_pos[0], obj_pos[1], gz + f * (max(carry, gz) - gz)])
+                if f == 0.0:
+                    self._blocked += 1
+                    if self._blocked > DESCEND_TIMEOUT:  # a finger is blocked: come again turned by 90 degrees
+                        self._blocked = 0
+                        self.retries += 1
+                        if self.retries <= MAX_RETRIES:
+                            self._yaw_offset = math.pi / 2 - self._yaw_offset
+                            self._backing_up = True
+                else:
+                    self._blocked = 0
+        self.phase = PHASES.index(ph)
+        return self._command(ee, wp, yaw_meas, wyaw, grip)
 
     # internals -------------------------------------------------------------
-    def _choose_yaw(self, q) -> float:
-        """Grasp yaw: the object's long-axis yaw modulo pi, nearest the current commanded yaw."""
-        a = long_axis_yaw(q)
-        best = min((a + k * math.pi for k in range(-3, 4)), key=lambda c: abs(c - self._yaw) if abs(c) <= E.YAW_LIMIT else 1e9)
-        return best
+    @staticmethod
+    def _wrap_limit(a: float) -> float:
+        a = wrap_pi(a)
+        return a if abs(a) <= E.YAW_LIMIT else a - math.copysign(2 * math.pi, a)
 
-    def _near(self, ee, wp, xy_tol, z_tol) -> bool:
-        return bool(np.hypot(*(ee[:2] - wp[:2])) < xy_tol and abs(ee[2] - wp[2]) < z_tol)
+    def _choose_yaw(self, q, yaw_meas: float) -> float:
+        """Grasp yaw: the object's long-axis yaw (plus the retry offset) modulo pi, nearest the current yaw."""
+        a = long_axis_yaw(q) + self._yaw_offset
+        cands = [a + k * math.pi for k in range(-3, 4)]
+        return min((c for c in cands if abs(c) <= E.YAW_LIMIT), key=lambda c: abs(c - yaw_meas))
 
-    def _next(self) -> None:
-        self.phase += 1
-        self.count = 0
-
-    def _retry(self) -> None:
-        self.retries += 1
-        self.phase = 0 if self.retries <= MAX_RETRIES else PHASES.index("retreat")
-        self.count = 0
-
-    def _command(self, wp: np.ndarray, wyaw: float, grip: float) -> np.ndarray:
-        d = np.clip((wp - self._target) / self.max_dpos, -1.0, 1.0)
+    def _command(self, ee: np.ndarray, wp: np.ndarray, yaw: float, wyaw: float, grip: float) -> np.ndarray:
+        v = GAIN * (wp - ee)
+        n = float(np.linalg.norm(v))
+        if n > self.max_dpos:
+            v *= self.max_dpos / n
+        d = v / self.max_dpos
         if self.noise > 0:
-            fade = min(1.0, float(np.linalg.norm(wp - self._target)) / NOISE_FADE)
+            fade = min(1.0, float(np.linalg.norm(wp - ee)) / NOISE_FADE)
             d = np.clip(d + fade * self._rng.normal(0.0, self.noise, 3), -1.0, 1.0)
-        dyaw = float(np.clip(wrap_pi(wyaw - self._yaw) / self.max_dyaw, -1.0, 1.0))
-        new_t = np.clip(self._target + d * self.max_dpos, E.WORKSPACE[0], E.WORKSPACE[1])
-        self._target = new_t
-        self._yaw = float(np.clip(self._yaw + dyaw * self.max_dyaw, -E.YAW_LIMIT, E.YAW_LIMIT))
+        dyaw = float(np.clip(YAW_GAIN * wrap_pi(wyaw - yaw) / self.max_dyaw, -1.0, 1.0))
         return np.array([d[0], d[1], d[2], dyaw, grip], dtype=np.float32)
+
+
+def _ramp(x: float, lo: float, hi: float) -> float:
+    """0 below lo, 1 above hi, linear between."""
+    return float(min(1.0, max(0.0, (x - lo) / (hi - lo))))
