@@ -16,7 +16,7 @@ with the previous solution; the target is expressed in the robot base frame, as 
 expects when ``currentPositions`` is given), then drives the arm joints with high-gain
 position control along a linear joint-space interpolation over the physics substeps.
 
-Observation (62,) float32, in the world frame, names in :data:`OBS_NAMES`::
+Observation (70,) float32, names in :data:`OBS_NAMES`; [0:62] in the world frame::
 
     [0:3]    ee_x, ee_y, ee_z            measured TCP position (m)
     [3:5]    ee_sin_yaw, ee_cos_yaw      gripper yaw
@@ -25,6 +25,16 @@ Observation (62,) float32, in the world frame, names in :data:`OBS_NAMES`::
              present, x, y, z, qx, qy, qz, qw   (quaternion with qw >= 0; zeros when absent)
     [46:62]  4 receptacle slots, in RECEPTACLES order, 4 each:
              present, x, y, z                 (the centre of its base on the table; zeros when absent)
+    [62:70]  goal features of the current task, relative to the TCP:
+             obj_dx, obj_dy, obj_dz          task object position minus TCP position (m)
+             rec_dx, rec_dy, rec_dz          task receptacle (base centre) minus TCP position (m)
+             obj_sin2yaw, obj_cos2yaw        sin/cos of twice the task object's long-axis yaw relative
+                                             to the gripper yaw (0, 1 for objects without one)
+
+The goal features repeat information of the slots, selected by the task and put in the TCP's
+frame of reference (egocentric), which is what a policy has to compute to act: with 100 demos
+per task a policy does not learn the slot selection and subtraction across random layouts
+and distractors (measured: an MLP-BC goes 0/20 -> 6/20 on seen tasks from this alone).
 
 Objects absent from a scene are parked off the table and their slots read zero, so a slot's
 meaning never changes: the task tokens say which slots matter.
@@ -64,11 +74,14 @@ OBS_NAMES: tuple[str, ...] = (
     ("ee_x", "ee_y", "ee_z", "ee_sin_yaw", "ee_cos_yaw", "gripper_opening")
     + tuple(f"{o}_{k}" for o in OBJECTS for k in ("present", "x", "y", "z", "qx", "qy", "qz", "qw"))
     + tuple(f"{r}_{k}" for r in RECEPTACLES for k in ("present", "x", "y", "z"))
+    + ("obj_dx", "obj_dy", "obj_dz", "rec_dx", "rec_dy", "rec_dz", "obj_sin2yaw", "obj_cos2yaw")
 )
-OBS_DIM = len(OBS_NAMES)  # 62
+OBS_DIM = len(OBS_NAMES)  # 70
 EE_SLICE = slice(0, 6)
 OBJ_OFFSET, OBJ_STRIDE = 6, 8
 REC_OFFSET, REC_STRIDE = OBJ_OFFSET + NUM_OBJECTS * OBJ_STRIDE, 4
+GOAL_OFFSET = REC_OFFSET + NUM_RECEPTACLES * REC_STRIDE  # 62
+GOAL_SLICE = slice(GOAL_OFFSET, GOAL_OFFSET + 8)
 
 WORKSPACE = np.array([[0.20, -0.45, 0.012], [0.80, 0.45, 0.35]])  # (2, 3) lower, upper TCP bounds (m)
 YAW_LIMIT = math.pi  # rad, |commanded yaw| bound
@@ -280,7 +293,7 @@ class TabletopEnv:
 
     # ----------------------------------------------------------------- reset / step
     def reset(self, seed: int | None = None) -> np.ndarray:
-        """Lay out a new scene (deterministic by ``seed``) and return the first observation (62,)."""
+        """Lay out a new scene (deterministic by ``seed``) and return the first observation (70,)."""
         p, c, cfg = self._pb, self.client, self.config
         if seed is None:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
@@ -384,6 +397,18 @@ class TabletopEnv:
         for name, (x, y) in self.layout.receptacles.items():
             s = rec_slot(name).start
             o[s : s + 4] = (1.0, x, y, 0.0)
+        task = self._task
+        so, sr = obj_slot(task.obj).start, rec_slot(task.receptacle).start
+        g = GOAL_OFFSET
+        if o[so] > 0.5:
+            o[g : g + 3] = o[so + 1 : so + 4] - o[0:3]
+        if o[sr] > 0.5:
+            o[g + 3 : g + 6] = o[sr + 1 : sr + 4] - o[0:3]
+        d = 0.0
+        if OBJECT_SPECS[task.obj].yaw_sensitive and o[so] > 0.5:
+            qx, qy, qz, qw = (float(v) for v in o[so + 4 : so + 8])
+            d = math.atan2(2 * (qx * qy + qz * qw), 1 - 2 * (qy * qy + qz * qz)) - yaw
+        o[g + 6], o[g + 7] = math.sin(2 * d), math.cos(2 * d)
         return o
 
     def placement(self, obj: str | None = None, receptacle: str | None = None) -> Placement:

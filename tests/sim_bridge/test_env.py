@@ -36,7 +36,7 @@ def _rollout(env, seed, actions):
 
 def test_implements_manipulation_env(env):
     assert isinstance(env, ManipulationEnv)
-    assert env.obs_dim == OBS_DIM == len(OBS_NAMES) == 62
+    assert env.obs_dim == OBS_DIM == len(OBS_NAMES) == 70
     assert env.action_dim == ACTION_DIM == 5
     assert env.control_hz == 10.0
     assert env.task == "put lemon on plate"
@@ -67,6 +67,30 @@ def test_observation_layout_matches_scene(env):
     ee, yaw = env.ee_pose()
     np.testing.assert_allclose(obs[0:3], ee, atol=1e-6)
     assert abs(obs[5] - 1.0) < 0.02  # gripper starts open
+
+
+def test_goal_features_are_the_task_items_relative_to_the_tcp(env):
+    import math
+
+    from skillmemo.sim_bridge.env import GOAL_SLICE
+    from skillmemo.sim_bridge.expert import long_axis_yaw
+
+    for task in ("lemon->plate", "strawberry->bowl"):
+        env.set_task(task)
+        obs = env.reset(11)
+        for _ in range(3):
+            obs = env.step(np.array([0.5, -0.3, -0.2, 0.4, -1.0], np.float32)).obs
+        g = obs[GOAL_SLICE]
+        obj, rec = env.task_spec.obj, env.task_spec.receptacle
+        pos, q = env.object_pose(obj)
+        np.testing.assert_allclose(g[0:3], pos - obs[0:3], atol=1e-5)
+        np.testing.assert_allclose(g[3:6], [*env.receptacle_xy(rec), 0.0] - obs[0:3], atol=1e-5)
+        if obj == "lemon":  # long-axis yaw relative to the gripper's, doubled (the grasp is symmetric)
+            d = long_axis_yaw(q) - math.atan2(obs[3], obs[4])
+            np.testing.assert_allclose(g[6:8], [math.sin(2 * d), math.cos(2 * d)], atol=1e-5)
+        else:  # round: no preferred yaw
+            np.testing.assert_allclose(g[6:8], [0.0, 1.0], atol=1e-6)
+    env.set_task("lemon->plate")
 
 
 def test_reset_and_step_deterministic_by_seed(env):
