@@ -96,6 +96,8 @@ class LocalMemory(Memory):
     def insert(self, bank, keys, values, provenance, feature_space) -> list[int]:
         b = self.bank(bank)
         k, v, provs = b.validate_insert(keys, values, provenance, feature_space)
+        if self.store is not None:
+            self.store.check_writable()
         with b.lock:
             ids, op = b.plan_insert(k, v, provs, time.time())
             fut = self.store.submit(op) if self.store is not None else None

@@ -129,12 +129,16 @@ class Store:
         self._writer.start()
 
     # ------------------------------------------------------------------ API
-    def submit(self, op: WriteOp | _CreateBank) -> Future:
-        """Queue a mutation; the future resolves once it is committed."""
+    def check_writable(self) -> None:
+        """Raise the error a write would get now, before anything in RAM is changed."""
         if self._closed:
             raise reject(ErrorCode.CLOSED, "store is closed")
         if self._failed is not None:
             raise reject(ErrorCode.INTERNAL, f"store is read-only after a write failure: {self._failed}")
+
+    def submit(self, op: WriteOp | _CreateBank) -> Future:
+        """Queue a mutation; the future resolves once it is committed."""
+        self.check_writable()
         fut: Future = Future()
         self._queue.put((op, fut))
         return fut
