@@ -18,9 +18,11 @@ def test_python_snippets_run(code):
     exec(compile(code, "README.md", "exec"), {})
 
 
-def test_fleet_config_is_valid_zenoh_config():
+def test_fleet_config_is_the_shipped_and_tested_file():
     zenoh = pytest.importorskip("zenoh")
     [conf] = blocks("json5")
+    root = Path(__file__).resolve().parent.parent
+    assert conf == (root / "docker" / "zenoh" / "memd.json5").read_text()
     zenoh.Config.from_json5(conf)
 
 
@@ -42,6 +44,11 @@ def test_cli_lines_parse():
                 seen += 1
             elif line.startswith("skillmemo-mem "):
                 p.parse_args(shlex.split(line)[1:])
+                seen += 1
+            elif line.startswith("python -m skillmemo.sim_bridge.fleet"):
+                from skillmemo.sim_bridge.fleet import build_parser as fleet_parser
+
+                fleet_parser().parse_args(shlex.split(line)[3:])
                 seen += 1
             elif line.startswith("skillmemo-memd"):
                 argv = shlex.split(line)[1:]
