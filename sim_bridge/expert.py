@@ -16,7 +16,8 @@ alone, so a policy that sees the same observation can reproduce it.
       held       fingers closed to about the object's width around it -> lift to CARRY_Z, carry
                  over the receptacle (offset so the object's centre lands on it), lower
                                                                 ("lift", "transport", "lower")
-      at grasp   TCP within GRASP_TOL_XY / GRASP_TOL_Z of the grasp pose -> close ("close")
+      at grasp   TCP settled within GRASP_TOL_XY / GRASP_TOL_Z of the grasp pose (looser once the
+                 fingers are closing) -> close ("close")
       empty hand fingers shut on nothing (missed or dropped) -> open and back up ("lift")
       otherwise  approach the object: xy towards it while the height follows a funnel from
                  CARRY_Z down to the grasp height as the xy (and yaw) error shrinks
@@ -47,8 +48,9 @@ CARRY_Z = 0.22  # m, TCP height while moving between places (clears the pot rim 
 GAIN = 0.6  # fraction of the remaining translation error commanded per step (norm-limited to max_dpos)
 YAW_GAIN = 0.7  # fraction of the remaining yaw error commanded per step
 RELEASE_CLEARANCE = 0.012  # m, object bottom above the support surface when it is let go
-GRASP_TOL_XY = 0.012  # m, TCP-object xy distance within which the gripper closes
-GRASP_TOL_Z = 0.008  # m, TCP height above the grasp height within which the gripper closes
+GRASP_TOL_XY = (0.005, 0.012)  # m, TCP-object xy distance within which the gripper starts closing / keeps closing
+GRASP_TOL_Z = (0.004, 0.008)  # m, TCP height above the grasp height, same
+CLOSING = 0.9  # opening (fraction of MAX_OPENING) below which the fingers count as closing
 LOWER_TOL = 0.012  # m, object-receptacle xy distance to start lowering (it goes on while within half the support radius)
 FUNNEL_XY = (0.006, 0.10)  # m, xy error range over which the approach height falls from CARRY_Z to the grasp height (a cone)
 FUNNEL_YAW = (0.04, 0.25)  # rad, same for the yaw error
@@ -159,7 +161,10 @@ class ScriptedExpert:
             elif self._yaw_offset:
                 wyaw = self._wrap_limit(self._free_yaw + self._yaw_offset)
             e_yaw = abs(wrap_pi(wyaw - yaw_meas))
-            at_grasp = d_xy < GRASP_TOL_XY and ee[2] < gz + GRASP_TOL_Z
+            # start closing only when the TCP has settled on the grasp pose (a learner that closes a
+            # step or two early is still close enough); once the fingers move, a looser test holds
+            k = 1 if obs[5] < CLOSING else 0
+            at_grasp = d_xy < GRASP_TOL_XY[k] and ee[2] < gz + GRASP_TOL_Z[k]
             if self._backing_up:
                 if ee[2] > carry - 0.03:
                     self._backing_up = False

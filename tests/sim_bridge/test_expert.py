@@ -115,7 +115,7 @@ def test_blocked_descent_retries_turned():
         assert res.success
         # the rim stops a finger: either the TCP still gets within the close tolerance (the grasp
         # works from there) or the expert notices the blocked descent and comes again turned
-        assert lowest < grasp_height("strawberry") + GRASP_TOL_Z or expert.retries >= 1
+        assert lowest < grasp_height("strawberry") + GRASP_TOL_Z[0] or expert.retries >= 1
     finally:
         env.close()
 
