@@ -46,7 +46,8 @@ from skillmemo.policy_client.trainer import Trainer, build_policy  # noqa: E402
 from skillmemo.protocol.episodes import Episode  # noqa: E402
 from skillmemo.protocol.schema import BankSchema, Provenance  # noqa: E402
 
-OBS_DIM, ACT_DIM, VOCAB = 62, 5, (5, 4)  # sim_bridge's observation/action sizes and token vocabularies
+_DEFAULT = ModelConfig()
+OBS_DIM, ACT_DIM, VOCAB = _DEFAULT.obs_dim, _DEFAULT.action_dim, _DEFAULT.task_vocab  # sim_bridge's sizes (ModelConfig defaults)
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 
 
