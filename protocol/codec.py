@@ -103,5 +103,7 @@ def decode_error(data: bytes) -> MemoryRejected:
     """Turn a ``reply_err`` payload back into a MemoryRejected (a garbled one becomes INTERNAL)."""
     try:
         return MemoryRejected.from_wire(decode(data))
-    except MemoryRejected as exc:
-        return MemoryRejected(ErrorCode.INTERNAL, f"server sent an undecodable error: {exc.message}")
+    except MemoryRejected:
+        # Not one of ours: Zenoh itself answers some failures with a plain-text error.
+        text = bytes(data[:300]).decode("utf-8", errors="replace")
+        return MemoryRejected(ErrorCode.INTERNAL, f"error reply not from skillmemo-memd: {text!r}")
