@@ -114,7 +114,11 @@ class MemoryClient(Memory):
                         return codec.decode(data)
                     except MemoryRejected as exc:
                         raise MemoryRejected(ErrorCode.INTERNAL, f"server reply does not decode: {exc.message}") from None
-                raise codec.decode_error(reply.err.payload.to_bytes())
+                err = reply.err.payload.to_bytes()
+                if err.strip() == b"Timeout":
+                    # Zenoh's own answer when the deadline passes before a reply
+                    raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
+                raise codec.decode_error(err)
             # No reply and the deadline not reached: Zenoh had no route to a server (not
             # connected yet, or its declarations not propagated).  Try again until the deadline.
             time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
