@@ -150,7 +150,7 @@ def plots(res: Path, s: dict) -> list[Path]:
     # success bars
     splits = [sp for sp, rows in s["splits"].items() if rows]
     if splits:
-        fig, axes = plt.subplots(1, len(splits), figsize=(4.5 * len(splits), 3.6), squeeze=False)
+        fig, axes = plt.subplots(1, len(splits), figsize=(max(6.0, 4.5 * len(splits)), 3.6), squeeze=False)
         colors = {"dp": "#8c8c8c", "egts": "#4c72b0", "skillmemo": "#dd8452"}
         for ax, sp in zip(axes[0], splits):
             rows = s["splits"][sp]
@@ -166,7 +166,7 @@ def plots(res: Path, s: dict) -> list[Path]:
             ax.set_title(sp)
             ax.set_ylabel("success rate (%)")
         axes[0][0].legend(loc="lower left", fontsize=8)
-        fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals")
+        fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals", fontsize=10)
         made.append(_save(fig, res / "success_rates.png"))
     # gate trace
     tr = _load(res / "gates" / "trace.json")
