@@ -51,6 +51,18 @@ OBS_DIM, ACT_DIM, VOCAB = _DEFAULT.obs_dim, _DEFAULT.action_dim, _DEFAULT.task_v
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 
 
+def fill_bench_bank(mem, pol, cfg, fs, rng, L: int = 16, M: int = 1000) -> np.ndarray:
+    """Bank "bench" with M entries whose keys scatter around the policy's latent q of a zero
+    observation; returns q (d,)."""
+    mem.create_bank(BankSchema("bench", key_dim=cfg.latent_dim, n_experts=cfg.n_experts, segment_len=L, feature_space=fs, capacity=M))
+    with torch.no_grad():
+        q = pol.encode(torch.zeros(1, cfg.obs_steps, OBS_DIM), torch.zeros(1, len(VOCAB), dtype=torch.long))[0].numpy()
+    keys = (q[None] + rng.normal(0, 0.3, (M, cfg.latent_dim))).astype(np.float32)  # (M, d)
+    vals = rng.dirichlet(np.ones(cfg.n_experts), (M, L)).astype(np.float32)  # (M, L, N)
+    mem.insert("bench", keys, vals, [Provenance("bench")] * M, fs)
+    return q
+
+
 def pct(xs, q) -> float:
     return float(np.percentile(np.asarray(xs) * 1e3, q))
 
@@ -110,15 +122,9 @@ def bench_fusion(reps: int) -> dict:
     pol = build_policy(cfg, seed=0).eval()
     fs = pol.feature_space()
     mem = LocalMemory()
-    L, M = 16, 1000
-    mem.create_bank(BankSchema("bench", key_dim=cfg.latent_dim, n_experts=cfg.n_experts, segment_len=L, feature_space=fs, capacity=M))
     rng = np.random.default_rng(0)
     obs = np.zeros(OBS_DIM, np.float32)
-    with torch.no_grad():
-        q = pol.encode(torch.zeros(1, cfg.obs_steps, OBS_DIM), torch.zeros(1, len(VOCAB), dtype=torch.long))[0].numpy()
-    keys = (q[None] + rng.normal(0, 0.3, (M, cfg.latent_dim))).astype(np.float32)
-    vals = rng.dirichlet(np.ones(cfg.n_experts), (M, L)).astype(np.float32)
-    mem.insert("bench", keys, vals, [Provenance("bench")] * M, fs)
+    q = fill_bench_bank(mem, pol, cfg, fs, rng)
 
     off = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
     inline = SkillMemoPolicy(pol, mem, FusionConfig(bank="bench", delta=-1.0, top_n=4, deadline_s=0.0))
@@ -170,7 +176,7 @@ def bench_fusion(reps: int) -> dict:
         "threaded_wait": summary(t_wait),
         "threaded_fuse_in_chunk": summary(t_fuse),
         "overhead_client_paired_pct": 100 * float(np.median(np.subtract(t_client, t_off))) * 1e3 / p_off,
-        "bank": {"M": M, "d": cfg.latent_dim, "N": cfg.n_experts, "L": L, "top_n": 4},
+        "bank": {"M": 1000, "d": cfg.latent_dim, "N": cfg.n_experts, "L": 16, "top_n": 4},
     }
     print(f"  chunk, memory off:              p50 {p_off:.2f} ms")
     print(f"  chunk, LocalMemory inline:      p50 {pct(t_in, 50):.2f} ms  overhead {out['overhead_inline_pct']:+.1f} %"
@@ -210,13 +216,7 @@ def bench_remote(reps: int) -> dict:
                 break
             except MemoryUnavailable:
                 time.sleep(0.05)
-        L, M = 16, 1000
-        mem.create_bank(BankSchema("bench", key_dim=cfg.latent_dim, n_experts=cfg.n_experts, segment_len=L, feature_space=fs, capacity=M))
-        with torch.no_grad():
-            q = pol.encode(torch.zeros(1, cfg.obs_steps, OBS_DIM), torch.zeros(1, len(VOCAB), dtype=torch.long))[0].numpy()
-        keys = (q[None] + rng.normal(0, 0.3, (M, cfg.latent_dim))).astype(np.float32)
-        vals = rng.dirichlet(np.ones(cfg.n_experts), (M, L)).astype(np.float32)
-        mem.insert("bench", keys, vals, [Provenance("bench")] * M, fs)
+        fill_bench_bank(mem, pol, cfg, fs, rng)
         off = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
         remote = SkillMemoPolicy(pol, mem, FusionConfig(bank="bench", delta=-1.0, top_n=4, deadline_s=0.05))
         for rt in (off, remote):
