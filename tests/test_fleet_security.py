@@ -62,12 +62,13 @@ def fleet(tmp_path):
     # memd with its config alone: start it and wait until the operator can reach it
     memd.proc = subprocess.Popen(memd.command(), stdout=open(tmp_path / "memd.log", "wb"), stderr=subprocess.STDOUT)
     memd.log = open(tmp_path / "memd.log", "ab")
-    op = client("operator", timeout=20)
-    op.list_banks()
-    yield memd, client, tmp_path
-    for c in clients:
-        c.close()
-    memd.stop()
+    try:
+        client("operator", timeout=20).list_banks()
+        yield memd, client, tmp_path
+    finally:  # always stop the server, even when it never became reachable
+        for c in clients:
+            c.close()
+        memd.stop()
 
 
 def test_robots_use_operators_administer_strangers_are_refused(fleet):
