@@ -58,7 +58,9 @@ class MemdProcess:
                     return self
                 except MemoryUnavailable:
                     if time.monotonic() > deadline:
-                        raise RuntimeError(f"memd not ready after {wait}s: {self.read_log()[-2000:]}") from None
+                        log = self.read_log()[-2000:]
+                        self.stop()  # never leave a half-started server behind
+                        raise RuntimeError(f"memd not ready after {wait}s: {log}") from None
                     time.sleep(0.05)
         finally:
             probe.close()
