@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -45,7 +44,6 @@ from skillmemo.protocol.schema import (
     BankSchema,
     EntryInfo,
     PruneCriteria,
-    PruneReport,
     Provenance,
     RetrievalResult,
 )
@@ -502,6 +500,3 @@ def _as_float_array(x, what: str) -> np.ndarray:
         raise reject(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
     return arr.astype(np.float32, copy=False)
 
-
-def now_s() -> float:
-    return time.time()

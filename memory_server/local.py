@@ -22,7 +22,6 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -108,15 +107,11 @@ class LocalMemory(Memory):
     def retrieve(self, bank, queries, top_n, feature_space, delta=None) -> list[RetrievalResult]:
         t0 = time.perf_counter()
         b = self.bank(bank)
-        results = self.retrieve_unrecorded(b, queries, top_n, feature_space, delta)
-        b.record_latency(time.perf_counter() - t0)
-        return results
-
-    def retrieve_unrecorded(self, b: Bank, queries, top_n, feature_space, delta) -> list[RetrievalResult]:
-        """Retrieval without recording latency; the server records its own, end to end."""
         q, top_n, delta = b.validate_queries(queries, top_n, feature_space, delta)
         with b.lock:
-            return b.retrieve(q, top_n, delta, time.time())
+            results = b.retrieve(q, top_n, delta, time.time())
+        b.record_latency(time.perf_counter() - t0)
+        return results
 
     def feedback(self, bank, ids, success) -> int:
         b = self.bank(bank)

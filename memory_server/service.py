@@ -118,20 +118,17 @@ class MemoryService:
             for t0, query in others:
                 with query:
                     self._handle(t0, query)
-            if len(retrieves) == 1:
-                t0, query = retrieves[0]
-                with query:
-                    self._handle(t0, query)
-            elif retrieves:
+            if retrieves:
                 self._retrieve_batch(retrieves)
-                self.batched += len(retrieves)
+                if len(retrieves) > 1:
+                    self.batched += len(retrieves)
             self.handled += len(batch)
             if stop:
                 self._queue.put(None)  # not ours to swallow: one sentinel per worker
                 return
 
     def _retrieve_batch(self, items) -> None:
-        """Answer several retrieve queries with one search per (bank, top_n, delta) group."""
+        """Answer retrieve queries (one or several) with one search per (bank, top_n, delta) group."""
         with contextlib.ExitStack() as stack:
             groups: dict[tuple, list] = {}
             for t0, query in items:
@@ -145,9 +142,8 @@ class MemoryService:
                         _field(m, "q", np.ndarray), _field(m, "top_n", int), _field(m, "feature_space", str),
                         _field(m, "delta", (int, float), None),
                     )
-                except MemoryRejected as err:
-                    log.info("rejected %s: %s", key, err)
-                    query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
+                except Exception as exc:  # MemoryRejected, or a bug: both answered as data
+                    _reply_error(query, key, exc)
                     continue
                 groups.setdefault((bank, top_n, delta), []).append((t0, query, key, q))
             for (bank, top_n, delta), members in groups.items():
@@ -161,16 +157,9 @@ class MemoryService:
                     for t0, query, key, q in members:
                         replies.append(codec.encode({"results": [r.to_wire() for r in results[at : at + q.shape[0]]]}))
                         at += q.shape[0]
-                except MemoryRejected as err:  # e.g. the server is closing
-                    replies = [codec.encode_error(err)] * len(members)
-                    for _, query, _, _ in members:
-                        query.reply_err(replies[0], encoding=_MSGPACK)
-                    continue
-                except Exception as exc:  # a bug: report it as data, keep serving
-                    log.exception("internal error on a batch of %d retrievals from %s", len(members), bank)
-                    err = codec.encode_error(MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
-                    for _, query, _, _ in members:
-                        query.reply_err(err, encoding=_MSGPACK)
+                except Exception as exc:  # e.g. the server is closing, or a bug
+                    for _, query, key, _ in members:
+                        _reply_error(query, key, exc)
                     continue
                 for (t0, query, key, _), body in zip(members, replies):
                     query.reply(key, body, encoding=_MSGPACK)
@@ -187,24 +176,15 @@ class MemoryService:
             if bank == keys.ADMIN:
                 if op not in keys.ADMIN_OPS:
                     raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
-                reply_key, body, enc = key, getattr(self, f"_admin_{op}")(query), None
+                body = getattr(self, f"_admin_{op}")(query)
             else:
                 if op not in keys.BANK_OPS:
                     raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
                 keys.check_name(bank, "bank")
-                reply_key, body, enc = key, getattr(self, f"_op_{op}")(query, bank), None
-            if isinstance(body, str):
-                query.reply(reply_key, body, encoding=_JSON)
-            else:
-                query.reply(reply_key, body, encoding=enc or _MSGPACK)
-            if op == "retrieve":
-                self.memory.bank(bank).record_latency(time.perf_counter() - t0)
-        except MemoryRejected as err:
-            log.info("rejected %s: %s", key, err)
-            query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
-        except Exception as exc:  # a bug: report it as data, keep serving
-            log.exception("internal error on %s", key)
-            query.reply_err(codec.encode_error(MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")), encoding=_MSGPACK)
+                body = getattr(self, f"_op_{op}")(query, bank)
+            query.reply(key, body, encoding=_JSON if isinstance(body, str) else _MSGPACK)
+        except Exception as exc:  # MemoryRejected, or a bug: both answered as data, and we keep serving
+            _reply_error(query, key, exc)
 
     @staticmethod
     def _msg(query: zenoh.Query) -> dict:
@@ -247,15 +227,6 @@ class MemoryService:
         )
         return codec.encode({"ids": np.asarray(ids, np.int64)})
 
-    def _op_retrieve(self, query, bank):
-        m = self._msg(query)
-        b = self.memory.bank(bank)
-        res = self.memory.retrieve_unrecorded(
-            b, _field(m, "q", np.ndarray), _field(m, "top_n", int), _field(m, "feature_space", str),
-            _field(m, "delta", (int, float), None),
-        )
-        return codec.encode({"results": [r.to_wire() for r in res]})
-
     def _op_feedback(self, query, bank):
         m = self._msg(query)
         return codec.encode({"found": self.memory.feedback(bank, _field(m, "ids", list), _field(m, "success", bool))})
@@ -285,6 +256,17 @@ class MemoryService:
     def _op_entry(self, query, bank):
         m = self._msg(query)
         return codec.encode({"entry": self.memory.entry(bank, _field(m, "id", int)).to_wire()})
+
+
+def _reply_error(query: zenoh.Query, key: str, exc: Exception) -> None:
+    """Answer with reply_err: a MemoryRejected as it is, anything else as an INTERNAL error."""
+    if isinstance(exc, MemoryRejected):
+        log.info("rejected %s: %s", key, exc)
+        err = exc
+    else:
+        log.exception("internal error on %s", key)
+        err = MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+    query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
 
 
 def _count(reasons) -> str:

@@ -482,7 +482,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     memd = exp.start_memd()
     mem = memd.client(timeout=30)
     bank = f"fleet-{split}"
-    if exp.ckpt(split, "egts", seed).exists() is False:
+    if not exp.ckpt(split, "egts", seed).exists():
         raise RuntimeError(f"fleet needs the EGTS checkpoint of split {split} seed {seed}")
     policy, _ = load_checkpoint(exp.ckpt(split, "egts", seed))
     if bank in [b.name for b in mem.list_banks()]:
