@@ -8,8 +8,9 @@ COPY protocol protocol
 COPY memory_server memory_server
 COPY policy_client policy_client
 COPY sim_bridge sim_bridge
+COPY study study
 COPY scripts scripts
 RUN EXTRAS=policy,sim bash scripts/setup.sh
 ENV PATH=/opt/skillmemo/.venv/bin:$PATH
-ENTRYPOINT ["python", "-m", "skillmemo.sim_bridge.fleet"]
+ENTRYPOINT ["skillmemo-robot"]
 CMD ["--help"]

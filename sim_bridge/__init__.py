@@ -12,6 +12,10 @@
 * :mod:`.rollout`    one episode -> ``skillmemo.protocol.episodes.Episode``
 * :mod:`.collect`    expert demos to MCAP;  :mod:`.evaluate` success rates with Wilson CIs
 * :mod:`.viz`        Rerun ``.rrd`` recordings;  :mod:`.cli` ``skillmemo-sim collect|eval|view``
+* :mod:`._pybullet`  the pybullet import, without its build-time line on stderr
+
+The study that uses all of this (training, banks, evaluation, report, fleet) is
+:mod:`skillmemo.study`, one layer up.
 
 Nothing here is imported eagerly: ``import skillmemo.sim_bridge`` works without pybullet, and
 :mod:`.tasks` needs only numpy.

@@ -5,7 +5,6 @@ Example (runs as is, in about a minute on two cores)::
     skillmemo-sim collect --tasks comp1:train --episodes 5 --out /tmp/demos
     skillmemo-sim eval --policy expert --split comp1 --episodes 5 --out /tmp/eval --mcap --rrd
     skillmemo-sim view /tmp/eval/episodes.mcap --rrd /tmp/eval/view.rrd
-    skillmemo-sim experiment --preset smoke --out /tmp/smoke     # the whole study, small
 
 (Before the console script is registered: ``python -m skillmemo.sim_bridge.cli ...``.)
 
@@ -175,10 +174,6 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the result (needs a display)")
     v.set_defaults(fn=cmd_view)
 
-    from .experiment import add_parser as add_experiment, cmd_experiment
-
-    add_experiment(sub)
-    sub.choices["experiment"].set_defaults(fn=cmd_experiment)
     return ap
 
 

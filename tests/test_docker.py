@@ -24,7 +24,7 @@ def dockerfile(name):
 
 @pytest.mark.parametrize("name,extras,entry", [
     ("memd.Dockerfile", {"core"}, "skillmemo-memd"),
-    ("robot.Dockerfile", {"policy", "sim"}, "skillmemo.sim_bridge.fleet"),
+    ("robot.Dockerfile", {"policy", "sim"}, "skillmemo-robot"),
 ])
 def test_dockerfiles(name, extras, entry):
     lines = dockerfile(name)
@@ -37,6 +37,9 @@ def test_dockerfiles(name, extras, entry):
         if ln.startswith("COPY "):
             for src in ln.split()[1:-1]:
                 assert (ROOT / src).exists(), src
+    copied = {ln.split()[1] for ln in lines if ln.startswith("COPY ")}
+    # setuptools installs every package-dir folder, so the image must hold each of them
+    assert set(PYPROJECT["tool"]["setuptools"]["package-dir"].values()) <= copied
     [ep] = [ln for ln in lines if ln.startswith("ENTRYPOINT")]
     argv = __import__("json").loads(ep.split(None, 1)[1])
     if argv[0] in SCRIPTS:
@@ -70,7 +73,7 @@ def test_compose_services_and_mounts():
             src = vol.split(":")[0]
             if src.startswith("./zenoh/") and not src.endswith("users.txt"):
                 assert (DOCKER / src).is_file(), src
-    from skillmemo.sim_bridge.fleet import build_parser
+    from skillmemo.study.fleet import build_parser
 
     for r in ("robot-1", "robot-2"):
         args = build_parser().parse_args(c["services"][r]["command"])

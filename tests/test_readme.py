@@ -45,10 +45,15 @@ def test_cli_lines_parse():
             elif line.startswith("skillmemo-mem "):
                 p.parse_args(shlex.split(line)[1:])
                 seen += 1
-            elif line.startswith("python -m skillmemo.sim_bridge.fleet"):
-                from skillmemo.sim_bridge.fleet import build_parser as fleet_parser
+            elif line.startswith("skillmemo-study "):
+                from skillmemo.study.cli import build_parser as study_parser
 
-                fleet_parser().parse_args(shlex.split(line)[3:])
+                study_parser().parse_args(shlex.split(line)[1:])
+                seen += 1
+            elif line.startswith("skillmemo-robot "):
+                from skillmemo.study.fleet import build_parser as fleet_parser
+
+                fleet_parser().parse_args(shlex.split(line)[1:])
                 seen += 1
             elif line.startswith("skillmemo-memd"):
                 argv = shlex.split(line)[1:]
@@ -61,6 +66,6 @@ def test_cli_lines_parse():
 def test_fresh_machine_commands_point_at_real_files():
     root = Path(__file__).resolve().parent.parent
     assert "bash scripts/setup.sh && .venv/bin/python -m pytest -q" in README
-    assert "bash scripts/setup.sh && .venv/bin/skillmemo-sim experiment --out runs/smoke" in README
+    assert "bash scripts/setup.sh && .venv/bin/skillmemo-study --out runs/smoke" in README
     assert (root / "scripts" / "setup.sh").is_file()
     assert "bash scripts/setup.sh" in (root / ".ci" / "run").read_text()

@@ -6,9 +6,10 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from skillmemo.sim_bridge.evaluate import EvalReport, TaskResult, wilson_interval
-from skillmemo.sim_bridge.experiment import ExperimentConfig
-from skillmemo.sim_bridge.report import summarise, write_report
+from skillmemo.sim_bridge.evaluate import EvalReport, TaskResult
+from skillmemo.study.stats import wilson_interval
+from skillmemo.study.experiment import ExperimentConfig
+from skillmemo.study.report import summarise, write_report
 
 
 def _task(name, group, outcomes, memory=None):

@@ -1,7 +1,7 @@
 """The end-to-end study: SkillMemo against Diffusion Policy on the pybullet UR5e suite.
 
-    skillmemo-sim experiment --preset smoke --out /tmp/smoke      # a few minutes; CI runs it
-    skillmemo-sim experiment --preset paper --out runs/paper      # hours on 2 cores; resumable
+    skillmemo-study --preset smoke --out /tmp/smoke      # a few minutes; CI runs it
+    skillmemo-study --preset paper --out runs/paper      # hours on 2 cores; resumable
 
 One command does everything, as a user would:
 
@@ -26,12 +26,10 @@ result files (JSON, PNG, RRD) are what goes under ``results/``.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import json
 import logging
 import multiprocessing as mp
-import os
 import subprocess
 import sys
 import threading
@@ -71,7 +69,7 @@ class ExperimentConfig:
     workers: int = field(default=2, metadata={"help": "parallel processes for collection, training and evaluation"})
 
     def __post_init__(self):
-        from .tasks import SPLITS
+        from skillmemo.sim_bridge.tasks import SPLITS
 
         for s in self.splits + (self.ablation_split, self.fleet_split):
             if s not in SPLITS:
@@ -183,8 +181,8 @@ class Experiment:
 
     # ------------------------------------------------------------------ stages
     def collect(self) -> None:
-        from .collect import collect_demos
-        from .tasks import get_split
+        from skillmemo.sim_bridge.collect import collect_demos
+        from skillmemo.sim_bridge.tasks import get_split
 
         splits = sorted(set(self.cfg.splits) | {self.cfg.ablation_split if self.cfg.expert_counts else self.cfg.splits[0], self.cfg.fleet_split})
         for split in splits:
@@ -261,7 +259,7 @@ class Experiment:
         from skillmemo.policy_client.config import MemoryBuildConfig
         from skillmemo.policy_client.memory import build_memory
 
-        from .tasks import get_split
+        from skillmemo.sim_bridge.tasks import get_split
 
         memd = self.start_memd()
         mem = memd.client(timeout=30)
@@ -282,7 +280,7 @@ class Experiment:
                                  "segments": rep.n_segments, "seconds": rep.seconds, "feature_space": meta.feature_space})
 
     def _policy_spec(self, split, method, seed, *, lam=None, delta=None, n=None, robot_id="eval"):
-        from .evaluate import PolicySpec
+        from skillmemo.sim_bridge.evaluate import PolicySpec
 
         gated = method != "dp"
         ck = self.ckpt(split, "dp" if not gated else "egts", seed, n)
@@ -296,7 +294,7 @@ class Experiment:
 
     def _evaluate(self, result: Path, spec, tasks, *, seeds: str, episodes: int, name: str, split: str,
                   rrd: Path | None = None) -> dict:
-        from .evaluate import evaluate
+        from skillmemo.sim_bridge.evaluate import evaluate
 
         if _done(result):
             return json.loads(result.read_text())
@@ -318,7 +316,7 @@ class Experiment:
 
     def choose_fusion(self) -> None:
         """lambda and delta from the validation seeds only (never the test seeds)."""
-        from .tasks import get_split
+        from skillmemo.sim_bridge.tasks import get_split
 
         result = self.res / "sweep" / "choice.json"
         if _done(result):
@@ -348,7 +346,7 @@ class Experiment:
         _write_json(result, {"lam": self.lam, "delta": self.delta, "split": split, "seed": seed, "seeds": "val", "grid": rows})
 
     def evaluate_all(self, splits) -> None:
-        from .tasks import get_split
+        from skillmemo.sim_bridge.tasks import get_split
 
         for split in splits:
             tasks = get_split(split).eval_tasks
@@ -393,7 +391,7 @@ class Experiment:
                                      "sensitivity": sens})
 
     def expert_ablation(self) -> None:
-        from .tasks import get_split
+        from skillmemo.sim_bridge.tasks import get_split
 
         if not self.cfg.expert_counts:
             return
@@ -419,7 +417,7 @@ class Experiment:
 
     def recordings(self) -> None:
         """One recorded episode of each method on an unseen task (Rerun .rrd) and a gate trace."""
-        from .tasks import get_split
+        from skillmemo.sim_bridge.tasks import get_split
 
         split = self.cfg.fleet_split if self.cfg.fleet_split in self.cfg.splits else self.cfg.splits[0]
         sp = get_split(split)
@@ -524,8 +522,8 @@ def chunk_latency(ckpt: Path, n: int = 60) -> dict:
 
 def gate_trace(spec, task: str, seed: int) -> dict:
     """Gate weights of each expert at every control step of one test episode."""
-    from .env import TabletopEnv
-    from .rollout import run_episode
+    from skillmemo.sim_bridge.env import TabletopEnv
+    from skillmemo.sim_bridge.rollout import run_episode
 
     env = TabletopEnv()
     pol = spec.build()
@@ -543,7 +541,7 @@ def gate_trace(spec, task: str, seed: int) -> dict:
 
 
 def _test_seed(i: int) -> int:
-    from .tasks import seeds_for
+    from skillmemo.sim_bridge.tasks import seeds_for
 
     return seeds_for("test", 1, offset=i)[0]
 
@@ -599,7 +597,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     mon.start()
     procs = []
     for i in range(cfg.fleet_robots):
-        cmd = [sys.executable, "-m", "skillmemo.sim_bridge.fleet", "--robot-id", f"robot-{i}", "--ckpt", str(exp.ckpt(split, "egts", seed)),
+        cmd = [sys.executable, "-m", "skillmemo.study.fleet", "--robot-id", f"robot-{i}", "--ckpt", str(exp.ckpt(split, "egts", seed)),
                "--bank", bank, "--split", split, "--episodes", str(cfg.fleet_episodes), "--seed-offset", str(i * cfg.fleet_episodes),
                "--lam", str(exp.lam), "--delta", str(exp.delta), "--top-n", str(cfg.top_n), "--deadline", str(cfg.deadline_s),
                "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
@@ -616,44 +614,3 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     episodes.sort(key=lambda e: e["t_end"])
     _write_json(result, {"bank": bank, "capacity": cfg.fleet_capacity, "robots": cfg.fleet_robots, "final": st,
                          "t0": t0, "samples": samples, "episodes": episodes, "lam": exp.lam, "delta": exp.delta})
-
-
-# ---------------------------------------------------------------------------- CLI
-def add_parser(sub) -> None:
-    p = sub.add_parser("experiment", help="the end-to-end study: demos, training, memd, evaluation, report")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
-    p.add_argument("--out", required=True, help="working directory (demos, checkpoints, memd data, results)")
-    p.add_argument("--results", default=None, help="where result files go (default OUT/results)")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the preset's)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="override an ExperimentConfig field")
-    p.add_argument("--report-only", action="store_true", help="only rewrite report.md, summary.json and the PNGs from the result files")
-
-
-def cmd_experiment(args) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = PRESETS[args.preset]
-    over = {}
-    for item in args.set:
-        k, _, v = item.partition("=")
-        over[k] = json.loads(v)
-        if isinstance(over[k], list):
-            over[k] = tuple(over[k])
-    if args.workers:
-        over["workers"] = args.workers
-    cfg = replace(cfg, **over)
-    exp = Experiment(cfg, args.out, args.results)
-    report = exp.report(record=False) if args.report_only else exp.run()
-    print(f"report: {report}")
-    return 0
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="skillmemo-sim experiment", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    add_parser(sub)
-    return cmd_experiment(ap.parse_args(["experiment", *(argv if argv is not None else sys.argv[1:])]))
-
-
-if __name__ == "__main__":
-    os.environ.setdefault("PYTHONUNBUFFERED", "1")
-    sys.exit(main())

@@ -16,7 +16,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .evaluate import paired_difference, wilson_interval
+from .stats import paired_difference, wilson_interval
 
 GROUPS = ("seen", "unseen", "all")
 # (A, B): A - B.  skillmemo - egts is memory on against memory off for the same checkpoint.

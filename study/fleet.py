@@ -8,7 +8,7 @@ a fleet deployment passes ``--config robot.json5`` (client mode, TLS, user/passw
 
 Example (memd running on the default endpoint, a trained EGTS checkpoint at egts.pt)::
 
-    python -m skillmemo.sim_bridge.fleet --robot-id robot-1 --ckpt egts.pt --bank fleet \\
+    skillmemo-robot --robot-id robot-1 --ckpt egts.pt --bank fleet \\
         --split comp1 --episodes 20 --log robot-1.jsonl
 """
 
@@ -27,7 +27,7 @@ import numpy as np
 def build_parser() -> argparse.ArgumentParser:
     from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
 
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.sim_bridge.fleet", description=__doc__,
+    ap = argparse.ArgumentParser(prog="skillmemo-robot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot-id", required=True)
     ap.add_argument("--ckpt", required=True, help="EGTS policy checkpoint")
@@ -57,9 +57,9 @@ def main(argv=None) -> int:
     from skillmemo.protocol.client import MemoryClient
     from skillmemo.protocol.session import zenoh_args_from
 
-    from .env import TabletopEnv
-    from .rollout import run_episode
-    from .tasks import get_split, seeds_for
+    from skillmemo.sim_bridge.env import TabletopEnv
+    from skillmemo.sim_bridge.rollout import run_episode
+    from skillmemo.sim_bridge.tasks import get_split, seeds_for
 
     torch.set_num_threads(1)
     split = get_split(args.split)

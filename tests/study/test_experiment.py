@@ -16,7 +16,7 @@ TINY = ["--set", "train_steps=40", "--set", "eval_episodes=2", "--set", "val_epi
 
 
 def run(out, *extra):
-    return subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "experiment", "--preset", "smoke", "--out", str(out), *TINY,
+    return subprocess.run([sys.executable, "-m", "skillmemo.study.cli", "--preset", "smoke", "--out", str(out), *TINY,
                            *extra], capture_output=True, text=True, timeout=900)
 
 
