@@ -16,7 +16,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -60,9 +60,16 @@ class TaskResult:
     failed_seeds: list[int] = field(default_factory=list)
     memory: dict[str, Any] = field(default_factory=dict)  # per-chunk memory telemetry, see chunk_memory_stats
 
+    def outcomes(self) -> dict[int, bool]:
+        """Layout seed -> success, for every episode of this task."""
+        failed = set(self.failed_seeds)
+        return {sd: sd not in failed for sd in self.seeds}
+
 
 @dataclass
 class EvalReport:
+    """What :func:`evaluate` returns and writes (``to_json``); :meth:`from_json` reads it back."""
+
     policy: str
     split: str
     seed_range: str
@@ -70,6 +77,23 @@ class EvalReport:
     tasks: list[TaskResult]
     wall_time: float
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    reused_from: str | None = None  # a result copied from another evaluation of the same runs (the study's ablation)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "EvalReport":
+        """The inverse of :meth:`to_json` (``summary`` is derived from the tasks and not read)."""
+        if not isinstance(d, dict) or not isinstance(d.get("tasks"), list):
+            raise ValueError("an evaluation result is a JSON object with a list of tasks")
+        d = {k: v for k, v in d.items() if k != "summary"}
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"EvalReport: unknown fields {sorted(unknown)}")
+        try:
+            tasks = [TaskResult(**t) for t in d.pop("tasks")]
+            return cls(tasks=tasks, **d)
+        except TypeError as e:
+            raise ValueError(f"EvalReport: {e}") from None
 
     def group_summary(self) -> dict[str, dict]:
         out = {}
@@ -84,6 +108,8 @@ class EvalReport:
 
     def to_json(self) -> dict:
         d = asdict(self)
+        if d["reused_from"] is None:
+            del d["reused_from"]
         d["summary"] = self.group_summary()
         return d
 

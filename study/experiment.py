@@ -38,9 +38,23 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-log = logging.getLogger("skillmemo.experiment")
+from skillmemo.sim_bridge.evaluate import EvalReport
 
-METHODS = ("dp", "egts", "skillmemo")
+from .layout import (
+    METHODS,
+    ChunkLatency,
+    FleetEpisode,
+    FleetRun,
+    FusionChoice,
+    ResultLayout,
+    RunRecord,
+    WorkLayout,
+    bank_name,
+    done,
+    write_json,
+)
+
+log = logging.getLogger("skillmemo.experiment")
 POLICY_FACTORY = "skillmemo.policy_client.runtime:load_policy"
 
 
@@ -104,17 +118,6 @@ PRESETS: dict[str, ExperimentConfig] = {
 
 
 # ---------------------------------------------------------------------------- small helpers
-def _done(path: Path) -> bool:
-    return path.exists() and path.stat().st_size > 0
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    tmp.replace(path)  # the result file appears whole or not at all
-
-
 def _model_cfg(cfg: ExperimentConfig, n_experts: int):
     from skillmemo.policy_client.config import ModelConfig
 
@@ -151,33 +154,28 @@ def _train_job(job: dict) -> dict:
     hist = getattr(res, "history", None)
     out = {"ckpt": job["ckpt"], "feature_space": fs, "seconds": time.perf_counter() - t0, "method": job["method"],
            "split": job["split"], "seed": tc.seed, "n_experts": mc.n_experts, "history": hist}
-    _write_json(Path(job["result"]), out)
+    write_json(Path(job["result"]), out)
     return out
 
 
 # ---------------------------------------------------------------------------- the runner
 class Experiment:
+    """The study's runner: ``work`` (demos, checkpoints, memd) and ``results`` (what is committed)."""
+
     def __init__(self, cfg: ExperimentConfig, out: str | Path, results: str | Path | None = None):
         self.cfg = cfg
-        self.out = Path(out)
-        self.res = Path(results) if results else self.out / "results"
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.res.mkdir(parents=True, exist_ok=True)
+        self.work = WorkLayout(Path(out))
+        self.results = ResultLayout(Path(results) if results else Path(out) / "results")
+        self.work.root.mkdir(parents=True, exist_ok=True)
+        self.results.root.mkdir(parents=True, exist_ok=True)
         self.memd = None
         self.t0 = time.perf_counter()
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.timings: dict[str, float] = {}
 
-    # paths
-    def demos(self, split: str) -> Path:
-        return self.out / "demos" / split
-
-    def ckpt(self, split: str, method: str, seed: int, n: int | None = None) -> Path:
-        tag = method if n is None else f"{method}-N{n}"
-        return self.out / "ckpt" / split / f"{tag}-s{seed}.pt"
-
-    def bank(self, split: str, seed: int, n: int | None = None) -> str:
-        return f"{split}-s{seed}" if n is None else f"{split}-N{n}-s{seed}"
+    def _ckpt(self, split: str, method: str, seed: int, n: int | None = None) -> Path:
+        """The checkpoint a method runs: ``dp`` for dp, ``egts`` (N experts) for egts and skillmemo."""
+        return self.work.ckpt(split, "dp" if method == "dp" else "egts", seed, n)
 
     # ------------------------------------------------------------------ stages
     def collect(self) -> None:
@@ -186,13 +184,14 @@ class Experiment:
 
         splits = sorted(set(self.cfg.splits) | {self.cfg.ablation_split if self.cfg.expert_counts else self.cfg.splits[0], self.cfg.fleet_split})
         for split in splits:
-            marker = self.demos(split) / "collect.json"
-            if _done(marker):
+            marker = self.work.demos(split) / "collect.json"
+            if done(marker):
                 continue
-            stats = collect_demos(list(get_split(split).train), self.cfg.demos_per_task, self.demos(split),
+            stats = collect_demos(list(get_split(split).train), self.cfg.demos_per_task, self.work.demos(split),
                                   progress=True, workers=self.cfg.workers)
-            _write_json(marker, {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time})
-            _write_json(self.res / "demos" / f"{split}.json", json.loads(marker.read_text()))
+            summary = {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time}
+            write_json(marker, summary)
+            write_json(self.results.demos(split), summary)
 
     def _train_jobs(self, splits, ablation: bool) -> list[dict]:
         jobs = []
@@ -200,13 +199,13 @@ class Experiment:
 
         def add(split, method, seed, n):
             gated = method != "dp"
-            ck = self.ckpt(split, method, seed, None if n in (None, cfg.n_experts) or not gated else n)
-            result = self.res / "train" / split / (ck.stem + ".json")
-            if _done(result) and ck.exists():
+            ck = self.work.ckpt(split, method, seed, None if n in (None, cfg.n_experts) or not gated else n)
+            result = self.results.train(split, ck)
+            if done(result) and ck.exists():
                 return
             ck.parent.mkdir(parents=True, exist_ok=True)
             jobs.append({
-                "split": split, "method": method, "demos": str(self.demos(split)), "ckpt": str(ck), "result": str(result),
+                "split": split, "method": method, "demos": str(self.work.demos(split)), "ckpt": str(ck), "result": str(result),
                 "model": _model_cfg(cfg, 1 if not gated else (n or cfg.n_experts)).to_dict(),
                 "train": _train_cfg(cfg, seed, gated).to_dict(),
             })
@@ -250,7 +249,7 @@ class Experiment:
         from skillmemo.memory_server.process import MemdProcess
 
         if self.memd is None:
-            self.memd = MemdProcess(self.out / "memd", log_path=self.out / "memd.log").start()
+            self.memd = MemdProcess(self.work.memd_dir, log_path=self.work.memd_log).start()
             log.info("skillmemo-memd up on %s", self.memd.endpoint)
         return self.memd
 
@@ -258,7 +257,6 @@ class Experiment:
         from skillmemo.policy_client.checkpoint import load_checkpoint
         from skillmemo.policy_client.config import MemoryBuildConfig
         from skillmemo.policy_client.memory import build_memory
-
         from skillmemo.sim_bridge.tasks import get_split
 
         memd = self.start_memd()
@@ -268,36 +266,57 @@ class Experiment:
             todo += [(self.cfg.ablation_split, seed, None) for seed in self.cfg.seeds]
             todo += [(self.cfg.ablation_split, seed, n) for n in self._extra_expert_counts() for seed in self.cfg.seeds]
         for split, seed, n in todo:
-            result = self.res / "memory" / f"{self.bank(split, seed, n)}.json"
-            if _done(result):
+            bank = bank_name(split, seed, n)
+            result = self.results.memory(bank)
+            if done(result):
                 continue
-            policy, meta = load_checkpoint(self.ckpt(split, "egts", seed, n))
+            policy, meta = load_checkpoint(self.work.ckpt(split, "egts", seed, n))
             n_train = len(get_split(split).train)
-            rep = build_memory(policy, str(self.demos(split)), mem,
-                               MemoryBuildConfig(bank=self.bank(split, seed, n), segment_len=policy.cfg.horizon,
+            rep = build_memory(policy, str(self.work.demos(split)), mem,
+                               MemoryBuildConfig(bank=bank, segment_len=policy.cfg.horizon,
                                                  capacity=max(1000, 8 * self.cfg.demos_per_task * n_train)))
-            _write_json(result, {"bank": rep.bank.to_wire(), "entries": len(rep.ids), "episodes": rep.n_episodes,
-                                 "segments": rep.n_segments, "seconds": rep.seconds, "feature_space": meta.feature_space})
+            write_json(result, {"bank": rep.bank.to_wire(), "entries": len(rep.ids), "episodes": rep.n_episodes,
+                                "segments": rep.n_segments, "seconds": rep.seconds, "feature_space": meta.feature_space})
 
-    def _policy_spec(self, split, method, seed, *, lam=None, delta=None, n=None, robot_id="eval"):
+    @property
+    def choice(self) -> FusionChoice:
+        """lambda and delta from the ``choose_fusion`` stage (its result file)."""
+        c = self.results.load_fusion_choice()
+        if c is None:
+            raise RuntimeError(f"no fusion choice yet ({self.results.fusion_choice}): run the choose_fusion stage first")
+        return c
+
+    def fusion(self, split: str, seed: int, n: int | None = None, *, lam: float | None = None, delta: float | None = None,
+               robot_id: str = "eval", **over: Any):
+        """The memory fusion of one skillmemo run, as one typed FusionConfig: this split's bank,
+        the study's top-N and deadline, and lambda/delta from the choice unless given."""
+        from skillmemo.policy_client.config import FusionConfig
+
+        if lam is None or delta is None:
+            c = self.choice
+            lam = c.lam if lam is None else lam
+            delta = c.delta if delta is None else delta
+        fields_ = dict(bank=bank_name(split, seed, n), lam=lam, delta=delta, top_n=self.cfg.top_n,
+                       deadline_s=self.cfg.deadline_s, robot_id=robot_id, report_feedback=False)
+        return FusionConfig(**{**fields_, **over})
+
+    def _policy_spec(self, split, method, seed, *, fusion=None, n=None):
+        """How an evaluation worker builds the policy: a checkpoint and, for skillmemo, memd and a FusionConfig."""
         from skillmemo.sim_bridge.evaluate import PolicySpec
 
-        gated = method != "dp"
-        ck = self.ckpt(split, "dp" if not gated else "egts", seed, n)
-        kw: dict[str, Any] = {"ckpt": str(ck)}
+        kw: dict[str, Any] = {"ckpt": str(self._ckpt(split, method, seed, n))}
         if method == "skillmemo":
+            fusion = fusion or self.fusion(split, seed, n)
             kw.update(connect=self.start_memd().endpoint, mode="peer", memory_timeout=max(self.cfg.deadline_s, 0.05),
-                      bank=self.bank(split, seed, n), top_n=self.cfg.top_n, deadline_s=self.cfg.deadline_s,
-                      lam=lam if lam is not None else self.lam, delta=delta if delta is not None else self.delta,
-                      robot_id=robot_id, report_feedback=False)
+                      **fusion.to_dict())
         return PolicySpec(POLICY_FACTORY, kw)
 
     def _evaluate(self, result: Path, spec, tasks, *, seeds: str, episodes: int, name: str, split: str,
-                  rrd: Path | None = None) -> dict:
+                  rrd: Path | None = None) -> EvalReport:
         from skillmemo.sim_bridge.evaluate import evaluate
 
-        if _done(result):
-            return json.loads(result.read_text())
+        if done(result):
+            return EvalReport.from_json(json.loads(result.read_text()))
         if rrd is None:
             rep = evaluate(spec, list(tasks), split=split, episodes=episodes, seeds=seeds, policy_name=name, progress=True,
                            workers=self.cfg.workers)
@@ -310,40 +329,37 @@ class Experiment:
             finally:
                 if hasattr(pol, "close"):
                     pol.close()
-        d = rep.to_json()
-        _write_json(result, d)
-        return d
+        write_json(result, rep.to_json())
+        return rep
 
     def choose_fusion(self) -> None:
         """lambda and delta from the validation seeds only (never the test seeds)."""
         from skillmemo.sim_bridge.tasks import get_split
 
-        result = self.res / "sweep" / "choice.json"
-        if _done(result):
-            c = json.loads(result.read_text())
-            self.lam, self.delta = c["lam"], c["delta"]
+        if done(self.results.fusion_choice):
             return
         split, seed = self.cfg.splits[0], self.cfg.seeds[0]
         tasks = get_split(split).eval_tasks
         lam0 = self.cfg.sweep_lam[len(self.cfg.sweep_lam) // 2]
-        self.lam, self.delta = lam0, self.cfg.sweep_delta[0]
         rows = []
+
+        def cell(lam, delta):
+            rep = self._evaluate(self.results.sweep(split, seed, lam, delta),
+                                 self._policy_spec(split, "skillmemo", seed, fusion=self.fusion(split, seed, lam=lam, delta=delta)),
+                                 tasks, seeds="val", episodes=self.cfg.val_episodes, name=f"skillmemo lam={lam} delta={delta}",
+                                 split=split)
+            rows.append({"lam": lam, "delta": delta, **rep.group_summary()["all"]})
+
         for delta in self.cfg.sweep_delta:  # delta sweep at the middle lambda
-            d = self._evaluate(self.res / "sweep" / f"{split}-s{seed}-lam{lam0}-delta{delta}.json",
-                               self._policy_spec(split, "skillmemo", seed, lam=lam0, delta=delta), tasks,
-                               seeds="val", episodes=self.cfg.val_episodes, name=f"skillmemo lam={lam0} delta={delta}", split=split)
-            rows.append({"lam": lam0, "delta": delta, **d["summary"]["all"]})
+            cell(lam0, delta)
         best_delta = max(rows, key=lambda r: (r["rate"], -abs(r["delta"])))["delta"]
         for lam in self.cfg.sweep_lam:  # lambda sweep at the best delta
             if lam == lam0 and any(r["delta"] == best_delta for r in rows):
                 continue
-            d = self._evaluate(self.res / "sweep" / f"{split}-s{seed}-lam{lam}-delta{best_delta}.json",
-                               self._policy_spec(split, "skillmemo", seed, lam=lam, delta=best_delta), tasks,
-                               seeds="val", episodes=self.cfg.val_episodes, name=f"skillmemo lam={lam} delta={best_delta}", split=split)
-            rows.append({"lam": lam, "delta": best_delta, **d["summary"]["all"]})
+            cell(lam, best_delta)
         best = max((r for r in rows if r["delta"] == best_delta), key=lambda r: (r["rate"], r["lam"]))
-        self.lam, self.delta = best["lam"], best["delta"]
-        _write_json(result, {"lam": self.lam, "delta": self.delta, "split": split, "seed": seed, "seeds": "val", "grid": rows})
+        choice = FusionChoice(lam=best["lam"], delta=best["delta"], split=split, seed=seed, seeds="val", grid=rows)
+        write_json(self.results.fusion_choice, choice.to_json())
 
     def evaluate_all(self, splits) -> None:
         from skillmemo.sim_bridge.tasks import get_split
@@ -352,9 +368,8 @@ class Experiment:
             tasks = get_split(split).eval_tasks
             for seed in self.cfg.seeds:
                 for method in METHODS:
-                    self._evaluate(self.res / "eval" / split / f"{method}-s{seed}.json",
-                                   self._policy_spec(split, method, seed), tasks, seeds="test",
-                                   episodes=self.cfg.eval_episodes, name=method, split=split)
+                    self._evaluate(self.results.eval(split, method, seed), self._policy_spec(split, method, seed), tasks,
+                                   seeds="test", episodes=self.cfg.eval_episodes, name=method, split=split)
 
     def diagnostics(self, splits) -> None:
         """Does the gate matter?  Routing information and action sensitivity of each EGTS checkpoint
@@ -373,22 +388,23 @@ class Experiment:
         torch.set_num_threads(1)
         for split in splits:
             for seed in self.cfg.seeds:
-                result = self.res / "diagnostics" / f"{split}-s{seed}.json"
-                if _done(result):
+                result = self.results.diagnostics(split, seed)
+                if done(result):
                     continue
-                policy, _ = load_checkpoint(self.ckpt(split, "egts", seed))
-                keep, held = split_episodes(str(self.demos(split)), holdout=0.2)
+                policy, _ = load_checkpoint(self.work.ckpt(split, "egts", seed))
+                keep, held = split_episodes(str(self.work.demos(split)), holdout=0.2)
+                c = self.choice
                 with tempfile.TemporaryDirectory() as d:
                     mem = LocalMemory(d)
                     try:
                         build_memory(policy, keep, mem, MemoryBuildConfig(bank="diag", segment_len=policy.cfg.horizon,
                                                                           capacity=max(1000, 8 * len(keep))))
                         sens = gate_sensitivity(policy, held, n=256, seed=seed, memory=mem, bank="diag",
-                                                top_n=self.cfg.top_n, lam=self.lam, delta=self.delta)
+                                                top_n=self.cfg.top_n, lam=c.lam, delta=c.delta)
                     finally:
                         mem.close()
-                _write_json(result, {"split": split, "seed": seed, "routing": routing_information(policy, held),
-                                     "sensitivity": sens})
+                write_json(result, {"split": split, "seed": seed, "routing": routing_information(policy, held),
+                                    "sensitivity": sens})
 
     def expert_ablation(self) -> None:
         from skillmemo.sim_bridge.tasks import get_split
@@ -398,22 +414,21 @@ class Experiment:
         split = self.cfg.ablation_split
         tasks = get_split(split).eval_tasks
         for n in self.cfg.expert_counts:
+            own = None if n in (1, self.cfg.n_experts) else n  # expert counts with checkpoints of their own
             for seed in self.cfg.seeds:
-                result = self.res / "ablation_experts" / f"N{n}-s{seed}.json"
+                result = self.results.ablation(n, seed)
                 # N=1 is the DP run and N=n_experts the skillmemo run of the main evaluation: the same
                 # checkpoint, test seeds and fusion, so their results are reused, not re-run
-                main = self.res / "eval" / split / f"{'dp' if n == 1 else 'skillmemo'}-s{seed}.json"
-                if n in (1, self.cfg.n_experts) and _done(main) and not _done(result):
-                    _write_json(result, {**json.loads(main.read_text()), "reused_from": str(main.relative_to(self.res))})
-                if n == 1:
-                    spec = self._policy_spec(split, "dp", seed)
-                else:
-                    spec = self._policy_spec(split, "skillmemo", seed, n=None if n == self.cfg.n_experts else n)
+                main = self.results.eval(split, "dp" if n == 1 else "skillmemo", seed)
+                if own is None and done(main) and not done(result):
+                    rep = replace(EvalReport.from_json(json.loads(main.read_text())),
+                                  reused_from=str(main.relative_to(self.results.root)))
+                    write_json(result, rep.to_json())
+                spec = self._policy_spec(split, "dp", seed) if n == 1 else self._policy_spec(split, "skillmemo", seed, n=own)
                 self._evaluate(result, spec, tasks, seeds="test", episodes=self.cfg.eval_episodes, name=f"N={n}", split=split)
-            lat = self.res / "ablation_experts" / f"N{n}-latency.json"
-            if not _done(lat):
-                _write_json(lat, chunk_latency(self.ckpt(split, "dp" if n == 1 else "egts", self.cfg.seeds[0],
-                                                         None if n in (1, self.cfg.n_experts) else n)))
+            lat = self.results.ablation_latency(n)
+            if not done(lat):
+                write_json(lat, chunk_latency(self._ckpt(split, "dp" if n == 1 else "egts", self.cfg.seeds[0], own)).to_json())
 
     def recordings(self) -> None:
         """One recorded episode of each method on an unseen task (Rerun .rrd) and a gate trace."""
@@ -423,21 +438,19 @@ class Experiment:
         sp = get_split(split)
         task = (sp.test_unseen or sp.eval_tasks)[0]
         for method in METHODS:
-            rrd = self.res / "rrd" / f"{method}.rrd"
-            self._evaluate(self.res / "rrd" / f"{method}.json", self._policy_spec(split, method, self.cfg.seeds[0]), [task],
-                           seeds="test", episodes=1, name=method, split=split, rrd=rrd)
-        trace = self.res / "gates" / "trace.json"
-        if not _done(trace):
+            self._evaluate(self.results.rrd_eval(method), self._policy_spec(split, method, self.cfg.seeds[0]), [task],
+                           seeds="test", episodes=1, name=method, split=split, rrd=self.results.rrd(method))
+        trace = self.results.gate_trace
+        if not done(trace):
             out = {}
             for method in ("egts", "skillmemo"):
                 out[method] = gate_trace(self._policy_spec(split, method, self.cfg.seeds[0]), task.short, seed=0)
-            _write_json(trace, {"task": task.short, "split": split, **out})
+            write_json(trace, {"task": task.short, "split": split, **out})
 
     def fleet(self) -> None:
-        result = self.res / "fleet" / "fleet.json"
-        if _done(result):
+        if done(self.results.fleet):
             return
-        run_fleet(self, result)
+        write_json(self.results.fleet, run_fleet(self).to_json())
 
     def close(self) -> None:
         if self.memd is not None:
@@ -452,16 +465,16 @@ class Experiment:
 
     def _write_config(self) -> None:
         """config.json: the config, and the time of every invocation (a resumed run adds one)."""
-        path = self.res / "config.json"
-        prev = json.loads(path.read_text()).get("invocations", []) if _done(path) else []
-        prev = [p for p in prev if p.get("started") != self.started]
+        prev_run = self.results.load_run()
+        prev = [p for p in (prev_run.invocations if prev_run else []) if p.get("started") != self.started]
         inv = prev + [{"started": self.started, "wall_seconds": time.perf_counter() - self.t0, "stage_seconds": self.timings}]
         stages: dict[str, float] = {}
         for i in inv:
             for k, v in i["stage_seconds"].items():
                 stages[k] = stages.get(k, 0.0) + v
-        _write_json(path, {"config": asdict(self.cfg), "stage_seconds": stages, "invocations": inv,
-                           "wall_seconds": sum(i["wall_seconds"] for i in inv)})
+        run = RunRecord(config=asdict(self.cfg), stage_seconds=stages, invocations=inv,
+                        wall_seconds=sum(i["wall_seconds"] for i in inv))
+        write_json(self.results.config, run.to_json())
 
     def report(self, record: bool = True) -> Path:
         """Write the report; ``record`` adds this invocation's time to config.json."""
@@ -469,7 +482,7 @@ class Experiment:
 
         if record:
             self._write_config()
-        return write_report(self.res, self.cfg)
+        return write_report(self.results, self.cfg)
 
     def run(self) -> Path:
         """Split by split (train, bank, evaluate, then a report), so results appear as they finish;
@@ -496,7 +509,7 @@ class Experiment:
 
 
 # ---------------------------------------------------------------------------- measurements
-def chunk_latency(ckpt: Path, n: int = 60) -> dict:
+def chunk_latency(ckpt: Path, n: int = 60) -> ChunkLatency:
     """Median chunk inference time (one DDIM chunk, memory off) of a checkpoint, one thread."""
     import numpy as np
     import torch
@@ -516,8 +529,8 @@ def chunk_latency(ckpt: Path, n: int = 60) -> dict:
         if i >= 10:
             lat.append(time.perf_counter() - t)
     pol.close()
-    return {"ckpt": str(ckpt), "n_experts": cfg.n_experts, "chunk_p50_ms": float(np.median(lat) * 1e3),
-            "chunk_p90_ms": float(np.percentile(lat, 90) * 1e3), "ddim_steps": cfg.ddim_steps}
+    return ChunkLatency(ckpt=str(ckpt), n_experts=cfg.n_experts, chunk_p50_ms=float(np.median(lat) * 1e3),
+                        chunk_p90_ms=float(np.percentile(lat, 90) * 1e3), ddim_steps=cfg.ddim_steps)
 
 
 def gate_trace(spec, task: str, seed: int) -> dict:
@@ -547,7 +560,7 @@ def _test_seed(i: int) -> int:
 
 
 # ---------------------------------------------------------------------------- fleet
-def run_fleet(exp: Experiment, result: Path) -> None:
+def run_fleet(exp: Experiment) -> FleetRun:
     """Robots as separate processes share one small bank through memd; sample its stats."""
     from skillmemo.policy_client.checkpoint import load_checkpoint
     from skillmemo.policy_client.config import MemoryBuildConfig
@@ -560,15 +573,17 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     memd = exp.start_memd()
     mem = memd.client(timeout=30)
     bank = f"fleet-{split}"
-    if not exp.ckpt(split, "egts", seed).exists():
+    ckpt = exp.work.ckpt(split, "egts", seed)
+    if not ckpt.exists():
         raise RuntimeError(f"fleet needs the EGTS checkpoint of split {split} seed {seed}")
-    policy, _ = load_checkpoint(exp.ckpt(split, "egts", seed))
+    policy, _ = load_checkpoint(ckpt)
     if bank in [b.name for b in mem.list_banks()]:
         mem.prune(bank, PruneCriteria(keep=0))  # a rerun starts from the demos again
+    choice = exp.choice
     # Seed the bank half full from the demos (tasks round robin), so the fleet's own successful
     # episodes fill it and capacity pruning then has to choose what to keep.
     by_task: dict[str, list] = {}
-    for e in read_episodes(exp.demos(split)):
+    for e in read_episodes(exp.work.demos(split)):
         by_task.setdefault(e.task, []).append(e)
     seed_eps, segs, L = [], 0, policy.cfg.horizon
     for group in zip(*by_task.values()):
@@ -577,7 +592,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
         seed_eps += list(group)
         segs += sum(len(e) // L for e in group)
     build_memory(policy, seed_eps, mem, MemoryBuildConfig(bank=bank, segment_len=L, capacity=cfg.fleet_capacity,
-                                                          delta=exp.delta, robot_id="demos"))
+                                                          delta=choice.delta, robot_id="demos"))
     samples: list[dict] = []
     stop = threading.Event()
     t0 = time.time()  # sample times are relative to this; episode t_end values are absolute
@@ -589,7 +604,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
                             "reliable_fraction": st["reliable_fraction"], "robots": st["robots"],
                             "server_p50_us": st["latency_us"]["p50"]})
 
-    logs = [exp.out / "fleet" / f"robot-{i}.jsonl" for i in range(cfg.fleet_robots)]
+    logs = [exp.work.fleet_log(i) for i in range(cfg.fleet_robots)]
     for p in logs:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.unlink(missing_ok=True)
@@ -597,10 +612,11 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     mon.start()
     procs = []
     for i in range(cfg.fleet_robots):
-        cmd = [sys.executable, "-m", "skillmemo.study.fleet", "--robot-id", f"robot-{i}", "--ckpt", str(exp.ckpt(split, "egts", seed)),
-               "--bank", bank, "--split", split, "--episodes", str(cfg.fleet_episodes), "--seed-offset", str(i * cfg.fleet_episodes),
-               "--lam", str(exp.lam), "--delta", str(exp.delta), "--top-n", str(cfg.top_n), "--deadline", str(cfg.deadline_s),
-               "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
+        # one typed FusionConfig per robot, handed over whole; the robot's own flags go on top of it
+        fusion = exp.fusion(split, seed, bank=bank, robot_id=f"robot-{i}", insert_on_success=True, report_feedback=True)
+        cmd = [sys.executable, "-m", "skillmemo.study.fleet", "--ckpt", str(ckpt), "--split", split,
+               "--episodes", str(cfg.fleet_episodes), "--seed-offset", str(i * cfg.fleet_episodes),
+               "--fusion-json", json.dumps(fusion.to_dict()), "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
         procs.append(subprocess.Popen(cmd))
     for p in procs:
         if p.wait() != 0:
@@ -610,7 +626,7 @@ def run_fleet(exp: Experiment, result: Path) -> None:
     st = mem.stats(bank)
     episodes = []
     for p in logs:
-        episodes += [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
-    episodes.sort(key=lambda e: e["t_end"])
-    _write_json(result, {"bank": bank, "capacity": cfg.fleet_capacity, "robots": cfg.fleet_robots, "final": st,
-                         "t0": t0, "samples": samples, "episodes": episodes, "lam": exp.lam, "delta": exp.delta})
+        episodes += [FleetEpisode.from_json(json.loads(line)) for line in p.read_text().splitlines() if line.strip()]
+    episodes.sort(key=lambda e: e.t_end)
+    return FleetRun(bank=bank, capacity=cfg.fleet_capacity, robots=cfg.fleet_robots, final=st, t0=t0, samples=samples,
+                    episodes=episodes, lam=choice.lam, delta=choice.delta)

@@ -9,7 +9,12 @@ a fleet deployment passes ``--config robot.json5`` (client mode, TLS, user/passw
 Example (memd running on the default endpoint, a trained EGTS checkpoint at egts.pt)::
 
     skillmemo-robot --robot-id robot-1 --ckpt egts.pt --bank fleet \\
-        --split comp1 --episodes 20 --log robot-1.jsonl
+        --split comp1 --episodes 20 --log robot-1.jsonl --lam 0.5 --top-n 4
+
+The memory fusion is one :class:`~skillmemo.policy_client.config.FusionConfig`: every field is a
+flag (``--lam``, ``--delta``, ``--top-n``, ``--deadline-s``, ``--no-insert-on-success`` ...), and
+``--fusion-json`` hands over a whole one (what the study does), with the flags on top.  A robot
+inserts its successful episodes and reports outcomes unless told otherwise.
 """
 
 from __future__ import annotations
@@ -23,40 +28,65 @@ from pathlib import Path
 
 import numpy as np
 
+from .layout import FleetEpisode
+
+
+# A fleet robot grows the shared memory and reports outcomes unless told otherwise.
+ROBOT_FUSION_DEFAULTS = {"insert_on_success": True, "report_feedback": True}
+
 
 def build_parser() -> argparse.ArgumentParser:
+    from skillmemo.policy_client.cli import add_config_flags
+    from skillmemo.policy_client.config import FusionConfig
     from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
 
     ap = argparse.ArgumentParser(prog="skillmemo-robot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--robot-id", required=True)
     ap.add_argument("--ckpt", required=True, help="EGTS policy checkpoint")
-    ap.add_argument("--bank", required=True)
     ap.add_argument("--split", default="comp1", help="run this split's eval tasks, round robin")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed-offset", type=int, default=0, help="first test seed index (give each robot its own)")
-    ap.add_argument("--lam", type=float, default=0.5)
-    ap.add_argument("--delta", type=float, default=None)
-    ap.add_argument("--top-n", type=int, default=4)
-    ap.add_argument("--deadline", type=float, default=0.02, help="per-chunk retrieval deadline, s")
-    ap.add_argument("--no-insert", action="store_true", help="do not insert successful episodes")
     ap.add_argument("--log", required=True, help="JSON lines, one per episode")
+    ap.add_argument("--fusion-json", default=None, metavar="JSON",
+                    help="a whole FusionConfig as a JSON object (FusionConfig.to_dict()); the flags below go on top")
+    add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; --bank and --robot-id are required)")
     add_zenoh_args(ap, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
     return ap
 
 
+def fusion_from_args(args: argparse.Namespace):
+    """The robot's FusionConfig: robot defaults, then --fusion-json, then explicit flags."""
+    from skillmemo.policy_client.cli import config_from_args
+    from skillmemo.policy_client.config import FusionConfig
+
+    base = dict(ROBOT_FUSION_DEFAULTS)
+    if args.fusion_json:
+        given = json.loads(args.fusion_json)
+        if not isinstance(given, dict):
+            raise ValueError(f"--fusion-json must be a JSON object, got {type(given).__name__}")
+        FusionConfig.from_dict({**base, **given})  # validated whole; unknown fields and bad values refused here
+        base.update(given)
+    for name in ("bank", "robot_id"):
+        if getattr(args, name) is None and name not in base:
+            raise ValueError(f"give --{name.replace('_', '-')} (or put it in --fusion-json)")
+    return config_from_args(FusionConfig, args, **base)
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        fusion = fusion_from_args(args)
+    except (ValueError, json.JSONDecodeError) as e:
+        ap.error(str(e))
     import torch
     from tqdm import tqdm
 
     from skillmemo.policy_client.checkpoint import load_checkpoint
-    from skillmemo.policy_client.config import FusionConfig
     from skillmemo.policy_client.runtime import SkillMemoPolicy
     from skillmemo.protocol.client import MemoryClient
     from skillmemo.protocol.session import zenoh_args_from
-
     from skillmemo.sim_bridge.env import TabletopEnv
     from skillmemo.sim_bridge.rollout import run_episode
     from skillmemo.sim_bridge.tasks import get_split, seeds_for
@@ -65,33 +95,31 @@ def main(argv=None) -> int:
     split = get_split(args.split)
     tasks = split.eval_tasks
     seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
-    mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(args.deadline, 0.05))
+    mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(fusion.deadline_s, 0.05))
     policy, _ = load_checkpoint(args.ckpt)
-    robot = SkillMemoPolicy(policy, mem, FusionConfig(
-        bank=args.bank, lam=args.lam, delta=args.delta, top_n=args.top_n, deadline_s=args.deadline,
-        robot_id=args.robot_id, insert_on_success=not args.no_insert, report_feedback=True), owns_memory=True)
+    robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
     env = TabletopEnv()
     log_path = Path(args.log)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with open(log_path, "a") as f:
-            for i in tqdm(range(args.episodes), desc=args.robot_id, unit="ep"):
+            for i in tqdm(range(args.episodes), desc=fusion.robot_id, unit="ep"):
                 task = tasks[i % len(tasks)]
                 env.set_task(task)
                 n_lat = len(robot.latencies_s)
                 before = dict(robot.counters)
-                r = run_episode(env, robot, seeds[i], policy_name=args.robot_id, episode_id=f"{args.robot_id}-{i}")
+                r = run_episode(env, robot, seeds[i], policy_name=fusion.robot_id, episode_id=f"{fusion.robot_id}-{i}")
                 lat = np.asarray(list(robot.latencies_s)[n_lat:], dtype=np.float64) * 1e3
                 end = r.end or {}
-                rec = {
-                    "robot": args.robot_id, "episode": i, "task": task.short, "group": "seen" if split.is_seen(task) else "unseen",
-                    "seed": seeds[i], "success": bool(r.success), "steps": r.steps, "t_end": time.time(),
-                    "inserted": len(end.get("inserted") or []), "feedback": end.get("feedback"),
-                    "status": {k: int(v - before.get(k, 0)) for k, v in robot.counters.items() if v - before.get(k, 0)},
-                    "latency_ms_p50": float(np.median(lat)) if lat.size else None,
-                    "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-                }
-                f.write(json.dumps(rec) + "\n")
+                rec = FleetEpisode(
+                    robot=fusion.robot_id, episode=i, task=task.short, group="seen" if split.is_seen(task) else "unseen",
+                    seed=seeds[i], success=bool(r.success), steps=r.steps, t_end=time.time(),
+                    inserted=len(end.get("inserted") or []), feedback=end.get("feedback"),
+                    status={k: int(v - before.get(k, 0)) for k, v in robot.counters.items() if v - before.get(k, 0)},
+                    latency_ms_p50=float(np.median(lat)) if lat.size else None,
+                    latency_ms_p99=float(np.percentile(lat, 99)) if lat.size else None,
+                )
+                f.write(json.dumps(rec.to_json()) + "\n")
                 f.flush()
     finally:
         robot.close()

@@ -1,7 +1,7 @@
 """The study's report: tables with 95% intervals, plots, and which claims the data supports.
 
-Reads the result files an :class:`~.experiment.Experiment` wrote and produces, in the same
-folder, ``report.md``, ``summary.json`` and PNG figures.  Rates are pooled over training seeds
+Reads the result files an :class:`~.experiment.Experiment` wrote, through the types that wrote
+them (:class:`~.layout.ResultLayout`'s readers), and produces, in the same folder, ``report.md``, ``summary.json`` and PNG figures.  Rates are pooled over training seeds
 (successes / episodes) with a Wilson interval; per-seed rates are listed beside them.  A
 difference between two methods is called *supported* only when their 95% intervals do not
 overlap, or when the 95% interval of the *paired* difference (the same task, layout seed and
@@ -16,6 +16,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from skillmemo.sim_bridge.evaluate import EvalReport
+
+from .layout import METHODS, FleetRun, ResultLayout
 from .stats import paired_difference, wilson_interval
 
 GROUPS = ("seen", "unseen", "all")
@@ -23,16 +26,17 @@ GROUPS = ("seen", "unseen", "all")
 COMPARISONS = (("skillmemo", "egts"), ("skillmemo", "dp"), ("egts", "dp"))
 
 
-def _load(p: Path) -> dict | None:
-    return json.loads(p.read_text()) if p.exists() else None
+def _layout(res: "Path | ResultLayout") -> ResultLayout:
+    return res if isinstance(res, ResultLayout) else ResultLayout(Path(res))
 
 
-def pooled(reports: list[dict], group: str) -> dict:
-    s = sum(r["summary"][group]["successes"] for r in reports if group in r["summary"])
-    n = sum(r["summary"][group]["episodes"] for r in reports if group in r["summary"])
+def pooled(reports: list[EvalReport], group: str) -> dict:
+    sums = [r.group_summary() for r in reports]
+    s = sum(x[group]["successes"] for x in sums if group in x)
+    n = sum(x[group]["episodes"] for x in sums if group in x)
     lo, hi = wilson_interval(s, n) if n else (0.0, 0.0)
     return {"successes": s, "episodes": n, "rate": s / n if n else None, "ci": [lo, hi],
-            "per_seed": [r["summary"][group]["rate"] for r in reports if group in r["summary"]]}
+            "per_seed": [x[group]["rate"] for x in sums if group in x]}
 
 
 def compare(a: dict, b: dict) -> str:
@@ -52,47 +56,48 @@ def _pct(x: dict) -> str:
     return f"{100 * x['rate']:.1f}% [{100 * x['ci'][0]:.0f}, {100 * x['ci'][1]:.0f}] (n={x['episodes']})"
 
 
-def summarise(res: Path, cfg) -> dict:
+def summarise(res: "Path | ResultLayout", cfg) -> dict:
+    lay = _layout(res)
     out: dict[str, Any] = {"splits": {}, "per_task": {}}
     for split in cfg.splits:
         rows: dict[str, dict] = {}
         tasks: dict[str, dict] = {}
-        for method in ("dp", "egts", "skillmemo"):
-            reps = [r for r in (_load(res / "eval" / split / f"{method}-s{s}.json") for s in cfg.seeds) if r]
+        for method in METHODS:
+            reps = [r for r in (lay.load_eval(split, method, s) for s in cfg.seeds) if r]
             if not reps:
                 continue
             rows[method] = {g: pooled(reps, g) for g in GROUPS}
             per: dict[str, list] = {}
             for r in reps:
-                for t in r["tasks"]:
-                    per.setdefault(t["task"], [0, 0, t["group"]])
-                    per[t["task"]][0] += t["successes"]
-                    per[t["task"]][1] += t["episodes"]
+                for t in r.tasks:
+                    per.setdefault(t.task, [0, 0, t.group])
+                    per[t.task][0] += t.successes
+                    per[t.task][1] += t.episodes
             for t, (s, n, g) in per.items():
                 lo, hi = wilson_interval(s, n)
                 tasks.setdefault(t, {"group": g})[method] = {"successes": s, "episodes": n, "rate": s / n, "ci": [lo, hi]}
         out["splits"][split] = rows
         out["per_task"][split] = tasks
-        out.setdefault("paired", {})[split] = _paired(res, split, cfg.seeds)
-        out.setdefault("memory_use", {})[split] = _memory_use(res, split, cfg.seeds)
+        out.setdefault("paired", {})[split] = _paired(lay, split, cfg.seeds)
+        out.setdefault("memory_use", {})[split] = _memory_use(lay, split, cfg.seeds)
     out["diagnostics"] = {}
     for split in cfg.splits:
-        ds = [d for d in (_load(res / "diagnostics" / f"{split}-s{sd}.json") for sd in cfg.seeds) if d]
+        ds = [d for d in (lay.load_diagnostics(split, sd) for sd in cfg.seeds) if d]
         if ds:
             flat = [_diag_metrics(d) for d in ds]
             out["diagnostics"][split] = {"seeds": [d["seed"] for d in ds], **{k: _mean([f[k] for f in flat]) for k in flat[0]}}
-    choice = _load(res / "sweep" / "choice.json")
-    out["fusion_choice"] = choice
+    choice = lay.load_fusion_choice()
+    out["fusion_choice"] = choice.to_json() if choice else None
     abl = {}
     for n in cfg.expert_counts:
-        reps = [r for r in (_load(res / "ablation_experts" / f"N{n}-s{s}.json") for s in cfg.seeds) if r]
-        lat = _load(res / "ablation_experts" / f"N{n}-latency.json")
+        reps = [r for r in (lay.load_ablation(n, s) for s in cfg.seeds) if r]
+        lat = lay.load_latency(n)
         if reps:
-            abl[str(n)] = {**{g: pooled(reps, g) for g in GROUPS}, "chunk_p50_ms": lat["chunk_p50_ms"] if lat else None}
+            abl[str(n)] = {**{g: pooled(reps, g) for g in GROUPS}, "chunk_p50_ms": lat.chunk_p50_ms if lat else None}
     out["ablation_experts"] = abl
-    out["fleet"] = _fleet_summary(_load(res / "fleet" / "fleet.json"))
-    cfgj = _load(res / "config.json")
-    out["wall_seconds"] = cfgj["wall_seconds"] if cfgj else None
+    out["fleet"] = _fleet_summary(lay.load_fleet())
+    run = lay.load_run()
+    out["wall_seconds"] = run.wall_seconds if run else None
     out["claims"] = _claims(out)
     return out
 
@@ -112,25 +117,24 @@ def _diag_metrics(d: dict) -> dict:
             **{k: mem.get(k) for k in ("d_memory", "weight_l1_memory", "reliable_fraction")}}
 
 
-def _outcomes(rep: dict, group: str) -> dict[tuple, bool]:
-    """(task, layout seed) -> success, for the tasks of ``group`` in one evaluation file."""
+def _outcomes(rep: EvalReport, group: str) -> dict[tuple, bool]:
+    """(task, layout seed) -> success, for the tasks of ``group`` in one evaluation."""
     out = {}
-    for t in rep["tasks"]:
-        if group != "all" and t["group"] != group:
+    for t in rep.tasks:
+        if group != "all" and t.group != group:
             continue
-        failed = set(t["failed_seeds"])
-        out.update({(t["task"], sd): sd not in failed for sd in t["seeds"]})
+        out.update({(t.task, sd): ok for sd, ok in t.outcomes().items()})
     return out
 
 
-def _paired(res: Path, split: str, seeds) -> dict:
+def _paired(lay: ResultLayout, split: str, seeds) -> dict:
     """Matched-episode differences for each comparison and group, pooled and per training seed."""
     out: dict[str, dict] = {}
     for a, b in COMPARISONS:
         for g in GROUPS:
             pairs, per_seed = [], []
             for sd in seeds:
-                ra, rb = _load(res / "eval" / split / f"{a}-s{sd}.json"), _load(res / "eval" / split / f"{b}-s{sd}.json")
+                ra, rb = lay.load_eval(split, a, sd), lay.load_eval(split, b, sd)
                 if not ra or not rb:
                     continue
                 oa, ob = _outcomes(ra, g), _outcomes(rb, g)
@@ -144,14 +148,14 @@ def _paired(res: Path, split: str, seeds) -> dict:
     return out
 
 
-def _memory_use(res: Path, split: str, seeds) -> dict:
+def _memory_use(lay: ResultLayout, split: str, seeds) -> dict:
     """What the memory did during the test episodes: status of every chunk's retrieval, by group."""
     out: dict[str, dict] = {}
     for method in ("egts", "skillmemo"):
-        tasks = [t for sd in seeds for t in (_load(res / "eval" / split / f"{method}-s{sd}.json") or {}).get("tasks", [])
-                 if t.get("memory")]
+        reps = [r for r in (lay.load_eval(split, method, sd) for sd in seeds) if r]
+        tasks = [t for r in reps for t in r.tasks if t.memory]
         for g in GROUPS:
-            mems = [t["memory"] for t in tasks if g == "all" or t["group"] == g]
+            mems = [t.memory for t in tasks if g == "all" or t.group == g]
             chunks = sum(m["chunks"] for m in mems)
             used = sum(m["used_fraction"] * m["chunks"] for m in mems)
             sim_w = sum(m["mean_similarity"] * m["chunks"] for m in mems if m.get("mean_similarity") is not None)
@@ -165,22 +169,22 @@ def _memory_use(res: Path, split: str, seeds) -> dict:
 
 
 def _status_sum(records) -> dict[str, int]:
-    """Sum the per-record ``status`` count dicts."""
+    """Sum the per-record ``status`` count dicts (memory-use dicts or fleet episodes)."""
     total: Counter = Counter()
     for r in records:
-        total.update(r["status"])
+        total.update(r["status"] if isinstance(r, dict) else r.status)
     return dict(total)
 
 
-def _fleet_summary(f: dict | None) -> dict | None:
+def _fleet_summary(f: FleetRun | None) -> dict | None:
     if not f:
         return None
-    eps = f["episodes"]
+    eps = f.episodes
     n = len(eps)
     half = n // 2
-    first = [e["success"] for e in eps[:half]]
-    second = [e["success"] for e in eps[half:]]
-    lat = [e["latency_ms_p50"] for e in eps if e["latency_ms_p50"] is not None]
+    first = [e.success for e in eps[:half]]
+    second = [e.success for e in eps[half:]]
+    lat = [e.latency_ms_p50 for e in eps if e.latency_ms_p50 is not None]
     status = _status_sum(eps)
 
     def rate(xs):
@@ -189,24 +193,24 @@ def _fleet_summary(f: dict | None) -> dict | None:
         return {"successes": s, "episodes": m, "rate": s / m if m else None, "ci": [lo, hi]}
 
     windows = []
-    t0 = f.get("t0")  # absolute start of the monitor's sample clock (absent in older results)
+    t0 = f.t0  # absolute start of the monitor's sample clock (None in older results)
     k = max(1, -(-n // 4))
     for i in range(0, n, k):
         w = eps[i:i + k]
         st = _status_sum(w)
         answered = st.get("ok", 0) + st.get("unreliable", 0)
-        smp = [x for x in f["samples"] if x["t"] <= w[-1]["t_end"] - t0] if t0 is not None else []
+        smp = [x for x in f.samples if x["t"] <= w[-1].t_end - t0] if t0 is not None else []
         last = smp[-1] if smp else None
-        wl = sorted(e["latency_ms_p50"] for e in w if e["latency_ms_p50"] is not None)
-        windows.append({"episodes": [i, i + len(w)], "success": rate([e["success"] for e in w]),
-                        "inserted": sum(e["inserted"] for e in w), "entries": last["entries"] if last else None,
+        wl = sorted(e.latency_ms_p50 for e in w if e.latency_ms_p50 is not None)
+        windows.append({"episodes": [i, i + len(w)], "success": rate([e.success for e in w]),
+                        "inserted": sum(e.inserted for e in w), "entries": last["entries"] if last else None,
                         "prunes": last["prunes"] if last else None,
                         "reliable_fraction": st.get("ok", 0) / answered if answered else None,
                         "late": st.get("late", 0), "chunks": sum(st.values()),
                         "robot_latency_ms_p50": wl[len(wl) // 2] if wl else None})
-    return {"episodes": n, "robots": f["robots"], "capacity": f["capacity"], "final_entries": f["final"]["entries"], "windows": windows,
-            "prunes": f["final"]["prunes"], "inserted": sum(e["inserted"] for e in eps),
-            "reliable_fraction": f["final"]["reliable_fraction"], "first_half": rate(first), "second_half": rate(second),
+    return {"episodes": n, "robots": f.robots, "capacity": f.capacity, "final_entries": f.final["entries"], "windows": windows,
+            "prunes": f.final["prunes"], "inserted": sum(e.inserted for e in eps),
+            "reliable_fraction": f.final["reliable_fraction"], "first_half": rate(first), "second_half": rate(second),
             "status_counts": status, "robot_latency_ms_p50_median": float(sorted(lat)[len(lat) // 2]) if lat else None}
 
 
@@ -247,13 +251,14 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plots(res: Path, s: dict) -> list[Path]:
+def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
+    lay = _layout(res)
     made = []
     # success bars
     splits = [sp for sp, rows in s["splits"].items() if rows]
@@ -275,7 +280,7 @@ def plots(res: Path, s: dict) -> list[Path]:
             ax.set_ylabel("success rate (%)")
         axes[0][0].legend(loc="lower left", fontsize=8)
         fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals", fontsize=10)
-        made.append(_save(fig, res / "success_rates.png"))
+        made.append(_save(fig, lay.figure("success_rates")))
     # paired differences: a forest plot, one row per split / group / comparison
     # (a split with seen/unseen groups shows those; one without, e.g. single, shows "all")
     rows = []
@@ -292,9 +297,9 @@ def plots(res: Path, s: dict) -> list[Path]:
         ax.axvline(0, c="k", lw=0.8)
         ax.set_yticks(y, [r[0] for r in rows], fontsize=7)
         ax.set_xlabel("success-rate difference A - B (points), paired 95% interval")
-        made.append(_save(fig, res / "paired_differences.png"))
+        made.append(_save(fig, lay.figure("paired_differences")))
     # gate trace
-    tr = _load(res / "gates" / "trace.json")
+    tr = lay.load_gate_trace()
     if tr:
         methods = [m for m in ("egts", "skillmemo") if m in tr]
         fig, axes = plt.subplots(len(methods), 1, figsize=(8, 2.4 * len(methods)), squeeze=False, sharex=True)
@@ -310,7 +315,7 @@ def plots(res: Path, s: dict) -> list[Path]:
             ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'})", fontsize=9)
         axes[-1, 0].set_xlabel("control step")
         axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
-        made.append(_save(fig, res / "gate_weights.png"))
+        made.append(_save(fig, lay.figure("gate_weights")))
     # expert ablation
     abl = s.get("ablation_experts") or {}
     if abl:
@@ -325,15 +330,15 @@ def plots(res: Path, s: dict) -> list[Path]:
         ax2 = ax.twinx()
         ax2.plot([int(n) for n in ns], [abl[n]["chunk_p50_ms"] or 0 for n in ns], "s--", color="#dd8452")
         ax2.set_ylabel("chunk inference p50 (ms)", color="#dd8452")
-        made.append(_save(fig, res / "ablation_experts.png"))
+        made.append(_save(fig, lay.figure("ablation_experts")))
     # fleet
-    f = _load(res / "fleet" / "fleet.json")
-    if f and f["samples"]:
-        sm = f["samples"]
+    f = lay.load_fleet()
+    if f and f.samples:
+        sm = f.samples
         t = [x["t"] for x in sm]
         fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
         axes[0, 0].plot(t, [x["entries"] for x in sm])
-        axes[0, 0].axhline(f["capacity"], ls=":", c="k")
+        axes[0, 0].axhline(f.capacity, ls=":", c="k")
         axes[0, 0].set_title("bank size (entries)")
         for reason in ("age", "unused", "failure", "keep"):
             axes[0, 1].plot(t, [x["prunes"][reason] for x in sm], label=reason)
@@ -341,19 +346,19 @@ def plots(res: Path, s: dict) -> list[Path]:
         axes[0, 1].legend(fontsize=7)
         axes[1, 0].plot(t, [x["reliable_fraction"] or 0 for x in sm])
         axes[1, 0].set_title("reliable fraction of retrievals")
-        eps = f["episodes"]
-        t0 = eps[0]["t_end"] if eps else 0
+        eps = f.episodes
+        t0 = eps[0].t_end if eps else 0
         k = max(1, len(eps) // 10)
-        succ = np.convolve([float(e["success"]) for e in eps], np.ones(k) / k, mode="valid") if eps else []
-        axes[1, 1].plot([e["t_end"] - t0 for e in eps][k - 1:], 100 * np.asarray(succ), label=f"success (rolling {k})")
-        lat = [e["latency_ms_p50"] for e in eps]
+        succ = np.convolve([float(e.success) for e in eps], np.ones(k) / k, mode="valid") if eps else []
+        axes[1, 1].plot([e.t_end - t0 for e in eps][k - 1:], 100 * np.asarray(succ), label=f"success (rolling {k})")
+        lat = [e.latency_ms_p50 for e in eps]
         ax2 = axes[1, 1].twinx()
-        ax2.plot([e["t_end"] - t0 for e in eps], [x if x is not None else np.nan for x in lat], ".", color="#dd8452", ms=3)
+        ax2.plot([e.t_end - t0 for e in eps], [x if x is not None else np.nan for x in lat], ".", color="#dd8452", ms=3)
         ax2.set_ylabel("robot retrieval p50 (ms)", color="#dd8452")
         axes[1, 1].set_title("fleet success rate (%)")
         for ax in axes.flat:
             ax.set_xlabel("s")
-        made.append(_save(fig, res / "fleet.png"))
+        made.append(_save(fig, lay.figure("fleet")))
     return made
 
 
@@ -463,10 +468,10 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
     return "\n".join(L) + "\n"
 
 
-def write_report(res: Path, cfg) -> Path:
-    s = summarise(res, cfg)
-    figs = plots(res, s)
-    (res / "summary.json").write_text(json.dumps(s, indent=2))
-    p = res / "report.md"
-    p.write_text(to_markdown(s, cfg, figs))
-    return p
+def write_report(res: "Path | ResultLayout", cfg) -> Path:
+    lay = _layout(res)
+    s = summarise(lay, cfg)
+    figs = plots(lay, s)
+    lay.summary.write_text(json.dumps(s, indent=2))
+    lay.report.write_text(to_markdown(s, cfg, figs))
+    return lay.report
