@@ -1,4 +1,4 @@
-"""Command line of the policy side: ``python -m skillmemo.policy_client <command>``.
+"""Command line of the policy side: ``skillmemo-policy <command>`` (or ``python -m skillmemo.policy_client``).
 
 Commands::
 
@@ -10,54 +10,28 @@ Flags are generated from the config dataclasses (``--n-experts 5``, ``--no-task-
 ``--task-vocab 6,4``) with their help texts, so the CLI and the configs never drift apart.
 ``train`` takes obs/action sizes, the task vocabulary and the task names from the demonstrations
 unless given.
+
+Example (recorded demos in demos/, memd on the default endpoint)::
+
+    skillmemo-policy train --demos demos --out run/policy.pt --steps 2000 --n-experts 5
+    skillmemo-policy build-memory --ckpt run/policy.pt --demos demos --connect tcp/127.0.0.1:7447 --bank skills
+    skillmemo-policy info --ckpt run/policy.pt
+
+Exit status: 0 on success, 1 when the memory refused a request, 2 on bad usage or a bad value
+(a flag, a config field, a missing file), 3 when no memory server answered.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys
-from typing import Any
 
+from skillmemo.protocol.config import add_config_flags, config_from_args
 from skillmemo.protocol.session import add_zenoh_args
 
 from .config import MemoryBuildConfig, ModelConfig, TrainConfig
-
-
-def _parse_tuple(s: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in s.split(",") if x.strip())
-
-
-def _parse_nullable_float(s: str) -> float | None:
-    return None if s.lower() in ("none", "null", "") else float(s)
-
-
-def add_config_flags(ap: argparse.ArgumentParser, cls: type, title: str) -> None:
-    """One flag per dataclass field, default None (= keep the dataclass default)."""
-    g = ap.add_argument_group(title)
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        helptext = f"{f.metadata.get('help', '')} (default {default!r})".replace("%", "%%")
-        if isinstance(default, bool):
-            g.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=helptext)
-        elif isinstance(default, tuple):
-            g.add_argument(flag, dest=f.name, type=_parse_tuple, default=None, help=helptext, metavar="A,B")
-        elif f.metadata.get("nullable"):
-            g.add_argument(flag, dest=f.name, type=_parse_nullable_float, default=None, help=helptext)
-        else:
-            typ = float if (isinstance(default, float) or f.metadata.get("float")) else type(default)
-            choices = f.metadata.get("choices")
-            g.add_argument(flag, dest=f.name, type=typ, default=None, choices=choices, help=helptext)
-
-
-def config_from_args(cls: type, args: argparse.Namespace, **overrides: Any):
-    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
-    for k, v in overrides.items():
-        kw.setdefault(k, v)
-    return cls(**kw)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -118,7 +92,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.policy_client", description="SkillMemo policy side")
+    ap = argparse.ArgumentParser(prog="skillmemo-policy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -152,8 +126,14 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.fn(args)
-    except (ValueError, MemoryRejected, MemoryUnavailable) as e:  # bad config/input, refused or absent memory
-        print(f"error: {e}", file=sys.stderr)
+    except MemoryRejected as e:  # the memory refused the request
+        print(f"skillmemo-policy: refused: {e}", file=sys.stderr)
+        return 1
+    except MemoryUnavailable as e:
+        print(f"skillmemo-policy: {e} (is skillmemo-memd running and reachable?)", file=sys.stderr)
+        return 3
+    except (ValueError, FileNotFoundError) as e:  # a bad flag value, config field or path
+        print(f"skillmemo-policy: error: {e}", file=sys.stderr)
         return 2
 
 

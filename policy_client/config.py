@@ -5,117 +5,33 @@
 * :class:`MemoryBuildConfig` — building a skill bank from demonstrations.
 * :class:`FusionConfig` — the runtime policy: memory fusion, deadline, lifelong use.
 
-Every field has a default and a help text (``field(metadata={"help": ...})``); bounds live in the
-same metadata (``min``, ``max``, ``choices``) and are checked in ``__post_init__`` by
-:func:`validate`, whose errors name the class, the field and the offending value.
-:func:`describe` prints the help of a config class (for CLIs and notebooks).
+Every field has a default, a help text and its bounds (``opt(default, help, min=, max=, choices=)``,
+from :mod:`skillmemo.protocol.config`, the one config style of the project); they are checked in
+``__post_init__`` by :func:`validate`, whose errors name the class, the field and the offending
+value.  :func:`describe` prints the help of a config class (for CLIs and notebooks).
 """
 
 from __future__ import annotations
 
-import math
-import re
-from dataclasses import MISSING, asdict, dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+from skillmemo.protocol import defaults, limits
+from skillmemo.protocol.config import Config, describe, opt, validate
 
-
-def opt(default: Any, help: str, **bounds: Any) -> Any:
-    """A dataclass field with a default, a help text and optional bounds (min, max, choices, name)."""
-    meta = {"help": help, **bounds}
-    if isinstance(default, (list, dict, set)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def validate(obj: Any) -> None:
-    """Check every field of a config dataclass against the bounds in its metadata.
-
-    Raises ``ValueError("<Class>.<field>=<value> ...")``.
-    """
-    cls = type(obj).__name__
-    for f in fields(obj):
-        v = getattr(obj, f.name)
-        m = f.metadata
-        where = f"{cls}.{f.name}={v!r}"
-        if v is None:
-            if m.get("nullable"):
-                continue
-            raise ValueError(f"{where} must not be None")
-        if "choices" in m:
-            if v not in m["choices"]:
-                raise ValueError(f"{where} must be one of {list(m['choices'])}")
-            continue
-        if m.get("name"):
-            if not isinstance(v, str) or not _NAME_RE.match(v):
-                raise ValueError(f"{where} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}")
-            continue
-        if m.get("tuple_of_int"):
-            if not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v):
-                raise ValueError(f"{where} must be a tuple of integers >= 1")
-            continue
-        default = f.default
-        if m.get("float"):
-            default = 0.0  # a float field, possibly nullable: check it as a number
-        if isinstance(default, bool):
-            if not isinstance(v, bool):
-                raise ValueError(f"{where} must be a bool")
-            continue
-        if isinstance(default, int) and not isinstance(default, float):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ValueError(f"{where} must be an integer")
-        elif isinstance(default, (int, float)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"{where} must be a finite number")
-        elif isinstance(default, str):
-            if not isinstance(v, str):
-                raise ValueError(f"{where} must be a string")
-        if "min" in m and v < m["min"]:
-            raise ValueError(f"{where} must be >= {m['min']}")
-        if "max" in m and v > m["max"]:
-            raise ValueError(f"{where} must be <= {m['max']}")
-        if "gt" in m and not v > m["gt"]:
-            raise ValueError(f"{where} must be > {m['gt']}")
-
-
-def describe(cls: type) -> str:
-    """One line per field: name, default and help."""
-    lines = [cls.__name__]
-    for f in fields(cls):
-        default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
-        lines.append(f"  {f.name} = {default!r}: {f.metadata.get('help', '')}")
-    return "\n".join(lines)
-
-
-class _Config:
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict):
-        names = {f.name for f in fields(cls)}
-        extra = set(d) - names
-        if extra:
-            raise ValueError(f"{cls.__name__}: unknown fields {sorted(extra)}")
-        kw = dict(d)
-        for f in fields(cls):
-            if f.metadata.get("tuple_of_int") and isinstance(kw.get(f.name), list):
-                kw[f.name] = tuple(kw[f.name])
-        return cls(**kw)
+__all__ = ["ModelConfig", "TrainConfig", "MemoryBuildConfig", "FusionConfig", "describe", "validate"]
 
 
 @dataclass
-class ModelConfig(_Config):
+class ModelConfig(Config):
     """Architecture of the EGTS diffusion policy (stored in checkpoints)."""
 
     obs_dim: int = opt(70, "observation vector size D_obs (default: sim_bridge tabletop state)", min=1)
     action_dim: int = opt(5, "action vector size D_act (default: sim_bridge dx, dy, dz, dyaw, grip)", min=1)
-    task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", tuple_of_int=True)
+    task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", min=1, min_len=1)
     obs_steps: int = opt(2, "To: observations the policy conditions on", min=1, max=64)
     horizon: int = opt(16, "H: actions predicted per chunk", min=1, max=256)
     action_steps: int = opt(8, "Ta: actions executed per chunk before replanning", min=1)
-    latent_dim: int = opt(256, "d: size of the observation latent h_t, which is the memory key space", min=1, max=8192)
+    latent_dim: int = opt(256, "d: size of the observation latent h_t, which is the memory key space", min=1, max=limits.MAX_KEY_DIM)
     encoder_hidden: int = opt(256, "hidden width of the observation encoder MLP", min=1)
     encoder_layers: int = opt(2, "hidden layers of the observation encoder MLP", min=1, max=16)
     task_embed_dim: int = opt(32, "embedding size per task-token slot", min=1)
@@ -124,7 +40,7 @@ class ModelConfig(_Config):
     n_blocks: int = opt(3, "residual FiLM conv blocks in the denoiser", min=1, max=32)
     kernel_size: int = opt(5, "temporal conv kernel size (odd)", min=1)
     moe_after_block: int = opt(1, "index of the denoiser block after which the MoE layer sits", min=0)
-    n_experts: int = opt(5, "N experts; 1 = plain Diffusion Policy baseline (dense FFN, gate == 1)", min=1, max=256)
+    n_experts: int = opt(5, "N experts; 1 = plain Diffusion Policy baseline (dense FFN, gate == 1)", min=1, max=limits.MAX_EXPERTS)
     top_k: int = opt(2, "experts mixed per step (top-k routing, renormalised after fusion)", min=1)
     expert_hidden: int = opt(256, "hidden width of each expert FFN", min=1)
     router_hidden: int = opt(128, "hidden width of the gating network", min=1)
@@ -135,8 +51,6 @@ class ModelConfig(_Config):
     prediction: str = opt("sample", "what the denoiser predicts: the clean chunk ('sample': fits ~3x faster on CPU budgets) or the noise ('epsilon', as the Diffusion Policy paper)", choices=("epsilon", "sample"))
 
     def __post_init__(self):
-        if isinstance(self.task_vocab, list):
-            self.task_vocab = tuple(self.task_vocab)
         validate(self)
         if self.action_steps > self.horizon:
             raise ValueError(f"ModelConfig.action_steps={self.action_steps} must be <= horizon={self.horizon}")
@@ -148,12 +62,10 @@ class ModelConfig(_Config):
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
         if self.ddim_steps > self.diffusion_steps:
             raise ValueError(f"ModelConfig.ddim_steps={self.ddim_steps} must be <= diffusion_steps={self.diffusion_steps}")
-        if len(self.task_vocab) < 1:
-            raise ValueError(f"ModelConfig.task_vocab={self.task_vocab!r} needs at least one slot")
 
 
 @dataclass
-class TrainConfig(_Config):
+class TrainConfig(Config):
     """One training run."""
 
     seed: int = opt(0, "seed of weights, batches and diffusion noise (CPU runs are bit-reproducible)", min=0)
@@ -172,38 +84,34 @@ class TrainConfig(_Config):
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)
 
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass
-class MemoryBuildConfig(_Config):
+class MemoryBuildConfig(Config):
     """Building a skill bank from demonstrations (or from executed episodes)."""
 
-    bank: str = opt("skills", "bank name", name=True)
-    segment_len: int = opt(16, "L: steps per skill segment", min=1, max=1024)
+    bank: str = opt("skills", "bank name", kind="name")
+    segment_len: int = opt(16, "L: steps per skill segment", min=1, max=limits.MAX_SEGMENT_LEN)
     stride: int = opt(0, "steps between segment starts (0 = L: non-overlapping segments)", min=0)
-    capacity: int = opt(1000, "M_max when the bank is created here", min=1)
-    delta: float = opt(0.5, "bank's default reliability threshold when created here", min=-1.0, max=1.0, float=True)
+    capacity: int = opt(defaults.CAPACITY, "M_max when the bank is created here", min=1)
+    delta: float = opt(defaults.DELTA, "bank's default reliability threshold when created here", kind="float", min=-1.0, max=1.0)
     robot_id: str = opt("demo", "provenance robot id")
     only_successful: bool = opt(True, "skip episodes whose success flag is false")
-    insert_batch: int = opt(512, "entries per insert call", min=1, max=50_000)
+    insert_batch: int = opt(512, "entries per insert call", min=1, max=limits.MAX_INSERT_BATCH)
     batch_size: int = opt(1024, "steps per encoder forward pass", min=1)
 
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass
-class FusionConfig(_Config):
+class FusionConfig(Config):
     """The runtime policy: memory-fused gating, its deadline, and lifelong use."""
 
     use_memory: bool = opt(True, "query the memory at each chunk start (False = policy-only gating)")
-    bank: str = opt("skills", "bank to query and grow", name=True)
-    lam: float = opt(0.5, "lambda in g' = lambda*g + (1-lambda)*mean_n v_n[t'] (1 = ignore memory)", min=0.0, max=1.0, float=True)
-    delta: float = opt(None, "reliability threshold override (None = the bank's delta)", min=-1.0, max=1.0, nullable=True, float=True)
-    top_n: int = opt(4, "entries retrieved per query", min=1, max=256)
-    deadline_s: float = opt(0.010, "hard deadline of a retrieval; later answers are dropped (0 = call inline, no deadline)", min=0.0)
+    bank: str = opt("skills", "bank to query and grow", kind="name")
+    lam: float = opt(defaults.LAM, "lambda in g' = lambda*g + (1-lambda)*mean_n v_n[t'] (1 = ignore memory)", kind="float", min=0.0, max=1.0)
+    delta: float = opt(None, "reliability threshold override (None = the bank's delta)", kind="float", min=-1.0, max=1.0)
+    top_n: int = opt(defaults.TOP_N, "entries retrieved per query", min=1, max=limits.MAX_TOP_N)
+    deadline_s: float = opt(defaults.DEADLINE_S, "hard deadline of a retrieval; later answers are dropped (0 = call inline, no deadline)", min=0.0)
     align: str = opt("resample", "chunk step j -> segment step t': 'resample' (stretch L to H) or 'index' (t'=min(j, L-1))", choices=("resample", "index"))
     action_steps: int = opt(0, "Ta override: actions executed per chunk (0 = the model's)", min=0)
     ddim_steps: int = opt(0, "DDIM steps override (0 = the model's)", min=0)
@@ -213,6 +121,3 @@ class FusionConfig(_Config):
     report_feedback: bool = opt(True, "after an episode, report its outcome against the entries used")
     segment_len: int = opt(0, "L for lifelong inserts (0 = the bank's)", min=0)
     log_every_s: float = opt(5.0, "minimum seconds between repeated memory-fallback log lines", min=0.0)
-
-    def __post_init__(self):
-        validate(self)

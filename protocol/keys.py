@@ -2,7 +2,7 @@
 
 Server, client and CLI all import this module; nothing else spells a key.
 
-Layout (``<bank>`` matches ``[A-Za-z0-9_.-]{1,64}``)::
+Layout (``<bank>`` matches :data:`NAME_PATTERN`, ``[A-Za-z0-9][A-Za-z0-9_.-]{0,63}``)::
 
     skillmemo/v1/_admin/banks            GET  list banks          PUT-like: create bank
     skillmemo/v1/_admin/create           GET  create a bank
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import re
 
+from . import limits
 from .errors import ErrorCode, reject
 
 PROTOCOL_VERSION = 1
@@ -32,16 +33,20 @@ ALIVE = "_alive"
 BANK_OPS = ("insert", "retrieve", "feedback", "prune", "delete", "stats", "entries", "entry")
 ADMIN_OPS = ("create", "banks", "stats")
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+# bank names, feature-space ids and the name fields of configs: 1 to MAX_NAME_LEN characters
+NAME_PATTERN = f"[A-Za-z0-9][A-Za-z0-9_.-]{{0,{limits.MAX_NAME_LEN - 1}}}"
+_NAME_RE = re.compile(NAME_PATTERN)
+
+
+def is_name(name) -> bool:
+    """Whether ``name`` is a string matching :data:`NAME_PATTERN` in full (no trailing newline)."""
+    return isinstance(name, str) and _NAME_RE.fullmatch(name) is not None
 
 
 def check_name(name: str, what: str = "bank") -> str:
     """Validate a bank name (also used for feature-space ids); raise MemoryRejected if bad."""
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise reject(
-            ErrorCode.BAD_REQUEST,
-            f"{what} name {name!r} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}",
-        )
+    if not is_name(name):
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} name {name!r} must match {NAME_PATTERN}")
     return name
 
 
@@ -55,13 +60,6 @@ def admin_key(op: str) -> str:
     if op not in ADMIN_OPS:
         raise ValueError(f"unknown admin op {op!r}")
     return f"{PREFIX}/{ADMIN}/{op}"
-
-
-def bank_wildcard(op: str) -> str:
-    """The key expression a server declares a queryable on for one op across all banks."""
-    if op not in BANK_OPS:
-        raise ValueError(f"unknown bank op {op!r}")
-    return f"{PREFIX}/*/{op}"
 
 
 def parse_bank_key(key: str) -> tuple[str, str]:
