@@ -11,8 +11,21 @@ Search keeps the keys L2-normalised in one contiguous ``(M, d)`` float32 array, 
 similarities of a batch of queries are one matrix product ``Q_unit @ K_unit.T`` followed by a
 partial sort.  Rows are dense: a delete moves the last row into the hole.
 
-Thread safety: every public method takes the bank's lock.  Persistence is not done here; the
-bank returns what changed (:class:`WriteOp`) and the caller makes it durable.
+Thread safety: the bank has one lock, ``bank.lock``, and almost every method expects its caller
+to hold it, so that a caller can make several steps one atomic change (plan an insert and hand
+its :class:`WriteOp` to the store, for example):
+
+* take the lock themselves (call them without it): :meth:`Bank.load_arrays`,
+  :meth:`Bank.record_latency`;
+* need no lock (they read only the immutable schema): :meth:`Bank.validate_insert`,
+  :meth:`Bank.validate_queries`;
+* caller holds ``bank.lock``: :meth:`Bank.plan_insert`, :meth:`Bank.plan_prune`,
+  :meth:`Bank.apply_prune`, :meth:`Bank.apply_delete`, :meth:`Bank.retrieve`,
+  :meth:`Bank.feedback`, :meth:`Bank.info`, :meth:`Bank.list_ids`, :meth:`Bank.stats`,
+  :meth:`Bank.take_dirty`.
+
+Persistence is not done here; the bank returns what changed (:class:`WriteOp`) and the caller
+makes it durable.
 
 Utility (what capacity pruning removes first, lowest first)::
 
@@ -30,7 +43,6 @@ than it was used, else ``unused`` if it was never used, else ``age``.
 
 from __future__ import annotations
 
-import math
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,7 +50,8 @@ from typing import Sequence
 
 import numpy as np
 
-from skillmemo.protocol import limits
+from skillmemo.protocol import defaults, limits
+from skillmemo.protocol.config import is_int, is_number
 from skillmemo.protocol.errors import ErrorCode, reject
 from skillmemo.protocol.schema import (
     BankSchema,
@@ -92,8 +105,8 @@ class WriteOp:
 
 
 class Bank:
-    def __init__(self, schema: BankSchema, half_life_s: float = 7 * 86400.0, next_id: int = 1):
-        if not (half_life_s > 0 and math.isfinite(half_life_s)):
+    def __init__(self, schema: BankSchema, half_life_s: float = defaults.HALF_LIFE_S, next_id: int = 1):
+        if not (is_number(half_life_s) and half_life_s > 0):
             raise ValueError(f"half_life_s={half_life_s!r} must be a positive number")
         self.schema = schema
         self.half_life_s = float(half_life_s)
@@ -180,7 +193,7 @@ class Bank:
         self._dirty.discard(entry_id)
 
     def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode):
-        """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays."""
+        """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays. Takes the lock."""
         with self.lock:
             self._reserve(self.n + len(ids))
             self._append_arrays(ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode)
@@ -197,7 +210,7 @@ class Bank:
             )
 
     def validate_insert(self, keys, values, provenance, feature_space: str):
-        """Check an insert against the schema; returns (keys (B,d), values (B,L,N), [Provenance])."""
+        """Check an insert against the schema; returns (keys (B,d), values (B,L,N), [Provenance]). No lock needed."""
         sc = self.schema
         self._check_space(feature_space)
         k = _as_float_array(keys, "keys")
@@ -240,6 +253,7 @@ class Bank:
         return k, v, provs
 
     def validate_queries(self, queries, top_n, feature_space: str, delta):
+        """Check a retrieval; returns (unit queries (Q, d), top_n, delta). No lock needed."""
         self._check_space(feature_space)
         q = _as_float_array(queries, "queries")
         if q.ndim == 1:
@@ -258,12 +272,12 @@ class Bank:
         norms = np.linalg.norm(q, axis=1)
         if (norms <= 1e-12).any() or not np.isfinite(norms).all():
             raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
-        if isinstance(top_n, bool) or not isinstance(top_n, (int, np.integer)) or not 1 <= top_n <= limits.MAX_TOP_N:
-            raise reject(ErrorCode.BAD_REQUEST if not isinstance(top_n, (int, np.integer)) or top_n < 1 else ErrorCode.TOO_LARGE,
+        if not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
+            raise reject(ErrorCode.BAD_REQUEST if not is_int(top_n) or top_n < 1 else ErrorCode.TOO_LARGE,
                          f"top_n={top_n!r} must be an integer in [1, {limits.MAX_TOP_N}]")
         if delta is None:
             delta = self.schema.delta
-        elif isinstance(delta, bool) or not isinstance(delta, (int, float)) or not math.isfinite(delta) or not -1 <= delta <= 1:
+        elif not is_number(delta) or not -1 <= delta <= 1:
             raise reject(ErrorCode.BAD_REQUEST, f"delta={delta!r} must be a finite number in [-1, 1]")
         return (q / norms[:, None]).astype(np.float32, copy=False), int(top_n), float(delta)
 
@@ -411,6 +425,7 @@ class Bank:
         return out
 
     def feedback(self, ids: Sequence[int], success: bool) -> int:
+        """Count an episode outcome against entries (unknown ids are skipped); returns how many. Lock held."""
         found = 0
         for eid in dict.fromkeys(int(i) for i in ids):
             s = self._slot.get(eid)
@@ -427,9 +442,12 @@ class Bank:
         return found
 
     def record_latency(self, seconds: float) -> None:
-        self._latency.append(seconds)
+        """Remember one retrieval latency for p50 / p99. Takes the lock (``stats`` reads the window)."""
+        with self.lock:
+            self._latency.append(seconds)
 
     def info(self, eid: int, with_arrays: bool) -> EntryInfo:
+        """One entry's metadata and usage, optionally with copies of its arrays. Lock held."""
         s = self._slot.get(int(eid))
         if s is None:
             raise reject(ErrorCode.NOT_FOUND, f"bank {self.schema.name!r} has no entry {eid}")
@@ -446,10 +464,12 @@ class Bank:
         )
 
     def list_ids(self, offset: int, limit: int) -> list[int]:
+        """A page of entry ids in ascending order. Lock held."""
         ids = np.sort(self._ids[: self.n])
         return ids[offset : offset + limit].tolist()
 
     def stats(self) -> dict:
+        """Counters, entries, prunes, robots and latency percentiles of this bank. Lock held."""
         c = self.counters
         n = self.n
         robots, counts = np.unique(self._robot[:n].astype(str), return_counts=True) if n else ([], [])

@@ -13,8 +13,8 @@ Examples (memd on the default endpoint, tcp/127.0.0.1:7447)::
     skillmemo-mem export skills skills.mcap
     skillmemo-mem import skills.mcap --as skills-copy
 
-Exit status: 0 on success, 1 when the server refused the request, 2 on bad usage, 3 when no
-server answered.
+Exit status: 0 on success, 1 when the server refused the request, 2 on bad usage or a bad
+value (a flag, a file that is not a bank export), 3 when no server answered.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from skillmemo.protocol import defaults
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, PruneCriteria
@@ -92,8 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("stats", help="per-bank statistics")
     s.add_argument("bank", nargs="?", help="one bank (default: all)")
     s.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    s.set_defaults(fn=cmd_stats)
 
-    sub.add_parser("banks", help="list banks and their schemas")
+    sub.add_parser("banks", help="list banks and their schemas").set_defaults(fn=cmd_banks)
 
     c = sub.add_parser("create", help="create a bank")
     c.add_argument("name")
@@ -101,20 +103,23 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--experts", type=int, required=True, help="number of experts N")
     c.add_argument("--segment-len", type=int, required=True, help="segment length L")
     c.add_argument("--feature-space", required=True, help="fingerprint of the encoder producing the keys")
-    c.add_argument("--capacity", type=int, default=1000, help="M_max (default 1000)")
-    c.add_argument("--delta", type=float, default=0.5, help="reliability threshold (default 0.5)")
+    c.add_argument("--capacity", type=int, default=defaults.CAPACITY, help=f"M_max (default {defaults.CAPACITY})")
+    c.add_argument("--delta", type=float, default=defaults.DELTA, help=f"reliability threshold (default {defaults.DELTA})")
     c.add_argument("--exist-ok", action="store_true", help="succeed if an identical bank exists")
+    c.set_defaults(fn=cmd_create)
 
     ls = sub.add_parser("ls", help="list entries of a bank")
     ls.add_argument("bank")
     ls.add_argument("--offset", type=int, default=0)
     ls.add_argument("--limit", type=int, default=50)
     ls.add_argument("--json", action="store_true")
+    ls.set_defaults(fn=cmd_ls)
 
     sh = sub.add_parser("show", help="one entry with its key and gating profile")
     sh.add_argument("bank")
     sh.add_argument("id", type=int)
     sh.add_argument("--json", action="store_true")
+    sh.set_defaults(fn=cmd_show)
 
     pr = sub.add_parser("prune", help="prune entries by criteria (any criterion matching removes)")
     pr.add_argument("bank")
@@ -125,86 +130,109 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--keep", type=int, help="then keep at most this many, lowest utility removed first")
     pr.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
     pr.add_argument("--json", action="store_true")
+    pr.set_defaults(fn=cmd_prune)
 
     d = sub.add_parser("delete", help="delete entries by id")
     d.add_argument("bank")
     d.add_argument("ids", type=int, nargs="+")
+    d.set_defaults(fn=cmd_delete)
 
     ex = sub.add_parser("export", help="write a bank to an MCAP file")
     ex.add_argument("bank")
     ex.add_argument("file")
+    ex.set_defaults(fn=cmd_export)
 
     im = sub.add_parser("import", help="create a bank from an MCAP export and insert its entries")
     im.add_argument("file")
     im.add_argument("--as", dest="rename", help="import under another bank name")
+    im.set_defaults(fn=cmd_import)
     return p
 
 
+def cmd_stats(args, mem, pr) -> None:
+    st = mem.stats(args.bank)
+    if args.bank:
+        st = {"banks": {args.bank: st}}
+    pr(json.dumps(st, indent=2) if args.json else stats_table(st))
+
+
+def cmd_banks(args, mem, pr) -> None:
+    for s in mem.list_banks():
+        pr(f"{s.name}  d={s.key_dim} N={s.n_experts} L={s.segment_len} capacity={s.capacity} delta={s.delta} feature_space={s.feature_space}")
+
+
+def cmd_create(args, mem, pr) -> None:
+    s = mem.create_bank(
+        BankSchema(args.name, args.dim, args.experts, args.segment_len, args.feature_space, args.capacity, args.delta),
+        exist_ok=args.exist_ok,
+    )
+    pr(f"created {s.name}: {s.to_wire()}")
+
+
+def cmd_ls(args, mem, pr) -> None:
+    es = mem.entries(args.bank, args.offset, args.limit)
+    if args.json:
+        pr(json.dumps([{k: v for k, v in e.to_wire().items() if k not in ("key", "value")} for e in es], indent=2))
+        return
+    pr(f"{'id':>8}  {'robot':<12} {'task':<28} {'episode':<14} {'created':<19}  uses  fails  succ/fail  last_used")
+    for e in es:
+        p = e.provenance
+        pr(f"{e.id:>8}  {p.robot_id[:12]:<12} {p.task[:28]:<28} {p.episode[:14]:<14} {_ts(p.created):<19}  "
+           f"{e.uses:>4}  {e.failures:>5}  {e.successes:>4}/{e.outcome_failures:<4}  {_ts(e.last_used)}")
+
+
+def cmd_show(args, mem, pr) -> None:
+    e = mem.entry(args.bank, args.id)
+    if args.json:
+        w = e.to_wire()
+        w["key"], w["value"] = e.key.tolist(), e.value.tolist()
+        pr(json.dumps(w, indent=2))
+        return
+    p = e.provenance
+    pr(f"entry {e.id} of {args.bank}: robot={p.robot_id!r} task={p.task!r} episode={p.episode!r} created={_ts(p.created)}")
+    pr(f"usage: uses={e.uses} failures={e.failures} last_used={_ts(e.last_used)} outcomes={e.successes} ok / {e.outcome_failures} failed")
+    pr(f"key (d={e.key.shape[0]}): norm={np.linalg.norm(e.key):.4f} first={np.array2string(e.key[:6], precision=3)}")
+    pr(f"gating profile (L={e.value.shape[0]} x N={e.value.shape[1]}), dominant expert per step: {e.value.argmax(axis=1).tolist()}")
+    with np.printoptions(precision=3, suppress=True):
+        pr(e.value)
+
+
+def cmd_prune(args, mem, pr) -> None:
+    crit = PruneCriteria(args.older_than, args.unused_for, args.failure_ratio, args.min_lookups, args.keep)
+    rep = mem.prune(args.bank, crit, dry_run=args.dry_run)
+    if args.json:
+        pr(json.dumps(rep.to_wire(), indent=2))
+        return
+    verb = "would remove" if rep.dry_run else "removed"
+    pr(f"{verb} {len(rep.ids)} entries")
+    for i, r in zip(rep.ids, rep.reasons):
+        pr(f"  {i}  {r}")
+
+
+def cmd_delete(args, mem, pr) -> None:
+    n = mem.delete(args.bank, args.ids)
+    pr(f"deleted {n} of {len(args.ids)} ids")
+
+
+def cmd_export(args, mem, pr) -> None:
+    from .bank_io import export_bank
+
+    with tqdm(desc=f"export {args.bank}", unit="entry", file=sys.stderr) as bar:
+        n = export_bank(mem, args.bank, args.file, progress=bar.update)
+    pr(f"exported {n} entries of {args.bank} to {args.file}")
+
+
+def cmd_import(args, mem, pr) -> None:
+    from .bank_io import import_bank
+
+    with tqdm(desc="import", unit="entry", file=sys.stderr) as bar:
+        schema, ids = import_bank(mem, args.file, rename=args.rename, progress=bar.update)
+    pr(f"imported {len(ids)} entries into {schema.name}")
+
+
 def run(args, mem: MemoryClient, out=sys.stdout) -> int:
-    pr = lambda *a: print(*a, file=out)  # noqa: E731
-    if args.cmd == "stats":
-        st = mem.stats(args.bank)
-        if args.bank:
-            st = {"banks": {args.bank: st}}
-        pr(json.dumps(st, indent=2) if args.json else stats_table(st))
-    elif args.cmd == "banks":
-        for s in mem.list_banks():
-            pr(f"{s.name}  d={s.key_dim} N={s.n_experts} L={s.segment_len} capacity={s.capacity} delta={s.delta} feature_space={s.feature_space}")
-    elif args.cmd == "create":
-        s = mem.create_bank(
-            BankSchema(args.name, args.dim, args.experts, args.segment_len, args.feature_space, args.capacity, args.delta),
-            exist_ok=args.exist_ok,
-        )
-        pr(f"created {s.name}: {s.to_wire()}")
-    elif args.cmd == "ls":
-        es = mem.entries(args.bank, args.offset, args.limit)
-        if args.json:
-            pr(json.dumps([{k: v for k, v in e.to_wire().items() if k not in ("key", "value")} for e in es], indent=2))
-        else:
-            pr(f"{'id':>8}  {'robot':<12} {'task':<28} {'episode':<14} {'created':<19}  uses  fails  succ/fail  last_used")
-            for e in es:
-                p = e.provenance
-                pr(f"{e.id:>8}  {p.robot_id[:12]:<12} {p.task[:28]:<28} {p.episode[:14]:<14} {_ts(p.created):<19}  "
-                   f"{e.uses:>4}  {e.failures:>5}  {e.successes:>4}/{e.outcome_failures:<4}  {_ts(e.last_used)}")
-    elif args.cmd == "show":
-        e = mem.entry(args.bank, args.id)
-        if args.json:
-            w = e.to_wire()
-            w["key"], w["value"] = e.key.tolist(), e.value.tolist()
-            pr(json.dumps(w, indent=2))
-        else:
-            p = e.provenance
-            pr(f"entry {e.id} of {args.bank}: robot={p.robot_id!r} task={p.task!r} episode={p.episode!r} created={_ts(p.created)}")
-            pr(f"usage: uses={e.uses} failures={e.failures} last_used={_ts(e.last_used)} outcomes={e.successes} ok / {e.outcome_failures} failed")
-            pr(f"key (d={e.key.shape[0]}): norm={np.linalg.norm(e.key):.4f} first={np.array2string(e.key[:6], precision=3)}")
-            pr(f"gating profile (L={e.value.shape[0]} x N={e.value.shape[1]}), dominant expert per step: {e.value.argmax(axis=1).tolist()}")
-            with np.printoptions(precision=3, suppress=True):
-                pr(e.value)
-    elif args.cmd == "prune":
-        crit = PruneCriteria(args.older_than, args.unused_for, args.failure_ratio, args.min_lookups, args.keep)
-        rep = mem.prune(args.bank, crit, dry_run=args.dry_run)
-        if args.json:
-            pr(json.dumps(rep.to_wire(), indent=2))
-        else:
-            verb = "would remove" if rep.dry_run else "removed"
-            pr(f"{verb} {len(rep.ids)} entries")
-            for i, r in zip(rep.ids, rep.reasons):
-                pr(f"  {i}  {r}")
-    elif args.cmd == "delete":
-        n = mem.delete(args.bank, args.ids)
-        pr(f"deleted {n} of {len(args.ids)} ids")
-    elif args.cmd == "export":
-        from .bank_io import export_bank
-
-        with tqdm(desc=f"export {args.bank}", unit="entry", file=sys.stderr) as bar:
-            n = export_bank(mem, args.bank, args.file, progress=bar.update)
-        pr(f"exported {n} entries of {args.bank} to {args.file}")
-    elif args.cmd == "import":
-        from .bank_io import import_bank
-
-        with tqdm(desc="import", unit="entry", file=sys.stderr) as bar:
-            schema, ids = import_bank(mem, args.file, rename=args.rename, progress=bar.update)
-        pr(f"imported {len(ids)} entries into {schema.name}")
+    """Run the parsed command ``args.fn`` against ``mem``, printing to ``out``."""
+    args.fn(args, mem, lambda *a: print(*a, file=out))
     return 0
 
 
@@ -224,9 +252,9 @@ def main(argv=None) -> int:
     except MemoryUnavailable as exc:
         print(f"skillmemo-mem: {exc} (is skillmemo-memd running and reachable at {zargs.connect}?)", file=sys.stderr)
         return 3
-    except ValueError as exc:  # e.g. a bank export that does not read (BankFileError)
-        print(f"skillmemo-mem: {exc}", file=sys.stderr)
-        return 1
+    except (ValueError, FileNotFoundError) as exc:  # a bad value: --timeout, a file that is not a bank export ...
+        print(f"skillmemo-mem: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

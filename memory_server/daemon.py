@@ -11,6 +11,9 @@ Examples::
     skillmemo-memd --config fleet/memd.json5         # TLS, auth and ACL from a Zenoh config
 
 SIGINT and SIGTERM stop it cleanly: no new queries, queued ones answered, usage flushed.
+
+Exit status: 0 after a clean stop, 2 on bad usage or a bad value (a flag, the Zenoh config)
+or when another memd holds the data directory.
 """
 
 from __future__ import annotations
@@ -21,63 +24,61 @@ import os
 import signal
 import sys
 import threading
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import platformdirs
 
+from skillmemo.protocol import defaults
+from skillmemo.protocol.config import Config, add_config_flags, config_from_args, opt
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from
 
 log = logging.getLogger("skillmemo.memd")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
 def default_data_dir() -> str:
     return str(Path(platformdirs.user_data_dir("skillmemo")) / "memd")
 
 
+def _default_zenoh() -> ZenohArgs:
+    return ZenohArgs(mode="router", listen=[DEFAULT_ENDPOINT])
+
+
 @dataclass
-class MemdConfig:
-    data: str = field(default_factory=default_data_dir, metadata={"help": "data directory (one memd owns it)"})
-    workers: int = field(default=4, metadata={"help": "worker threads answering queries"})
-    flush_interval_s: float = field(default=1.0, metadata={"help": "how often usage counters are written; a crash loses at most this much"})
-    half_life_s: float = field(default=7 * 86400.0, metadata={"help": "half-life of an entry's recency in the pruning utility, seconds"})
-    blas_threads: int = field(default=1, metadata={"help": "BLAS threads for search (1 keeps tail latency low under concurrent load)"})
-    log_level: str = field(default="INFO", metadata={"help": "DEBUG, INFO, WARNING or ERROR"})
-    zenoh: ZenohArgs = field(default_factory=lambda: ZenohArgs(mode="router", listen=[DEFAULT_ENDPOINT]),
-                             metadata={"help": "Zenoh session settings"})
+class MemdConfig(Config):
+    """Settings of one memd; every field but ``zenoh`` is a flag (``--flush-interval``, ...)."""
+
+    data: str = opt(factory=default_data_dir, help="data directory (one memd owns it)", min_len=1)
+    workers: int = opt(defaults.MEMD_WORKERS, "worker threads answering queries", min=1, max=64)
+    flush_interval_s: float = opt(defaults.FLUSH_INTERVAL_S, "how often usage counters are written, seconds; a crash loses at most this much",
+                                  gt=0.0, flag="--flush-interval")
+    half_life_s: float = opt(defaults.HALF_LIFE_S, "half-life of an entry's recency in the pruning utility, seconds",
+                             gt=0.0, flag="--half-life")
+    blas_threads: int = opt(1, "BLAS threads for search (1 keeps tail latency low under concurrent load)", min=1)
+    log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
+    zenoh: ZenohArgs = opt(factory=_default_zenoh, help="Zenoh session settings (the zenoh flags)", cli=False)
 
     def __post_init__(self):
-        if not isinstance(self.workers, int) or not 1 <= self.workers <= 64:
-            raise ValueError(f"workers={self.workers!r} must be an integer in [1, 64]")
-        if not self.flush_interval_s > 0:
-            raise ValueError(f"flush_interval_s={self.flush_interval_s!r} must be > 0")
-        if not self.half_life_s > 0:
-            raise ValueError(f"half_life_s={self.half_life_s!r} must be > 0")
-        if not isinstance(self.blas_threads, int) or self.blas_threads < 1:
-            raise ValueError(f"blas_threads={self.blas_threads!r} must be an integer >= 1")
-        if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
-            raise ValueError(f"log_level={self.log_level!r} must be DEBUG, INFO, WARNING or ERROR")
-        if not self.data:
-            raise ValueError("data must be a directory path")
+        if isinstance(self.log_level, str):
+            self.log_level = self.log_level.upper()  # --log-level debug works too
+        super().__post_init__()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags of skillmemo-memd: one per MemdConfig field, then the zenoh flags."""
+    p = argparse.ArgumentParser(prog="skillmemo-memd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_flags(p, MemdConfig, "memd")
+    add_zenoh_args(p, default_mode="router", default_listen=[DEFAULT_ENDPOINT])
+    return p
 
 
 def parse_args(argv=None) -> MemdConfig:
-    p = argparse.ArgumentParser(prog="skillmemo-memd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    helps = {f.name: f.metadata.get("help", "") for f in fields(MemdConfig)}
-    p.add_argument("--data", default=None, help=f"{helps['data']} (default {default_data_dir()})")
-    p.add_argument("--workers", type=int, default=4, help=helps["workers"])
-    p.add_argument("--flush-interval", dest="flush_interval_s", type=float, default=1.0, help=helps["flush_interval_s"])
-    p.add_argument("--half-life", dest="half_life_s", type=float, default=7 * 86400.0, help=helps["half_life_s"])
-    p.add_argument("--blas-threads", type=int, default=1, help=helps["blas_threads"])
-    p.add_argument("--log-level", default="INFO", help=helps["log_level"])
-    add_zenoh_args(p, default_mode="router", default_listen=[DEFAULT_ENDPOINT])
+    """Flags -> a validated MemdConfig; a bad value is a usage error (exit status 2)."""
+    p = build_parser()
     ns = p.parse_args(argv)
     try:
-        return MemdConfig(
-            data=ns.data or default_data_dir(), workers=ns.workers, flush_interval_s=ns.flush_interval_s,
-            half_life_s=ns.half_life_s, blas_threads=ns.blas_threads, log_level=ns.log_level,
-            zenoh=zenoh_args_from(ns),
-        )
+        return config_from_args(MemdConfig, ns, zenoh=zenoh_args_from(ns))
     except ValueError as exc:
         p.error(str(exc))
 

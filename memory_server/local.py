@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillmemo.protocol import limits
+from skillmemo.protocol import defaults, limits
 from skillmemo.protocol.errors import ErrorCode, reject
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.keys import check_name
@@ -43,7 +43,7 @@ from .store import Store
 
 
 class LocalMemory(Memory):
-    def __init__(self, data_dir: str | Path | None = None, half_life_s: float = 7 * 86400.0, flush_interval_s: float = 1.0):
+    def __init__(self, data_dir: str | Path | None = None, half_life_s: float = defaults.HALF_LIFE_S, flush_interval_s: float = defaults.FLUSH_INTERVAL_S):
         self.half_life_s = half_life_s
         self._lock = threading.Lock()  # guards the bank dict
         self._closed = False

@@ -25,7 +25,7 @@ import uuid
 import numpy as np
 import zenoh
 
-from skillmemo.protocol import codec, keys
+from skillmemo.protocol import codec, defaults, keys
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
@@ -58,7 +58,7 @@ def _provenance(p) -> Provenance | list[Provenance]:
 
 
 class MemoryService:
-    def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = 4, server_id: str | None = None):
+    def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         self.memory = memory

@@ -302,7 +302,8 @@ def add_config_flags(ap: argparse.ArgumentParser, cls: type, title: str | None =
         elif kind == "object":
             raise TypeError(f"{cls.__name__}.{f.name}: a {m['type'].__name__} field has no flag; give it cli=False")
         else:
-            g.add_argument(flag_name(f), type=_parser_of(kind, nullable), **kw)
+            metavar = flag_name(f).lstrip("-").replace("-", "_").upper()
+            g.add_argument(flag_name(f), type=_parser_of(kind, nullable), metavar=metavar, **kw)
     return g
 
 

@@ -13,3 +13,4 @@ HALF_LIFE_S = 7 * 86400.0  # half-life of an entry's recency in the pruning util
 FLUSH_INTERVAL_S = 1.0  # how often usage counters are written; a crash loses at most this much, seconds
 CAPACITY = 1000  # M_max of a new bank
 DELTA = 0.5  # a new bank's reliability threshold on the mean top-N cosine similarity
+MEMD_WORKERS = 4  # worker threads of memd answering queries

@@ -15,14 +15,14 @@ Shapes, for a bank with key dim d, N experts and segment length L:
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
-from . import limits
+from . import defaults, limits
+from .config import is_int, is_number
 from .errors import ErrorCode, reject
 from .keys import check_name
 
@@ -65,8 +65,8 @@ class BankSchema:
     n_experts: int  # N
     segment_len: int  # L
     feature_space: str  # fingerprint of the encoder that produced the keys
-    capacity: int = 1000  # M_max
-    delta: float = 0.5  # reliability threshold on the mean top-N cosine similarity
+    capacity: int = defaults.CAPACITY  # M_max
+    delta: float = defaults.DELTA  # reliability threshold on the mean top-N cosine similarity
 
     def __post_init__(self):
         check_name(self.name, "bank")
@@ -78,11 +78,11 @@ class BankSchema:
             ("capacity", limits.MAX_CAPACITY),
         ):
             v = getattr(self, fname)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= int(v) <= hi:
+            if not is_int(v) or not 1 <= int(v) <= hi:
                 raise reject(ErrorCode.BAD_REQUEST, f"schema.{fname}={v!r} must be an integer in [1, {hi}]")
             object.__setattr__(self, fname, int(v))
         d = self.delta
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or not -1.0 <= d <= 1.0:
+        if not is_number(d) or not -1.0 <= d <= 1.0:
             raise reject(ErrorCode.BAD_REQUEST, f"schema.delta={d!r} must be a finite number in [-1, 1]")
         object.__setattr__(self, "delta", float(d))
 
@@ -98,8 +98,8 @@ class BankSchema:
             n_experts=_req(d, "n_experts", int, w),
             segment_len=_req(d, "segment_len", int, w),
             feature_space=_req(d, "feature_space", str, w),
-            capacity=_opt(d, "capacity", int, w, 1000),
-            delta=_opt(d, "delta", (int, float), w, 0.5),
+            capacity=_opt(d, "capacity", int, w, defaults.CAPACITY),
+            delta=_opt(d, "delta", (int, float), w, defaults.DELTA),
         )
 
 
@@ -116,7 +116,7 @@ class Provenance:
         for n in ("robot_id", "task", "episode"):
             _tag(getattr(self, n), n)
         c = self.created
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c < 0:
+        if not is_number(c) or c < 0:
             raise reject(ErrorCode.BAD_REQUEST, f"provenance.created={c!r} must be a finite number >= 0")
         object.__setattr__(self, "created", float(c))
 
@@ -204,7 +204,7 @@ class PruneCriteria:
             v = getattr(self, n)
             if v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if not is_number(v) or v < 0:
                 raise reject(ErrorCode.BAD_REQUEST, f"prune.{n}={v!r} must be a finite number >= 0")
             object.__setattr__(self, n, float(v))
         if self.min_failure_ratio is not None and self.min_failure_ratio > 1:
@@ -213,7 +213,7 @@ class PruneCriteria:
             v = getattr(self, n)
             if v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            if not is_int(v) or v < 0:
                 raise reject(ErrorCode.BAD_REQUEST, f"prune.{n}={v!r} must be an integer >= 0")
             object.__setattr__(self, n, int(v))
 
