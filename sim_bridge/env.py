@@ -47,12 +47,13 @@ or at ``max_steps``.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
 from skillmemo.policy_client.env import StepResult
+from skillmemo.protocol.config import Config, config_error, opt, validate
 
 from . import robot as R
 from .scene import (
@@ -100,66 +101,39 @@ def rec_slot(name: str) -> slice:
 
 
 @dataclass
-class TabletopConfig:
-    """Settings of :class:`TabletopEnv`; validated on construction."""
+class TabletopConfig(Config):
+    """Settings of :class:`TabletopEnv`; validated on construction (errors name ``TabletopConfig.field=value``)."""
 
-    task: str = field(default="strawberry->bowl", metadata={"help": "instruction: 'put X in/on Y' or 'X->Y'"})
-    control_hz: float = field(default=10.0, metadata={"help": "control rate (Hz); must divide physics_hz; 10-20"})
-    physics_hz: float = field(default=240.0, metadata={"help": "physics rate (Hz)"})
-    max_steps: int = field(default=120, metadata={"help": "control steps before an episode times out"})
-    n_distractor_objects: int = field(default=2, metadata={"help": "objects besides the target (0-4)"})
-    n_distractor_receptacles: int = field(default=2, metadata={"help": "receptacles besides the target (0-3)"})
-    max_dpos: float = field(default=0.04, metadata={"help": "TCP translation per control step at |action|=1 (m)"})
-    max_dyaw: float = field(default=0.3, metadata={"help": "yaw change per control step at |action|=1 (rad)"})
-    gripper_force: float = field(default=40.0, metadata={"help": "force limit of each finger motor (N)"})
-    success_hold_steps: int = field(default=3, metadata={"help": "control steps the success predicate must hold to end the episode"})
-    randomize_start: bool = field(default=True, metadata={"help": "randomise the initial TCP pose by the seed"})
-    solver_iterations: int = field(default=15, metadata={"help": "pybullet constraint solver iterations"})
-    ik_iterations: int = field(default=100, metadata={"help": "max IK iterations per control step"})
-    camera: bool = field(default=False, metadata={"help": "render an RGB image into info['rgb'] every step (TinyRenderer)"})
-    camera_width: int = field(default=96, metadata={"help": "camera image width (px)"})
-    camera_height: int = field(default=96, metadata={"help": "camera image height (px)"})
+    task: str = opt("strawberry->bowl", "instruction: 'put X in/on Y' or 'X->Y'")
+    control_hz: float = opt(10.0, "control rate (Hz); must divide physics_hz; 10-20", min=1.0, max=60.0)
+    physics_hz: float = opt(240.0, "physics rate (Hz)", min=60.0, max=2000.0)
+    max_steps: int = opt(120, "control steps before an episode times out", min=1)
+    n_distractor_objects: int = opt(2, f"objects besides the target (0-{NUM_OBJECTS - 1})", min=0, max=NUM_OBJECTS - 1)
+    n_distractor_receptacles: int = opt(2, f"receptacles besides the target (0-{NUM_RECEPTACLES - 1})", min=0, max=NUM_RECEPTACLES - 1)
+    max_dpos: float = opt(0.04, "TCP translation per control step at |action|=1 (m)", gt=0.0)
+    max_dyaw: float = opt(0.3, "yaw change per control step at |action|=1 (rad)", gt=0.0)
+    gripper_force: float = opt(40.0, "force limit of each finger motor (N)", gt=0.0)
+    success_hold_steps: int = opt(3, "control steps the success predicate must hold to end the episode", min=1)
+    randomize_start: bool = opt(True, "randomise the initial TCP pose by the seed")
+    solver_iterations: int = opt(15, "pybullet constraint solver iterations", min=1)
+    ik_iterations: int = opt(100, "max IK iterations per control step", min=1)
+    camera: bool = opt(False, "render an RGB image into info['rgb'] every step (TinyRenderer)")
+    camera_width: int = opt(96, "camera image width (px)", min=8, max=1024)
+    camera_height: int = opt(96, "camera image height (px)", min=8, max=1024)
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"TabletopConfig.{name}={getattr(self, name)!r}: {why}")
-
+        validate(self)
         try:
             parse_task(self.task)
         except ValueError as e:
-            bad("task", str(e))
-        if not (1.0 <= self.control_hz <= 60.0):
-            bad("control_hz", "must be in [1, 60]")
-        if not (60.0 <= self.physics_hz <= 2000.0):
-            bad("physics_hz", "must be in [60, 2000]")
+            raise config_error(self, "task", f"is not a task: {e}") from None
         ratio = self.physics_hz / self.control_hz
         if abs(ratio - round(ratio)) > 1e-9:
-            bad("control_hz", f"must divide physics_hz={self.physics_hz}")
-        if self.max_steps < 1:
-            bad("max_steps", "must be >= 1")
-        if not (0 <= self.n_distractor_objects <= NUM_OBJECTS - 1):
-            bad("n_distractor_objects", f"must be in [0, {NUM_OBJECTS - 1}]")
-        if not (0 <= self.n_distractor_receptacles <= NUM_RECEPTACLES - 1):
-            bad("n_distractor_receptacles", f"must be in [0, {NUM_RECEPTACLES - 1}]")
-        for name in ("max_dpos", "max_dyaw", "gripper_force"):
-            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
-                bad(name, "must be a positive finite number")
-        if self.success_hold_steps < 1:
-            bad("success_hold_steps", "must be >= 1")
-        if self.solver_iterations < 1:
-            bad("solver_iterations", "must be >= 1")
-        if self.ik_iterations < 1:
-            bad("ik_iterations", "must be >= 1")
-        for name in ("camera_width", "camera_height"):
-            if not (8 <= getattr(self, name) <= 1024):
-                bad(name, "must be in [8, 1024]")
+            raise config_error(self, "control_hz", f"must divide physics_hz={self.physics_hz}")
 
     @property
     def substeps(self) -> int:
         return int(round(self.physics_hz / self.control_hz))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     @classmethod
     def help(cls) -> dict[str, str]:
