@@ -15,6 +15,7 @@ robots).  Works with any :class:`~skillmemo.protocol.interface.Memory`, local or
 from __future__ import annotations
 
 import json
+import struct
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -109,7 +110,7 @@ def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
                     schema = BankSchema.from_wire(head["schema"])
                 else:
                     entries.append(EntryInfo.from_wire(codec.decode(message.data)))
-    except (McapError, OSError, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:
+    except (McapError, OSError, struct.error, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:  # struct.error: a file shorter than the MCAP magic
         if isinstance(exc, BankFileError):
             raise
         raise BankFileError(f"{path}: cannot read bank export: {type(exc).__name__}: {exc}") from None

@@ -29,7 +29,7 @@ def test_round_trip_between_memories(tmp_path):
     dst.close()
 
 
-@pytest.mark.parametrize("content", [b"", b"not an mcap file at all", b"\x89MCAP0\r\n" + b"\x00" * 40])
+@pytest.mark.parametrize("content", [b"", b"hello", b"not an mcap file at all", b"\x89MCAP0\r\n" + b"\x00" * 40])
 def test_garbage_file_refused(tmp_path, content):
     f = tmp_path / "bad.mcap"
     f.write_bytes(content)
