@@ -54,3 +54,26 @@ def test_default_listen_is_loopback():
     cfg = parse_args(["--data", "/tmp/x"])
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.zenoh.mode == "router"
     assert parse_args([]).data.endswith("skillmemo/memd")
+
+
+def test_flags_are_derived_from_memd_config():
+    from dataclasses import fields
+
+    from skillmemo.memory_server.daemon import MemdConfig, build_parser, parse_args
+    from skillmemo.protocol import defaults
+
+    cfg = parse_args(["--data", "/tmp/x", "--workers", "2", "--flush-interval", "0.25", "--half-life", "3600",
+                      "--blas-threads", "2", "--log-level", "debug", "--mode", "peer", "--connect", "tcp/127.0.0.1:7000"])
+    assert (cfg.data, cfg.workers, cfg.flush_interval_s, cfg.half_life_s, cfg.blas_threads, cfg.log_level) == (
+        "/tmp/x", 2, 0.25, 3600.0, 2, "DEBUG")
+    assert cfg.zenoh.mode == "peer" and cfg.zenoh.connect == ["tcp/127.0.0.1:7000"]
+    d = parse_args(["--data", "/tmp/x"])
+    assert (d.flush_interval_s, d.half_life_s, d.workers) == (defaults.FLUSH_INTERVAL_S, defaults.HALF_LIFE_S, defaults.MEMD_WORKERS)
+    assert d == MemdConfig(data="/tmp/x")
+    helptext = build_parser().format_help()
+    for f in fields(MemdConfig):
+        if f.name != "zenoh":
+            assert f.metadata["help"].split(",")[0] in " ".join(helptext.split()), f.name
+    for flag in ("--data", "--workers", "--flush-interval", "--half-life", "--blas-threads", "--log-level",
+                 "--mode", "--connect", "--listen", "--config"):
+        assert flag + " " in helptext

@@ -56,3 +56,20 @@ def test_build_memory_into_a_live_memd_with_the_shared_zenoh_flags(tmp_path, cap
     assert built["entries"] == 20
     st = memd.client().stats("remote")
     assert st["entries"] == 20 and st["schema"]["feature_space"] == fs
+
+
+def test_exit_status_refused_is_1_and_no_server_is_3(tmp_path, capsys, memd):
+    from skillmemo.memory_server.process import free_port
+    from skillmemo.protocol.schema import BankSchema
+
+    write_episodes(tmp_path / "demos.mcap", make_episodes(1))
+    ck = tmp_path / "p.pt"
+    assert main(["train", "--demos", str(tmp_path / "demos.mcap"), "--out", str(ck), *TINY,
+                 "--steps", "2", "--batch-size", "8", "--no-progress"]) == 0
+    memd.client().create_bank(BankSchema("taken", 3, 2, 2, "another-encoder"))
+    build = ["build-memory", "--ckpt", str(ck), "--demos", str(tmp_path / "demos.mcap"), "--mode", "peer", "--bank", "taken"]
+    assert main([*build, "--connect", memd.endpoint]) == 1  # the bank exists with another schema
+    assert "refused" in capsys.readouterr().err
+    assert memd.client().stats("taken")["entries"] == 0
+    assert main([*build, "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.3"]) == 3
+    assert "is skillmemo-memd running" in capsys.readouterr().err
