@@ -34,10 +34,12 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from skillmemo.protocol import defaults
+from skillmemo.protocol.config import Config, config_error, opt
 from skillmemo.sim_bridge.evaluate import EvalReport
 
 from .layout import (
@@ -59,48 +61,39 @@ POLICY_FACTORY = "skillmemo.policy_client.runtime:load_policy"
 
 
 @dataclass
-class ExperimentConfig:
-    preset: str = field(default="smoke", metadata={"help": "smoke or paper"})
-    splits: tuple = field(default=("comp1",), metadata={"help": "task splits to run (sim_bridge.tasks.SPLITS)"})
-    seeds: tuple = field(default=(0,), metadata={"help": "training seeds"})
-    demos_per_task: int = field(default=6, metadata={"help": "expert demonstrations per training task"})
-    train_steps: int = field(default=120, metadata={"help": "optimiser steps per model"})
-    batch_size: int = field(default=32, metadata={"help": "training batch size"})
-    n_experts: int = field(default=5, metadata={"help": "experts of the EGTS model"})
-    model: dict = field(default_factory=dict, metadata={"help": "ModelConfig overrides shared by every method"})
-    eval_episodes: int = field(default=3, metadata={"help": "test episodes per task per training seed"})
-    val_episodes: int = field(default=2, metadata={"help": "validation episodes per task for the lambda/delta choice"})
-    sweep_lam: tuple = field(default=(0.5,), metadata={"help": "lambda values swept on validation seeds"})
-    sweep_delta: tuple = field(default=(0.0,), metadata={"help": "delta values swept on validation seeds"})
-    top_n: int = field(default=4, metadata={"help": "entries retrieved per chunk"})
-    deadline_s: float = field(default=0.05, metadata={"help": "per-chunk retrieval deadline"})
-    expert_counts: tuple = field(default=(), metadata={"help": "N values of the expert-count ablation"})
-    ablation_split: str = field(default="comp1", metadata={"help": "split of the expert-count ablation"})
-    fleet_robots: int = field(default=2, metadata={"help": "robot processes in the lifelong fleet run"})
-    fleet_episodes: int = field(default=3, metadata={"help": "episodes per robot in the fleet run"})
-    fleet_capacity: int = field(default=40, metadata={"help": "bank capacity in the fleet run (small, so pruning happens)"})
-    fleet_split: str = field(default="comp1", metadata={"help": "split whose eval tasks the fleet robots run"})
-    workers: int = field(default=2, metadata={"help": "parallel processes for collection, training and evaluation"})
+class ExperimentConfig(Config):
+    """One study; every field is a ``skillmemo-study`` flag (on top of the preset's values)."""
+
+    preset: str = opt("smoke", "the preset these values started from", choices=("smoke", "paper"), cli=False)
+    splits: tuple = opt(("comp1",), "task splits to run (sim_bridge.tasks.SPLITS)", of="name", min_len=1)
+    seeds: tuple = opt((0,), "training seeds", of="int", min=0, min_len=1)
+    demos_per_task: int = opt(6, "expert demonstrations per training task", min=1)
+    train_steps: int = opt(120, "optimiser steps per model", min=1)
+    batch_size: int = opt(32, "training batch size", min=1)
+    n_experts: int = opt(5, "experts of the EGTS model", min=1)
+    model: dict = opt({}, "ModelConfig overrides shared by every method (JSON object)")
+    eval_episodes: int = opt(3, "test episodes per task per training seed", min=1)
+    val_episodes: int = opt(2, "validation episodes per task for the lambda/delta choice", min=1)
+    sweep_lam: tuple = opt((defaults.LAM,), "lambda values swept on validation seeds", of="float", min=0.0, max=1.0, min_len=1)
+    sweep_delta: tuple = opt((0.0,), "delta values swept on validation seeds", of="float", min=-1.0, max=1.0, min_len=1)
+    top_n: int = opt(defaults.TOP_N, "entries retrieved per chunk", min=1)
+    deadline_s: float = opt(defaults.DEADLINE_S, "per-chunk retrieval deadline, s", gt=0.0)
+    expert_counts: tuple = opt((), "N values of the expert-count ablation (none: no ablation)", of="int", min=1)
+    ablation_split: str = opt("comp1", "split of the expert-count ablation", kind="name")
+    fleet_robots: int = opt(2, "robot processes in the lifelong fleet run", min=1)
+    fleet_episodes: int = opt(3, "episodes per robot in the fleet run", min=1)
+    fleet_capacity: int = opt(40, "bank capacity in the fleet run (small, so pruning happens)", min=1)
+    fleet_split: str = opt("comp1", "split whose eval tasks the fleet robots run", kind="name")
+    workers: int = opt(2, "parallel processes for collection, training and evaluation", min=1)
 
     def __post_init__(self):
-        from skillmemo.sim_bridge.tasks import SPLITS
+        super().__post_init__()
+        from skillmemo.sim_bridge.tasks import SPLITS  # imported here: the config module stays light
 
-        for s in self.splits + (self.ablation_split, self.fleet_split):
-            if s not in SPLITS:
-                raise ValueError(f"ExperimentConfig split {s!r} is not one of {sorted(SPLITS)}")
-        for name in ("demos_per_task", "train_steps", "batch_size", "eval_episodes", "val_episodes", "top_n", "workers",
-                     "fleet_robots", "fleet_episodes", "fleet_capacity", "n_experts"):
+        for name in ("splits", "ablation_split", "fleet_split"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"ExperimentConfig.{name}={v!r} must be a positive integer")
-        if not self.seeds:
-            raise ValueError("ExperimentConfig.seeds must not be empty")
-        for lam in self.sweep_lam:
-            if not 0 <= lam <= 1:
-                raise ValueError(f"ExperimentConfig.sweep_lam has {lam!r}, outside [0, 1]")
-        for d in self.sweep_delta:
-            if not -1 <= d <= 1:
-                raise ValueError(f"ExperimentConfig.sweep_delta has {d!r}, outside [-1, 1]")
+            if any(s not in SPLITS for s in (v if isinstance(v, tuple) else (v,))):
+                raise config_error(self, name, f"names a split that is not one of {sorted(SPLITS)}")
 
 
 SMALL_MODEL = dict(latent_dim=64, encoder_hidden=64, channels=32, n_blocks=2, expert_hidden=64, router_hidden=32,

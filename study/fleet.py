@@ -36,7 +36,7 @@ ROBOT_FUSION_DEFAULTS = {"insert_on_success": True, "report_feedback": True}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from skillmemo.policy_client.cli import add_config_flags
+    from skillmemo.protocol.config import add_config_flags
     from skillmemo.policy_client.config import FusionConfig
     from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
 
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def fusion_from_args(args: argparse.Namespace):
     """The robot's FusionConfig: robot defaults, then --fusion-json, then explicit flags."""
-    from skillmemo.policy_client.cli import config_from_args
+    from skillmemo.protocol.config import config_from_args
     from skillmemo.policy_client.config import FusionConfig
 
     base = dict(ROBOT_FUSION_DEFAULTS)
@@ -67,7 +67,7 @@ def fusion_from_args(args: argparse.Namespace):
         FusionConfig.from_dict({**base, **given})  # validated whole; unknown fields and bad values refused here
         base.update(given)
     for name in ("bank", "robot_id"):
-        if getattr(args, name) is None and name not in base:
+        if not hasattr(args, name) and name not in base:
             raise ValueError(f"give --{name.replace('_', '-')} (or put it in --fusion-json)")
     return config_from_args(FusionConfig, args, **base)
 

@@ -11,8 +11,7 @@ import pytest
 pytest.importorskip("pybullet")
 pytest.importorskip("torch")
 
-TINY = ["--set", "train_steps=40", "--set", "eval_episodes=2", "--set", "val_episodes=1", "--set", "fleet_episodes=2",
-        "--set", "demos_per_task=4"]
+TINY = ["--train-steps", "40", "--eval-episodes", "2", "--val-episodes", "1", "--fleet-episodes", "2", "--demos-per-task", "4"]
 
 
 def run(out, *extra):
