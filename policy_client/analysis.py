@@ -36,6 +36,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from skillmemo.protocol import defaults
 from skillmemo.protocol.episodes import Episode
 
 from skillmemo.protocol.interface import Memory
@@ -95,7 +96,7 @@ def routing_information(policy: EGTSPolicy, episodes: "str | Sequence[Episode]")
 
 @torch.no_grad()
 def gate_sensitivity(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", n: int = 256, seed: int = 0,
-                     memory: Memory | None = None, bank: str = "", top_n: int = 4, lam: float = 0.5,
+                     memory: Memory | None = None, bank: str = "", top_n: int = defaults.TOP_N, lam: float = defaults.LAM,
                      delta: float | None = None) -> dict:
     """Action-chunk distances under changed combine weights vs another noise draw (see module doc)."""
     eps = load_episodes(episodes)
