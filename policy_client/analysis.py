@@ -38,7 +38,6 @@ import torch
 
 from skillmemo.protocol import defaults
 from skillmemo.protocol.episodes import Episode
-
 from skillmemo.protocol.interface import Memory
 
 from .dataset import load_episodes, window_indices
