@@ -15,6 +15,11 @@ Example::
     ids = mem.insert("demo", np.ones(4), np.full((3, 2), 0.5), Provenance("robot1"), "fs0")
     [res] = mem.retrieve("demo", np.ones(4), top_n=1, feature_space="fs0")
     assert res.reliable and res.ids.tolist() == ids
+
+``timeout=`` is accepted by every method, as the interface demands, validated, and otherwise
+ignored: an in-process call has no deadline (``remote`` is False, so the policy calls it inline).
+:meth:`LocalMemory.retrieve_many` answers a batch of retrievals with one matrix product per
+(bank, top_n, delta) group; ``skillmemo-memd`` answers its backlog of queries through it.
 """
 
 from __future__ import annotations
@@ -26,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from skillmemo.protocol import limits
-from skillmemo.protocol.errors import ErrorCode, reject
-from skillmemo.protocol.interface import Memory
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
+from skillmemo.protocol.interface import Memory, RetrievalRequest, check_timeout
 from skillmemo.protocol.keys import check_name
 from skillmemo.protocol.schema import (
     BankSchema,
@@ -72,10 +77,11 @@ class LocalMemory(Memory):
         fut.result()  # raises MemoryRejected(INTERNAL) if the commit failed
 
     # ------------------------------------------------------------------ Memory
-    def create_bank(self, schema: BankSchema, exist_ok: bool = False) -> BankSchema:
+    def create_bank(self, schema: BankSchema, exist_ok: bool = False, *, timeout: float | None = None) -> BankSchema:
+        check_timeout(timeout)
         self._guard()
         if not isinstance(schema, BankSchema):
-            raise reject(ErrorCode.BAD_REQUEST, "create_bank needs a BankSchema")
+            raise reject(ErrorCode.BAD_REQUEST, f"create_bank needs a BankSchema, got {type(schema).__name__}")
         with self._lock:
             old = self._banks.get(schema.name)
             if old is not None:
@@ -88,11 +94,13 @@ class LocalMemory(Memory):
             self._banks[schema.name] = Bank(schema, half_life_s=self.half_life_s)
         return schema
 
-    def list_banks(self) -> list[BankSchema]:
+    def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:
+        check_timeout(timeout)
         self._guard()
         return [self._banks[n].schema for n in sorted(self._banks)]
 
-    def insert(self, bank, keys, values, provenance, feature_space) -> list[int]:
+    def insert(self, bank, keys, values, provenance, feature_space, *, timeout: float | None = None) -> list[int]:
+        check_timeout(timeout)
         b = self.bank(bank)
         k, v, provs = b.validate_insert(keys, values, provenance, feature_space)
         if self.store is not None:
@@ -104,16 +112,49 @@ class LocalMemory(Memory):
             self._wait(fut)
         return ids
 
-    def retrieve(self, bank, queries, top_n, feature_space, delta=None) -> list[RetrievalResult]:
-        t0 = time.perf_counter()
-        b = self.bank(bank)
-        q, top_n, delta = b.validate_queries(queries, top_n, feature_space, delta)
-        with b.lock:
-            results = b.retrieve(q, top_n, delta, time.time())
-        b.record_latency(time.perf_counter() - t0)
-        return results
+    def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
+        [res] = self.retrieve_many([RetrievalRequest(bank, queries, top_n, feature_space, delta)], timeout=timeout)
+        if isinstance(res, MemoryRejected):
+            raise res
+        return res
 
-    def feedback(self, bank, ids, success) -> int:
+    def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
+        """Validate every request, then one search per (bank, top_n, delta) group.
+
+        A request that fails validation gets its :class:`MemoryRejected` in its slot and changes
+        nothing; the others are answered.  Each answered request's latency (from its
+        ``received`` stamp, or from this call) is recorded in its bank's stats.
+        """
+        t_call = time.perf_counter()
+        check_timeout(timeout)
+        self._guard()
+        if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
+            raise reject(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
+        out: list = [None] * len(requests)
+        groups: dict[tuple[str, int, float], list[tuple[int, np.ndarray, float]]] = {}
+        for i, r in enumerate(requests):
+            try:
+                b = self.bank(r.bank)
+                q, top_n, delta = b.validate_queries(r.queries, r.top_n, r.feature_space, r.delta)  # q (Q_i, d) unit rows
+            except MemoryRejected as exc:
+                out[i] = exc
+                continue
+            groups.setdefault((r.bank, top_n, delta), []).append((i, q, t_call if r.received is None else r.received))
+        for (name, top_n, delta), members in groups.items():
+            b = self._banks[name]  # banks are never removed, and bank() found it above
+            qs = np.concatenate([q for _, q, _ in members]) if len(members) > 1 else members[0][1]  # (sum Q_i, d)
+            with b.lock:
+                results = b.retrieve(qs, top_n, delta, time.time())
+            t_done = time.perf_counter()
+            at = 0
+            for i, q, t0 in members:
+                out[i] = results[at : at + q.shape[0]]
+                at += q.shape[0]
+                b.record_latency(t_done - t0)
+        return out
+
+    def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
+        check_timeout(timeout)
         b = self.bank(bank)
         ids = _check_ids(ids)
         if not isinstance(success, bool):
@@ -121,10 +162,11 @@ class LocalMemory(Memory):
         with b.lock:
             return b.feedback(ids, success)
 
-    def prune(self, bank, criteria, dry_run=False) -> PruneReport:
+    def prune(self, bank, criteria, dry_run=False, *, timeout: float | None = None) -> PruneReport:
+        check_timeout(timeout)
         b = self.bank(bank)
         if not isinstance(criteria, PruneCriteria):
-            raise reject(ErrorCode.BAD_REQUEST, "prune needs PruneCriteria")
+            raise reject(ErrorCode.BAD_REQUEST, f"prune needs PruneCriteria, got {type(criteria).__name__}")
         if criteria.is_empty():
             raise reject(ErrorCode.BAD_REQUEST, "prune needs at least one criterion (older_than_s, unused_for_s, min_failure_ratio, keep)")
         fut = None
@@ -137,7 +179,8 @@ class LocalMemory(Memory):
             self._wait(fut)
         return PruneReport(dry_run=bool(dry_run), ids=ids, reasons=reasons)
 
-    def delete(self, bank, ids) -> int:
+    def delete(self, bank, ids, *, timeout: float | None = None) -> int:
+        check_timeout(timeout)
         b = self.bank(bank)
         ids = _check_ids(ids)
         fut = None
@@ -149,7 +192,8 @@ class LocalMemory(Memory):
             self._wait(fut)
         return found
 
-    def stats(self, bank=None) -> dict:
+    def stats(self, bank=None, *, timeout: float | None = None) -> dict:
+        check_timeout(timeout)
         if bank is not None:
             b = self.bank(bank)
             with b.lock:
@@ -162,21 +206,20 @@ class LocalMemory(Memory):
                 out[name] = b.stats()
         return {"banks": out}
 
-    def entries(self, bank, offset=0, limit=100, with_arrays=False) -> list[EntryInfo]:
+    def entries(self, bank, offset=0, limit=100, with_arrays=False, *, timeout: float | None = None) -> list[EntryInfo]:
+        check_timeout(timeout)
         b = self.bank(bank)
-        for n, v, hi in (("offset", offset, None), ("limit", limit, limits.MAX_LIST_LIMIT)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 or (hi is not None and v > hi):
-                raise reject(ErrorCode.BAD_REQUEST if hi is None or v <= hi else ErrorCode.TOO_LARGE,
-                             f"{n}={v!r} must be an integer >= 0" + (f" and <= {hi}" if hi else ""))
+        offset = _integer(offset, "offset", 0)
+        limit = _integer(limit, "limit", 0, limits.MAX_LIST_LIMIT)
         with b.lock:
-            return [b.info(i, with_arrays) for i in b.list_ids(int(offset), int(limit))]
+            return [b.info(i, with_arrays) for i in b.list_ids(offset, limit)]
 
-    def entry(self, bank, entry_id) -> EntryInfo:
+    def entry(self, bank, entry_id, *, timeout: float | None = None) -> EntryInfo:
+        check_timeout(timeout)
         b = self.bank(bank)
-        if isinstance(entry_id, bool) or not isinstance(entry_id, (int, np.integer)):
-            raise reject(ErrorCode.BAD_REQUEST, f"entry id {entry_id!r} must be an integer")
+        entry_id = _integer(entry_id, "entry id")
         with b.lock:
-            return b.info(int(entry_id), True)
+            return b.info(entry_id, True)
 
     def close(self) -> None:
         if self._closed:
@@ -186,6 +229,16 @@ class LocalMemory(Memory):
             self.store.close()
 
 
+def _integer(v, what: str, lo: int | None = None, hi: int | None = None) -> int:
+    """An integer argument (not a bool) within [lo, hi]: beyond ``hi`` is ``too_large``."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or (lo is not None and v < lo):
+        bound = f" >= {lo}" if lo is not None else ""
+        raise reject(ErrorCode.BAD_REQUEST, f"{what}={v!r} must be an integer{bound}" + (f" and <= {hi}" if hi is not None else ""))
+    if hi is not None and v > hi:
+        raise reject(ErrorCode.TOO_LARGE, f"{what}={v!r} must be an integer >= {lo} and <= {hi}")
+    return int(v)
+
+
 def _check_ids(ids) -> list[int]:
     if isinstance(ids, np.ndarray):
         ids = ids.tolist()
@@ -193,8 +246,9 @@ def _check_ids(ids) -> list[int]:
         raise reject(ErrorCode.BAD_REQUEST, f"ids must be a list of integers, got {type(ids).__name__}")
     if len(ids) > limits.MAX_INSERT_BATCH:
         raise reject(ErrorCode.TOO_LARGE, f"{len(ids)} ids exceed the limit {limits.MAX_INSERT_BATCH}")
-    if not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in ids):
-        raise reject(ErrorCode.BAD_REQUEST, "ids must be integers")
+    for i in ids:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+            raise reject(ErrorCode.BAD_REQUEST, f"ids must be integers, got {i!r}")
     return [int(i) for i in ids]
 
 

@@ -6,6 +6,11 @@ every query is finished (``with query:``) whatever happens, so no client waits f
 A bad request is answered with ``reply_err`` carrying ``{"code", "message"}``; the memory
 validates before it changes anything, so a rejected request changes nothing.
 
+Request maps are read with :mod:`skillmemo.protocol.schema`'s field readers where the wire
+fixes a type (arrays, maps, flags); values the memory validates itself (``top_n``, ``delta``,
+``feature_space``, ids, offsets) are handed over as they came, so a bad one gets exactly the
+error :class:`~.local.LocalMemory` gives in-process.
+
 Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
 
     z_get -s 'skillmemo/v1/_admin/stats'     # every bank
@@ -27,7 +32,10 @@ import zenoh
 
 from skillmemo.protocol import codec, keys
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
+from skillmemo.protocol.interface import RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
+from skillmemo.protocol.schema import read_field as _req
+from skillmemo.protocol.schema import read_optional_field as _opt
 
 from .local import LocalMemory
 
@@ -36,17 +44,6 @@ log = logging.getLogger("skillmemo.memd")
 _JSON = zenoh.Encoding.APPLICATION_JSON
 MAX_BATCH = 64  # queued requests one worker takes at once
 _MSGPACK = zenoh.Encoding("application/msgpack")
-
-
-def _field(msg: dict, name: str, types, default=...):
-    if name not in msg or msg[name] is None:
-        if default is ...:
-            raise reject(ErrorCode.BAD_REQUEST, f"request is missing field {name!r}")
-        return default
-    v = msg[name]
-    if not isinstance(v, types) or (isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,))):
-        raise reject(ErrorCode.BAD_REQUEST, f"field {name!r} has type {type(v).__name__}")
-    return v
 
 
 def _provenance(p) -> Provenance | list[Provenance]:
@@ -128,42 +125,44 @@ class MemoryService:
                 return
 
     def _retrieve_batch(self, items) -> None:
-        """Answer retrieve queries (one or several) with one search per (bank, top_n, delta) group."""
+        """Answer retrieve queries (one or several) through :meth:`LocalMemory.retrieve_many`,
+        which searches once per (bank, top_n, delta) group and records each query's latency
+        from the moment it was queued."""
         with contextlib.ExitStack() as stack:
-            groups: dict[tuple, list] = {}
+            requests: list[RetrievalRequest] = []
+            pending: list[tuple[zenoh.Query, str]] = []
             for t0, query in items:
                 stack.enter_context(query)
                 key = str(query.key_expr)
                 try:
                     bank, _ = keys.parse_bank_key(key)
                     m = self._msg(query)
-                    b = self.memory.bank(bank)
-                    q, top_n, delta = b.validate_queries(
-                        _field(m, "q", np.ndarray), _field(m, "top_n", int), _field(m, "feature_space", str),
-                        _field(m, "delta", (int, float), None),
-                    )
+                    requests.append(RetrievalRequest(
+                        bank, _req(m, "q", np.ndarray, "retrieve"), m.get("top_n"), m.get("feature_space"), m.get("delta"),
+                        received=t0,
+                    ))
                 except Exception as exc:  # MemoryRejected, or a bug: both answered as data
                     _reply_error(query, key, exc)
                     continue
-                groups.setdefault((bank, top_n, delta), []).append((t0, query, key, q))
-            for (bank, top_n, delta), members in groups.items():
-                try:
-                    b = self.memory.bank(bank)
-                    qs = np.concatenate([mm[3] for mm in members])  # (sum Q_i, d)
-                    with b.lock:
-                        results = b.retrieve(qs, top_n, delta, time.time())
-                    replies = []
-                    at = 0
-                    for t0, query, key, q in members:
-                        replies.append(codec.encode({"results": [r.to_wire() for r in results[at : at + q.shape[0]]]}))
-                        at += q.shape[0]
-                except Exception as exc:  # e.g. the server is closing, or a bug
-                    for _, query, key, _ in members:
-                        _reply_error(query, key, exc)
+                pending.append((query, key))
+            if not requests:
+                return
+            try:
+                answers = self.memory.retrieve_many(requests)
+            except Exception as exc:  # e.g. the server is closing, or a bug
+                for query, key in pending:
+                    _reply_error(query, key, exc)
+                return
+            for (query, key), ans in zip(pending, answers):
+                if isinstance(ans, MemoryRejected):
+                    _reply_error(query, key, ans)
                     continue
-                for (t0, query, key, _), body in zip(members, replies):
-                    query.reply(key, body, encoding=_MSGPACK)
-                    b.record_latency(time.perf_counter() - t0)
+                try:
+                    body = codec.encode({"results": [r.to_wire() for r in ans]})
+                except Exception as exc:  # a bug: answered as data
+                    _reply_error(query, key, exc)
+                    continue
+                query.reply(key, body, encoding=_MSGPACK)
 
     def _handle(self, t0: float, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -194,8 +193,8 @@ class MemoryService:
     # ------------------------------------------------------------------ admin
     def _admin_create(self, query):
         m = self._msg(query)
-        schema = BankSchema.from_wire(_field(m, "schema", dict))
-        out = self.memory.create_bank(schema, exist_ok=_field(m, "exist_ok", bool, False))
+        schema = BankSchema.from_wire(_req(m, "schema", dict, "create"))
+        out = self.memory.create_bank(schema, exist_ok=_opt(m, "exist_ok", bool, "create", False))
         log.info("bank %s created: %s", out.name, out.to_wire())
         return codec.encode({"schema": out.to_wire()})
 
@@ -220,28 +219,28 @@ class MemoryService:
         m = self._msg(query)
         ids = self.memory.insert(
             bank,
-            _field(m, "keys", np.ndarray),
-            _field(m, "values", np.ndarray),
-            _provenance(_field(m, "prov", (dict, list))),
-            _field(m, "feature_space", str),
+            _req(m, "keys", np.ndarray, "insert"),
+            _req(m, "values", np.ndarray, "insert"),
+            _provenance(_req(m, "prov", (dict, list), "insert")),
+            m.get("feature_space"),
         )
         return codec.encode({"ids": np.asarray(ids, np.int64)})
 
     def _op_feedback(self, query, bank):
         m = self._msg(query)
-        return codec.encode({"found": self.memory.feedback(bank, _field(m, "ids", list), _field(m, "success", bool))})
+        return codec.encode({"found": self.memory.feedback(bank, m.get("ids"), m.get("success"))})
 
     def _op_prune(self, query, bank):
         m = self._msg(query)
-        crit = PruneCriteria.from_wire(_field(m, "criteria", dict))
-        rep = self.memory.prune(bank, crit, dry_run=_field(m, "dry_run", bool, False))
+        crit = PruneCriteria.from_wire(_req(m, "criteria", dict, "prune"))
+        rep = self.memory.prune(bank, crit, dry_run=_opt(m, "dry_run", bool, "prune", False))
         if rep.ids and not rep.dry_run:
             log.info("bank %s pruned %d entries (%s)", bank, len(rep.ids), _count(rep.reasons))
         return codec.encode(rep.to_wire())
 
     def _op_delete(self, query, bank):
         m = self._msg(query)
-        return codec.encode({"deleted": self.memory.delete(bank, _field(m, "ids", list))})
+        return codec.encode({"deleted": self.memory.delete(bank, m.get("ids"))})
 
     def _op_stats(self, query, bank):
         return json.dumps(self.memory.stats(bank))
@@ -249,13 +248,13 @@ class MemoryService:
     def _op_entries(self, query, bank):
         m = self._msg(query)
         es = self.memory.entries(
-            bank, _field(m, "offset", int, 0), _field(m, "limit", int, 100), _field(m, "with_arrays", bool, False)
+            bank, m.get("offset", 0), m.get("limit", 100), _opt(m, "with_arrays", bool, "entries", False)
         )
         return codec.encode({"entries": [e.to_wire() for e in es]})
 
     def _op_entry(self, query, bank):
         m = self._msg(query)
-        return codec.encode({"entry": self.memory.entry(bank, _field(m, "id", int)).to_wire()})
+        return codec.encode({"entry": self.memory.entry(bank, m.get("id")).to_wire()})
 
 
 def _reply_error(query: zenoh.Query, key: str, exc: Exception) -> None:

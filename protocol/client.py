@@ -3,7 +3,8 @@
 It implements :class:`skillmemo.protocol.interface.Memory`, so code written against the
 in-process :class:`~skillmemo.memory_server.local.LocalMemory` runs unchanged over the network.
 
-* Every call has a deadline (``timeout`` seconds, per client and overridable per call).  No
+* Every call has a deadline (``timeout`` seconds, per client and overridable per call by the
+  keyword-only ``timeout=`` every method takes, validated as :class:`LocalMemory` does).  No
   reply by then, or no server at all, raises :class:`MemoryUnavailable`; the caller decides
   how to degrade (the policy falls back to its own gating for that chunk).
 * A refusal raises :class:`MemoryRejected` with the server's code and message.
@@ -29,9 +30,10 @@ from typing import Sequence
 import numpy as np
 import zenoh
 
-from . import codec, keys, limits
+from . import codec, limits
+from . import keys as _keys  # (``keys`` is also the name of insert's parameter)
 from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
-from .interface import Memory
+from .interface import Memory, RetrievalRequest, check_timeout
 from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
@@ -39,6 +41,8 @@ log = logging.getLogger("skillmemo.client")
 
 
 class MemoryClient(Memory):
+    remote = True
+
     def __init__(
         self,
         connect: str | Sequence[str] | None = None,
@@ -87,109 +91,182 @@ class MemoryClient(Memory):
                 log.info("memory client connected")
 
     # ------------------------------------------------------------------ transport
-    def _call(self, key: str, msg: dict | None, timeout: float | None = None, json_reply: bool = False):
+    def _deadline(self, timeout) -> float:
+        """The per-call timeout: validated exactly as LocalMemory validates it, else the default."""
+        t = check_timeout(timeout)
+        return self.timeout if t is None else t
+
+    def _ready(self, t: float) -> None:
         if self._closed:
             raise MemoryRejected(ErrorCode.CLOSED, "client is closed")
-        t = self.timeout if timeout is None else float(timeout)
         if self.session is None and not self._connected.wait(t):
             raise MemoryUnavailable(f"not connected to a skillmemo-memd within {t * 1e3:.0f} ms (retrying in the background)")
-        payload = codec.encode(msg or {})
+
+    @staticmethod
+    def _encode(msg: dict | None) -> bytes:
+        try:
+            payload = codec.encode(msg or {})
+        except TypeError as exc:  # an argument msgpack cannot carry
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"request does not encode: {exc}") from None
         if len(payload) > limits.MAX_PAYLOAD_BYTES:
             raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {len(payload)} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")
+        return payload
+
+    def _get(self, key: str, payload: bytes, remaining: float):
+        try:
+            return self.session.get(key, payload=payload, timeout=remaining)
+        except zenoh.ZError as exc:
+            raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
+
+    @staticmethod
+    def _answer(key: str, replies, t: float, json_reply: bool = False):
+        """(True, decoded reply) for the first reply, or (False, None) when there was none.
+        A server refusal raises MemoryRejected; Zenoh's timeout MemoryUnavailable."""
+        for reply in replies:
+            if reply.ok is not None:
+                data = reply.ok.payload.to_bytes()
+                if json_reply:
+                    return True, json.loads(data)
+                try:
+                    return True, codec.decode(data)
+                except MemoryRejected as exc:
+                    raise MemoryRejected(ErrorCode.INTERNAL, f"server reply does not decode: {exc.message}") from None
+            err = reply.err.payload.to_bytes()
+            if err.strip() == b"Timeout":
+                # Zenoh's own answer when the deadline passes before a reply
+                raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
+            raise codec.decode_error(err)
+        return False, None
+
+    def _call(self, key: str, msg: dict | None, t: float, json_reply: bool = False):
+        """One request with ``t`` seconds (already validated) for the whole exchange."""
+        self._ready(t)
+        payload = self._encode(msg)
         deadline = time.monotonic() + t
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            try:
-                replies = self.session.get(key, payload=payload, timeout=remaining)
-            except zenoh.ZError as exc:
-                raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
-            for reply in replies:
-                if reply.ok is not None:
-                    data = reply.ok.payload.to_bytes()
-                    if json_reply:
-                        return json.loads(data)
-                    try:
-                        return codec.decode(data)
-                    except MemoryRejected as exc:
-                        raise MemoryRejected(ErrorCode.INTERNAL, f"server reply does not decode: {exc.message}") from None
-                err = reply.err.payload.to_bytes()
-                if err.strip() == b"Timeout":
-                    # Zenoh's own answer when the deadline passes before a reply
-                    raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
-                raise codec.decode_error(err)
+            answered, value = self._answer(key, self._get(key, payload, remaining), t, json_reply)
+            if answered:
+                return value
             # No reply and the deadline not reached: Zenoh had no route to a server (not
             # connected yet, or its declarations not propagated).  Try again until the deadline.
             time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
         raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
 
     # ------------------------------------------------------------------ Memory
-    def create_bank(self, schema: BankSchema, exist_ok: bool = False) -> BankSchema:
-        r = self._call(keys.admin_key("create"), {"schema": schema.to_wire(), "exist_ok": bool(exist_ok)})
+    def create_bank(self, schema: BankSchema, exist_ok: bool = False, *, timeout: float | None = None) -> BankSchema:
+        t = self._deadline(timeout)
+        if not isinstance(schema, BankSchema):
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"create_bank needs a BankSchema, got {type(schema).__name__}")
+        r = self._call(_keys.admin_key("create"), {"schema": schema.to_wire(), "exist_ok": bool(exist_ok)}, t)
         return BankSchema.from_wire(r["schema"])
 
-    def list_banks(self) -> list[BankSchema]:
-        return [BankSchema.from_wire(s) for s in self._call(keys.admin_key("banks"), {})["banks"]]
+    def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:
+        t = self._deadline(timeout)
+        return [BankSchema.from_wire(s) for s in self._call(_keys.admin_key("banks"), {}, t)["banks"]]
 
-    def insert(self, bank, keys_, values, provenance, feature_space, *, timeout: float | None = None) -> list[int]:
+    def insert(self, bank, keys, values, provenance, feature_space, *, timeout: float | None = None) -> list[int]:
+        t = self._deadline(timeout)
+        key = _keys.bank_key(bank, "insert")
         if isinstance(provenance, Provenance):
             prov = provenance.to_wire()
-        else:
+        elif isinstance(provenance, (list, tuple)) and all(isinstance(p, Provenance) for p in provenance):
             prov = [p.to_wire() for p in provenance]
-        r = self._call(
-            keys.bank_key(bank, "insert"),
-            {"keys": _f32(keys_), "values": _f32(values), "prov": prov, "feature_space": feature_space},
-            timeout,
-        )
-        return np.asarray(r["ids"]).tolist()
+        else:
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
+        msg = {"keys": _f32(keys, "keys"), "values": _f32(values, "values"), "prov": prov, "feature_space": feature_space}
+        return np.asarray(self._call(key, msg, t)["ids"]).tolist()
 
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
-        r = self._call(
-            keys.bank_key(bank, "retrieve"),
-            {"q": _f32(queries), "top_n": top_n, "feature_space": feature_space, "delta": delta},
-            timeout,
-        )
+        t = self._deadline(timeout)
+        key = _keys.bank_key(bank, "retrieve")
+        r = self._call(key, _retrieve_msg(queries, top_n, feature_space, delta), t)
         return [RetrievalResult.from_wire(x) for x in r["results"]]
 
+    def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
+        """Send every request at once (memd answers a backlog with one search per group), then
+        collect the replies; ``timeout`` bounds the whole batch.  A refusal of one request is
+        returned in its slot; no answer by the deadline raises MemoryUnavailable."""
+        t = self._deadline(timeout)
+        if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
+        self._ready(t)
+        out: list = [None] * len(requests)
+        todo: dict[int, tuple[str, bytes]] = {}
+        for i, r in enumerate(requests):
+            try:
+                key = _keys.bank_key(r.bank, "retrieve")
+                todo[i] = (key, self._encode(_retrieve_msg(r.queries, r.top_n, r.feature_space, r.delta)))
+            except MemoryRejected as exc:
+                out[i] = exc
+        deadline = time.monotonic() + t
+        while todo:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(requests)} retrievals within {t * 1e3:.0f} ms")
+            handles = {i: self._get(key, payload, remaining) for i, (key, payload) in todo.items()}  # all in flight
+            for i, replies in handles.items():
+                try:
+                    answered, value = self._answer(todo[i][0], replies, t)
+                except MemoryRejected as exc:
+                    out[i], answered = exc, True
+                else:
+                    if answered:
+                        out[i] = [RetrievalResult.from_wire(x) for x in value["results"]]
+                if answered:
+                    del todo[i]
+            if todo:  # no route yet for some: as in _call, retry until the deadline
+                time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
+        return out
+
     def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
-        return int(self._call(keys.bank_key(bank, "feedback"), {"ids": _ids(ids), "success": success}, timeout)["found"])
+        t = self._deadline(timeout)
+        return int(self._call(_keys.bank_key(bank, "feedback"), {"ids": _ids(ids), "success": success}, t)["found"])
 
-    def prune(self, bank, criteria: PruneCriteria, dry_run=False) -> PruneReport:
-        r = self._call(keys.bank_key(bank, "prune"), {"criteria": criteria.to_wire(), "dry_run": bool(dry_run)})
-        return PruneReport.from_wire(r)
+    def prune(self, bank, criteria, dry_run=False, *, timeout: float | None = None) -> PruneReport:
+        t = self._deadline(timeout)
+        key = _keys.bank_key(bank, "prune")
+        if not isinstance(criteria, PruneCriteria):
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"prune needs PruneCriteria, got {type(criteria).__name__}")
+        return PruneReport.from_wire(self._call(key, {"criteria": criteria.to_wire(), "dry_run": bool(dry_run)}, t))
 
-    def delete(self, bank, ids) -> int:
-        return int(self._call(keys.bank_key(bank, "delete"), {"ids": _ids(ids)})["deleted"])
+    def delete(self, bank, ids, *, timeout: float | None = None) -> int:
+        t = self._deadline(timeout)
+        return int(self._call(_keys.bank_key(bank, "delete"), {"ids": _ids(ids)}, t)["deleted"])
 
-    def stats(self, bank=None) -> dict:
+    def stats(self, bank=None, *, timeout: float | None = None) -> dict:
+        t = self._deadline(timeout)
         if bank is None:
-            st = self._call(keys.admin_key("stats"), {}, json_reply=True)
+            st = self._call(_keys.admin_key("stats"), {}, t, json_reply=True)
             st.pop("server", None)
             return st
-        return self._call(keys.bank_key(bank, "stats"), {}, json_reply=True)
+        return self._call(_keys.bank_key(bank, "stats"), {}, t, json_reply=True)
 
-    def server_stats(self) -> dict:
+    def server_stats(self, *, timeout: float | None = None) -> dict:
         """Stats of every bank plus the server's own block (id, queries handled, queue depth)."""
-        return self._call(keys.admin_key("stats"), {}, json_reply=True)
+        return self._call(_keys.admin_key("stats"), {}, self._deadline(timeout), json_reply=True)
 
-    def entries(self, bank, offset=0, limit=100, with_arrays=False) -> list[EntryInfo]:
-        r = self._call(keys.bank_key(bank, "entries"), {"offset": offset, "limit": limit, "with_arrays": bool(with_arrays)})
+    def entries(self, bank, offset=0, limit=100, with_arrays=False, *, timeout: float | None = None) -> list[EntryInfo]:
+        t = self._deadline(timeout)
+        r = self._call(_keys.bank_key(bank, "entries"), {"offset": offset, "limit": limit, "with_arrays": bool(with_arrays)}, t)
         return [EntryInfo.from_wire(e) for e in r["entries"]]
 
-    def entry(self, bank, entry_id) -> EntryInfo:
-        return EntryInfo.from_wire(self._call(keys.bank_key(bank, "entry"), {"id": entry_id})["entry"])
+    def entry(self, bank, entry_id, *, timeout: float | None = None) -> EntryInfo:
+        t = self._deadline(timeout)
+        return EntryInfo.from_wire(self._call(_keys.bank_key(bank, "entry"), {"id": entry_id}, t)["entry"])
 
     def servers(self, timeout: float | None = None) -> list[str]:
         """Ids of the memd servers whose liveliness token is visible (waits up to ``timeout``
         for a first one, since a fresh session may not have heard of any yet)."""
-        t = self.timeout if timeout is None else float(timeout)
+        t = self._deadline(timeout)
         deadline = time.monotonic() + t
         while True:
             out: list[str] = []
             if self.session is not None:
                 remaining = max(deadline - time.monotonic(), 0.001)
-                for reply in self.session.liveliness().get(keys.memd_liveliness_wildcard(), timeout=remaining):
+                for reply in self.session.liveliness().get(_keys.memd_liveliness_wildcard(), timeout=remaining):
                     if reply.ok is not None:
                         out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
             if out or time.monotonic() >= deadline:
@@ -204,15 +281,27 @@ class MemoryClient(Memory):
             self.session.close()
 
 
-def _f32(x) -> np.ndarray:
-    """Arrays go out as float32 (what the bank stores); refuse what cannot be an array."""
-    arr = np.asarray(x)
+def _f32(x, what: str) -> np.ndarray:
+    """Arrays go out as float32 (what the bank stores); refuse what cannot be a numeric array,
+    with the bank's own message."""
+    try:
+        arr = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise MemoryRejected(ErrorCode.BAD_REQUEST, f"{what} is not an array: {exc}") from None
     if arr.dtype.kind not in "fiu":
-        raise MemoryRejected(ErrorCode.BAD_REQUEST, f"array of dtype {arr.dtype} is not numeric")
+        raise MemoryRejected(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
-def _ids(ids) -> list[int]:
+def _retrieve_msg(queries, top_n, feature_space, delta) -> dict:
+    # top_n, feature_space and delta travel as given: the server's memory validates them
+    return {"q": _f32(queries, "queries"), "top_n": top_n, "feature_space": feature_space, "delta": delta}
+
+
+def _ids(ids):
+    """An id list as a wire list; anything else goes as it is, for the server to refuse."""
     if isinstance(ids, np.ndarray):
-        return ids.astype(np.int64).tolist()
-    return [int(i) if isinstance(i, (np.integer,)) else i for i in ids]
+        return ids.tolist()
+    if isinstance(ids, (list, tuple)):
+        return [int(i) if isinstance(i, np.integer) else i for i in ids]
+    return ids

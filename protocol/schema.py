@@ -48,6 +48,11 @@ def _opt(d: dict, name: str, types, what: str, default=None):
     return _req(d, name, types, what)
 
 
+# The field readers under public names, for the server's request maps (memory_server.service).
+read_field = _req
+read_optional_field = _opt
+
+
 def _tag(value: Any, name: str) -> str:
     if not isinstance(value, str):
         raise reject(ErrorCode.BAD_REQUEST, f"provenance.{name} must be a string, got {type(value).__name__}")
