@@ -3,7 +3,7 @@
 Commands::
 
     train         --demos PATH --out CKPT  [every ModelConfig and TrainConfig field as a flag]
-    build-memory  --ckpt CKPT --demos PATH (--connect ENDPOINT | --data DIR)  [MemoryBuildConfig flags]
+    build-memory  --ckpt CKPT --demos PATH (--memory SPEC | --connect ENDPOINT | --data DIR)  [MemoryBuildConfig flags]
     info          --ckpt CKPT
 
 Flags are generated from the config dataclasses (``--n-experts 5``, ``--no-task-in-encoder``,
@@ -82,15 +82,37 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def memory_spec(args: argparse.Namespace) -> str:
+    """The :func:`~skillmemo.protocol.factory.open_memory` spec the flags name: ``--memory SPEC``,
+    or its shorthands ``--data DIR`` (``local:DIR``), ``--connect EP`` (``zenoh:EP``, repeatable)
+    and ``--config FILE`` (``zenoh:FILE``); none of them is ``local`` (RAM only)."""
+    given = [f for f, v in (("--memory", args.memory), ("--data", args.data), ("--connect", args.connect),
+                            ("--config", args.config)) if v]
+    if len(given) > 1:
+        raise ValueError(f"give one of --memory, --data, --connect, --config (got {' and '.join(given)}); "
+                         "put endpoints and security in the Zenoh config file")
+    if args.listen:
+        raise ValueError(f"--listen {args.listen} does not apply to build-memory, a client of the memory; "
+                         "use a Zenoh config file (--config) for a listening peer")
+    if args.memory:
+        return args.memory
+    if args.data:
+        return f"local:{args.data}"
+    if args.connect:
+        return "zenoh:" + ",".join(args.connect)
+    if args.config:
+        return f"zenoh:{args.config}"
+    return "local"
+
+
 def _memory(args: argparse.Namespace):
-    if args.connect or args.config:
-        from skillmemo.protocol.client import MemoryClient
-        from skillmemo.protocol.session import zenoh_args_from
+    from skillmemo.protocol.factory import open_memory
 
-        return MemoryClient(zenoh_args=zenoh_args_from(args), timeout=args.timeout)
-    from skillmemo.memory_server.local import LocalMemory
-
-    return LocalMemory(args.data)
+    spec = memory_spec(args)
+    mode = args.mode if spec.startswith("zenoh:") or spec.endswith(".json5") else None
+    if args.mode and mode is None:
+        raise ValueError(f"--mode {args.mode} applies only to a remote memory, not to {spec!r}")
+    return open_memory(spec, timeout=args.timeout, mode=mode)
 
 
 def cmd_build_memory(args: argparse.Namespace) -> int:
@@ -132,8 +154,11 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("build-memory", help="insert the skill segments of demonstrations into a bank")
     b.add_argument("--ckpt", required=True)
     b.add_argument("--demos", required=True)
-    b.add_argument("--data", default=None, help="in-process durable bank directory (when neither --connect nor --config)")
-    # the same Zenoh flags as skillmemo-memd and skillmemo-mem: --connect, --mode, --listen, --config
+    b.add_argument("--memory", default=None, metavar="SPEC",
+                   help="the memory to build into: local, local:DIR, zenoh:tcp/HOST:PORT or zenoh:FILE.json5 "
+                        "(default local, RAM only; --data/--connect/--config are shorthands)")
+    b.add_argument("--data", default=None, help="in-process durable bank directory (= --memory local:DIR)")
+    # the same Zenoh flags as skillmemo-memd and skillmemo-mem: --connect, --mode, --config
     add_zenoh_args(b, default_mode="client")
     b.add_argument("--timeout", type=float, default=10.0, help="per-call memory deadline in seconds")
     add_config_flags(b, MemoryBuildConfig, "memory building (MemoryBuildConfig)")

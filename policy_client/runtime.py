@@ -2,18 +2,38 @@
 
 :class:`SkillMemoPolicy` implements the control-loop interface sim_bridge and user code call
 (duck-typed ``Policy``): ``reset(task, task_tokens)``, ``act(obs) -> action`` one control step at
-a time, ``telemetry() -> dict``, plus ``end_episode(success)`` for lifelong use.
+a time, ``telemetry() -> dict``, plus ``end_episode(success)`` for lifelong use.  Next to
+``act()``, as LeRobot has ``predict_action_chunk`` next to ``select_action``,
+``predict_action_chunk(obs) -> (Ta, D_act)`` plans one chunk on demand.
 
-One chunk (every Ta control steps)::
+Timeline of ``act()`` (``queue`` is a ``collections.deque`` of planned actions)::
+
+    step t0:       act(o_t0): history += o_t0; queue empty -> plan a chunk (below), queue = a_0..a_{Ta-1}
+                   return queue.popleft() = a_0                          telemetry: chunk c, step 0
+    step t0+j:     act(o):    history += o; return queue.popleft() = a_j  telemetry: chunk c, step j
+    step t0+Ta:    queue empty again -> plan chunk c+1 from the history then
+
+    predict_action_chunk(o): history += o; plan a chunk now and return its Ta actions (Ta, D_act);
+                   the queue act() executes and the telemetry of its chunk are left as they are.
+
+Planning one chunk::
 
     h = encode(last To observations, task tokens)          (1, d)     the query
-    submit memory.retrieve(bank, h, top_n, feature_space)  -> worker thread, hard deadline
+    memory.remote:     submit retrieve(bank, h, top_n, feature_space, timeout=deadline_s)
+                       -> worker thread, hard deadline
+    not memory.remote: retrieve(...) inline: an in-process call is a function call, and a
+                       worker thread would only double its latency (no deadline applies)
     g = router(h)                                          (1, H, N)  computed while waiting
     wait <= deadline_s for the answer:
         reliable, with values -> g' = lam*g + (1-lam) * mean_n v_n[t'(j)]   (fusion.py)
         unreliable / late / unavailable / rejected / busy -> g' = g  (policy-only gating)
     w = top-k renormalised g'                              (1, H, N)
     actions = DDIM(h, w)                                   (H, D_act); the first Ta are executed
+
+When the policy is created and the memory answers, the bank is checked: a missing bank or one of
+another feature space (another checkpoint) raises :class:`MemoryRejected` (``unknown_bank``,
+``feature_space_mismatch``) at once instead of a ``rejected`` on every chunk; a memory that does
+not answer yet (a robot started before memd) is logged and the retrievals check it later.
 
 Lifelong inserts store the policy's OWN gates g(h_t) of the executed steps (recomputed after the
 episode, exactly as for demonstrations), not the fused g': the memory then never feeds its own
@@ -22,7 +42,9 @@ output back into itself, and entries from robots with and without memory stay co
 A late answer is dropped (the worker finishes it in the background and its result is ignored;
 the server has still counted it as a use);
 while one retrieval is still in flight, the next chunk does not queue another ("busy"), so a
-hung server can never pile up work or stall the loop.  ``MemoryUnavailable`` and
+hung server can never pile up work or stall the loop.  ``reset()`` abandons a retrieval still in
+flight from the last episode (its thread ends with its call's timeout), so the first chunk of
+the next episode queries afresh instead of reporting "busy".  ``MemoryUnavailable`` and
 ``MemoryRejected`` are caught by name, logged with the bank, episode and chunk (rate-limited), and
 counted in :attr:`SkillMemoPolicy.counters`.
 """
@@ -32,8 +54,8 @@ from __future__ import annotations
 import collections
 import concurrent.futures as cf
 import hashlib
-import inspect
 import logging
+import os
 import time
 import uuid
 
@@ -41,7 +63,9 @@ import numpy as np
 import torch
 
 from skillmemo.protocol.episodes import Episode
-from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
+from dataclasses import dataclass
+
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.schema import RetrievalResult
 
@@ -55,11 +79,26 @@ log = logging.getLogger(__name__)
 STATUSES = ("off", "ok", "unreliable", "late", "busy", "unavailable", "rejected", "error")
 
 
+@dataclass
+class _Chunk:
+    """One planned chunk: its actions and what the memory did for it."""
+
+    actions: np.ndarray  # (Ta, D_act) the actions to execute
+    gate: np.ndarray  # (H, N) fused gate g' (or the policy's own g)
+    weights: np.ndarray  # (H, N) top-k combine weights
+    own: np.ndarray  # (H, N) the policy's own gate g, before fusion
+    last: dict  # similarity, reliable, memory_used, status, retrieved_ids, fused_ids
+
+
 class SkillMemoPolicy:
     """Memory-fused EGTS diffusion policy for a control loop (one robot)."""
 
     def __init__(self, policy: EGTSPolicy, memory: Memory | None = None, cfg: FusionConfig | None = None, owns_memory: bool = False):
-        """``owns_memory``: close ``memory`` in :meth:`close` (for clients this object opened)."""
+        """``owns_memory``: close ``memory`` in :meth:`close` (for clients this object opened).
+
+        Raises :class:`MemoryRejected` (``unknown_bank``, ``feature_space_mismatch``,
+        ``dim_mismatch``) when the memory answers and its bank does not fit this policy.
+        """
         self.policy = policy.eval()
         self.memory = memory
         self.owns_memory = owns_memory
@@ -74,17 +113,17 @@ class SkillMemoPolicy:
         self._gen = torch.Generator().manual_seed(self.cfg.seed)
         self._pool: cf.ThreadPoolExecutor | None = None
         self._inflight: cf.Future | None = None
-        self._retrieve_takes_timeout = False
-        if memory is not None:
-            try:
-                self._retrieve_takes_timeout = "timeout" in inspect.signature(memory.retrieve).parameters
-            except (TypeError, ValueError):
-                self._retrieve_takes_timeout = False
         self._last_log: dict[str, float] = {}
         self.counters: collections.Counter = collections.Counter()
         self.latencies_s: collections.deque = collections.deque(maxlen=100_000)  # round trips answered in time
         self.episode_index = -1
         self.reset("", np.zeros(len(pc.task_vocab), np.int64))
+        try:
+            self._check_bank()
+        except BaseException:
+            if owns_memory and memory is not None:
+                memory.close()
+            raise
 
     # ------------------------------------------------------------------ episode API
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
@@ -94,7 +133,13 @@ class SkillMemoPolicy:
         self.task, self.tokens = task, tok
         self._tok_t = torch.from_numpy(tok[None])  # (1, K)
         self._obs_hist: collections.deque = collections.deque(maxlen=self.policy.cfg.obs_steps)
-        self._queue: list[np.ndarray] = []
+        self._queue: collections.deque = collections.deque()  # planned actions act() still executes
+        if self._inflight is not None and not self._inflight.done():
+            # A late answer of the last episode: abandon it on its worker (its result is ignored;
+            # the thread ends when the call's own timeout does) and query afresh in this episode.
+            self._pool.shutdown(wait=False)
+            self._pool = None
+        self._inflight = None
         self._chunk_gate = None  # (H, N) fused (or own) gate of the current chunk
         self._chunk_weights = None  # (H, N) top-k combine weights
         self._chunk_own = None  # (H, N) the policy's own gate g, before fusion
@@ -102,27 +147,42 @@ class SkillMemoPolicy:
         self._chunk_index = -1
         self._episode_obs: list[np.ndarray] = []
         self._used_ids: set[int] = set()
-        self._last = {"similarity": float("nan"), "reliable": False, "memory_used": False, "status": "off"}
+        self._last = {"similarity": float("nan"), "reliable": False, "memory_used": False, "status": "off",
+                      "retrieved_ids": [], "fused_ids": []}
         self.last_timing_ms: dict[str, float] = {}
         self.episode_index += 1
         self.episode_id = f"{self.cfg.robot_id}-{uuid.uuid4().hex[:10]}"
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        o = np.asarray(obs, dtype=np.float32).reshape(-1)
-        if o.shape[0] != self.policy.cfg.obs_dim:
-            raise ValueError(f"obs has {o.shape[0]} dims, the policy expects {self.policy.cfg.obs_dim}")
-        if not self._obs_hist:
-            for _ in range(self.policy.cfg.obs_steps):
-                self._obs_hist.append(o)  # pad the start with the first observation
-            self._gen.manual_seed(self._episode_seed(o))
-        else:
-            self._obs_hist.append(o)
-        self._episode_obs.append(o)
+        """One control step: (obs_dim,) -> (action_dim,), planning a new chunk every Ta steps."""
+        self._episode_obs.append(self._observe(obs))
         if not self._queue:
-            self._plan_chunk()
+            self._chunk_index += 1
+            c = self._plan_chunk()
+            self._step_in_chunk = 0
+            self._chunk_gate, self._chunk_weights, self._chunk_own = c.gate, c.weights, c.own
+            self._last = c.last
+            self._queue.extend(c.actions)
         else:
             self._step_in_chunk += 1
-        return self._queue.pop(0)
+        return self._queue.popleft()
+
+    def predict_action_chunk(self, obs: np.ndarray) -> np.ndarray:
+        """Add ``obs`` (obs_dim,) to the observation history and plan a fresh chunk from it now:
+        returns its actions (Ta, D_act).
+
+        The memory is queried and fused exactly as for :meth:`act` (counters, ``latencies_s``,
+        ``last_timing_ms`` and the entries reported by :meth:`end_episode` include it), but the
+        actions :meth:`act` still has queued, and :meth:`telemetry` of the chunk it executes, are
+        left as they are; lifelong inserts use the observations of :meth:`act` only.
+
+        Example (the time of one chunk)::
+
+            pol.reset(task, tokens)
+            t = time.perf_counter(); chunk = pol.predict_action_chunk(obs); ms = (time.perf_counter() - t) * 1e3
+        """
+        self._observe(obs)
+        return self._plan_chunk().actions.copy()
 
     def telemetry(self) -> dict:
         j = min(self._step_in_chunk, self.horizon - 1)
@@ -138,6 +198,8 @@ class SkillMemoPolicy:
             "reliable": bool(self._last["reliable"]),
             "memory_used": bool(self._last["memory_used"]),
             "memory_status": self._last["status"],
+            "retrieved_ids": list(self._last["retrieved_ids"]),  # entries the chunk's retrieval returned
+            "fused_ids": list(self._last["fused_ids"]),  # those whose gating profiles were fused ([] if none)
             "chunk": self._chunk_index,
             "step_in_chunk": self._step_in_chunk,
             "chunk_ms": float(self.last_timing_ms.get("total", float("nan"))),  # planning time of the chunk
@@ -179,6 +241,49 @@ class SkillMemoPolicy:
         self.close()
 
     # ------------------------------------------------------------------ internals
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        o = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if o.shape[0] != self.policy.cfg.obs_dim:
+            raise ValueError(f"obs has {o.shape[0]} dims, the policy expects {self.policy.cfg.obs_dim}")
+        if not self._obs_hist:
+            for _ in range(self.policy.cfg.obs_steps):
+                self._obs_hist.append(o)  # pad the start with the first observation
+            self._gen.manual_seed(self._episode_seed(o))
+        else:
+            self._obs_hist.append(o)
+        return o
+
+    def _check_bank(self) -> None:
+        """Refuse a bank that does not fit this policy, if the memory answers now."""
+        if self.memory is None or not self.cfg.use_memory:
+            return
+        bank = self.cfg.bank
+        try:
+            banks = self.memory.list_banks(timeout=None)
+        except MemoryUnavailable as e:
+            log.warning("memory not reachable yet (%s); bank %r is not checked now, retrievals fall back until it answers", e, bank)
+            return
+        schema = next((b for b in banks if b.name == bank), None)
+        if schema is None:
+            raise MemoryRejected(
+                ErrorCode.UNKNOWN_BANK,
+                f"FusionConfig.bank={bank!r} does not exist in the memory (it has {[b.name for b in banks]}); "
+                "build it with this checkpoint first (python -m skillmemo.policy_client build-memory) or name another",
+            )
+        if schema.feature_space != self.feature_space:
+            raise MemoryRejected(
+                ErrorCode.FEATURE_SPACE_MISMATCH,
+                f"bank {bank!r} holds keys of feature space {schema.feature_space!r}, this checkpoint's is "
+                f"{self.feature_space!r}: build the bank with this checkpoint, or load the one that built it",
+            )
+        pc = self.policy.cfg
+        if (schema.key_dim, schema.n_experts) != (pc.latent_dim, pc.n_experts):
+            raise MemoryRejected(
+                ErrorCode.DIM_MISMATCH,
+                f"bank {bank!r} has key_dim={schema.key_dim}, n_experts={schema.n_experts}; this checkpoint "
+                f"has latent_dim={pc.latent_dim}, n_experts={pc.n_experts}",
+            )
+
     def _episode_seed(self, first_obs: np.ndarray) -> int:
         """Sampling noise seed of an episode: from FusionConfig.seed, the task tokens and the first
         observation, so an episode's actions do not depend on which episodes ran before it in
@@ -199,15 +304,15 @@ class SkillMemoPolicy:
             )
 
     def _call_retrieve(self, q: np.ndarray) -> list[RetrievalResult]:
-        kw = {"timeout": self.cfg.deadline_s} if (self._retrieve_takes_timeout and self.cfg.deadline_s > 0) else {}
-        return self.memory.retrieve(self.cfg.bank, q, self.cfg.top_n, self.feature_space, self.cfg.delta, **kw)
+        timeout = self.cfg.deadline_s if self.cfg.deadline_s > 0 else None  # None: the memory's own default
+        return self.memory.retrieve(self.cfg.bank, q, self.cfg.top_n, self.feature_space, self.cfg.delta, timeout=timeout)
 
     def _submit(self, q: np.ndarray):
         """Start a retrieval; returns a future, a finished result, or a status string."""
         if self.memory is None or not self.cfg.use_memory:
             return "off"
-        if self.cfg.deadline_s <= 0:
-            return self._collect_now(q)
+        if self.cfg.deadline_s <= 0 or not self.memory.remote:
+            return self._collect_now(q)  # inline: no deadline, or an in-process memory
         if self._inflight is not None and not self._inflight.done():
             return "busy"
         if self._pool is None:
@@ -257,9 +362,8 @@ class SkillMemoPolicy:
         return ("ok" if r.reliable else "unreliable"), r
 
     @torch.inference_mode()
-    def _plan_chunk(self) -> None:
-        self._chunk_index += 1
-        self._step_in_chunk = 0
+    def _plan_chunk(self) -> _Chunk:
+        """Plan one chunk from the observation history (see the module docstring)."""
         pol = self.policy
         t0 = time.perf_counter()
         obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
@@ -281,22 +385,24 @@ class SkillMemoPolicy:
         t4 = time.perf_counter()
         actions = pol.sample(ChunkPlan(h=h, cond=cond, gate=gate), w, self._gen, self.ddim_steps)[0].numpy()  # (H, D_act)
         t5 = time.perf_counter()
-        self._chunk_gate = (fused if fused is not None else gate.probs)[0].numpy()
-        self._chunk_weights = w[0].numpy()
-        self._chunk_own = gate.probs[0].numpy()
-        self._last = {
+        ids = [int(i) for i in res.ids] if res is not None else []
+        last = {
             "similarity": float(res.mean_similarity) if res is not None else float("nan"),
             "reliable": bool(res.reliable) if res is not None else False,
             "memory_used": fused is not None,
             "status": status,
+            "retrieved_ids": ids,
+            "fused_ids": ids if fused is not None else [],
         }
-        # where the chunk's time went; "submit" holds an inline retrieval (deadline_s == 0),
-        # "wait" the time blocked on a threaded one (network + server), "fuse" the client-side math
+        # where the chunk's time went; "encode_submit" holds an inline retrieval (an in-process
+        # memory, or deadline_s == 0), "wait" the time blocked on a threaded one (network +
+        # server), "fuse" the client-side math
         self.last_timing_ms = {
             "encode_submit": (t1 - t0) * 1e3, "gate": (t2 - t1) * 1e3, "wait": (t3 - t2) * 1e3,
             "fuse": (t4 - t3) * 1e3, "sample": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3,
         }
-        self._queue = [a for a in actions[: self.action_steps]]
+        return _Chunk(actions[: self.action_steps], (fused if fused is not None else gate.probs)[0].numpy(),
+                      w[0].numpy(), gate.probs[0].numpy(), last)
 
     def _insert_episode(self) -> list[int]:
         schema = next((b for b in self.memory.list_banks() if b.name == self.cfg.bank), None)
@@ -324,24 +430,36 @@ def load_policy(
     ckpt: str,
     connect: str | None = None,
     memory_timeout: float = 1.0,
-    mode: str = "client",
-    memory: Memory | None = None,
+    mode: str | None = None,
+    memory: Memory | str | None = None,
     **fusion: object,
 ) -> SkillMemoPolicy:
     """Factory for ``skillmemo-sim eval --policy skillmemo.policy_client.runtime:load_policy``.
 
-    ``ckpt``: checkpoint path.  ``connect``: a memd endpoint (e.g. ``tcp/127.0.0.1:7447``) to use
-    a remote memory through :class:`~skillmemo.protocol.client.MemoryClient`; or pass ``memory``
-    (any :class:`Memory`).  Without either, memory is off.  Remaining keyword arguments are
+    ``ckpt``: checkpoint path.  ``memory``: any :class:`Memory`, or an
+    :func:`~skillmemo.protocol.factory.open_memory` spec (``"local:/dir"``,
+    ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``), which this policy then opens
+    (with ``memory_timeout`` and ``mode``) and closes.  ``connect``: shorthand for
+    ``memory="zenoh:<connect>"``.  Without either, memory is off.  Remaining keyword arguments are
     :class:`FusionConfig` fields (``lam``, ``delta``, ``top_n``, ``bank``, ``deadline_s`` ...).
+
+    Example::
+
+        pol = load_policy("runs/dp.pt", memory="zenoh:tcp/127.0.0.1:7447", bank="skills", deadline_s=0.01)
     """
+    from skillmemo.protocol.factory import open_memory
+
     from .checkpoint import load_checkpoint
 
-    policy, _ = load_checkpoint(ckpt)
-    owns = False
-    if memory is None and connect is not None:
-        from skillmemo.protocol.client import MemoryClient
-
-        memory, owns = MemoryClient(connect, mode=mode, timeout=memory_timeout), True
+    if connect is not None:
+        if memory is not None:
+            raise ValueError(f"load_policy: give memory={memory!r} or connect={connect!r}, not both")
+        memory = f"zenoh:{connect}"
     cfg = FusionConfig(**({"use_memory": memory is not None} | dict(fusion)))  # type: ignore[arg-type]
+    policy, _ = load_checkpoint(ckpt)
+    owns = isinstance(memory, (str, os.PathLike))
+    if owns:
+        memory = open_memory(memory, timeout=memory_timeout, mode=mode)
+    elif memory is not None and not isinstance(memory, Memory):
+        raise ValueError(f"load_policy: memory={memory!r} must be a Memory or a memory spec string")
     return SkillMemoPolicy(policy, memory, cfg, owns_memory=owns)

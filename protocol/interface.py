@@ -4,7 +4,7 @@
   without a durable store);
 * :class:`skillmemo.protocol.client.MemoryClient` — a remote ``skillmemo-memd`` over Zenoh.
 
-Open either with :func:`skillmemo.protocol.open.open_memory` (``"local"``, ``"local:/dir"``,
+Open either with :func:`skillmemo.protocol.factory.open_memory` (``"local"``, ``"local:/dir"``,
 ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``).
 
 Both take the same parameters under the same names (``tests/memory_server/test_congruence.py``

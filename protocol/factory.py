@@ -1,0 +1,107 @@
+"""``open_memory(spec)``: the one way callers open a :class:`~skillmemo.protocol.interface.Memory`.
+
+Specs::
+
+    local                        in-process, RAM only            LocalMemory()
+    local:/path/to/dir           in-process, durable             LocalMemory("/path/to/dir")
+    zenoh:tcp/127.0.0.1:7447     a remote memd (Zenoh client)    MemoryClient(connect=..., mode="client")
+    zenoh:tcp/a:7447,tcp/b:7447  several endpoints
+    zenoh:/etc/robot.json5       a Zenoh JSON5 config file       MemoryClient(zenoh_args=ZenohArgs(config=...))
+    /etc/robot.json5             the same (any path ending in .json5)
+
+Keyword overrides: ``timeout`` (the client's default per-call deadline, seconds; validated and
+ignored by a local memory) and ``mode`` (the Zenoh mode of a remote one; default ``client`` for
+an endpoint, the file's own for a config file).
+
+The in-process implementation lives in ``skillmemo.memory_server``, which this package may not
+import (imports only go down).  It is found through the package entry-point group
+``skillmemo.memory`` (name ``local``), declared in pyproject.toml and looked up with
+:mod:`importlib.metadata`: the dependency stays one of installed metadata rather than of code,
+a deployment without the server (a robot image) gets a clear error instead of an ImportError
+deep inside, and another distribution could register its own implementation under another name.
+
+Example::
+
+    from skillmemo.protocol.factory import open_memory
+    with open_memory("local") as mem:
+        print(mem.list_banks())
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from .errors import MemoryRejected
+from .interface import Memory, check_timeout
+
+ENTRY_POINT_GROUP = "skillmemo.memory"
+SPEC_FORMS = ("local", "local:/path/to/dir", "zenoh:tcp/HOST:PORT[,tcp/HOST:PORT...]", "zenoh:/path/config.json5",
+              "/path/config.json5")
+_ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")  # tcp/127.0.0.1:7447, tls/host:7447, ...
+
+
+def _bad(spec, why: str) -> ValueError:
+    return ValueError(f"memory spec {spec!r} {why}; accepted forms: {', '.join(SPEC_FORMS)}")
+
+
+def implementation(name: str) -> type[Memory]:
+    """The Memory class registered under ``name`` in the ``skillmemo.memory`` entry-point group."""
+    found = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
+    if not found:
+        raise ValueError(
+            f"no memory implementation {name!r} is registered in the entry-point group {ENTRY_POINT_GROUP!r} "
+            "(install the skillmemo distribution with its memory_server: pip install -e .)"
+        )
+    cls = found[0].load()
+    if not (isinstance(cls, type) and issubclass(cls, Memory)):
+        raise ValueError(f"entry point {found[0].value!r} ({ENTRY_POINT_GROUP}:{name}) is not a Memory class")
+    return cls
+
+
+def _check_timeout(timeout) -> float | None:
+    try:
+        return check_timeout(timeout)
+    except MemoryRejected as exc:
+        raise ValueError(exc.message) from None
+
+
+def open_memory(spec: str | os.PathLike, *, timeout: float | None = None, mode: str | None = None) -> Memory:
+    """Open the memory ``spec`` names (see the module docstring); the caller closes it.
+
+    Bad specs raise ValueError naming the spec and the accepted forms.
+    """
+    if isinstance(spec, os.PathLike):
+        spec = os.fspath(spec)
+    if not isinstance(spec, str) or not spec.strip():
+        raise _bad(spec, "is not a non-empty string")
+    t = _check_timeout(timeout)
+    kind, sep, rest = spec.partition(":")
+    if spec.endswith(".json5") and kind != "local":
+        kind, rest = "zenoh", (rest if kind == "zenoh" else spec)
+    if kind == "local":
+        if mode is not None:
+            raise _bad(spec, f"is in-process: mode={mode!r} applies only to zenoh specs")
+        if sep and not rest:
+            raise _bad(spec, "has an empty directory after 'local:'")
+        cls = implementation("local")
+        return cls(rest) if rest else cls()
+    if kind != "zenoh":
+        raise _bad(spec, f"has an unknown kind {kind!r}")
+    if not rest:
+        raise _bad(spec, "names no endpoint or config file after 'zenoh:'")
+    from .client import MemoryClient  # (zenoh is imported only when a remote memory is opened)
+    from .session import ZenohArgs
+
+    kw = {} if t is None else {"timeout": t}
+    if rest.endswith(".json5"):
+        if not Path(rest).is_file():
+            raise _bad(spec, f"names the Zenoh config file {rest!r}, which does not exist")
+        return MemoryClient(zenoh_args=ZenohArgs(mode=mode, config=rest), **kw)
+    endpoints = [e.strip() for e in rest.split(",")]
+    for ep in endpoints:
+        if not _ENDPOINT_RE.match(ep):
+            raise _bad(spec, f"has {ep!r}, which is neither a Zenoh endpoint (tcp/HOST:PORT) nor a .json5 config file")
+    return MemoryClient(zenoh_args=ZenohArgs(mode=mode or "client", connect=endpoints), **kw)
