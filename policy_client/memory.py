@@ -12,6 +12,11 @@ For a trajectory of T steps with task tokens ``tok``::
 so the value is the expert activation over time along the trajectory, as in the paper, and at
 inference chunk step j is fused with v[t'(j)] (see fusion.py for the alignment).
 
+Each entry's provenance episode is ``"<episode id>@<segment start>"`` (an episode without an id
+gets a hash of its content as id), so building is idempotent: :func:`build_memory` skips the
+segments whose tag the bank already holds for the same robot id, and a second build of the same
+demonstrations inserts nothing instead of a second copy that would fill the top-N.
+
 The bank's ``feature_space`` is :meth:`EGTSPolicy.feature_space`, a fingerprint of the encoder's
 weights and observation normaliser: a bank built by another checkpoint has another id, so the
 memory refuses its inserts and queries (``feature_space_mismatch``) instead of mixing spaces.
@@ -19,15 +24,16 @@ memory refuses its inserts and queries (``feature_space_mismatch``) instead of m
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
-import uuid
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 import torch
 
+from skillmemo.protocol import limits
 from skillmemo.protocol.episodes import Episode
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.schema import BankSchema, Provenance
@@ -82,12 +88,25 @@ class SegmentBatch:
     starts: np.ndarray | None = None  # (S,) segment start step within its episode
 
 
+def episode_tag(episode: Episode) -> str:
+    """The episode id entries carry in their provenance: the episode's own id, or (without one)
+    a hash of its task, task tokens and observations, so the same demonstration always gets the
+    same tag."""
+    if episode.episode_id:
+        return episode.episode_id
+    h = hashlib.sha256()
+    h.update(episode.task.encode())
+    h.update(np.ascontiguousarray(episode.task_tokens, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(episode.obs, dtype=np.float32).tobytes())  # (T, D_obs)
+    return "sha-" + h.hexdigest()[:16]
+
+
 def episode_segments(
     policy: EGTSPolicy, episode: Episode, segment_len: int, stride: int, robot_id: str, batch_size: int = 1024
 ) -> SegmentBatch:
     h, g = trajectory_features(policy, episode.obs, episode.task_tokens, batch_size)
     keys, values, starts = segment(h, g, segment_len, stride)
-    ep = episode.episode_id or uuid.uuid4().hex[:12]
+    ep = episode_tag(episode)
     now = time.time()
     prov = [Provenance(robot_id=robot_id, task=episode.task[:256], episode=f"{ep}@{int(s)}"[:256], created=now) for s in starts]
     return SegmentBatch(keys, values, prov, starts)
@@ -112,6 +131,7 @@ class BuildReport:
     n_episodes: int
     n_segments: int
     seconds: float
+    skipped: int = 0  # segments already in the bank (same robot id and "<episode>@<start>" tag)
 
 
 def insert_segments(memory: Memory, bank: str, feature_space: str, seg: SegmentBatch, insert_batch: int = 512) -> list[int]:
@@ -121,12 +141,28 @@ def insert_segments(memory: Memory, bank: str, feature_space: str, seg: SegmentB
     return ids
 
 
+def existing_segments(memory: Memory, bank: str, robot_id: str, page: int = limits.MAX_LIST_LIMIT) -> set[str]:
+    """Provenance episode tags (``"<episode>@<start>"``) of the entries of ``robot_id`` in ``bank``,
+    read a page of ``entries()`` at a time."""
+    tags: set[str] = set()
+    offset = 0
+    while True:
+        got = memory.entries(bank, offset=offset, limit=page)
+        tags.update(e.provenance.episode for e in got if e.provenance.robot_id == robot_id)
+        if len(got) < page:
+            return tags
+        offset += len(got)
+
+
 def build_memory(policy: EGTSPolicy, episodes, memory: Memory, cfg: MemoryBuildConfig | None = None) -> BuildReport:
     """Create (or reuse, same schema) the bank and insert the segments of every demonstration.
 
     ``episodes``: a list of :class:`Episode` or a recording path.  The bank must have this
     policy's feature-space id; an existing bank with another id is refused by the memory
     (``bank_exists``), as is an insert into it (``feature_space_mismatch``).
+
+    Idempotent: segments the bank already holds for ``cfg.robot_id`` (same episode tag and start)
+    are skipped and counted in :attr:`BuildReport.skipped`, so building twice adds nothing.
     """
     cfg = cfg or MemoryBuildConfig()
     t0 = time.perf_counter()
@@ -137,14 +173,22 @@ def build_memory(policy: EGTSPolicy, episodes, memory: Memory, cfg: MemoryBuildC
     if cfg.only_successful:
         eps = [e for e in eps if e.success]
     ids: list[int] = []
-    n_seg = 0
+    n_seg = skipped = 0
     fs = policy.feature_space()
+    seen = existing_segments(memory, schema.name, cfg.robot_id)
     for e in eps:
         seg = episode_segments(policy, e, schema.segment_len, cfg.stride or schema.segment_len, cfg.robot_id, cfg.batch_size)
         n_seg += seg.keys.shape[0]
+        new = np.array([p.episode not in seen for p in seg.provenance], dtype=bool)  # (S,)
+        skipped += int((~new).sum())
+        if not new.all():
+            seg = SegmentBatch(seg.keys[new], seg.values[new], [p for p, k in zip(seg.provenance, new) if k],
+                               None if seg.starts is None else seg.starts[new])
+        seen.update(p.episode for p in seg.provenance)
         if seg.keys.shape[0]:
             ids += insert_segments(memory, schema.name, fs, seg, cfg.insert_batch)
     policy.train(was_training)
-    rep = BuildReport(schema, ids, len(eps), n_seg, time.perf_counter() - t0)
-    log.info("built bank %r: %d segments from %d episodes in %.2fs (feature space %s)", schema.name, n_seg, len(eps), rep.seconds, fs)
+    rep = BuildReport(schema, ids, len(eps), n_seg, time.perf_counter() - t0, skipped)
+    log.info("built bank %r: %d segments from %d episodes in %.2fs (%d already there; feature space %s)",
+             schema.name, n_seg, len(eps), rep.seconds, skipped, fs)
     return rep

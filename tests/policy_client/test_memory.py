@@ -1,5 +1,7 @@
 """Memory building round trip against the in-process LocalMemory."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,13 @@ local = pytest.importorskip("skillmemo.memory_server.local")
 from policy_synth import TINY_MODEL, make_episodes  # noqa: E402
 
 from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig  # noqa: E402
-from skillmemo.policy_client.memory import build_memory, segment, trajectory_features  # noqa: E402
+from skillmemo.policy_client.memory import (  # noqa: E402
+    build_memory,
+    episode_tag,
+    existing_segments,
+    segment,
+    trajectory_features,
+)
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected  # noqa: E402
 
@@ -83,3 +91,31 @@ def test_other_checkpoint_is_refused():
     pol_c = _policy(0)
     pol_c.encoder.obs_norm.scale.mul_(2)
     assert pol_c.feature_space() != pol_a.feature_space()
+
+
+def test_building_twice_adds_nothing():
+    pol = _policy()
+    eps = make_episodes(2)  # 4 episodes of 40 steps
+    mem = local.LocalMemory()
+    cfg = MemoryBuildConfig(bank="demo", segment_len=8, robot_id="r1")
+    first = build_memory(pol, eps[:3], mem, cfg)
+    assert len(first.ids) == 15 and first.skipped == 0
+    again = build_memory(pol, eps, mem, cfg)  # the same 3 episodes plus a new one
+    assert again.ids == list(range(16, 21)) and again.skipped == 15 and again.n_segments == 20
+    assert mem.stats("demo")["entries"] == 20
+    tags = [e.provenance.episode for e in mem.entries("demo", limit=100)]
+    assert len(tags) == len(set(tags)) == 20
+    # a segment's own key retrieves one copy of it, not two
+    key = mem.entry("demo", first.ids[0]).key
+    [res] = mem.retrieve("demo", key, top_n=2, feature_space=pol.feature_space())
+    assert res.ids.tolist()[0] == first.ids[0] and res.similarities[1] < 0.9999
+    # another robot id is another provenance: its segments are its own
+    other = build_memory(pol, eps[:1], mem, MemoryBuildConfig(bank="demo", segment_len=8, robot_id="r2"))
+    assert len(other.ids) == 5 and other.skipped == 0
+    # episodes without an id get a content hash, so they are recognised as well
+    anon = [dataclasses.replace(e, episode_id="") for e in eps[:1]]
+    assert episode_tag(anon[0]) == episode_tag(dataclasses.replace(anon[0]))
+    assert len(build_memory(pol, anon, mem, cfg).ids) == 5
+    assert build_memory(pol, anon, mem, cfg).ids == []
+    # paging: with pages of 3 entries every tag is still found
+    assert len(existing_segments(mem, "demo", "r1", page=3)) == 25

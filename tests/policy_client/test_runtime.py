@@ -1,5 +1,7 @@
 """Runtime policy against the in-process LocalMemory: exact fusion, fallbacks, lifelong use."""
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,7 @@ from skillmemo.policy_client.fusion import fuse, memory_prior  # noqa: E402
 from skillmemo.policy_client.memory import bank_schema, build_memory  # noqa: E402
 from skillmemo.policy_client.model import ChunkPlan, EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.moe import combine_weights  # noqa: E402
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected  # noqa: E402
 from skillmemo.protocol.schema import Provenance  # noqa: E402
 
 torch.set_num_threads(1)
@@ -51,6 +54,7 @@ def test_fused_chunk_is_exact():
     a0 = rt.act(e.obs[0])
     tel = rt.telemetry()
     assert tel["memory_used"] and tel["reliable"] and tel["memory_status"] == "ok"
+    assert tel["retrieved_ids"] == [1, 2] and tel["fused_ids"] == [1, 2]  # the two entries at the query
     assert tel["similarity"] == pytest.approx(1.0, abs=1e-5)
     prior = memory_prior(v, 8)  # (H, N)
     # by hand, step 7 of the chunk sits at t' = 3 of the segments
@@ -99,26 +103,99 @@ def test_unreliable_and_off_fall_back_to_policy_gating():
     rt = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=1.0, lam=0.0, seed=3, deadline_s=0.5))
     unrel = _run(rt, e, 12)
     assert rt.counters["unreliable"] == 3 and not rt.telemetry()["memory_used"]
+    tel = rt.telemetry()
+    assert len(tel["retrieved_ids"]) == 4 and tel["fused_ids"] == []  # retrieved, not fused
     np.testing.assert_array_equal(unrel, off)  # policy-only gating, same noise -> same actions
     rt2 = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=-1.0, lam=0.0, seed=3, deadline_s=0.5))
     fused = _run(rt2, e, 12)
     assert rt2.counters["ok"] == 3 and not np.allclose(fused, off)
-    # a wrong bank name is a rejection: logged, counted, policy-only
-    rt3 = SkillMemoPolicyT(pol, mem, FusionConfig(bank="nope", seed=3, deadline_s=0))
-    np.testing.assert_array_equal(_run(rt3, e, 12), off)
-    assert rt3.counters["rejected"] == 3
-    for r in (rt, rt2, rt3):
+    for r in (rt, rt2):
         r.close()
 
 
-def test_other_checkpoint_is_refused_at_runtime():
+def test_wrong_bank_or_checkpoint_is_refused_when_the_policy_is_created():
     mem = local.LocalMemory()
     eps = make_episodes(1)
     build_memory(_policy(0), eps, mem, MemoryBuildConfig(bank="b", segment_len=8))
-    rt = SkillMemoPolicyT(_policy(1), mem, FusionConfig(bank="b", delta=-1.0, deadline_s=0.5))
-    _run(rt, eps[0], 8)
-    assert rt.counters["rejected"] == 2 and rt.counters["ok"] == 0
+    with pytest.raises(MemoryRejected) as ei:
+        SkillMemoPolicyT(_policy(0), mem, FusionConfig(bank="nope"))
+    assert ei.value.code == ErrorCode.UNKNOWN_BANK and "'nope'" in ei.value.message and "['b']" in ei.value.message
+    with pytest.raises(MemoryRejected) as ei:
+        SkillMemoPolicyT(_policy(1), mem, FusionConfig(bank="b"))  # another checkpoint: another feature space
+    assert ei.value.code == ErrorCode.FEATURE_SPACE_MISMATCH
+    assert _policy(0).feature_space() in ei.value.message and _policy(1).feature_space() in ei.value.message
+    # memory off: nothing to check, and the policy still runs
+    rt = SkillMemoPolicyT(_policy(1), mem, FusionConfig(bank="nope", use_memory=False))
+    _run(rt, eps[0], 4)
+    assert rt.counters["off"] == 1
+    assert mem.stats("b")["retrievals"] == 0  # nothing reached the bank
+
+
+def test_in_process_memory_is_called_inline_without_a_worker_thread():
+    pol = _policy()
+    mem = local.LocalMemory()
+    assert mem.remote is False
+    eps = make_episodes(1)
+    build_memory(pol, eps, mem, MemoryBuildConfig(bank="b", segment_len=8))
+    before = set(threading.enumerate())
+    rt = SkillMemoPolicyT(pol, mem, FusionConfig(bank="b", delta=-1.0, deadline_s=0.5))
+    _run(rt, eps[0], 12)
+    assert rt.counters["ok"] == 3 and len(rt.latencies_s) == 3
+    assert not [t.name for t in set(threading.enumerate()) - before if t.name.startswith("skillmemo-retrieve")]
     rt.close()
+
+
+def test_predict_action_chunk_plans_without_touching_the_act_queue():
+    pol = _policy()
+    mem = local.LocalMemory()
+    eps = make_episodes(1)
+    build_memory(pol, eps, mem, MemoryBuildConfig(bank="b", segment_len=8))
+    e = eps[0]
+    fc = FusionConfig(bank="b", delta=-1.0, seed=4)
+    ref = SkillMemoPolicyT(pol, mem, fc)
+    want = _run(ref, e, 8)  # (8, D_act): chunks 0 and 1
+    # a fresh episode's first predicted chunk is the chunk act() would execute
+    rt = SkillMemoPolicyT(pol, mem, fc)
+    rt.reset(e.task, e.task_tokens)
+    chunk = rt.predict_action_chunk(e.obs[0])
+    assert chunk.shape == (4, pol.cfg.action_dim)
+    np.testing.assert_array_equal(chunk, want[:4])
+    assert rt.counters["ok"] == 1 and rt.telemetry()["chunk"] == -1  # planned, nothing executed yet
+    # in the middle of a chunk: act() goes on with its queued actions and its telemetry
+    rt.reset(e.task, e.task_tokens)
+    np.testing.assert_array_equal(rt.act(e.obs[0]), want[0])
+    gates = rt.telemetry()["gates"]
+    other = rt.predict_action_chunk(e.obs[5])
+    assert other.shape == (4, pol.cfg.action_dim) and not np.array_equal(other, want[:4])
+    np.testing.assert_array_equal(rt.act(e.obs[1]), want[1])
+    tel = rt.telemetry()
+    assert (tel["chunk"], tel["step_in_chunk"]) == (0, 1)
+    np.testing.assert_array_equal(tel["gates"], rt._chunk_gate[1])
+    assert np.array_equal(gates, rt._chunk_gate[0])
+    for r in (ref, rt):
+        r.close()
+
+
+def test_load_policy_opens_a_memory_spec(tmp_path):
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.runtime import load_policy
+
+    pol = _policy()
+    save_checkpoint(tmp_path / "p.pt", pol, None, ["t"])
+    with local.LocalMemory(tmp_path / "bank") as mem:
+        build_memory(pol, make_episodes(1), mem, MemoryBuildConfig(bank="b", segment_len=8))
+    rt = load_policy(str(tmp_path / "p.pt"), memory=f"local:{tmp_path / 'bank'}", bank="b", delta=-1.0)
+    assert rt.owns_memory and rt.memory.stats("b")["entries"] == 10
+    e = make_episodes(1)[0]
+    _run(rt, e, 4)
+    assert rt.counters["ok"] == 1
+    rt.close()  # releases the data directory's lock
+    with local.LocalMemory(tmp_path / "bank") as mem:
+        assert mem.stats("b")["retrievals"] == 1
+    with pytest.raises(ValueError, match="not both"):
+        load_policy(str(tmp_path / "p.pt"), memory="local", connect="tcp/127.0.0.1:7447")
+    with pytest.raises(ValueError, match="memory spec 'nowhere'"):
+        load_policy(str(tmp_path / "p.pt"), memory="nowhere")
 
 
 def test_lifelong_insert_after_success():

@@ -6,6 +6,7 @@ policy-only gating (the very actions a memory-less policy produces with the same
 use the memory again once the server answers.
 """
 
+import logging
 import signal
 import time
 from pathlib import Path
@@ -23,7 +24,9 @@ from skillmemo.policy_client.fusion import fuse, memory_prior  # noqa: E402
 from skillmemo.policy_client.memory import build_memory  # noqa: E402
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.runtime import SkillMemoPolicy  # noqa: E402
-from skillmemo.protocol.errors import MemoryUnavailable  # noqa: E402
+from skillmemo.memory_server.process import free_port  # noqa: E402
+from skillmemo.protocol.client import MemoryClient  # noqa: E402
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -165,3 +168,71 @@ def test_lifelong_two_robots_grow_one_memory(memd):
     finally:
         for rt in robots:
             rt.close()
+
+
+class LaggingClient(MemoryClient):
+    """A real MemoryClient to the real memd behind a link that delivers the first answers late:
+    each retrieve waits ``lags.pop(0)`` seconds after memd answered (a congested network).  The
+    client's own timeout cannot end such a call early, so a retrieval outlasts the deadline."""
+
+    def __init__(self, endpoint, lags):
+        super().__init__(endpoint, mode="peer", timeout=5.0)
+        self.lags = list(lags)
+
+    def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout=None):
+        res = super().retrieve(bank, queries, top_n, feature_space, delta, timeout=None)
+        time.sleep(self.lags.pop(0) if self.lags else 0.0)
+        return res
+
+
+@pytest.mark.timeout(120)
+def test_reset_drops_a_retrieval_still_in_flight(memd):
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**CFG)).eval()
+    eps = make_episodes(1)
+    build_memory(pol, eps[:1], _ready(memd.client()), MemoryBuildConfig(bank="fleet", segment_len=8))
+    link = _ready(LaggingClient(memd.endpoint, lags=[1.5]))
+    assert link.remote
+    rt = SkillMemoPolicy(pol, link, FusionConfig(bank="fleet", delta=-1.0, deadline_s=DEADLINE, log_every_s=0.0))
+    e = eps[0]
+    try:
+        rt.reset(e.task, e.task_tokens)
+        rt.act(e.obs[0])
+        assert rt.telemetry()["memory_status"] == "late"  # its answer is still on the way
+        rt.reset(e.task, e.task_tokens)  # the episode ends right there
+        t0 = time.perf_counter()
+        rt.act(e.obs[0])
+        tel = rt.telemetry()
+        # the new episode queries afresh (not "busy" behind the last episode's late answer)
+        assert tel["memory_status"] == "ok" and tel["memory_used"], (tel["memory_status"], rt.counters)
+        assert time.perf_counter() - t0 < DEADLINE + 0.5
+        assert rt.counters["busy"] == 0
+    finally:
+        rt.close()
+        link.close()
+
+
+@pytest.mark.timeout(120)
+def test_bank_is_checked_when_the_remote_memory_answers(memd, caplog):
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**CFG)).eval()
+    client = _ready(memd.client())
+    build_memory(pol, make_episodes(1)[:1], client, MemoryBuildConfig(bank="fleet", segment_len=8))
+    with pytest.raises(MemoryRejected) as ei:
+        SkillMemoPolicy(pol, client, FusionConfig(bank="fleeet"))
+    assert ei.value.code == ErrorCode.UNKNOWN_BANK and "'fleeet'" in ei.value.message
+    torch.manual_seed(1)
+    other = EGTSPolicy(ModelConfig(**CFG)).eval()
+    with pytest.raises(MemoryRejected) as ei:
+        SkillMemoPolicy(other, client, FusionConfig(bank="fleet"))
+    assert ei.value.code == ErrorCode.FEATURE_SPACE_MISMATCH
+    # no memd answering yet (a robot started first): logged, created, and it falls back
+    nobody = MemoryClient(f"tcp/127.0.0.1:{free_port()}", mode="client", timeout=0.2)
+    with caplog.at_level(logging.WARNING, logger="skillmemo.policy_client.runtime"):
+        rt = SkillMemoPolicy(pol, nobody, FusionConfig(bank="fleet", deadline_s=0.1), owns_memory=True)
+    assert any("not reachable yet" in r.getMessage() for r in caplog.records)
+    e = make_episodes(1)[0]
+    rt.reset(e.task, e.task_tokens)
+    rt.act(e.obs[0])
+    assert rt.telemetry()["memory_status"] in ("unavailable", "late")
+    rt.close()
