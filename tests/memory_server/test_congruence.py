@@ -1,65 +1,131 @@
-"""Congruence: the same calls against the in-process bank and a real memd over Zenoh."""
+"""Congruence: the same calls, by keyword, against the in-process bank and a real memd over Zenoh;
+the same signatures on the interface and both implementations; ``open_memory`` for every spec."""
+
+import inspect
+import math
 
 import numpy as np
 import pytest
 
 from skillmemo.memory_server.local import LocalMemory
-from skillmemo.protocol.errors import MemoryRejected
+from skillmemo.protocol.client import MemoryClient
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected
+from skillmemo.protocol.factory import open_memory
+from skillmemo.protocol.interface import Memory, RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
 D, N, L = 32, 5, 8
+T = 5.0  # every call passes timeout= (ignored in-process, the deadline remotely)
+
+
+def _res(results):
+    return [(r.ids.tolist(), np.round(r.similarities, 5).tolist(), round(r.mean_similarity, 5), r.reliable, r.delta,
+             None if r.values is None else r.values.tolist()) for r in results]
 
 
 def _scenario(mem):
-    """A fixed sequence of calls; returns everything observable, normalised for comparison."""
+    """A fixed sequence of calls, every argument by keyword; returns everything observable."""
     rng = np.random.default_rng(42)
     out = []
-    out.append(mem.create_bank(BankSchema("c", D, N, L, "fs", capacity=50, delta=0.3)).to_wire())
-    out.append(mem.create_bank(BankSchema("c", D, N, L, "fs", capacity=50, delta=0.3), exist_ok=True).to_wire())
-    out.append([s.to_wire() for s in mem.list_banks()])
+    sc = BankSchema("c", D, N, L, "fs", capacity=50, delta=0.3)
+    out.append(mem.create_bank(schema=sc, timeout=T).to_wire())
+    out.append(mem.create_bank(schema=sc, exist_ok=True, timeout=T).to_wire())
+    out.append([s.to_wire() for s in mem.list_banks(timeout=T)])
     keys = rng.normal(size=(60, D)).astype(np.float32)
     vals = rng.dirichlet(np.ones(N), size=(60, L)).astype(np.float32)
     provs = [Provenance(f"robot{i % 3}", f"task{i % 2}", f"ep{i}", 1e9 + i) for i in range(40)]
-    out.append(mem.insert("c", keys[:40], vals[:40], provs, "fs"))
-    out.append(mem.insert("c", keys[40], vals[40], Provenance("robot9", "t", "e", 2e9), "fs"))
+    out.append(mem.insert(bank="c", keys=keys[:40], values=vals[:40], provenance=provs, feature_space="fs", timeout=T))
+    out.append(mem.insert(bank="c", keys=keys[40], values=vals[40], provenance=Provenance("robot9", "t", "e", 2e9),
+                          feature_space="fs", timeout=T))
     qs = keys[:6] + 0.1 * rng.normal(size=(6, D)).astype(np.float32)
     for delta in (None, 0.95, -1.0):
-        for r in mem.retrieve("c", qs, 4, "fs", delta=delta):
-            out.append((r.ids.tolist(), np.round(r.similarities, 5).tolist(), round(r.mean_similarity, 5), r.reliable,
-                        r.delta, None if r.values is None else r.values.tolist()))
-    out.append(mem.retrieve("c", qs[0], 100, "fs")[0].ids.tolist())  # top_n > entries
-    out.append(mem.feedback("c", [1, 2, 3, 999], True))
-    out.append(mem.feedback("c", [4], False))
-    out.append(mem.insert("c", keys[41:60], vals[41:60], Provenance("robot1", "t", "e", 3e9), "fs"))  # prunes
-    rep = mem.prune("c", PruneCriteria(keep=30), dry_run=True)
+        out.append(_res(mem.retrieve(bank="c", queries=qs, top_n=4, feature_space="fs", delta=delta, timeout=T)))
+    out.append(mem.retrieve(bank="c", queries=qs[0], top_n=100, feature_space="fs", timeout=T)[0].ids.tolist())  # top_n > entries
+    many = mem.retrieve_many(requests=[
+        RetrievalRequest("c", qs[0], 3, "fs"),
+        RetrievalRequest("c", qs[1:3], 3, "fs"),  # same group as the first: one matrix product
+        RetrievalRequest("c", qs[3], 2, "fs", delta=0.99),
+        RetrievalRequest("nope", qs[0], 3, "fs"),  # refused in its slot, the others answered
+        RetrievalRequest("c", np.full(D, np.nan), 3, "fs"),
+        RetrievalRequest("c", qs[4], 3, "other-fs"),
+    ], timeout=T)
+    out.append([(a.code, a.message) if isinstance(a, MemoryRejected) else _res(a) for a in many])
+    out.append(mem.retrieve_many(requests=[], timeout=T))
+    out.append(mem.feedback(bank="c", ids=[1, 2, 3, 999], success=True, timeout=T))
+    out.append(mem.feedback(bank="c", ids=np.array([4]), success=False, timeout=T))
+    out.append(mem.insert(bank="c", keys=keys[41:60], values=vals[41:60], provenance=Provenance("robot1", "t", "e", 3e9),
+                          feature_space="fs", timeout=T))  # prunes to capacity
+    rep = mem.prune(bank="c", criteria=PruneCriteria(keep=30), dry_run=True, timeout=T)
     out.append((rep.dry_run, rep.ids, rep.reasons))
-    rep = mem.prune("c", PruneCriteria(min_failure_ratio=0.5, min_lookups=1))
+    rep = mem.prune(bank="c", criteria=PruneCriteria(min_failure_ratio=0.5, min_lookups=1), timeout=T)
     out.append((rep.dry_run, rep.ids, rep.reasons))
-    out.append(mem.delete("c", [5, 6, 7, 12345]))
-    for e in mem.entries("c", offset=2, limit=7):
+    out.append(mem.delete(bank="c", ids=[5, 6, 7, 12345], timeout=T))
+    for e in mem.entries(bank="c", offset=2, limit=7, with_arrays=False, timeout=T):
         w = e.to_wire()
         w["last_used"] = w["last_used"] > 0
         out.append(w)
-    e = mem.entry("c", mem.entries("c", limit=1)[0].id)
-    out.append((e.key.tolist(), e.value.tolist(), e.provenance.to_wire()))
-    st = mem.stats("c")
+    first = mem.entries(bank="c", limit=1, with_arrays=True, timeout=T)[0]
+    e = mem.entry(bank="c", entry_id=first.id, timeout=T)
+    out.append((e.key.tolist(), e.value.tolist(), e.provenance.to_wire(), first.key.tolist()))
+    st = mem.stats(bank="c", timeout=T)
     out.append({k: v for k, v in st.items() if k != "latency_us"})
+    out.append(sorted(mem.stats(timeout=T)["banks"]))
     errors = []
     for call in (
-        lambda: mem.insert("c", keys[:2, :5], vals[:2], Provenance(), "fs"),
-        lambda: mem.insert("c", keys[:2], vals[:2], Provenance(), "other-fs"),
-        lambda: mem.retrieve("c", np.full(D, np.nan), 4, "fs"),
-        lambda: mem.retrieve("nope", qs[0], 4, "fs"),
-        lambda: mem.retrieve("c", qs[0], 0, "fs"),
-        lambda: mem.entry("c", 10**9),
-        lambda: mem.create_bank(BankSchema("c", D + 1, N, L, "fs")),
-        lambda: mem.prune("c", PruneCriteria()),
+        lambda: mem.insert(bank="c", keys=keys[:2, :5], values=vals[:2], provenance=Provenance(), feature_space="fs"),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space="other-fs"),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=[Provenance()], feature_space="fs"),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=["robot", "robot"], feature_space="fs"),
+        lambda: mem.insert(bank="c", keys=[[1.0], [1.0, 2.0]], values=vals[:2], provenance=Provenance(), feature_space="fs"),
+        lambda: mem.retrieve(bank="c", queries=np.full(D, np.nan), top_n=4, feature_space="fs"),
+        lambda: mem.retrieve(bank="c", queries=np.array(["a"] * D), top_n=4, feature_space="fs"),
+        lambda: mem.retrieve(bank="nope", queries=qs[0], top_n=4, feature_space="fs"),
+        lambda: mem.retrieve(bank="bad name!", queries=qs[0], top_n=4, feature_space="fs"),
+        lambda: mem.retrieve(bank="c", queries=qs[0], top_n=0, feature_space="fs"),
+        lambda: mem.retrieve(bank="c", queries=qs[0], top_n="4", feature_space="fs"),
+        lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space="fs", delta=2.0),
+        lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space="fs", delta=True),
+        lambda: mem.retrieve_many(requests=[("c", qs[0], 4, "fs")]),
+        lambda: mem.feedback(bank="c", ids=[1], success=1),
+        lambda: mem.feedback(bank="c", ids=[1.5], success=True),
+        lambda: mem.delete(bank="c", ids=7),
+        lambda: mem.entry(bank="c", entry_id=10**9),
+        lambda: mem.entry(bank="c", entry_id="1"),
+        lambda: mem.entries(bank="c", offset=-1),
+        lambda: mem.entries(bank="c", limit=10**6),
+        lambda: mem.create_bank(schema=BankSchema("c", D + 1, N, L, "fs")),
+        lambda: mem.create_bank(schema=BankSchema("c", D, N, L, "fs", capacity=50, delta=0.3)),  # exists, no exist_ok
+        lambda: mem.create_bank(schema={"name": "c"}),
+        lambda: mem.prune(bank="c", criteria=PruneCriteria()),
+        lambda: mem.prune(bank="c", criteria={"keep": 1}),
+        lambda: mem.stats(bank="nope"),
     ):
         with pytest.raises(MemoryRejected) as ei:
             call()
         errors.append((ei.value.code, ei.value.message))
     out.append(errors)
-    out.append(mem.stats("c")["entries"])
+    # a bad timeout is refused alike by every method, before anything happens
+    bad = []
+    for timeout in (-1.0, 0, math.nan, math.inf, "1", True):
+        for call in (
+            lambda: mem.create_bank(schema=BankSchema("t", D, N, L, "fs"), timeout=timeout),
+            lambda: mem.list_banks(timeout=timeout),
+            lambda: mem.insert(bank="c", keys=keys[0], values=vals[0], provenance=Provenance(), feature_space="fs", timeout=timeout),
+            lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space="fs", timeout=timeout),
+            lambda: mem.retrieve_many(requests=[RetrievalRequest("c", qs[0], 4, "fs")], timeout=timeout),
+            lambda: mem.feedback(bank="c", ids=[1], success=True, timeout=timeout),
+            lambda: mem.prune(bank="c", criteria=PruneCriteria(keep=0), timeout=timeout),
+            lambda: mem.delete(bank="c", ids=[1], timeout=timeout),
+            lambda: mem.stats(bank="c", timeout=timeout),
+            lambda: mem.entries(bank="c", timeout=timeout),
+            lambda: mem.entry(bank="c", entry_id=first.id, timeout=timeout),
+        ):
+            with pytest.raises(MemoryRejected) as ei:
+                call()
+            bad.append((ei.value.code, ei.value.message))
+    assert all(code == ErrorCode.BAD_REQUEST and "timeout=" in msg for code, msg in bad)
+    out.append(bad)
+    out.append((mem.stats(bank="c")["entries"], [b.name for b in mem.list_banks()]))  # nothing changed
     return out
 
 
@@ -69,3 +135,89 @@ def test_local_and_remote_agree(memd):
     assert len(local) == len(remote)
     for i, (a, b) in enumerate(zip(local, remote)):
         assert a == b, f"step {i} differs:\nlocal  {a}\nremote {b}"
+
+
+def _params(fn):
+    return [(p.name, p.kind, p.default) for p in inspect.signature(fn).parameters.values()]
+
+
+@pytest.mark.parametrize("name", sorted(Memory.__abstractmethods__))
+def test_signatures_are_the_interface(name):
+    want = _params(getattr(Memory, name))
+    assert _params(getattr(LocalMemory, name)) == want, f"LocalMemory.{name}"
+    assert _params(getattr(MemoryClient, name)) == want, f"MemoryClient.{name}"
+    timeout = inspect.signature(getattr(Memory, name)).parameters["timeout"]
+    assert (timeout.kind, timeout.default) == (inspect.Parameter.KEYWORD_ONLY, None)
+
+
+def test_remote_flag():
+    assert Memory.remote is False and LocalMemory.remote is False and MemoryClient.remote is True
+
+
+# ---------------------------------------------------------------------------- open_memory
+def test_open_memory_local_forms(tmp_path):
+    with open_memory("local") as mem:
+        assert type(mem) is LocalMemory and mem.store is None and not mem.remote
+    with open_memory(f"local:{tmp_path / 'd'}", timeout=2.0) as mem:
+        assert type(mem) is LocalMemory and mem.store is not None
+        mem.create_bank(BankSchema("b", 4, 2, 3, "fs"))
+    with open_memory(f"local:{tmp_path / 'd'}") as mem:  # durable: the bank is still there
+        assert [b.name for b in mem.list_banks()] == ["b"]
+
+
+@pytest.mark.parametrize("spec,why", [
+    ("", "is not a non-empty string"),
+    (None, "is not a non-empty string"),
+    ("lokal", "unknown kind 'lokal'"),
+    ("redis://x", "unknown kind 'redis'"),
+    ("local:", "empty directory"),
+    ("zenoh:", "names no endpoint"),
+    ("zenoh:127.0.0.1:7447", "neither a Zenoh endpoint"),
+    ("zenoh:tcp/127.0.0.1:7447,", "neither a Zenoh endpoint"),
+    ("zenoh:/no/such/robot.json5", "does not exist"),
+    ("/no/such/robot.json5", "does not exist"),
+])
+def test_open_memory_bad_specs(spec, why):
+    with pytest.raises(ValueError) as ei:
+        open_memory(spec)
+    msg = str(ei.value)
+    assert f"memory spec {spec!r}" in msg and why in msg and "zenoh:tcp/HOST:PORT" in msg and "local:/path/to/dir" in msg
+
+
+def test_open_memory_bad_overrides():
+    with pytest.raises(ValueError, match="mode='peer' applies only to zenoh"):
+        open_memory("local", mode="peer")
+    with pytest.raises(ValueError, match="timeout=-1"):
+        open_memory("local", timeout=-1)
+    with pytest.raises(ValueError, match="mode='server'"):
+        open_memory("zenoh:tcp/127.0.0.1:7447", mode="server")
+
+
+def test_open_memory_zenoh_endpoint_and_config(memd, tmp_path):
+    with memd.client() as seed:
+        seed.create_bank(BankSchema("z", 4, 2, 3, "fs"))
+    with open_memory(f"zenoh:{memd.endpoint}", timeout=3.0) as mem:  # a Zenoh client of memd
+        assert type(mem) is MemoryClient and mem.remote and mem.timeout == 3.0 and mem._zargs.mode == "client"
+        assert [b.name for b in _answering(mem)] == ["z"]
+    conf = tmp_path / "robot.json5"
+    conf.write_text('{mode: "peer", connect: {endpoints: ["%s"]}, scouting: {multicast: {enabled: false}}}' % memd.endpoint)
+    for spec in (f"zenoh:{conf}", str(conf)):
+        with open_memory(spec, timeout=3.0) as mem:
+            assert type(mem) is MemoryClient
+            assert [b.name for b in _answering(mem)] == ["z"]
+
+
+def _answering(mem, wait=10.0):
+    """A fresh client may not have its route yet: retry list_banks for a moment."""
+    import time
+
+    from skillmemo.protocol.errors import MemoryUnavailable
+
+    t_end = time.monotonic() + wait
+    while True:
+        try:
+            return mem.list_banks()
+        except MemoryUnavailable:
+            if time.monotonic() > t_end:
+                raise
+            time.sleep(0.05)

@@ -56,3 +56,34 @@ def test_build_memory_into_a_live_memd_with_the_shared_zenoh_flags(tmp_path, cap
     assert built["entries"] == 20
     st = memd.client().stats("remote")
     assert st["entries"] == 20 and st["schema"]["feature_space"] == fs
+
+
+def test_build_memory_flags_name_one_memory_spec():
+    from skillmemo.policy_client.cli import build_parser, memory_spec
+
+    def spec(*flags):
+        return memory_spec(build_parser().parse_args(["build-memory", "--ckpt", "c", "--demos", "d", *flags]))
+
+    assert spec() == "local"
+    assert spec("--memory", "zenoh:tcp/10.0.0.2:7447") == "zenoh:tcp/10.0.0.2:7447"
+    assert spec("--data", "/tmp/bank") == "local:/tmp/bank"
+    assert spec("--connect", "tcp/a:1", "--connect", "tcp/b:2") == "zenoh:tcp/a:1,tcp/b:2"
+    assert spec("--config", "robot.json5") == "zenoh:robot.json5"
+    with pytest.raises(ValueError, match="give one of --memory, --data, --connect, --config"):
+        spec("--data", "/tmp/bank", "--connect", "tcp/a:1")
+    with pytest.raises(ValueError, match="--listen"):
+        spec("--listen", "tcp/0.0.0.0:7447")
+
+
+def test_build_memory_opens_the_spec_through_open_memory(tmp_path):
+    from skillmemo.policy_client.cli import _memory, build_parser
+
+    def mem(*flags):
+        return _memory(build_parser().parse_args(["build-memory", "--ckpt", "c", "--demos", "d", *flags]))
+
+    with mem("--memory", f"local:{tmp_path / 'bank'}") as m:
+        assert not m.remote and m.store is not None
+    with pytest.raises(ValueError, match="memory spec 'zenoh:nowhere'.*accepted forms"):
+        mem("--memory", "zenoh:nowhere")
+    with pytest.raises(ValueError, match="--mode peer applies only to a remote memory"):
+        mem("--data", str(tmp_path / "bank"), "--mode", "peer")
