@@ -162,7 +162,7 @@ class SkillMemoPolicy:
             self._step_in_chunk = 0
             self._chunk_gate, self._chunk_weights, self._chunk_own = c.gate, c.weights, c.own
             self._last = c.last
-            self._queue.extend(c.actions)
+            self._queue = collections.deque(c.actions)  # (Ta,) actions of (D_act,)
         else:
             self._step_in_chunk += 1
         return self._queue.popleft()

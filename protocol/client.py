@@ -1,7 +1,7 @@
 """MemoryClient: the thin Zenoh client of ``skillmemo-memd``, shared by the CLI and the robots.
 
 It implements :class:`skillmemo.protocol.interface.Memory`, so code written against the
-in-process :class:`~skillmemo.memory_server.local.LocalMemory` runs unchanged over the network.
+in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the network.
 
 * Every call has a deadline (``timeout`` seconds, per client and overridable per call by the
   keyword-only ``timeout=`` every method takes, validated as :class:`LocalMemory` does).  No

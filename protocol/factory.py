@@ -13,8 +13,8 @@ Keyword overrides: ``timeout`` (the client's default per-call deadline, seconds;
 ignored by a local memory) and ``mode`` (the Zenoh mode of a remote one; default ``client`` for
 an endpoint, the file's own for a config file).
 
-The in-process implementation lives in ``skillmemo.memory_server``, which this package may not
-import (imports only go down).  It is found through the package entry-point group
+The in-process implementation, ``LocalMemory``, belongs to the memory server package, which
+this package may not import (imports only go down).  It is found through the package entry-point group
 ``skillmemo.memory`` (name ``local``), declared in pyproject.toml and looked up with
 :mod:`importlib.metadata`: the dependency stays one of installed metadata rather than of code,
 a deployment without the server (a robot image) gets a clear error instead of an ImportError
@@ -53,7 +53,7 @@ def implementation(name: str) -> type[Memory]:
     if not found:
         raise ValueError(
             f"no memory implementation {name!r} is registered in the entry-point group {ENTRY_POINT_GROUP!r} "
-            "(install the skillmemo distribution with its memory_server: pip install -e .)"
+            "(install the skillmemo distribution with its memory server: pip install -e .)"
         )
     cls = found[0].load()
     if not (isinstance(cls, type) and issubclass(cls, Memory)):

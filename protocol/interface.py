@@ -1,13 +1,14 @@
 """The one memory interface, with two implementations:
 
-* :class:`skillmemo.memory_server.local.LocalMemory` — the bank in this process (with or
-  without a durable store);
+* ``LocalMemory`` (the memory server's ``local`` module, found by ``open_memory("local")``
+  through the ``skillmemo.memory`` entry point) — the bank in this process (with or without a
+  durable store);
 * :class:`skillmemo.protocol.client.MemoryClient` — a remote ``skillmemo-memd`` over Zenoh.
 
 Open either with :func:`skillmemo.protocol.factory.open_memory` (``"local"``, ``"local:/dir"``,
 ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``).
 
-Both take the same parameters under the same names (``tests/memory_server/test_congruence.py``
+Both take the same parameters under the same names (the memory server's ``test_congruence.py``
 checks the signatures and runs the same calls, by keyword, against both).  Every method takes a
 keyword-only ``timeout`` in seconds: the remote one waits at most that long (``None``: the
 client's default); the local one validates it and otherwise ignores it.  A timeout that is not

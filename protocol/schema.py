@@ -48,7 +48,7 @@ def _opt(d: dict, name: str, types, what: str, default=None):
     return _req(d, name, types, what)
 
 
-# The field readers under public names, for the server's request maps (memory_server.service).
+# The field readers under public names, for the server's request maps (the memory service).
 read_field = _req
 read_optional_field = _opt
 
@@ -195,7 +195,7 @@ class PruneCriteria:
     * ``min_failure_ratio``: failures / (uses + failures) >= this, among entries with at least
       ``min_lookups`` lookups;
     * ``keep``: after the above, keep at most this many entries, removing the lowest utility
-      first (see :func:`skillmemo.memory_server.bank.utility`).
+      first (see ``utility`` in the memory server's bank module).
     """
 
     older_than_s: float | None = None
