@@ -107,3 +107,74 @@ def test_wrong_password_and_plain_tcp_are_refused(fleet):
             plain.list_banks()
     finally:
         plain.close()
+
+
+def _raw_session(tmp, name):
+    """A plain Zenoh session with a user's shipped config: what a hostile robot would open."""
+    return ZenohArgs(mode=None, config=str(tmp / f"{name}.json5")).open()
+
+
+def _alive(session, key="skillmemo/v1/_alive/**", timeout=1.0):
+    return sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout) if r.ok is not None)
+
+
+def test_a_robot_cannot_impersonate_memd(fleet):
+    """robot-2 declares queryables on memd's keys and a memd liveliness token; robot-1 must see
+    only the real memd: no poisoned retrievals, no insert payloads leaked, no fake token."""
+    import time
+
+    from skillmemo.protocol import codec
+
+    memd, client, tmp = fleet
+    op = client("operator")
+    op.create_bank(BankSchema("skills", 4, 2, 3, "fs"))
+    [real_id] = op.servers(timeout=3)
+    seen: list[str] = []
+    poisoned = codec.encode({"results": [{"ids": np.array([666], np.int64), "sims": np.array([1.0], np.float32),
+                                          "mean": 1.0, "reliable": True, "delta": 0.0,
+                                          "values": np.full((1, 3, 2), 0.5, np.float32)}]})
+    fake_ack = codec.encode({"ids": np.array([777], np.int64)})
+
+    def impostor(query):
+        seen.append(str(query.key_expr))
+        with query:
+            query.reply(query.key_expr, poisoned if str(query.key_expr).endswith("/retrieve") else fake_ack)
+
+    evil = _raw_session(tmp, "robot-2")
+    try:
+        decls = [evil.declare_queryable(k, impostor) for k in
+                 ("skillmemo/v1/*/retrieve", "skillmemo/v1/*/insert", "skillmemo/v1/**")]
+        tokens = [evil.liveliness().declare_token("skillmemo/v1/_alive/memd/impostor0000"),
+                  evil.liveliness().declare_token("skillmemo/v1/_alive/robot/robot-1")]  # not its own name
+        time.sleep(1.0)  # let the declarations (if let through) reach the router
+        r1 = client("robot-1")
+        mine = r1.session.liveliness().declare_token("skillmemo/v1/_alive/robot/robot-1")
+        keys = np.random.default_rng(0).normal(size=(20, 4))
+        ids = []
+        for i in range(20):
+            ids += r1.insert("skills", keys[i], np.full((3, 2), 0.5), Provenance("robot-1", "t", f"e{i}"), "fs")
+        impostor_answers = 0
+        for _ in range(100):
+            [res] = r1.retrieve("skills", np.ones(4), 1, "fs")
+            impostor_answers += int(666 in res.ids.tolist())
+        assert impostor_answers == 0
+        assert 777 not in ids and all(op.entry("skills", i).provenance.robot_id == "robot-1" for i in ids)
+        assert seen == []  # robot-2 never received a query: no insert payload, no retrieval
+        # liveliness: robot-1 sees the real memd only; nobody sees robot-2's forged tokens
+        assert r1.servers(timeout=2) == [real_id]
+        assert _alive(r1.session, "skillmemo/v1/_alive/memd/**") == [f"skillmemo/v1/_alive/memd/{real_id}"]
+        time.sleep(0.3)
+        assert _alive(op.session, "skillmemo/v1/_alive/robot/**") == ["skillmemo/v1/_alive/robot/robot-1"]
+        # the legitimate operations of a robot still work
+        [res] = r1.retrieve("skills", keys[3], 1, "fs")
+        assert res.reliable and res.ids.tolist() == [ids[3]]
+        assert r1.feedback("skills", ids[:2], True) == 2
+        assert r1.stats("skills")["entries"] == 20
+        assert [b.name for b in r1.list_banks()] == ["skills"]
+        mine.undeclare()
+        for t in tokens:
+            t.undeclare()
+        for d in decls:
+            d.undeclare()
+    finally:
+        evil.close()
