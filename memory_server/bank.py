@@ -435,7 +435,7 @@ class Bank:
             raise reject(ErrorCode.NOT_FOUND, f"bank {self.schema.name!r} has no entry {eid}")
         return EntryInfo(
             id=int(eid),
-            provenance=Provenance(self._robot[s], self._task[s], self._episode[s], float(self._created[s])),
+            provenance=Provenance.stored(self._robot[s], self._task[s], self._episode[s], float(self._created[s])),
             uses=int(self._uses[s]),
             failures=int(self._failures[s]),
             last_used=float(self._last_used[s]),

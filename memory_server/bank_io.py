@@ -6,15 +6,22 @@ Layout of the file (profile ``skillmemo.bank``)::
     /skillmemo/entries   msgpack  one message per entry: the protocol codec's EntryInfo map
                                   (key (d,) and value (L, N) as dtype/shape/bytes arrays)
 
-Log times are the entries' creation times.  Import creates the bank (or reuses one with the
-identical schema) and inserts the entries with their provenance, in batches; ids are assigned
-anew by the receiving bank, and usage starts from zero there (it described the old bank's
-robots).  Works with any :class:`~skillmemo.protocol.interface.Memory`, local or remote.
+Log times are the entries' creation times (clamped to MCAP's uint64 nanoseconds).  Import
+creates the bank (or reuses one with the identical schema) and inserts the entries with their
+provenance, in batches; ids are assigned anew by the receiving bank, and usage starts from zero
+there (it described the old bank's robots).  Works with any
+:class:`~skillmemo.protocol.interface.Memory`, local or remote.
+
+Pages are sized in bytes, not entries: one page of entries (export) or one insert (import) must
+fit in one message, ``limits.MAX_PAYLOAD_BYTES`` (64 MB) by default, and an entry of a bank with
+d=256, L=1024, N=256 alone is 1 MB.  :func:`page_size` takes the entry size from the bank's
+schema and keeps each page under half the limit; ``max_message_bytes`` lowers it per call.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -25,16 +32,21 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
-from skillmemo.protocol import codec
-from skillmemo.protocol.errors import MemoryRejected
+from skillmemo.protocol import codec, limits
+from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
-from skillmemo.protocol.schema import BankSchema, EntryInfo
+from skillmemo.protocol.schema import BankSchema, EntryInfo, Provenance
 
 FORMAT = "skillmemo.bank"
 VERSION = 1
 BANK_TOPIC = "/skillmemo/bank"
 ENTRY_TOPIC = "/skillmemo/entries"
-PAGE = 1000
+PAGE = 1000  # most entries per page, whatever their size
+PAGE_MARGIN = 0.5  # a page's estimated size stays under this fraction of the message limit
+# msgpack framing of one EntryInfo beyond its arrays: field names, ints, floats, array headers,
+# and the three provenance tags at their longest (MAX_TAG_LEN chars, up to 4 UTF-8 bytes each)
+ENTRY_OVERHEAD_BYTES = 512 + 3 * 4 * limits.MAX_TAG_LEN
+_MAX_LOG_TIME = 2**64 - 1
 
 _BANK_JSONSCHEMA = {
     "type": "object",
@@ -53,18 +65,43 @@ class BankFileError(ValueError):
     """The file is not a readable SkillMemo bank export."""
 
 
-def _pages(mem: Memory, bank: str) -> Iterator[list[EntryInfo]]:
+def entry_bytes(schema: BankSchema) -> int:
+    """Upper estimate of one entry on the wire: key (d,) and value (L, N) float32, plus framing."""
+    return 4 * (schema.key_dim + schema.segment_len * schema.n_experts) + ENTRY_OVERHEAD_BYTES
+
+
+def page_size(schema: BankSchema, max_message_bytes: int | None = None) -> int:
+    """Entries per page so that a page stays under ``PAGE_MARGIN`` of the message limit (>= 1)."""
+    limit = limits.MAX_PAYLOAD_BYTES if max_message_bytes is None else int(max_message_bytes)
+    if limit <= 0:
+        raise ValueError(f"max_message_bytes={max_message_bytes!r} must be a positive number of bytes")
+    return max(1, min(PAGE, int(limit * PAGE_MARGIN) // entry_bytes(schema)))
+
+
+def _log_time(created: float) -> int:
+    """An entry's creation time as MCAP log time (uint64 ns); out-of-range values are clamped."""
+    if not math.isfinite(created) or created <= 0:
+        return 0
+    ns = created * 1e9
+    return _MAX_LOG_TIME if ns >= _MAX_LOG_TIME else int(ns)
+
+
+def _pages(mem: Memory, bank: str, page: int) -> Iterator[list[EntryInfo]]:
     offset = 0
     while True:
-        page = mem.entries(bank, offset=offset, limit=PAGE, with_arrays=True)
-        if not page:
+        page_entries = mem.entries(bank, offset=offset, limit=page, with_arrays=True)
+        if not page_entries:
             return
-        yield page
-        offset += len(page)
+        yield page_entries
+        offset += len(page_entries)
 
 
-def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[int], None] | None = None) -> int:
-    """Write ``bank`` to ``path`` (MCAP); returns the number of entries written."""
+def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[int], None] | None = None,
+                max_message_bytes: int | None = None) -> int:
+    """Write ``bank`` to ``path`` (MCAP); returns the number of entries written.
+
+    Entries are fetched in pages of :func:`page_size` (``max_message_bytes`` defaults to
+    ``limits.MAX_PAYLOAD_BYTES``, the largest reply a client decodes)."""
     schema = next((s for s in mem.list_banks() if s.name == bank), None)
     if schema is None:
         mem.stats(bank)  # raises MemoryRejected(unknown_bank) with the server's message
@@ -78,13 +115,13 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
         bank_ch = w.register_channel(BANK_TOPIC, MessageEncoding.JSON, sid)
         entry_ch = w.register_channel(ENTRY_TOPIC, MessageEncoding.MessagePack, 0, metadata={"codec": f"skillmemo.protocol.codec v{VERSION}"})
         entries = []
-        for page in _pages(mem, bank):
+        for page in _pages(mem, bank, page_size(schema, max_message_bytes)):
             entries.extend(page)
         now_ns = time.time_ns()
         header = {"format": FORMAT, "version": VERSION, "schema": schema.to_wire(), "exported_at": now_ns / 1e9, "entries": len(entries)}
         w.add_message(bank_ch, log_time=now_ns, publish_time=now_ns, data=json.dumps(header).encode())
         for e in entries:
-            t = int(e.provenance.created * 1e9)
+            t = _log_time(e.provenance.created)
             w.add_message(entry_ch, log_time=t, publish_time=t, data=codec.encode(e.to_wire()))
             n += 1
             if progress:
@@ -118,20 +155,30 @@ def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
     return schema, entries
 
 
-def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progress: Callable[[int], None] | None = None) -> tuple[BankSchema, list[int]]:
-    """Create the bank from ``path`` (optionally under another name) and insert its entries."""
+def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progress: Callable[[int], None] | None = None,
+                max_message_bytes: int | None = None) -> tuple[BankSchema, list[int]]:
+    """Create the bank from ``path`` (optionally under another name) and insert its entries,
+    in inserts of :func:`page_size` entries.  Every provenance is checked as a new record
+    (timestamps in range) before anything is created."""
     schema, entries = read_bank_file(path)
     if rename:
         schema = BankSchema(**{**schema.to_wire(), "name": rename})
+    provs = []
+    for e in entries:
+        try:
+            provs.append(Provenance.from_wire(e.provenance.to_wire()))
+        except MemoryRejected as exc:
+            raise reject(exc.code, f"{path}: entry {e.id}: {exc.message}") from None
     mem.create_bank(schema, exist_ok=True)
     ids: list[int] = []
-    for i in range(0, len(entries), PAGE):
-        page = entries[i : i + PAGE]
+    step = page_size(schema, max_message_bytes)
+    for i in range(0, len(entries), step):
+        page = entries[i : i + step]
         ids += mem.insert(
             schema.name,
-            np.stack([e.key for e in page]),
-            np.stack([e.value for e in page]),
-            [e.provenance for e in page],
+            np.stack([e.key for e in page]),  # (B, d)
+            np.stack([e.value for e in page]),  # (B, L, N)
+            provs[i : i + step],
             schema.feature_space,
         )
         if progress:

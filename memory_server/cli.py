@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
-from skillmemo.protocol.schema import BankSchema, PruneCriteria
+from skillmemo.protocol.schema import MAX_TIMESTAMP, BankSchema, PruneCriteria
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
 
 _DUR = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$")
@@ -80,7 +80,16 @@ def stats_table(stats: dict) -> str:
 
 
 def _ts(t: float) -> str:
-    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t)) if t > 0 else "never"
+    """A stored timestamp as local time; 0 is "never", and anything that is not a calendar
+    date (out of range, NaN, written before the wire bounds) prints as the number it is."""
+    if t == 0:
+        return "never"
+    try:
+        if not 0 < t <= MAX_TIMESTAMP:
+            raise ValueError("out of range")
+        return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+    except (OverflowError, OSError, ValueError, TypeError):
+        return f"{t!r}"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,6 +28,11 @@ from .keys import check_name
 
 SCHEMA_VERSION = 1
 
+# Every timestamp on the wire (Unix seconds) lies in [0, MAX_TIMESTAMP]: 9999-12-31 23:59:59 UTC,
+# a fixed bound (not "now + slack"), so validation never depends on a clock and every accepted
+# value converts to a calendar date and to MCAP's uint64 nanoseconds after clamping.
+MAX_TIMESTAMP = 253402300799.0
+
 
 def _req(d: dict, name: str, types: type | tuple[type, ...], what: str) -> Any:
     if not isinstance(d, dict):
@@ -116,9 +121,19 @@ class Provenance:
         for n in ("robot_id", "task", "episode"):
             _tag(getattr(self, n), n)
         c = self.created
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c < 0:
-            raise reject(ErrorCode.BAD_REQUEST, f"provenance.created={c!r} must be a finite number >= 0")
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or not 0 <= c <= MAX_TIMESTAMP:
+            raise reject(ErrorCode.BAD_REQUEST,
+                         f"provenance.created={c!r} must be Unix seconds in [0, {MAX_TIMESTAMP:.0f}] (year 9999)")
         object.__setattr__(self, "created", float(c))
+
+    @classmethod
+    def stored(cls, robot_id: str, task: str, episode: str, created: float) -> "Provenance":
+        """Provenance as a store or a server reply holds it, unchecked: for showing what is
+        there (a value written before the bounds existed must still list), never for inserts."""
+        p = object.__new__(cls)
+        for n, v in (("robot_id", robot_id), ("task", task), ("episode", episode), ("created", float(created))):
+            object.__setattr__(p, n, v)
+        return p
 
     def stamped(self, now: float | None = None) -> "Provenance":
         if self.created > 0:
@@ -279,9 +294,12 @@ class EntryInfo:
 
     @classmethod
     def from_wire(cls, d: dict) -> "EntryInfo":
+        p = d["prov"]
         return cls(
             id=int(d["id"]),
-            provenance=Provenance.from_wire(d["prov"]),
+            # what the server holds, shown as it is (Provenance.from_wire checks new records)
+            provenance=Provenance.stored(str(p.get("robot_id", "")), str(p.get("task", "")),
+                                         str(p.get("episode", "")), float(p.get("created", 0.0))),
             uses=int(d["uses"]),
             failures=int(d["failures"]),
             last_used=float(d["last_used"]),

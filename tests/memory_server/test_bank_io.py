@@ -5,6 +5,7 @@ import pytest
 
 from skillmemo.memory_server.bank_io import BankFileError, export_bank, import_bank, read_bank_file
 from skillmemo.memory_server.local import LocalMemory
+from skillmemo.protocol.errors import MemoryRejected
 from skillmemo.protocol.schema import BankSchema, Provenance
 
 
@@ -50,3 +51,52 @@ def test_truncated_export_refused(tmp_path):
     with pytest.raises(BankFileError):
         import_bank(dst, f)
     assert dst.list_banks() == []  # nothing half-imported
+
+
+def test_large_entries_export_and_import_through_memd(memd, tmp_path):
+    """A bank whose 1000 entries are 4x the 64 MB message limit (256 KB each): export pages and
+    import batches are sized in bytes, so both go through a real memd."""
+    from skillmemo.memory_server.bank_io import PAGE, entry_bytes, page_size
+    from skillmemo.protocol import limits
+
+    d, N, L, n = 8, 64, 1024, 280  # 280 x 256 KB = 73 MB: over the limit even as one page
+    schema = BankSchema("big", d, N, L, "fs", capacity=1000)
+    assert PAGE * entry_bytes(schema) > 3.9 * limits.MAX_PAYLOAD_BYTES and n * 4 * L * N > limits.MAX_PAYLOAD_BYTES
+    assert page_size(schema) * entry_bytes(schema) <= limits.MAX_PAYLOAD_BYTES // 2
+    c = memd.client(timeout=60)
+    c.create_bank(schema)
+    rng = np.random.default_rng(0)
+    keys = rng.normal(size=(n, d)).astype(np.float32)
+    for i in range(0, n, 40):
+        vals = rng.dirichlet(np.ones(N), size=(40, L)).astype(np.float32)  # (40, L, N)
+        c.insert("big", keys[i : i + 40], vals, [Provenance("r", "t", f"e{j}", 1e9 + j) for j in range(i, i + 40)], "fs")
+    f = tmp_path / "big.mcap"
+    assert export_bank(c, "big", f) == n
+    schema2, ids = import_bank(c, f, rename="big2")
+    assert len(ids) == n and c.stats("big2")["entries"] == n
+    src = {e.provenance.episode: e.id for e in c.entries("big", limit=n)}
+    dst = {e.provenance.episode: e.id for e in c.entries("big2", limit=n)}
+    assert src.keys() == dst.keys()
+    for ep in ("e0", "e139", f"e{n - 1}"):
+        a, b = c.entry("big", src[ep]), c.entry("big2", dst[ep])
+        assert a.provenance == b.provenance
+        np.testing.assert_array_equal(a.key, b.key)
+        np.testing.assert_array_equal(a.value, b.value)
+
+
+def test_export_clamps_out_of_range_creation_times(tmp_path):
+    """An entry stored before timestamps were bounded (created=1e300) still exports; its log time
+    is clamped to MCAP's uint64 range, and the file keeps the stored value."""
+    from skillmemo.memory_server.bank import Bank
+
+    mem = LocalMemory()
+    mem.create_bank(BankSchema("s", 4, 2, 3, "fs"))
+    mem.insert("s", np.ones((2, 4)) + np.eye(2, 4), np.full((2, 3, 2), 0.5), Provenance("r"), "fs")
+    b: Bank = mem.bank("s")
+    b._created[:2] = [1e300, 2e11]  # as a store written before the bound would load it
+    f = tmp_path / "s.mcap"
+    assert export_bank(mem, "s", f) == 2
+    schema, entries = read_bank_file(f)
+    assert sorted(e.provenance.created for e in entries) == [2e11, 1e300]
+    with pytest.raises(MemoryRejected, match="provenance.created=1e"):
+        import_bank(LocalMemory(), f)  # an import is a new insert: the bound applies

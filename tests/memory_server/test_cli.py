@@ -74,3 +74,52 @@ def test_cli_without_server_says_so(tmp_path):
     exe = shutil.which("skillmemo-mem") or str(Path(sys.executable).with_name("skillmemo-mem"))
     p = subprocess.run([exe, "--connect", "tcp/127.0.0.1:9", "--timeout", "0.3", "stats"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 3 and "is skillmemo-memd running" in p.stderr
+
+
+@pytest.mark.parametrize("created,ok", [(0.0, True), (1.7e9, True), (253402300799.0, True),
+                                        (253402300800.0, False), (1e300, False), (-1.0, False)])
+def test_provenance_created_is_bounded_to_year_9999(created, ok):
+    from skillmemo.protocol.errors import MemoryRejected
+
+    if ok:
+        assert Provenance(created=created).created == created
+    else:
+        with pytest.raises(MemoryRejected, match=r"provenance.created=.* must be Unix seconds in \[0, 253402300799\]"):
+            Provenance(created=created)
+
+
+def test_timestamps_render_whatever_is_stored():
+    from skillmemo.memory_server.cli import _ts
+
+    assert _ts(0) == "never" and _ts(1e9).startswith("2001-09-")
+    for v in (1e300, float("inf"), float("nan"), -5.0, 1e20):
+        assert _ts(v) == repr(v)
+
+
+def test_far_future_insert_refused_and_stored_ones_still_list(memd, tmp_path):
+    import sqlite3
+
+    from skillmemo.protocol.errors import ErrorCode, MemoryRejected
+    from skillmemo.protocol.schema import BankSchema
+
+    c = memd.client()
+    c.create_bank(BankSchema("b", 4, 2, 3, "fs"))
+    hostile = Provenance.stored("r", "t", "e", 1e300)  # unchecked, as a hostile client would send it
+    with pytest.raises(MemoryRejected) as exc:
+        c.insert("b", np.ones(4), np.full((3, 2), 0.5), hostile, "fs")
+    assert exc.value.code == ErrorCode.BAD_REQUEST and "provenance.created=1e+300" in exc.value.message
+    assert c.stats("b")["entries"] == 0  # nothing changed
+    [eid] = c.insert("b", np.ones(4), np.full((3, 2), 0.5), Provenance("r", "t", "e"), "fs")
+    # a value stored before the bound existed (or by hand): ls and show print it as a number
+    memd.stop()
+    db = sqlite3.connect(memd.data_dir / "skillmemo.sqlite")
+    db.execute("UPDATE entries SET created=1e300, last_used=1e300, uses=1")
+    db.commit()
+    db.close()
+    memd.start()
+    ls = mem_cli(memd, "ls", "b")
+    assert "1e+300" in ls.stdout and "Traceback" not in ls.stderr
+    show = mem_cli(memd, "show", "b", str(eid))
+    assert "created=1e+300" in show.stdout and "last_used=1e+300" in show.stdout
+    assert json.loads(mem_cli(memd, "ls", "b", "--json").stdout)[0]["prov"]["created"] == 1e300
+    assert "exported 1 entries" in mem_cli(memd, "export", "b", str(tmp_path / "b.mcap")).stdout
