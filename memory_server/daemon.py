@@ -87,13 +87,13 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
 
     from .local import LocalMemory
     from .service import MemoryService, bank_summary
-    from .store import DataDirLocked
+    from .store import DataDirLocked, StoreCorrupt
 
     stop = stop or threading.Event()
     threadpool_limits(cfg.blas_threads)
     try:
         memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s)
-    except DataDirLocked as exc:
+    except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES
         log.error("%s", exc)
         return 2
     try:

@@ -13,6 +13,20 @@
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
   usage accounting; it never loses an acknowledged entry.
 
+Faults:
+
+* A new database is created under a temporary name and renamed into place once its tables are
+  committed, so ``skillmemo.sqlite`` always holds a database that was once complete.  One that
+  is not a SQLite file, fails ``PRAGMA quick_check`` or does not load is refused with
+  :class:`StoreCorrupt` naming the file (memd exits 2); it never starts on an empty bank.
+* A full disk (``SQLITE_FULL``): the group is rolled back and each mutation retried alone, so
+  deletes and usage that fit still commit; a mutation that does not fit is answered with
+  ``storage_full`` and undone in RAM (its entries removed, the entries it pruned reloaded
+  from the database), usage that did not fit is retried on the next flush, and the store keeps
+  serving: writes succeed again as soon as there is room.  Retrievals never write.
+* ``SKILLMEMO_MAX_DB_PAGES=<pages>`` caps the database with SQLite's ``PRAGMA max_page_count``
+  (pages of 4 KB): a full disk on demand, for tests and drills.
+
 Tables::
 
     banks(name PK, schema JSON, next_id, created)
@@ -38,7 +52,7 @@ from typing import Callable
 
 import numpy as np
 
-from skillmemo.protocol.errors import ErrorCode, reject
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
 from .bank import Bank, WriteOp
@@ -48,6 +62,10 @@ log = logging.getLogger("skillmemo.store")
 DB_NAME = "skillmemo.sqlite"
 LOCK_NAME = "LOCK"
 MAX_OPS_PER_COMMIT = 4096
+MAX_PAGES_ENV = "SKILLMEMO_MAX_DB_PAGES"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_ENTRY_COLS = ("id, key, value, created, last_used, uses, failures, successes, outcome_failures,"
+               " robot_id, task, episode")
 
 _SCHEMA_SQL = """
 CREATE TABLE IF NOT EXISTS banks (
@@ -68,6 +86,10 @@ class DataDirLocked(RuntimeError):
     """Another process owns the data directory."""
 
 
+class StoreCorrupt(RuntimeError):
+    """The database file is not a complete SkillMemo database; the message names the file."""
+
+
 @dataclass
 class _CreateBank:
     schema: BankSchema
@@ -78,11 +100,34 @@ class Store:
         self.path = Path(data_dir)
         self.path.mkdir(parents=True, exist_ok=True)
         self.flush_interval_s = float(flush_interval_s)
+        self.db_path = self.path / DB_NAME
+        max_pages = _max_pages_from_env()
         self._lock_fd = _acquire_lock(self.path / LOCK_NAME)
-        self._conn = sqlite3.connect(self.path / DB_NAME, check_same_thread=False, isolation_level=None)
-        self._conn.execute("PRAGMA journal_mode=WAL")
-        self._conn.execute("PRAGMA synchronous=FULL")
-        self._conn.executescript(_SCHEMA_SQL)
+        try:
+            if not self.db_path.exists():
+                _create_db(self.db_path)
+            _check_header(self.db_path)
+            self._conn = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None)
+            try:
+                self._conn.execute("PRAGMA journal_mode=WAL")
+                self._conn.execute("PRAGMA synchronous=FULL")
+                problems = [r[0] for r in self._conn.execute("PRAGMA quick_check(5)").fetchall()]
+                if problems != ["ok"]:
+                    raise StoreCorrupt(f"database {self.db_path} is corrupt: {'; '.join(str(x).replace(chr(10), ' ') for x in problems)}; restore it from a backup "
+                                       "or move it away to start empty")
+                self._conn.executescript(_SCHEMA_SQL)
+                if max_pages is not None:
+                    self._conn.execute(f"PRAGMA max_page_count={max_pages}")
+            except BaseException:
+                self._conn.close()
+                raise
+        except sqlite3.DatabaseError as exc:
+            _release_lock(self._lock_fd)
+            raise StoreCorrupt(f"database {self.db_path} does not open: {exc}; restore it from a backup "
+                               "or move it away to start empty") from None
+        except BaseException:
+            _release_lock(self._lock_fd)
+            raise
         self._queue: queue.Queue = queue.Queue()
         self._banks_fn: Callable[[], list[Bank]] = lambda: []
         self._closed = False
@@ -90,33 +135,33 @@ class Store:
         self._stop = threading.Event()
         self._writer = threading.Thread(target=self._run, name="skillmemo-store-writer", daemon=True)
         self.commits = 0  # transactions committed (for tests and benchmarks)
+        self.storage_full = 0  # mutations refused with storage_full
+        self._usage_retry: dict[tuple[str, int], tuple] = {}  # usage rows a full disk refused
+        self._counters_retry: dict[str, dict] = {}
 
     # ------------------------------------------------------------------ start-up
     def load(self, half_life_s: float) -> dict[str, Bank]:
-        """Read every bank into RAM (call before :meth:`start`)."""
+        """Read every bank into RAM (call before :meth:`start`).
+
+        Raises :class:`StoreCorrupt` (and releases the directory) if the database does not read
+        back as SkillMemo banks."""
+        try:
+            return self._load(half_life_s)
+        except (sqlite3.DatabaseError, ValueError, KeyError, TypeError, MemoryRejected) as exc:
+            self._conn.close()
+            _release_lock(self._lock_fd)
+            self._closed = True
+            raise StoreCorrupt(f"database {self.db_path} does not load: {type(exc).__name__}: {exc}; "
+                               "restore it from a backup or move it away to start empty") from None
+
+    def _load(self, half_life_s: float) -> dict[str, Bank]:
         banks: dict[str, Bank] = {}
         cur = self._conn.cursor()
         for name, schema_json, next_id in cur.execute("SELECT name, schema, next_id FROM banks ORDER BY name").fetchall():
             schema = BankSchema.from_wire(json.loads(schema_json))
             bank = Bank(schema, half_life_s=half_life_s, next_id=next_id)
-            rows = cur.execute(
-                "SELECT id, key, value, created, last_used, uses, failures, successes, outcome_failures,"
-                " robot_id, task, episode FROM entries WHERE bank=? ORDER BY id",
-                (name,),
-            ).fetchall()
-            if rows:
-                cols = list(zip(*rows))
-                d, L, N = schema.key_dim, schema.segment_len, schema.n_experts
-                keys = np.frombuffer(b"".join(cols[1]), np.float32).reshape(-1, d)
-                values = np.frombuffer(b"".join(cols[2]), np.float32).reshape(-1, L, N)
-                obj = lambda c: np.array(c, dtype=object)  # noqa: E731
-                bank.load_arrays(
-                    np.array(cols[0], np.int64), keys, values,
-                    np.array(cols[3], np.float64), np.array(cols[4], np.float64),
-                    np.array(cols[5], np.int64), np.array(cols[6], np.int64),
-                    np.array(cols[7], np.int64), np.array(cols[8], np.int64),
-                    obj(cols[9]), obj(cols[10]), obj(cols[11]),
-                )
+            rows = cur.execute(f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? ORDER BY id", (name,)).fetchall()
+            _load_rows(bank, rows)
             for cname, value in cur.execute("SELECT name, value FROM counters WHERE bank=?", (name,)):
                 if cname in bank.counters:
                     bank.counters[cname] = value
@@ -190,7 +235,9 @@ class Store:
                 return
 
     def _take_usage(self):
-        rows, counters = [], {}
+        # rows a full disk refused come first, so that newer values of the same entries win
+        rows, counters = list(self._usage_retry.values()), dict(self._counters_retry)
+        self._usage_retry, self._counters_retry = {}, {}
         for bank in self._banks_fn():
             with bank.lock:
                 r, c = bank.take_dirty()
@@ -203,57 +250,213 @@ class Store:
         self._write(ops, self._take_usage() if usage else ([], {}))
 
     def _write(self, ops: list, usage) -> None:
-        rows, counters = usage
+        """Commit ``ops`` and ``usage`` in one transaction and resolve the futures."""
         try:
-            cur = self._conn.cursor()
-            cur.execute("BEGIN IMMEDIATE")
-            for op, _ in ops:
-                if isinstance(op, _CreateBank):
-                    cur.execute(
-                        "INSERT INTO banks(name, schema, next_id, created) VALUES (?, ?, 1, ?)",
-                        (op.schema.name, json.dumps(op.schema.to_wire()), time.time()),
-                    )
-                    continue
-                if op.deletes:
-                    cur.executemany("DELETE FROM entries WHERE bank=? AND id=?", [(op.bank, i) for i in op.deletes])
-                if op.insert is not None:
-                    ins = op.insert
-                    kb, vb = ins.keys.astype("<f4").tobytes(), ins.values.astype("<f4").tobytes()
-                    ks, vs = len(kb) // len(ins.ids), len(vb) // len(ins.ids)
-                    cur.executemany(
-                        "INSERT INTO entries(bank, id, key, value, robot_id, task, episode, created)"
-                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                        [
-                            (op.bank, eid, kb[i * ks : (i + 1) * ks], vb[i * vs : (i + 1) * vs],
-                             p.robot_id, p.task, p.episode, p.created)
-                            for i, (eid, p) in enumerate(zip(ins.ids.tolist(), ins.provenance))
-                        ],
-                    )
-                    cur.execute("UPDATE banks SET next_id=MAX(next_id, ?) WHERE name=?", (op.next_id, op.bank))
-            if rows:
-                cur.executemany(
-                    "UPDATE entries SET uses=?, failures=?, last_used=?, successes=?, outcome_failures=?"
-                    " WHERE bank=? AND id=?",
-                    rows,
-                )
-            for bank, c in counters.items():
-                cur.executemany(
-                    "INSERT INTO counters(bank, name, value) VALUES (?, ?, ?)"
-                    " ON CONFLICT(bank, name) DO UPDATE SET value=excluded.value",
-                    [(bank, k, float(v)) for k, v in c.items()],
-                )
-            cur.execute("COMMIT")
-            self.commits += 1
+            self._commit(ops, usage)
         except sqlite3.Error as exc:
-            log.error("store write of %d ops failed: %s", len(ops), exc)
-            if self._conn.in_transaction:
-                self._conn.execute("ROLLBACK")
-            self._failed = exc
-            for _, fut in ops:
-                fut.set_exception(reject(ErrorCode.INTERNAL, f"store write failed: {exc}"))
+            self._rollback()
+            if not _is_full(exc):
+                self._fail(exc, ops)
+                return
+            self._write_each(ops, usage, exc)
             return
         for _, fut in ops:
             fut.set_result(True)
+
+    def _write_each(self, ops: list, usage, first: sqlite3.Error) -> None:
+        """The disk is full: retry each mutation alone, refuse those that do not fit, keep serving."""
+        log.warning("storage full (%s): retrying %d mutations one by one", first, len(ops))
+        for i, (op, fut) in enumerate(ops):
+            try:
+                self._commit([(op, fut)], ([], {}))
+            except sqlite3.Error as exc:
+                self._rollback()
+                if not _is_full(exc):
+                    self._fail(exc, ops[i:])
+                    return
+                self.storage_full += 1
+                self._revert(op)
+                fut.set_exception(reject(ErrorCode.STORAGE_FULL, f"storage full, nothing written: {exc}; free disk space "
+                                         f"(or delete or prune entries) and retry"))
+            else:
+                fut.set_result(True)
+        rows, counters = usage
+        if rows or counters:
+            try:
+                self._commit([], usage)
+            except sqlite3.Error as exc:
+                self._rollback()
+                if not _is_full(exc):
+                    self._fail(exc, [])
+                    return
+                log.warning("storage full: %d usage rows kept for the next flush", len(rows))
+                for r in rows:
+                    self._usage_retry[(r[5], r[6])] = r
+                self._counters_retry.update(counters)
+
+    def _commit(self, ops: list, usage) -> None:
+        rows, counters = usage
+        cur = self._conn.cursor()
+        cur.execute("BEGIN IMMEDIATE")
+        for op, _ in ops:
+            if isinstance(op, _CreateBank):
+                cur.execute(
+                    "INSERT INTO banks(name, schema, next_id, created) VALUES (?, ?, 1, ?)",
+                    (op.schema.name, json.dumps(op.schema.to_wire()), time.time()),
+                )
+                continue
+            if op.deletes:
+                cur.executemany("DELETE FROM entries WHERE bank=? AND id=?", [(op.bank, i) for i in op.deletes])
+            if op.insert is not None:
+                ins = op.insert
+                kb, vb = ins.keys.astype("<f4").tobytes(), ins.values.astype("<f4").tobytes()
+                ks, vs = len(kb) // len(ins.ids), len(vb) // len(ins.ids)
+                cur.executemany(
+                    "INSERT INTO entries(bank, id, key, value, robot_id, task, episode, created)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    [
+                        (op.bank, eid, kb[i * ks : (i + 1) * ks], vb[i * vs : (i + 1) * vs],
+                         p.robot_id, p.task, p.episode, p.created)
+                        for i, (eid, p) in enumerate(zip(ins.ids.tolist(), ins.provenance))
+                    ],
+                )
+                cur.execute("UPDATE banks SET next_id=MAX(next_id, ?) WHERE name=?", (op.next_id, op.bank))
+        if rows:
+            cur.executemany(
+                "UPDATE entries SET uses=?, failures=?, last_used=?, successes=?, outcome_failures=?"
+                " WHERE bank=? AND id=?",
+                rows,
+            )
+        for bank, c in counters.items():
+            cur.executemany(
+                "INSERT INTO counters(bank, name, value) VALUES (?, ?, ?)"
+                " ON CONFLICT(bank, name) DO UPDATE SET value=excluded.value",
+                [(bank, k, float(v)) for k, v in c.items()],
+            )
+        cur.execute("COMMIT")
+        self.commits += 1
+
+    def _rollback(self) -> None:
+        if self._conn.in_transaction:
+            self._conn.execute("ROLLBACK")
+
+    def _fail(self, exc: sqlite3.Error, ops: list) -> None:
+        """A write failed for another reason than a full disk: the store turns read-only."""
+        log.error("store write of %d ops failed: %s", len(ops), exc)
+        self._failed = exc
+        for op, fut in ops:
+            self._revert(op)
+            fut.set_exception(reject(ErrorCode.INTERNAL, f"store write failed: {exc}"))
+
+    def _revert(self, op) -> None:
+        """Undo in RAM what a mutation that was not written did: RAM goes back to the database."""
+        if isinstance(op, _CreateBank):
+            return  # a bank is added to RAM only after its commit
+        bank = next((b for b in self._banks_fn() if b.schema.name == op.bank), None)
+        if bank is None:
+            return
+        with bank.lock:
+            if op.insert is not None:
+                found, _ = bank.apply_delete(op.insert.ids.tolist())
+                bank.counters["inserts"] -= found
+            if op.deletes:
+                try:
+                    rows = []
+                    for i in range(0, len(op.deletes), 500):
+                        part = op.deletes[i : i + 500]
+                        rows += self._conn.execute(
+                            f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? AND id IN ({','.join('?' * len(part))})"
+                            " ORDER BY id", (op.bank, *part)).fetchall()
+                except sqlite3.Error as exc:
+                    log.error("cannot reload %d entries of bank %s after a failed write: %s", len(op.deletes), op.bank, exc)
+                    return
+                _load_rows(bank, rows, locked=True)
+
+
+def _load_rows(bank: Bank, rows: list, locked: bool = False) -> None:
+    """Append entries read from the ``entries`` table (columns ``_ENTRY_COLS``) to ``bank``."""
+    if not rows:
+        return
+    cols = list(zip(*rows))
+    sc = bank.schema
+    d, L, N = sc.key_dim, sc.segment_len, sc.n_experts
+    if any(len(k) != 4 * d for k in cols[1]) or any(len(v) != 4 * L * N for v in cols[2]):
+        raise ValueError(f"bank {sc.name!r}: a stored key or value does not have the schema's size (d={d}, L={L}, N={N})")
+    keys = np.frombuffer(b"".join(cols[1]), np.float32).reshape(-1, d)  # (M, d)
+    values = np.frombuffer(b"".join(cols[2]), np.float32).reshape(-1, L, N)  # (M, L, N)
+    obj = lambda c: np.array(c, dtype=object)  # noqa: E731
+    args = (
+        np.array(cols[0], np.int64), keys, values,
+        np.array(cols[3], np.float64), np.array(cols[4], np.float64),
+        np.array(cols[5], np.int64), np.array(cols[6], np.int64),
+        np.array(cols[7], np.int64), np.array(cols[8], np.int64),
+        obj(cols[9]), obj(cols[10]), obj(cols[11]),
+    )
+    if locked:  # the caller holds bank.lock (load_arrays would take it again)
+        bank._reserve(bank.n + len(rows))
+        bank._append_arrays(*args)
+    else:
+        bank.load_arrays(*args)
+
+
+def _is_full(exc: sqlite3.Error) -> bool:
+    code = getattr(exc, "sqlite_errorcode", None)
+    if code is not None:
+        return code & 0xFF == sqlite3.SQLITE_FULL
+    return "full" in str(exc).lower()  # Python < 3.11: no error code on the exception
+
+
+def _max_pages_from_env() -> int | None:
+    raw = os.environ.get(MAX_PAGES_ENV)
+    if raw is None or raw == "":
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{MAX_PAGES_ENV}={raw!r} must be a positive number of database pages")
+    return n
+
+
+def _create_db(path: Path) -> None:
+    """Create an empty database under a temporary name and rename it into place when complete."""
+    for suffix in ("-wal", "-journal"):
+        side = path.with_name(path.name + suffix)
+        if side.exists() and side.stat().st_size > 0:
+            raise StoreCorrupt(f"database {path} is missing but {side.name} is there: the database was removed "
+                               "or lost; restore it from a backup, or move the data directory away to start empty")
+    tmp = path.with_name(path.name + ".new")
+    for f in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
+        f.unlink(missing_ok=True)
+    conn = sqlite3.connect(tmp, isolation_level=None)
+    try:
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.executescript(_SCHEMA_SQL)
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    finally:
+        conn.close()
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def _check_header(path: Path) -> None:
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or not head.startswith(_SQLITE_MAGIC):
+        raise StoreCorrupt(f"database {path} is not a SQLite database ({len(head)} byte header"
+                           f"{', wrong magic' if len(head) >= 16 else ''}): truncated or overwritten; restore it "
+                           "from a backup or move it away to start empty")
 
 
 def _acquire_lock(path: Path) -> int:

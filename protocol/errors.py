@@ -23,6 +23,7 @@ class ErrorCode(str, enum.Enum):
     FEATURE_SPACE_MISMATCH = "feature_space_mismatch"
     NOT_FOUND = "not_found"  # an entry id that is not in the bank
     CLOSED = "closed"  # the server or store is shutting down
+    STORAGE_FULL = "storage_full"  # the disk is full: nothing was written; retry once there is room
     INTERNAL = "internal"  # a bug on the server; the message says what
 
 

@@ -81,3 +81,61 @@ def test_group_commit_batches_concurrent_inserts(tmp_path):
         assert commits < 400  # concurrent inserts shared transactions
     with LocalMemory(tmp_path) as mem:
         assert mem.stats("a")["entries"] == 400
+
+
+def _damage(kind: str, f):
+    b = bytearray(f.read_bytes())
+    if kind == "truncated":
+        b = b[: len(b) // 2]
+    elif kind == "emptied":
+        b = bytearray()
+    elif kind == "garbled-header":
+        b[0:16] = b"garbage garbage!"
+    elif kind == "garbled-pages":  # b-tree pages overwritten with noise
+        b[4096 * 3 : 4096 * 6] = np.random.default_rng(1).integers(0, 256, 4096 * 3, dtype=np.uint8).tobytes()
+    f.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("kind", ["truncated", "emptied", "garbled-header", "garbled-pages"])
+def test_corrupt_database_is_refused_at_start_never_served_empty(tmp_path, kind):
+    import shutil
+    import subprocess
+    import sys
+
+    from skillmemo.memory_server.store import DB_NAME, StoreCorrupt
+
+    data = tmp_path / "d"
+    rng = np.random.default_rng(0)
+    with LocalMemory(data) as mem:
+        mem.create_bank(BankSchema("a", 64, N, L, "fs", capacity=5000))
+        mem.insert("a", rng.normal(size=(2000, 64)), gates(rng, 2000), Provenance("r"), "fs")
+    shutil.copy(data / DB_NAME, tmp_path / "backup.sqlite")
+    db = data / DB_NAME
+    _damage(kind, db)
+    damaged = db.read_bytes()
+    p = subprocess.run([sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(data), "--listen", "tcp/127.0.0.1:0"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert f"database {db}" in p.stderr and "restore it from a backup" in p.stderr and "ready" not in p.stderr
+    assert db.read_bytes() == damaged  # refused, and nothing written over the evidence
+    with pytest.raises(StoreCorrupt, match=str(db)):
+        LocalMemory(data)
+    shutil.copy(tmp_path / "backup.sqlite", db)  # restored: the directory was released, it opens again
+    with LocalMemory(data) as mem:
+        assert mem.stats("a")["entries"] == 2000
+
+
+def test_a_new_data_dir_gets_a_complete_database_and_a_lost_one_is_noticed(tmp_path):
+    from skillmemo.memory_server.store import DB_NAME, StoreCorrupt
+
+    with LocalMemory(tmp_path / "d") as mem:
+        mem.create_bank(BankSchema("a", D, N, L, "fs"))
+        mem.insert("a", np.ones(D), gates(np.random.default_rng(0), 1)[0], Provenance(), "fs")
+        wal = tmp_path / "d" / (DB_NAME + "-wal")
+        assert wal.stat().st_size > 0
+        (tmp_path / "d" / DB_NAME).rename(tmp_path / "lost.sqlite")  # the database vanishes under memd
+        keep = wal.read_bytes()
+    wal.write_bytes(keep)
+    with pytest.raises(StoreCorrupt, match="is missing but skillmemo.sqlite-wal is there"):
+        LocalMemory(tmp_path / "d")
+    assert not (tmp_path / "d" / DB_NAME).exists()
