@@ -11,6 +11,7 @@ waited for, and always stopped::
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -31,8 +32,11 @@ def free_port() -> int:
 class MemdProcess:
     """Start, stop, kill and restart a memd on ``tcp/127.0.0.1:<port>`` with data in ``data_dir``."""
 
-    def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None):
+    def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None,
+                 env: dict[str, str] | None = None):
+        """``env`` adds variables to the daemon's environment (e.g. ``SKILLMEMO_MAX_DB_PAGES``)."""
         self.data_dir = Path(data_dir)
+        self.env = dict(env or {})
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.extra_args = tuple(extra_args)
@@ -46,7 +50,8 @@ class MemdProcess:
 
     def start(self, wait: float = 20.0) -> "MemdProcess":
         self.log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT,
+                                     env={**os.environ, **self.env} if self.env else None)
         probe = MemoryClient(self.endpoint, mode="peer", timeout=0.5)
         try:
             deadline = time.monotonic() + wait

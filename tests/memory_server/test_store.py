@@ -139,3 +139,61 @@ def test_a_new_data_dir_gets_a_complete_database_and_a_lost_one_is_noticed(tmp_p
     with pytest.raises(StoreCorrupt, match="is missing but skillmemo.sqlite-wal is there"):
         LocalMemory(tmp_path / "d")
     assert not (tmp_path / "d" / DB_NAME).exists()
+
+
+def test_full_disk_refuses_inserts_keeps_serving_loses_nothing_and_recovers(tmp_path):
+    """SQLite's max_page_count (SKILLMEMO_MAX_DB_PAGES) makes a full disk on demand."""
+    from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.memory_server.store import MAX_PAGES_ENV
+    from skillmemo.protocol.errors import ErrorCode, MemoryRejected
+
+    d = 64
+    rng = np.random.default_rng(0)
+    m = MemdProcess(tmp_path / "m", env={MAX_PAGES_ENV: "100"}).start()  # 100 pages of 4 KB: ~1000 of these entries
+    try:
+        c = m.client(timeout=10)
+        c.create_bank(BankSchema("a", d, N, L, "fs", capacity=100_000))
+        sent: dict[int, np.ndarray] = {}
+        refused = []
+        for i in range(80):
+            k = rng.normal(size=(20, d)).astype(np.float32)
+            try:
+                for eid, key in zip(c.insert("a", k, gates(rng, 20), Provenance("r", "t", f"e{i}"), "fs"), k):
+                    sent[eid] = key
+            except MemoryRejected as exc:
+                assert exc.code == ErrorCode.STORAGE_FULL, exc
+                refused.append(k)
+        assert sent and refused, (len(sent), len(refused))  # it filled up, and refused cleanly
+        st = c.stats("a")
+        assert st["entries"] == st["inserts"] == len(sent)  # a refused insert changed nothing in RAM
+        for k in refused[:5]:  # retrievals keep working, and never return a refused entry
+            [res] = c.retrieve("a", k[0], 4, "fs")
+            assert set(res.ids.tolist()) <= sent.keys()
+        assert "storage full" in m.read_log()
+        # space returns (an operator deletes entries): inserts succeed again, without a restart
+        gone = sorted(sent)[: len(sent) // 2]
+        assert c.delete("a", gone) == len(gone)
+        for eid in gone:
+            del sent[eid]
+        k = rng.normal(size=(5, d)).astype(np.float32)
+        for eid, key in zip(c.insert("a", k, gates(rng, 5), Provenance("r", "t", "after"), "fs"), k):
+            sent[eid] = key
+        m.kill()  # a crash: every acknowledged entry is there, byte for byte
+        m.start()
+        c = m.client(timeout=10)
+        got = {e.id: e for e in c.entries("a", limit=10_000, with_arrays=True)}
+        assert got.keys() == sent.keys()
+        for eid, key in sent.items():
+            np.testing.assert_array_equal(got[eid].key, key)
+    finally:
+        m.close()
+
+
+def test_bad_max_pages_setting_is_refused(tmp_path, monkeypatch):
+    from skillmemo.memory_server.store import MAX_PAGES_ENV
+
+    monkeypatch.setenv(MAX_PAGES_ENV, "lots")
+    with pytest.raises(ValueError, match="SKILLMEMO_MAX_DB_PAGES='lots' must be a positive number"):
+        LocalMemory(tmp_path)
+    monkeypatch.delenv(MAX_PAGES_ENV)
+    LocalMemory(tmp_path).close()  # and the directory was released
