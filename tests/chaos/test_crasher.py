@@ -1,0 +1,40 @@
+"""Short variants of the crash drills in bench/chaos/crasher.py (the long one writes RELIABILITY.md)."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("skillmemo_chaos_crasher", ROOT / "bench" / "chaos" / "crasher.py")
+crasher = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = crasher  # dataclasses look their module up by name
+_spec.loader.exec_module(crasher)
+
+
+@pytest.mark.slow
+def test_kill_9_under_inserts_loses_no_acknowledged_entry(tmp_path, record_property):
+    res = crasher.run_crasher(tmp_path, cycles=6, clients=2, up_s=(0.3, 1.0), seed=1)
+    print(res)
+    assert res.refused_restarts == 0 and len(res.restart_s) == 6
+    assert res.acked_entries > 0 and res.rejected_requests > 0  # both kinds of request were exercised
+    assert res.lost == 0 and res.mismatched == 0  # every acknowledged entry, byte for byte
+    assert res.rejected_stored == 0 and res.invalid_acked == 0  # nothing rejected was stored
+    assert res.integrity == "ok"
+    # Duplicates are recorded, not failed on: a reply lost in a crash makes the client send the
+    # insert again (MemoryClient re-sends when a query ends without reply), and until inserts
+    # are exactly-once (a request id stored with the entries, next round) that stores it twice.
+    record_property("duplicates", res.duplicates)
+
+
+@pytest.mark.slow
+def test_a_crash_loses_at_most_the_flush_interval_of_usage(tmp_path):
+    flush = 0.5
+    for u in crasher.measure_usage_loss(tmp_path, trials=2, flush_interval=flush, rate_hz=100, seed=2):
+        print(u)
+        assert u.observed > 0 and u.rate_hz > 20
+        # persisted may exceed what the client saw by the one retrieval in flight at the kill
+        assert u.lost >= -3
+        # what the crash took is at most one flush interval of accounting (+ the commit in progress)
+        assert u.lost_s <= flush + 0.5, u  # a memd that never flushed loses >= 3 flush intervals
