@@ -74,7 +74,7 @@ def bench_expert(episodes_per_pair: int) -> dict:
     from skillmemo.sim_bridge.env import TabletopEnv
     from skillmemo.sim_bridge.evaluate import wilson_interval
     from skillmemo.sim_bridge.expert import ScriptedExpert
-    from skillmemo.sim_bridge.rollout import run_episode
+    from skillmemo.protocol.rollout import run_episode
     from skillmemo.sim_bridge.tasks import ALL_PAIRS, VAL_SEEDS
 
     env = TabletopEnv()

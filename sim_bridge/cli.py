@@ -14,6 +14,20 @@ Seeds: ``collect`` uses the train range, ``eval`` the test range unless ``--seed
 A learned policy plugs into ``eval`` as ``--policy package.module:factory`` with
 ``--policy-arg key=value`` pairs passed to the factory (see ``sim_bridge/policy_api.py``).
 Environment settings (``TabletopConfig``) can be overridden with ``--env key=value``.
+
+Any other environment comes in through one door, for both commands::
+
+    skillmemo-sim collect --env-factory my_pkg.envs:make_env --env-arg n_targets=3 \
+        --demonstrator my_pkg.envs:make_demonstrator --tasks "target 0,target 1" --episodes 20 --out demos
+    skillmemo-sim eval --env-factory my_pkg.envs:make_env --env-arg n_targets=3 \
+        --policy skillmemo.policy_client.runtime:load_policy --policy-arg ckpt=run.pt --tasks "target 0" --out ev
+
+``--env-factory`` is ``package.module:factory`` or an entry point of group ``skillmemo.envs``
+(default ``tabletop``), called with the ``--env-arg key=value`` pairs (JSON-parsed, like
+``--policy-arg``); ``--demonstrator`` (default ``expert``) is called as ``factory(env, **args)``
+with the ``--demonstrator-arg`` pairs.  For another environment ``--tasks`` are the names its
+``set_task`` accepts (default: its own task), ``--split``, ``--env`` and ``--rrd`` are the
+tabletop's, and seeds are the same train/val/test ranges.
 """
 
 from __future__ import annotations
@@ -49,12 +63,38 @@ def _env_overrides(pairs: list[str] | None) -> dict:
     return out
 
 
+def _env_choice(args) -> tuple[str | None, dict, dict]:
+    """(env factory or None for the tabletop, --env-arg kwargs, --env TabletopConfig overrides)."""
+    from skillmemo.protocol.contracts import parse_factory_args
+
+    from .policy_api import EnvSpec
+
+    spec = EnvSpec(args.env_factory, parse_factory_args(args.env_arg, what="--env-arg"))
+    if not spec.is_tabletop and args.env:
+        raise SystemExit(f"--env {args.env[0]!r}: --env overrides TabletopConfig; for {spec.name!r} use --env-arg key=value")
+    return spec.factory, spec.kwargs, (_env_overrides(args.env) if spec.is_tabletop else {})
+
+
+def _tasks(args, tabletop: bool):
+    if tabletop:
+        return resolve_tasks(args.tasks) if args.tasks else None
+    return [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+
+
 def cmd_collect(args) -> int:
+    from skillmemo.protocol.contracts import parse_factory_args
+
     from .collect import collect_demos
 
-    tasks = resolve_tasks(args.tasks)
+    factory, env_args, overrides = _env_choice(args)
+    tasks = _tasks(args, factory is None)
+    if factory is None and tasks is None:
+        tasks = resolve_tasks("single")
     stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise,
-                          env_overrides=_env_overrides(args.env), progress=not args.quiet, workers=args.workers)
+                          env_overrides=overrides, env_factory=factory, env_args=env_args,
+                          demonstrator=args.demonstrator,
+                          demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
+                          progress=not args.quiet, workers=args.workers)
     for t, path in stats.files.items():
         print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}")
     print(f"{sum(stats.kept.values())} demos, {stats.steps} control steps, {stats.wall_time:.1f} s")
@@ -65,12 +105,12 @@ def cmd_eval(args) -> int:
     from .evaluate import evaluate
     from .policy_api import load_policy, parse_policy_args
 
-    overrides = _env_overrides(args.env)
+    factory, env_args, overrides = _env_choice(args)
     pargs = parse_policy_args(args.policy_arg)
-    if args.policy == "expert":
+    if args.policy == "expert" and factory is None:
         from .env import TabletopConfig
 
-        cfg = TabletopConfig(**overrides)
+        cfg = TabletopConfig(**{**overrides, **env_args})
         pargs.setdefault("max_dpos", cfg.max_dpos)
         pargs.setdefault("max_dyaw", cfg.max_dyaw)
     if args.workers > 1:
@@ -80,15 +120,15 @@ def cmd_eval(args) -> int:
     else:
         policy = load_policy(args.policy, **pargs)
     split = args.split or ""
-    tasks = resolve_tasks(args.tasks) if args.tasks else None
-    if tasks is None and not split:
+    tasks = _tasks(args, factory is None)
+    if factory is None and tasks is None and not split:
         raise SystemExit("eval: give --split or --tasks")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
         rep = evaluate(
             policy, tasks, split=split, episodes=args.episodes, seeds=args.seeds, seed_offset=args.seed_offset,
-            policy_name=args.name or args.policy, env_overrides=overrides,
+            policy_name=args.name or args.policy, env_overrides=overrides, env_factory=factory, env_args=env_args,
             mcap_path=out / "episodes.mcap" if args.mcap else None,
             rrd_path=out / "episodes.rrd" if args.rrd else None, rrd_episodes=args.rrd_episodes,
             progress=not args.quiet, workers=args.workers,
@@ -132,17 +172,28 @@ def cmd_view(args) -> int:
     return 0
 
 
+def _add_env_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env-factory", default=None, metavar="SPEC",
+                   help="'tabletop' (default), 'package.module:factory' or an entry point of group skillmemo.envs")
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="argument for the env factory, JSON-parsed (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="skillmemo-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     c = sub.add_parser("collect", help="scripted-expert demonstrations to MCAP (train seeds)")
-    c.add_argument("--tasks", default="single", help=f"split ({', '.join(SPLITS)}), '<split>:train' or 'a->b,c->d'")
+    c.add_argument("--tasks", default=None, help=f"tabletop: split ({', '.join(SPLITS)}; default single), '<split>:train' "
+                   "or 'a->b,c->d'; another env: comma list of its task names (default: its own task)")
     c.add_argument("--episodes", type=int, default=50, help="successful demos per task")
     c.add_argument("--out", required=True, help="output directory; one <object>-<receptacle>.mcap per task")
     c.add_argument("--seed-offset", type=int, default=0, help="first train seed to use")
     c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity)")
     c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    _add_env_flags(c)
+    c.add_argument("--demonstrator", default=None, metavar="SPEC",
+                   help="'expert' (default) or 'package.module:factory', called as factory(env, **demonstrator args)")
+    c.add_argument("--demonstrator-arg", action="append", metavar="KEY=VALUE", help="argument for the demonstrator factory (repeatable)")
     c.add_argument("--workers", type=int, default=1, help="tasks collected at once in separate processes")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=cmd_collect)
@@ -152,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--policy-arg", action="append", metavar="KEY=VALUE", help="argument for the policy factory (repeatable)")
     e.add_argument("--name", default="", help="policy name in the report")
     e.add_argument("--split", choices=sorted(SPLITS), help="evaluate the split's seen and unseen tasks")
-    e.add_argument("--tasks", help="explicit tasks instead of (or restricting) a split")
+    e.add_argument("--tasks", help="explicit tasks instead of (or restricting) a split; another env: its task names")
     e.add_argument("--episodes", type=int, default=20, help="episodes per task (K)")
     e.add_argument("--seeds", default="test", choices=["val", "test"], help="seed range")
     e.add_argument("--seed-offset", type=int, default=0, help="offset into the seed range")
@@ -161,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rrd", action="store_true", help="record to OUT/episodes.rrd (Rerun)")
     e.add_argument("--rrd-episodes", type=int, default=1, help="episodes per task to put in the .rrd")
     e.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
+    _add_env_flags(e)
     e.add_argument("--workers", type=int, default=1, help="episodes in this many processes (one thread each)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(fn=cmd_eval)

@@ -1,10 +1,19 @@
-"""Demonstration collection with the scripted expert, written as MCAP (one file per task).
+"""Demonstration collection, written as MCAP (one file per task), from any environment and demonstrator.
+
+By default the environment is the tabletop and the demonstrator the scripted expert; any other
+pair plugs in as factories (see :mod:`.policy_api`): ``env_factory(**env_args)`` builds the
+environment, ``demonstrator(env, **demonstrator_args)`` the policy that demonstrates in it.
 
 Seeds come from ``TRAIN_SEEDS``: the i-th attempt of every task uses ``seed_offset + i``.  Only
-successful expert episodes are kept (the expert succeeds on all but a handful of layouts);
-attempts continue on the next seeds until ``episodes_per_task`` demos exist or
-``max_attempts_factor * episodes_per_task`` attempts were spent.  Each file loads back with
+successful episodes are kept (the expert succeeds on all but a handful of layouts); attempts
+continue on the next seeds until ``episodes_per_task`` demos exist or
+``max_attempts_factor * episodes_per_task`` attempts were spent.  A demonstrator with a
+``seed(seq)`` method is reseeded before every attempt with ``[seed, *task_tokens]``, so each
+demo is fixed by its task and seed.  Each file loads back with
 :func:`skillmemo.protocol.episodes.read_episodes`, as does the whole output directory.
+
+Files are ``<object>-<receptacle>.mcap`` for the tabletop and ``<task name>.mcap`` (made
+file-name safe) for another environment.
 """
 
 from __future__ import annotations
@@ -13,12 +22,13 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
+from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.episodes import EpisodeWriter
+from skillmemo.protocol.rollout import run_episode
 
-from .expert import ScriptedExpert
-from .rollout import run_episode
+from .policy_api import DEFAULT_DEMONSTRATOR, DEMONSTRATOR_GROUP, EnvSpec, factory_name, load_demonstrator, load_factory, task_file_stem
 from .tasks import TRAIN_SEEDS, Task, check_seeds, parse_task
 
 
@@ -34,61 +44,102 @@ class CollectStats:
         return {"files": self.files, "kept": self.kept, "attempts": self.attempts, "steps": self.steps, "wall_time": self.wall_time}
 
 
-def task_filename(task: Task) -> str:
-    return f"{task.obj}-{task.receptacle}.mcap"
+def task_filename(task: "Task | str") -> str:
+    if isinstance(task, Task):
+        return f"{task.obj}-{task.receptacle}.mcap"
+    return f"{task_file_stem(task)}.mcap"
 
 
-def _collect_task(task: Task, episodes_per_task: int, out: Path, seed_offset: int, noise: float,
-                  env_overrides: dict, max_attempts: int, bar=None) -> tuple[str, int, int, int]:
+@dataclass(frozen=True)
+class _Job:
+    task: "Task | str"  # a tabletop Task, or a task name for env.set_task
+    episodes_per_task: int
+    out: Path
+    seed_offset: int
+    noise: float
+    env: EnvSpec
+    demonstrator: "str | FactorySpec | Callable[..., Any] | None"  # None: the scripted expert
+    demonstrator_args: dict
+    max_attempts: int
+
+
+def _build_demonstrator(job: _Job, env):
+    d = job.demonstrator
+    if d is None:
+        return load_demonstrator(None, env, noise=job.noise, **job.demonstrator_args)
+    if isinstance(d, str):
+        return load_demonstrator(d, env, **job.demonstrator_args)
+    if isinstance(d, FactorySpec):
+        make = load_factory(d.spec, what="demonstrator", group=d.group or DEMONSTRATOR_GROUP)
+        return make(env, **{**d.kwargs, **job.demonstrator_args})
+    return d(env, **job.demonstrator_args)
+
+
+def _collect_task(job: _Job, bar=None) -> tuple[str, int, int, int]:
     """Collect one task's file; returns (path, kept, attempts, control steps)."""
-    from .env import TabletopEnv
-
-    env = TabletopEnv(task=task.short, **env_overrides)
-    expert = ScriptedExpert(max_dpos=env.config.max_dpos, max_dyaw=env.config.max_dyaw, noise=noise)
-    path = out / task_filename(task)
+    task = job.task
+    name = task.short if isinstance(task, Task) else str(task)
+    env = job.env.build(task)
+    path = job.out / task_filename(task)
     kept = attempts = steps = 0
     try:
+        demo = _build_demonstrator(job, env)
+        reseed = getattr(demo, "seed", None)
+        policy_name = "expert" if job.demonstrator is None else factory_name(job.demonstrator, "expert")
         with EpisodeWriter(path) as w:
-            while kept < episodes_per_task and attempts < max_attempts:
-                seed = TRAIN_SEEDS.start + seed_offset + attempts
+            while kept < job.episodes_per_task and attempts < job.max_attempts:
+                seed = TRAIN_SEEDS.start + job.seed_offset + attempts
                 attempts += 1
-                expert.seed([seed, int(task.tokens[0]), int(task.tokens[1])])  # noise depends on (task, seed) only
-                r = run_episode(env, expert, seed, policy_name="expert")
+                if callable(reseed):  # noise depends on (task, seed) only
+                    reseed([seed, *(int(t) for t in env.task_tokens)])
+                r = run_episode(env, demo, seed, policy_name=policy_name)
                 steps += r.steps
                 if r.success:
-                    r.episode.episode_id = f"{task.short}/train{seed}"
-                    r.episode.meta["expert_noise"] = noise
+                    r.episode.episode_id = f"{name}/train{seed}"
+                    if job.demonstrator is None:
+                        r.episode.meta["expert_noise"] = job.noise
                     w.write(r.episode)
                     kept += 1
                     if bar is not None:
                         bar.update(1)
                 if bar is not None:
-                    bar.set_postfix_str(f"{task.short} kept {kept}/{attempts}")
+                    bar.set_postfix_str(f"{name} kept {kept}/{attempts}")
     finally:
         env.close()
     return str(path), kept, attempts, steps
 
 
-def _collect_task_job(args):
-    return _collect_task(*args)
-
-
 def collect_demos(
-    tasks: "list[Task | str]",
+    tasks: "list[Task | str] | None",
     episodes_per_task: int,
     out_dir: "str | Path",
     *,
     seed_offset: int = 0,
     noise: float = 0.0,
     env_overrides: dict[str, Any] | None = None,
+    env_factory: "str | FactorySpec | Callable[..., Any] | None" = None,
+    env_args: dict[str, Any] | None = None,
+    demonstrator: "str | FactorySpec | Callable[..., Any] | None" = None,
+    demonstrator_args: dict[str, Any] | None = None,
     max_attempts_factor: float = 1.5,
     progress: bool = True,
     workers: int = 1,
 ) -> CollectStats:
-    """Collect expert demos for each task into ``out_dir/<object>-<receptacle>.mcap``.
+    """Collect demos for each task into ``out_dir`` (one MCAP file per task, see the module docstring).
 
-    ``workers > 1`` collects that many tasks at once in separate processes; the files are the
-    same as a serial run's (each demo is fixed by its task and seed).
+    ``env_factory`` (a ``module:factory`` spec, a :class:`FactorySpec` or a callable; ``None`` is
+    the tabletop, whose ``env_overrides`` are TabletopConfig fields) is called as
+    ``env_factory(**env_args)``; ``tasks`` are then names for its ``set_task`` (``None``: the
+    env's own task).  ``demonstrator`` (``None``: the scripted expert with action noise
+    ``noise``) is called as ``demonstrator(env, **demonstrator_args)``.
+
+    ``workers > 1`` collects that many tasks at once in separate processes (the factories must
+    then be specs or module-level callables); the files are the same as a serial run's.
+
+    Example (tabletop; about 10 s)::
+
+        from skillmemo.sim_bridge.collect import collect_demos
+        stats = collect_demos(["lemon->bowl"], 2, "/tmp/demos", progress=False)
     """
     from tqdm import tqdm
 
@@ -96,30 +147,50 @@ def collect_demos(
         raise ValueError(f"episodes_per_task={episodes_per_task} must be >= 1")
     if workers < 1:
         raise ValueError(f"workers={workers} must be >= 1")
-    task_list = [parse_task(t) for t in tasks]
+    if demonstrator in ("expert", DEFAULT_DEMONSTRATOR):
+        demonstrator = None  # the scripted expert by name is the default
+    if demonstrator is not None and noise:
+        raise ValueError(f"noise={noise} is the scripted expert's; give a custom demonstrator its noise in demonstrator_args")
+    env_spec = EnvSpec(env_factory, dict(env_args or {}), dict(env_overrides or {}))
+    if env_spec.is_tabletop:
+        if tasks is None:
+            raise ValueError("tasks: give the tabletop tasks to collect")
+        task_list: list = [parse_task(t) for t in tasks]
+    else:
+        task_list = list(tasks) if tasks is not None else [None]
+        if None in task_list:  # the env's own task
+            probe = env_spec.build()
+            try:
+                task_list = [probe.task if t is None else str(t) for t in task_list]
+            finally:
+                probe.close()
+        task_list = [str(t) for t in task_list]
+    if len(set(map(task_filename, task_list))) != len(task_list):
+        raise ValueError(f"tasks {[str(t) for t in task_list]} repeat (or map to the same file name)")
     max_attempts = max(episodes_per_task + 1, int(episodes_per_task * max_attempts_factor))
     check_seeds("train", [seed_offset, seed_offset + max_attempts - 1])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    overrides = dict(env_overrides or {})
     stats = CollectStats()
     t0 = time.perf_counter()
-    jobs = [(t, episodes_per_task, out, seed_offset, noise, overrides, max_attempts) for t in task_list]
+    jobs = [_Job(t, episodes_per_task, out, seed_offset, noise, env_spec, demonstrator, dict(demonstrator_args or {}),
+                 max_attempts) for t in task_list]
     if workers == 1:
         bar = tqdm(total=len(task_list) * episodes_per_task, desc="collect", unit="demo", disable=not progress)
         try:
-            done = [_collect_task(*job, bar=bar) for job in jobs]
+            done = [_collect_task(job, bar=bar) for job in jobs]
         finally:
             bar.close()
     else:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-            done = list(tqdm(pool.imap(_collect_task_job, jobs), total=len(jobs), desc="collect", unit="task", disable=not progress))
+            done = list(tqdm(pool.imap(_collect_task, jobs), total=len(jobs), desc="collect", unit="task", disable=not progress))
     for task, (path, kept, attempts, steps) in zip(task_list, done):
-        stats.files[task.short] = path
-        stats.kept[task.short] = kept
-        stats.attempts[task.short] = attempts
+        name = task.short if isinstance(task, Task) else task
+        stats.files[name] = path
+        stats.kept[name] = kept
+        stats.attempts[name] = attempts
         stats.steps += steps
     stats.wall_time = time.perf_counter() - t0
     (out / "collect.json").write_text(json.dumps(stats.to_json(), indent=2))

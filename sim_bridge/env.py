@@ -1,6 +1,7 @@
 """The pybullet UR5e tabletop environment: "put X in/on Y" with distractors.
 
-It implements :class:`skillmemo.policy_client.env.ManipulationEnv`.
+It implements :class:`skillmemo.protocol.contracts.MultiTaskEnv` (``set_task`` takes
+``"lemon->bowl"``, ``"put lemon in bowl"`` or a :class:`~.tasks.Task`).
 
 Control (10 Hz by default, 240 Hz physics, so 24 physics steps per control step)::
 
@@ -48,11 +49,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
-from skillmemo.policy_client.env import StepResult
+from skillmemo.protocol.contracts import StepResult
 
 from . import robot as R
 from .scene import (
@@ -188,6 +189,8 @@ class TabletopEnv:
 
     obs_dim: int = OBS_DIM
     action_dim: int = ACTION_DIM
+    obs_names: tuple[str, ...] = OBS_NAMES
+    action_names: tuple[str, ...] = ACTION_NAMES
 
     def __init__(self, config: TabletopConfig | None = None, **overrides: Any):
         from ._pybullet import import_pybullet
@@ -292,16 +295,23 @@ class TabletopEnv:
         return float(st[0][0] + st[1][0])
 
     # ----------------------------------------------------------------- reset / step
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """Lay out a new scene (deterministic by ``seed``) and return the first observation (70,)."""
+    def reset(self, seed: int | None = None, options: Mapping[str, Any] | None = None) -> np.ndarray:
+        """Lay out a new scene (deterministic by ``seed``) and return the first observation (70,).
+
+        ``options={"layout": Layout}`` places a given scene instead of sampling one (it must hold
+        the task's object and receptacle); the seed still draws the start pose.
+        """
         p, c, cfg = self._pb, self.client, self.config
+        layout = self._layout_option(options)
         if seed is None:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
         self.seed = int(seed)
         rng = np.random.default_rng(self.seed)
         p.restoreState(self._state0, physicsClientId=c)
         task = self._task
-        self.layout = sample_layout(rng, task.obj, task.receptacle, cfg.n_distractor_objects, cfg.n_distractor_receptacles)
+        if layout is None:
+            layout = sample_layout(rng, task.obj, task.receptacle, cfg.n_distractor_objects, cfg.n_distractor_receptacles)
+        self.layout = layout
         for name, (x, y) in self.layout.receptacles.items():
             p.resetBasePositionAndOrientation(self.receptacles[name], [x, y, 0.0], [0, 0, 0, 1], physicsClientId=c)
         for name, body in self.objects.items():
@@ -334,6 +344,25 @@ class TabletopEnv:
         self._steps = 0
         self._hold = 0
         return self._obs()
+
+    def _layout_option(self, options: Mapping[str, Any] | None) -> Layout | None:
+        if options is None:
+            return None
+        unknown = sorted(set(options) - {"layout"})
+        if unknown:
+            raise ValueError(f"TabletopEnv.reset options {unknown} are not known; known: ['layout']")
+        layout = options.get("layout")
+        if layout is None:
+            return None
+        if not isinstance(layout, Layout):
+            raise ValueError(f"TabletopEnv.reset options['layout']={layout!r}: expected a scene.Layout")
+        bad_o = sorted(set(layout.objects) - set(OBJECTS))
+        bad_r = sorted(set(layout.receptacles) - set(RECEPTACLES))
+        if bad_o or bad_r:
+            raise ValueError(f"TabletopEnv.reset options['layout'] names unknown objects {bad_o} / receptacles {bad_r}")
+        if self._task.obj not in layout.objects or self._task.receptacle not in layout.receptacles:
+            raise ValueError(f"TabletopEnv.reset options['layout'] lacks the task's {self._task.obj!r} or {self._task.receptacle!r}")
+        return layout
 
     def _drive(self, q_from, q_to, steps: int) -> None:
         p, c = self._pb, self.client

@@ -1,5 +1,8 @@
 """Evaluation harness: K episodes per task on held-out seeds, success rates with 95% Wilson intervals.
 
+Any environment: the tabletop by default, or ``env_factory(**env_args)`` (see :mod:`.policy_api`),
+whose tasks are the names its ``set_task`` accepts (splits and .rrd recordings are the tabletop's).
+
 Seeds: episode i of every task uses seed ``SEED_RANGES[seeds].start + seed_offset + i``, by
 default from ``TEST_SEEDS`` (see :mod:`.tasks`), so methods and tasks meet the same layouts.
 The harness refuses training seeds unless asked (``allow_train_seeds``).
@@ -24,8 +27,10 @@ import numpy as np
 
 from skillmemo.protocol.episodes import EpisodeWriter
 
-from .policy_api import Policy, load_policy
-from .rollout import run_episode
+from skillmemo.protocol.contracts import FactorySpec
+from skillmemo.protocol.rollout import run_episode
+
+from .policy_api import EnvSpec, Policy, load_policy, select_task
 from .tasks import SEED_RANGES, Task, get_split, parse_task
 
 
@@ -130,13 +135,11 @@ class PolicySpec:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(policy_spec: PolicySpec, env_overrides: dict) -> None:
+def _worker_init(policy_spec: PolicySpec, env_spec: EnvSpec) -> None:
     from threadpoolctl import threadpool_limits
 
-    from .env import TabletopEnv
-
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
-    _WORKER["env"] = TabletopEnv(**env_overrides)
+    _WORKER["env"] = env_spec.build()
     _WORKER["policy"] = policy_spec.build()
     torch = sys.modules.get("torch")
     if torch is not None:
@@ -187,9 +190,9 @@ def chunk_memory_stats(telemetries: "list[list[dict]]") -> dict[str, Any]:
 
 
 def _worker_run(job):
-    task_short, seed, policy_name = job
+    task_name, seed, policy_name = job
     env, policy = _WORKER["env"], _WORKER["policy"]
-    env.set_task(task_short)
+    select_task(env, task_name)
     return run_episode(env, policy, seed, policy_name=policy_name)
 
 
@@ -203,6 +206,8 @@ def evaluate(
     seed_offset: int = 0,
     policy_name: str = "",
     env_overrides: dict[str, Any] | None = None,
+    env_factory: "str | FactorySpec | Callable[..., Any] | None" = None,
+    env_args: dict[str, Any] | None = None,
     mcap_path: "str | Path | None" = None,
     rrd_path: "str | Path | None" = None,
     rrd_episodes: int = 1,
@@ -219,6 +224,11 @@ def evaluate(
     seed; a policy that learns across episodes (lifelong memory) sees the episodes in another
     order, as a fleet of robots would.  The .rrd of a parallel run shows the gripper, not the
     arm links, which only the live env knows.
+
+    ``env_factory`` (a ``module:factory`` spec, a :class:`FactorySpec` or a callable; ``None`` is
+    the tabletop with TabletopConfig ``env_overrides``) is called as ``env_factory(**env_args)``;
+    ``tasks`` are then names for its ``set_task`` (``None``: the env's own task), ``split`` must
+    be empty and ``rrd_path`` unset.  ``EvalReport.env_overrides`` records the env's settings.
     """
     from tqdm import tqdm
 
@@ -232,16 +242,30 @@ def evaluate(
         raise ValueError(f"workers={workers} must be >= 1")
     if workers > 1 and not isinstance(policy, PolicySpec):
         raise ValueError("workers > 1 needs the policy as a PolicySpec, so each worker can build its own")
+    env_spec = EnvSpec(env_factory, dict(env_args or {}), dict(env_overrides or {}))
     sp = get_split(split) if split else None
-    task_list = [parse_task(t) for t in (tasks if tasks is not None else (sp.eval_tasks if sp else []))]
+    if env_spec.is_tabletop:
+        task_list: list = [parse_task(t) for t in (tasks if tasks is not None else (sp.eval_tasks if sp else []))]
+    else:
+        if split:
+            raise ValueError(f"split={split!r}: splits are the tabletop's; environment {env_spec.name!r} takes tasks")
+        if rrd_path:
+            raise ValueError(f"rrd_path: .rrd recordings show the tabletop scene; environment {env_spec.name!r} has none")
+        task_list = [str(t) for t in tasks] if tasks is not None else []
+        if tasks is None:
+            probe = env_spec.build()
+            try:
+                task_list = [probe.task]
+            finally:
+                probe.close()
     if not task_list:
         raise ValueError("no tasks to evaluate: give tasks or a split")
+    if len(set(task_list)) != len(task_list):
+        raise ValueError(f"tasks {[str(t) for t in task_list]} repeat")
     rng = SEED_RANGES[seeds]
     seed_list = list(rng[seed_offset : seed_offset + episodes])
     if len(seed_list) < episodes:
         raise ValueError(f"seed_offset={seed_offset} + episodes={episodes} leaves the {seeds} range")
-    overrides = dict(env_overrides or {})
-
     writer = EpisodeWriter(mcap_path) if mcap_path else None
     viz = None
     if rrd_path:
@@ -250,20 +274,19 @@ def evaluate(
         viz = RerunRecorder(rrd_path, application_id="skillmemo_eval")
     t_start = time.perf_counter()
     bar = tqdm(total=len(task_list) * episodes, desc=f"eval {policy_name or 'policy'}", disable=not progress, unit="ep")
-    outcomes: dict[Task, list] = {t: [] for t in task_list}
+    outcomes: dict[Any, list] = {t: [] for t in task_list}  # Task (tabletop) or task name -> episodes
+    instruction: dict[Any, str] = {t: t.text for t in task_list if isinstance(t, Task)}
     env = pool = built = None
     finished = False
     try:
         if workers == 1:
-            from .env import TabletopEnv
-
             pol = built = policy.build() if isinstance(policy, PolicySpec) else None
             pol = pol if pol is not None else policy
-            env = TabletopEnv(task=task_list[0].short, **overrides)
+            env = env_spec.build(task_list[0])
 
             def results():
                 for task in task_list:
-                    env.set_task(task)
+                    select_task(env, task)
                     for i, seed in enumerate(seed_list):
                         live = viz is not None and i < rrd_episodes
                         on_step = viz.begin_episode(f"{task.obj}-{task.receptacle}/{i}", env, task) if live else None
@@ -274,11 +297,11 @@ def evaluate(
         else:
             import multiprocessing as mp
 
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, overrides))
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
             jobs = [(t, i, s) for t in task_list for i, s in enumerate(seed_list)]
 
             def results():
-                it = pool.imap(_worker_run, [(t.short, s, policy_name) for t, _i, s in jobs])
+                it = pool.imap(_worker_run, [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs])
                 for (task, i, seed), r in zip(jobs, it):
                     if viz is not None and i < rrd_episodes:
                         viz.log_episode(r.episode, name=f"{task.obj}-{task.receptacle}/{i}")
@@ -287,13 +310,14 @@ def evaluate(
         for task, i, seed, r in results():
             group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
             outcomes[task].append((seed, r.success, r.steps, r.wall_time, r.telemetry))
+            instruction.setdefault(task, r.episode.task)
             if writer is not None:
                 r.episode.meta["group"] = group
                 writer.write(r.episode)
             if on_episode is not None:
                 on_episode(task, seed, r)
             bar.update(1)
-            bar.set_postfix_str(f"{task.short} {sum(o[1] for o in outcomes[task])}/{i + 1}")
+            bar.set_postfix_str(f"{_task_name(task)} {sum(o[1] for o in outcomes[task])}/{i + 1}")
         finished = True
     finally:
         bar.close()
@@ -317,7 +341,11 @@ def evaluate(
         succ = sum(x[1] for x in o)
         lo, hi = wilson_interval(succ, len(o))
         group = ("seen" if sp.is_seen(task) else "unseen") if sp and sp.test_unseen else ""
-        res.append(TaskResult(task.short, task.text, group, len(o), succ, succ / len(o), lo, hi,
+        res.append(TaskResult(_task_name(task), instruction[task], group, len(o), succ, succ / len(o), lo, hi,
                               float(np.mean([x[2] for x in o])), float(np.mean([x[3] for x in o])),
                               [x[0] for x in o], [x[0] for x in o if not x[1]], chunk_memory_stats([x[4] for x in o])))
-    return EvalReport(policy_name, split, seeds, seed_offset, res, time.perf_counter() - t_start, overrides)
+    return EvalReport(policy_name, split, seeds, seed_offset, res, time.perf_counter() - t_start, env_spec.settings)
+
+
+def _task_name(task: "Task | str") -> str:
+    return task.short if isinstance(task, Task) else str(task)

@@ -218,3 +218,12 @@ class ScriptedExpert:
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 below lo, 1 above hi, linear between."""
     return float(min(1.0, max(0.0, (x - lo) / (hi - lo))))
+
+
+def scripted_expert(env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
+    """Demonstrator factory (``skillmemo-sim collect --demonstrator expert``): the expert with the
+    step sizes of ``env`` (a :class:`~.env.TabletopEnv`: ``env.config.max_dpos`` / ``max_dyaw``)."""
+    cfg = getattr(env, "config", None)
+    if cfg is None or not hasattr(cfg, "max_dpos") or not hasattr(cfg, "max_dyaw"):
+        raise ValueError(f"the scripted expert drives the tabletop; environment {type(env).__name__} has no config.max_dpos/max_dyaw")
+    return ScriptedExpert(max_dpos=cfg.max_dpos, max_dyaw=cfg.max_dyaw, noise=noise, seed=seed)

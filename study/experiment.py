@@ -523,7 +523,7 @@ def chunk_latency(ckpt: Path, n: int = 60) -> dict:
 def gate_trace(spec, task: str, seed: int) -> dict:
     """Gate weights of each expert at every control step of one test episode."""
     from skillmemo.sim_bridge.env import TabletopEnv
-    from skillmemo.sim_bridge.rollout import run_episode
+    from skillmemo.protocol.rollout import run_episode
 
     env = TabletopEnv()
     pol = spec.build()

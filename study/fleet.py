@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     from skillmemo.protocol.session import zenoh_args_from
 
     from skillmemo.sim_bridge.env import TabletopEnv
-    from skillmemo.sim_bridge.rollout import run_episode
+    from skillmemo.protocol.rollout import run_episode
     from skillmemo.sim_bridge.tasks import get_split, seeds_for
 
     torch.set_num_threads(1)

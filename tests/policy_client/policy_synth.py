@@ -41,7 +41,7 @@ def expert_action(obs: np.ndarray, obj: int, rec: int) -> np.ndarray:
 
 
 class ReachEnv:
-    """The toy task as a ManipulationEnv."""
+    """The toy task as a ManipulationEnv (skillmemo.protocol.contracts)."""
 
     obs_dim, action_dim, control_hz, max_steps = OBS_DIM, ACT_DIM, 10.0, 40
     tol = 0.25  # grasp and place tolerance (m)
@@ -69,7 +69,7 @@ class ReachEnv:
         return self._obs()
 
     def step(self, action, terminate: bool = True):
-        from skillmemo.policy_client.env import StepResult
+        from skillmemo.protocol.contracts import StepResult
 
         a = np.asarray(action, np.float32)
         self.pos = (self.pos + np.clip(a[:3], -STEP, STEP)).astype(np.float32)

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from skillmemo.policy_client.env import ManipulationEnv  # noqa: E402
+from skillmemo.protocol.contracts import ManipulationEnv  # noqa: E402
 from skillmemo.sim_bridge.env import (  # noqa: E402
     ACTION_DIM,
     OBS_DIM,

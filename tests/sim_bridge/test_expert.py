@@ -6,10 +6,10 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from skillmemo.protocol.rollout import run_episode  # noqa: E402
 from skillmemo.sim_bridge.env import TabletopEnv  # noqa: E402
 from skillmemo.sim_bridge.expert import PHASES, ScriptedExpert  # noqa: E402
 from skillmemo.sim_bridge.policy_api import Policy  # noqa: E402
-from skillmemo.sim_bridge.rollout import run_episode  # noqa: E402
 from skillmemo.sim_bridge.tasks import ALL_PAIRS, VAL_SEEDS  # noqa: E402
 
 EPISODES_PER_PAIR = 2  # small in CI; the full check is bench/bench_sim.py and `skillmemo-sim eval`
@@ -35,6 +35,18 @@ def test_expert_succeeds_on_each_pair(env, task):
         assert r.success, f"{task.short} seed {r.episode.meta['seed']}: ended in phase {PHASES[expert.phase]} after {r.steps} steps"
         assert r.steps < env.max_steps
         assert r.episode.obs.shape == (r.steps, env.obs_dim) and r.episode.action.shape == (r.steps, env.action_dim)
+
+
+def test_success_is_the_predicate_when_the_episode_ended(env):
+    """The loop scores the last step; on the tabletop that is also "the predicate held at some step",
+    because the env ends an episode once the predicate held success_hold_steps steps in a row."""
+    hold = env.config.success_hold_steps
+    for task in ALL_PAIRS[::4]:
+        env.set_task(task)
+        flags = []
+        r = run_episode(env, ScriptedExpert(), VAL_SEEDS.start + 3, on_step=lambda k, o, a, t, res: flags.append(res.success))
+        assert len(flags) == r.steps and r.success == flags[-1] == any(flags)
+        assert flags[-hold:] == [True] * hold and not any(all(flags[i : i + hold]) for i in range(r.steps - hold))
 
 
 def test_grasp_is_by_friction_and_lifts_the_object(env):
