@@ -61,20 +61,13 @@ def config_from_args(cls: type, args: argparse.Namespace, **overrides: Any):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import torch
-
     from .checkpoint import save_checkpoint
-    from .dataset import EpisodeDataset
-    from .trainer import Trainer, build_policy
+    from .trainer import train_policy
 
-    probe = EpisodeDataset(args.demos, 1, 1)
-    mc = config_from_args(ModelConfig, args, obs_dim=probe.obs_dim, action_dim=probe.action_dim, task_vocab=probe.task_vocab())
+    # the ModelConfig fields given as flags; obs/action sizes and the task vocabulary not given come from the demos
+    model_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(ModelConfig) if getattr(args, f.name, None) is not None}
     tc = config_from_args(TrainConfig, args)
-    ds = EpisodeDataset(probe.episodes, mc.obs_steps, mc.horizon)
-    if tc.num_threads:
-        torch.set_num_threads(tc.num_threads)
-    policy = build_policy(mc, ds, seed=tc.seed)
-    res = Trainer(policy, ds, tc).train()
+    res, ds = train_policy(args.demos, model_fields, tc)
     fs = save_checkpoint(args.out, res.policy, tc, ds.task_names, extra={"history": res.history, "demos": str(args.demos)})
     print(json.dumps({"checkpoint": str(args.out), "feature_space": fs, "episodes": len(ds.episodes), "samples": len(ds),
                       "seconds": round(res.seconds, 2), "samples_per_s": round(res.samples_per_s, 1),

@@ -125,7 +125,7 @@ class ModelConfig(_Config):
     kernel_size: int = opt(5, "temporal conv kernel size (odd)", min=1)
     moe_after_block: int = opt(1, "index of the denoiser block after which the MoE layer sits", min=0)
     n_experts: int = opt(5, "N experts; 1 = plain Diffusion Policy baseline (dense FFN, gate == 1)", min=1, max=256)
-    top_k: int = opt(2, "experts mixed per step (top-k routing, renormalised after fusion)", min=1)
+    top_k: int = opt(0, "experts mixed per step (top-k routing, renormalised after fusion); 0 = min(2, n_experts), so N=1 is top-1", min=0)
     expert_hidden: int = opt(256, "hidden width of each expert FFN", min=1)
     router_hidden: int = opt(128, "hidden width of the gating network", min=1)
     diffusion_steps: int = opt(100, "K: DDPM training timesteps", min=2, max=10000)
@@ -140,6 +140,8 @@ class ModelConfig(_Config):
         validate(self)
         if self.action_steps > self.horizon:
             raise ValueError(f"ModelConfig.action_steps={self.action_steps} must be <= horizon={self.horizon}")
+        if self.top_k == 0:
+            self.top_k = min(2, self.n_experts)  # the default: top-2, or top-1 for the plain DP baseline (N=1)
         if self.top_k > self.n_experts:
             raise ValueError(f"ModelConfig.top_k={self.top_k} must be <= n_experts={self.n_experts}")
         if self.moe_after_block >= self.n_blocks:

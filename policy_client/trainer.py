@@ -10,6 +10,12 @@ hence bit-identical weights on CPU with a fixed thread count.
 
 EMA: ``shadow = d * shadow + (1 - d) * weights`` with ``d = min(ema_decay, (1 + s) / (10 + s))``;
 the EMA copy is the one used for inference, memory building and checkpoints.
+
+The data-shaped fields of the model (``obs_dim``, ``action_dim``, ``task_vocab``) come from the
+demonstrations unless the caller set them (:func:`model_config_for`, used by :func:`train_policy`
+and by ``python -m skillmemo.policy_client train``); a set value the data contradicts is an error.
+``TrainConfig.num_threads`` applies while training only: the previous torch thread count is
+restored when :meth:`Trainer.train` returns or raises.
 """
 
 from __future__ import annotations
@@ -18,19 +24,67 @@ import copy
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Mapping
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from .config import ModelConfig, TrainConfig
-from .dataset import EpisodeDataset
+from .dataset import EpisodeDataset, load_episodes
 from .model import EGTSPolicy
 from .moe import expert_load
 from .pid import expert_pairs, pid_synergy_loss
 
 log = logging.getLogger(__name__)
+
+
+DATA_FIELDS = ("obs_dim", "action_dim", "task_vocab")
+
+
+def _fits(name: str, value, data_value) -> bool:
+    if name == "task_vocab":  # a larger vocabulary than the data needs leaves room for unseen tokens
+        return len(value) == len(data_value) and all(int(c) >= v for c, v in zip(value, data_value))
+    return int(value) == int(data_value)
+
+
+def model_config_for(dataset: EpisodeDataset, model_cfg: "ModelConfig | Mapping | None" = None) -> ModelConfig:
+    """The :class:`ModelConfig` to train on ``dataset``, its data-shaped fields filled from the data.
+
+    ``model_cfg`` is either a mapping of the fields the caller set (``None`` = none), or a
+    :class:`ModelConfig`, whose ``obs_dim`` / ``action_dim`` / ``task_vocab`` count as unset when they
+    still hold the class defaults (the tabletop's 70, 5, (5, 4)) *and* the data does not fit them.
+    Unset fields take the data's value: its observation and action sizes, and per task-token slot
+    the largest token seen + 1.  A set value the data contradicts (another size, fewer slots, a
+    vocabulary too small for a token seen) raises ``ValueError`` naming the field, its value and
+    the data's.  A vocabulary larger than the data needs is kept (room for unseen combinations).
+
+    Example::
+
+        ds = EpisodeDataset(episodes, 2, 16)
+        cfg = model_config_for(ds, {"n_experts": 3})   # obs/action dims and task vocab from ds
+    """
+    data = {"obs_dim": dataset.obs_dim, "action_dim": dataset.action_dim, "task_vocab": dataset.task_vocab()}
+    defaults = {f.name: f.default for f in fields(ModelConfig) if f.name in DATA_FIELDS}
+    if isinstance(model_cfg, ModelConfig):
+        base = model_cfg.to_dict()
+        # a value other than the default was set; a default the data fits is kept as if set
+        explicit = {k for k in DATA_FIELDS if base[k] != defaults[k] or _fits(k, base[k], data[k])}
+    elif model_cfg is None or isinstance(model_cfg, Mapping):
+        user = dict(model_cfg or {})
+        if isinstance(user.get("task_vocab"), list):
+            user["task_vocab"] = tuple(user["task_vocab"])
+        base = ModelConfig(**user).to_dict()  # validates what the caller set
+        explicit = {k for k in DATA_FIELDS if k in user}
+    else:
+        raise TypeError(f"model_cfg must be a ModelConfig, a mapping of ModelConfig fields or None, not {type(model_cfg).__name__}")
+    for k in sorted(explicit):
+        if not _fits(k, base[k], data[k]):
+            raise ValueError(f"ModelConfig.{k}={base[k]!r} contradicts the demonstrations ({k} {data[k]!r}); "
+                             f"leave it unset to take it from the data")
+    kw = {**base, **{k: data[k] for k in DATA_FIELDS if k not in explicit}}
+    return ModelConfig(**kw)
 
 
 def build_policy(cfg: ModelConfig, dataset: EpisodeDataset | None = None, seed: int = 0) -> EGTSPolicy:
@@ -96,9 +150,18 @@ class Trainer:
         return c.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
 
     def train(self) -> TrainResult:
+        """Run ``cfg.steps`` optimiser steps; ``cfg.num_threads`` holds only for this call."""
+        previous = torch.get_num_threads()
+        if self.cfg.num_threads:
+            torch.set_num_threads(self.cfg.num_threads)
+        try:
+            return self._train()
+        finally:
+            if torch.get_num_threads() != previous:
+                torch.set_num_threads(previous)
+
+    def _train(self) -> TrainResult:
         c, policy, ds = self.cfg, self.policy, self.dataset
-        if c.num_threads:
-            torch.set_num_threads(c.num_threads)
         rng = np.random.default_rng(c.seed)
         gen = torch.Generator().manual_seed(c.seed)
         opt = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay)
@@ -160,9 +223,24 @@ class Trainer:
 
 
 def train_policy(
-    episodes, model_cfg: ModelConfig, train_cfg: TrainConfig, task_names=None
+    episodes, model_cfg: "ModelConfig | Mapping | None" = None, train_cfg: TrainConfig | None = None, task_names=None
 ) -> tuple[TrainResult, EpisodeDataset]:
-    """Convenience: dataset from episodes (or a path), seeded policy, train."""
-    ds = EpisodeDataset(episodes, model_cfg.obs_steps, model_cfg.horizon, task_names=task_names)
-    policy = build_policy(model_cfg, ds, seed=train_cfg.seed)
+    """Dataset from episodes (or a path), seeded policy, train; the model's data-shaped fields
+    come from the episodes unless set (see :func:`model_config_for`).  ``res.policy.cfg`` is the
+    configuration trained.
+
+    Example::
+
+        res, ds = train_policy("demos/", {"n_experts": 1}, TrainConfig(steps=500))  # a plain DP
+    """
+    eps = load_episodes(episodes)
+    if isinstance(model_cfg, ModelConfig):
+        steps = (model_cfg.obs_steps, model_cfg.horizon)
+    else:
+        user = ModelConfig(**{k: v for k, v in dict(model_cfg or {}).items() if k not in DATA_FIELDS})
+        steps = (user.obs_steps, user.horizon)
+    ds = EpisodeDataset(eps, *steps, task_names=task_names)
+    cfg = model_config_for(ds, model_cfg)
+    train_cfg = train_cfg if train_cfg is not None else TrainConfig()
+    policy = build_policy(cfg, ds, seed=train_cfg.seed)
     return Trainer(policy, ds, train_cfg).train(), ds
