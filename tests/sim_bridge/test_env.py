@@ -43,6 +43,25 @@ def test_implements_manipulation_env(env):
     assert env.task_tokens.tolist() == [OBJECTS.index("lemon"), RECEPTACLES.index("plate")]
 
 
+def test_reset_takes_a_layout_object_through_options(env):
+    from skillmemo.sim_bridge.scene import Layout
+
+    assert env.obs_names == OBS_NAMES and len(env.action_names) == ACTION_DIM
+    env.reset(11)
+    lay = env.layout
+    swapped = Layout(objects=dict(lay.objects), receptacles=dict(lay.receptacles))
+    obs = env.reset(12, options={"layout": swapped})
+    assert env.layout is swapped and env.seed == 12
+    for name, (x, y, _yaw) in lay.objects.items():
+        np.testing.assert_allclose(obs[obj_slot(name)][1:3], (x, y), atol=2e-3)  # placed where the layout says
+    before = env.layout
+    for bad, match in (({"layout": "x"}, "expected a scene.Layout"), ({"seed": 3}, r"options \['seed'\] are not known"),
+                       ({"layout": Layout({"corn": (0.5, 0.0, 0.0)}, {"pot": (0.5, 0.2)})}, "lacks the task's 'lemon'")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(13, options=bad)
+        assert env.layout is before and env.seed == 12  # a rejected reset changes nothing
+
+
 def test_observation_layout_matches_scene(env):
     obs = env.reset(7)
     assert obs.shape == (OBS_DIM,) and obs.dtype == np.float32
