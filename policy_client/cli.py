@@ -61,11 +61,13 @@ def config_from_args(cls: type, args: argparse.Namespace, **overrides: Any):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from dataclasses import fields
+
     from .checkpoint import save_checkpoint
     from .trainer import train_policy
 
     # the ModelConfig fields given as flags; obs/action sizes and the task vocabulary not given come from the demos
-    model_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(ModelConfig) if getattr(args, f.name, None) is not None}
+    model_fields = {f.name: getattr(args, f.name) for f in fields(ModelConfig) if getattr(args, f.name, None) is not None}
     tc = config_from_args(TrainConfig, args)
     res, ds = train_policy(args.demos, model_fields, tc)
     fs = save_checkpoint(args.out, res.policy, tc, ds.task_names, extra={"history": res.history, "demos": str(args.demos)})
