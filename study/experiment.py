@@ -115,8 +115,9 @@ def _model_cfg(cfg: ExperimentConfig, n_experts: int):
     from skillmemo.policy_client.config import ModelConfig
 
     base = dict(cfg.model)
-    top_k = min(int(base.pop("top_k", 2)), n_experts)
-    return ModelConfig(n_experts=n_experts, top_k=top_k, **base)
+    if "top_k" in base:  # a shared top_k override, capped for the smaller models (DP: N=1, top-1)
+        base["top_k"] = min(int(base["top_k"]), n_experts)
+    return ModelConfig(n_experts=n_experts, **base)  # top_k default: min(2, N)
 
 
 def _train_cfg(cfg: ExperimentConfig, seed: int, gated: bool):
@@ -529,7 +530,7 @@ def chunk_latency(ckpt: Path, n: int = 60) -> ChunkLatency:
 def gate_trace(spec, task: str, seed: int) -> dict:
     """Gate weights of each expert at every control step of one test episode."""
     from skillmemo.sim_bridge.env import TabletopEnv
-    from skillmemo.sim_bridge.rollout import run_episode
+    from skillmemo.protocol.rollout import run_episode
 
     env = TabletopEnv()
     pol = spec.build()
