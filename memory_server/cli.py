@@ -239,8 +239,9 @@ def cmd_import(args, mem, pr) -> None:
     pr(f"imported {len(ids)} entries into {schema.name}")
 
 
-def run(args, mem: MemoryClient, out=sys.stdout) -> int:
+def run(args, mem: MemoryClient, out=None) -> int:
     """Run the parsed command ``args.fn`` against ``mem``, printing to ``out``."""
+    out = out if out is not None else sys.stdout  # looked up per call: a default bound at import goes stale
     args.fn(args, mem, lambda *a: print(*a, file=out))
     return 0
 
