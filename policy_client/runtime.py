@@ -432,7 +432,8 @@ def load_policy(
     memory_timeout: float = 1.0,
     mode: str | None = None,
     memory: Memory | str | None = None,
-    **fusion: object,
+    fusion: FusionConfig | dict | None = None,
+    **overrides: object,
 ) -> SkillMemoPolicy:
     """Factory for ``skillmemo-sim eval --policy skillmemo.policy_client.runtime:load_policy``.
 
@@ -440,12 +441,15 @@ def load_policy(
     :func:`~skillmemo.protocol.factory.open_memory` spec (``"local:/dir"``,
     ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``), which this policy then opens
     (with ``memory_timeout`` and ``mode``) and closes.  ``connect``: shorthand for
-    ``memory="zenoh:<connect>"``.  Without either, memory is off.  Remaining keyword arguments are
-    :class:`FusionConfig` fields (``lam``, ``delta``, ``top_n``, ``bank``, ``deadline_s`` ...).
+    ``memory="zenoh:<connect>"``.  Without either, memory is off.  ``fusion``: the whole
+    :class:`FusionConfig` (or its ``to_dict()``); remaining keyword arguments are FusionConfig
+    fields on top of it (``lam``, ``delta``, ``top_n``, ``bank``, ``deadline_s`` ...), as
+    ``--policy-arg lam=0.5`` gives them.
 
     Example::
 
-        pol = load_policy("runs/dp.pt", memory="zenoh:tcp/127.0.0.1:7447", bank="skills", deadline_s=0.01)
+        pol = load_policy("runs/egts.pt", memory="zenoh:tcp/127.0.0.1:7447", bank="skills", deadline_s=0.01)
+        pol = load_policy("runs/egts.pt", memory="local:/srv/bank", fusion=FusionConfig(bank="skills", lam=0.25))
     """
     from skillmemo.protocol.factory import open_memory
 
@@ -455,7 +459,8 @@ def load_policy(
         if memory is not None:
             raise ValueError(f"load_policy: give memory={memory!r} or connect={connect!r}, not both")
         memory = f"zenoh:{connect}"
-    cfg = FusionConfig(**({"use_memory": memory is not None} | dict(fusion)))  # type: ignore[arg-type]
+    base = fusion.to_dict() if isinstance(fusion, FusionConfig) else dict(fusion or {})
+    cfg = FusionConfig.from_dict({"use_memory": memory is not None} | base | dict(overrides))
     policy, _ = load_checkpoint(ckpt)
     owns = isinstance(memory, (str, os.PathLike))
     if owns:

@@ -301,8 +301,8 @@ class Experiment:
         kw: dict[str, Any] = {"ckpt": str(self._ckpt(split, method, seed, n))}
         if method == "skillmemo":
             fusion = fusion or self.fusion(split, seed, n)
-            kw.update(connect=self.start_memd().endpoint, mode="peer", memory_timeout=max(self.cfg.deadline_s, 0.05),
-                      **fusion.to_dict())
+            kw.update(memory=f"zenoh:{self.start_memd().endpoint}", mode="peer",
+                      memory_timeout=max(self.cfg.deadline_s, 0.05), fusion=fusion.to_dict())
         return PolicySpec(POLICY_FACTORY, kw)
 
     def _evaluate(self, result: Path, spec, tasks, *, seeds: str, episodes: int, name: str, split: str,
@@ -373,11 +373,11 @@ class Experiment:
 
         import torch
 
-        from skillmemo.memory_server.local import LocalMemory
         from skillmemo.policy_client.analysis import gate_sensitivity, routing_information, split_episodes
         from skillmemo.policy_client.checkpoint import load_checkpoint
         from skillmemo.policy_client.config import MemoryBuildConfig
         from skillmemo.policy_client.memory import build_memory
+        from skillmemo.protocol.factory import open_memory
 
         torch.set_num_threads(1)
         for split in splits:
@@ -389,7 +389,7 @@ class Experiment:
                 keep, held = split_episodes(str(self.work.demos(split)), holdout=0.2)
                 c = self.choice
                 with tempfile.TemporaryDirectory() as d:
-                    mem = LocalMemory(d)
+                    mem = open_memory(f"local:{d}")  # in-process and durable, in a temp dir
                     try:
                         build_memory(policy, keep, mem, MemoryBuildConfig(bank="diag", segment_len=policy.cfg.horizon,
                                                                           capacity=max(1000, 8 * len(keep))))
@@ -517,9 +517,8 @@ def chunk_latency(ckpt: Path, n: int = 60) -> ChunkLatency:
     obs = np.zeros(cfg.obs_dim, np.float32)
     lat = []
     for i in range(n + 10):
-        pol._queue = []  # force a new chunk every call
         t = time.perf_counter()
-        pol.act(obs)
+        pol.predict_action_chunk(obs)  # one whole chunk: encode, gate, DDIM
         if i >= 10:
             lat.append(time.perf_counter() - t)
     pol.close()

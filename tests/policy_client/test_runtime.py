@@ -192,6 +192,18 @@ def test_load_policy_opens_a_memory_spec(tmp_path):
     rt.close()  # releases the data directory's lock
     with local.LocalMemory(tmp_path / "bank") as mem:
         assert mem.stats("b")["retrievals"] == 1
+    # the fusion as one typed object (or its dict), keyword fields on top of it
+    from skillmemo.policy_client.config import FusionConfig
+
+    fc = FusionConfig(bank="b", lam=0.25, delta=-1.0, top_n=2)
+    for given in (fc, fc.to_dict()):
+        rt = load_policy(str(tmp_path / "p.pt"), memory=f"local:{tmp_path / 'bank'}", fusion=given, top_n=3)
+        assert rt.cfg == FusionConfig(bank="b", lam=0.25, delta=-1.0, top_n=3)
+        rt.close()
+    with pytest.raises(ValueError, match="FusionConfig.lam=2"):
+        load_policy(str(tmp_path / "p.pt"), fusion={"lam": 2})
+    with pytest.raises(ValueError, match="unknown fields"):
+        load_policy(str(tmp_path / "p.pt"), fusion={"lamda": 0.5})
     with pytest.raises(ValueError, match="not both"):
         load_policy(str(tmp_path / "p.pt"), memory="local", connect="tcp/127.0.0.1:7447")
     with pytest.raises(ValueError, match="memory spec 'nowhere'"):
