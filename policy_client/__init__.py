@@ -15,9 +15,10 @@ Modules (import them directly; this package itself imports nothing heavy, so the
     memory      build_memory: segments of L steps -> (mean h, L x N gates) entries in any Memory
     fusion      g' = lam*g + (1-lam)*mean_n v_n[t'(j)] with the chunk/segment alignment timeline
     runtime     SkillMemoPolicy: act()/telemetry()/end_episode() with deadline, fallback, lifelong use;
-                load_policy(ckpt, connect=...) factory for ``skillmemo-sim eval``
+                predict_action_chunk(obs); load_policy(ckpt, memory=spec, fusion=...) for ``skillmemo-sim eval``
+    analysis    does the gate matter? routing information and action sensitivity
     checkpoint  save/load with config, normalisation stats and feature-space id
-    cli         ``python -m skillmemo.policy_client train | build-memory | info``
+    cli         ``skillmemo-policy train | build-memory | info`` (also ``python -m skillmemo.policy_client``)
 
 The environment and policy contracts (``ManipulationEnv``, ``StepResult``, ``Policy``) and the one
 rollout loop (``run_episode``) are in ``skillmemo.protocol.contracts`` and ``skillmemo.protocol.rollout``.
@@ -28,10 +29,10 @@ Minimal use::
     from skillmemo.policy_client.trainer import train_policy
     from skillmemo.policy_client.memory import build_memory
     from skillmemo.policy_client.runtime import SkillMemoPolicy
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.protocol.factory import open_memory
 
     res, ds = train_policy("demos/", {"n_experts": 5}, TrainConfig())  # obs/action dims, task vocab from the demos
-    mem = MemoryClient("tcp/127.0.0.1:7447", timeout=0.05)
+    mem = open_memory("zenoh:tcp/127.0.0.1:7447", timeout=0.05)   # or "local", "local:/dir", "zenoh:robot.json5"
     build_memory(res.policy, "demos/", mem, MemoryBuildConfig(bank="skills"))
     robot = SkillMemoPolicy(res.policy, mem, FusionConfig(bank="skills", lam=0.5, top_n=4))
     robot.reset(task, task_tokens); action = robot.act(obs); ...; robot.end_episode(success)

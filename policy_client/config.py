@@ -113,7 +113,7 @@ class FusionConfig(Config):
     lam: float = opt(defaults.LAM, "lambda in g' = lambda*g + (1-lambda)*mean_n v_n[t'] (1 = ignore memory)", kind="float", min=0.0, max=1.0)
     delta: float = opt(None, "reliability threshold override (None = the bank's delta)", kind="float", min=-1.0, max=1.0)
     top_n: int = opt(defaults.TOP_N, "entries retrieved per query", min=1, max=limits.MAX_TOP_N)
-    deadline_s: float = opt(defaults.DEADLINE_S, "hard deadline of a retrieval; later answers are dropped (0 = call inline, no deadline)", min=0.0)
+    deadline_s: float = opt(defaults.DEADLINE_S, "hard deadline of a remote retrieval; later answers are dropped (0 = call inline, no deadline; an in-process memory is always called inline)", min=0.0)
     align: str = opt("resample", "chunk step j -> segment step t': 'resample' (stretch L to H) or 'index' (t'=min(j, L-1))", choices=("resample", "index"))
     action_steps: int = opt(0, "Ta override: actions executed per chunk (0 = the model's)", min=0)
     ddim_steps: int = opt(0, "DDIM steps override (0 = the model's)", min=0)

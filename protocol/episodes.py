@@ -117,20 +117,27 @@ class EpisodeFormatError(ValueError):
     """A recording is not a readable SkillMemo episode file (garbage, truncated, wrong schema)."""
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
+def jsonable(v: Any, strict: bool = False) -> Any:
+    """``v`` as JSON data: dict keys to str, tuples and arrays to lists, numpy scalars to Python.
+
+    ``strict`` (telemetry, see :mod:`.rollout`): NaN and Inf become None and anything else that is
+    not JSON becomes its ``str``, so the result is strict JSON; otherwise they are left as they are.
+    """
+    if isinstance(v, dict):
+        return {str(k): jsonable(x, strict) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x, strict) for x in v]
+    if isinstance(v, np.ndarray):
+        return jsonable(v.tolist(), strict)
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        v = v.item()
+    if not strict:
+        return v
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    return str(v)
 
 
 class EpisodeWriter:
@@ -174,7 +181,7 @@ class EpisodeWriter:
             "length": T,
             "obs_dim": int(episode.obs.shape[1]),
             "action_dim": int(episode.action.shape[1]),
-            "meta": _jsonable(episode.meta),
+            "meta": jsonable(episode.meta),
         }
         self._w.add_message(self._hc, start, _json.dumps(header).encode(), start, self.count)
         obs, act, ts = episode.obs.tolist(), episode.action.tolist(), episode.timestamps.tolist()

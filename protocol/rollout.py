@@ -54,7 +54,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from .contracts import Policy, env_config, env_names, policy_telemetry
-from .episodes import Episode
+from .episodes import Episode, jsonable
 
 
 @dataclass
@@ -69,19 +69,7 @@ class RolloutResult:
 
 def telemetry_jsonable(v: Any) -> Any:
     """Telemetry as strict JSON: arrays to lists, numpy scalars to Python, NaN/Inf to None."""
-    if isinstance(v, dict):
-        return {str(k): telemetry_jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [telemetry_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return telemetry_jsonable(v.tolist())
-    if isinstance(v, (np.floating, np.integer, np.bool_)):
-        v = v.item()
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    if v is None or isinstance(v, (bool, int, float, str)):
-        return v
-    return str(v)
+    return jsonable(v, strict=True)
 
 
 def episode_from_rollout(obs, actions, *, control_hz: float, task: str, task_tokens, success: bool,
