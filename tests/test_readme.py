@@ -18,6 +18,19 @@ def test_python_snippets_run(code):
     exec(compile(code, "README.md", "exec"), {})
 
 
+# the parts whose README snippets run as they are (the others need a checkpoint or demos)
+PART_READMES = ("protocol/README.md", "memory_server/README.md")
+
+
+@pytest.mark.parametrize("readme", PART_READMES)
+def test_part_readme_snippets_run(readme):
+    text = (Path(__file__).resolve().parent.parent / readme).read_text()
+    codes = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert codes
+    for code in codes:
+        exec(compile(code, readme, "exec"), {})
+
+
 def test_fleet_config_is_the_shipped_and_tested_file():
     zenoh = pytest.importorskip("zenoh")
     [conf] = blocks("json5")
