@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import os
 import re
-from importlib.metadata import entry_points
 from pathlib import Path
 
+from .contracts import load_factory
 from .errors import MemoryRejected
 from .interface import Memory, check_timeout
 
@@ -49,15 +49,14 @@ def _bad(spec, why: str) -> ValueError:
 
 def implementation(name: str) -> type[Memory]:
     """The Memory class registered under ``name`` in the ``skillmemo.memory`` entry-point group."""
-    found = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
-    if not found:
-        raise ValueError(
-            f"no memory implementation {name!r} is registered in the entry-point group {ENTRY_POINT_GROUP!r} "
-            "(install the skillmemo distribution with its memory server: pip install -e .)"
-        )
-    cls = found[0].load()
+    if ":" in name:
+        raise ValueError(f"memory implementation {name!r}: give the name of an entry point in {ENTRY_POINT_GROUP!r}")
+    try:
+        cls = load_factory(name, what="memory implementation", group=ENTRY_POINT_GROUP)
+    except ValueError as e:
+        raise ValueError(f"{e} (is the skillmemo distribution with its memory server installed? pip install -e .)") from None
     if not (isinstance(cls, type) and issubclass(cls, Memory)):
-        raise ValueError(f"entry point {found[0].value!r} ({ENTRY_POINT_GROUP}:{name}) is not a Memory class")
+        raise ValueError(f"entry point {ENTRY_POINT_GROUP}:{name} is {cls!r}, not a Memory class")
     return cls
 
 
