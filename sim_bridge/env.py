@@ -32,6 +32,18 @@ Observation (70,) float32, names in :data:`OBS_NAMES`; [0:62] in the world frame
              obj_sin2yaw, obj_cos2yaw        sin/cos of twice the task object's long-axis yaw relative
                                              to the gripper yaw (0, 1 for objects without one)
 
+With ``TabletopConfig.goal_features="all"`` the observation is (99,) instead: [0:62] as above, then
+the same egocentric features for every slot, with no selection by the task (zeros for an absent
+item), names in :data:`OBS_NAMES_ALL`::
+
+    [62:77]  <object>_dx, _dy, _dz          for the 5 objects in OBJECTS order, minus the TCP (m)
+    [77:89]  <receptacle>_dx, _dy, _dz      for the 4 receptacles in RECEPTACLES order, minus the TCP
+    [89:99]  <object>_sin2yaw, _cos2yaw     twice the object's long-axis yaw relative to the gripper
+                                            (0, 1 for objects without one or absent)
+
+so only the task tokens say which object and receptacle matter (the routing, not the
+observation, then has to carry the task).
+
 The goal features repeat information of the slots, selected by the task and put in the TCP's
 frame of reference (egocentric), which is what a policy has to compute to act: with 100 demos
 per task a policy does not learn the slot selection and subtraction across random layouts
@@ -80,6 +92,14 @@ OBS_NAMES: tuple[str, ...] = (
     + ("obj_dx", "obj_dy", "obj_dz", "rec_dx", "rec_dy", "rec_dz", "obj_sin2yaw", "obj_cos2yaw")
 )
 OBS_DIM = len(OBS_NAMES)  # 70
+# goal_features="all": every slot's egocentric features, no selection by the task
+OBS_NAMES_ALL: tuple[str, ...] = (
+    OBS_NAMES[:62]
+    + tuple(f"{o}_d{k}" for o in OBJECTS for k in "xyz")
+    + tuple(f"{r}_d{k}" for r in RECEPTACLES for k in "xyz")
+    + tuple(f"{o}_{k}" for o in OBJECTS for k in ("sin2yaw", "cos2yaw"))
+)
+OBS_DIM_ALL = len(OBS_NAMES_ALL)  # 99
 EE_SLICE = slice(0, 6)
 OBJ_OFFSET, OBJ_STRIDE = 6, 8
 REC_OFFSET, REC_STRIDE = OBJ_OFFSET + NUM_OBJECTS * OBJ_STRIDE, 4
@@ -122,6 +142,8 @@ class TabletopConfig(Config):
     camera: bool = opt(False, "render an RGB image into info['rgb'] every step (TinyRenderer)")
     camera_width: int = opt(96, "camera image width (px)", min=8, max=1024)
     camera_height: int = opt(96, "camera image height (px)", min=8, max=1024)
+    goal_features: str = opt("task", "egocentric goal features: 'task' (the task's object and receptacle, 70-d observation) or "
+                             "'all' (every object and receptacle, no selection by the task, 99-d)", choices=("task", "all"))
 
     def __post_init__(self):
         validate(self)
@@ -177,6 +199,8 @@ class TabletopEnv:
         elif overrides:
             config = TabletopConfig(**{**config.to_dict(), **overrides})
         self.config = config
+        if config.goal_features == "all":  # per instance: the class attributes describe the default observation
+            self.obs_dim, self.obs_names = OBS_DIM_ALL, OBS_NAMES_ALL
         self.control_hz = float(config.control_hz)
         self.max_steps = int(config.max_steps)
         self._task = parse_task(config.task)
@@ -386,7 +410,7 @@ class TabletopEnv:
     # ----------------------------------------------------------------- state
     def _obs(self) -> np.ndarray:
         p, c = self._pb, self.client
-        o = np.zeros(OBS_DIM, dtype=np.float32)
+        o = np.zeros(self.obs_dim, dtype=np.float32)
         pos, yaw = self.ee_pose()
         o[0:3] = pos
         o[3], o[4] = math.sin(yaw), math.cos(yaw)
@@ -401,6 +425,8 @@ class TabletopEnv:
         for name, (x, y) in self.layout.receptacles.items():
             s = rec_slot(name).start
             o[s : s + 4] = (1.0, x, y, 0.0)
+        if self.config.goal_features == "all":
+            return self._all_goal_features(o, yaw)
         task = self._task
         so, sr = obj_slot(task.obj).start, rec_slot(task.receptacle).start
         g = GOAL_OFFSET
@@ -413,6 +439,25 @@ class TabletopEnv:
             qx, qy, qz, qw = (float(v) for v in o[so + 4 : so + 8])
             d = math.atan2(2 * (qx * qy + qz * qw), 1 - 2 * (qy * qy + qz * qz)) - yaw
         o[g + 6], o[g + 7] = math.sin(2 * d), math.cos(2 * d)
+        return o
+
+    def _all_goal_features(self, o: np.ndarray, yaw: float) -> np.ndarray:
+        """Fill [62:99] of ``o`` (slots already filled) for goal_features="all" (module docstring)."""
+        g_obj, g_rec = GOAL_OFFSET, GOAL_OFFSET + 3 * NUM_OBJECTS  # 62, 77
+        g_yaw = g_rec + 3 * NUM_RECEPTACLES  # 89
+        for i, name in enumerate(OBJECTS):
+            s = obj_slot(name).start
+            d = 0.0
+            if o[s] > 0.5:
+                o[g_obj + 3 * i : g_obj + 3 * i + 3] = o[s + 1 : s + 4] - o[0:3]
+                if OBJECT_SPECS[name].yaw_sensitive:
+                    qx, qy, qz, qw = (float(v) for v in o[s + 4 : s + 8])
+                    d = math.atan2(2 * (qx * qy + qz * qw), 1 - 2 * (qy * qy + qz * qz)) - yaw
+            o[g_yaw + 2 * i], o[g_yaw + 2 * i + 1] = math.sin(2 * d), math.cos(2 * d)
+        for i, name in enumerate(RECEPTACLES):
+            s = rec_slot(name).start
+            if o[s] > 0.5:
+                o[g_rec + 3 * i : g_rec + 3 * i + 3] = o[s + 1 : s + 4] - o[0:3]
         return o
 
     def placement(self, obj: str | None = None, receptacle: str | None = None) -> Placement:

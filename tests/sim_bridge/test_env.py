@@ -112,6 +112,68 @@ def test_goal_features_are_the_task_items_relative_to_the_tcp(env):
     env.set_task("lemon->plate")
 
 
+def test_goal_features_all_give_every_item_without_task_selection():
+    import math
+
+    from skillmemo.sim_bridge.env import GOAL_OFFSET, OBS_DIM_ALL, OBS_NAMES_ALL
+    from skillmemo.sim_bridge.expert import long_axis_yaw
+
+    e = TabletopEnv(task="lemon->plate", goal_features="all")
+    try:
+        assert e.obs_dim == OBS_DIM_ALL == len(OBS_NAMES_ALL) == 99 and e.obs_names == OBS_NAMES_ALL
+        assert TabletopEnv.obs_dim == OBS_DIM  # the default observation is unchanged
+        for task in ("lemon->plate", "strawberry->bowl"):
+            e.set_task(task)
+            obs = e.reset(11)
+            for _ in range(3):
+                obs = e.step(np.array([0.5, -0.3, -0.2, 0.4, -1.0], np.float32)).obs
+            assert obs.shape == (99,)
+            yaw = math.atan2(obs[3], obs[4])
+            for i, name in enumerate(OBJECTS):
+                d = obs[GOAL_OFFSET + 3 * i: GOAL_OFFSET + 3 * i + 3]
+                sc = obs[89 + 2 * i: 89 + 2 * i + 2]
+                if name in e.layout.objects:
+                    pos, q = e.object_pose(name)
+                    np.testing.assert_allclose(d, pos - obs[0:3], atol=1e-5)
+                    if name == "lemon":
+                        a = long_axis_yaw(q) - yaw
+                        np.testing.assert_allclose(sc, [math.sin(2 * a), math.cos(2 * a)], atol=1e-5)
+                else:
+                    np.testing.assert_allclose(d, 0.0)
+                    np.testing.assert_allclose(sc, [0.0, 1.0])
+            for i, name in enumerate(RECEPTACLES):
+                d = obs[77 + 3 * i: 77 + 3 * i + 3]
+                if name in e.layout.receptacles:
+                    np.testing.assert_allclose(d, [*e.receptacle_xy(name), 0.0] - obs[0:3], atol=1e-5)
+                else:
+                    np.testing.assert_allclose(d, 0.0)
+    finally:
+        e.close()
+
+
+def test_goal_features_all_keeps_the_first_62_and_is_task_blind(env):
+    from skillmemo.sim_bridge.scene import Layout
+
+    e = TabletopEnv(task="lemon->plate", goal_features="all")
+    try:
+        env.set_task("lemon->plate")
+        base = env.reset(21)
+        o_all = e.reset(21)
+        np.testing.assert_allclose(o_all[:62], base[:62], atol=1e-6)  # the slots are the same observation
+        lay = Layout(objects=dict(e.layout.objects), receptacles=dict(e.layout.receptacles))
+        # another task in the same layout: the default observation changes its goal features, "all" does not
+        other = next(f"{o}->{r}" for o in lay.objects for r in lay.receptacles if (o, r) != ("lemon", "plate"))
+        o_task = e.reset(21, options={"layout": lay})  # the start pose drawn on the same path as below
+        e.set_task(other)
+        o_other = e.reset(21, options={"layout": lay})
+        np.testing.assert_allclose(o_other, o_task, atol=1e-5)
+        env.set_task(other)
+        assert not np.allclose(env.reset(21, options={"layout": lay})[62:70], base[62:70], atol=1e-3)
+        env.set_task("lemon->plate")
+    finally:
+        e.close()
+
+
 def test_reset_and_step_deterministic_by_seed(env):
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (25, ACTION_DIM)).astype(np.float32)
@@ -189,6 +251,7 @@ def test_time_limit_ends_episode():
         ({"task": "put lemon in sink"}, "task"),
         ({"max_dpos": -0.1}, "max_dpos"),
         ({"camera_width": 2}, "camera_width"),
+        ({"goal_features": "some"}, "goal_features"),
     ],
 )
 def test_config_errors_name_field_and_value(kw, field_name):
