@@ -66,38 +66,59 @@ def _entropy_bits(p: np.ndarray) -> float:
     return float(-(p * np.log2(p)).sum())
 
 
+def mi_bits(counts: np.ndarray) -> float:
+    """Plug-in mutual information in bits of a contingency table of counts (X, Y), clipped at 0."""
+    joint = counts / counts.sum()
+    return max(_entropy_bits(joint.sum(1)) + _entropy_bits(joint.sum(0)) - _entropy_bits(joint.ravel()), 0.0)
+
+
+def routing_counts(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", tasks: Sequence[str] | None = None) -> dict:
+    """Per-episode top-1 tables, for :func:`routing_information` and for bootstrapping it over episodes:
+    ``task`` (E, K, N) top-1 counts by the episode's task, ``progress`` (E, 5, N) by progress bin,
+    ``gate_sum`` (E, N) and ``top1_prob`` (E,) the summed gate and mean top-1 probability, ``steps`` (E,)."""
+    eps = load_episodes(episodes)
+    tasks = sorted({e.task for e in eps}) if tasks is None else list(tasks)
+    n = policy.cfg.n_experts
+    E = len(eps)
+    task_c, phase_c = np.zeros((E, len(tasks), n)), np.zeros((E, 5, n))  # (E, K, N), (E, 5, N)
+    gate_sum, top1_p, steps = np.zeros((E, n)), np.zeros(E), np.zeros(E)
+    for i, e in enumerate(eps):
+        _, g = trajectory_features(policy, e.obs, e.task_tokens)  # (T, N), chunk position 0
+        np.add.at(task_c[i, tasks.index(e.task)], g.argmax(1), 1)
+        np.add.at(phase_c[i], (np.minimum(np.arange(len(g)) * 5 // len(g), 4), g.argmax(1)), 1)
+        gate_sum[i], top1_p[i], steps[i] = g.sum(0), g.max(1).mean(), len(g)
+    return {"tasks": tasks, "task": task_c, "progress": phase_c, "gate_sum": gate_sum, "top1_prob": top1_p, "steps": steps}
+
+
 def routing_information(policy: EGTSPolicy, episodes: "str | Sequence[Episode]") -> dict:
     """I(top-1 expert; task), H(task), mean top-1 probability and mean gate per task."""
-    eps = load_episodes(episodes)
-    tasks = sorted({e.task for e in eps})
-    n = policy.cfg.n_experts
-    counts = np.zeros((len(tasks), n))  # (K, N) top-1 counts
-    phase = np.zeros((5, n))  # (5, N) top-1 counts by progress bin
+    rc = routing_counts(policy, episodes)
+    tasks, n = rc["tasks"], policy.cfg.n_experts
+    counts = rc["task"].sum(0)  # (K, N) top-1 counts
     gate_sum = np.zeros((len(tasks), n))
-    top1_p = []
-    for e in eps:
-        _, g = trajectory_features(policy, e.obs, e.task_tokens)  # (T, N), chunk position 0
-        k = tasks.index(e.task)
-        np.add.at(counts[k], g.argmax(1), 1)
-        np.add.at(phase, (np.minimum(np.arange(len(g)) * 5 // len(g), 4), g.argmax(1)), 1)
-        gate_sum[k] += g.sum(0)
-        top1_p.append(g.max(1))
+    for i in range(len(rc["steps"])):
+        gate_sum[rc["task"][i].sum(1).argmax()] += rc["gate_sum"][i]
     joint = counts / counts.sum()
-    mi = _entropy_bits(joint.sum(1)) + _entropy_bits(joint.sum(0)) - _entropy_bits(joint.ravel())
-    jp = phase / phase.sum()
-    mi_phase = _entropy_bits(jp.sum(1)) + _entropy_bits(jp.sum(0)) - _entropy_bits(jp.ravel())
+    mi = mi_bits(counts)
+    mi_phase = mi_bits(rc["progress"].sum(0))
+    top1 = float((rc["top1_prob"] * rc["steps"]).sum() / rc["steps"].sum())
     return {"n_experts": n, "tasks": tasks, "steps": int(counts.sum()), "mi_top1_task_bits": max(mi, 0.0),
             "mi_top1_progress_bits": max(mi_phase, 0.0),
             "task_entropy_bits": _entropy_bits(joint.sum(1)), "expert_entropy_bits": _entropy_bits(joint.sum(0)),
-            "mean_top1_prob": float(np.concatenate(top1_p).mean()),
+            "mean_top1_prob": top1,
             "mean_gate_per_task": {t: (gate_sum[i] / counts[i].sum()).round(4).tolist() for i, t in enumerate(tasks)}}
 
 
 @torch.no_grad()
 def gate_sensitivity(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", n: int = 256, seed: int = 0,
                      memory: Memory | None = None, bank: str = "", top_n: int = defaults.TOP_N, lam: float = defaults.LAM,
-                     delta: float | None = None) -> dict:
-    """Action-chunk distances under changed combine weights vs another noise draw (see module doc)."""
+                     delta: float | None = None, per_sample: bool = False, align: str = "resample",
+                     align_offset: int = 0) -> dict:
+    """Action-chunk distances under changed combine weights vs another noise draw (see module doc).
+
+    ``per_sample=True`` adds ``"per_sample"``: each sample's distances (n,) under the keys
+    ``d_noise``, ``d_swap`` (and ``d_memory``) and ``episode`` (n,), the index of the episode it
+    was drawn from (for a bootstrap over episodes)."""
     eps = load_episodes(episodes)
     rng = np.random.default_rng(seed)
     cfg = policy.cfg
@@ -124,12 +145,17 @@ def gate_sensitivity(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", n:
         a = policy.sample(plan, weights, generator=torch.Generator().manual_seed(noise_seed))  # (n, H, D_act)
         return policy.action_norm.normalize(a)
 
-    def dist(a: torch.Tensor, b: torch.Tensor) -> float:
-        return float((a - b).norm(dim=-1).mean())  # mean over samples and chunk steps
+    per: dict[str, np.ndarray] = {"episode": pick.astype(np.int64)}
+
+    def dist(a: torch.Tensor, b: torch.Tensor, name: str = "") -> float:
+        d = (a - b).norm(dim=-1).mean(-1)  # (n,) mean over chunk steps
+        if name:
+            per[name] = d.numpy().astype(np.float64)
+        return float(d.mean())  # mean over samples and chunk steps
 
     base = run(w_own, seed)
-    out = {"samples": n, "tasks": tasks, "d_noise": dist(run(w_own, seed + 1), base),
-           "d_swap": dist(run(w_own[torch.from_numpy(other)], seed), base)}
+    out = {"samples": n, "tasks": tasks, "d_noise": dist(run(w_own, seed + 1), base, "d_noise"),
+           "d_swap": dist(run(w_own[torch.from_numpy(other)], seed), base, "d_swap")}
     d_e = []
     for e in range(cfg.n_experts):
         one = torch.zeros_like(w_own)
@@ -144,10 +170,13 @@ def gate_sensitivity(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", n:
         fused = plan.gate.probs.clone()  # (n, H, N); unreliable retrievals leave the policy's own gate
         for i, r in enumerate(res):
             if r.reliable and r.values is not None and len(r.ids):
-                prior = torch.from_numpy(memory_prior(r.values, cfg.horizon))  # (H, N)
+                prior = torch.from_numpy(memory_prior(r.values, cfg.horizon, align, align_offset))  # (H, N)
                 fused[i] = fuse(plan.gate.probs[i], prior, lam)
         w_mem = policy.moe.weights_for(plan.gate, fused)  # (n, H, N)
         out["memory"] = {"lam": lam, "delta": delta, "top_n": top_n, "reliable_fraction": float(np.mean([r.reliable for r in res])),
                          "mean_similarity": float(np.mean([r.mean_similarity for r in res])),
-                         "d_memory": dist(run(w_mem, seed), base), "weight_l1_memory": float((w_mem - w_own).abs().sum(-1).mean())}
+                         "d_memory": dist(run(w_mem, seed), base, "d_memory"),
+                         "weight_l1_memory": float((w_mem - w_own).abs().sum(-1).mean())}
+    if per_sample:
+        out["per_sample"] = per
     return out

@@ -5,6 +5,7 @@ Commands::
     train         --demos PATH --out CKPT  [every ModelConfig and TrainConfig field as a flag]
     build-memory  --ckpt CKPT --demos PATH (--memory SPEC | --connect ENDPOINT | --data DIR)  [MemoryBuildConfig flags]
     info          --ckpt CKPT
+    precheck      --ckpt CKPT --demos PATH [--unseen-demos PATH] --out P.json  [MemoryBuildConfig flags, fusion flags]
 
 Flags are generated from the config dataclasses (``--n-experts 5``, ``--no-task-in-encoder``,
 ``--task-vocab 6,4``) with their help texts, so the CLI and the configs never drift apart.
@@ -16,6 +17,7 @@ Example (recorded demos in demos/, memd on the default endpoint)::
     skillmemo-policy train --demos demos --out run/policy.pt --steps 2000 --n-experts 5
     skillmemo-policy build-memory --ckpt run/policy.pt --demos demos --connect tcp/127.0.0.1:7447 --bank skills
     skillmemo-policy info --ckpt run/policy.pt
+    skillmemo-policy precheck --ckpt run/policy.pt --demos demos --unseen-demos demos-unseen --out run/precheck.json
 
 Exit status: 0 on success, 1 when the memory refused a request, 2 on bad usage or a bad value
 (a flag, a config field, a missing file), 3 when no memory server answered.
@@ -108,6 +110,35 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_precheck(args: argparse.Namespace) -> int:
+    import os
+
+    from .checkpoint import load_checkpoint
+    from .diagnostics import precheck
+
+    for flag, path in (("--demos", args.demos), ("--unseen-demos", args.unseen_demos)):
+        if path is not None and not os.path.exists(path):
+            raise FileNotFoundError(f"{flag} {path}: no such file or directory")
+    policy, meta = load_checkpoint(args.ckpt)
+    build = config_from_args(MemoryBuildConfig, args, segment_len=meta.model_config.horizon)
+    rep = precheck(policy, args.demos, args.unseen_demos, build, lam=args.lam, delta=args.retrieve_delta, top_n=args.top_n,
+                   align=args.align, align_offset=args.align_offset, holdout=args.holdout, n_sensitivity=args.samples,
+                   n_boot=args.n_boot, seed=args.seed)
+    rep = {"checkpoint": str(args.ckpt), "feature_space": meta.feature_space, "model_config": meta.model_config.to_dict(),
+           "train_config": meta.train_config.to_dict() if meta.train_config else None, **rep}
+    out = os.fspath(args.out)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    tmp = f"{out}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(rep, f, indent=1)
+    os.replace(tmp, out)
+    p3 = rep["P3"].get("unseen", rep["P3"]["held"])
+    print(json.dumps({"out": out, "P0_held": rep["P0"]["held"], "P1_mi_task_fraction": rep["P1"]["held"]["mi_task_fraction"],
+                      "P2_swap_over_noise": rep["P2"]["swap_over_noise"], "P2_memory_over_noise": rep["P2"]["memory_over_noise"],
+                      "P3_diff": p3["diff"], "P3_passes": p3["passes"], "seconds": rep["seconds"]}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="skillmemo-policy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
@@ -136,6 +167,23 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="print a checkpoint's config and feature-space id")
     i.add_argument("--ckpt", required=True)
     i.set_defaults(fn=cmd_info)
+
+    pc = sub.add_parser("precheck", help="offline pre-checks P0-P3 of a checkpoint on demos (diagnostics.py), to JSON")
+    pc.add_argument("--ckpt", required=True)
+    pc.add_argument("--demos", required=True, help="the training demos (seen tasks): held-out part for P0-P2, bank for P3")
+    pc.add_argument("--unseen-demos", default=None, help="expert demos of unseen pairs (P1 and P3 on unseen pairs)")
+    pc.add_argument("--out", required=True, help="JSON file to write")
+    pc.add_argument("--lam", type=float, default=0.5, help="lambda of the fusion (default 0.5)")
+    pc.add_argument("--retrieve-delta", type=float, default=-1.0, help="reliability threshold of the retrievals (default -1: fuse all)")
+    pc.add_argument("--top-n", type=int, default=4, help="entries per retrieval (default 4)")
+    pc.add_argument("--align", choices=("resample", "index"), default="resample", help="FusionConfig.align (default resample)")
+    pc.add_argument("--align-offset", type=int, default=0, help="FusionConfig.align_offset (default 0)")
+    pc.add_argument("--holdout", type=float, default=0.2, help="fraction of each task's demos held out (default 0.2)")
+    pc.add_argument("--samples", type=int, default=256, help="chunks sampled for P2 (default 256)")
+    pc.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples per interval (default 1000)")
+    pc.add_argument("--seed", type=int, default=0, help="seed of samples, noise and bootstrap (default 0)")
+    add_config_flags(pc, MemoryBuildConfig, "the P2/P3 banks (MemoryBuildConfig)")
+    pc.set_defaults(fn=cmd_precheck)
     return ap
 
 

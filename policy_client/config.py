@@ -36,6 +36,10 @@ class ModelConfig(Config):
     encoder_layers: int = opt(2, "hidden layers of the observation encoder MLP", min=1, max=16)
     task_embed_dim: int = opt(32, "embedding size per task-token slot", min=1)
     task_in_encoder: bool = opt(True, "embed task tokens inside the encoder, so h_t (and memory keys) carry the task")
+    task_path: str = opt("all", "where the task tokens reach the action: 'all' (through h into the router and the FiLM condition "
+                         "of every block) or 'router' (the gate as the lever: only the router and the memory keys see h; the "
+                         "FiLM blocks and experts see a second, task-free encoding of the observation; needs task_in_encoder)",
+                         choices=("all", "router"))
     channels: int = opt(128, "denoiser channel width C", min=1)
     n_blocks: int = opt(3, "residual FiLM conv blocks in the denoiser", min=1, max=32)
     kernel_size: int = opt(5, "temporal conv kernel size (odd)", min=1)
@@ -62,6 +66,8 @@ class ModelConfig(Config):
             raise ValueError(f"ModelConfig.moe_after_block={self.moe_after_block} must be < n_blocks={self.n_blocks}")
         if self.kernel_size % 2 == 0:
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
+        if self.task_path == "router" and not self.task_in_encoder:
+            raise ValueError("ModelConfig.task_path='router' needs task_in_encoder=True (the router sees the task through h)")
         if self.ddim_steps > self.diffusion_steps:
             raise ValueError(f"ModelConfig.ddim_steps={self.ddim_steps} must be <= diffusion_steps={self.diffusion_steps}")
 
@@ -82,6 +88,17 @@ class TrainConfig(Config):
     z_weight: float = opt(1e-3, "weight of the router z-loss (0 = off)", min=0.0)
     pid_weight: float = opt(0.01, "weight of the PID synergy loss L_PID (0 = off)", min=0.0)
     pid_max_pairs: int = opt(10, "expert pairs per step for L_PID (all pairs when fewer; a seeded random subset otherwise)", min=1)
+    route_info: str = opt("off", "task-information routing term: 'off'; 'plugin' (-sum over token slots of the plug-in "
+                          "I(gate; slot), bits, gates as soft assignments); 'variational' (a linear head per slot predicts "
+                          "the slot from each chunk position's gate; minus the bound H(slot) - CE, bits)",
+                          choices=("off", "plugin", "variational"))
+    route_info_weight: float = opt(0.03, "weight of the route_info term (0.1 overshoots to a one-hot task lookup in the probe)", min=0.0)
+    route_info_start: int = opt(0, "optimiser steps before the route_info term turns on", min=0)
+    route_info_plateau: float = opt(0.0, "if > 0, the term also waits until the MSE has levelled off: its EMA fell by less than "
+                                    "this fraction over the last route_info_window steps", min=0.0, max=1.0)
+    route_info_window: int = opt(200, "steps over which route_info_plateau compares the MSE EMA", min=1)
+    route_info_ramp: int = opt(100, "steps of linear ramp of the route_info weight once on", min=0)
+    route_info_cap: float = opt(0.0, "bits per slot beyond which the term stops pushing (min(I, cap)); 0 = no cap", min=0.0)
     log_every: int = opt(50, "steps between loss records in the history", min=1)
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)
@@ -101,6 +118,11 @@ class MemoryBuildConfig(Config):
     only_successful: bool = opt(True, "skip episodes whose success flag is false")
     insert_batch: int = opt(512, "entries per insert call", min=1, max=limits.MAX_INSERT_BATCH)
     batch_size: int = opt(1024, "steps per encoder forward pass", min=1)
+    key: str = opt("mean", "segment key: 'mean' (centroid of h over the segment, the paper) or 'start' (h at the segment's first "
+                   "step, the step a chunk planned there is about to execute)", choices=("mean", "start"))
+    value: str = opt("step0", "segment value row i: 'step0' (gate at chunk position 0 planned at step s+i, the paper's "
+                     "trajectory of gates) or 'chunk' (gate at chunk position i of the chunk planned at the segment start: "
+                     "what the router would give chunk step i; needs segment_len <= horizon)", choices=("step0", "chunk"))
 
 
 
@@ -115,6 +137,8 @@ class FusionConfig(Config):
     top_n: int = opt(defaults.TOP_N, "entries retrieved per query", min=1, max=limits.MAX_TOP_N)
     deadline_s: float = opt(defaults.DEADLINE_S, "hard deadline of a retrieval; later answers are dropped (0 = call inline, no deadline)", min=0.0)
     align: str = opt("resample", "chunk step j -> segment step t': 'resample' (stretch L to H) or 'index' (t'=min(j, L-1))", choices=("resample", "index"))
+    align_offset: int = opt(0, "segment step fused with chunk step 0: t'(j) = offset + j*(L-1-offset)/(H-1) ('resample') "
+                            "or min(offset + j, L-1) ('index'); e.g. L//2 for centroid keys, whose best match is mid-segment", min=0)
     action_steps: int = opt(0, "Ta override: actions executed per chunk (0 = the model's)", min=0)
     ddim_steps: int = opt(0, "DDIM steps override (0 = the model's)", min=0)
     seed: int = opt(0, "seed of the sampling noise; each episode reseeds from it, the task tokens and its first observation", min=0)

@@ -12,6 +12,18 @@ For a trajectory of T steps with task tokens ``tok``::
 so the value is the expert activation over time along the trajectory, as in the paper, and at
 inference chunk step j is fused with v[t'(j)] (see fusion.py for the alignment).
 
+Options (:class:`MemoryBuildConfig`; the defaults are the paper's layout above)::
+
+    key="start"     k_m = h_{s_m}                         the step a chunk planned at s_m executes first
+    value="chunk"   v_m[i] = gate(h_{s_m})[chunk position i]      i < L <= H
+                    the per-position gate the router gives chunk step i when planning at s_m, which
+                    is what runtime fusion mixes into chunk step i (value="step0" instead mixes the
+                    position-0 gate of a LATER step s_m + i into position i)
+    stride < L      overlapping segments: a segment starts every ``stride`` steps, so some entry
+                    starts within stride/2 of any step the query comes from
+
+Every layout is (L, N) per entry, the bank schema's dims, so memd validates them alike.
+
 Each entry's provenance episode is ``"<episode id>@<segment start>"`` (an episode without an id
 gets a hash of its content as id), so building is idempotent: :func:`build_memory` skips the
 segments whose tag the bank already holds for the same robot id, and a second build of the same
@@ -47,9 +59,10 @@ log = logging.getLogger(__name__)
 
 @torch.no_grad()
 def trajectory_features(
-    policy: EGTSPolicy, obs: np.ndarray, tokens: np.ndarray, batch_size: int = 1024
+    policy: EGTSPolicy, obs: np.ndarray, tokens: np.ndarray, batch_size: int = 1024, positions: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-step latents and gates of one trajectory: obs (T, D_obs) -> h (T, d), g (T, N)."""
+    """Per-step latents and gates of one trajectory: obs (T, D_obs) -> h (T, d), g (T, N)
+    (chunk position 0), or with ``positions`` every chunk position's gate, g (T, H, N)."""
     obs = np.asarray(obs, dtype=np.float32)
     T = obs.shape[0]
     o_idx, _ = window_indices(T, np.arange(T), policy.cfg.obs_steps, 1)  # (T, To)
@@ -58,25 +71,34 @@ def trajectory_features(
     for s in range(0, T, batch_size):
         o = torch.from_numpy(obs[o_idx[s : s + batch_size]])  # (b, To, D_obs)
         h = policy.encode(o, tok.expand(o.shape[0], -1))  # (b, d)
-        g = policy.moe.gate(h).probs[:, 0, :]  # (b, N)
+        g = policy.moe.gate(h).probs  # (b, H, N)
+        g = g if positions else g[:, 0, :]  # (b, H, N) or (b, N)
         hs.append(h.numpy())
         gs.append(g.numpy())
     return np.concatenate(hs).astype(np.float32), np.concatenate(gs).astype(np.float32)
 
 
-def segment(h: np.ndarray, g: np.ndarray, segment_len: int, stride: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cut (T, d) latents and (T, N) gates into segments.
+def segment(h: np.ndarray, g: np.ndarray, segment_len: int, stride: int | None = None, key: str = "mean",
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut (T, d) latents and gates into segments (module docstring).
 
-    Returns keys (S, d) = segment means of h, values (S, L, N) = the gates, starts (S,).
+    ``g`` (T, N), one gate per step (value "step0"), or (T, H, N), every chunk position's gate
+    (value "chunk": row i of a value is position i of the segment start's gate, L <= H).
+    Returns keys (S, d) (segment means of h, or h at the start for ``key="start"``), values
+    (S, L, N), starts (S,).
     """
     stride = stride or segment_len
+    if key not in ("mean", "start"):
+        raise ValueError(f"key={key!r} must be 'mean' or 'start'")
+    if g.ndim == 3 and g.shape[1] < segment_len:
+        raise ValueError(f"value='chunk' needs segment_len={segment_len} <= horizon={g.shape[1]}")
     T = h.shape[0]
     starts = np.arange(0, T - segment_len + 1, stride, dtype=np.int64)  # (S,)
     if starts.size == 0:
-        return np.zeros((0, h.shape[1]), np.float32), np.zeros((0, segment_len, g.shape[1]), np.float32), starts
+        return np.zeros((0, h.shape[1]), np.float32), np.zeros((0, segment_len, g.shape[-1]), np.float32), starts
     idx = starts[:, None] + np.arange(segment_len)[None]  # (S, L)
-    keys = h[idx].mean(axis=1)  # (S, d)
-    values = g[idx]  # (S, L, N)
+    keys = h[idx].mean(axis=1) if key == "mean" else h[starts]  # (S, d)
+    values = g[idx] if g.ndim == 2 else g[starts, :segment_len]  # (S, L, N)
     return keys.astype(np.float32), values.astype(np.float32), starts
 
 
@@ -102,10 +124,13 @@ def episode_tag(episode: Episode) -> str:
 
 
 def episode_segments(
-    policy: EGTSPolicy, episode: Episode, segment_len: int, stride: int, robot_id: str, batch_size: int = 1024
+    policy: EGTSPolicy, episode: Episode, segment_len: int, stride: int, robot_id: str, batch_size: int = 1024,
+    key: str = "mean", value: str = "step0",
 ) -> SegmentBatch:
-    h, g = trajectory_features(policy, episode.obs, episode.task_tokens, batch_size)
-    keys, values, starts = segment(h, g, segment_len, stride)
+    if value not in ("step0", "chunk"):
+        raise ValueError(f"value={value!r} must be 'step0' or 'chunk'")
+    h, g = trajectory_features(policy, episode.obs, episode.task_tokens, batch_size, positions=value == "chunk")
+    keys, values, starts = segment(h, g, segment_len, stride, key)
     ep = episode_tag(episode)
     now = time.time()
     prov = [Provenance(robot_id=robot_id, task=episode.task[:256], episode=f"{ep}@{int(s)}"[:256], created=now) for s in starts]
@@ -165,6 +190,9 @@ def build_memory(policy: EGTSPolicy, episodes, memory: Memory, cfg: MemoryBuildC
     are skipped and counted in :attr:`BuildReport.skipped`, so building twice adds nothing.
     """
     cfg = cfg or MemoryBuildConfig()
+    if cfg.value == "chunk" and cfg.segment_len > policy.cfg.horizon:
+        raise ValueError(f"MemoryBuildConfig.value='chunk' needs segment_len={cfg.segment_len} <= the model's horizon "
+                         f"{policy.cfg.horizon}")
     t0 = time.perf_counter()
     was_training = policy.training
     policy.eval()
@@ -177,7 +205,8 @@ def build_memory(policy: EGTSPolicy, episodes, memory: Memory, cfg: MemoryBuildC
     fs = policy.feature_space()
     seen = existing_segments(memory, schema.name, cfg.robot_id)
     for e in eps:
-        seg = episode_segments(policy, e, schema.segment_len, cfg.stride or schema.segment_len, cfg.robot_id, cfg.batch_size)
+        seg = episode_segments(policy, e, schema.segment_len, cfg.stride or schema.segment_len, cfg.robot_id, cfg.batch_size,
+                               cfg.key, cfg.value)
         n_seg += seg.keys.shape[0]
         new = np.array([p.episode not in seen for p in seg.provenance], dtype=bool)  # (S,)
         skipped += int((~new).sum())

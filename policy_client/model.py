@@ -12,6 +12,16 @@ Data flow of one chunk (B batch, To obs steps, H horizon, N experts, d latent)::
         x -> Linear -> FiLM conv blocks ... -> [+ MoE(x, w)] -> ... -> Linear -> x0_hat (or eps_hat)
         x_{k-1} = DDIM(x_k, x0_hat)
 
+``ModelConfig.task_path="router"`` (the gate as the lever) splits the two roles of h::
+
+    h = encoder(obs, tokens)     (B, d)   router input and memory key (the task is in it)
+    z = cond_encoder(obs)        (B, d)   task-free encoding of the same observation window
+    cond = [z, temb(k)]                   FiLM condition of every block: no task
+    weights w = top-k(router(h))          the ONLY way the task tokens reach the action
+
+so with the combine weights held fixed, changing the task tokens changes no action, and the
+policy can only tell tasks apart by routing them to different experts.
+
 Task conditioning uses one embedding table per task-token slot (object, receptacle, ...), so an
 unseen combination of known slots has a well-defined embedding.  Observations and actions are
 min-max normalised to [-1, 1]; the observation normaliser lives inside the encoder, so it is part
@@ -88,12 +98,17 @@ class TaskEmbedding(nn.Module):
 
 
 class ObsEncoder(nn.Module):
-    """(obs window, task tokens) -> h (B, d), layer-normalised (cosine-friendly memory keys)."""
+    """(obs window, task tokens) -> h (B, d), layer-normalised (cosine-friendly memory keys).
 
-    def __init__(self, cfg: ModelConfig):
+    ``with_task=False`` builds the task-free encoder of ``task_path="router"`` whatever
+    ``cfg.task_in_encoder`` says (its ``forward`` then ignores the tokens).
+    """
+
+    def __init__(self, cfg: ModelConfig, with_task: bool | None = None):
         super().__init__()
+        with_task = cfg.task_in_encoder if with_task is None else with_task
         self.obs_norm = Normalizer(cfg.obs_dim)
-        self.task = TaskEmbedding(cfg.task_vocab, cfg.task_embed_dim) if cfg.task_in_encoder else None
+        self.task = TaskEmbedding(cfg.task_vocab, cfg.task_embed_dim) if with_task else None
         d_in = cfg.obs_steps * cfg.obs_dim + (self.task.out_dim if self.task is not None else 0)
         layers: list[nn.Module] = []
         for i in range(cfg.encoder_layers):
@@ -201,6 +216,8 @@ class EGTSPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = ObsEncoder(cfg)
+        # task_path="router": the FiLM condition comes from a second, task-free encoder (module docstring)
+        self.cond_encoder = ObsEncoder(cfg, with_task=False) if cfg.task_path == "router" else None
         self.task = None if cfg.task_in_encoder else TaskEmbedding(cfg.task_vocab, cfg.task_embed_dim)
         cond_dim = cfg.latent_dim + (self.task.out_dim if self.task is not None else 0)
         self.denoiser = ConditionalDenoiser(cfg, cond_dim)
@@ -220,10 +237,16 @@ class EGTSPolicy(nn.Module):
         """obs (B, To, D_obs) raw, tokens (B, K) -> h (B, d)."""
         return self.encoder(obs, tokens)
 
+    def condition(self, obs: torch.Tensor, tokens: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """The denoiser's condition (B, cond_dim) for obs (B, To, D_obs), tokens (B, K) and their h (B, d):
+        h (and the task embedding when it is not in the encoder), or the task-free encoding for task_path="router"."""
+        if self.cond_encoder is not None:
+            return self.cond_encoder(obs, tokens)  # (B, d), the tokens are ignored
+        return h if self.task is None else torch.cat([h, self.task(tokens)], dim=-1)
+
     def plan(self, obs: torch.Tensor, tokens: torch.Tensor) -> ChunkPlan:
         h = self.encode(obs, tokens)  # (B, d)
-        cond = h if self.task is None else torch.cat([h, self.task(tokens)], dim=-1)
-        return ChunkPlan(h=h, cond=cond, gate=self.moe.gate(h))
+        return ChunkPlan(h=h, cond=self.condition(obs, tokens, h), gate=self.moe.gate(h))
 
     # ----------------------------------------------------------------- training
     def loss(

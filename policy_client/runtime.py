@@ -370,7 +370,7 @@ class SkillMemoPolicy:
         h = pol.encode(obs, self._tok_t)  # (1, d)
         pending = self._submit(h[0].numpy().copy())
         t1 = time.perf_counter()
-        cond = h if pol.task is None else torch.cat([h, pol.task(self._tok_t)], dim=-1)
+        cond = pol.condition(obs, self._tok_t, h)  # (1, cond_dim)
         gate = pol.moe.gate(h)  # probs (1, H, N)
         t2 = time.perf_counter()
         status, res = self._wait(pending)
@@ -378,7 +378,7 @@ class SkillMemoPolicy:
         self.counters[status] += 1
         fused = None
         if status == "ok" and res is not None and res.values is not None and len(res.ids):
-            prior = memory_prior(res.values, self.horizon, self.cfg.align)  # (H, N)
+            prior = memory_prior(res.values, self.horizon, self.cfg.align, self.cfg.align_offset)  # (H, N)
             fused = fuse(gate.probs, torch.from_numpy(prior), self.cfg.lam)  # (1, H, N)
             self._used_ids.update(int(i) for i in res.ids)
         w = pol.moe.weights_for(gate, fused)  # (1, H, N)

@@ -3,8 +3,12 @@
 Loss of one step::
 
     L = MSE(eps, eps_hat) + lb_weight * L_lb(g) + z_weight * L_z(logits) + pid_weight * L_PID(g, task)
+        [+ w_ri(step) * L_route_info(g, tokens)]           TrainConfig.route_info != "off" (routing.py)
 
-all auxiliary terms on the pre-fusion gate ``g`` (B, H, N).  The same ``TrainConfig.seed`` gives
+all auxiliary terms on the pre-fusion gate ``g`` (B, H, N).  ``w_ri(step)`` is 0 until the
+warm-up (``route_info_start`` steps and, if ``route_info_plateau`` > 0, the MSE levelling off),
+then ramps to ``route_info_weight``.  The variational term's slot heads are trained with the
+policy (same optimiser) but are not part of the policy or its checkpoint.  The same ``TrainConfig.seed`` gives
 the same initial weights (via :func:`build_policy`), the same batches and the same diffusion noise,
 hence bit-identical weights on CPU with a fixed thread count.
 
@@ -36,6 +40,7 @@ from .dataset import EpisodeDataset, load_episodes
 from .model import EGTSPolicy
 from .moe import expert_load
 from .pid import expert_pairs, pid_synergy_loss
+from .routing import RouteInfoSchedule, SlotHeads, route_info_loss
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +109,8 @@ def build_policy(cfg: ModelConfig, dataset: EpisodeDataset | None = None, seed: 
                 f"dataset windows (To={dataset.obs_steps}, H={dataset.horizon}) != model (To={cfg.obs_steps}, H={cfg.horizon})"
             )
         policy.encoder.obs_norm.fit(dataset.obs)
+        if policy.cond_encoder is not None:
+            policy.cond_encoder.obs_norm.fit(dataset.obs)
         policy.action_norm.fit(dataset.action)
     return policy
 
@@ -141,6 +148,13 @@ class Trainer:
         self.policy, self.dataset, self.cfg = policy, dataset, cfg
         self.n_tasks = max(dataset.n_tasks, 1)
         self.pairs = expert_pairs(policy.cfg.n_experts)
+        self.route_info = cfg.route_info if policy.cfg.n_experts > 1 else "off"
+        # seeded apart from the policy's weights, so turning the term on does not change their init
+        self.heads = None
+        if self.route_info == "variational":
+            with torch.random.fork_rng():
+                torch.manual_seed(cfg.seed + 7_777)
+                self.heads = SlotHeads(policy.cfg.n_experts, policy.cfg.task_vocab)
 
     def _lr(self, step: int) -> float:
         c = self.cfg
@@ -164,7 +178,10 @@ class Trainer:
         c, policy, ds = self.cfg, self.policy, self.dataset
         rng = np.random.default_rng(c.seed)
         gen = torch.Generator().manual_seed(c.seed)
-        opt = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        params = list(policy.parameters()) + (list(self.heads.parameters()) if self.heads is not None else [])
+        opt = torch.optim.AdamW(params, lr=c.lr, weight_decay=c.weight_decay)
+        sched = RouteInfoSchedule(c.route_info_weight, c.route_info_start, c.route_info_plateau, c.route_info_window,
+                                  c.route_info_ramp)
         ema = EMA(policy, c.ema_decay) if c.ema_decay > 0 else None
         history: list[dict] = []
         policy.train()
@@ -191,6 +208,14 @@ class Trainer:
                     pairs = [pairs[i] for i in sorted(sel)]
                 pid = pid_synergy_loss(plan.gate.probs, task, self.n_tasks, pairs)
                 loss = loss + c.pid_weight * pid
+            ri_w, ri_info = 0.0, None
+            if self.route_info != "off":
+                ri_w = sched.update(step, float(mse.detach()))
+                if ri_w > 0 or step % c.log_every == 0:
+                    ri, ri_info = route_info_loss(self.route_info, plan.gate.probs, tok, policy.cfg.task_vocab, self.heads,
+                                                  c.route_info_cap)
+                    if ri_w > 0:
+                        loss = loss + ri_w * ri
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if c.grad_clip > 0:
@@ -209,6 +234,8 @@ class Trainer:
                     "z": float(aux["z"].detach()),
                     "pid": float(pid.detach()),
                     "max_load": float(load.max()),
+                    **({"route_info_w": ri_w, "route_info_bits": [round(float(x), 5) for x in ri_info]}
+                       if ri_info is not None else {}),
                     "lr": opt.param_groups[0]["lr"],
                 }
                 history.append(rec)
