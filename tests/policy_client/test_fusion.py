@@ -47,3 +47,16 @@ def test_bad_inputs():
         fuse(np.ones((2, 3)), np.ones((2, 2)), 0.5)
     with pytest.raises(ValueError, match="align"):
         align_values(np.ones((1, 2, 2)), 2, "nearest")
+
+
+def test_align_offset_starts_the_chunk_inside_the_segment():
+    v = np.arange(8, dtype=np.float32)[None, :, None].repeat(2, -1)  # (1, L=8, N=2): row t' holds t'
+    got = align_values(v, 4, "index", offset=4)[0, :, 0]
+    assert got.tolist() == [4, 5, 6, 7]
+    assert align_values(v, 6, "index", offset=4)[0, :, 0].tolist() == [4, 5, 6, 7, 7, 7]  # holds the last
+    res = align_values(v, 4, "resample", offset=4)[0, :, 0]
+    np.testing.assert_allclose(res, [4, 5, 6, 7])  # t'(j) = 4 + j * (7 - 4) / 3
+    np.testing.assert_array_equal(align_values(v, 8, "resample", offset=0), v)  # offset 0: unchanged
+    np.testing.assert_allclose(memory_prior(v, 4, "index", 4), got[:, None].repeat(2, -1))
+    with pytest.raises(ValueError, match="align_offset=8"):
+        align_values(v, 4, "index", offset=8)

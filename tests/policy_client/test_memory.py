@@ -119,3 +119,31 @@ def test_building_twice_adds_nothing():
     assert build_memory(pol, anon, mem, cfg).ids == []
     # paging: with pages of 3 entries every tag is still found
     assert len(existing_segments(mem, "demo", "r1", page=3)) == 25
+
+
+def test_aligned_layout_start_keys_chunk_values_overlapping():
+    pol = _policy()
+    e = make_episodes(1)[0]  # 40 steps
+    h, g = trajectory_features(pol, e.obs, e.task_tokens, positions=True)  # (T, d), (T, H, N)
+    assert g.shape == (40, 8, 5)
+    _, g0 = trajectory_features(pol, e.obs, e.task_tokens)
+    np.testing.assert_array_equal(g[:, 0], g0)  # position 0 is the paper's per-step gate
+    k, v, s = segment(h, g, 6, stride=2, key="start")
+    assert s.tolist() == list(range(0, 35, 2))  # overlapping: a start every 2 steps
+    np.testing.assert_array_equal(k, h[s])  # the key is the latent of the step about to execute
+    np.testing.assert_array_equal(v, g[s, :6])  # row i = the router's gate for chunk step i, planned at s
+    with pytest.raises(ValueError, match="segment_len=9 <= horizon=8"):
+        segment(h, g, 9)
+    with pytest.raises(ValueError, match="key="):
+        segment(h, g, 4, key="middle")
+    # through build_memory into a real bank: the (L, N) schema validates the new layout alike
+    mem = local.LocalMemory()
+    rep = build_memory(pol, [e], mem, MemoryBuildConfig(bank="al", segment_len=8, stride=4, key="start", value="chunk"))
+    assert rep.n_segments == len(range(0, 33, 4))
+    got = mem.retrieve("al", h[[12]], 1, pol.feature_space(), -1.0)[0]
+    assert got.mean_similarity == pytest.approx(1.0, abs=1e-5)  # the query at step 12 finds the entry starting there
+    np.testing.assert_allclose(got.values[0], g[12], atol=1e-6)
+    with pytest.raises(ValueError, match="value='chunk' needs segment_len=16"):
+        build_memory(pol, [e], mem, MemoryBuildConfig(bank="al2", segment_len=16, value="chunk"))
+    with pytest.raises(ValueError, match="MemoryBuildConfig.key="):
+        MemoryBuildConfig(key="centre")

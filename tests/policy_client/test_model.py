@@ -92,3 +92,57 @@ def test_normalizer_round_trip_and_constant_dims():
     assert torch.allclose(y[:, 0], torch.tensor([-1.0, 1.0, 0.0]))
     assert torch.allclose(y[:, 1], torch.zeros(3))
     assert torch.allclose(n.unnormalize(y), x, atol=1e-6)
+
+
+def test_task_path_router_makes_the_gate_the_only_lever():
+    torch.manual_seed(0)
+    cfg = tiny(task_path="router")
+    pol = EGTSPolicy(cfg).eval()
+    with torch.no_grad():  # a router that depends on the tokens visibly
+        for p in pol.moe.router.parameters():
+            p.mul_(8.0)
+    obs, _, tok = _inputs(4, cfg)
+    other = 1 - tok  # every slot changed
+    pa, pb = pol.plan(obs, tok), pol.plan(obs, other)
+    assert not torch.allclose(pa.h, pb.h)  # the key and the router input carry the task
+    assert torch.equal(pa.cond, pb.cond)  # the FiLM condition does not
+    w = pol.moe.weights_for(pa.gate)  # (B, H, N) held fixed
+    a = pol.sample(pa, w, generator=torch.Generator().manual_seed(3))
+    b = pol.sample(pb, w, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)  # with a fixed gate, the tokens change nothing
+    assert not torch.allclose(pa.gate.probs, pb.gate.probs)
+    c = pol.sample(pb, pol.moe.weights_for(pb.gate), generator=torch.Generator().manual_seed(3))
+    assert not torch.allclose(a, c)  # through the gate they do
+    # the default path: the tokens reach the action even with the gate held fixed
+    torch.manual_seed(0)
+    dflt = EGTSPolicy(tiny()).eval()
+    qa, qb = dflt.plan(obs, tok), dflt.plan(obs, other)
+    wd = dflt.moe.weights_for(qa.gate)
+    assert not torch.allclose(dflt.sample(qa, wd, generator=torch.Generator().manual_seed(3)),
+                              dflt.sample(qb, wd, generator=torch.Generator().manual_seed(3)))
+    with pytest.raises(ValueError, match="task_path='router' needs task_in_encoder=True"):
+        tiny(task_path="router", task_in_encoder=False)
+    with pytest.raises(ValueError, match="task_path"):
+        tiny(task_path="film")
+
+
+def test_task_path_router_trains_saves_and_runs(tmp_path):
+    from policy_synth import make_episodes
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint, save_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.runtime import SkillMemoPolicy
+    from skillmemo.policy_client.trainer import train_policy
+
+    eps = make_episodes(2)
+    res, ds = train_policy(eps, {**tiny(task_path="router").to_dict(), "horizon": 8, "action_steps": 4},
+                           TrainConfig(steps=5, batch_size=8, progress=False))
+    pol = res.policy
+    # the task-free encoder got the data's normaliser too
+    assert torch.equal(pol.cond_encoder.obs_norm.scale, pol.encoder.obs_norm.scale)
+    save_checkpoint(tmp_path / "r.pt", pol, task_names=ds.task_names)
+    back, meta = load_checkpoint(tmp_path / "r.pt")
+    assert meta.model_config.task_path == "router" and back.cond_encoder is not None
+    rt = SkillMemoPolicy(back)  # memory off: the runtime plans with the same condition
+    rt.reset(eps[0].task, eps[0].task_tokens)
+    assert rt.act(eps[0].obs[0]).shape == (ACT_DIM,)

@@ -1,0 +1,166 @@
+"""Pre-check study: small models, offline P0-P3 (``policy_client.diagnostics``), no rollouts.
+
+    python -m skillmemo.study.prechecks --work runs/prechecks --out results/prechecks
+
+One command, resumable: it collects the smoke-scale demos when missing (comp1's training tasks
+and, on other train seeds, comp1's unseen pairs), trains each variant once (a checkpoint that
+exists is kept), and runs the pre-checks of each (variant, memory layout) whose JSON does not
+exist yet; then it writes ``summary.json`` and ``summary.md`` from all the JSONs.  One
+training at a time, one torch thread.
+
+Variants (the small model of every run: latent 64, channels 32, 2 blocks, 2000 steps)::
+
+    base          the current default objective (lb, z-loss, PID synergy)
+    ri-var-0.03   + route_info="variational", weight 0.03 (warm-up 300 steps, ramp 200)
+    ri-var-0.1    + the same at weight 0.1
+    ri-plug-0.1   + route_info="plugin", weight 0.1, capped at 0.5 bits per slot
+    lever-ri      task_path="router" (the gate as the lever) + ri-var-0.1
+
+Memory layouts of the P2/P3 banks (no retraining: the bank is built from the checkpoint)::
+
+    paper         key=mean, value=step0, stride=L, align=resample (the study's bank)
+    aligned       key=start, value=chunk, stride=4 (overlapping), align=index
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("skillmemo.prechecks")
+
+SMALL = {"latent_dim": 64, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
+         "moe_after_block": 0}
+RI = {"route_info_start": 300, "route_info_ramp": 200}
+VARIANTS: dict[str, tuple[dict, dict]] = {
+    "base": ({}, {}),
+    "ri-var-0.03": ({}, {"route_info": "variational", "route_info_weight": 0.03, **RI}),
+    "ri-var-0.1": ({}, {"route_info": "variational", "route_info_weight": 0.1, **RI}),
+    "ri-plug-0.1": ({}, {"route_info": "plugin", "route_info_weight": 0.1, "route_info_cap": 0.5, **RI}),
+    "lever-ri": ({"task_path": "router"}, {"route_info": "variational", "route_info_weight": 0.1, **RI}),
+}
+LAYOUTS: dict[str, tuple[dict, dict]] = {
+    "paper": ({}, {"align": "resample"}),
+    "aligned": ({"key": "start", "value": "chunk", "stride": 4}, {"align": "index"}),
+}
+UNSEEN = "strawberry->plate,lemon->bowl"  # comp1's unseen pairs (sim_bridge.tasks.SPLITS)
+
+
+def collect(work: Path, episodes: int) -> tuple[Path, Path]:
+    demos, unseen = work / "demos-comp1", work / "demos-comp1-unseen"
+    for out, tasks, offset in ((demos, "comp1:train", 0), (unseen, UNSEEN, 500)):
+        if not (out / "collect.json").exists():
+            subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(episodes),
+                            "--seed-offset", str(offset), "--out", str(out), "--quiet"], check=True)
+    return demos, unseen
+
+
+def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.trainer import train_policy
+
+    ckpt = work / "ckpt" / f"{name}.pt"
+    if ckpt.exists():
+        return ckpt
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    model, tr = VARIANTS[name]
+    tc = TrainConfig(steps=steps, seed=seed, progress=False, num_threads=1, log_every=100, **tr)
+    res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
+    save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
+    log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
+    return ckpt
+
+
+def check(name: str, layout: str, ckpt: Path, demos: Path, unseen: Path, out: Path, seed: int) -> Path:
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.config import MemoryBuildConfig
+    from skillmemo.policy_client.diagnostics import precheck
+
+    path = out / f"{name}__{layout}.json"
+    if path.exists():
+        return path
+    policy, meta = load_checkpoint(ckpt)
+    build, fusion = LAYOUTS[layout]
+    rep = precheck(policy, str(demos), str(unseen), MemoryBuildConfig(segment_len=policy.cfg.horizon, **build), seed=seed, **fusion)
+    hist = meta.extra.get("history", [])
+    rep = {"variant": name, "layout": layout, "model": VARIANTS[name][0], "train": VARIANTS[name][1],
+           "train_seconds": meta.extra.get("seconds"), "final_train": hist[-1] if hist else None, **rep}
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(rep, indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def _ci(d: dict, f: str = "{:.3f}") -> str:
+    return f"{f.format(d['mean'])} [{f.format(d['lo'])}, {f.format(d['hi'])}]"
+
+
+def summarise(out: Path) -> dict:
+    rows = []
+    for p in sorted(out.glob("*__*.json")):
+        r = json.loads(p.read_text())
+        u = r["P3"].get("unseen", {})
+        rows.append({"variant": r["variant"], "layout": r["layout"], "P0_held": r["P0"]["held"], "P0_unseen": r["P0"].get("unseen"),
+                     "P1_held_mi_task": r["P1"]["held"]["mi_top1_task_bits"], "P1_held_h_task": r["P1"]["held"]["task_entropy_bits"]["mean"],
+                     "P1_held_mi_progress": r["P1"]["held"]["mi_top1_progress_bits"],
+                     "P1_unseen_mi_task": r["P1"].get("unseen", {}).get("mi_top1_task_bits"),
+                     "P2_d_noise": r["P2"]["d_noise"], "P2_d_swap": r["P2"]["d_swap"], "P2_d_memory": r["P2"]["d_memory"],
+                     "P3_held_diff": r["P3"]["held"]["diff"], "P3_unseen_diff": u.get("diff"), "P3_unseen_passes": u.get("passes"),
+                     "P3_unseen_weight_l1": u.get("weight_l1"), "train_seconds": r.get("train_seconds")})
+    summary = {"rows": rows, "written": time.strftime("%Y-%m-%d %H:%M:%S")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    lines = ["| variant | memory | P0 held | P0 unseen | P1 I(top1;task) held (H) | P1 unseen | P1 I(top1;progress) | "
+             "P2 d noise | d swap | d memory | P3 held: with - without | P3 unseen: with - without | passes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for w in rows:
+        lines.append(f"| {w['variant']} | {w['layout']} | {_ci(w['P0_held'])} | {_ci(w['P0_unseen'])} | "
+                     f"{_ci(w['P1_held_mi_task'], '{:.2f}')} ({w['P1_held_h_task']:.2f}) | {_ci(w['P1_unseen_mi_task'], '{:.2f}')} | "
+                     f"{_ci(w['P1_held_mi_progress'], '{:.2f}')} | {_ci(w['P2_d_noise'])} | {_ci(w['P2_d_swap'])} | "
+                     f"{_ci(w['P2_d_memory'])} | {_ci(w['P3_held_diff'], '{:+.4f}')} | {_ci(w['P3_unseen_diff'], '{:+.4f}')} | "
+                     f"{'yes' if w['P3_unseen_passes'] else 'no'} |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.prechecks", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", default="runs/prechecks", help="demos and checkpoints (default runs/prechecks)")
+    ap.add_argument("--out", default="results/prechecks", help="the small JSON results (default results/prechecks)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    ap.add_argument("--layouts", default=",".join(LAYOUTS), help=f"comma list of {', '.join(LAYOUTS)}")
+    ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
+    ap.add_argument("--episodes", type=int, default=20, help="demos per task when collecting (default 20)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import torch
+
+    torch.set_num_threads(1)
+    names, layouts = args.variants.split(","), args.layouts.split(",")
+    for bad in [n for n in names if n not in VARIANTS] + [lay for lay in layouts if lay not in LAYOUTS]:
+        print(f"prechecks: error: unknown variant or layout {bad!r}", file=sys.stderr)
+        return 2
+    work, out = Path(args.work), Path(args.out)
+    demos, unseen = collect(work, args.episodes)
+    for name in names:
+        ckpt = train(name, demos, work, args.steps, args.seed)
+        for lay in layouts:
+            t0 = time.perf_counter()
+            check(name, lay, ckpt, demos, unseen, out, args.seed)
+            log.info("precheck %s / %s: %.0fs", name, lay, time.perf_counter() - t0)
+        summarise(out)
+    print((out / "summary.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
