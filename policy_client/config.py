@@ -87,6 +87,10 @@ class TrainConfig(Config):
     lb_weight: float = opt(0.01, "weight of the Switch/Mixtral load-balancing loss", min=0.0)
     z_weight: float = opt(1e-3, "weight of the router z-loss (0 = off)", min=0.0)
     pid_weight: float = opt(0.01, "weight of the PID synergy loss L_PID (0 = off)", min=0.0)
+    pid_estimator: str = opt("plugin", "estimator of L_PID: 'plugin' (gates as Bernoulli activations, exact MI on the batch "
+                             "table; no gradient at task-independent routing) or 'heads' (linear task classifiers on each "
+                             "expert's gate-weighted output and on each pair's: CE_A + CE_B - CE_AB - H(G), bits; pid.py)",
+                             choices=("plugin", "heads"))
     pid_max_pairs: int = opt(10, "expert pairs per step for L_PID (all pairs when fewer; a seeded random subset otherwise)", min=1)
     route_info: str = opt("off", "task-information routing term: 'off'; 'plugin' (-sum over token slots of the plug-in "
                           "I(gate; slot), bits, gates as soft assignments); 'variational' (a linear head per slot predicts "

@@ -122,7 +122,13 @@ class Experts(nn.Module):
           = [w_1 a_1, ..., w_N a_N] W2 + w b2,     a_i = mish(x W1_i + b1_i)
 
     so no per-expert gather or permute is needed; unselected experts get weight 0.
+
+    With ``record_parts`` set (the trainer does for ``pid_estimator="heads"``), ``forward`` also
+    keeps ``parts`` (B, L, N, C): each expert's gate-weighted output ``w_i * E_i(x)``, whose sum
+    over N is the layer's output.
     """
+
+    record_parts: bool = False
 
     def __init__(self, dim: int, hidden: int, n_experts: int):
         super().__init__()
@@ -143,6 +149,9 @@ class Experts(nn.Module):
         a = F.mish(torch.addmm(self.b1, x.reshape(b * l, c), self.w1))  # (T, N*F)
         a = (a.view(b * l, n, f) * w[:, :, None]).view(b * l, n * f)  # (T, N*F) gate-weighted
         y = torch.addmm(w @ self.b2, a, self.w2)  # (T, C)
+        if self.record_parts:
+            parts = torch.einsum("tnf,nfc->tnc", a.view(b * l, n, f), self.w2.view(n, f, c)) + w[:, :, None] * self.b2  # (T, N, C)
+            self.parts = parts.view(b, l, n, c)  # (B, L, N, C)
         return y.view(b, l, c)  # (B, L, C)
 
 

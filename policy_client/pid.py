@@ -107,3 +107,40 @@ def pid_synergy_loss(
         return gates.new_zeros(())
     info = pair_information(gates, task_ids, n_tasks, pairs)
     return -info["synergy"].mean()
+
+
+class SynergyHeads(torch.nn.Module):
+    """Linear task classifiers on expert features: one per expert and one per expert pair (module docstring)."""
+
+    def __init__(self, n_experts: int, dim: int, n_tasks: int, pairs: list[tuple[int, int]] | None = None):
+        super().__init__()
+        self.pairs = list(pairs) if pairs is not None else expert_pairs(n_experts)
+        self.n_tasks = n_tasks
+        self.single = torch.nn.ModuleList(torch.nn.Linear(dim, n_tasks) for _ in range(n_experts))
+        self.pair = torch.nn.ModuleList(torch.nn.Linear(2 * dim, n_tasks) for _ in self.pairs)
+
+    @staticmethod
+    def _ce(head: torch.nn.Linear, x: torch.Tensor, y: torch.Tensor, frozen: bool) -> torch.Tensor:
+        w, b = (head.weight.detach(), head.bias.detach()) if frozen else (head.weight, head.bias)
+        return torch.nn.functional.cross_entropy(torch.nn.functional.linear(x, w, b), y) / _LOG2  # bits
+
+    def forward(self, feats: torch.Tensor, task_ids: torch.Tensor, pair_idx: list[int] | None = None) -> dict[str, torch.Tensor]:
+        """feats (B, N, C) per-expert features, task_ids (B,).  Returns ``"loss"``, the policy's
+        L_PID (mean over the pairs; heads frozen), ``"heads"``, the heads' CE loss (features
+        detached), and ``"synergy"`` (P,) the estimate per pair, bits."""
+        y = task_ids.long()
+        p = torch.bincount(y, minlength=self.n_tasks).float() / y.numel()  # (K,)
+        h = -(p[p > 0] * p[p > 0].log2()).sum()  # H(G), bits
+        idx = range(len(self.pairs)) if pair_idx is None else pair_idx
+        used = sorted({e for k in idx for e in self.pairs[k]})
+        fd = feats.detach()
+        head_loss = sum(self._ce(self.single[e], fd[:, e], y, False) for e in used)
+        ce1 = {e: self._ce(self.single[e], feats[:, e], y, True) for e in used}
+        syn = []
+        for k in idx:
+            a, b = self.pairs[k]
+            head_loss = head_loss + self._ce(self.pair[k], torch.cat([fd[:, a], fd[:, b]], -1), y, False)
+            ce_ab = self._ce(self.pair[k], torch.cat([feats[:, a], feats[:, b]], -1), y, True)
+            syn.append(ce1[a] + ce1[b] - ce_ab - h)
+        synergy = torch.stack(syn)  # (P,)
+        return {"loss": -synergy.mean(), "heads": head_loss, "synergy": synergy.detach()}

@@ -39,7 +39,7 @@ from .config import ModelConfig, TrainConfig
 from .dataset import EpisodeDataset, load_episodes
 from .model import EGTSPolicy
 from .moe import expert_load
-from .pid import expert_pairs, pid_synergy_loss
+from .pid import SynergyHeads, expert_pairs, pid_synergy_loss
 from .routing import RouteInfoSchedule, SlotHeads, route_info_loss
 
 log = logging.getLogger(__name__)
@@ -149,12 +149,14 @@ class Trainer:
         self.n_tasks = max(dataset.n_tasks, 1)
         self.pairs = expert_pairs(policy.cfg.n_experts)
         self.route_info = cfg.route_info if policy.cfg.n_experts > 1 else "off"
-        # seeded apart from the policy's weights, so turning the term on does not change their init
         self.heads = None
-        if self.route_info == "variational":
-            with torch.random.fork_rng():
-                torch.manual_seed(cfg.seed + 7_777)
+        self.syn_heads = None
+        with torch.random.fork_rng():  # seeded apart: the policy's init and batches stay those of the default run
+            torch.manual_seed(cfg.seed + 7_777)
+            if self.route_info == "variational":
                 self.heads = SlotHeads(policy.cfg.n_experts, policy.cfg.task_vocab)
+            if cfg.pid_estimator == "heads" and cfg.pid_weight > 0 and self.pairs:
+                self.syn_heads = SynergyHeads(policy.cfg.n_experts, policy.cfg.channels, self.n_tasks, self.pairs)
 
     def _lr(self, step: int) -> float:
         c = self.cfg
@@ -178,7 +180,10 @@ class Trainer:
         c, policy, ds = self.cfg, self.policy, self.dataset
         rng = np.random.default_rng(c.seed)
         gen = torch.Generator().manual_seed(c.seed)
-        params = list(policy.parameters()) + (list(self.heads.parameters()) if self.heads is not None else [])
+        params = list(policy.parameters())
+        for extra in (self.heads, self.syn_heads):
+            params += list(extra.parameters()) if extra is not None else []
+        policy.moe.experts.record_parts = self.syn_heads is not None
         opt = torch.optim.AdamW(params, lr=c.lr, weight_decay=c.weight_decay)
         sched = RouteInfoSchedule(c.route_info_weight, c.route_info_start, c.route_info_plateau, c.route_info_window,
                                   c.route_info_ramp)
@@ -203,11 +208,18 @@ class Trainer:
             pid = mse.new_zeros(())
             if c.pid_weight > 0 and self.pairs:
                 pairs = self.pairs
+                sel = list(range(len(pairs)))
                 if len(pairs) > c.pid_max_pairs:
-                    sel = rng.choice(len(pairs), size=c.pid_max_pairs, replace=False)
-                    pairs = [pairs[i] for i in sorted(sel)]
-                pid = pid_synergy_loss(plan.gate.probs, task, self.n_tasks, pairs)
-                loss = loss + c.pid_weight * pid
+                    sel = sorted(rng.choice(len(pairs), size=c.pid_max_pairs, replace=False).tolist())
+                    pairs = [pairs[i] for i in sel]
+                if self.syn_heads is not None:
+                    feats = policy.moe.experts.parts.mean(1)  # (B, N, C) gate-weighted expert outputs over the chunk
+                    syn = self.syn_heads(feats, task, sel)
+                    pid = syn["loss"]
+                    loss = loss + c.pid_weight * pid + syn["heads"]  # the heads' CE reaches only the heads
+                else:
+                    pid = pid_synergy_loss(plan.gate.probs, task, self.n_tasks, pairs)
+                    loss = loss + c.pid_weight * pid
             ri_w, ri_info = 0.0, None
             if self.route_info != "off":
                 ri_w = sched.update(step, float(mse.detach()))
@@ -241,6 +253,8 @@ class Trainer:
                 history.append(rec)
                 bar.set_postfix(mse=f"{rec['mse']:.4f}", lb=f"{rec['lb']:.3f}", pid=f"{rec['pid']:.3f}")
         secs = time.perf_counter() - t0
+        policy.moe.experts.record_parts = False
+        policy.moe.experts.parts = None
         policy.eval()
         final = ema.shadow if ema is not None else policy
         final.eval()

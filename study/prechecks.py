@@ -33,6 +33,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 log = logging.getLogger("skillmemo.prechecks")
 
 SMALL = {"latent_dim": 64, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
@@ -99,6 +101,49 @@ def check(name: str, layout: str, ckpt: Path, demos: Path, unseen: Path, out: Pa
     return path
 
 
+def gradient_probe(demos: Path, work: Path, out: Path, seed: int) -> Path:
+    """Router gradient norm of each auxiliary term alone (weight 1), on one batch of 256, at init and
+    at the trained ``base`` checkpoint: is task-independent routing a stationary set of L_PID?"""
+    import torch
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.dataset import EpisodeDataset
+    from skillmemo.policy_client.pid import pid_synergy_loss
+    from skillmemo.policy_client.routing import SlotHeads, route_info_loss
+    from skillmemo.policy_client.trainer import build_policy, model_config_for
+
+    path = out / "router_gradients.json"
+    if path.exists():
+        return path
+    ds = EpisodeDataset(str(demos), 2, 16)
+    b = ds.batch(np.random.default_rng(seed).integers(0, len(ds), 256))
+    obs, tok, task = (torch.from_numpy(b[k]) for k in ("obs", "tokens", "task"))
+    init = build_policy(model_config_for(ds, SMALL), ds, seed)
+    policies = {"init": init}
+    if (work / "ckpt" / "base.pt").exists():
+        policies["trained_base"] = load_checkpoint(work / "ckpt" / "base.pt")[0]
+    rep = {}
+    for where, pol in policies.items():
+        torch.manual_seed(seed)
+        heads = SlotHeads(pol.cfg.n_experts, pol.cfg.task_vocab)
+        terms = {
+            "pid": lambda g: pid_synergy_loss(g.probs, task, ds.n_tasks),
+            "lb": lambda g: pol.moe.aux_losses(g)["lb"],
+            "route_info_plugin": lambda g: route_info_loss("plugin", g.probs, tok, pol.cfg.task_vocab)[0],
+            "route_info_variational": lambda g: route_info_loss("variational", g.probs, tok, pol.cfg.task_vocab, heads)[0],
+        }
+        rep[where] = {}
+        for name, fn in terms.items():
+            pol.zero_grad(set_to_none=True)
+            with torch.enable_grad():
+                fn(pol.plan(obs, tok).gate).backward()
+            grads = [p.grad.norm() ** 2 for p in pol.moe.router.parameters() if p.grad is not None]
+            rep[where][name] = float(torch.stack(grads).sum().sqrt()) if grads else 0.0
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"batch": 256, "router_grad_norm": rep}, indent=1))
+    return path
+
+
 def _ci(d: dict, f: str = "{:.3f}") -> str:
     return f"{f.format(d['mean'])} [{f.format(d['lo'])}, {f.format(d['hi'])}]"
 
@@ -158,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             check(name, lay, ckpt, demos, unseen, out, args.seed)
             log.info("precheck %s / %s: %.0fs", name, lay, time.perf_counter() - t0)
         summarise(out)
+    gradient_probe(demos, work, out, args.seed)
     print((out / "summary.md").read_text())
     return 0
 

@@ -108,3 +108,17 @@ def test_load_balancing_reduces_imbalance():
     assert start > 0.9  # collapsed at the start
     assert with_lb < 0.5  # spread out with the loss
     assert with_lb < without - 0.2
+
+
+def test_recorded_parts_sum_to_the_output():
+    from skillmemo.policy_client.moe import Experts, combine_weights
+
+    torch.manual_seed(0)
+    ex = Experts(6, 5, 4)
+    x = torch.randn(2, 3, 6)
+    w = combine_weights(torch.rand(2, 3, 4).softmax(-1), 2)  # (B, L, N)
+    ex.record_parts = True
+    y = ex(x, w)
+    assert ex.parts.shape == (2, 3, 4, 6)
+    torch.testing.assert_close(ex.parts.sum(2), y, atol=1e-5, rtol=1e-5)
+    assert (ex.parts[w == 0] == 0).all()  # an unselected expert contributes nothing
