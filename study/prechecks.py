@@ -15,6 +15,10 @@ Variants (the small model of every run: latent 64, channels 32, 2 blocks, 2000 s
     ri-var-0.1    + the same at weight 0.1
     ri-plug-0.1   + route_info="plugin", weight 0.1, capped at 0.5 bits per slot
     lever-ri      task_path="router" (the gate as the lever) + ri-var-0.1
+    ri-plug-0.1-s1   ri-plug-0.1 with training seed 1 (is a pass robust?)
+    lever-plug    task_path="router" + ri-plug-0.1
+    pid-heads-0.1 pid_estimator="heads" at pid_weight 0.1 (the paper's synergy term with a gradient)
+    base-allobs, lever-plug-allobs   the same on demos with goal_features="all" (99-d, no task selection)
 
 Memory layouts of the P2/P3 banks (no retraining: the bank is built from the checkpoint)::
 
@@ -40,12 +44,19 @@ log = logging.getLogger("skillmemo.prechecks")
 SMALL = {"latent_dim": 64, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
          "moe_after_block": 0}
 RI = {"route_info_start": 300, "route_info_ramp": 200}
-VARIANTS: dict[str, tuple[dict, dict]] = {
-    "base": ({}, {}),
-    "ri-var-0.03": ({}, {"route_info": "variational", "route_info_weight": 0.03, **RI}),
-    "ri-var-0.1": ({}, {"route_info": "variational", "route_info_weight": 0.1, **RI}),
-    "ri-plug-0.1": ({}, {"route_info": "plugin", "route_info_weight": 0.1, "route_info_cap": 0.5, **RI}),
-    "lever-ri": ({"task_path": "router"}, {"route_info": "variational", "route_info_weight": 0.1, **RI}),
+PLUG = {"route_info": "plugin", "route_info_weight": 0.1, "route_info_cap": 0.5, **RI}
+# name: (ModelConfig fields, TrainConfig fields, observation: TabletopConfig.goal_features of the demos)
+VARIANTS: dict[str, tuple[dict, dict, str]] = {
+    "base": ({}, {}, "task"),
+    "ri-var-0.03": ({}, {"route_info": "variational", "route_info_weight": 0.03, **RI}, "task"),
+    "ri-var-0.1": ({}, {"route_info": "variational", "route_info_weight": 0.1, **RI}, "task"),
+    "ri-plug-0.1": ({}, PLUG, "task"),
+    "lever-ri": ({"task_path": "router"}, {"route_info": "variational", "route_info_weight": 0.1, **RI}, "task"),
+    "ri-plug-0.1-s1": ({}, {**PLUG, "seed": 1}, "task"),
+    "lever-plug": ({"task_path": "router"}, PLUG, "task"),
+    "pid-heads-0.1": ({}, {"pid_estimator": "heads", "pid_weight": 0.1}, "task"),
+    "base-allobs": ({}, {}, "all"),
+    "lever-plug-allobs": ({"task_path": "router"}, PLUG, "all"),
 }
 LAYOUTS: dict[str, tuple[dict, dict]] = {
     "paper": ({}, {"align": "resample"}),
@@ -54,12 +65,14 @@ LAYOUTS: dict[str, tuple[dict, dict]] = {
 UNSEEN = "strawberry->plate,lemon->bowl"  # comp1's unseen pairs (sim_bridge.tasks.SPLITS)
 
 
-def collect(work: Path, episodes: int) -> tuple[Path, Path]:
-    demos, unseen = work / "demos-comp1", work / "demos-comp1-unseen"
+def collect(work: Path, episodes: int, obs: str = "task") -> tuple[Path, Path]:
+    """The comp1 training demos and the unseen-pair demos (train seeds from 500), with the observation ``obs``."""
+    sfx = "" if obs == "task" else f"-{obs}"
+    demos, unseen = work / f"demos-comp1{sfx}", work / f"demos-comp1-unseen{sfx}"
     for out, tasks, offset in ((demos, "comp1:train", 0), (unseen, UNSEEN, 500)):
         if not (out / "collect.json").exists():
             subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(episodes),
-                            "--seed-offset", str(offset), "--out", str(out), "--quiet"], check=True)
+                            "--seed-offset", str(offset), "--out", str(out), "--env", f"goal_features={obs}", "--quiet"], check=True)
     return demos, unseen
 
 
@@ -72,8 +85,8 @@ def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
     if ckpt.exists():
         return ckpt
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    model, tr = VARIANTS[name]
-    tc = TrainConfig(steps=steps, seed=seed, progress=False, num_threads=1, log_every=100, **tr)
+    model, tr, _ = VARIANTS[name]
+    tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
     res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
     save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
     log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
@@ -92,7 +105,7 @@ def check(name: str, layout: str, ckpt: Path, demos: Path, unseen: Path, out: Pa
     build, fusion = LAYOUTS[layout]
     rep = precheck(policy, str(demos), str(unseen), MemoryBuildConfig(segment_len=policy.cfg.horizon, **build), seed=seed, **fusion)
     hist = meta.extra.get("history", [])
-    rep = {"variant": name, "layout": layout, "model": VARIANTS[name][0], "train": VARIANTS[name][1],
+    rep = {"variant": name, "layout": layout, "model": VARIANTS[name][0], "train": VARIANTS[name][1], "obs": VARIANTS[name][2],
            "train_seconds": meta.extra.get("seconds"), "final_train": hist[-1] if hist else None, **rep}
     out.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp-{os.getpid()}")
@@ -195,15 +208,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"prechecks: error: unknown variant or layout {bad!r}", file=sys.stderr)
         return 2
     work, out = Path(args.work), Path(args.out)
-    demos, unseen = collect(work, args.episodes)
     for name in names:
+        demos, unseen = collect(work, args.episodes, VARIANTS[name][2])
         ckpt = train(name, demos, work, args.steps, args.seed)
         for lay in layouts:
             t0 = time.perf_counter()
             check(name, lay, ckpt, demos, unseen, out, args.seed)
             log.info("precheck %s / %s: %.0fs", name, lay, time.perf_counter() - t0)
         summarise(out)
-    gradient_probe(demos, work, out, args.seed)
+    gradient_probe(collect(work, args.episodes)[0], work, out, args.seed)
     print((out / "summary.md").read_text())
     return 0
 
