@@ -7,7 +7,8 @@ Modules (import them directly; this package itself imports nothing heavy, so the
 
     config      validated config dataclasses: ModelConfig, TrainConfig, MemoryBuildConfig, FusionConfig
     moe         EGTS MoE layer: router on (h, chunk position), top-k after fusion, load balancing, z-loss
-    pid         PID synergy loss L_PID with a differentiable plug-in estimator
+    pid         PID synergy loss L_PID: differentiable plug-in estimator, or classifier heads on expert outputs
+    routing     task-information routing terms (plug-in / variational per token slot) and their warm-up schedule
     diffusion   DDPM schedule and DDIM sampling
     model       EGTSPolicy: obs encoder (memory key space), MoE FiLM-conv denoiser, normalisers
     dataset     EpisodeDataset: To-obs / H-action windows over protocol.episodes.Episode or MCAP files
@@ -16,8 +17,10 @@ Modules (import them directly; this package itself imports nothing heavy, so the
     fusion      g' = lam*g + (1-lam)*mean_n v_n[t'(j)] with the chunk/segment alignment timeline
     runtime     SkillMemoPolicy: act()/telemetry()/end_episode() with deadline, fallback, lifelong use;
                 load_policy(ckpt, connect=...) factory for ``skillmemo-sim eval``
+    analysis    does the gate matter? routing information and the chunk's sensitivity to the weights
+    diagnostics offline pre-checks P0-P3 with bootstrap intervals (``skillmemo-policy precheck``)
     checkpoint  save/load with config, normalisation stats and feature-space id
-    cli         ``python -m skillmemo.policy_client train | build-memory | info``
+    cli         ``python -m skillmemo.policy_client train | build-memory | info | precheck``
 
 The environment and policy contracts (``ManipulationEnv``, ``StepResult``, ``Policy``) and the one
 rollout loop (``run_episode``) are in ``skillmemo.protocol.contracts`` and ``skillmemo.protocol.rollout``.
