@@ -19,7 +19,6 @@ Modules (import them directly; this package itself imports nothing heavy, so the
                 predict_action_chunk(obs); load_policy(ckpt, memory=spec, fusion=...) for ``skillmemo-sim eval``
     analysis    does the gate matter? routing information and the chunk's sensitivity to the weights
     diagnostics offline pre-checks P0-P3 with bootstrap intervals (``skillmemo-policy precheck``)
-    routing     task-information routing terms (plug-in, variational) with warm-up and cap
     checkpoint  save/load with config, normalisation stats and feature-space id
     cli         ``skillmemo-policy train | build-memory | info | precheck`` (also ``python -m skillmemo.policy_client``)
 
