@@ -33,6 +33,8 @@ SCHEMA_VERSION = 1
 # value converts to a calendar date and to MCAP's uint64 nanoseconds after clamping.
 MAX_TIMESTAMP = 253402300799.0
 
+INDEX_KINDS = ("auto", "exact", "ivf")  # BankSchema.index
+
 
 def _req(d: dict, name: str, types: type | tuple[type, ...], what: str) -> Any:
     if not isinstance(d, dict):
@@ -77,6 +79,9 @@ class BankSchema:
     feature_space: str  # fingerprint of the encoder that produced the keys
     capacity: int = defaults.CAPACITY  # M_max
     delta: float = defaults.DELTA  # reliability threshold on the mean top-N cosine similarity
+    # search index: "exact" (a scan), "ivf" (inverted file, approximate) or "auto" (exact below
+    # the measured crossover, IVF above); a map without it means "auto"
+    index: str = "auto"
 
     def __post_init__(self):
         check_name(self.name, "bank")
@@ -95,6 +100,8 @@ class BankSchema:
         if not is_number(d) or not -1.0 <= d <= 1.0:
             raise reject(ErrorCode.BAD_REQUEST, f"schema.delta={d!r} must be a finite number in [-1, 1]")
         object.__setattr__(self, "delta", float(d))
+        if not isinstance(self.index, str) or self.index not in INDEX_KINDS:
+            raise reject(ErrorCode.BAD_REQUEST, f"schema.index={self.index!r} must be one of {list(INDEX_KINDS)}")
 
     def to_wire(self) -> dict:
         return asdict(self)
@@ -110,6 +117,7 @@ class BankSchema:
             feature_space=_req(d, "feature_space", str, w),
             capacity=_opt(d, "capacity", int, w, defaults.CAPACITY),
             delta=_opt(d, "delta", (int, float), w, defaults.DELTA),
+            index=_opt(d, "index", str, w, "auto"),
         )
 
 
