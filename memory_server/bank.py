@@ -1,4 +1,4 @@
-"""One skill-memory bank in RAM: exact cosine search, the reliability gate, usage, pruning.
+"""One skill-memory bank in RAM: cosine search (exact or IVF), the reliability gate, usage, pruning.
 
 A bank holds up to ``capacity`` entries.  Entry ``m`` is
 
@@ -7,9 +7,15 @@ A bank holds up to ``capacity`` entries.  Entry ``m`` is
 * provenance (robot id, task, episode, created) and usage (uses, failures, last_used,
   reported successes and outcome failures).
 
-Search keeps the keys L2-normalised in one contiguous ``(M, d)`` float32 array, so the
-similarities of a batch of queries are one matrix product ``Q_unit @ K_unit.T`` followed by a
-partial sort.  Rows are dense: a delete moves the last row into the hole.
+The keys live once, in the bank's search index (:mod:`.index`): raw as inserted, with
+``1 / ||key||``.  ``BankSchema.index`` picks it: ``exact`` scans every key (one matrix product
+per block and a partial sort), ``ivf`` probes an inverted file, ``auto`` is exact below
+``IVF_MIN_ENTRIES`` entries and IVF from there on (the crossover measured in BENCHMARKS.md).
+An IVF index is rebuilt (retrained) in a background thread when the bank has grown or shrunk
+``REBUILD_FACTOR``-fold since its build, when its lists are unbalanced or when tombstones pile
+up; the old index answers, and takes every insert and removal, until the new one is swapped in
+with those changes replayed.  Rows are dense: a removal moves the last rows into the holes,
+and tells the index the same moves.
 
 Thread safety: the bank has one lock, ``bank.lock``, and almost every method expects its caller
 to hold it, so that a caller can make several steps one atomic change (plan an insert and hand
@@ -39,10 +45,17 @@ So, at equal age, an entry that keeps failing the reliability check goes before 
 retrieved, which goes before one that is used; and every entry fades with time unless it is
 used.  The reason recorded for a capacity prune is ``failure`` if the entry failed more often
 than it was used, else ``unused`` if it was never used, else ``age``.
+
+Capacity pruning is batched: an insert into a full bank removes the lowest-utility
+``max(overflow, ceil(PRUNE_BATCH * capacity))`` entries with one partial sort (lowest utility,
+then oldest id), so at capacity only one insert in about ``PRUNE_BATCH * capacity`` pays for a
+pass over the bank; a bank below 100 entries of capacity still removes exactly the overflow.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -61,9 +74,18 @@ from skillmemo.protocol.schema import (
     RetrievalResult,
 )
 
+from .index import ExactIndex, IVFIndex, compaction_moves, topk_rows
+
+log = logging.getLogger("skillmemo.bank")
+
 GATE_SUM_TOL = 1e-3  # each value row must be a distribution over experts, up to this
 LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
+PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
+IVF_MIN_ENTRIES = 20_000  # "auto" banks switch to IVF at this many entries (BENCHMARKS.md)
+REBUILD_FACTOR = 4.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
+REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
+REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
 
 
 def utility(
@@ -114,8 +136,6 @@ class Bank:
         d, L, N = schema.key_dim, schema.segment_len, schema.n_experts
         cap0 = min(schema.capacity, 1024)
         self.n = 0
-        self._keys = np.zeros((cap0, d), np.float32)  # raw keys
-        self._unit = np.zeros((cap0, d), np.float32)  # L2-normalised keys, the search matrix
         self._values = np.zeros((cap0, L, N), np.float32)
         self._ids = np.zeros(cap0, np.int64)
         self._created = np.zeros(cap0, np.float64)
@@ -141,10 +161,17 @@ class Bank:
         }
         self._counters_dirty = False
         self._latency = deque(maxlen=LATENCY_WINDOW)  # seconds
+        # the search index (holds the keys), and the background rebuild in flight, if any
+        self.index: ExactIndex | IVFIndex = (
+            IVFIndex.build(np.zeros((0, d), np.float32), np.zeros(0, np.float32)) if schema.index == "ivf"
+            else ExactIndex(d, cap0))
+        self._job: _Rebuild | None = None
+        self._rebuilds = 0  # rebuilds swapped in
+        self._rebuild_errors = 0
 
     # ------------------------------------------------------------------ storage
     _ARRAYS = (
-        "_keys", "_unit", "_values", "_ids", "_created", "_last_used", "_uses",
+        "_values", "_ids", "_created", "_last_used", "_uses",
         "_failures", "_succ", "_ofail", "_robot", "_task", "_episode",
     )
 
@@ -163,8 +190,8 @@ class Bank:
         """Append aligned arrays of entries (room must be reserved). Lock held."""
         m = len(ids)
         a, b = self.n, self.n + m
-        self._keys[a:b] = keys
-        self._unit[a:b] = keys / np.linalg.norm(keys, axis=1, keepdims=True)
+        keys = np.asarray(keys, np.float32)
+        self._index_add(keys, (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32))
         self._values[a:b] = values
         self._ids[a:b] = ids
         self._created[a:b] = created
@@ -176,29 +203,126 @@ class Bank:
         self._robot[a:b] = robot
         self._task[a:b] = task
         self._episode[a:b] = episode
-        for i, eid in enumerate(np.asarray(ids).tolist()):
-            self._slot[eid] = a + i
+        self._slot.update(zip(np.asarray(ids).tolist(), range(a, b)))
         self.n = b
 
-    def _remove(self, entry_id: int) -> None:
-        s = self._slot.pop(entry_id)
-        last = self.n - 1
-        if s != last:
-            for name in self._ARRAYS:
-                arr = getattr(self, name)
-                arr[s] = arr[last]
-            self._slot[int(self._ids[s])] = s
-        self._robot[last] = self._task[last] = self._episode[last] = None
-        self.n -= 1
-        self._dirty.discard(entry_id)
+    def _remove_ids(self, entry_ids: list[int]) -> None:
+        """Remove entries (distinct, present) at once: the last rows fill the holes. Lock held."""
+        if not entry_ids:
+            return
+        slots = np.fromiter((self._slot.pop(e) for e in entry_ids), np.int64, len(entry_ids))  # (R,)
+        n, new_n = self.n, self.n - len(entry_ids)
+        src, dst = compaction_moves(n, slots)  # (S,), (S,)
+        for name in self._ARRAYS:
+            arr = getattr(self, name)
+            arr[dst] = arr[src]
+        self._slot.update(zip(self._ids[dst].tolist(), dst.tolist()))
+        self._robot[new_n:n] = self._task[new_n:n] = self._episode[new_n:n] = None
+        self._index_remove(slots, src, dst)
+        self.n = new_n
+        self._dirty.difference_update(entry_ids)
 
-    def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode):
-        """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays. Takes the lock."""
+    def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode,
+                    build_index: bool = True):
+        """Vectorised bulk load used by the store on start-up: all arguments are aligned arrays. Takes the lock.
+
+        With ``build_index`` (the last chunk of a load), an IVF the bank needs is built now, in
+        this thread, so the bank answers from the right index as soon as it is loaded."""
         with self.lock:
             self._reserve(self.n + len(ids))
             self._append_arrays(ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode)
             if len(ids):
                 self.next_id = max(self.next_id, int(np.max(ids)) + 1)
+            if build_index:
+                self._maintain(background=False)
+
+    # ------------------------------------------------------------------ index
+    def _index_add(self, keys: np.ndarray, inv: np.ndarray) -> None:
+        self.index.add(keys, inv)
+        if self._job is not None:  # the rebuild replays it on the new index
+            self._job.journal.append(("add", keys.copy(), inv.copy()))
+
+    def _index_remove(self, slots: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+        self.index.remove(slots, src, dst)
+        if self._job is not None:
+            self._job.journal.append(("remove", slots, src, dst))
+
+    def _wanted_index(self) -> str:
+        kind = self.schema.index
+        if kind != "auto":
+            return kind
+        if self.index.kind == "exact":
+            return "ivf" if self.n >= IVF_MIN_ENTRIES else "exact"
+        return "exact" if self.n < IVF_MIN_ENTRIES // 2 else "ivf"  # hysteresis
+
+    def _maintain(self, background: bool = True) -> None:
+        """Switch or rebuild the index when it no longer fits the bank. Lock held.
+
+        Going to exact is synchronous (the bank is small then); building an IVF runs in a
+        background thread unless ``background`` is false (start-up)."""
+        if self._job is not None:
+            return
+        want, idx, n = self._wanted_index(), self.index, self.n
+        if want == "exact":
+            if idx.kind != "exact":
+                keys, inv = idx.snapshot()()
+                ex = ExactIndex(self.schema.key_dim, max(n, 1024))
+                ex.add(keys, inv)
+                self.index = ex
+            return
+        if idx.kind == "ivf":
+            grown = n > REBUILD_FACTOR * max(idx.trained_on, 16)
+            shrunk = n >= 64 and n * REBUILD_FACTOR < idx.trained_on
+            dead = idx.dead > REBUILD_DEAD * max(n, 16)
+            skew = n >= 1000 and idx.imbalance() > max(REBUILD_IMBALANCE, 2.0 * idx.built_imbalance)
+            if not (grown or shrunk or dead or skew):
+                return
+        self.rebuild_index(background)
+
+    def rebuild_index(self, background: bool = True) -> "_Rebuild":
+        """Build a fresh IVF from the current keys (lock held). In the background the current
+        index keeps answering; the new one replaces it, with the changes made meanwhile."""
+        job = _Rebuild(self.index.snapshot(), seed=self._rebuilds)
+        self._job = job
+        if background:
+            job.thread = threading.Thread(target=self._rebuild_in_background, args=(job,),
+                                          name=f"skillmemo-ivf-{self.schema.name}", daemon=True)
+            job.thread.start()
+        else:
+            job.run()
+            self._finish_rebuild(job)
+        return job
+
+    def _rebuild_in_background(self, job: "_Rebuild") -> None:
+        job.run()
+        with self.lock:
+            self._finish_rebuild(job)
+
+    def _finish_rebuild(self, job: "_Rebuild") -> None:
+        """Swap a finished rebuild in (lock held), replaying what changed since its snapshot."""
+        if self._job is not job:
+            return
+        self._job = None
+        if job.error is not None:
+            self._rebuild_errors += 1
+            log.error("bank %s: index rebuild failed, the old index keeps serving: %s", self.schema.name, job.error)
+            return
+        new = job.result
+        for op in job.journal:
+            if op[0] == "add":
+                new.add(op[1], op[2])
+            else:
+                new.remove(op[1], op[2], op[3])
+        assert new.n == self.n, (new.n, self.n)
+        self.index = new
+        self._rebuilds += 1
+
+    def wait_index(self, timeout: float | None = None) -> bool:
+        """Wait (WITHOUT the lock) for a background rebuild in flight; True when none is left."""
+        job = self._job
+        if job is not None and job.thread is not None:
+            job.thread.join(timeout)
+        return self._job is None
 
     # ------------------------------------------------------------------ validation
     def _check_space(self, feature_space: str) -> None:
@@ -289,11 +413,13 @@ class Bank:
         """
         B = k.shape[0]
         op = WriteOp(self.schema.name)
-        overflow = self.n + B - self.schema.capacity
-        if overflow > 0:
-            victims, reasons = self._lowest_utility(overflow, now)
-            for eid, why in zip(victims, reasons):
-                self._remove(eid)
+        cap = self.schema.capacity
+        overflow = self.n + B - cap
+        if overflow > 0:  # batched: one pass over the bank frees room for the next inserts too
+            count = min(self.n, max(overflow, math.ceil(PRUNE_BATCH * cap)))
+            victims, reasons = self._lowest_utility(count, now)
+            self._remove_ids(victims)
+            for why in reasons:
                 self.counters[f"prunes.{why}"] += 1
             op.deletes.extend(victims)
             self._counters_dirty = True
@@ -311,25 +437,20 @@ class Bank:
         self.counters["inserts"] += B
         self._counters_dirty = True
         op.next_id = self.next_id
+        self._maintain()
         return ids.tolist(), op
 
     def _lowest_utility(self, count: int, now: float) -> tuple[list[int], list[str]]:
+        """The ``count`` entries of lowest utility (then oldest id), in that order: one partition."""
         n = self.n
         u = utility(
             now, self._created[:n], self._last_used[:n], self._uses[:n], self._failures[:n],
             self._succ[:n], self._ofail[:n], self.half_life_s,
-        )
-        order = np.lexsort((self._ids[:n], u))[:count]  # lowest utility first, then oldest id
-        victims = self._ids[order].tolist()
-        reasons = []
-        for s in order.tolist():
-            if self._failures[s] > self._uses[s]:
-                reasons.append("failure")
-            elif self._uses[s] == 0:
-                reasons.append("unused")
-            else:
-                reasons.append("age")
-        return victims, reasons
+        )  # (n,)
+        order = topk_rows(-u[None], self._ids[:n], count)[0]  # (count,) lowest utility first, then oldest id
+        fail, uses = self._failures[order], self._uses[order]
+        reasons = np.where(fail > uses, "failure", np.where(uses == 0, "unused", "age"))
+        return self._ids[order].tolist(), reasons.tolist()
 
     def plan_prune(self, crit: PruneCriteria, now: float) -> tuple[list[int], list[str]]:
         """Which entries an explicit prune removes, in removal order, with reasons. Lock held."""
@@ -358,24 +479,26 @@ class Bank:
                     now, self._created[alive], self._last_used[alive], self._uses[alive], self._failures[alive],
                     self._succ[alive], self._ofail[alive], self.half_life_s,
                 )
-                order = alive[np.lexsort((ids[alive], u))[:extra]]
+                order = alive[topk_rows(-u[None], ids[alive], extra)[0]]  # lowest utility, then oldest id
                 out_ids += ids[order].tolist()
                 out_reasons += ["keep"] * extra
         return out_ids, out_reasons
 
     def apply_prune(self, victims: list[int], reasons: list[str]) -> WriteOp:
         """Remove pruned entries from RAM. Lock held."""
-        for eid, why in zip(victims, reasons):
-            self._remove(eid)
+        self._remove_ids([int(e) for e in victims])
+        for why in reasons:
             self.counters[f"prunes.{why}"] += 1
         self._counters_dirty = True
+        self._maintain()
         return WriteOp(self.schema.name, deletes=list(victims), next_id=self.next_id)
 
     def apply_delete(self, ids: Sequence[int]) -> tuple[int, WriteOp]:
         """Remove entries by id (unknown ids are ignored and not counted). Lock held."""
         found = [int(i) for i in dict.fromkeys(ids) if int(i) in self._slot]
-        for eid in found:
-            self._remove(eid)
+        self._remove_ids(found)
+        if found:
+            self._maintain()
         return len(found), WriteOp(self.schema.name, deletes=found, next_id=self.next_id)
 
     # ------------------------------------------------------------------ queries
@@ -393,34 +516,26 @@ class Bank:
             self.counters["retrievals"] += q_unit.shape[0]
             self._counters_dirty = True
             return out
-        sims = q_unit @ self._unit[:n].T  # (Q, n)
         k = min(top_n, n)
-        ids_all = self._ids[:n]
-        if k < n:
-            part = np.argpartition(-sims, k - 1, axis=1)[:, :k]  # (Q, k) unordered
-        for qi in range(sims.shape[0]):
-            row = sims[qi]
-            if k < n:
-                thr = row[part[qi]].min()
-                cand = np.nonzero(row >= thr)[0]  # k, or more when the k-th value is tied
-            else:
-                cand = np.arange(n)
-            order = cand[np.lexsort((ids_all[cand], -row[cand]))[:k]]  # sim desc, id asc
-            s = row[order].astype(np.float32)
-            mean = float(s.mean())
-            reliable = mean >= delta
-            if reliable:
-                self._uses[order] += 1
-                self._last_used[order] = now
-                self.counters["reliable"] += 1
-                vals = self._values[order].copy()  # (n, L, N)
-            else:
-                self._failures[order] += 1
-                vals = None
-            self._dirty.update(ids_all[order].tolist())
-            self.counters["similarity_sum"] += mean
-            out.append(RetrievalResult(ids_all[order].copy(), s, mean, reliable, delta, vals))
-        self.counters["retrievals"] += sims.shape[0]
+        Q = q_unit.shape[0]
+        slots, sims = self.index.search(q_unit, k, self._ids[:n])  # (Q, k), (Q, k)
+        mean = sims.mean(axis=1)  # (Q,)
+        reliable = mean.astype(np.float64) >= delta  # (Q,) compared in float64, as one float each before
+        used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
+        np.add.at(self._uses, used, 1)
+        self._last_used[used] = now
+        np.add.at(self._failures, failed, 1)
+        ids = self._ids[slots]  # (Q, k)
+        vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
+        self._dirty.update(ids.ravel().tolist())
+        nrel = int(reliable.sum())
+        self.counters["reliable"] += nrel
+        self.counters["similarity_sum"] += float(mean.sum(dtype=np.float64))
+        r = 0
+        for qi, ok in enumerate(reliable.tolist()):
+            out.append(RetrievalResult(ids[qi], sims[qi], float(mean[qi]), ok, delta, vals[r] if ok else None))
+            r += ok
+        self.counters["retrievals"] += Q
         self._counters_dirty = True
         return out
 
@@ -459,7 +574,7 @@ class Bank:
             last_used=float(self._last_used[s]),
             successes=int(self._succ[s]),
             outcome_failures=int(self._ofail[s]),
-            key=self._keys[s].copy() if with_arrays else None,
+            key=self.index.keys(np.array([s]))[0] if with_arrays else None,
             value=self._values[s].copy() if with_arrays else None,
         )
 
@@ -488,6 +603,8 @@ class Bank:
             "feedback": int(c["feedback"]),
             "prunes": {r: int(c[f"prunes.{r}"]) for r in PRUNE_REASONS},
             "robots": {str(r): int(k) for r, k in zip(robots, counts)},
+            "index": {**self.index.info(), "rebuilding": self._job is not None, "rebuilds": self._rebuilds,
+                      "rebuild_errors": self._rebuild_errors},
             "latency_us": {
                 "p50": float(np.percentile(lat, 50) * 1e6) if lat.size else None,
                 "p99": float(np.percentile(lat, 99) * 1e6) if lat.size else None,
@@ -509,6 +626,28 @@ class Bank:
         counters = dict(self.counters) if self._counters_dirty else None
         self._counters_dirty = False
         return rows, counters
+
+
+class _Rebuild:
+    """One IVF build from a snapshot of the keys, run without the bank's lock.
+
+    ``journal`` collects the index changes made after the snapshot (the bank appends to it
+    under its lock); the bank replays them on ``result`` before swapping it in."""
+
+    def __init__(self, source, seed: int):
+        self.source = source  # () -> (keys (n, d), inv (n,)) in slot order
+        self.seed = seed
+        self.journal: list[tuple] = []
+        self.result: IVFIndex | None = None
+        self.error: BaseException | None = None
+        self.thread: threading.Thread | None = None
+
+    def run(self) -> None:
+        try:
+            keys, inv = self.source()
+            self.result = IVFIndex.build(keys, inv, seed=self.seed)
+        except (MemoryError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            self.error = exc  # the bank logs it and keeps the old index
 
 
 def _as_float_array(x, what: str) -> np.ndarray:

@@ -1,0 +1,506 @@
+"""The search behind a bank: an exact scan or an inverted file (IVF-flat), both in numpy.
+
+Both indexes hold each entry's key ONCE, as inserted (raw float32, so ``entry()`` and export
+give the key back byte for byte), plus ``1 / ||key||``; the cosine similarity of a unit query
+is ``(q_unit @ key) * inv_norm``.  They are addressed by the bank's *slot* (its dense row):
+the bank appends slots at the end and, when it removes slots, moves its last rows into the
+holes, and tells the index the same moves (:func:`compaction_moves`).
+
+Interface the bank calls (lock held by the caller, except :meth:`search` inputs being read-only)::
+
+    index.add(keys (B, d), inv (B,))          # slots n .. n+B-1
+    index.remove(slots (R,), src (S,), dst (S,))   # R slots removed, then row src[i] moved to dst[i]
+    index.keys(slots (R,)) -> (R, d)          # raw keys
+    index.search(q_unit (Q, d), k, ids (n,)) -> slots (Q, k), sims (Q, k)
+        sorted by similarity descending, ties by the lower ``ids[slot]``; k <= n
+    index.snapshot() -> callable giving (keys (n, d), inv (n,)) in slot order, safe to call
+        without the lock (a background rebuild reads it)
+    index.info() -> dict   # kind, sizes, lists, tombstones
+
+Working memory is bounded: every similarity block is at most ``BLOCK_ELEMS`` float32 values
+(queries are chunked, and the exact scan also tiles the entries), whatever the request.
+
+Example::
+
+    import numpy as np
+    from skillmemo.memory_server.index import ExactIndex, IVFIndex
+
+    rng = np.random.default_rng(0)
+    keys = rng.normal(size=(2000, 32)).astype(np.float32)  # (M, d)
+    inv = 1.0 / np.linalg.norm(keys, axis=1)  # (M,)
+    ex = ExactIndex(32); ex.add(keys, inv)
+    ivf = IVFIndex.build(keys, inv, seed=0)
+    q = keys[:4] / np.linalg.norm(keys[:4], axis=1, keepdims=True)  # (Q, d) unit
+    ids = np.arange(1, 2001)
+    assert (ex.search(q, 1, ids)[0][:, 0] == np.arange(4)).all()
+    assert (ivf.search(q, 1, ids)[0][:, 0] == np.arange(4)).all()
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
+NPROBE = 16  # lists probed per query
+LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
+COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
+TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
+KMEANS_ITERS = 8
+
+
+def nlist_for(m: int) -> int:
+    """Inverted lists for ``m`` entries: about 4 * sqrt(m), at least 1."""
+    return max(1, int(round(4.0 * math.sqrt(max(m, 1)))))
+
+
+def compaction_moves(n: int, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep rows dense after removing ``removed`` (distinct slots < n): the last live rows fill
+    the holes. Returns (src (S,), dst (S,)): row src[i] moves to dst[i]; the new size is n - R."""
+    new_n = n - len(removed)
+    dead = np.zeros(n, bool)
+    dead[removed] = True
+    holes = np.nonzero(dead[:new_n])[0]  # (S,) removed slots inside the kept range
+    movers = np.nonzero(~dead[new_n:])[0] + new_n  # (S,) live slots beyond it
+    return movers, holes
+
+
+def topk_rows(s: np.ndarray, key: np.ndarray, k: int) -> np.ndarray:
+    """Columns of the k best of each row of ``s`` (Q, n), best first: similarity descending,
+    then ``key`` ascending (``key`` is (n,) or (Q, n) int64).  Every row needs k entries above
+    -inf.  Vectorised: one partition for the threshold, one lexsort over the (few) survivors.
+    Returns (Q, k) int64."""
+    Q, n = s.shape
+    if k < n:
+        thr = np.partition(s, n - k, axis=1)[:, n - k]  # (Q,) the k-th largest of each row
+        r, c = np.nonzero(s >= thr[:, None])  # rows ascending; k per row, more on a tie at the cut
+    else:
+        r, c = np.divmod(np.arange(Q * n), n)
+    kk = key[c] if key.ndim == 1 else key[r, c]
+    o = np.lexsort((kk, -s[r, c], r))  # by row, then similarity desc, then key asc
+    c = c[o]
+    first = np.searchsorted(r[o], np.arange(Q))  # (Q,) where each row starts
+    return c[first[:, None] + np.arange(k)]  # (Q, k)
+
+
+def _q_chunk(width: int) -> int:
+    return max(1, BLOCK_ELEMS // max(width, 1))
+
+
+class ExactIndex:
+    """Dense keys in slot order; search is one matrix product per block and a partial sort."""
+
+    kind = "exact"
+
+    def __init__(self, d: int, cap: int = 1024):
+        self.d = d
+        self.n = 0
+        self._keys = np.zeros((max(cap, 1), d), np.float32)  # (cap, d) raw keys
+        self._inv = np.zeros(max(cap, 1), np.float32)  # (cap,) 1 / ||key||
+
+    def _reserve(self, rows: int) -> None:
+        cap = self._keys.shape[0]
+        if rows <= cap:
+            return
+        new = max(rows, 2 * cap)
+        k = np.zeros((new, self.d), np.float32)
+        k[: self.n] = self._keys[: self.n]
+        i = np.zeros(new, np.float32)
+        i[: self.n] = self._inv[: self.n]
+        self._keys, self._inv = k, i
+
+    def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
+        b = keys.shape[0]
+        self._reserve(self.n + b)
+        self._keys[self.n : self.n + b] = keys
+        self._inv[self.n : self.n + b] = inv
+        self.n += b
+
+    def remove(self, slots: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+        self._keys[dst] = self._keys[src]
+        self._inv[dst] = self._inv[src]
+        self.n -= len(slots)
+        cap = self._keys.shape[0]
+        if cap > 4096 and self.n < cap // 4:  # give memory back after a large prune
+            self._keys = self._keys[: max(self.n * 2, 1024)].copy()
+            self._inv = self._inv[: self._keys.shape[0]].copy()
+
+    def keys(self, slots: np.ndarray) -> np.ndarray:
+        return self._keys[slots]  # (R, d) copy
+
+    def snapshot(self) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+        # rows move in place on removal, so copy now (a rebuild from exact happens near the
+        # auto crossover, where this is a few MB)
+        k, i = self._keys[: self.n].copy(), self._inv[: self.n].copy()
+        return lambda: (k, i)
+
+    def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self.n
+        Q = q.shape[0]
+        out_slot = np.empty((Q, k), np.int64)
+        out_sim = np.empty((Q, k), np.float32)
+        tile = max(k, min(n, BLOCK_ELEMS))  # entries per block (a tile holds >= k)
+        qc = _q_chunk(tile)
+        for a in range(0, Q, qc):
+            qq = q[a : a + qc]  # (Qc, d)
+            cand_slot, cand_sim = [], []
+            for t in range(0, n, tile):
+                e = min(n, t + tile)
+                s = qq @ self._keys[t:e].T  # (Qc, e - t)
+                s *= self._inv[t:e]
+                kk = min(k, e - t)
+                c = topk_rows(s, ids[t:e], kk)  # (Qc, kk)
+                cand_slot.append(c + t)
+                cand_sim.append(np.take_along_axis(s, c, 1))
+            if len(cand_slot) == 1:
+                sl, sm = cand_slot[0], cand_sim[0]
+            else:  # merge the tiles' winners
+                cs, cm = np.concatenate(cand_slot, 1), np.concatenate(cand_sim, 1)  # (Qc, k * tiles)
+                c = topk_rows(cm, ids[cs], k)
+                sl, sm = np.take_along_axis(cs, c, 1), np.take_along_axis(cm, c, 1)
+            out_slot[a : a + qc], out_sim[a : a + qc] = sl, sm
+        return out_slot, out_sim
+
+    def info(self) -> dict:
+        return {"kind": self.kind, "entries": self.n, "bytes": int(self._keys.nbytes + self._inv.nbytes)}
+
+
+# ---------------------------------------------------------------------------- k-means
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-30)
+
+
+def _assign(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Nearest centroid (largest dot product) of each row of x (n, d); chunked. Returns (n,)."""
+    out = np.empty(x.shape[0], np.int64)
+    step = _q_chunk(c.shape[0])
+    for a in range(0, x.shape[0], step):
+        out[a : a + step] = np.argmax(x[a : a + step] @ c.T, axis=1)  # (chunk, k) -> (chunk,)
+    return out
+
+
+def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = KMEANS_ITERS) -> np.ndarray:
+    """Lloyd's k-means on unit rows x (S, d) with cosine assignment; empty clusters are reseeded
+    from random points.  Returns unit centroids (k, d), k <= S."""
+    S = x.shape[0]
+    k = min(k, S)
+    c = x[rng.choice(S, k, replace=False)].copy()  # (k, d)
+    for _ in range(iters):
+        a = _assign(x, c)  # (S,)
+        counts = np.bincount(a, minlength=k)  # (k,)
+        sums = np.zeros_like(c)  # (k, d)
+        step = _q_chunk(k)
+        for s0 in range(0, S, step):  # sums as one-hot (k, chunk) @ (chunk, d) products
+            aa = a[s0 : s0 + step]
+            oh = np.zeros((k, aa.size), np.float32)
+            oh[aa, np.arange(aa.size)] = 1.0
+            sums += oh @ x[s0 : s0 + step]
+        nz = np.nonzero(counts)[0]
+        c[nz] = _unit(sums[nz])
+        empty = np.nonzero(counts == 0)[0]
+        if empty.size:
+            c[empty] = x[rng.choice(S, empty.size, replace=False)]
+    return c.astype(np.float32)
+
+
+class _Quantizer:
+    """Two-level coarse quantizer: ``top`` (K1, d) centroids, each owning a range of the flat
+    ``centroids`` (nlist, d).  Bulk assignment looks at the 2 best top centroids' children
+    (M * (K1 + 2 * nlist / K1) products instead of M * nlist); queries score every list."""
+
+    def __init__(self, top: np.ndarray, centroids: np.ndarray, bounds: np.ndarray):
+        self.top, self.centroids, self.bounds = top, centroids, bounds  # bounds (K1 + 1,)
+
+    @classmethod
+    def train(cls, sample: np.ndarray, nlist: int, rng: np.random.Generator) -> "_Quantizer":
+        S = sample.shape[0]
+        nlist = max(1, min(nlist, S))
+        k1 = max(1, min(int(round(math.sqrt(nlist))), S))
+        top = spherical_kmeans(sample, k1, rng)  # (K1, d)
+        a = _assign(sample, top)  # (S,)
+        subs, bounds = [], [0]
+        for g in range(top.shape[0]):
+            xs = sample[a == g]
+            if xs.shape[0] == 0:
+                subs.append(top[g : g + 1])
+            else:
+                kg = max(1, int(round(nlist * xs.shape[0] / S)))
+                subs.append(spherical_kmeans(xs, kg, rng))
+            bounds.append(bounds[-1] + subs[-1].shape[0])
+        return cls(top, np.concatenate(subs).astype(np.float32), np.asarray(bounds, np.int64))
+
+    def assign_bulk(self, x: np.ndarray) -> np.ndarray:
+        """Approximate nearest list of unit rows x (n, d). Returns (n,) int64."""
+        n = x.shape[0]
+        K1 = self.top.shape[0]
+        if K1 == 1 or self.centroids.shape[0] <= 64:
+            return _assign(x, self.centroids)
+        two = np.empty((n, 2), np.int64)  # (n, 2) the 2 best top centroids of each row
+        step = _q_chunk(K1)
+        for a in range(0, n, step):
+            t = x[a : a + step] @ self.top.T  # (chunk, K1)
+            two[a : a + step] = np.argpartition(-t, 1, axis=1)[:, :2]
+        best = np.full(n, -np.inf, np.float32)
+        out = np.zeros(n, np.int64)
+        for r in range(2):  # then each row against the children of those two
+            g_of = two[:, r]
+            order = np.argsort(g_of, kind="stable")
+            gs, starts = np.unique(g_of[order], return_index=True)
+            ends = np.append(starts[1:], n)
+            for g, s0, s1 in zip(gs.tolist(), starts.tolist(), ends.tolist()):
+                lo, hi = self.bounds[g], self.bounds[g + 1]
+                blk = _q_chunk(hi - lo)
+                for b0 in range(s0, s1, blk):
+                    rows = order[b0 : min(s1, b0 + blk)]
+                    sc = x[rows] @ self.centroids[lo:hi].T  # (rows, children)
+                    j = np.argmax(sc, axis=1)
+                    v = sc[np.arange(len(rows)), j]
+                    better = v > best[rows]
+                    best[rows[better]] = v[better]
+                    out[rows[better]] = j[better] + lo
+        return out
+
+
+# ---------------------------------------------------------------------------- IVF
+class IVFIndex:
+    """IVF-flat: the keys split into inverted lists by their nearest coarse centroid, each list
+    one contiguous block (rows ``[0, size)`` of its array, spare rows after).
+
+    * search: score the query against every centroid, probe the ``nprobe`` best lists with one
+      product per (list, queries probing it), take the top-k over the candidates;
+    * add: append to the nearest list (reallocating that list alone when it is full);
+    * remove: a tombstone (slot -1) that search skips; a list is compacted (copied without its
+      tombstones) on its next append once they exceed ``COMPACT_DEAD`` of it, and a rebuild
+      drops them all;
+    * rows < size of a list's arrays are never written in place (appends go beyond size, a
+      compaction makes new arrays), so :meth:`snapshot` is a set of references.
+    """
+
+    kind = "ivf"
+
+    def __init__(self, d: int, quantizer: _Quantizer, nprobe: int = NPROBE):
+        self.d = d
+        self.q = quantizer
+        self.nlist = quantizer.centroids.shape[0]
+        self.nprobe = int(nprobe)
+        self.n = 0  # live slots
+        self.dead = 0  # tombstones in the lists
+        self.trained_on = 0  # entries at build (the rebuild policy compares against it)
+        self.built_imbalance = 1.0  # imbalance() right after the build
+        self._vec: list[np.ndarray] = []  # per list (cap_j, d) raw keys
+        self._inv: list[np.ndarray] = []  # per list (cap_j,) 1/||key||
+        self._slot: list[np.ndarray] = []  # per list (cap_j,) bank slot, -1 = tombstone
+        self._size = np.zeros(self.nlist, np.int64)  # (nlist,) rows used (live + tombstones)
+        self._dead = np.zeros(self.nlist, np.int64)  # (nlist,) tombstones per list
+        self._where_list = np.zeros(0, np.int32)  # (cap,) list of each slot
+        self._where_pos = np.zeros(0, np.int64)  # (cap,) row of each slot in its list
+
+    # -------------------------------------------------------------- build
+    @classmethod
+    def build(cls, keys: np.ndarray, inv: np.ndarray, seed: int = 0, nlist: int | None = None,
+              nprobe: int = NPROBE) -> "IVFIndex":
+        """Train on the bank's own keys (a seeded sample of ``TRAIN_PER_LIST`` per list when the
+        bank is large) and lay every key into its list. ``keys`` (M, d) raw, ``inv`` (M,)."""
+        M, d = keys.shape
+        rng = np.random.default_rng(seed)
+        nlist = nlist_for(M) if nlist is None else max(1, int(nlist))
+        S = min(M, max(TRAIN_PER_LIST * nlist, 1))
+        pick = np.sort(rng.choice(M, S, replace=False)) if S < M else np.arange(M)
+        sample = keys[pick] * inv[pick, None]  # (S, d) unit
+        quant = _Quantizer.train(sample, nlist, rng) if M else _Quantizer(
+            np.eye(1, d, dtype=np.float32), np.eye(1, d, dtype=np.float32), np.array([0, 1]))
+        del sample
+        idx = cls(d, quant, nprobe)
+        lists = np.empty(M, np.int64)
+        step = 131072
+        for a in range(0, M, step):  # normalise in chunks of 128 MB: no (M, d) unit copy
+            lists[a : a + step] = quant.assign_bulk(keys[a : a + step] * inv[a : a + step, None])
+        idx._lay_out(keys, inv, lists)
+        idx.trained_on = M
+        idx.built_imbalance = idx.imbalance()
+        return idx
+
+    def _lay_out(self, keys: np.ndarray, inv: np.ndarray, lists: np.ndarray) -> None:
+        """Fill the lists with slots 0..M-1 (assigned to ``lists`` (M,)), with spare room."""
+        M = keys.shape[0]
+        counts = np.bincount(lists, minlength=self.nlist)  # (nlist,)
+        order = np.argsort(lists, kind="stable")  # slots grouped by list, ascending within
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        rank = np.empty(M, np.int64)
+        rank[order] = np.arange(M) - np.repeat(starts, counts)
+        caps = counts + np.ceil(counts * LIST_SLACK).astype(np.int64) + 4
+        offs = np.concatenate(([0], np.cumsum(caps)[:-1]))
+        base = np.empty((int(caps.sum()), self.d), np.float32)  # all lists in one block
+        dest = offs[lists] + rank  # (M,)
+        base[dest] = keys
+        binv = np.zeros(base.shape[0], np.float32)
+        binv[dest] = inv
+        bslot = np.full(base.shape[0], -1, np.int64)
+        bslot[dest] = np.arange(M)
+        self._vec, self._inv, self._slot = [], [], []
+        for j in range(self.nlist):  # views: each list contiguous inside the block
+            o, c = offs[j], caps[j]
+            self._vec.append(base[o : o + c])
+            self._inv.append(binv[o : o + c])
+            self._slot.append(bslot[o : o + c])
+        self._size = counts.astype(np.int64)
+        self._dead = np.zeros(self.nlist, np.int64)
+        self._where_list = lists.astype(np.int32)
+        self._where_pos = rank
+        self.n, self.dead = M, 0
+
+    # -------------------------------------------------------------- mutations
+    def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
+        b = keys.shape[0]
+        lists = _assign(keys * inv[:, None], self.q.centroids)  # (B,) nearest list, exact
+        a0 = self.n
+        if self._where_list.shape[0] < a0 + b:
+            new = max(a0 + b, 2 * self._where_list.shape[0], 1024)
+            wl, wp = np.zeros(new, np.int32), np.zeros(new, np.int64)
+            wl[:a0], wp[:a0] = self._where_list[:a0], self._where_pos[:a0]
+            self._where_list, self._where_pos = wl, wp
+        for j in np.unique(lists).tolist():
+            rows = np.nonzero(lists == j)[0]  # (r,) of this batch
+            self._make_room(j, len(rows))
+            s = self._size[j]
+            e = s + len(rows)
+            self._vec[j][s:e] = keys[rows]
+            self._inv[j][s:e] = inv[rows]
+            self._slot[j][s:e] = a0 + rows
+            self._where_list[a0 + rows] = j
+            self._where_pos[a0 + rows] = np.arange(s, e)
+            self._size[j] = e
+        self.n += b
+
+    def _make_room(self, j: int, extra: int) -> None:
+        """Ensure list j has ``extra`` free rows: compact it if it carries many tombstones, grow
+        it (new arrays) if it is full."""
+        size, cap = int(self._size[j]), self._vec[j].shape[0]
+        dead = int(self._dead[j])
+        if size + extra <= cap and dead <= COMPACT_DEAD * max(size, 1):
+            return
+        live = np.nonzero(self._slot[j][:size] >= 0)[0]  # (live,)
+        need = len(live) + extra
+        new_cap = cap if need <= cap else need + need // 2 + 4  # compact in place of size, or grow 1.5x
+        v = np.empty((new_cap, self.d), np.float32)
+        v[: len(live)] = self._vec[j][live]
+        i = np.zeros(new_cap, np.float32)
+        i[: len(live)] = self._inv[j][live]
+        s = np.full(new_cap, -1, np.int64)
+        s[: len(live)] = self._slot[j][live]
+        self._vec[j], self._inv[j], self._slot[j] = v, i, s
+        self._where_pos[s[: len(live)]] = np.arange(len(live))
+        self._size[j] = len(live)
+        self.dead -= dead
+        self._dead[j] = 0
+
+    def remove(self, slots: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+        if len(slots):
+            wl, wp = self._where_list[slots], self._where_pos[slots]
+            for j, p in zip(wl.tolist(), wp.tolist()):  # tombstones (one write each, no copy)
+                self._slot[j][p] = -1
+            np.add.at(self._dead, wl, 1)
+            self.dead += len(slots)
+        if len(src):
+            wl, wp = self._where_list[src], self._where_pos[src]
+            for j, p, d_ in zip(wl.tolist(), wp.tolist(), dst.tolist()):
+                self._slot[j][p] = d_
+            self._where_list[dst], self._where_pos[dst] = wl, wp
+        self.n -= len(slots)
+
+    def keys(self, slots: np.ndarray) -> np.ndarray:
+        out = np.empty((len(slots), self.d), np.float32)
+        for r, (j, p) in enumerate(zip(self._where_list[slots].tolist(), self._where_pos[slots].tolist())):
+            out[r] = self._vec[j][p]
+        return out
+
+    def snapshot(self) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+        n = self.n
+        parts = [(self._vec[j], self._inv[j], self._slot[j][: self._size[j]].copy()) for j in range(self.nlist)]
+
+        def gather():
+            keys = np.empty((n, self.d), np.float32)  # (n, d) in slot order
+            inv = np.empty(n, np.float32)
+            for v, i, s in parts:
+                live = np.nonzero(s >= 0)[0]
+                keys[s[live]] = v[live]
+                inv[s[live]] = i[live]
+            return keys, inv
+
+        return gather
+
+    # -------------------------------------------------------------- search
+    def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Q = q.shape[0]
+        P = min(self.nprobe, self.nlist)
+        out_slot = np.empty((Q, k), np.int64)
+        out_sim = np.empty((Q, k), np.float32)
+        width_est = int(np.sort(self._size)[-P:].sum()) if P < self.nlist else int(self._size.sum())
+        qc = _q_chunk(max(self.nlist, width_est))
+        for a in range(0, Q, qc):
+            qq = q[a : a + qc]  # (Qc, d)
+            if P < self.nlist:
+                coarse = qq @ self.q.centroids.T  # (Qc, nlist)
+                probes = np.argpartition(-coarse, P - 1, axis=1)[:, :P]  # (Qc, P)
+            else:
+                probes = np.broadcast_to(np.arange(self.nlist), (qq.shape[0], self.nlist))
+            sl, sm, short = self._probe(qq, probes, k, ids)
+            if short.size:  # fewer than k live entries in the probed lists: scan them all
+                everything = np.broadcast_to(np.arange(self.nlist), (short.size, self.nlist))
+                sl[short], sm[short], _ = self._probe(qq[short], everything, k, ids)
+            out_slot[a : a + qc], out_sim[a : a + qc] = sl, sm
+        return out_slot, out_sim
+
+    def _probe(self, qq: np.ndarray, probes: np.ndarray, k: int, ids: np.ndarray):
+        """Top-k of queries qq (Qc, d) over their probed lists (Qc, P). Returns slots (Qc, k),
+        sims (Qc, k), and the rows that had fewer than k live candidates."""
+        Qc, P = probes.shape
+        sizes = self._size[probes]  # (Qc, P)
+        offs = np.cumsum(sizes, axis=1) - sizes  # (Qc, P) first candidate column of each probe
+        width = max(int(sizes.sum(axis=1).max()), k)
+        cand_sim = np.full((Qc, width), -np.inf, np.float32)
+        cand_slot = np.full((Qc, width), -1, np.int64)
+        flat = probes.ravel()  # (Qc * P,)
+        order = np.argsort(flat, kind="stable")
+        lists, starts = np.unique(flat[order], return_index=True)
+        ends = np.append(starts[1:], len(order))
+        for j, s0, s1 in zip(lists.tolist(), starts.tolist(), ends.tolist()):
+            nj = int(self._size[j])
+            if nj == 0:
+                continue
+            pairs = order[s0:s1]
+            qi, pr = np.divmod(pairs, P)  # queries probing list j, and at which probe rank
+            s = qq[qi] @ self._vec[j][:nj].T  # (m, nj)
+            s *= self._inv[j][:nj]
+            if len(qi) == 1:
+                o = int(offs[qi[0], pr[0]])
+                cand_sim[qi[0], o : o + nj] = s[0]
+                cand_slot[qi[0], o : o + nj] = self._slot[j][:nj]
+            else:
+                cols = offs[qi, pr][:, None] + np.arange(nj)  # (m, nj)
+                cand_sim[qi[:, None], cols] = s
+                cand_slot[qi[:, None], cols] = self._slot[j][:nj]
+        tomb = cand_slot < 0
+        cand_sim[tomb] = -np.inf
+        live = width - tomb.sum(axis=1)  # (Qc,)
+        short = np.nonzero(live < k)[0]
+        key = ids[np.maximum(cand_slot, 0)]  # (Qc, width) tie-breaker
+        if short.size:  # keep the shape; those rows are answered by the caller's full scan
+            cand_sim[short, :k] = 0.0
+        c = topk_rows(cand_sim, key, k)  # (Qc, k)
+        return np.take_along_axis(cand_slot, c, 1), np.take_along_axis(cand_sim, c, 1), short
+
+    def imbalance(self) -> float:
+        """nlist * sum(size^2) / n^2 over live rows: 1 when every list is equal."""
+        live = (self._size - self._dead).astype(np.float64)
+        tot = live.sum()
+        return float(self.nlist * (live**2).sum() / tot**2) if tot else 1.0
+
+    def info(self) -> dict:
+        blocks = {id(v.base if v.base is not None else v): (v.base if v.base is not None else v) for v in self._vec}
+        nbytes = sum(b.nbytes for b in blocks.values())  # the build's block plus lists grown since
+        return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe,
+                "tombstones": int(self.dead), "trained_on": int(self.trained_on),
+                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes)}
