@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["bench_memory.py", "bench_policy.py", "bench_sim.py"]
+SCRIPTS = ["bench_memory.py", "bench_index.py", "bench_policy.py", "bench_sim.py"]
 
 
 def main(argv=None) -> int:

@@ -82,7 +82,7 @@ GATE_SUM_TOL = 1e-3  # each value row must be a distribution over experts, up to
 LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
 PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
-IVF_MIN_ENTRIES = 20_000  # "auto" banks switch to IVF at this many entries (BENCHMARKS.md)
+IVF_MIN_ENTRIES = 5_000  # "auto" banks switch to IVF at this many entries (crossover in BENCHMARKS.md)
 REBUILD_FACTOR = 4.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
 REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
 REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
@@ -521,12 +521,21 @@ class Bank:
         slots, sims = self.index.search(q_unit, k, self._ids[:n])  # (Q, k), (Q, k)
         mean = sims.mean(axis=1)  # (Q,)
         reliable = mean.astype(np.float64) >= delta  # (Q,) compared in float64, as one float each before
-        used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
-        np.add.at(self._uses, used, 1)
-        self._last_used[used] = now
-        np.add.at(self._failures, failed, 1)
         ids = self._ids[slots]  # (Q, k)
-        vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
+        if Q == 1:  # one query: its k slots are distinct, plain fancy updates suffice
+            if reliable[0]:
+                self._uses[slots[0]] += 1
+                self._last_used[slots[0]] = now
+                vals = self._values[slots]  # (1, k, L, N)
+            else:
+                self._failures[slots[0]] += 1
+                vals = None
+        else:  # a slot may come back for several queries: add.at counts each
+            used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
+            np.add.at(self._uses, used, 1)
+            self._last_used[used] = now
+            np.add.at(self._failures, failed, 1)
+            vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
         self._dirty.update(ids.ravel().tolist())
         nrel = int(reliable.sum())
         self.counters["reliable"] += nrel

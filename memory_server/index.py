@@ -73,6 +73,12 @@ def topk_rows(s: np.ndarray, key: np.ndarray, k: int) -> np.ndarray:
     -inf.  Vectorised: one partition for the threshold, one lexsort over the (few) survivors.
     Returns (Q, k) int64."""
     Q, n = s.shape
+    if Q == 1 and k < n:  # the common single query: the same steps on one row
+        row = s[0]
+        thr = np.partition(row, n - k)[n - k]
+        c = np.nonzero(row >= thr)[0]  # k, more on a tie at the cut
+        kk = key[c] if key.ndim == 1 else key[0, c]
+        return c[np.lexsort((kk, -row[c]))[:k]][None]  # (1, k)
     if k < n:
         thr = np.partition(s, n - k, axis=1)[:, n - k]  # (Q,) the k-th largest of each row
         r, c = np.nonzero(s >= thr[:, None])  # rows ascending; k per row, more on a tie at the cut
@@ -145,6 +151,13 @@ class ExactIndex:
         qc = _q_chunk(tile)
         for a in range(0, Q, qc):
             qq = q[a : a + qc]  # (Qc, d)
+            rows = np.arange(qq.shape[0])[:, None]  # (Qc, 1)
+            if tile >= n:  # one block
+                s = qq @ self._keys[:n].T  # (Qc, n)
+                s *= self._inv[:n]
+                c = topk_rows(s, ids[:n], k)  # (Qc, k)
+                out_slot[a : a + qc], out_sim[a : a + qc] = c, s[rows, c]
+                continue
             cand_slot, cand_sim = [], []
             for t in range(0, n, tile):
                 e = min(n, t + tile)
@@ -153,7 +166,7 @@ class ExactIndex:
                 kk = min(k, e - t)
                 c = topk_rows(s, ids[t:e], kk)  # (Qc, kk)
                 cand_slot.append(c + t)
-                cand_sim.append(np.take_along_axis(s, c, 1))
+                cand_sim.append(s[rows, c])
             if len(cand_slot) == 1:
                 sl, sm = cand_slot[0], cand_sim[0]
             else:  # merge the tiles' winners
@@ -446,12 +459,38 @@ class IVFIndex:
                 probes = np.argpartition(-coarse, P - 1, axis=1)[:, :P]  # (Qc, P)
             else:
                 probes = np.broadcast_to(np.arange(self.nlist), (qq.shape[0], self.nlist))
+            if qq.shape[0] == 1:  # one query: concatenate its lists' similarities, one top-k
+                one = self._probe_one(qq[0], probes[0], k, ids)
+                if one is not None:
+                    out_slot[a], out_sim[a] = one
+                    continue
             sl, sm, short = self._probe(qq, probes, k, ids)
             if short.size:  # fewer than k live entries in the probed lists: scan them all
                 everything = np.broadcast_to(np.arange(self.nlist), (short.size, self.nlist))
                 sl[short], sm[short], _ = self._probe(qq[short], everything, k, ids)
             out_slot[a : a + qc], out_sim[a : a + qc] = sl, sm
         return out_slot, out_sim
+
+    def _probe_one(self, q0: np.ndarray, lists: np.ndarray, k: int, ids: np.ndarray):
+        """Top-k of one unit query (d,) over ``lists`` (P,); None if they hold fewer than k live."""
+        sims, slots = [], []
+        for j in lists.tolist():
+            nj = int(self._size[j])
+            if nj:
+                s = self._vec[j][:nj] @ q0  # (nj,)
+                s *= self._inv[j][:nj]
+                sims.append(s)
+                slots.append(self._slot[j][:nj])
+        if not sims:
+            return None
+        s, sl = np.concatenate(sims), np.concatenate(slots)  # (C,), (C,)
+        if self.dead:
+            live = sl >= 0
+            s, sl = s[live], sl[live]
+        if sl.size < k:
+            return None
+        c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
+        return sl[c], s[c]
 
     def _probe(self, qq: np.ndarray, probes: np.ndarray, k: int, ids: np.ndarray):
         """Top-k of queries qq (Qc, d) over their probed lists (Qc, P). Returns slots (Qc, k),

@@ -1,0 +1,262 @@
+"""The bank's search indexes: exact vs IVF vs a brute-force reference, tombstones, rebuilds, pruning."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from skillmemo.memory_server import bank as bank_mod
+from skillmemo.memory_server import index as index_mod
+from skillmemo.memory_server.bank import Bank
+from skillmemo.memory_server.index import ExactIndex, IVFIndex, compaction_moves, topk_rows
+from skillmemo.memory_server.local import LocalMemory
+from skillmemo.protocol.errors import MemoryRejected
+from skillmemo.protocol.schema import BankSchema, Provenance
+
+D, N, L = 16, 3, 4
+
+
+def gates(rng, b):
+    return rng.dirichlet(np.ones(N), size=(b, L)).astype(np.float32)  # (B, L, N)
+
+
+def clustered(rng, m, c=20, d=D, noise=0.3):
+    centres = rng.normal(size=(c, d))
+    return (centres[rng.integers(0, c, m)] + noise * rng.normal(size=(m, d))).astype(np.float32)  # (m, d)
+
+
+def unit(x):
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def reference(keys, ids, q, k):
+    """float64 cosine, sorted by (similarity desc, id asc) after rounding: ids (Q, k)."""
+    s = unit(q).astype(np.float64) @ unit(keys).astype(np.float64).T  # (Q, M)
+    return np.array([[ids[i] for i in sorted(range(len(ids)), key=lambda i: (-round(row[i], 5), ids[i]))[:k]] for row in s])
+
+
+def test_topk_rows_orders_by_similarity_then_key_including_ties_at_the_cut():
+    s = np.array([[0.5, 0.9, 0.5, 0.5, 0.1], [0.2, 0.2, 0.2, 0.2, 0.2]], np.float32)
+    key = np.array([9, 1, 7, 3, 2])
+    assert topk_rows(s, key, 3).tolist() == [[1, 3, 2], [1, 4, 3]]  # ids 1,3,7 / 1,2,3
+    assert topk_rows(s[:1], key, 2).tolist() == [[1, 3]]  # single-row path
+    assert topk_rows(s, key, 5)[0].tolist() == [1, 3, 2, 0, 4]
+
+
+def test_compaction_moves_fill_holes_from_the_tail():
+    src, dst = compaction_moves(6, np.array([1, 4, 5]))
+    assert src.tolist() == [3] and dst.tolist() == [1]
+    src, dst = compaction_moves(5, np.array([0, 1]))
+    assert (src.tolist(), dst.tolist()) == ([3, 4], [0, 1])
+
+
+@pytest.mark.parametrize("m,k", [(1, 1), (9, 4), (300, 8), (2000, 16)])
+def test_exact_and_full_probe_ivf_equal_brute_force(m, k):
+    rng = np.random.default_rng(m)
+    keys = clustered(rng, m) * rng.uniform(0.5, 3, size=(m, 1)).astype(np.float32)
+    inv = 1.0 / np.linalg.norm(keys, axis=1)
+    ids = rng.permutation(10 * m)[:m] + 1  # ties break by id, not by slot
+    ex = ExactIndex(D)
+    ex.add(keys, inv)
+    nl = index_mod.nlist_for(m)
+    ivf = IVFIndex.build(keys, inv, seed=1, nprobe=nl)  # probes every list: exact by construction
+    q = unit(clustered(rng, 40))
+    kk = min(k, m)
+    ref = reference(keys, ids, q, kk)
+    for idx in (ex, ivf):
+        slots, sims = idx.search(q, kk, ids)
+        assert (ids[slots] == ref).all(), idx.kind
+        want = np.sum(unit(q)[:, None, :] * unit(keys)[slots], axis=2)  # (Q, k)
+        np.testing.assert_allclose(sims, want, atol=1e-5)
+        assert (np.diff(sims, axis=1) <= 1e-7).all()
+
+
+def test_exact_tiles_and_query_chunks_give_the_same_answer(monkeypatch):
+    rng = np.random.default_rng(3)
+    keys = clustered(rng, 3000)
+    inv = 1.0 / np.linalg.norm(keys, axis=1)
+    ids = np.arange(1, 3001)
+    q = unit(clustered(rng, 50))
+    ex = ExactIndex(D)
+    ex.add(keys, inv)
+    whole = ex.search(q, 8, ids)
+    monkeypatch.setattr(index_mod, "BLOCK_ELEMS", 700)  # 7 queries x 100-entry tiles
+    tiled = ex.search(q, 8, ids)
+    assert (whole[0] == tiled[0]).all()
+    np.testing.assert_allclose(whole[1], tiled[1], atol=1e-6)  # BLAS blocks round differently
+    ivf = IVFIndex.build(keys, inv, nprobe=8)
+    monkeypatch.setattr(index_mod, "BLOCK_ELEMS", 1 << 20)
+    a = ivf.search(q, 8, ids)
+    monkeypatch.setattr(index_mod, "BLOCK_ELEMS", 2000)
+    b = ivf.search(q, 8, ids)  # batched probes in small query chunks
+    c = np.concatenate([ivf.search(q[i : i + 1], 8, ids)[0] for i in range(len(q))])  # one by one
+    assert (a[0] == b[0]).all() and (a[0] == c).all()
+
+
+def test_ivf_recall_on_clustered_keys():
+    rng = np.random.default_rng(4)
+    m = 20_000
+    keys = clustered(rng, m, c=200, d=32, noise=0.5)
+    inv = 1.0 / np.linalg.norm(keys, axis=1)
+    ids = np.arange(1, m + 1)
+    ivf = IVFIndex.build(keys, inv, seed=0)
+    assert abs(ivf.nlist - index_mod.nlist_for(m)) <= 0.05 * index_mod.nlist_for(m) and ivf.nprobe == index_mod.NPROBE
+    ex = ExactIndex(32)
+    ex.add(keys, inv)
+    q = unit(keys[rng.integers(0, m, 200)] + 0.5 * rng.normal(size=(200, 32)).astype(np.float32))
+    a, b = ex.search(q, 8, ids)[0], ivf.search(q, 8, ids)[0]
+    recall = np.mean([len(set(x) & set(y)) / 8 for x, y in zip(a.tolist(), b.tolist())])
+    assert recall >= 0.95
+
+
+def test_ivf_tombstones_moves_appends_and_compaction_match_exact():
+    rng = np.random.default_rng(5)
+    keys = clustered(rng, 500)
+    inv = 1.0 / np.linalg.norm(keys, axis=1)
+    ids = np.arange(1, 501)
+    ex, ivf = ExactIndex(D), IVFIndex.build(keys, inv, nprobe=10_000)  # full probe: must equal exact
+    ex.add(keys, inv)
+    alive = list(range(1, 501))  # ids by slot
+    for step in range(30):
+        gone = rng.choice(len(alive), 15, replace=False)
+        src, dst = compaction_moves(len(alive), gone)
+        for idx in (ex, ivf):
+            idx.remove(gone, src, dst)
+        arr = np.array(alive)
+        arr[dst] = arr[src]
+        alive = arr[: len(alive) - 15].tolist()
+        new = clustered(rng, 12)
+        for idx in (ex, ivf):
+            idx.add(new, 1.0 / np.linalg.norm(new, axis=1))
+        alive += list(range(1000 + 12 * step, 1012 + 12 * step))
+        idv = np.array(alive)
+        q = unit(clustered(rng, 5))
+        se, si = ex.search(q, 6, idv), ivf.search(q, 6, idv)
+        assert (idv[se[0]] == idv[si[0]]).all()
+        np.testing.assert_allclose(se[1], si[1], atol=1e-6)
+        slots = np.arange(len(alive))
+        np.testing.assert_array_equal(ex.keys(slots), ivf.keys(slots))  # raw keys back, byte for byte
+    assert ivf.n == ex.n == len(alive)
+    assert ivf.dead < 30 * 15  # appends compacted lists that carried many tombstones
+
+
+def test_bank_keys_come_back_as_inserted_and_schema_index_field():
+    rng = np.random.default_rng(6)
+    for kind in ("exact", "ivf", "auto"):
+        mem = LocalMemory()
+        mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=100, index=kind))
+        keys = (rng.normal(size=(30, D)) * 7.3).astype(np.float32)
+        ids = mem.insert("b", keys, gates(rng, 30), Provenance(), "fs")
+        for i, k in zip(ids, keys):
+            np.testing.assert_array_equal(mem.entry("b", i).key, k)
+        assert mem.stats("b")["index"]["kind"] == ("ivf" if kind == "ivf" else "exact")
+        mem.bank("b").wait_index()
+    assert BankSchema.from_wire({"name": "x", "key_dim": 4, "n_experts": 2, "segment_len": 3, "feature_space": "f"}).index == "auto"
+    with pytest.raises(MemoryRejected, match="schema.index='hnsw'"):
+        BankSchema("x", 4, 2, 3, "f", index="hnsw")
+
+
+def test_auto_switches_to_ivf_in_the_background_and_back(monkeypatch):
+    monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 400)
+    rng = np.random.default_rng(7)
+    mem = LocalMemory()
+    mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=5000, delta=-1))
+    keys = clustered(rng, 600)
+    ids = mem.insert("b", keys[:300], gates(rng, 300), Provenance(), "fs")
+    b = mem.bank("b")
+    assert b.index.kind == "exact" and b._job is None
+    ids += mem.insert("b", keys[300:], gates(rng, 300), Provenance(), "fs")  # crosses 400: build starts
+    [res] = mem.retrieve("b", keys[5], 1, "fs")  # answered meanwhile, by whichever index is in place
+    assert res.ids.tolist() == [ids[5]]
+    assert b.wait_index(30)
+    assert b.index.kind == "ivf" and mem.stats("b")["index"]["rebuilds"] == 1
+    [res] = mem.retrieve("b", keys[5], 1, "fs")
+    assert res.ids.tolist() == [ids[5]]
+    mem.delete("b", ids[:450])  # below IVF_MIN_ENTRIES / 2: back to exact at once
+    assert b.index.kind == "exact"
+    for i, k in zip(ids[450:], keys[450:]):
+        np.testing.assert_array_equal(mem.entry("b", i).key, k)
+
+
+def test_changes_made_during_a_rebuild_are_replayed_on_the_new_index():
+    rng = np.random.default_rng(8)
+    b = Bank(BankSchema("b", D, N, L, "fs", capacity=10_000, delta=-1, index="ivf"))
+    now = time.time()
+
+    def insert(keys):
+        k, v, p = b.validate_insert(keys, gates(rng, len(keys)), Provenance(), "fs")
+        with b.lock:
+            return b.plan_insert(k, v, p, now)[0]
+
+    keys = clustered(rng, 200)
+    ids = insert(keys)
+    assert b.wait_index(30)
+    sent = dict(zip(ids, keys))
+    with b.lock:
+        job = bank_mod._Rebuild(b.index.snapshot(), seed=3)  # what rebuild_index does, stepped by hand
+        b._job = job
+    more = clustered(rng, 50)
+    sent.update(zip(insert(more), more))  # inserts while the new index is being built
+    with b.lock:
+        b.apply_delete(ids[:70])  # and removals (moving rows)
+    for i in ids[:70]:
+        del sent[i]
+    job.run()
+    old = b.index
+    with b.lock:
+        b._finish_rebuild(job)
+    assert b.index is not old and b.index.n == len(sent) == b.n
+    with b.lock:
+        for i, k in sent.items():
+            np.testing.assert_array_equal(b.info(i, True).key, k)
+        q = unit(np.stack(list(sent.values())))
+        res = b.retrieve(q, 1, -1.0, now)
+    assert [r.ids[0] for r in res] == list(sent)
+
+
+def test_capacity_prune_is_batched_and_lowest_utility_first():
+    rng = np.random.default_rng(9)
+    cap = 1000
+    mem = LocalMemory()
+    mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=cap, delta=0.99))
+    keys = rng.normal(size=(cap, D))
+    ids = mem.insert("b", keys, gates(rng, cap), Provenance(), "fs")
+    for i in range(0, 500):
+        mem.retrieve("b", keys[i], 1, "fs")  # used: kept
+    mem.insert("b", rng.normal(size=D), gates(rng, 1)[0], Provenance(), "fs")
+    st = mem.stats("b")
+    batch = math.ceil(bank_mod.PRUNE_BATCH * cap)
+    assert st["entries"] == cap + 1 - batch and st["prunes"]["unused"] == batch
+    alive = {e.id for e in mem.entries("b", limit=2000)}
+    assert set(ids[:500]) <= alive
+    assert set(ids[500 : 500 + batch]).isdisjoint(alive)  # equal utility: the oldest ids go first
+    for _ in range(batch - 1):  # the room made is used before the next prune
+        mem.insert("b", rng.normal(size=D), gates(rng, 1)[0], Provenance(), "fs")
+    assert sum(mem.stats("b")["prunes"].values()) == batch
+
+
+def test_ivf_bank_retrieval_reliability_and_usage_like_exact():
+    rng = np.random.default_rng(10)
+    keys = clustered(rng, 3000, c=40)
+    vals = gates(rng, 3000)
+    q = keys[rng.integers(0, 3000, 20)] + 0.1 * rng.normal(size=(20, D)).astype(np.float32)
+    mems = {}
+    for kind in ("exact", "ivf"):
+        mem = LocalMemory()
+        mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=5000, delta=0.9, index=kind))
+        mem.insert("b", keys, vals, Provenance(), "fs")
+        mem.bank("b").wait_index()
+        mems[kind] = (mem, mem.retrieve("b", q, 4, "fs"))
+    (me, re_), (mi, ri) = mems["exact"], mems["ivf"]
+    agree = np.mean([set(a.ids.tolist()) == set(b.ids.tolist()) for a, b in zip(re_, ri)])
+    assert agree >= 0.9
+    for a, b in zip(re_, ri):
+        assert b.reliable == (b.mean_similarity >= 0.9)  # the gate reads the index's own top-N
+        assert (b.values is not None) == b.reliable
+        if set(a.ids.tolist()) == set(b.ids.tolist()):
+            assert a.reliable == b.reliable
+    se, si = me.stats("b"), mi.stats("b")
+    assert si["reliable"] == sum(r.reliable for r in ri) and si["index"]["kind"] == "ivf"
+    e = mi.entry("b", int(ri[0].ids[0]))
+    assert e.uses + e.failures >= 1
