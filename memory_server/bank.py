@@ -180,6 +180,7 @@ class Bank:
         if rows <= cap:
             return
         new = min(max(rows, 2 * cap), max(self.schema.capacity, rows))
+        self.index.reserve(new)
         for name in self._ARRAYS:
             old = getattr(self, name)
             arr = np.zeros((new,) + old.shape[1:], old.dtype) if old.dtype != object else np.empty(new, object)
@@ -236,6 +237,11 @@ class Bank:
             if build_index:
                 self._maintain(background=False)
 
+    def finish_load(self) -> None:
+        """After a load in chunks (``build_index=False``): build the index the bank needs, now. Takes the lock."""
+        with self.lock:
+            self._maintain(background=False)
+
     # ------------------------------------------------------------------ index
     def _index_add(self, keys: np.ndarray, inv: np.ndarray) -> None:
         self.index.add(keys, inv)
@@ -282,7 +288,7 @@ class Bank:
     def rebuild_index(self, background: bool = True) -> "_Rebuild":
         """Build a fresh IVF from the current keys (lock held). In the background the current
         index keeps answering; the new one replaces it, with the changes made meanwhile."""
-        job = _Rebuild(self.index.snapshot(), seed=self._rebuilds)
+        job = _Rebuild(self.index.snapshot(copy=background), seed=self._rebuilds)
         self._job = job
         if background:
             job.thread = threading.Thread(target=self._rebuild_in_background, args=(job,),
@@ -519,33 +525,36 @@ class Bank:
         k = min(top_n, n)
         Q = q_unit.shape[0]
         slots, sims = self.index.search(q_unit, k, self._ids[:n])  # (Q, k), (Q, k)
+        ids = self._ids[slots]  # (Q, k)
+        self.counters["retrievals"] += Q
+        self._counters_dirty = True
+        if Q == 1:  # one query (the common case): scalars, and its k slots are distinct
+            s0 = slots[0]
+            mean = float(sims[0].mean())
+            ok = mean >= delta
+            if ok:
+                self._uses[s0] += 1
+                self._last_used[s0] = now
+                self.counters["reliable"] += 1
+            else:
+                self._failures[s0] += 1
+            self._dirty.update(ids[0].tolist())
+            self.counters["similarity_sum"] += mean
+            return [RetrievalResult(ids[0], sims[0], mean, ok, delta, self._values[s0] if ok else None)]
         mean = sims.mean(axis=1)  # (Q,)
         reliable = mean.astype(np.float64) >= delta  # (Q,) compared in float64, as one float each before
-        ids = self._ids[slots]  # (Q, k)
-        if Q == 1:  # one query: its k slots are distinct, plain fancy updates suffice
-            if reliable[0]:
-                self._uses[slots[0]] += 1
-                self._last_used[slots[0]] = now
-                vals = self._values[slots]  # (1, k, L, N)
-            else:
-                self._failures[slots[0]] += 1
-                vals = None
-        else:  # a slot may come back for several queries: add.at counts each
-            used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
-            np.add.at(self._uses, used, 1)
-            self._last_used[used] = now
-            np.add.at(self._failures, failed, 1)
-            vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
+        used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
+        np.add.at(self._uses, used, 1)  # a slot may come back for several queries: add.at counts each
+        self._last_used[used] = now
+        np.add.at(self._failures, failed, 1)
+        vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
         self._dirty.update(ids.ravel().tolist())
-        nrel = int(reliable.sum())
-        self.counters["reliable"] += nrel
+        self.counters["reliable"] += int(reliable.sum())
         self.counters["similarity_sum"] += float(mean.sum(dtype=np.float64))
         r = 0
         for qi, ok in enumerate(reliable.tolist()):
             out.append(RetrievalResult(ids[qi], sims[qi], float(mean[qi]), ok, delta, vals[r] if ok else None))
             r += ok
-        self.counters["retrievals"] += Q
-        self._counters_dirty = True
         return out
 
     def feedback(self, ids: Sequence[int], success: bool) -> int:

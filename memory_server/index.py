@@ -106,7 +106,8 @@ class ExactIndex:
         self._keys = np.zeros((max(cap, 1), d), np.float32)  # (cap, d) raw keys
         self._inv = np.zeros(max(cap, 1), np.float32)  # (cap,) 1 / ||key||
 
-    def _reserve(self, rows: int) -> None:
+    def reserve(self, rows: int) -> None:
+        """Room for ``rows`` slots (the start-up load reserves the whole bank at once)."""
         cap = self._keys.shape[0]
         if rows <= cap:
             return
@@ -119,7 +120,7 @@ class ExactIndex:
 
     def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
         b = keys.shape[0]
-        self._reserve(self.n + b)
+        self.reserve(self.n + b)
         self._keys[self.n : self.n + b] = keys
         self._inv[self.n : self.n + b] = inv
         self.n += b
@@ -136,15 +137,23 @@ class ExactIndex:
     def keys(self, slots: np.ndarray) -> np.ndarray:
         return self._keys[slots]  # (R, d) copy
 
-    def snapshot(self) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
-        # rows move in place on removal, so copy now (a rebuild from exact happens near the
-        # auto crossover, where this is a few MB)
-        k, i = self._keys[: self.n].copy(), self._inv[: self.n].copy()
+    def snapshot(self, copy: bool = True) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+        # rows move in place on removal, so copy now (a background rebuild from exact happens
+        # near the auto crossover, where this is a few MB); a synchronous build (start-up,
+        # lock held throughout) reads the arrays as they are
+        k, i = self._keys[: self.n], self._inv[: self.n]
+        if copy:
+            k, i = k.copy(), i.copy()
         return lambda: (k, i)
 
     def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.n
         Q = q.shape[0]
+        if Q == 1 and n <= BLOCK_ELEMS:  # one query, one block: the shortest path
+            s = self._keys[:n] @ q[0]  # (n,)
+            s *= self._inv[:n]
+            c = topk_rows(s[None], ids[:n], k)[0]  # (k,)
+            return c[None], s[c][None]
         out_slot = np.empty((Q, k), np.int64)
         out_sim = np.empty((Q, k), np.float32)
         tile = max(k, min(n, BLOCK_ELEMS))  # entries per block (a tile holds >= k)
@@ -429,8 +438,11 @@ class IVFIndex:
             out[r] = self._vec[j][p]
         return out
 
-    def snapshot(self) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
-        n = self.n
+    def reserve(self, rows: int) -> None:
+        """Nothing to do: lists grow one at a time."""
+
+    def snapshot(self, copy: bool = True) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+        n = self.n  # list rows below their size are never rewritten: references suffice
         parts = [(self._vec[j], self._inv[j], self._slot[j][: self._size[j]].copy()) for j in range(self.nlist)]
 
         def gather():

@@ -62,6 +62,7 @@ log = logging.getLogger("skillmemo.store")
 DB_NAME = "skillmemo.sqlite"
 LOCK_NAME = "LOCK"
 MAX_OPS_PER_COMMIT = 4096
+LOAD_CHUNK = 20_000  # entries read per step on start-up
 MAX_PAGES_ENV = "SKILLMEMO_MAX_DB_PAGES"
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _ENTRY_COLS = ("id, key, value, created, last_used, uses, failures, successes, outcome_failures,"
@@ -160,8 +161,13 @@ class Store:
         for name, schema_json, next_id in cur.execute("SELECT name, schema, next_id FROM banks ORDER BY name").fetchall():
             schema = BankSchema.from_wire(json.loads(schema_json))
             bank = Bank(schema, half_life_s=half_life_s, next_id=next_id)
-            rows = cur.execute(f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? ORDER BY id", (name,)).fetchall()
-            _load_rows(bank, rows)
+            # in chunks into arrays reserved at once: peak memory stays near the bank's own size
+            [count] = cur.execute("SELECT COUNT(*) FROM entries WHERE bank=?", (name,)).fetchone()
+            bank._reserve(count)
+            rows_cur = self._conn.execute(f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? ORDER BY id", (name,))
+            while rows := rows_cur.fetchmany(LOAD_CHUNK):
+                _load_rows(bank, rows, build_index=False)
+            bank.finish_load()
             for cname, value in cur.execute("SELECT name, value FROM counters WHERE bank=?", (name,)):
                 if cname in bank.counters:
                     bank.counters[cname] = value
@@ -373,7 +379,7 @@ class Store:
                 _load_rows(bank, rows, locked=True)
 
 
-def _load_rows(bank: Bank, rows: list, locked: bool = False) -> None:
+def _load_rows(bank: Bank, rows: list, locked: bool = False, build_index: bool = True) -> None:
     """Append entries read from the ``entries`` table (columns ``_ENTRY_COLS``) to ``bank``."""
     if not rows:
         return
@@ -396,7 +402,7 @@ def _load_rows(bank: Bank, rows: list, locked: bool = False) -> None:
         bank._reserve(bank.n + len(rows))
         bank._append_arrays(*args)
     else:
-        bank.load_arrays(*args)
+        bank.load_arrays(*args, build_index=build_index)
 
 
 def _is_full(exc: sqlite3.Error) -> bool:
