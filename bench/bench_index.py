@@ -200,7 +200,7 @@ def crossover(rng, n_q: int) -> list[dict]:
 
 STARTUP = textwrap.dedent(
     """
-    import json, resource, sys, time
+    import json, sys, time
     t0 = time.perf_counter()
     import psutil
     from skillmemo.memory_server.local import LocalMemory
@@ -212,7 +212,8 @@ STARTUP = textwrap.dedent(
     st = mem.stats("big")
     print(json.dumps({"import_s": t1 - t0, "open_s": t2 - t1, "entries": st["entries"], "index": st["index"],
                       "rss": psutil.Process().memory_info().rss,
-                      "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+                      # VmHWM: this process's own peak (ru_maxrss keeps the parent's across exec)
+                      "peak_rss": int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) * 1024}))
     mem.close()
     """
 )
@@ -244,6 +245,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--max-m", type=int, default=None, help="largest bank size (default 1e6, 1e5 with --quick)")
     ap.add_argument("--startup-m", type=int, default=None, help="stored entries for the start-up figure (0 = skip)")
+    ap.add_argument("--out", default="index", help="results name: bench/results/<out>.json")
     args = ap.parse_args(argv)
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)
@@ -298,7 +300,7 @@ def main(argv=None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     res["report"] = lines
     print("\n".join(lines))
-    print(f"wrote {save('index', res)}")
+    print(f"wrote {save(args.out, res)}")
     return 0
 
 
