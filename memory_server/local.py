@@ -18,14 +18,22 @@ Example::
 
 ``timeout=`` is accepted by every method, as the interface demands, validated, and otherwise
 ignored: an in-process call has no deadline (``remote`` is False, so the policy calls it inline).
-:meth:`LocalMemory.retrieve_many` answers a batch of retrievals with one matrix product per
-(bank, top_n, delta) group; ``skillmemo-memd`` answers its backlog of queries through it.
+:meth:`LocalMemory.retrieve_many` answers a batch of retrievals with one search per
+(bank, top_n, delta) group, in chunks of at most ``limits.SEARCH_CHUNK_WORK`` multiply-adds with
+the bank's lock released in between; ``skillmemo-memd`` answers its backlog of queries through it.
+
+Inserts are exactly once per ``request_id`` (see :meth:`Memory.insert`): the last
+``limits.REQUEST_ID_WINDOW`` request ids of each bank are remembered with a digest of their
+content and their ids, in RAM and (with a store) in the insert's own transaction.
 """
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
+import uuid
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -41,22 +49,62 @@ from skillmemo.protocol.schema import (
     PruneReport,
     Provenance,
     RetrievalResult,
+    check_request_id,
 )
 
 from .bank import Bank
-from .store import Store
+from .store import InsertRequest, Store
+
+
+class _Request:
+    """One remembered insert request: its content digest and ids; ``done`` is set once its
+    commit is decided (``error`` holds the refusal if it failed)."""
+
+    __slots__ = ("digest", "first_id", "count", "done", "error")
+
+    def __init__(self, digest: bytes, first_id: int, count: int, committed: bool):
+        self.digest, self.first_id, self.count = digest, first_id, count
+        self.done = threading.Event()
+        self.error: MemoryRejected | None = None
+        if committed:
+            self.done.set()
+
+    def ids(self) -> list[int]:
+        return list(range(self.first_id, self.first_id + self.count))
+
+
+def _digest(k: np.ndarray, v: np.ndarray, provs: list[Provenance], feature_space: str) -> bytes:
+    """What an insert asks for, validated (keys (B, d), values (B, L, N), provenance as sent)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr((feature_space, k.shape, v.shape)).encode())
+    h.update(np.ascontiguousarray(k, "<f4").tobytes())  # (B, d)
+    h.update(np.ascontiguousarray(v, "<f4").tobytes())  # (B, L, N)
+    h.update(repr([(p.robot_id, p.task, p.episode, p.created) for p in provs]).encode())
+    return h.digest()
 
 
 class LocalMemory(Memory):
-    def __init__(self, data_dir: str | Path | None = None, half_life_s: float = defaults.HALF_LIFE_S, flush_interval_s: float = defaults.FLUSH_INTERVAL_S):
+    def __init__(self, data_dir: str | Path | None = None, half_life_s: float = defaults.HALF_LIFE_S, flush_interval_s: float = defaults.FLUSH_INTERVAL_S,
+                 request_id_window: int = limits.REQUEST_ID_WINDOW):
+        """``request_id_window``: how many insert request ids per bank are remembered."""
+        if isinstance(request_id_window, bool) or not isinstance(request_id_window, int) or request_id_window < 1:
+            raise ValueError(f"request_id_window={request_id_window!r} must be an integer >= 1")
+        self.request_id_window = request_id_window
         self.half_life_s = half_life_s
         self._lock = threading.Lock()  # guards the bank dict
         self._closed = False
         self.store: Store | None = None
         self._banks: dict[str, Bank] = {}
+        # per bank: request id -> _Request, oldest first, at most REQUEST_ID_WINDOW (bank.lock)
+        self._requests: dict[str, OrderedDict[str, _Request]] = {}
+        self._replayed: dict[str, int] = {}  # per bank: inserts answered from a remembered request id
         if data_dir is not None:
             self.store = Store(data_dir, flush_interval_s=flush_interval_s)
             self._banks = self.store.load(half_life_s)
+            stored = self.store.load_requests(request_id_window)
+            for name in self._banks:
+                self._requests[name] = OrderedDict(
+                    (r.request_id, _Request(r.digest, r.first_id, r.count, committed=True)) for r in stored.get(name, []))
             self.store.start(lambda: list(self._banks.values()))
 
     # ------------------------------------------------------------------ helpers
@@ -91,6 +139,7 @@ class LocalMemory(Memory):
                 raise reject(ErrorCode.BANK_EXISTS, f"bank {schema.name!r} already exists {why}: {old.schema.to_wire()}")
             if self.store is not None:
                 self._wait(self.store.create_bank(schema))
+            self._requests[schema.name] = OrderedDict()
             self._banks[schema.name] = Bank(schema, half_life_s=self.half_life_s)
         return schema
 
@@ -99,18 +148,53 @@ class LocalMemory(Memory):
         self._guard()
         return [self._banks[n].schema for n in sorted(self._banks)]
 
-    def insert(self, bank, keys, values, provenance, feature_space, *, timeout: float | None = None) -> list[int]:
+    def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
+               timeout: float | None = None) -> list[int]:
         check_timeout(timeout)
+        rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         b = self.bank(bank)
         k, v, provs = b.validate_insert(keys, values, provenance, feature_space)
+        digest = _digest(k, v, provs, feature_space)
         if self.store is not None:
             self.store.check_writable()
+        seen = self._requests[bank]
+        fut = None
         with b.lock:
-            ids, op = b.plan_insert(k, v, provs, time.time())
-            fut = self.store.submit(op) if self.store is not None else None
+            prev = seen.get(rid)
+            if prev is None:
+                ids, op = b.plan_insert(k, v, provs, time.time())
+                forget = []
+                while len(seen) >= self.request_id_window:
+                    forget.append(seen.popitem(last=False)[0])
+                rec = seen[rid] = _Request(digest, ids[0], len(ids), committed=self.store is None)
+                if self.store is not None:
+                    fut = self.store.submit(InsertRequest(op, rid, digest, ids[0], len(ids), forget))
+        if prev is not None:
+            return self._replay(bank, rid, prev, digest)
         if fut is not None:
-            self._wait(fut)
+            try:
+                self._wait(fut)
+            except MemoryRejected as exc:  # not written (and undone in RAM): forget the id too
+                with b.lock:
+                    if seen.get(rid) is rec:
+                        del seen[rid]
+                rec.error = exc
+                rec.done.set()
+                raise
+            rec.done.set()
         return ids
+
+    def _replay(self, bank: str, rid: str, prev: _Request, digest: bytes) -> list[int]:
+        """A request id seen before: the original ids (once its commit is decided), or a refusal."""
+        if prev.digest != digest:
+            raise reject(ErrorCode.REQUEST_ID_REUSED, f"request_id={rid!r} was already used in bank {bank!r} for an insert "
+                         f"with different content (ids {prev.first_id}..{prev.first_id + prev.count - 1}); use a new id")
+        prev.done.wait()
+        if prev.error is not None:
+            raise prev.error
+        with self._banks[bank].lock:
+            self._replayed[bank] = self._replayed.get(bank, 0) + 1
+        return prev.ids()
 
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
         [res] = self.retrieve_many([RetrievalRequest(bank, queries, top_n, feature_space, delta)], timeout=timeout)
@@ -143,8 +227,11 @@ class LocalMemory(Memory):
         for (name, top_n, delta), members in groups.items():
             b = self._banks[name]  # banks are never removed, and bank() found it above
             qs = np.concatenate([q for _, q, _ in members]) if len(members) > 1 else members[0][1]  # (sum Q_i, d)
-            with b.lock:
-                results = b.retrieve(qs, top_n, delta, time.time())
+            results = []
+            step = _chunk_rows(b.n, b.schema.key_dim)
+            for a in range(0, qs.shape[0], step):
+                with b.lock:  # released between chunks: other requests on this bank run in between
+                    results += b.retrieve(qs[a : a + step], top_n, delta, time.time())  # chunk (<= step, d)
             t_done = time.perf_counter()
             at = 0
             for i, q, t0 in members:
@@ -195,16 +282,16 @@ class LocalMemory(Memory):
     def stats(self, bank=None, *, timeout: float | None = None) -> dict:
         check_timeout(timeout)
         if bank is not None:
-            b = self.bank(bank)
-            with b.lock:
-                return b.stats()
+            return self._bank_stats(self.bank(bank))
         self._guard()
-        out = {}
-        for name in sorted(self._banks):
-            b = self._banks[name]
-            with b.lock:
-                out[name] = b.stats()
-        return {"banks": out}
+        return {"banks": {name: self._bank_stats(self._banks[name]) for name in sorted(self._banks)}}
+
+    def _bank_stats(self, b: Bank) -> dict:
+        with b.lock:
+            st = b.stats()
+            # exactly-once inserts: request ids remembered, and inserts answered from one
+            st["request_ids"] = {"kept": len(self._requests[b.schema.name]), "replayed": self._replayed.get(b.schema.name, 0)}
+        return st
 
     def entries(self, bank, offset=0, limit=100, with_arrays=False, *, timeout: float | None = None) -> list[EntryInfo]:
         check_timeout(timeout)
@@ -227,6 +314,11 @@ class LocalMemory(Memory):
         self._closed = True
         if self.store is not None:
             self.store.close()
+
+
+def _chunk_rows(entries: int, key_dim: int) -> int:
+    """Queries per matrix product so that one covers at most SEARCH_CHUNK_WORK multiply-adds."""
+    return max(1, limits.SEARCH_CHUNK_WORK // max(entries * key_dim, 1))
 
 
 def _integer(v, what: str, lo: int | None = None, hi: int | None = None) -> int:

@@ -1,15 +1,34 @@
 """The Zenoh face of a :class:`~.local.LocalMemory`: one queryable, worker threads, errors as data.
 
 One queryable on ``skillmemo/v1/**`` receives every request.  Its callback only stamps the
-query and puts it on a queue; ``workers`` threads decode, call the memory, encode and reply, and
+query and puts it on a queue; worker threads decode, call the memory, encode and reply, and
 every query is finished (``with query:``) whatever happens, so no client waits for its timeout.
 A bad request is answered with ``reply_err`` carrying ``{"code", "message"}``; the memory
 validates before it changes anything, so a rejected request changes nothing.
 
 Request maps are read with :mod:`skillmemo.protocol.schema`'s field readers where the wire
 fixes a type (arrays, maps, flags); values the memory validates itself (``top_n``, ``delta``,
-``feature_space``, ids, offsets) are handed over as they came, so a bad one gets exactly the
-error :class:`~.local.LocalMemory` gives in-process.
+``feature_space``, ids, offsets, ``request_id``) are handed over as they came, so a bad one gets
+exactly the error :class:`~.local.LocalMemory` gives in-process.
+
+Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
+
+* two lanes: ``workers`` threads serve small requests; ``large_workers`` threads (default 1)
+  serve large ones (a payload above ``LARGE_PAYLOAD_BYTES``, or a retrieval needing more than
+  ``LARGE_CELLS`` similarities or ``LARGE_RESULTS`` results), one request at a time each, so a
+  small request never queues behind a large one, and large ones cannot take all the memory;
+* a small worker merges the retrievals already waiting into one batch (one search per
+  (bank, top_n, delta) group) up to ``MERGE_CELLS`` similarities and ``MAX_MERGED`` requests;
+* the search itself runs in chunks of ``SEARCH_CHUNK_WORK`` multiply-adds with the bank's lock
+  released between chunks (:meth:`LocalMemory.retrieve_many`).
+
+Stale work: a request carries ``deadline_ms`` (the time its client waits) and ``sent_at``; one
+still queued after that (on memd's clock since it arrived, or since it was sent, allowing
+``clock_tolerance_s`` of clock disagreement) is answered ``expired`` without being done, and
+counted (``server.expired``).
+
+Rejections are counted by code (``server.rejected``) and logged at most once per code every
+``log_interval_s`` seconds, with the count of the ones not logged in between.
 
 Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
 
@@ -23,17 +42,20 @@ import contextlib
 import json
 import logging
 import queue
+import sys
 import threading
 import time
 import uuid
+from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
-from skillmemo.protocol import codec, defaults, keys
+from skillmemo.protocol import codec, defaults, keys, limits
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.interface import RetrievalRequest
-from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
+from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance, read_deadline
 from skillmemo.protocol.schema import read_field as _req
 from skillmemo.protocol.schema import read_optional_field as _opt
 
@@ -42,8 +64,12 @@ from .local import LocalMemory
 log = logging.getLogger("skillmemo.memd")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
-MAX_BATCH = 64  # queued requests one worker takes at once
+MAX_BATCH = limits.MAX_MERGED  # queued requests one worker takes at once
+REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
+CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at)
+SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon
 _MSGPACK = zenoh.Encoding("application/msgpack")
+_NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a payload
 
 
 def _provenance(p) -> Provenance | list[Provenance]:
@@ -54,29 +80,83 @@ def _provenance(p) -> Provenance | list[Provenance]:
     raise reject(ErrorCode.BAD_REQUEST, "field 'prov' must be a map or a list of maps")
 
 
+@dataclass
+class _Item:
+    """A decoded request waiting for a worker."""
+
+    t0: float  # time.perf_counter() when it arrived
+    query: zenoh.Query
+    key: str
+    bank: str  # "" for the stats wildcard
+    op: str
+    msg: dict
+    expires: float | None  # perf_counter() after which nobody waits for the answer
+    cells: int = 1  # similarities a retrieval needs (queries x entries)
+    large: bool = False
+
+
+class _RejectionLog:
+    """One log line per rejection code per ``interval`` seconds, saying how many went unlogged."""
+
+    def __init__(self, interval: float):
+        self.interval = float(interval)
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._unlogged: Counter = Counter()
+
+    def admit(self, code: str) -> int | None:
+        """None: do not log this one; else log it, with this many unlogged since the last line."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(code)
+            if last is not None and now - last < self.interval:
+                self._unlogged[code] += 1
+                return None
+            self._last[code] = now
+            return self._unlogged.pop(code, 0)
+
+
 class MemoryService:
-    def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None):
+    def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
+                 large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
+                 clock_tolerance_s: float = CLOCK_TOLERANCE_S):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
+        if large_workers < 1:
+            raise ValueError(f"large_workers={large_workers} must be >= 1")
+        if not clock_tolerance_s >= 0:
+            raise ValueError(f"clock_tolerance_s={clock_tolerance_s} must be >= 0")
+        self.clock_tolerance_s = float(clock_tolerance_s)
         self.memory = memory
         self.session = session
         self.server_id = server_id or uuid.uuid4().hex[:12]
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # C-level: the cheapest hand-over
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # small lane; C-level: the cheapest hand-over
+        self._large: queue.SimpleQueue = queue.SimpleQueue()  # large lane
         self._threads = [threading.Thread(target=self._work, name=f"memd-worker-{i}", daemon=True) for i in range(workers)]
+        self._large_threads = [threading.Thread(target=self._work_large, name=f"memd-large-{i}", daemon=True)
+                               for i in range(large_workers)]
         self._queryable = None
         self._token = None
+        self._count_lock = threading.Lock()
         self.handled = 0
         self.batched = 0  # retrievals answered as part of a batch of several
+        self.large = 0  # requests served by the large lane
+        self.rejected: Counter = Counter()  # by error code (expired included)
+        self._rejections = _RejectionLog(log_interval_s)
 
     def start(self) -> None:
-        for t in self._threads:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        for t in self._threads + self._large_threads:
             t.start()
         self._queryable = self.session.declare_queryable(f"{keys.PREFIX}/**", self._on_query)
         self._token = self.session.liveliness().declare_token(keys.memd_liveliness(self.server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
-        # Runs on a Zenoh thread: stamp and hand over, nothing else.
-        self._queue.put((time.perf_counter(), query))
+        # Runs on a Zenoh thread: stamp and hand over, nothing else (a big payload goes
+        # straight to the large lane, without being decoded here).
+        t0 = time.perf_counter()
+        p = query.payload
+        (self._large if p is not None and len(p) > limits.LARGE_PAYLOAD_BYTES else self._queue).put((t0, query))
 
     def stop(self) -> None:
         """Stop taking queries, finish the queued ones, and join the workers."""
@@ -90,6 +170,16 @@ class MemoryService:
             self._queue.put(None)
         for t in self._threads:
             t.join()
+        for _ in self._large_threads:  # after the small lane: it may still hand work over
+            self._large.put(None)
+        for t in self._large_threads:
+            t.join()
+
+    def _count(self, handled: int = 0, batched: int = 0, large: int = 0) -> None:
+        with self._count_lock:
+            self.handled += handled
+            self.batched += batched
+            self.large += large
 
     # ------------------------------------------------------------------ workers
     def _work(self) -> None:
@@ -97,114 +187,196 @@ class MemoryService:
             item = self._queue.get()
             if item is None:
                 return
-            batch = [item]
+            batch: list[_Item] = []
+            cells = 0
             stop = False
             # Take whatever else is already waiting: concurrent retrievals from many robots are
-            # answered with one matrix product per (bank, top_n, delta) group.
-            while len(batch) < MAX_BATCH:
+            # answered with one search per (bank, top_n, delta) group, up to MERGE_CELLS.
+            while True:
+                it = self._prepare(*item)
+                if it is not None and it.large:
+                    self._large.put(it)
+                elif it is not None:
+                    batch.append(it)
+                    cells += it.cells
+                if len(batch) >= limits.MAX_MERGED or cells >= limits.MERGE_CELLS:
+                    break
                 try:
-                    nxt = self._queue.get_nowait()
+                    item = self._queue.get_nowait()
                 except queue.Empty:
                     break
-                if nxt is None:
+                if item is None:
                     stop = True
                     break
-                batch.append(nxt)
-            retrieves = [(t0, q) for t0, q in batch if str(q.key_expr).endswith("/retrieve")]
-            others = [(t0, q) for t0, q in batch if not str(q.key_expr).endswith("/retrieve")]
-            for t0, query in others:
-                with query:
-                    self._handle(t0, query)
-            if retrieves:
-                self._retrieve_batch(retrieves)
-                if len(retrieves) > 1:
-                    self.batched += len(retrieves)
-            self.handled += len(batch)
+            if batch:
+                self._run(batch)
             if stop:
                 self._queue.put(None)  # not ours to swallow: one sentinel per worker
                 return
 
-    def _retrieve_batch(self, items) -> None:
+    def _work_large(self) -> None:
+        while True:
+            item = self._large.get()
+            if item is None:
+                return
+            it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
+            if it is not None:
+                self._run([it])
+                self._count(large=1)
+
+    def _prepare(self, t0: float, query: zenoh.Query, lane_large: bool = False) -> _Item | None:
+        """Decode a query and read its envelope; None when it has been answered already (a bad
+        or expired request).  Sets ``large`` for a retrieval beyond the small lane's bounds."""
+        key = str(query.key_expr)
+        try:
+            parts = key.split("/")
+            if len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
+                bank, op = "", "stats*"
+            else:
+                bank, op = keys.parse_bank_key(key)
+                if bank == keys.ADMIN:
+                    if op not in keys.ADMIN_OPS:
+                        raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
+                else:
+                    if op not in keys.BANK_OPS:
+                        raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
+                    keys.check_name(bank, "bank")
+            p = query.payload
+            msg = {} if p is None and op in _NO_PAYLOAD_OPS + ("stats*",) else codec.decode(p.to_bytes() if p is not None else None)
+            ms, sent_at = read_deadline(msg)
+            expires = None
+            if ms is not None:
+                expires = t0 + ms / 1e3  # waited in our queue
+                if sent_at is not None:  # waited before we read it (the clocks agree within the tolerance)
+                    expires = min(expires, t0 + (sent_at + ms / 1e3 + self.clock_tolerance_s - time.time()))
+            it = _Item(t0, query, key, bank, op, msg, expires)
+            if self._expired(it):
+                return None
+            if op == "retrieve":
+                q, top_n = msg.get("q"), msg.get("top_n")
+                n_q = (q.shape[0] if q.ndim == 2 else 1) if isinstance(q, np.ndarray) else 1
+                try:
+                    entries = self.memory.bank(bank).n
+                except MemoryRejected:
+                    entries = 0  # refused with the memory's own message when it runs
+                it.cells = n_q * max(entries, 1)
+                results = n_q * (top_n if isinstance(top_n, int) and not isinstance(top_n, bool) and top_n > 0 else 1)
+                it.large = it.cells > limits.LARGE_CELLS or results > limits.LARGE_RESULTS
+            it.large = it.large or lane_large
+            return it
+        except Exception as exc:  # MemoryRejected, or a bug: both answered as data
+            with query:
+                self._reply_error(query, key, exc)
+            return None
+
+    def _expired(self, it: _Item) -> bool:
+        """Answer ``expired`` (and count it) if nobody waits for this request any more."""
+        if it.expires is None:
+            return False
+        late = time.perf_counter() - it.expires
+        if late <= 0:
+            return False
+        with it.query:
+            self._reply_error(it.query, it.key, reject(
+                ErrorCode.EXPIRED, f"deadline passed {late * 1e3:.1f} ms before a worker took the request: not done"))
+        return True
+
+    def _run(self, batch: list[_Item]) -> None:
+        live = [it for it in batch if not self._expired(it)]
+        retrieves = [it for it in live if it.op == "retrieve"]
+        for it in live:
+            if it.op != "retrieve":
+                with it.query:
+                    self._handle(it)
+        if retrieves:
+            self._retrieve_batch(retrieves)
+        self._count(handled=len(batch), batched=len(retrieves) if len(retrieves) > 1 else 0)
+
+    def _retrieve_batch(self, items: list[_Item]) -> None:
         """Answer retrieve queries (one or several) through :meth:`LocalMemory.retrieve_many`,
         which searches once per (bank, top_n, delta) group and records each query's latency
         from the moment it was queued."""
         with contextlib.ExitStack() as stack:
             requests: list[RetrievalRequest] = []
-            pending: list[tuple[zenoh.Query, str]] = []
-            for t0, query in items:
-                stack.enter_context(query)
-                key = str(query.key_expr)
+            pending: list[_Item] = []
+            for it in items:
+                stack.enter_context(it.query)
+                m = it.msg
                 try:
-                    bank, _ = keys.parse_bank_key(key)
-                    m = self._msg(query)
                     requests.append(RetrievalRequest(
-                        bank, _req(m, "q", np.ndarray, "retrieve"), m.get("top_n"), m.get("feature_space"), m.get("delta"),
-                        received=t0,
+                        it.bank, _req(m, "q", np.ndarray, "retrieve"), m.get("top_n"), m.get("feature_space"), m.get("delta"),
+                        received=it.t0,
                     ))
                 except Exception as exc:  # MemoryRejected, or a bug: both answered as data
-                    _reply_error(query, key, exc)
+                    self._reply_error(it.query, it.key, exc)
                     continue
-                pending.append((query, key))
+                pending.append(it)
             if not requests:
                 return
             try:
                 answers = self.memory.retrieve_many(requests)
             except Exception as exc:  # e.g. the server is closing, or a bug
-                for query, key in pending:
-                    _reply_error(query, key, exc)
+                for it in pending:
+                    self._reply_error(it.query, it.key, exc)
                 return
-            for (query, key), ans in zip(pending, answers):
+            for it, ans in zip(pending, answers):
                 if isinstance(ans, MemoryRejected):
-                    _reply_error(query, key, ans)
+                    self._reply_error(it.query, it.key, ans)
                     continue
                 try:
                     body = codec.encode({"results": [r.to_wire() for r in ans]})
                 except Exception as exc:  # a bug: answered as data
-                    _reply_error(query, key, exc)
+                    self._reply_error(it.query, it.key, exc)
                     continue
-                query.reply(key, body, encoding=_MSGPACK)
+                it.query.reply(it.key, body, encoding=_MSGPACK)
 
-    def _handle(self, t0: float, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
+    def _handle(self, it: _Item) -> None:
+        query, key = it.query, it.key
         try:
-            parts = key.split("/")
-            if len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
-                self._stats_wildcard(query, parts[2])
+            if it.op == "stats*":
+                self._stats_wildcard(query, key.split("/")[2])
                 return
-            bank, op = keys.parse_bank_key(key)
-            if bank == keys.ADMIN:
-                if op not in keys.ADMIN_OPS:
-                    raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
-                body = getattr(self, f"_admin_{op}")(query)
+            if it.bank == keys.ADMIN:
+                body = getattr(self, f"_admin_{it.op}")(it.msg)
             else:
-                if op not in keys.BANK_OPS:
-                    raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
-                keys.check_name(bank, "bank")
-                body = getattr(self, f"_op_{op}")(query, bank)
+                body = getattr(self, f"_op_{it.op}")(it.msg, it.bank)
             query.reply(key, body, encoding=_JSON if isinstance(body, str) else _MSGPACK)
         except Exception as exc:  # MemoryRejected, or a bug: both answered as data, and we keep serving
-            _reply_error(query, key, exc)
+            self._reply_error(query, key, exc)
 
-    @staticmethod
-    def _msg(query: zenoh.Query) -> dict:
-        p = query.payload
-        return codec.decode(p.to_bytes() if p is not None else None)
+    def _reply_error(self, query: zenoh.Query, key: str, exc: Exception) -> None:
+        """Answer with reply_err: a MemoryRejected as it is, anything else as an INTERNAL error.
+        Counted by code; logged at most once per code per log interval."""
+        err = exc if isinstance(exc, MemoryRejected) else MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+        code = err.code.value
+        with self._count_lock:
+            self.rejected[code] += 1
+        unlogged = self._rejections.admit(code)
+        if unlogged is not None:
+            more = f" (+{unlogged} more {code} in the last {self._rejections.interval:.0f} s, not logged)" if unlogged else ""
+            if isinstance(exc, MemoryRejected):
+                log.info("rejected %s: %s%s", key, err, more)
+            else:
+                log.error("internal error on %s%s", key, more, exc_info=exc)
+        query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
 
     # ------------------------------------------------------------------ admin
-    def _admin_create(self, query):
-        m = self._msg(query)
+    def _admin_create(self, m):
         schema = BankSchema.from_wire(_req(m, "schema", dict, "create"))
         out = self.memory.create_bank(schema, exist_ok=_opt(m, "exist_ok", bool, "create", False))
         log.info("bank %s created: %s", out.name, out.to_wire())
         return codec.encode({"schema": out.to_wire()})
 
-    def _admin_banks(self, query):
+    def _admin_banks(self, m):
         return codec.encode({"banks": [s.to_wire() for s in self.memory.list_banks()]})
 
-    def _admin_stats(self, query):
+    def _admin_stats(self, m):
         st = self.memory.stats()
-        st["server"] = {"id": self.server_id, "handled": self.handled, "batched_retrievals": self.batched,
-                       "queued": self._queue.qsize()}
+        with self._count_lock:
+            rejected = dict(sorted(self.rejected.items()))
+            st["server"] = {"id": self.server_id, "handled": self.handled, "batched_retrievals": self.batched,
+                            "large": self.large, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
+                            "expired": rejected.get(ErrorCode.EXPIRED.value, 0), "rejected": rejected}
         return json.dumps(st)
 
     def _stats_wildcard(self, query, pattern: str):
@@ -215,57 +387,41 @@ class MemoryService:
                 query.reply(k, json.dumps(self.memory.stats(b.name)), encoding=_JSON)
 
     # ------------------------------------------------------------------ bank ops
-    def _op_insert(self, query, bank):
-        m = self._msg(query)
+    def _op_insert(self, m, bank):
         ids = self.memory.insert(
             bank,
             _req(m, "keys", np.ndarray, "insert"),
             _req(m, "values", np.ndarray, "insert"),
             _provenance(_req(m, "prov", (dict, list), "insert")),
             m.get("feature_space"),
+            request_id=m.get("request_id"),
         )
         return codec.encode({"ids": np.asarray(ids, np.int64)})
 
-    def _op_feedback(self, query, bank):
-        m = self._msg(query)
+    def _op_feedback(self, m, bank):
         return codec.encode({"found": self.memory.feedback(bank, m.get("ids"), m.get("success"))})
 
-    def _op_prune(self, query, bank):
-        m = self._msg(query)
+    def _op_prune(self, m, bank):
         crit = PruneCriteria.from_wire(_req(m, "criteria", dict, "prune"))
         rep = self.memory.prune(bank, crit, dry_run=_opt(m, "dry_run", bool, "prune", False))
         if rep.ids and not rep.dry_run:
             log.info("bank %s pruned %d entries (%s)", bank, len(rep.ids), _count(rep.reasons))
         return codec.encode(rep.to_wire())
 
-    def _op_delete(self, query, bank):
-        m = self._msg(query)
+    def _op_delete(self, m, bank):
         return codec.encode({"deleted": self.memory.delete(bank, m.get("ids"))})
 
-    def _op_stats(self, query, bank):
+    def _op_stats(self, m, bank):
         return json.dumps(self.memory.stats(bank))
 
-    def _op_entries(self, query, bank):
-        m = self._msg(query)
+    def _op_entries(self, m, bank):
         es = self.memory.entries(
             bank, m.get("offset", 0), m.get("limit", 100), _opt(m, "with_arrays", bool, "entries", False)
         )
         return codec.encode({"entries": [e.to_wire() for e in es]})
 
-    def _op_entry(self, query, bank):
-        m = self._msg(query)
+    def _op_entry(self, m, bank):
         return codec.encode({"entry": self.memory.entry(bank, m.get("id")).to_wire()})
-
-
-def _reply_error(query: zenoh.Query, key: str, exc: Exception) -> None:
-    """Answer with reply_err: a MemoryRejected as it is, anything else as an INTERNAL error."""
-    if isinstance(exc, MemoryRejected):
-        log.info("rejected %s: %s", key, exc)
-        err = exc
-    else:
-        log.exception("internal error on %s", key)
-        err = MemoryRejected(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
-    query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
 
 
 def _count(reasons) -> str:

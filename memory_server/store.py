@@ -12,6 +12,10 @@
   retrieval; they are kept in RAM and written by the same writer at most every
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
   usage accounting; it never loses an acknowledged entry.
+* Exactly-once inserts: an insert with a request id (:class:`InsertRequest`) writes the id,
+  a digest of its content and its ids to ``requests`` in the same transaction as its entries,
+  and drops the ids that fell out of the bank's window (``limits.REQUEST_ID_WINDOW``) in it
+  too; so after a crash the ids of every acknowledged insert are there, and nothing else.
 
 Faults:
 
@@ -33,6 +37,7 @@ Tables::
     entries(bank, id, key BLOB<f4 (d,)>, value BLOB<f4 (L,N)>, robot_id, task, episode, created,
             uses, failures, last_used, successes, outcome_failures, PK(bank, id))
     counters(bank, name, value, PK(bank, name))
+    requests(bank, request_id, digest BLOB, first_id, count, created, PK(bank, request_id))
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ from typing import Callable
 
 import numpy as np
 
+from skillmemo.protocol import limits
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
@@ -79,6 +85,9 @@ CREATE TABLE IF NOT EXISTS entries (
     PRIMARY KEY (bank, id));
 CREATE TABLE IF NOT EXISTS counters (
     bank TEXT NOT NULL, name TEXT NOT NULL, value REAL NOT NULL, PRIMARY KEY (bank, name));
+CREATE TABLE IF NOT EXISTS requests (
+    bank TEXT NOT NULL, request_id TEXT NOT NULL, digest BLOB NOT NULL, first_id INTEGER NOT NULL,
+    count INTEGER NOT NULL, created REAL NOT NULL, PRIMARY KEY (bank, request_id));
 """
 
 
@@ -93,6 +102,31 @@ class StoreCorrupt(RuntimeError):
 @dataclass
 class _CreateBank:
     schema: BankSchema
+
+
+@dataclass
+class InsertRequest:
+    """An insert (``op``) with its request id: entries and id row commit in one transaction.
+
+    ``first_id``/``count`` are the ids it was given (an insert's ids are consecutive);
+    ``forget`` are request ids of the same bank that fell out of its window."""
+
+    op: WriteOp
+    request_id: str
+    digest: bytes
+    first_id: int
+    count: int
+    forget: list[str]
+
+
+@dataclass
+class RequestRecord:
+    """A remembered insert request, as :meth:`Store.load_requests` reads it back."""
+
+    request_id: str
+    digest: bytes
+    first_id: int
+    count: int
 
 
 class Store:
@@ -168,6 +202,27 @@ class Store:
             banks[name] = bank
         return banks
 
+    def load_requests(self, window: int = limits.REQUEST_ID_WINDOW) -> dict[str, list[RequestRecord]]:
+        """The newest ``window`` remembered insert requests of every bank, oldest first (call
+        before :meth:`start`); older rows (none, unless the window shrank) are deleted."""
+        out: dict[str, list[RequestRecord]] = {}
+        try:
+            cur = self._conn.cursor()
+            for (bank,) in cur.execute("SELECT DISTINCT bank FROM requests").fetchall():
+                rows = cur.execute("SELECT rowid, request_id, digest, first_id, count FROM requests WHERE bank=?"
+                                   " ORDER BY rowid DESC LIMIT ?", (bank, window)).fetchall()
+                rows.reverse()
+                if rows:
+                    cur.execute("DELETE FROM requests WHERE bank=? AND rowid < ?", (bank, rows[0][0]))
+                out[bank] = [RequestRecord(str(r), bytes(d), int(f), int(c)) for _, r, d, f, c in rows]
+        except (sqlite3.DatabaseError, TypeError, ValueError) as exc:
+            self._conn.close()
+            _release_lock(self._lock_fd)
+            self._closed = True
+            raise StoreCorrupt(f"database {self.db_path} does not load: requests table: {type(exc).__name__}: {exc}; "
+                               "restore it from a backup or move it away to start empty") from None
+        return out
+
     def start(self, banks_fn: Callable[[], list[Bank]]) -> None:
         """Start the writer; ``banks_fn`` lists the live banks whose usage it flushes."""
         self._banks_fn = banks_fn
@@ -181,7 +236,7 @@ class Store:
         if self._failed is not None:
             raise reject(ErrorCode.INTERNAL, f"store is read-only after a write failure: {self._failed}")
 
-    def submit(self, op: WriteOp | _CreateBank) -> Future:
+    def submit(self, op: WriteOp | InsertRequest | _CreateBank) -> Future:
         """Queue a mutation; the future resolves once it is committed."""
         self.check_writable()
         fut: Future = Future()
@@ -305,6 +360,14 @@ class Store:
                     (op.schema.name, json.dumps(op.schema.to_wire()), time.time()),
                 )
                 continue
+            if isinstance(op, InsertRequest):
+                req, op = op, op.op
+                if req.forget:
+                    cur.executemany("DELETE FROM requests WHERE bank=? AND request_id=?", [(op.bank, r) for r in req.forget])
+                cur.execute(
+                    "INSERT OR REPLACE INTO requests(bank, request_id, digest, first_id, count, created) VALUES (?, ?, ?, ?, ?, ?)",
+                    (op.bank, req.request_id, req.digest, req.first_id, req.count, time.time()),
+                )
             if op.deletes:
                 cur.executemany("DELETE FROM entries WHERE bank=? AND id=?", [(op.bank, i) for i in op.deletes])
             if op.insert is not None:
@@ -352,6 +415,8 @@ class Store:
         """Undo in RAM what a mutation that was not written did: RAM goes back to the database."""
         if isinstance(op, _CreateBank):
             return  # a bank is added to RAM only after its commit
+        if isinstance(op, InsertRequest):
+            op = op.op  # (LocalMemory forgets the request id when the future fails)
         bank = next((b for b in self._banks_fn() if b.schema.name == op.bank), None)
         if bank is None:
             return

@@ -6,7 +6,17 @@ in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the ne
 * Every call has a deadline (``timeout`` seconds, per client and overridable per call by the
   keyword-only ``timeout=`` every method takes, validated as :class:`LocalMemory` does).  No
   reply by then, or no server at all, raises :class:`MemoryUnavailable`; the caller decides
-  how to degrade (the policy falls back to its own gating for that chunk).
+  how to degrade (the policy falls back to its own gating for that chunk).  The deadline holds
+  whatever the server does, frozen included: a short call goes out with
+  ``CongestionControl.DROP`` (a full send queue drops it instead of blocking the caller for
+  seconds), and any send that could still block (a fragmented payload, or a long call sent with
+  ``BLOCK`` so that bulk work is never dropped) runs on a sender thread the caller waits for only
+  until its deadline (see :data:`BLOCK_FROM_S`).  Each request carries its remaining time
+  (``deadline_ms``, with ``sent_at``), so memd drops it, rather than doing stale work, if it is
+  still queued when the caller has given up.
+* Inserts are exactly once: each carries a ``request_id`` (a fresh one per call unless the
+  caller passes its own), so the client's own re-send after a lost reply, and a caller's retry
+  with the same id, are answered with the original ids.
 * A refusal raises :class:`MemoryRejected` with the server's code and message.
 * The session reconnects on its own: Zenoh retries the connect endpoints in the background
   (``connect/exit_on_failure`` is off), so a client opened before memd, or across a memd
@@ -25,6 +35,9 @@ import json
 import logging
 import threading
 import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Sequence
 
 import numpy as np
@@ -34,10 +47,43 @@ from . import codec, limits
 from . import keys as _keys  # (``keys`` is also the name of insert's parameter)
 from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from .interface import Memory, RetrievalRequest, check_timeout
-from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
+from .schema import (
+    DEADLINE_MS,
+    REQUEST_ID,
+    SENT_AT,
+    BankSchema,
+    EntryInfo,
+    PruneCriteria,
+    PruneReport,
+    Provenance,
+    RetrievalResult,
+    check_request_id,
+)
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
 log = logging.getLogger("skillmemo.client")
+
+# How a query leaves, so that no call waits past its deadline, whatever the server does:
+#
+# * a call with a short deadline (< BLOCK_FROM_S) goes out with CongestionControl.DROP: with the
+#   send queue full (a frozen or overloaded server) Zenoh drops it rather than blocking, for at
+#   most ``wait_before_drop`` (1 ms) if it fits one batch (INLINE_SEND_BYTES), so it is sent from
+#   the calling thread; a larger, fragmented one may be held up to
+#   ``max_wait_before_drop_fragments`` (50 ms), so a sender thread sends it and the caller
+#   waits for that thread only until its deadline;
+# * a call with a long deadline (bulk work: imports, exports, admin) goes out with BLOCK, so a
+#   busy link never drops it, always from a sender thread (BLOCK may hold a send for
+#   ``wait_before_close``, 5 s), again waited for only until the deadline.
+#
+# A request the sender reaches after its caller's deadline is not sent at all.  Zenoh's own
+# query timer ends a query about 1 ms after its timeout (more on a loaded machine), so queries
+# are given their remaining time minus TIMER_LEAD_S, and the call ends at its deadline.
+INLINE_SEND_BYTES = 48 * 1024
+TIMER_LEAD_S = 0.001
+BLOCK_FROM_S = 0.5
+SENDER_THREADS = 2
+_DROP = zenoh.CongestionControl.DROP
+_BLOCK = zenoh.CongestionControl.BLOCK
 
 
 class MemoryClient(Memory):
@@ -59,6 +105,8 @@ class MemoryClient(Memory):
         self._own_session = session is None
         self._closed = False
         self._connected = threading.Event()
+        self._sender: ThreadPoolExecutor | None = None  # started on the first large request
+        self._sender_lock = threading.Lock()
         self.session: zenoh.Session | None = session
         if session is None:
             if zenoh_args is None:
@@ -96,27 +144,65 @@ class MemoryClient(Memory):
         t = check_timeout(timeout)
         return self.timeout if t is None else t
 
-    def _ready(self, t: float) -> None:
+    def _ready(self, t: float, deadline: float) -> None:
         if self._closed:
             raise MemoryRejected(ErrorCode.CLOSED, "client is closed")
-        if self.session is None and not self._connected.wait(t):
+        if self.session is None and not self._connected.wait(max(deadline - time.monotonic(), 0.0)):
             raise MemoryUnavailable(f"not connected to a skillmemo-memd within {t * 1e3:.0f} ms (retrying in the background)")
 
     @staticmethod
-    def _encode(msg: dict | None) -> bytes:
+    def _encode(msg: dict | None, remaining: float | None = None) -> bytes:
+        """The request on the wire; with ``remaining`` (seconds) its ``deadline_ms``."""
+        body = dict(msg or {})
+        if remaining is not None:
+            body[DEADLINE_MS] = max(remaining, 1e-3) * 1e3
+            body[SENT_AT] = time.time()
         try:
-            payload = codec.encode(msg or {})
+            payload = codec.encode(body)
         except TypeError as exc:  # an argument msgpack cannot carry
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"request does not encode: {exc}") from None
         if len(payload) > limits.MAX_PAYLOAD_BYTES:
             raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {len(payload)} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")
         return payload
 
-    def _get(self, key: str, payload: bytes, remaining: float):
+    def _query(self, key: str, payload: bytes, remaining: float, cc: zenoh.CongestionControl):
         try:
-            return self.session.get(key, payload=payload, timeout=remaining)
+            return self.session.get(key, payload=payload, timeout=max(remaining - TIMER_LEAD_S, 0.001), congestion_control=cc)
         except zenoh.ZError as exc:
             raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
+
+    def _get(self, key: str, payload: bytes, deadline: float, t: float):
+        """Send one query ending at ``deadline`` (monotonic); returns its reply handler.
+
+        Sent from this thread only when that cannot block (a short deadline and one Zenoh
+        batch); otherwise through the sender threads, waited for only until the deadline."""
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
+        cc = _DROP if t < BLOCK_FROM_S else _BLOCK
+        if cc is _DROP and len(payload) <= INLINE_SEND_BYTES:
+            return self._query(key, payload, remaining, cc)
+        with self._sender_lock:
+            if self._closed:
+                raise MemoryRejected(ErrorCode.CLOSED, "client is closed")
+            if self._sender is None:
+                self._sender = ThreadPoolExecutor(SENDER_THREADS, thread_name_prefix="skillmemo-client-send")
+            fut = self._sender.submit(self._send_late, key, payload, deadline, cc)
+        try:
+            handle = fut.result(timeout=remaining)
+        except FutureTimeout:
+            fut.cancel()
+            raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms "
+                                    "(the request could not be sent in time)") from None
+        if handle is None:
+            raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
+        return handle
+
+    def _send_late(self, key: str, payload: bytes, deadline: float, cc: zenoh.CongestionControl):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0 or self._closed:
+            return None  # the caller has given up: do not load the server with it
+        return self._query(key, payload, remaining, cc)
 
     @staticmethod
     def _answer(key: str, replies, t: float, json_reply: bool = False):
@@ -140,18 +226,24 @@ class MemoryClient(Memory):
 
     def _call(self, key: str, msg: dict | None, t: float, json_reply: bool = False):
         """One request with ``t`` seconds (already validated) for the whole exchange."""
-        self._ready(t)
-        payload = self._encode(msg)
         deadline = time.monotonic() + t
+        payload = self._encode(msg, t)  # refuse what does not encode before waiting for a connection
+        self._ready(t, deadline)
+        first = True
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            answered, value = self._answer(key, self._get(key, payload, remaining), t, json_reply)
+            if not first or remaining < t - 0.001:  # tell the server the time that is really left
+                payload = self._encode(msg, remaining)
+            first = False
+            answered, value = self._answer(key, self._get(key, payload, deadline, t), t, json_reply)
             if answered:
                 return value
             # No reply and the deadline not reached: Zenoh had no route to a server (not
-            # connected yet, or its declarations not propagated).  Try again until the deadline.
+            # connected yet, or its declarations not propagated), or the server went away
+            # before answering.  Send again until the deadline; an insert goes with the same
+            # request_id, so a re-send of one that was stored gets the original ids.
             time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
         raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms")
 
@@ -167,8 +259,10 @@ class MemoryClient(Memory):
         t = self._deadline(timeout)
         return [BankSchema.from_wire(s) for s in self._call(_keys.admin_key("banks"), {}, t)["banks"]]
 
-    def insert(self, bank, keys, values, provenance, feature_space, *, timeout: float | None = None) -> list[int]:
+    def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
+               timeout: float | None = None) -> list[int]:
         t = self._deadline(timeout)
+        rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         key = _keys.bank_key(bank, "insert")
         if isinstance(provenance, Provenance):
             prov = provenance.to_wire()
@@ -176,7 +270,8 @@ class MemoryClient(Memory):
             prov = [p.to_wire() for p in provenance]
         else:
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
-        msg = {"keys": _f32(keys, "keys"), "values": _f32(values, "values"), "prov": prov, "feature_space": feature_space}
+        msg = {"keys": _f32(keys, "keys"), "values": _f32(values, "values"), "prov": prov, "feature_space": feature_space,
+               REQUEST_ID: rid}
         return np.asarray(self._call(key, msg, t)["ids"]).tolist()
 
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
@@ -192,21 +287,24 @@ class MemoryClient(Memory):
         t = self._deadline(timeout)
         if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
-        self._ready(t)
+        deadline = time.monotonic() + t
         out: list = [None] * len(requests)
-        todo: dict[int, tuple[str, bytes]] = {}
+        todo: dict[int, tuple[str, dict]] = {}
         for i, r in enumerate(requests):
             try:
                 key = _keys.bank_key(r.bank, "retrieve")
-                todo[i] = (key, self._encode(_retrieve_msg(r.queries, r.top_n, r.feature_space, r.delta)))
+                msg = _retrieve_msg(r.queries, r.top_n, r.feature_space, r.delta)
+                self._encode(msg)  # refused in its slot if it does not encode
+                todo[i] = (key, msg)
             except MemoryRejected as exc:
                 out[i] = exc
-        deadline = time.monotonic() + t
+        self._ready(t, deadline)
         while todo:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(requests)} retrievals within {t * 1e3:.0f} ms")
-            handles = {i: self._get(key, payload, remaining) for i, (key, payload) in todo.items()}  # all in flight
+            handles = {i: self._get(key, self._encode(msg, deadline - time.monotonic()), deadline, t)
+                       for i, (key, msg) in todo.items()}  # all in flight
             for i, replies in handles.items():
                 try:
                     answered, value = self._answer(todo[i][0], replies, t)
@@ -276,7 +374,11 @@ class MemoryClient(Memory):
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
+        with self._sender_lock:
+            self._closed = True
+            sender, self._sender = self._sender, None
+        if sender is not None:
+            sender.shutdown(wait=True, cancel_futures=True)  # a send in progress ends within its deadline
         if self._own_session and self.session is not None:
             self.session.close()
 

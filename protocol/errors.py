@@ -24,6 +24,8 @@ class ErrorCode(str, enum.Enum):
     NOT_FOUND = "not_found"  # an entry id that is not in the bank
     CLOSED = "closed"  # the server or store is shutting down
     STORAGE_FULL = "storage_full"  # the disk is full: nothing was written; retry once there is room
+    REQUEST_ID_REUSED = "request_id_reused"  # an insert's request id came back with different content
+    EXPIRED = "expired"  # the request's deadline passed while it waited in memd's queue: not done
     INTERNAL = "internal"  # a bug on the server; the message says what
 
 

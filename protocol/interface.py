@@ -83,9 +83,16 @@ class Memory(abc.ABC):
         provenance: Provenance | Sequence[Provenance],
         feature_space: str,
         *,
+        request_id: str | None = None,
         timeout: float | None = None,
     ) -> list[int]:
-        """Insert entries; returns their ids once they are durable. May prune to capacity."""
+        """Insert entries; returns their ids once they are durable. May prune to capacity.
+
+        Exactly once per ``request_id`` (1 to 64 of ``[A-Za-z0-9_.:-]``; ``None``: a fresh one
+        per call): the same id again, with the same content, is answered with the original ids
+        and stores nothing, so a caller that retries after ``MemoryUnavailable`` passes the id
+        of its first attempt.  The same id with different content is refused
+        (``request_id_reused``).  The last ``limits.REQUEST_ID_WINDOW`` ids of a bank are kept."""
 
     @abc.abstractmethod
     def retrieve(

@@ -1,4 +1,6 @@
-"""Request size limits, enforced by the server before any work and by the client before sending."""
+"""Request size limits, enforced by the server before any work and by the client before sending,
+and the bounds memd keeps on the work one request may cause (the README's Durability section
+states them in one place)."""
 
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # one request on the wire
 MAX_INSERT_BATCH = 50_000  # entries per insert request
@@ -11,3 +13,27 @@ MAX_CAPACITY = 10_000_000
 MAX_LIST_LIMIT = 10_000  # entries per ``entries`` page
 MAX_NAME_LEN = 64  # bank names and feature-space ids
 MAX_TAG_LEN = 256  # robot id, task tag, episode id
+MAX_REQUEST_ID_LEN = 64  # an insert's request id: 1 to 64 of [A-Za-z0-9_.:-]
+MAX_DEADLINE_MS = 86_400_000.0  # a request's deadline_ms (one day)
+
+# Exactly-once inserts: memd remembers the request ids of the last REQUEST_ID_WINDOW inserts of
+# each bank (in RAM and in the database, written in the insert's own transaction); a request id
+# older than that is forgotten and its retry is a new insert.
+REQUEST_ID_WINDOW = 100_000
+
+# Bounded work per request (memd and LocalMemory.retrieve_many):
+# * one matrix product covers at most SEARCH_CHUNK_WORK multiply-adds (queries x entries x d): a
+#   larger retrieval is searched in chunks of queries, the bank's lock released between chunks,
+#   so the similarity matrix of any request stays small and other requests run in between;
+# * memd answers a request "large" when it needs more than LARGE_CELLS similarities (queries x
+#   entries) or more than LARGE_RESULTS results (queries x top_n), or its payload exceeds
+#   LARGE_PAYLOAD_BYTES: large requests are served one at a time by their own worker, so small
+#   ones never queue behind them;
+# * concurrent small retrievals are merged into one batch only up to MERGE_CELLS similarities
+#   (and at most MAX_MERGED requests).
+SEARCH_CHUNK_WORK = 1 << 24
+LARGE_CELLS = 1 << 18
+LARGE_RESULTS = 4096
+LARGE_PAYLOAD_BYTES = 1 << 20
+MERGE_CELLS = 1 << 20
+MAX_MERGED = 64

@@ -15,6 +15,8 @@ Shapes, for a bank with key dim d, N experts and segment length L:
 
 from __future__ import annotations
 
+import math
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -56,6 +58,45 @@ def _opt(d: dict, name: str, types, what: str, default=None):
 # The field readers under public names, for the server's request maps (the memory service).
 read_field = _req
 read_optional_field = _opt
+
+# ---------------------------------------------------------------------------- request envelope
+# Two fields any request map may carry besides its own:
+#
+# * ``request_id`` (insert): a client-chosen id, 1 to MAX_REQUEST_ID_LEN of [A-Za-z0-9_.:-].
+#   memd stores it with the entries in the same transaction; the same id again (a retry, or the
+#   client re-sending after a lost reply) is answered with the original ids and stores nothing;
+#   the same id with different content is refused with ``request_id_reused``.
+# * ``deadline_ms``: how many milliseconds the client waits for the answer, counted from when it
+#   sent the request, and ``sent_at``: the client's clock (Unix seconds) when it sent it.  memd
+#   drops a request (answering ``expired``) that is still queued ``deadline_ms`` after it arrived
+#   (its own clock: no agreement needed), or whose ``sent_at + deadline_ms`` has passed on memd's
+#   clock by more than memd's clock tolerance (catches requests that waited before memd read
+#   them, e.g. in a socket while memd was stopped; needs clocks that agree within it).
+REQUEST_ID = "request_id"
+DEADLINE_MS = "deadline_ms"
+SENT_AT = "sent_at"
+_REQUEST_ID_RE = re.compile(f"[A-Za-z0-9_.:-]{{1,{limits.MAX_REQUEST_ID_LEN}}}")
+
+
+def check_request_id(request_id: Any) -> str:
+    """An insert's request id: a string of 1 to MAX_REQUEST_ID_LEN characters [A-Za-z0-9_.:-]."""
+    if not isinstance(request_id, str) or _REQUEST_ID_RE.fullmatch(request_id) is None:
+        raise reject(ErrorCode.BAD_REQUEST, f"request_id={request_id!r} must be a string of 1 to "
+                     f"{limits.MAX_REQUEST_ID_LEN} characters [A-Za-z0-9_.:-]")
+    return request_id
+
+
+def read_deadline(msg: dict) -> tuple[float | None, float | None]:
+    """A request map's ``(deadline_ms, sent_at)``, both removed from the map; each None when
+    absent.  ``deadline_ms`` in (0, MAX_DEADLINE_MS], ``sent_at`` Unix seconds in [0, MAX_TIMESTAMP]."""
+    ms, at = msg.pop(DEADLINE_MS, None), msg.pop(SENT_AT, None)
+    if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms)
+                           or not 0 < ms <= limits.MAX_DEADLINE_MS):
+        raise reject(ErrorCode.BAD_REQUEST, f"{DEADLINE_MS}={ms!r} must be a number of milliseconds in (0, {limits.MAX_DEADLINE_MS:.0f}]")
+    if at is not None and (isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at)
+                           or not 0 <= at <= MAX_TIMESTAMP):
+        raise reject(ErrorCode.BAD_REQUEST, f"{SENT_AT}={at!r} must be Unix seconds in [0, {MAX_TIMESTAMP:.0f}]")
+    return (None if ms is None else float(ms)), (None if at is None else float(at))
 
 
 def _tag(value: Any, name: str) -> str:

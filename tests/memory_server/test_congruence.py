@@ -37,6 +37,13 @@ def _scenario(mem):
     out.append(mem.insert(bank="c", keys=keys[:40], values=vals[:40], provenance=provs, feature_space="fs", timeout=T))
     out.append(mem.insert(bank="c", keys=keys[40], values=vals[40], provenance=Provenance("robot9", "t", "e", 2e9),
                           feature_space="fs", timeout=T))
+    # exactly once per request_id: the same id again answers the original ids and stores nothing
+    out.append(mem.insert(bank="c", keys=keys[41], values=vals[41], provenance=Provenance("robot9", "t", "r", 2e9),
+                          feature_space="fs", request_id="req-41", timeout=T))
+    out.append(mem.insert(bank="c", keys=keys[41], values=vals[41], provenance=Provenance("robot9", "t", "r", 2e9),
+                          feature_space="fs", request_id="req-41", timeout=T))
+    out.append(mem.stats(bank="c", timeout=T)["request_ids"]["replayed"])
+    mem.delete(bank="c", ids=out[-2], timeout=T)
     qs = keys[:6] + 0.1 * rng.normal(size=(6, D)).astype(np.float32)
     for delta in (None, 0.95, -1.0):
         out.append(_res(mem.retrieve(bank="c", queries=qs, top_n=4, feature_space="fs", delta=delta, timeout=T)))
@@ -77,6 +84,13 @@ def _scenario(mem):
         lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=[Provenance()], feature_space="fs"),
         lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=["robot", "robot"], feature_space="fs"),
         lambda: mem.insert(bank="c", keys=[[1.0], [1.0, 2.0]], values=vals[:2], provenance=Provenance(), feature_space="fs"),
+        lambda: mem.insert(bank="c", keys=keys[42], values=vals[42], provenance=Provenance("robot9", "t", "r", 2e9),
+                           feature_space="fs", request_id="req-41"),  # the id again, other content
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space="fs", request_id="a b"),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space="fs", request_id=""),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space="fs", request_id=12),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space="fs",
+                           request_id="x" * 65),
         lambda: mem.retrieve(bank="c", queries=np.full(D, np.nan), top_n=4, feature_space="fs"),
         lambda: mem.retrieve(bank="c", queries=np.array(["a"] * D), top_n=4, feature_space="fs"),
         lambda: mem.retrieve(bank="nope", queries=qs[0], top_n=4, feature_space="fs"),
