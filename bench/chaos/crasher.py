@@ -8,9 +8,10 @@ after cycle.  Then the database is read directly and checked:
 * every acknowledged entry is present and byte-identical (key, value, provenance);
 * no rejected request was stored;
 * ``PRAGMA integrity_check`` is ``ok``, and every restart came up;
-* entries stored twice are COUNTED, not failed on: a client that lost a reply retries, and
-  until inserts are exactly-once (a request id stored with the entries, next round) the retry
-  stores a second copy.
+* no entry is stored twice: each logical insert has one ``request_id``, used by the client's own
+  re-sends (a query that ended without a reply) and by the harness's retries after
+  ``MemoryUnavailable``, so a retry of an insert whose reply was lost in a crash gets the
+  original ids (exactly-once inserts).
 
 Usage drill (:func:`measure_usage_loss`): one client retrieves at a steady rate and tallies
 the uses and failures memd's answers imply; memd is killed at a random moment and restarted;
@@ -81,23 +82,24 @@ def client_main(args) -> int:
                 keys[0, 0] = np.nan  # must be rejected (not_finite) and never stored
             now = time.time()
             provs = [Provenance(robot, kind, f"{robot}-{seq + i}", now) for i in range(b)]
+            rid = f"{robot}-{seq}"  # one id per logical insert, kept across its retries
             seq += b
             attempts = 0
             while True:
                 attempts += 1
                 try:
-                    ids = mem.insert(BANK, keys, values, provs, "fs")
+                    ids = mem.insert(BANK, keys, values, provs, "fs", request_id=rid)
                 except MemoryUnavailable:
                     if stop.exists():
                         log.write(json.dumps({"op": "unknown", "eps": [p.episode for p in provs]}) + "\n")
                         break
                     time.sleep(0.05)
-                    continue  # a robot retries the same insert: after a lost reply this stores it twice
+                    continue  # a robot retries the same insert, with the same request id
                 except MemoryRejected as exc:
                     if kind == "invalid" and exc.code == ErrorCode.NOT_FINITE:
                         log.write(json.dumps({"op": "rejected", "eps": [p.episode for p in provs]}) + "\n")
                         break
-                    if exc.code in (ErrorCode.CLOSED, ErrorCode.INTERNAL, ErrorCode.STORAGE_FULL):
+                    if exc.code in (ErrorCode.CLOSED, ErrorCode.INTERNAL, ErrorCode.STORAGE_FULL, ErrorCode.EXPIRED):
                         log.write(json.dumps({"op": "refused", "code": exc.code.value, "msg": exc.message}) + "\n")
                         time.sleep(0.05)
                         continue
@@ -126,7 +128,7 @@ class CrashResult:
     retried_requests: int = 0  # acknowledged after at least one MemoryUnavailable
     lost: int = 0  # acknowledged, not in the database
     mismatched: int = 0  # acknowledged, in the database, not byte-identical
-    duplicates: int = 0  # extra copies of one sent entry (needs exactly-once inserts: next round)
+    duplicates: int = 0  # extra copies of one sent entry (must be 0: inserts are exactly once)
     rejected_requests: int = 0
     rejected_stored: int = 0  # rows of requests memd rejected
     invalid_acked: int = 0  # invalid requests memd acknowledged (must be 0)
@@ -138,7 +140,7 @@ class CrashResult:
 
     def ok(self) -> bool:
         return (self.lost == 0 and self.mismatched == 0 and self.rejected_stored == 0 and self.invalid_acked == 0
-                and self.refused_restarts == 0 and self.integrity == "ok" and self.acked_entries > 0)
+                and self.duplicates == 0 and self.refused_restarts == 0 and self.integrity == "ok" and self.acked_entries > 0)
 
 
 def run_crasher(workdir: str | Path, cycles: int = 25, clients: int = 3, up_s: tuple[float, float] = (0.3, 1.5),
@@ -313,7 +315,7 @@ def report_section(crash: CrashResult, usage: list[UsageResult], command: str) -
         f"| acknowledged inserts (entries) | {c.acked_requests} ({c.acked_entries}); {c.retried_requests} acknowledged after a client retry |",
         f"| acknowledged entries lost / not byte-identical | **{c.lost} / {c.mismatched}** |",
         f"| rejected requests / rows of them stored | {c.rejected_requests} / **{c.rejected_stored}** |",
-        f"| entries stored twice (a re-send after a reply lost in a crash) | {c.duplicates} (not yet failed on: exactly-once inserts land next round) |",
+        f"| entries stored twice (a re-send or retry after a reply lost in a crash) | **{c.duplicates}** |",
         f"| `PRAGMA integrity_check` | {c.integrity} |",
         f"| rows in the bank | {c.rows} |",
         "",

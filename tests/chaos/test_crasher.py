@@ -14,7 +14,7 @@ _spec.loader.exec_module(crasher)
 
 
 @pytest.mark.slow
-def test_kill_9_under_inserts_loses_no_acknowledged_entry(tmp_path, record_property):
+def test_kill_9_under_inserts_loses_no_acknowledged_entry_and_stores_none_twice(tmp_path, record_property):
     res = crasher.run_crasher(tmp_path, cycles=6, clients=2, up_s=(0.3, 1.0), seed=1)
     print(res)
     assert res.refused_restarts == 0 and len(res.restart_s) == 6
@@ -22,10 +22,11 @@ def test_kill_9_under_inserts_loses_no_acknowledged_entry(tmp_path, record_prope
     assert res.lost == 0 and res.mismatched == 0  # every acknowledged entry, byte for byte
     assert res.rejected_stored == 0 and res.invalid_acked == 0  # nothing rejected was stored
     assert res.integrity == "ok"
-    # Duplicates are recorded, not failed on: a reply lost in a crash makes the client send the
-    # insert again (MemoryClient re-sends when a query ends without reply), and until inserts
-    # are exactly-once (a request id stored with the entries, next round) that stores it twice.
+    # Exactly once: a reply lost in a crash makes the client send the insert again (MemoryClient
+    # re-sends when a query ends without reply, and the harness retries after
+    # MemoryUnavailable), always with the insert's request id, so nothing is stored twice.
     record_property("duplicates", res.duplicates)
+    assert res.duplicates == 0
 
 
 @pytest.mark.slow
