@@ -19,8 +19,9 @@ Example::
 ``timeout=`` is accepted by every method, as the interface demands, validated, and otherwise
 ignored: an in-process call has no deadline (``remote`` is False, so the policy calls it inline).
 :meth:`LocalMemory.retrieve_many` answers a batch of retrievals with one search per
-(bank, top_n, delta) group, in chunks of at most ``limits.SEARCH_CHUNK_WORK`` multiply-adds with
-the bank's lock released in between; ``skillmemo-memd`` answers its backlog of queries through it.
+(bank, top_n, delta) group, in chunks of at most ``limits.SEARCH_CHUNK_WORK`` multiply-adds and
+``limits.SEARCH_CHUNK_RESULTS`` results, with the bank's lock released in between; ``skillmemo-memd``
+answers its backlog of queries through it.
 
 Inserts are exactly once per ``request_id`` (see :meth:`Memory.insert`): the last
 ``limits.REQUEST_ID_WINDOW`` request ids of each bank are remembered with a digest of their
@@ -228,7 +229,7 @@ class LocalMemory(Memory):
             b = self._banks[name]  # banks are never removed, and bank() found it above
             qs = np.concatenate([q for _, q, _ in members]) if len(members) > 1 else members[0][1]  # (sum Q_i, d)
             results = []
-            step = _chunk_rows(b.n, b.schema.key_dim)
+            step = _chunk_rows(b.n, b.schema.key_dim, top_n)
             for a in range(0, qs.shape[0], step):
                 with b.lock:  # released between chunks: other requests on this bank run in between
                     results += b.retrieve(qs[a : a + step], top_n, delta, time.time())  # chunk (<= step, d)
@@ -316,9 +317,9 @@ class LocalMemory(Memory):
             self.store.close()
 
 
-def _chunk_rows(entries: int, key_dim: int) -> int:
-    """Queries per matrix product so that one covers at most SEARCH_CHUNK_WORK multiply-adds."""
-    return max(1, limits.SEARCH_CHUNK_WORK // max(entries * key_dim, 1))
+def _chunk_rows(entries: int, key_dim: int, top_n: int) -> int:
+    """Queries per search step: at most SEARCH_CHUNK_WORK multiply-adds and SEARCH_CHUNK_RESULTS results."""
+    return max(1, min(limits.SEARCH_CHUNK_WORK // max(entries * key_dim, 1), limits.SEARCH_CHUNK_RESULTS // max(top_n, 1)))
 
 
 def _integer(v, what: str, lo: int | None = None, hi: int | None = None) -> int:

@@ -324,7 +324,7 @@ class MemoryService:
                     self._reply_error(it.query, it.key, ans)
                     continue
                 try:
-                    body = codec.encode({"results": [r.to_wire() for r in ans]})
+                    body = codec.encode_list({}, "results", [r.to_wire() for r in ans])  # one result at a time
                 except Exception as exc:  # a bug: answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue

@@ -69,6 +69,21 @@ def encode(msg: dict) -> bytes:
     return msgpack.packb(body, default=_default, use_bin_type=True)
 
 
+def encode_list(msg: dict, field: str, items: list) -> bytes:
+    """Encode ``{**msg, field: items}`` as :func:`encode` does, one item at a time, so a big
+    reply (a large retrieval's results) never holds the GIL in one long pack: other threads run
+    between items."""
+    if "v" in msg or field in msg or field == "v":
+        raise ValueError(f"'v' and {field!r} are set by encode_list")
+    pk = msgpack.Packer(default=_default, use_bin_type=True)
+    parts = [pk.pack_map_header(len(msg) + 2)]
+    for k, v in {**msg, "v": SCHEMA_VERSION}.items():
+        parts += (pk.pack(k), pk.pack(v))
+    parts += (pk.pack(field), pk.pack_array_header(len(items)))
+    parts += [pk.pack(it) for it in items]
+    return b"".join(parts)
+
+
 def decode(data: bytes | bytearray | memoryview | None) -> dict:
     """Decode one message, refusing anything that is not exactly a v1 message map."""
     if data is None:

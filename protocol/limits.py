@@ -22,9 +22,10 @@ MAX_DEADLINE_MS = 86_400_000.0  # a request's deadline_ms (one day)
 REQUEST_ID_WINDOW = 100_000
 
 # Bounded work per request (memd and LocalMemory.retrieve_many):
-# * one matrix product covers at most SEARCH_CHUNK_WORK multiply-adds (queries x entries x d): a
-#   larger retrieval is searched in chunks of queries, the bank's lock released between chunks,
-#   so the similarity matrix of any request stays small and other requests run in between;
+# * one search step covers at most SEARCH_CHUNK_WORK multiply-adds (queries x entries x d) and
+#   SEARCH_CHUNK_RESULTS results (queries x top_n): a larger retrieval is searched in chunks of
+#   queries, the bank's lock released between chunks, so the similarity matrix of any request
+#   stays small and other requests run in between (a chunk holds the lock for a few ms);
 # * memd answers a request "large" when it needs more than LARGE_CELLS similarities (queries x
 #   entries) or more than LARGE_RESULTS results (queries x top_n), or its payload exceeds
 #   LARGE_PAYLOAD_BYTES: large requests are served one at a time by their own worker, so small
@@ -32,6 +33,7 @@ REQUEST_ID_WINDOW = 100_000
 # * concurrent small retrievals are merged into one batch only up to MERGE_CELLS similarities
 #   (and at most MAX_MERGED requests).
 SEARCH_CHUNK_WORK = 1 << 24
+SEARCH_CHUNK_RESULTS = 2048
 LARGE_CELLS = 1 << 18
 LARGE_RESULTS = 4096
 LARGE_PAYLOAD_BYTES = 1 << 20
