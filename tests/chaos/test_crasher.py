@@ -1,16 +1,10 @@
 """Short variants of the crash drills in bench/chaos/crasher.py (the long one writes RELIABILITY.md)."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("skillmemo_chaos_crasher", ROOT / "bench" / "chaos" / "crasher.py")
-crasher = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = crasher  # dataclasses look their module up by name
-_spec.loader.exec_module(crasher)
+from _load import load
+
+crasher = load("crasher")
 
 
 @pytest.mark.slow

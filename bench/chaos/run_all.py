@@ -1,0 +1,50 @@
+"""Every long chaos drill, one after the other, each rewriting its section of RELIABILITY.md.
+
+    .venv/bin/python bench/chaos/run_all.py          # about 15 minutes on a 2-core machine
+    .venv/bin/python bench/chaos/run_all.py --quick  # a few minutes, nothing written
+
+* ``crasher.py``: kill -9 under inserts (25 cycles) and under retrievals (usage accounting);
+* ``fuzz.py``: >= 100,000 hostile wire messages;
+* ``soak.py``: 8 robot processes for 120 s on a full bank;
+* ``policy_loop.py``: a policy's control loop through 5 freezes and 5 kills of memd.
+
+Exit status 0 when every drill kept its promises.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import crasher  # noqa: E402
+import fuzz  # noqa: E402
+import policy_loop  # noqa: E402
+import soak  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="short variants, results printed only")
+    args = p.parse_args(argv)
+    extra = ["--no-report"] if args.quick else []
+    runs = [
+        ("crasher", crasher.main, ["--cycles", "5", "--usage-trials", "1"] if args.quick else []),
+        ("fuzz", fuzz.main, ["--messages", "5000"] if args.quick else []),
+        ("soak", soak.main, ["--seconds", "20"] if args.quick else []),
+        ("policy_loop", policy_loop.main, ["--cycles", "1"] if args.quick else []),
+    ]
+    failed = []
+    for name, fn, a in runs:
+        print(f"==== {name} {' '.join(a + extra)}", flush=True)
+        if fn(a + extra) != 0:
+            failed.append(name)
+    print("all drills kept their promises" if not failed else f"FAILED: {', '.join(failed)}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,18 @@
+"""Load a bench/chaos module by path (bench/ is not a package)."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load(name: str):
+    mod_name = f"skillmemo_chaos_{name}"
+    if mod_name in sys.modules:
+        return sys.modules[mod_name]
+    spec = importlib.util.spec_from_file_location(mod_name, ROOT / "bench" / "chaos" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[mod_name] = mod  # dataclasses look their module up by name
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,0 +1,22 @@
+"""Short variant of bench/chaos/policy_loop.py: a policy's control loop, memd frozen and killed."""
+
+import pytest
+
+pytest.importorskip("torch")
+
+from _load import load  # noqa: E402
+
+policy_loop = load("policy_loop")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_control_loop_keeps_its_deadline_and_reconnects_on_its_own(tmp_path):
+    res = policy_loop.run_policy_loop(tmp_path, cycles=1, down_s=1.0, seed=0)
+    print(policy_loop.report_section(res, "test"))
+    assert res.chunks > 40
+    assert res.statuses.get("ok", 0) >= 10 and res.statuses.get("late", 0) >= 5
+    # no chunk waited for the memory past its deadline + 5 ms, frozen or killed
+    assert res.over_bar == 0, (res.max_wait_ms, res.p99_wait_ms)
+    assert res.fused_while_down == 0
+    assert res.recovered == res.restarts == 2, res.recover_s  # the same client, on its own
