@@ -29,7 +29,7 @@ from pathlib import Path
 
 import platformdirs
 
-from skillmemo.protocol import defaults
+from skillmemo.protocol import defaults, limits
 from skillmemo.protocol.config import Config, add_config_flags, config_from_args, opt
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from
 
@@ -59,6 +59,8 @@ class MemdConfig(Config):
     clock_tolerance_s: float = opt(1.0, "how far robots' clocks may disagree with memd's, seconds: a request older than its "
                                    "deadline by more than this when memd reads it is dropped as expired", min=0.0,
                                    flag="--clock-tolerance")
+    request_id_window: int = opt(limits.REQUEST_ID_WINDOW, "insert request ids remembered per bank, so that inserts are exactly once "
+                                 "(the retry of an older id is a new insert)", min=1, flag="--request-id-window")
     log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
     zenoh: ZenohArgs = opt(factory=_default_zenoh, help="Zenoh session settings (the zenoh flags)", cli=False)
 
@@ -96,7 +98,8 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     threadpool_limits(cfg.blas_threads)
     try:
-        memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s)
+        memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s,
+                             request_id_window=cfg.request_id_window)
     except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES
         log.error("%s", exc)
         return 2

@@ -58,17 +58,22 @@ from .store import InsertRequest, Store
 
 
 class _Request:
-    """One remembered insert request: its content digest and ids; ``done`` is set once its
-    commit is decided (``error`` holds the refusal if it failed)."""
+    """One remembered insert request: its content digest and ids.  ``pending`` is an Event
+    while its commit is undecided (None after: a committed record stays small); ``error`` holds
+    the refusal if the commit failed."""
 
-    __slots__ = ("digest", "first_id", "count", "done", "error")
+    __slots__ = ("digest", "first_id", "count", "pending", "error")
 
     def __init__(self, digest: bytes, first_id: int, count: int, committed: bool):
         self.digest, self.first_id, self.count = digest, first_id, count
-        self.done = threading.Event()
+        self.pending: threading.Event | None = None if committed else threading.Event()
         self.error: MemoryRejected | None = None
-        if committed:
-            self.done.set()
+
+    def decided(self, error: MemoryRejected | None = None) -> None:
+        self.error = error
+        ev, self.pending = self.pending, None
+        if ev is not None:
+            ev.set()
 
     def ids(self) -> list[int]:
         return list(range(self.first_id, self.first_id + self.count))
@@ -154,6 +159,7 @@ class LocalMemory(Memory):
         check_timeout(timeout)
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         b = self.bank(bank)
+        _check_feature_space(feature_space)
         k, v, provs = b.validate_insert(keys, values, provenance, feature_space)
         digest = _digest(k, v, provs, feature_space)
         if self.store is not None:
@@ -179,10 +185,9 @@ class LocalMemory(Memory):
                 with b.lock:
                     if seen.get(rid) is rec:
                         del seen[rid]
-                rec.error = exc
-                rec.done.set()
+                rec.decided(exc)
                 raise
-            rec.done.set()
+            rec.decided()
         return ids
 
     def _replay(self, bank: str, rid: str, prev: _Request, digest: bytes) -> list[int]:
@@ -190,7 +195,9 @@ class LocalMemory(Memory):
         if prev.digest != digest:
             raise reject(ErrorCode.REQUEST_ID_REUSED, f"request_id={rid!r} was already used in bank {bank!r} for an insert "
                          f"with different content (ids {prev.first_id}..{prev.first_id + prev.count - 1}); use a new id")
-        prev.done.wait()
+        ev = prev.pending
+        if ev is not None:
+            ev.wait()
         if prev.error is not None:
             raise prev.error
         with self._banks[bank].lock:
@@ -220,6 +227,7 @@ class LocalMemory(Memory):
         for i, r in enumerate(requests):
             try:
                 b = self.bank(r.bank)
+                _check_feature_space(r.feature_space)
                 q, top_n, delta = b.validate_queries(r.queries, r.top_n, r.feature_space, r.delta)  # q (Q_i, d) unit rows
             except MemoryRejected as exc:
                 out[i] = exc
@@ -315,6 +323,12 @@ class LocalMemory(Memory):
         self._closed = True
         if self.store is not None:
             self.store.close()
+
+
+def _check_feature_space(fs) -> None:
+    """A feature-space id must be a string (the bank compares it with its own)."""
+    if not isinstance(fs, str):
+        raise reject(ErrorCode.BAD_REQUEST, f"feature_space={fs!r} must be a string (a feature-space id)")
 
 
 def _chunk_rows(entries: int, key_dim: int, top_n: int) -> int:

@@ -64,7 +64,6 @@ from .local import LocalMemory
 log = logging.getLogger("skillmemo.memd")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
-MAX_BATCH = limits.MAX_MERGED  # queued requests one worker takes at once
 REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
 CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at)
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon

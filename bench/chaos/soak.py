@@ -8,7 +8,9 @@ the sum of what the clients saw, and memd's RSS, sampled every half second, must
 * 0 errors (no MemoryRejected, no MemoryUnavailable) in any robot;
 * ``inserts``, ``retrievals``, ``feedback`` exactly the clients' sums; entries == capacity and
   capacity prunes == inserted entries;
-* RSS of the last quarter of the run within 10 % (+5 MB) of the second quarter's.
+* RSS of the last quarter of the run within 10 % (+5 MB) of the second quarter's (memd runs with
+  ``--request-id-window 2000`` so that its exactly-once window, which grows until it is full by
+  design, fills within seconds).
 
     .venv/bin/python bench/chaos/soak.py                  # 8 robots, 120 s, writes RELIABILITY.md
     .venv/bin/python bench/chaos/soak.py --seconds 20 --no-report
@@ -32,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "soak"
 D, N, L, CAPACITY = 64, 5, 8, 5000
+REQUEST_ID_WINDOW = 2000
 REPORT_BEGIN = "<!-- soak:begin -->"
 REPORT_END = "<!-- soak:end -->"
 
@@ -126,7 +129,9 @@ def run_soak(workdir: str | Path, robots: int = 8, seconds: float = 120.0, seed:
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
     res = SoakResult(robots, seconds)
-    with MemdProcess(work / "data", log_path=work / "memd.log").start(wait=60) as memd:
+    # a small exactly-once window, so that it fills within seconds and a flat RSS means no leak
+    with MemdProcess(work / "data", log_path=work / "memd.log", extra_args=("--request-id-window", str(REQUEST_ID_WINDOW))
+                     ).start(wait=60) as memd:
         c = memd.client(timeout=30)
         c.create_bank(BankSchema(BANK, D, N, L, "fs", capacity=CAPACITY, delta=0.0))
         rng = np.random.default_rng(seed)

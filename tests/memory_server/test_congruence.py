@@ -99,6 +99,9 @@ def _scenario(mem):
         lambda: mem.retrieve(bank="c", queries=qs[0], top_n="4", feature_space="fs"),
         lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space="fs", delta=2.0),
         lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space="fs", delta=True),
+        # found by the wire fuzzer: a non-string feature space was an internal error (ValueError)
+        lambda: mem.retrieve(bank="c", queries=qs[0], top_n=4, feature_space=np.array([1, 2], np.uint8)),
+        lambda: mem.insert(bank="c", keys=keys[:2], values=vals[:2], provenance=Provenance(), feature_space=np.zeros(0)),
         lambda: mem.retrieve_many(requests=[("c", qs[0], 4, "fs")]),
         lambda: mem.feedback(bank="c", ids=[1], success=1),
         lambda: mem.feedback(bank="c", ids=[1.5], success=True),
