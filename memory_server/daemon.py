@@ -29,7 +29,7 @@ from pathlib import Path
 
 import platformdirs
 
-from skillmemo.protocol import defaults
+from skillmemo.protocol import defaults, limits
 from skillmemo.protocol.config import Config, add_config_flags, config_from_args, opt
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from
 
@@ -56,6 +56,11 @@ class MemdConfig(Config):
     half_life_s: float = opt(defaults.HALF_LIFE_S, "half-life of an entry's recency in the pruning utility, seconds",
                              gt=0.0, flag="--half-life")
     blas_threads: int = opt(1, "BLAS threads for search (1 keeps tail latency low under concurrent load)", min=1)
+    clock_tolerance_s: float = opt(1.0, "how far robots' clocks may disagree with memd's, seconds: a request older than its "
+                                   "deadline by more than this when memd reads it is dropped as expired", min=0.0,
+                                   flag="--clock-tolerance")
+    request_id_window: int = opt(limits.REQUEST_ID_WINDOW, "insert request ids remembered per bank, so that inserts are exactly once "
+                                 "(the retry of an older id is a new insert)", min=1, flag="--request-id-window")
     log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
     zenoh: ZenohArgs = opt(factory=_default_zenoh, help="Zenoh session settings (the zenoh flags)", cli=False)
 
@@ -93,7 +98,8 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     threadpool_limits(cfg.blas_threads)
     try:
-        memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s)
+        memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s,
+                             request_id_window=cfg.request_id_window)
     except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES
         log.error("%s", exc)
         return 2
@@ -103,7 +109,7 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
         log.error("cannot open the Zenoh session (%s): %s", cfg.zenoh, exc)
         memory.close()
         return 2
-    service = MemoryService(memory, session, workers=cfg.workers)
+    service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s)
     service.start()
     banks = memory.stats()["banks"]
     log.info(
