@@ -6,8 +6,9 @@ its capacity, so every insert also prunes.  At the end the server's counters are
 the sum of what the clients saw, and memd's RSS, sampled every half second, must stay flat:
 
 * 0 errors (no MemoryRejected, no MemoryUnavailable) in any robot;
-* ``inserts``, ``retrievals``, ``feedback`` exactly the clients' sums; entries == capacity and
-  capacity prunes == inserted entries;
+* ``inserts``, ``retrievals``, ``feedback`` exactly the clients' sums; entries are conserved
+  (entries before + inserted - prunes == entries after, exactly) and the bank stays full within one
+  prune batch (a full bank removes ``max(overflow, ceil(PRUNE_BATCH * capacity))`` at once);
 * RSS of the last quarter of the run within 10 % (+5 MB) of the second quarter's (memd runs with
   ``--request-id-window 2000`` so that its exactly-once window, which grows until it is full by
   design, fills within seconds).
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -30,6 +32,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from skillmemo.memory_server.bank import PRUNE_BATCH
 
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "soak"
@@ -159,9 +163,12 @@ def run_soak(workdir: str | Path, robots: int = 8, seconds: float = 120.0, seed:
     res.server = {"inserts": after["inserts"] - before["inserts"], "retrievals": after["retrievals"] - before["retrievals"],
                   "feedback": after["feedback"] - before["feedback"], "entries": after["entries"], "prunes": prunes}
     for name, want in (("inserts", res.client["inserted"]), ("retrievals", res.client["retrievals"]),
-                       ("feedback", res.client["feedback"]), ("entries", CAPACITY), ("prunes", res.client["inserted"])):
+                       ("feedback", res.client["feedback"]), ("entries", before["entries"] + res.client["inserted"] - prunes)):
         if res.server[name] != want:
             res.mismatches.append(f"{name}: memd {res.server[name]} != clients {want}")
+    batch = max(1, math.ceil(PRUNE_BATCH * CAPACITY))
+    if not CAPACITY - batch <= res.server["entries"] <= CAPACITY:
+        res.mismatches.append(f"entries: memd {res.server['entries']} not within one prune batch ({batch}) of capacity {CAPACITY}")
     res.rss_flat()
     return res
 

@@ -101,7 +101,12 @@ def test_backlog_that_outlived_its_deadline_is_dropped_and_counted(tmp_path):
         for h in stale:
             list(h)  # (the client gave up on these long ago)
         st = c.server_stats()
-        assert st["server"]["expired"] == 80 and st["server"]["rejected"].get("expired") == 80, st["server"]
+        # Every stale request that reached memd was dropped and counted.  On a loaded machine the
+        # client's own 0.1 s timeout can end a query before its zenoh session flushed it (once seen
+        # in a full-suite run), so "all 80 arrived" is not asserted; what must never happen is that
+        # stale work was done (the entries and retrievals below) or went uncounted.
+        expired = st["server"]["expired"]
+        assert 0 < expired <= 80 and st["server"]["rejected"].get("expired") == expired, st["server"]
         bank = st["banks"]["b"]
         assert bank["entries"] == 6 and bank["robots"] == {"seed": 1, "live": 5}  # no stale insert was done
         assert bank["retrievals"] == 0  # nor any stale retrieval
