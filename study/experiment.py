@@ -11,7 +11,10 @@ One command does everything, as a user would:
    * ``egts``  DP + EGTS (N experts, top-k, load balancing, z-loss, PID synergy loss);
 3. start a real ``skillmemo-memd`` and build one bank per EGTS checkpoint from its training
    demos (keys = segment means of h_t, values = gates; the bank is tied to the encoder);
-4. choose lambda and delta on the *validation* seeds (sweep, recorded as an ablation);
+4. choose lambda and delta on the *validation* seeds (sweep, recorded as an ablation), then run the
+   offline pre-checks P0-P3 of each EGTS checkpoint (``policy_client.diagnostics``: open-loop error,
+   routing information, the gate as a lever, memory's offline benefit on unseen-pair demos), all
+   before any test rollout;
 5. evaluate on the held-out *test* seeds: ``dp``, ``egts`` (memory off) and ``skillmemo``
    (the same EGTS checkpoint, memory served by memd over Zenoh, queried every chunk);
 6. ablate the number of experts (with chunk inference time);
@@ -58,6 +61,7 @@ from .layout import (
 
 log = logging.getLogger("skillmemo.experiment")
 POLICY_FACTORY = "skillmemo.policy_client.runtime:load_policy"
+PRECHECK_SEED_OFFSET = 500_000  # unseen-pair demos for the pre-checks: train range, far past any training demo
 
 
 @dataclass
@@ -85,6 +89,8 @@ class ExperimentConfig(Config):
     fleet_capacity: int = opt(40, "bank capacity in the fleet run (small, so pruning happens)", min=1)
     fleet_split: str = opt("comp1", "split whose eval tasks the fleet robots run", kind="name")
     workers: int = opt(2, "parallel processes for collection, training and evaluation", min=1)
+    precheck_unseen_demos: int = opt(3, "expert demos per unseen pair for the offline pre-checks P0-P3 (train seed range, "
+                                        "past the training demos; never test seeds); 0 = pre-checks on seen tasks only", min=0)
 
     def __post_init__(self):
         super().__post_init__()
@@ -105,7 +111,7 @@ PRESETS: dict[str, ExperimentConfig] = {
         preset="paper", splits=("comp1", "comp2", "single"), seeds=(0, 1, 2), demos_per_task=100, train_steps=3000,
         batch_size=64, eval_episodes=40, val_episodes=20, sweep_lam=(0.25, 0.5, 0.75), sweep_delta=(0.0, 0.5, 0.8, 0.9),
         expert_counts=(1, 2, 3, 5, 8), ablation_split="comp2", fleet_robots=2, fleet_episodes=60, fleet_capacity=150,
-        fleet_split="comp2", deadline_s=0.02,
+        fleet_split="comp2", deadline_s=0.02, precheck_unseen_demos=20,
     ),
 }
 
@@ -355,6 +361,33 @@ class Experiment:
         choice = FusionChoice(lam=best["lam"], delta=best["delta"], split=split, seed=seed, seeds="val", grid=rows)
         write_json(self.results.fusion_choice, choice.to_json())
 
+    def prechecks(self, splits) -> None:
+        """P0-P3 of each EGTS checkpoint, offline, before any test rollout: held-out training demos
+        (seen tasks) and expert demos of the split's unseen pairs on train-range seeds past the
+        training demos (``PRECHECK_SEED_OFFSET``), at the chosen lambda (policy_client/diagnostics.py)."""
+        import torch
+
+        from skillmemo.policy_client.checkpoint import load_checkpoint
+        from skillmemo.policy_client.diagnostics import precheck
+        from skillmemo.sim_bridge.collect import collect_demos
+        from skillmemo.sim_bridge.tasks import get_split
+
+        torch.set_num_threads(1)
+        for split in splits:
+            unseen_tasks = list(get_split(split).test_unseen)
+            unseen = self.work.unseen_demos(split) if unseen_tasks and self.cfg.precheck_unseen_demos else None
+            if unseen is not None and not done(unseen / "collect.json"):
+                collect_demos(unseen_tasks, self.cfg.precheck_unseen_demos, unseen, seed_offset=PRECHECK_SEED_OFFSET,
+                              progress=True, workers=self.cfg.workers)
+            for seed in self.cfg.seeds:
+                result = self.results.precheck(split, seed)
+                if done(result):
+                    continue
+                policy, meta = load_checkpoint(self.work.ckpt(split, "egts", seed))
+                rep = precheck(policy, str(self.work.demos(split)), str(unseen) if unseen is not None else None,
+                               lam=self.choice.lam, top_n=self.cfg.top_n, seed=seed)
+                write_json(result, {"split": split, "seed": seed, "feature_space": meta.feature_space, **rep})
+
     def evaluate_all(self, splits) -> None:
         from skillmemo.sim_bridge.tasks import get_split
 
@@ -488,6 +521,7 @@ class Experiment:
                 self._stage("memory", lambda: self.build_banks([split]))
                 if i == 0:
                     self._stage("choose_fusion", self.choose_fusion)
+                self._stage("prechecks", lambda: self.prechecks([split]))
                 self._stage("evaluate", lambda: self.evaluate_all([split]))
                 self._stage("diagnostics", lambda: self.diagnostics([split]))
                 self.report()  # a partial report after every split

@@ -86,6 +86,10 @@ def summarise(res: "Path | ResultLayout", cfg) -> dict:
         if ds:
             flat = [_diag_metrics(d) for d in ds]
             out["diagnostics"][split] = {"seeds": [d["seed"] for d in ds], **{k: _mean([f[k] for f in flat]) for k in flat[0]}}
+    pre = {f"{split}-s{sd}": _precheck_row(p) for split in cfg.splits for sd in cfg.seeds
+           if (p := lay.load_precheck(split, sd)) is not None}
+    if pre:  # (results written before the pre-check stage existed have none, and no key)
+        out["prechecks"] = pre
     choice = lay.load_fusion_choice()
     out["fusion_choice"] = choice.to_json() if choice else None
     abl = {}
@@ -115,6 +119,20 @@ def _diag_metrics(d: dict) -> dict:
             "mi_top1_progress_bits": r.get("mi_top1_progress_bits"), "mean_top1_prob": r["mean_top1_prob"],
             **{k: sens[k] for k in ("d_noise", "d_swap", "d_expert_mean", "weight_l1_swap")},
             **{k: mem.get(k) for k in ("d_memory", "weight_l1_memory", "reliable_fraction")}}
+
+
+def _precheck_row(p: dict) -> dict:
+    """The report's figures of one pre-check file (policy_client.diagnostics.precheck), each a
+    ``{"mean", "lo", "hi"}`` 95% bootstrap interval, or None where the file has no unseen pairs."""
+    def mi(part):
+        return None if part is None else {**part["mi_top1_task_bits"], "h": part["task_entropy_bits"]["mean"]}
+
+    p3 = p.get("P3", {})
+    return {"split": p["split"], "seed": p["seed"], "p0_held": p["P0"]["held"], "p0_unseen": p["P0"].get("unseen"),
+            "p1_held": mi(p["P1"]["held"]), "p1_unseen": mi(p["P1"].get("unseen")),
+            "p2_swap_over_noise": p["P2"]["swap_over_noise"], "p2_memory_over_noise": p["P2"]["memory_over_noise"],
+            "p3_held": p3["held"]["diff"], "p3_unseen": p3["unseen"]["diff"] if "unseen" in p3 else None,
+            "p3_unseen_passes": p3["unseen"]["passes"] if "unseen" in p3 else None}
 
 
 def _outcomes(rep: EvalReport, group: str) -> dict[tuple, bool]:
@@ -417,6 +435,24 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
             L.append(f"| {t} | {d['group']} | " + " | ".join(
                 f"{100 * d[m]['rate']:.0f}% [{100 * d[m]['ci'][0]:.0f}, {100 * d[m]['ci'][1]:.0f}]" if m in d else "-" for m in methods) + " |")
         L += _split_details(s, split)
+    pre = s.get("prechecks") or {}
+    if pre:
+        def ci(x, p=3):
+            return "-" if x is None else f"{x['mean']:.{p}f} [{x['lo']:.{p}f}, {x['hi']:.{p}f}]"
+
+        L += ["", "## Pre-checks P0-P3 (offline, before any test rollout; policy_client/diagnostics.py)", "",
+              "Each EGTS checkpoint on held-out training demos (seen tasks) and on expert demos of the unseen pairs "
+              "(train-range seeds it never trained on). P0: open-loop action error (normalised units). P1: I(top-1 "
+              "expert; task) in bits, of H(task). P2: chunk distance under a gate swap and under memory fusion, over a "
+              "second noise draw. P3: open-loop error with memory minus without, paired per episode (negative = memory "
+              "helps; it passes when the whole interval is below zero). Brackets: 95% bootstrap intervals over episodes.", "",
+              "| checkpoint | P0 held | P0 unseen | P1 held (of H) | P1 unseen (of H) | P2 swap / noise | P2 memory / noise | "
+              "P3 held | P3 unseen | P3 passes |", "|---|---|---|---|---|---:|---:|---|---|---|"]
+        for name, r in pre.items():
+            p1 = [("-" if x is None else f"{ci(x)} ({x['h']:.2f})") for x in (r["p1_held"], r["p1_unseen"])]
+            passes = "-" if r["p3_unseen_passes"] is None else ("yes" if r["p3_unseen_passes"] else "no")
+            L.append(f"| {name} | {ci(r['p0_held'])} | {ci(r['p0_unseen'])} | {p1[0]} | {p1[1]} | {r['p2_swap_over_noise']:.2f} | "
+                     f"{r['p2_memory_over_noise']:.2f} | {ci(r['p3_held'], 4)} | {ci(r['p3_unseen'], 4)} | {passes} |")
     diag = s.get("diagnostics") or {}
     if diag:
         def fmt(x, p=3):
