@@ -19,6 +19,9 @@ Variants (the small model of every run: latent 64, channels 32, 2 blocks, 2000 s
     lever-plug    task_path="router" + ri-plug-0.1
     pid-heads-0.1 pid_estimator="heads" at pid_weight 0.1 (the paper's synergy term with a gradient)
     base-allobs, lever-plug-allobs   the same on demos with goal_features="all" (99-d, no task selection)
+    ri-var-0.3, ri-plug-0.03, ri-plug-0.3   the rest of the weight sweeps (3 values each)
+    base-6k, base-allobs-6k   base and base-allobs at 6000 steps (P0 with a larger budget)
+    dp            the plain Diffusion Policy baseline (N = 1, no gate losses), for P0
 
 Memory layouts of the P2/P3 banks (no retraining: the bank is built from the checkpoint)::
 
@@ -57,6 +60,13 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "pid-heads-0.1": ({}, {"pid_estimator": "heads", "pid_weight": 0.1}, "task"),
     "base-allobs": ({}, {}, "all"),
     "lever-plug-allobs": ({"task_path": "router"}, PLUG, "all"),
+    # the weight sweeps (>= 3 values each) and a larger budget (P0 at 3x the steps)
+    "ri-var-0.3": ({}, {"route_info": "variational", "route_info_weight": 0.3, **RI}, "task"),
+    "ri-plug-0.03": ({}, {**PLUG, "route_info_weight": 0.03}, "task"),
+    "ri-plug-0.3": ({}, {**PLUG, "route_info_weight": 0.3}, "task"),
+    "base-6k": ({}, {"steps": 6000}, "task"),
+    "base-allobs-6k": ({}, {"steps": 6000}, "all"),
+    "dp": ({"n_experts": 1}, {"lb_weight": 0.0, "z_weight": 0.0, "pid_weight": 0.0}, "task"),  # P0's baseline (no gate)
 }
 LAYOUTS: dict[str, tuple[dict, dict]] = {
     "paper": ({}, {"align": "resample"}),
