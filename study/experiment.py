@@ -362,7 +362,8 @@ class Experiment:
         write_json(self.results.fusion_choice, choice.to_json())
 
     def prechecks(self, splits) -> None:
-        """P0-P3 of each EGTS checkpoint, offline, before any test rollout: held-out training demos
+        """P0-P3 of every trained checkpoint (dp and egts; dp has no gate, so only its P0 speaks),
+        offline, before any test rollout: held-out training demos
         (seen tasks) and expert demos of the split's unseen pairs on train-range seeds past the
         training demos (``PRECHECK_SEED_OFFSET``), at the chosen lambda (policy_client/diagnostics.py)."""
         import torch
@@ -380,13 +381,14 @@ class Experiment:
                 collect_demos(unseen_tasks, self.cfg.precheck_unseen_demos, unseen, seed_offset=PRECHECK_SEED_OFFSET,
                               progress=True, workers=self.cfg.workers)
             for seed in self.cfg.seeds:
-                result = self.results.precheck(split, seed)
-                if done(result):
-                    continue
-                policy, meta = load_checkpoint(self.work.ckpt(split, "egts", seed))
-                rep = precheck(policy, str(self.work.demos(split)), str(unseen) if unseen is not None else None,
-                               lam=self.choice.lam, top_n=self.cfg.top_n, seed=seed)
-                write_json(result, {"split": split, "seed": seed, "feature_space": meta.feature_space, **rep})
+                for method in ("dp", "egts"):
+                    result = self.results.precheck(split, method, seed)
+                    if done(result):
+                        continue
+                    policy, meta = load_checkpoint(self.work.ckpt(split, method, seed))
+                    rep = precheck(policy, str(self.work.demos(split)), str(unseen) if unseen is not None else None,
+                                   lam=self.choice.lam, top_n=self.cfg.top_n, seed=seed)
+                    write_json(result, {"split": split, "method": method, "seed": seed, "feature_space": meta.feature_space, **rep})
 
     def evaluate_all(self, splits) -> None:
         from skillmemo.sim_bridge.tasks import get_split

@@ -15,7 +15,7 @@ Two trees, each owned by one class, so no other code spells a path:
       sweep/choice.json                            FusionChoice: lambda and delta, and the grid
       eval/<split>/<method>-s<seed>.json           EvalReport on test seeds
       diagnostics/<split>-s<seed>.json             policy_client.analysis output (routing, sensitivity)
-      prechecks/<split>-s<seed>.json               policy_client.diagnostics.precheck: P0-P3 with intervals
+      prechecks/<split>/<method>-s<seed>.json      policy_client.diagnostics.precheck: P0-P3 with intervals (dp, egts)
       ablation_experts/N<n>-s<seed>.json           EvalReport;  N<n>-latency.json: ChunkLatency
       rrd/<method>.rrd, rrd/<method>.json          one recorded episode per method
       gates/trace.json                             gate weights over one episode
@@ -216,8 +216,8 @@ class ResultLayout:
     def diagnostics(self, split: str, seed: int) -> Path:
         return self.root / "diagnostics" / f"{split}-s{seed}.json"
 
-    def precheck(self, split: str, seed: int) -> Path:
-        return self.root / "prechecks" / f"{split}-s{seed}.json"
+    def precheck(self, split: str, method: str, seed: int) -> Path:
+        return self.root / "prechecks" / split / f"{method}-s{seed}.json"
 
     def ablation(self, n: int, seed: int) -> Path:
         return self.root / "ablation_experts" / f"N{n}-s{seed}.json"
@@ -282,9 +282,9 @@ class ResultLayout:
         """policy_client.analysis's ``{"split", "seed", "routing", "sensitivity"}``."""
         return read_json(self.diagnostics(split, seed))
 
-    def load_precheck(self, split: str, seed: int) -> dict | None:
-        """policy_client.diagnostics.precheck's report plus ``split``, ``seed``, ``feature_space``."""
-        return read_json(self.precheck(split, seed))
+    def load_precheck(self, split: str, method: str, seed: int) -> dict | None:
+        """policy_client.diagnostics.precheck's report plus ``split``, ``method``, ``seed``, ``feature_space``."""
+        return read_json(self.precheck(split, method, seed))
 
     def load_gate_trace(self) -> dict | None:
         """``{"task", "split", "egts": {...}, "skillmemo": {...}}`` (experiment.gate_trace)."""

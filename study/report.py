@@ -86,8 +86,8 @@ def summarise(res: "Path | ResultLayout", cfg) -> dict:
         if ds:
             flat = [_diag_metrics(d) for d in ds]
             out["diagnostics"][split] = {"seeds": [d["seed"] for d in ds], **{k: _mean([f[k] for f in flat]) for k in flat[0]}}
-    pre = {f"{split}-s{sd}": _precheck_row(p) for split in cfg.splits for sd in cfg.seeds
-           if (p := lay.load_precheck(split, sd)) is not None}
+    pre = {f"{split} {m} s{sd}": _precheck_row(p) for split in cfg.splits for m in ("dp", "egts") for sd in cfg.seeds
+           if (p := lay.load_precheck(split, m, sd)) is not None}
     if pre:  # (results written before the pre-check stage existed have none, and no key)
         out["prechecks"] = pre
     choice = lay.load_fusion_choice()
@@ -441,10 +441,10 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
             return "-" if x is None else f"{x['mean']:.{p}f} [{x['lo']:.{p}f}, {x['hi']:.{p}f}]"
 
         L += ["", "## Pre-checks P0-P3 (offline, before any test rollout; policy_client/diagnostics.py)", "",
-              "Each EGTS checkpoint on held-out training demos (seen tasks) and on expert demos of the unseen pairs "
+              "Each trained checkpoint on held-out training demos (seen tasks) and on expert demos of the unseen pairs "
               "(train-range seeds it never trained on). P0: open-loop action error (normalised units). P1: I(top-1 "
               "expert; task) in bits, of H(task). P2: chunk distance under a gate swap and under memory fusion, over a "
-              "second noise draw. P3: open-loop error with memory minus without, paired per episode (negative = memory "
+              "second noise draw (dp has no gate: its P1-P3 are zero by construction; its P0 is the baseline). P3: open-loop error with memory minus without, paired per episode (negative = memory "
               "helps; it passes when the whole interval is below zero). Brackets: 95% bootstrap intervals over episodes.", "",
               "| checkpoint | P0 held | P0 unseen | P1 held (of H) | P1 unseen (of H) | P2 swap / noise | P2 memory / noise | "
               "P3 held | P3 unseen | P3 passes |", "|---|---|---|---|---|---:|---:|---|---|---|"]

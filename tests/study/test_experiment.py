@@ -39,10 +39,10 @@ def test_smoke_experiment_end_to_end_and_resume(tmp_path):
     assert diag["routing"]["steps"] > 0 and 0 <= diag["routing"]["mi_top1_task_bits"] <= diag["routing"]["task_entropy_bits"] + 1e-9
     sens = diag["sensitivity"]
     assert sens["d_noise"] > 0 and len(sens["d_expert"]) == 5 and "d_memory" in sens["memory"]
-    pc = json.loads((res / "prechecks" / "comp1-s0.json").read_text())  # offline P0-P3, before the test rollouts
+    pc = json.loads((res / "prechecks" / "comp1" / "egts-s0.json").read_text())  # offline P0-P3, before the test rollouts
     assert pc["P0"]["held"]["n"] > 0 and pc["P0"]["unseen"]["n"] == 2 * 3  # comp1: 2 unseen pairs x 3 demos
     assert pc["P3"]["unseen"]["diff"]["lo"] <= pc["P3"]["unseen"]["diff"]["mean"] <= pc["P3"]["unseen"]["diff"]["hi"]
-    assert "Pre-checks P0-P3" in report
+    assert "Pre-checks P0-P3" in report and "| comp1 dp s0 |" in report and "| comp1 egts s0 |" in report
     bank = json.loads((res / "memory" / "comp1-s0.json").read_text())
     assert bank["entries"] > 0 and bank["bank"]["feature_space"] == bank["feature_space"]
     fleet = json.loads((res / "fleet" / "fleet.json").read_text())
@@ -55,7 +55,7 @@ def test_smoke_experiment_end_to_end_and_resume(tmp_path):
     for png in ("success_rates.png", "gate_weights.png", "fleet.png"):
         assert (res / png).stat().st_size > 1000
     assert (res / "rrd" / "skillmemo.rrd").stat().st_size > 1000
-    before = {p: p.stat().st_mtime for p in res.rglob("*.json") if p.parent.name in ("eval", "comp1", "train", "memory", "prechecks")}
+    before = {p: p.stat().st_mtime for p in res.rglob("*.json") if p.parent.name in ("eval", "comp1", "train", "memory")}
     t = time.perf_counter()
     p = run(out)
     assert p.returncode == 0, p.stderr[-3000:]
