@@ -52,6 +52,9 @@ class ModelConfig(Config):
     ddim_steps: int = opt(8, "DDIM sampling steps at inference (8-16 is the useful range)", min=1)
     beta_schedule: str = opt("squaredcos_cap_v2", "DDPM noise schedule", choices=("squaredcos_cap_v2", "linear"))
     clip_sample: bool = opt(True, "clip the predicted clean action to [-1, 1] during sampling")
+    retrieval_cond: int = opt(0, "R: retrieved demo action chunks the denoiser is conditioned on, as extra input channels "
+                              "(REGENT-style retrieval-conditioned denoising, action_memory.py); 0 = off (the default model)",
+                              min=0, max=16)
     prediction: str = opt("sample", "what the denoiser predicts: the clean chunk ('sample': fits ~3x faster on CPU budgets) or the noise ('epsilon', as the Diffusion Policy paper)", choices=("epsilon", "sample"))
 
     def __post_init__(self):
@@ -103,6 +106,11 @@ class TrainConfig(Config):
     route_info_window: int = opt(200, "steps over which route_info_plateau compares the MSE EMA", min=1)
     route_info_ramp: int = opt(100, "steps of linear ramp of the route_info weight once on", min=0)
     route_info_cap: float = opt(0.0, "bits per slot beyond which the term stops pushing (min(I, cap)); 0 = no cap", min=0.0)
+    retrieval_drop: float = opt(0.2, "with ModelConfig.retrieval_cond > 0: probability that a training sample gets no "
+                                "retrieval (so the policy also acts with an empty memory)", min=0.0, max=1.0)
+    retrieval_pools: tuple = opt((1, 3, 10), "with ModelConfig.retrieval_cond > 0: demos of the same task a training sample "
+                                 "retrieves from (one size drawn per sample; the neighbours come from OTHER episodes)",
+                                 min=1, min_len=1)
     log_every: int = opt(50, "steps between loss records in the history", min=1)
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)

@@ -180,16 +180,29 @@ class ConditionalDenoiser(nn.Module):
         c = cfg.channels
         self.temb = nn.Sequential(SinusoidalEmbedding(64), nn.Linear(64, 128), nn.Mish(), nn.Linear(128, 128))
         full_cond = cond_dim + 128
-        self.inp = nn.Linear(cfg.action_dim, c)
+        # retrieval_cond = R > 0: each step also sees R retrieved chunks and their similarities (action_memory.py)
+        self.n_retrieved = cfg.retrieval_cond
+        self.inp = nn.Linear(cfg.action_dim + self.n_retrieved * (cfg.action_dim + 1), c)
         self.blocks = nn.ModuleList(FiLMBlock(c, full_cond, cfg.kernel_size) for _ in range(cfg.n_blocks))
         self.moe_after = cfg.moe_after_block
         self.moe_norm = nn.LayerNorm(c)
         self.moe = EGTSMoE(c, cfg.expert_hidden, cfg.n_experts, cfg.top_k, cfg.latent_dim, cfg.horizon, cfg.router_hidden)
         self.out = nn.Linear(c, cfg.action_dim)
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        # x (B, H, D_act), k (B,), cond (B, cond_dim), weights (B, H, N)
+    def forward(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, weights: torch.Tensor,
+                retrieved: torch.Tensor | None = None) -> torch.Tensor:
+        # x (B, H, D_act), k (B,), cond (B, cond_dim), weights (B, H, N), retrieved (B, R, H, D_act + 1) or None
         c = torch.cat([cond, self.temb(k)], dim=-1)  # (B, cond_dim + 128)
+        if self.n_retrieved:
+            b, h, a = x.shape
+            if retrieved is None:  # an empty memory
+                retrieved = x.new_zeros((b, self.n_retrieved, h, a + 1))
+            if retrieved.shape != (b, self.n_retrieved, h, a + 1):
+                raise ValueError(f"retrieved must be (B, R, H, D_act + 1) = {(b, self.n_retrieved, h, a + 1)}, "
+                                 f"got {tuple(retrieved.shape)}")
+            x = torch.cat([x, retrieved.permute(0, 2, 1, 3).reshape(b, h, -1)], dim=-1)  # (B, H, D_act + R*(D_act+1))
+        elif retrieved is not None:
+            raise ValueError("retrieved given to a denoiser with ModelConfig.retrieval_cond=0")
         y = self.inp(x).transpose(1, 2)  # (B, C, H)
         for i, blk in enumerate(self.blocks):
             y = blk(y, c)
@@ -250,15 +263,17 @@ class EGTSPolicy(nn.Module):
 
     # ----------------------------------------------------------------- training
     def loss(
-        self, obs: torch.Tensor, action: torch.Tensor, tokens: torch.Tensor, generator: torch.Generator | None = None
+        self, obs: torch.Tensor, action: torch.Tensor, tokens: torch.Tensor, generator: torch.Generator | None = None,
+        retrieved: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ChunkPlan]:
-        """Denoising MSE (on eps or x0, per ``cfg.prediction``): obs (B, To, D_obs), action (B, H, D_act) raw."""
+        """Denoising MSE (on eps or x0, per ``cfg.prediction``): obs (B, To, D_obs), action (B, H, D_act) raw;
+        ``retrieved`` (B, R, H, D_act + 1) only with ``cfg.retrieval_cond`` = R > 0."""
         p = self.plan(obs, tokens)
         w = self.moe.weights_for(p.gate)  # (B, H, N)
         x0 = self.action_norm.normalize(action)  # (B, H, D_act)
         noise = torch.randn(x0.shape, generator=generator)
         k = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), generator=generator)
-        out = self.denoiser(self.schedule.add_noise(x0, noise, k), k, p.cond, w)  # (B, H, D_act)
+        out = self.denoiser(self.schedule.add_noise(x0, noise, k), k, p.cond, w, retrieved)  # (B, H, D_act)
         return F.mse_loss(out, self.schedule.target(x0, noise)), p
 
     # ----------------------------------------------------------------- sampling
@@ -269,11 +284,14 @@ class EGTSPolicy(nn.Module):
         weights: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         ddim_steps: int | None = None,
+        retrieved: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """DDIM sampling of an action chunk, raw units (B, H, D_act).
 
         ``weights`` (B, H, N) are the combine weights (top-k of the possibly fused gate); default
         is the policy's own top-k gate.  The same weights serve every denoising step.
+        ``retrieved`` (B, R, H, D_act + 1): what memory returned, for ``cfg.retrieval_cond`` = R > 0
+        (None = an empty memory).
         """
         w = self.moe.weights_for(plan.gate) if weights is None else weights
         b = plan.h.shape[0]
@@ -281,6 +299,6 @@ class EGTSPolicy(nn.Module):
         ks = self.schedule.ddim_timesteps(ddim_steps or self.cfg.ddim_steps)
         for i, k in enumerate(ks):
             k_prev = ks[i + 1] if i + 1 < len(ks) else -1
-            out = self.denoiser(x, torch.full((b,), k, dtype=torch.long), plan.cond, w)
+            out = self.denoiser(x, torch.full((b,), k, dtype=torch.long), plan.cond, w, retrieved)
             x = self.schedule.ddim_step(x, out, k, k_prev)  # (B, H, D_act)
         return self.action_norm.unnormalize(x)

@@ -5,6 +5,9 @@ Loss of one step::
     L = MSE(eps, eps_hat) + lb_weight * L_lb(g) + z_weight * L_z(logits) + pid_weight * L_PID(g, task)
         [+ w_ri(step) * L_route_info(g, tokens)]           TrainConfig.route_info != "off" (routing.py)
 
+With ``ModelConfig.retrieval_cond`` = R > 0 the denoiser is also given, per sample, R retrieved
+action chunks from other episodes of the same task (``action_memory.RetrievalSampler``).
+
 all auxiliary terms on the pre-fusion gate ``g`` (B, H, N).  ``w_ri(step)`` is 0 until the
 warm-up (``route_info_start`` steps and, if ``route_info_plateau`` > 0, the MSE levelling off),
 then ramps to ``route_info_weight``.  The variational term's slot heads are trained with the
@@ -151,6 +154,11 @@ class Trainer:
         self.route_info = cfg.route_info if policy.cfg.n_experts > 1 else "off"
         self.heads = None
         self.syn_heads = None
+        self.retrieval = None
+        if policy.cfg.retrieval_cond > 0:  # neighbours from other episodes of the same task (action_memory.py)
+            from .action_memory import RetrievalSampler
+
+            self.retrieval = RetrievalSampler(policy, dataset, policy.cfg.retrieval_cond, cfg.retrieval_pools, cfg.retrieval_drop)
         with torch.random.fork_rng():  # seeded apart: the policy's init and batches stay those of the default run
             torch.manual_seed(cfg.seed + 7_777)
             if self.route_info == "variational":
@@ -202,7 +210,8 @@ class Trainer:
             act = torch.from_numpy(b["action"])
             tok = torch.from_numpy(b["tokens"])
             task = torch.from_numpy(b["task"])
-            mse, plan = policy.loss(obs, act, tok, generator=gen)
+            ret = self.retrieval.batch(idx, rng) if self.retrieval is not None else None  # (B, R, H, D_act + 1)
+            mse, plan = policy.loss(obs, act, tok, generator=gen, retrieved=ret)
             aux = policy.moe.aux_losses(plan.gate)
             loss = mse + c.lb_weight * aux["lb"] + c.z_weight * aux["z"]
             pid = mse.new_zeros(())

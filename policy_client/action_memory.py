@@ -1,0 +1,361 @@
+"""In-process memories that carry *behaviour* (action chunks), for few-shot composition (numpy + torch).
+
+This is a research harness, not the service: the values are the next H normalised actions of a
+demo step, which the wire format of ``protocol`` does not carry yet.  Three mechanisms use it
+(``study/fewshot.py`` compares them on unseen pairs)::
+
+    entry m = (key k_m (d,), value a_m (H, D_act) normalised actions a_t .. a_{t+H-1},
+               tokens (K,) of its demo's task, episode index)
+
+    key "latent": k = h_t, the policy's observation latent (the SkillMemo key space)
+    key "obs":    k = the policy's normalised current observation o_t (fixed, model-independent)
+
+1. SDEdit action prior (training-free): the top-n values are averaged into a prior chunk,
+   noised to an intermediate DDIM step and denoised by the policy (:func:`sample_with_prior`).
+   ``strength`` s in [0, 1]: 0 is the policy alone; s starts the DDIM walk at step round(s*S) of S
+   from the noised prior (so larger s keeps more of the prior).
+2. Task-aware retrieval: :meth:`ActionMemory.retrieve` with ``tokens`` keeps only the entries
+   whose task tokens equal the query's (provenance), so a demo of the right pair is retrieved
+   even when the scene dominates the key.
+3. Retrieval-conditioned denoising (REGENT-style, ``ModelConfig.retrieval_cond`` = R > 0): the
+   denoiser sees the R retrieved value chunks and their similarities as extra input channels
+   (:func:`retrieved_tensor`), trained on neighbours from OTHER episodes of the same task
+   (:class:`RetrievalSampler`, used by the trainer).  Optionally the sampled chunk is then
+   interpolated toward the nearest neighbour's chunk by ``w = exp(-lam * (1 - sim))``
+   (:func:`interpolate_nearest`).
+
+Example::
+
+    mem = ActionMemory.from_episodes(policy, demos, key="obs")          # k demos of the pair
+    q = mem.query_keys(policy, obs_window)                               # (B, d)
+    idx, sim = mem.retrieve(q, top_n=2, tokens=tok)                      # (B, 2), (B, 2)
+    chunk = sample_with_prior(policy, plan, mem.values[idx].mean(1), strength=0.6)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from skillmemo.protocol.episodes import Episode
+
+from .dataset import load_episodes, window_indices
+from .model import ChunkPlan, EGTSPolicy
+
+__all__ = ["ActionMemory", "RetrievalSampler", "retrieved_tensor", "sample_with_prior", "interpolate_nearest"]
+
+KEYS = ("latent", "obs")
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-8)
+
+
+@torch.no_grad()
+def obs_keys(policy: EGTSPolicy, obs_window: np.ndarray) -> np.ndarray:
+    """The fixed key of an observation window (B, To, D_obs): its last step, normalised by the
+    policy's observation normaliser, as a unit vector (B, D_obs)."""
+    o = torch.from_numpy(np.asarray(obs_window, np.float32)[:, -1])  # (B, D_obs)
+    return _unit(policy.encoder.obs_norm.normalize(o).numpy())
+
+
+@dataclass
+class ActionMemory:
+    """A bank of (key, normalised action chunk) entries with task provenance; exact cosine search."""
+
+    key: str
+    keys: np.ndarray  # (M, d) unit vectors
+    values: np.ndarray  # (M, H, D_act) normalised actions
+    tokens: np.ndarray  # (M, K) task tokens of each entry's demo
+    episode: np.ndarray  # (M,) index of the entry's demo in the episodes it was built from
+
+    def __post_init__(self):
+        if self.key not in KEYS:
+            raise ValueError(f"ActionMemory.key={self.key!r} must be one of {KEYS}")
+        m = len(self.keys)
+        if not (len(self.values) == len(self.tokens) == len(self.episode) == m):
+            raise ValueError(f"ActionMemory arrays disagree in length: keys {m}, values {len(self.values)}, "
+                             f"tokens {len(self.tokens)}, episode {len(self.episode)}")
+
+    def __len__(self) -> int:
+        return int(len(self.keys))
+
+    @classmethod
+    @torch.no_grad()
+    def from_episodes(cls, policy: EGTSPolicy, episodes: "str | Sequence[Episode]", key: str = "latent",
+                      stride: int = 1, batch: int = 1024) -> "ActionMemory":
+        """One entry per demo step t (every ``stride``-th): key of the window ending at t, value
+        a_t .. a_{t+H-1} normalised (indices past the end repeat the last action)."""
+        if key not in KEYS:
+            raise ValueError(f"key={key!r} must be one of {KEYS}")
+        if stride < 1:
+            raise ValueError(f"stride={stride} must be >= 1")
+        eps = load_episodes(episodes)
+        cfg = policy.cfg
+        d = cfg.latent_dim if key == "latent" else cfg.obs_dim
+        keys, vals, toks, epi = [np.zeros((0, d), np.float32)], [np.zeros((0, cfg.horizon, cfg.action_dim), np.float32)], \
+            [np.zeros((0, len(cfg.task_vocab)), np.int64)], [np.zeros(0, np.int64)]
+        for i, e in enumerate(eps):
+            T = len(e)
+            t = np.arange(0, T, stride)
+            o_idx, a_idx = window_indices(T, t, cfg.obs_steps, cfg.horizon)  # (n, To), (n, H)
+            obs = np.asarray(e.obs, np.float32)[o_idx]  # (n, To, D_obs)
+            tok = np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(t), 0)  # (n, K)
+            keys.append(cls._keys(policy, key, obs, tok, batch))
+            act = torch.from_numpy(np.asarray(e.action, np.float32)[a_idx])  # (n, H, D_act)
+            vals.append(policy.action_norm.normalize(act).numpy())
+            toks.append(tok)
+            epi.append(np.full(len(t), i))
+        return cls(key, np.concatenate(keys), np.concatenate(vals), np.concatenate(toks), np.concatenate(epi))
+
+    @staticmethod
+    @torch.no_grad()
+    def _keys(policy: EGTSPolicy, key: str, obs: np.ndarray, tok: np.ndarray, batch: int = 1024) -> np.ndarray:
+        if key == "obs":
+            return obs_keys(policy, obs)
+        out = [policy.encode(torch.from_numpy(obs[s: s + batch]), torch.from_numpy(tok[s: s + batch])).numpy()
+               for s in range(0, len(obs), batch)]  # (b, d) each
+        return _unit(np.concatenate(out)) if out else np.zeros((0, policy.cfg.latent_dim), np.float32)
+
+    def query_keys(self, policy: EGTSPolicy, obs_window: np.ndarray, tokens: np.ndarray) -> np.ndarray:
+        """Keys (B, d) of query windows (B, To, D_obs) with tokens (B, K), in this memory's key space."""
+        return self._keys(policy, self.key, np.asarray(obs_window, np.float32), np.asarray(tokens, np.int64))
+
+    def retrieve(self, q: np.ndarray, top_n: int, tokens: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Top-``top_n`` entries by cosine for unit queries q (B, d): indices and similarities (B, n).
+
+        ``tokens`` (B, K): only entries of the same task are candidates (task-aware retrieval).
+        Rows with fewer candidates than ``top_n`` are padded with index -1 and similarity -inf.
+        """
+        q = np.asarray(q, np.float32)
+        if q.ndim != 2 or q.shape[1] != self.keys.shape[1]:
+            raise ValueError(f"query shape {q.shape} does not match the memory's keys (M, {self.keys.shape[1]})")
+        if top_n < 1:
+            raise ValueError(f"top_n={top_n} must be >= 1")
+        sim = q @ self.keys.T  # (B, M)
+        if tokens is not None:
+            tokens = np.asarray(tokens, np.int64)
+            same = (tokens[:, None, :] == self.tokens[None]).all(-1)  # (B, M)
+            sim = np.where(same, sim, -np.inf)
+        n = min(top_n, sim.shape[1])
+        idx = np.full((len(q), top_n), -1, np.int64)
+        out = np.full((len(q), top_n), -np.inf, np.float32)
+        if n:
+            part = np.argpartition(-sim, n - 1, axis=1)[:, :n]  # (B, n) unordered
+            ps = np.take_along_axis(sim, part, 1)
+            order = np.argsort(-ps, axis=1)
+            idx[:, :n] = np.take_along_axis(part, order, 1)
+            out[:, :n] = np.take_along_axis(ps, order, 1)
+        idx[~np.isfinite(out)] = -1
+        return idx, out
+
+
+def retrieved_tensor(values: np.ndarray, idx: np.ndarray, sim: np.ndarray) -> torch.Tensor:
+    """The denoiser's retrieval input (B, R, H, D_act + 1): each neighbour's normalised chunk and its
+    similarity broadcast over the chunk; a missing neighbour (index -1) is all zeros."""
+    b, r = idx.shape
+    h, a = values.shape[1], values.shape[2]
+    out = np.zeros((b, r, h, a + 1), np.float32)
+    ok = idx >= 0  # (B, R)
+    out[..., :a][ok] = values[idx[ok]]
+    out[..., a][ok] = sim[ok][:, None]
+    return torch.from_numpy(out)
+
+
+@torch.no_grad()
+def sample_with_prior(policy: EGTSPolicy, plan: ChunkPlan, prior: torch.Tensor | None, strength: float,
+                      generator: torch.Generator | None = None, retrieved: torch.Tensor | None = None,
+                      has_prior: torch.Tensor | None = None) -> torch.Tensor:
+    """DDIM sampling that starts from a noised prior chunk (SDEdit); returns normalised actions (B, H, D_act).
+
+    ``prior`` (B, H, D_act) normalised; ``has_prior`` (B,) bool marks the rows that have one (the
+    others start from pure noise, as the policy alone).  ``strength`` 0 (or ``prior`` None) is
+    exactly the policy's own sampling with the same initial noise.  The noise draw is the same
+    whatever the prior, so two calls with one generator seed differ only through the prior.
+    """
+    if not 0.0 <= strength <= 1.0:
+        raise ValueError(f"strength={strength} must be in [0, 1]")
+    cfg = policy.cfg
+    b = plan.h.shape[0]
+    w = policy.moe.weights_for(plan.gate)  # (B, H, N)
+    noise = torch.randn((b, cfg.horizon, cfg.action_dim), generator=generator)  # (B, H, D_act)
+    ks = policy.schedule.ddim_timesteps(cfg.ddim_steps)
+    i0 = 0 if (prior is None or strength == 0.0) else min(len(ks) - 1, int(round(strength * len(ks))))
+    x = noise
+    if i0 > 0:
+        start = policy.schedule.add_noise(prior, noise, torch.full((b,), ks[i0], dtype=torch.long))  # (B, H, D_act)
+        keep = torch.ones(b, dtype=torch.bool) if has_prior is None else has_prior
+        x = torch.where(keep[:, None, None], start, noise)
+        # rows without a prior must walk the full schedule: run them apart
+        if not bool(keep.all()):
+            own = _ddim(policy, noise[~keep], plan, w, ks, 0, retrieved, ~keep)
+            out = torch.empty_like(noise)
+            out[~keep] = own
+            out[keep] = _ddim(policy, x[keep], plan, w, ks, i0, retrieved, keep)
+            return out
+    return _ddim(policy, x, plan, w, ks, i0, retrieved, None)
+
+
+def _ddim(policy: EGTSPolicy, x: torch.Tensor, plan: ChunkPlan, w: torch.Tensor, ks: list[int], i0: int,
+          retrieved: torch.Tensor | None, rows: torch.Tensor | None) -> torch.Tensor:
+    cond, ww = (plan.cond, w) if rows is None else (plan.cond[rows], w[rows])
+    ret = retrieved if (retrieved is None or rows is None) else retrieved[rows]
+    b = x.shape[0]
+    for i in range(i0, len(ks)):
+        k = ks[i]
+        k_prev = ks[i + 1] if i + 1 < len(ks) else -1
+        out = policy.denoiser(x, torch.full((b,), k, dtype=torch.long), cond, ww, ret)  # (b, H, D_act)
+        x = policy.schedule.ddim_step(x, out, k, k_prev)
+    return x  # (b, H, D_act) normalised
+
+
+def interpolate_nearest(chunk: torch.Tensor, nearest: torch.Tensor, sim: torch.Tensor, lam: float) -> torch.Tensor:
+    """REGENT's interpolation: ``w * nearest + (1 - w) * chunk`` with ``w = exp(-lam * (1 - sim))``
+    per row (0 where there is no neighbour, sim = -inf).  chunk, nearest (B, H, D_act); sim (B,)."""
+    if lam < 0:
+        raise ValueError(f"lam={lam} must be >= 0")
+    w = torch.where(torch.isfinite(sim), torch.exp(-lam * (1.0 - sim.clamp(max=1.0))), torch.zeros_like(sim))  # (B,)
+    return w[:, None, None] * nearest + (1.0 - w[:, None, None]) * chunk
+
+
+class RetrievalSampler:
+    """Training-time retrieval for ``ModelConfig.retrieval_cond`` = R (REGENT-style).
+
+    For every training sample (episode e, step t) and every OTHER episode e' of the same task
+    tokens, the nearest step of e' by cosine of the fixed "obs" key is precomputed.  A batch then
+    draws, per sample, a pool of kk other episodes (kk uniform from ``pool_sizes``, as a memory
+    holding kk demos of the task would) and conditions on the R nearest of their steps; with
+    probability ``drop`` a sample gets no retrieval (all zeros), so the policy also acts with an
+    empty memory.
+    """
+
+    def __init__(self, policy: EGTSPolicy, dataset, r: int, pool_sizes: Sequence[int] = (1, 3, 10), drop: float = 0.2):
+        if r < 1:
+            raise ValueError(f"RetrievalSampler r={r} must be >= 1")
+        if not 0.0 <= drop <= 1.0:
+            raise ValueError(f"RetrievalSampler drop={drop} must be in [0, 1]")
+        if not pool_sizes or min(pool_sizes) < 1:
+            raise ValueError(f"RetrievalSampler pool_sizes={tuple(pool_sizes)} must be non-empty and >= 1")
+        self.r, self.pool_sizes, self.drop = r, tuple(int(p) for p in pool_sizes), drop
+        ds = dataset
+        last = ds.obs[ds.obs_idx[:, -1]]  # (n, D_obs) the current observation of each sample
+        with torch.no_grad():
+            keys = _unit(policy.encoder.obs_norm.normalize(torch.from_numpy(last)).numpy())  # (n, D_obs)
+            self.values = policy.action_norm.normalize(torch.from_numpy(ds.action[ds.act_idx])).numpy()  # (n, H, D_act)
+        ep_tok = ds.tokens  # (E, K)
+        groups: dict[tuple, list[int]] = {}
+        for e, t in enumerate(map(tuple, ep_tok.tolist())):
+            groups.setdefault(t, []).append(e)
+        e_max = max(len(g) for g in groups.values())
+        n = len(ds)
+        self.nn_idx = np.full((n, e_max), -1, np.int64)  # nearest sample in the j-th episode of the group
+        self.nn_sim = np.full((n, e_max), -np.inf, np.float32)
+        for g in groups.values():
+            rows = [np.flatnonzero(ds.ep_idx == e) for e in g]
+            for j, (e, r_j) in enumerate(zip(g, rows)):
+                s = keys[np.concatenate(rows)] @ keys[r_j].T  # (n_g, T_j)
+                best = s.argmax(1)
+                all_rows = np.concatenate(rows)
+                own = ds.ep_idx[all_rows] == e
+                self.nn_idx[all_rows[~own], j] = r_j[best[~own]]
+                self.nn_sim[all_rows[~own], j] = s[np.arange(len(all_rows)), best][~own]
+
+    def batch(self, idx: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        """(B, R, H, D_act + 1) retrieval inputs for samples ``idx`` (B,)."""
+        b = len(idx)
+        out_idx = np.full((b, self.r), -1, np.int64)
+        out_sim = np.full((b, self.r), -np.inf, np.float32)
+        for i, s in enumerate(idx):
+            if rng.random() < self.drop:
+                continue
+            cand = np.flatnonzero(self.nn_idx[s] >= 0)
+            if not len(cand):
+                continue
+            kk = min(int(rng.choice(self.pool_sizes)), len(cand))
+            pool = rng.choice(cand, size=kk, replace=False)
+            order = pool[np.argsort(-self.nn_sim[s, pool])][: self.r]
+            out_idx[i, : len(order)] = self.nn_idx[s, order]
+            out_sim[i, : len(order)] = self.nn_sim[s, order]
+        return retrieved_tensor(self.values, out_idx, out_sim)
+
+
+@dataclass
+class Mechanism:
+    """How a policy uses an :class:`ActionMemory` for one chunk (``study/fewshot.py`` names them).
+
+    ``prior_strength`` > 0: SDEdit from the mean of the top ``top_n`` values; ``task_filter``:
+    retrieve only entries of the query's task; ``conditioned``: feed the top ``policy.cfg.retrieval_cond``
+    neighbours to a retrieval-conditioned denoiser; ``interp_lam`` >= 0: interpolate the chunk toward
+    the nearest neighbour's by ``exp(-lam * (1 - sim))`` (None = off).
+    """
+
+    prior_strength: float = 0.0
+    top_n: int = 4
+    task_filter: bool = False
+    conditioned: bool = False
+    interp_lam: float | None = None
+
+    @torch.no_grad()
+    def chunk(self, policy: EGTSPolicy, memory: ActionMemory | None, obs: np.ndarray, tokens: np.ndarray,
+              generator: torch.Generator | None = None) -> torch.Tensor:
+        """Normalised action chunks (B, H, D_act) for observation windows (B, To, D_obs), tokens (B, K)."""
+        plan = policy.plan(torch.from_numpy(np.asarray(obs, np.float32)), torch.from_numpy(np.asarray(tokens, np.int64)))
+        prior = retrieved = has = None
+        idx = sim = None
+        if memory is not None and len(memory):
+            n = max(self.top_n, policy.cfg.retrieval_cond if self.conditioned else 1)
+            idx, sim = memory.retrieve(memory.query_keys(policy, obs, tokens), n, tokens if self.task_filter else None)
+            if self.prior_strength > 0:
+                ok = idx[:, : self.top_n] >= 0  # (B, n)
+                vals = memory.values[np.maximum(idx[:, : self.top_n], 0)] * ok[..., None, None]  # (B, n, H, D_act)
+                cnt = np.maximum(ok.sum(1), 1)[:, None, None]
+                prior = torch.from_numpy((vals.sum(1) / cnt).astype(np.float32))  # (B, H, D_act)
+                has = torch.from_numpy(ok.any(1))
+            if self.conditioned:
+                r = policy.cfg.retrieval_cond
+                retrieved = retrieved_tensor(memory.values, idx[:, :r], sim[:, :r])  # (B, R, H, D_act + 1)
+        if self.conditioned and policy.cfg.retrieval_cond == 0:
+            raise ValueError("Mechanism.conditioned needs a policy with ModelConfig.retrieval_cond > 0")
+        x = sample_with_prior(policy, plan, prior, self.prior_strength, generator, retrieved, has)  # (B, H, D_act)
+        if self.interp_lam is not None and idx is not None:
+            ok = idx[:, 0] >= 0
+            nearest = torch.from_numpy(memory.values[np.maximum(idx[:, 0], 0)])  # (B, H, D_act)
+            s = torch.from_numpy(np.where(ok, sim[:, 0], -np.inf).astype(np.float32))
+            x = interpolate_nearest(x, nearest, s, self.interp_lam)
+        return x
+
+
+class FewShotPolicy:
+    """A closed-loop policy (``reset(task, task_tokens)`` / ``act(obs)``) using an in-process action
+    memory through a :class:`Mechanism`; replans every Ta steps.  The sampling noise of an episode
+    is seeded from ``seed``, the task tokens and its first observation, so two mechanisms meet the
+    same noise on the same layout."""
+
+    def __init__(self, policy: EGTSPolicy, memory: ActionMemory | None, mechanism: Mechanism, seed: int = 0,
+                 action_steps: int = 0):
+        self.policy, self.memory, self.mech, self.seed = policy.eval(), memory, mechanism, seed
+        self.ta = action_steps or policy.cfg.action_steps
+        self.reset("", np.zeros(len(policy.cfg.task_vocab), np.int64))
+
+    def reset(self, task: str, task_tokens: np.ndarray) -> None:
+        self.task, self.tokens = task, np.asarray(task_tokens, np.int64).reshape(1, -1)  # (1, K)
+        self._hist: list[np.ndarray] = []
+        self._queue: list[np.ndarray] = []
+        self._gen: torch.Generator | None = None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, np.float32).reshape(-1)
+        if self._gen is None:
+            mix = int(np.frombuffer(obs.tobytes(), np.uint32).astype(np.uint64).sum() % (2**31))
+            self._gen = torch.Generator().manual_seed(int(self.seed * 1_000_003 + self.tokens.sum() * 7919 + mix) % (2**62))
+        self._hist.append(obs)
+        if not self._queue:
+            to = self.policy.cfg.obs_steps
+            win = [self._hist[max(0, len(self._hist) - to + i)] for i in range(to)]
+            x = self.mech.chunk(self.policy, self.memory, np.stack(win)[None], self.tokens, self._gen)  # (1, H, D_act)
+            a = self.policy.action_norm.unnormalize(x)[0, : self.ta].numpy()  # (Ta, D_act)
+            self._queue = list(a)
+        return self._queue.pop(0)

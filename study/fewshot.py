@@ -1,0 +1,323 @@
+"""Few-shot composition from demonstrations, in-process: memory mechanisms on unseen pairs, no retraining.
+
+    python -m skillmemo.study.fewshot --work runs/fewshot --out results/fewshot
+
+One command, resumable (a result JSON that exists is kept, a checkpoint that exists is reused):
+
+1. Data.  Training demos of ``all_pairs`` minus the four held-out pairs ``HELD`` (30 per pair,
+   train seeds 0-..), so every object and every receptacle is seen with three or four partners
+   and composition is learnable at all (comp1/comp2 pair each object with one receptacle).  Demos
+   of the held-out pairs on other train seeds (from 500): per pair the first 10 are the memory
+   pool (k in {0, 1, 3, 10} of them go into memory), the next 10 are the offline test demos.
+2. Models (small, as in ``study/prechecks.py``; one thread; seed 0): ``base`` (the default
+   objective) and ``regent`` (``retrieval_cond=2``: the denoiser sees 2 retrieved chunks of other
+   demos of the same task while training).
+3. Offline: open-loop action error on the held-out test demos (chunk starts every Ta; same noise
+   in every arm), paired per episode against the same model with no memory, 95% bootstrap
+   intervals over episodes, for every (mechanism, k) in ``MECHANISMS``; fine-tuning on the k
+   demos (fixed budget, its wall time) as the honest baseline.
+4. Closed loop on validation seeds (``--val-episodes`` per pair), only for mechanisms whose offline
+   interval at k = 3 lies below zero, paired on the same seeds against the policy alone.
+
+Mechanisms (``policy_client.action_memory.Mechanism``)::
+
+    sdedit-mixed-s0.6    base; bank = all training demos + k demos of each held-out pair; latent keys;
+                         top-4 mean prior noised to DDIM step round(0.6 S) and denoised (the known baseline)
+    sdedit-task-s0.3/0.6 the same prior, retrieval restricted to the query's task (provenance tokens)
+    sdedit-task-obs-s0.6 task filter and the fixed observation key instead of the latent
+    replay-task          base's chunk replaced by the nearest task-filtered neighbour's (lam = 0)
+    regent               regent model, task-filtered obs-key retrieval of 2 neighbours as denoiser input
+    regent-interp        + REGENT's interpolation toward the nearest neighbour, w = exp(-20 (1 - sim))
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("skillmemo.fewshot")
+
+HELD = ("strawberry->plate", "lemon->bowl", "butter->bowl", "chip_bucket->pot")
+SMALL = {"latent_dim": 64, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
+         "moe_after_block": 0}
+MODELS: dict[str, tuple[dict, dict]] = {"base": ({}, {}), "regent": ({"retrieval_cond": 2}, {})}
+KS = (0, 1, 3, 10)
+POOL, TEST = 10, 10  # per held-out pair: memory pool, offline test demos
+# name: (model, bank "task" (k demos per pair) or "mixed" (+ every training demo), key, Mechanism fields)
+MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
+    "sdedit-mixed-s0.6": ("base", "mixed", "latent", {"prior_strength": 0.6}),
+    "sdedit-task-s0.3": ("base", "task", "latent", {"prior_strength": 0.3, "task_filter": True}),
+    "sdedit-task-s0.6": ("base", "task", "latent", {"prior_strength": 0.6, "task_filter": True}),
+    "sdedit-task-obs-s0.6": ("base", "task", "obs", {"prior_strength": 0.6, "task_filter": True}),
+    "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "regent": ("regent", "task", "obs", {"task_filter": True, "conditioned": True}),
+    "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_lam": 20.0}),
+}
+
+
+def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST) -> tuple[Path, Path]:
+    from skillmemo.sim_bridge.tasks import ALL_PAIRS
+
+    train_tasks = ",".join(t.short for t in ALL_PAIRS if t.short not in HELD)
+    demos, held = work / "demos-train", work / "demos-unseen"
+    for out, tasks, n, offset in ((demos, train_tasks, per_train, 0), (held, ",".join(HELD), per_held, 500)):
+        if not (out / "collect.json").exists():
+            subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(n),
+                            "--seed-offset", str(offset), "--out", str(out), "--quiet"], check=True)
+    return demos, held
+
+
+def split_held(held: Path) -> tuple[dict, dict]:
+    """Per held-out pair: (memory pool of POOL demos, TEST offline test demos), in seed order."""
+    from skillmemo.policy_client.dataset import load_episodes
+
+    pool, test = {}, {}
+    eps = load_episodes(str(held))
+    for name in HELD:
+        mine = [e for e in eps if _short(e) == name]
+        pool[name], test[name] = mine[:POOL], mine[POOL: POOL + TEST]
+    return pool, test
+
+
+def _short(e) -> str:
+    from skillmemo.sim_bridge.tasks import Task
+
+    return Task.from_tokens(e.task_tokens).short
+
+
+def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.trainer import train_policy
+
+    ckpt = work / "ckpt" / f"{name}.pt"
+    if ckpt.exists():
+        return ckpt
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    model, tr = MODELS[name]
+    tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
+    res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
+    save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
+    log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
+    return ckpt
+
+
+def chunk_errors(policy, episodes, mech, memory, seed: int = 0, batch: int = 256) -> np.ndarray:
+    """Per-episode open-loop error (E,): at chunk starts t = 0, Ta, ..., the mean L2 over the first Ta
+    steps (inside the episode) between the mechanism's chunk and the demo's actions, normalised units.
+    The initial noise is drawn from ``seed`` in the same order whatever the mechanism."""
+    import torch
+
+    from skillmemo.policy_client.dataset import window_indices
+
+    cfg = policy.cfg
+    ta = cfg.action_steps
+    obs_l, tok_l, act_l, valid_l, ep_l = [], [], [], [], []
+    for i, e in enumerate(episodes):
+        T = len(e)
+        starts = np.arange(0, T, ta)
+        o_idx, a_idx = window_indices(T, starts, cfg.obs_steps, ta)  # (c, To), (c, Ta)
+        obs_l.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
+        act_l.append(np.asarray(e.action, np.float32)[a_idx])  # (c, Ta, D_act)
+        valid_l.append(starts[:, None] + np.arange(ta)[None] < T)  # (c, Ta)
+        tok_l.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
+        ep_l.append(np.full(len(starts), i))
+    obs, tok, act = np.concatenate(obs_l), np.concatenate(tok_l), np.concatenate(act_l)
+    valid, ep = np.concatenate(valid_l), np.concatenate(ep_l)
+    gen = torch.Generator().manual_seed(seed)
+    err = np.zeros(len(ep))  # (C,)
+    for s in range(0, len(ep), batch):
+        x = mech.chunk(policy, memory, obs[s: s + batch], tok[s: s + batch], gen)[:, :ta]  # (b, Ta, D_act)
+        a = policy.action_norm.normalize(torch.from_numpy(act[s: s + batch]))  # (b, Ta, D_act)
+        d = (x - a).norm(dim=-1).numpy()  # (b, Ta)
+        m = valid[s: s + batch]
+        err[s: s + batch] = (d * m).sum(1) / m.sum(1)
+    return np.array([err[ep == i].mean() for i in range(len(episodes))])
+
+
+def _memory(policy, key: str, bank: str, k: int, pool: dict, train_eps: list):
+    from skillmemo.policy_client.action_memory import ActionMemory
+
+    eps = [e for name in HELD for e in pool[name][:k]] + (train_eps if bank == "mixed" else [])
+    return ActionMemory.from_episodes(policy, eps, key=key) if eps else None
+
+
+def _write(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: list, out: Path, seed: int) -> dict:
+    from skillmemo.policy_client.action_memory import Mechanism
+    from skillmemo.policy_client.diagnostics import bootstrap_mean
+
+    path = out / "offline" / f"{name}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    model, bank, key, fields = MECHANISMS[name]
+    policy = policies[model]
+    t0 = time.perf_counter()
+    ref = chunk_errors(policy, test_eps, Mechanism(), None, seed)  # the same model, no memory
+    base_ref = chunk_errors(policies["base"], test_eps, Mechanism(), None, seed)
+    rep = {"mechanism": name, "model": model, "bank": bank, "key": key, "fields": fields,
+           "no_memory": bootstrap_mean(ref, seed=seed), "base_policy": bootstrap_mean(base_ref, seed=seed), "k": {}}
+    for k in KS:
+        mem = _memory(policy, key, bank, k, pool, train_eps)
+        e = chunk_errors(policy, test_eps, Mechanism(**fields), mem, seed)
+        rep["k"][str(k)] = {"error": bootstrap_mean(e, seed=seed), "diff_vs_no_memory": bootstrap_mean(e - ref, seed=seed),
+                            "diff_vs_base_policy": bootstrap_mean(e - base_ref, seed=seed), "entries": len(mem) if mem else 0,
+                            "per_task_diff": {t: float((e - ref)[i * TEST:(i + 1) * TEST].mean()) for i, t in enumerate(HELD)}}
+    rep["seconds"] = time.perf_counter() - t0
+    _write(path, rep)
+    return rep
+
+
+def finetune(base_ckpt: Path, pool: dict, test_eps: list, out: Path, seed: int, steps: int = 300) -> dict:
+    """The honest baseline: fine-tune ``base`` on the k demos of each held-out pair (fixed budget)."""
+    from skillmemo.policy_client.action_memory import Mechanism
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.dataset import EpisodeDataset
+    from skillmemo.policy_client.diagnostics import bootstrap_mean
+    from skillmemo.policy_client.trainer import Trainer
+
+    path = out / "offline" / "finetune.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    base, _ = load_checkpoint(base_ckpt)
+    ref = chunk_errors(base, test_eps, Mechanism(), None, seed)
+    rep = {"mechanism": "finetune", "steps": steps, "lr": 3e-4, "no_memory": bootstrap_mean(ref, seed=seed), "k": {}}
+    for k in KS[1:]:
+        policy, _ = load_checkpoint(base_ckpt)
+        ds = EpisodeDataset([e for n in HELD for e in pool[n][:k]], policy.cfg.obs_steps, policy.cfg.horizon)
+        tc = TrainConfig(steps=steps, seed=seed, lr=3e-4, warmup_steps=10, progress=False, num_threads=1, ema_decay=0.0,
+                         pid_weight=0.0, log_every=100)
+        res = Trainer(policy.train(), ds, tc).train()
+        e = chunk_errors(res.policy, test_eps, Mechanism(), None, seed)
+        rep["k"][str(k)] = {"error": bootstrap_mean(e, seed=seed), "diff_vs_no_memory": bootstrap_mean(e - ref, seed=seed),
+                            "train_seconds": res.seconds}
+    _write(path, rep)
+    return rep
+
+
+def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, out: Path, episodes: int, k: int, seed: int) -> dict:
+    """Success on validation seeds, paired per (task, seed) against the same model with no memory."""
+    from skillmemo.policy_client.action_memory import FewShotPolicy, Mechanism
+    from skillmemo.sim_bridge.evaluate import evaluate
+    from skillmemo.sim_bridge.tasks import parse_task
+    from skillmemo.study.stats import paired_difference
+
+    path = out / "closed_loop" / f"{name}-k{k}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    tasks = [parse_task(t) for t in HELD]
+
+    def run(policy, mem, mech) -> dict:
+        rep = evaluate(FewShotPolicy(policy, mem, mech, seed=seed), tasks, episodes=episodes, seeds="val", progress=False)
+        return {t.task: {str(s): bool(v) for s, v in t.outcomes().items()} for t in rep.tasks}
+
+    t0 = time.perf_counter()
+    model, bank, key, fields = MECHANISMS[name] if name != "policy" else ("base", "task", "obs", {})
+    ref_path = out / "closed_loop" / f"policy-{model}.json"
+    if ref_path.exists():
+        ref = json.loads(ref_path.read_text())
+    else:
+        ref = run(policies[model], None, Mechanism())
+        _write(ref_path, ref)
+    arm = run(policies[model], _memory(policies[model], key, bank, k, pool, train_eps), Mechanism(**fields))
+    pairs = [(arm[t][s], ref[t][s]) for t in arm for s in arm[t]]
+    rep = {"mechanism": name, "k": k, "episodes_per_pair": episodes, "seeds": "val",
+           "success": sum(a for a, _ in pairs) / len(pairs), "no_memory_success": sum(b for _, b in pairs) / len(pairs),
+           "paired": paired_difference(pairs), "per_task": {t: [sum(arm[t].values()), sum(ref[t].values()), len(arm[t])] for t in arm},
+           "outcomes": arm, "seconds": time.perf_counter() - t0}
+    _write(path, rep)
+    return rep
+
+
+def _ci(d: dict, f: str = "{:+.3f}") -> str:
+    return f"{f.format(d['mean'])} [{f.format(d['lo'])}, {f.format(d['hi'])}]"
+
+
+def summarise(out: Path) -> str:
+    lines = ["| mechanism | model | error, no memory | " + " | ".join(f"k={k}: with - without" for k in KS) + " |",
+             "|---|---|---|" + "---|" * len(KS)]
+    for p in sorted((out / "offline").glob("*.json")):
+        r = json.loads(p.read_text())
+        cells = [(_ci(r["k"][str(k)]["diff_vs_no_memory"]) if str(k) in r["k"] else "-") for k in KS]
+        lines.append(f"| {r['mechanism']} | {r.get('model', 'base')} | {_ci(r['no_memory'], '{:.3f}')} | " + " | ".join(cells) + " |")
+    cl = sorted((out / "closed_loop").glob("*-k*.json")) if (out / "closed_loop").exists() else []
+    if cl:
+        lines += ["", "| closed loop (val seeds) | k | success | no memory | paired diff [95%] | McNemar p |", "|---|---|---|---|---|---|"]
+        for p in cl:
+            r = json.loads(p.read_text())
+            d = r["paired"]
+            lines.append(f"| {r['mechanism']} | {r['k']} | {r['success']:.3f} | {r['no_memory_success']:.3f} | "
+                         f"{d['diff']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}] | {d['p_mcnemar']:.3f} |")
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (default runs/fewshot)")
+    ap.add_argument("--out", default="results/fewshot", help="the JSON results (default results/fewshot)")
+    ap.add_argument("--mechanisms", default=",".join(MECHANISMS), help=f"comma list of {', '.join(MECHANISMS)}")
+    ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
+    ap.add_argument("--val-episodes", type=int, default=20, help="closed-loop episodes per held-out pair (default 20)")
+    ap.add_argument("--closed-loop", default="auto", help="'auto' (mechanisms passing offline at k=3), 'none', or a comma list")
+    ap.add_argument("--no-finetune", action="store_true", help="skip the fine-tuning baseline")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import torch
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.dataset import load_episodes
+
+    torch.set_num_threads(1)
+    names = args.mechanisms.split(",")
+    bad = [n for n in names if n not in MECHANISMS]
+    if bad:
+        print(f"fewshot: error: unknown mechanism {bad[0]!r}; known: {', '.join(MECHANISMS)}", file=sys.stderr)
+        return 2
+    work, out = Path(args.work), Path(args.out)
+    demos, held = collect(work)
+    pool, test = split_held(held)
+    test_eps = [e for n in HELD for e in test[n]]
+    train_eps = load_episodes(str(demos))
+    ckpts = {m: train(m, demos, work, args.steps, args.seed) for m in sorted({MECHANISMS[n][0] for n in names} | {"base"})}
+    policies = {m: load_checkpoint(p)[0] for m, p in ckpts.items()}
+    passed = []
+    for n in names:
+        t0 = time.perf_counter()
+        r = offline(n, policies, pool, test_eps, train_eps, out, args.seed)
+        log.info("offline %s: %.0fs; k=3 %s", n, time.perf_counter() - t0, _ci(r["k"]["3"]["diff_vs_no_memory"]))
+        if r["k"]["3"]["diff_vs_no_memory"]["hi"] < 0:
+            passed.append(n)
+        summarise(out)
+    if not args.no_finetune:
+        finetune(ckpts["base"], pool, test_eps, out, args.seed)
+    cl = passed if args.closed_loop == "auto" else ([] if args.closed_loop == "none" else args.closed_loop.split(","))
+    for n in cl:
+        t0 = time.perf_counter()
+        r = closed_loop(n, policies, pool, train_eps, out, args.val_episodes, 3, args.seed)
+        log.info("closed loop %s: %.0fs; %+.3f %s", n, time.perf_counter() - t0, r["paired"]["diff"], r["paired"]["ci"])
+        summarise(out)
+    print(summarise(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
