@@ -9,6 +9,9 @@ demo step, which the wire format of ``protocol`` does not carry yet.  Three mech
 
     key "latent": k = h_t, the policy's observation latent (the SkillMemo key space)
     key "obs":    k = the policy's normalised current observation o_t (fixed, model-independent)
+    key "goal":   k = the normalised o_t restricted to ``dims`` (e.g. the task-relative goal features
+                  and the gripper state: keys that separate the task's progress from the scene);
+                  similarity exp(-||q - k||) instead of cosine
 
 1. SDEdit action prior (training-free): the top-n values are averaged into a prior chunk,
    noised to an intermediate DDIM step and denoised by the policy (:func:`sample_with_prior`).
@@ -47,7 +50,7 @@ from .model import ChunkPlan, EGTSPolicy
 
 __all__ = ["ActionMemory", "RetrievalSampler", "retrieved_tensor", "sample_with_prior", "interpolate_nearest"]
 
-KEYS = ("latent", "obs")
+KEYS = ("latent", "obs", "goal")
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -55,11 +58,21 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def obs_keys(policy: EGTSPolicy, obs_window: np.ndarray) -> np.ndarray:
+def obs_keys(policy: EGTSPolicy, obs_window: np.ndarray, dims: Sequence[int] | None = None) -> np.ndarray:
     """The fixed key of an observation window (B, To, D_obs): its last step, normalised by the
-    policy's observation normaliser, as a unit vector (B, D_obs)."""
+    policy's observation normaliser: a unit vector (B, D_obs) ("obs"), or, with ``dims``, the raw
+    normalised values of those dims (B, len(dims)) ("goal")."""
     o = torch.from_numpy(np.asarray(obs_window, np.float32)[:, -1])  # (B, D_obs)
-    return _unit(policy.encoder.obs_norm.normalize(o).numpy())
+    x = policy.encoder.obs_norm.normalize(o).numpy()
+    return _unit(x) if dims is None else np.ascontiguousarray(x[:, list(dims)])
+
+
+def similarity(q: np.ndarray, keys: np.ndarray, metric: str) -> np.ndarray:
+    """(B, M) similarities: cosine of unit vectors, or exp(-L2 distance) ("l2")."""
+    if metric == "cosine":
+        return q @ keys.T
+    d2 = (q * q).sum(1)[:, None] - 2 * q @ keys.T + (keys * keys).sum(1)[None]  # (B, M)
+    return np.exp(-np.sqrt(np.maximum(d2, 0.0))).astype(np.float32)
 
 
 @dataclass
@@ -71,10 +84,13 @@ class ActionMemory:
     values: np.ndarray  # (M, H, D_act) normalised actions
     tokens: np.ndarray  # (M, K) task tokens of each entry's demo
     episode: np.ndarray  # (M,) index of the entry's demo in the episodes it was built from
+    dims: tuple | None = None  # observation dims of a "goal" key
 
     def __post_init__(self):
         if self.key not in KEYS:
             raise ValueError(f"ActionMemory.key={self.key!r} must be one of {KEYS}")
+        if (self.key == "goal") != (self.dims is not None and len(self.dims) > 0):
+            raise ValueError(f"ActionMemory.dims={self.dims!r}: a 'goal' key needs dims, the others take none")
         m = len(self.keys)
         if not (len(self.values) == len(self.tokens) == len(self.episode) == m):
             raise ValueError(f"ActionMemory arrays disagree in length: keys {m}, values {len(self.values)}, "
@@ -86,7 +102,7 @@ class ActionMemory:
     @classmethod
     @torch.no_grad()
     def from_episodes(cls, policy: EGTSPolicy, episodes: "str | Sequence[Episode]", key: str = "latent",
-                      stride: int = 1, batch: int = 1024) -> "ActionMemory":
+                      stride: int = 1, batch: int = 1024, dims: Sequence[int] | None = None) -> "ActionMemory":
         """One entry per demo step t (every ``stride``-th): key of the window ending at t, value
         a_t .. a_{t+H-1} normalised (indices past the end repeat the last action)."""
         if key not in KEYS:
@@ -95,7 +111,10 @@ class ActionMemory:
             raise ValueError(f"stride={stride} must be >= 1")
         eps = load_episodes(episodes)
         cfg = policy.cfg
-        d = cfg.latent_dim if key == "latent" else cfg.obs_dim
+        if key == "goal" and (not dims or min(dims) < 0 or max(dims) >= cfg.obs_dim):
+            raise ValueError(f"dims={dims!r}: a 'goal' key needs observation dims in [0, {cfg.obs_dim})")
+        dims = tuple(int(i) for i in dims) if key == "goal" else None
+        d = {"latent": cfg.latent_dim, "obs": cfg.obs_dim}.get(key, len(dims or ()))
         keys, vals, toks, epi = [np.zeros((0, d), np.float32)], [np.zeros((0, cfg.horizon, cfg.action_dim), np.float32)], \
             [np.zeros((0, len(cfg.task_vocab)), np.int64)], [np.zeros(0, np.int64)]
         for i, e in enumerate(eps):
@@ -104,28 +123,30 @@ class ActionMemory:
             o_idx, a_idx = window_indices(T, t, cfg.obs_steps, cfg.horizon)  # (n, To), (n, H)
             obs = np.asarray(e.obs, np.float32)[o_idx]  # (n, To, D_obs)
             tok = np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(t), 0)  # (n, K)
-            keys.append(cls._keys(policy, key, obs, tok, batch))
+            keys.append(cls._keys(policy, key, obs, tok, batch, dims))
             act = torch.from_numpy(np.asarray(e.action, np.float32)[a_idx])  # (n, H, D_act)
             vals.append(policy.action_norm.normalize(act).numpy())
             toks.append(tok)
             epi.append(np.full(len(t), i))
-        return cls(key, np.concatenate(keys), np.concatenate(vals), np.concatenate(toks), np.concatenate(epi))
+        return cls(key, np.concatenate(keys), np.concatenate(vals), np.concatenate(toks), np.concatenate(epi), dims)
 
     @staticmethod
     @torch.no_grad()
-    def _keys(policy: EGTSPolicy, key: str, obs: np.ndarray, tok: np.ndarray, batch: int = 1024) -> np.ndarray:
-        if key == "obs":
-            return obs_keys(policy, obs)
+    def _keys(policy: EGTSPolicy, key: str, obs: np.ndarray, tok: np.ndarray, batch: int = 1024,
+              dims: Sequence[int] | None = None) -> np.ndarray:
+        if key in ("obs", "goal"):
+            return obs_keys(policy, obs, dims if key == "goal" else None)
         out = [policy.encode(torch.from_numpy(obs[s: s + batch]), torch.from_numpy(tok[s: s + batch])).numpy()
                for s in range(0, len(obs), batch)]  # (b, d) each
         return _unit(np.concatenate(out)) if out else np.zeros((0, policy.cfg.latent_dim), np.float32)
 
     def query_keys(self, policy: EGTSPolicy, obs_window: np.ndarray, tokens: np.ndarray) -> np.ndarray:
         """Keys (B, d) of query windows (B, To, D_obs) with tokens (B, K), in this memory's key space."""
-        return self._keys(policy, self.key, np.asarray(obs_window, np.float32), np.asarray(tokens, np.int64))
+        return self._keys(policy, self.key, np.asarray(obs_window, np.float32), np.asarray(tokens, np.int64), dims=self.dims)
 
     def retrieve(self, q: np.ndarray, top_n: int, tokens: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Top-``top_n`` entries by cosine for unit queries q (B, d): indices and similarities (B, n).
+        """Top-``top_n`` entries by similarity (cosine, or exp(-L2) for a "goal" key) for queries q (B, d):
+        indices and similarities (B, n).
 
         ``tokens`` (B, K): only entries of the same task are candidates (task-aware retrieval).
         Rows with fewer candidates than ``top_n`` are padded with index -1 and similarity -inf.
@@ -135,7 +156,7 @@ class ActionMemory:
             raise ValueError(f"query shape {q.shape} does not match the memory's keys (M, {self.keys.shape[1]})")
         if top_n < 1:
             raise ValueError(f"top_n={top_n} must be >= 1")
-        sim = q @ self.keys.T  # (B, M)
+        sim = similarity(q, self.keys, "l2" if self.key == "goal" else "cosine")  # (B, M)
         if tokens is not None:
             tokens = np.asarray(tokens, np.int64)
             same = (tokens[:, None, :] == self.tokens[None]).all(-1)  # (B, M)
@@ -225,14 +246,16 @@ class RetrievalSampler:
     """Training-time retrieval for ``ModelConfig.retrieval_cond`` = R (REGENT-style).
 
     For every training sample (episode e, step t) and every OTHER episode e' of the same task
-    tokens, the nearest step of e' by cosine of the fixed "obs" key is precomputed.  A batch then
+    tokens, the nearest step of e' by the fixed "obs" key (cosine), or the "goal" key of ``dims``
+    (exp(-L2)), is precomputed.  A batch then
     draws, per sample, a pool of kk other episodes (kk uniform from ``pool_sizes``, as a memory
     holding kk demos of the task would) and conditions on the R nearest of their steps; with
     probability ``drop`` a sample gets no retrieval (all zeros), so the policy also acts with an
     empty memory.
     """
 
-    def __init__(self, policy: EGTSPolicy, dataset, r: int, pool_sizes: Sequence[int] = (1, 3, 10), drop: float = 0.2):
+    def __init__(self, policy: EGTSPolicy, dataset, r: int, pool_sizes: Sequence[int] = (1, 3, 10), drop: float = 0.2,
+                 dims: Sequence[int] | None = None):
         if r < 1:
             raise ValueError(f"RetrievalSampler r={r} must be >= 1")
         if not 0.0 <= drop <= 1.0:
@@ -243,8 +266,9 @@ class RetrievalSampler:
         ds = dataset
         last = ds.obs[ds.obs_idx[:, -1]]  # (n, D_obs) the current observation of each sample
         with torch.no_grad():
-            keys = _unit(policy.encoder.obs_norm.normalize(torch.from_numpy(last)).numpy())  # (n, D_obs)
+            keys = obs_keys(policy, last[:, None], dims or None)  # (n, d)
             self.values = policy.action_norm.normalize(torch.from_numpy(ds.action[ds.act_idx])).numpy()  # (n, H, D_act)
+        metric = "l2" if dims else "cosine"
         ep_tok = ds.tokens  # (E, K)
         groups: dict[tuple, list[int]] = {}
         for e, t in enumerate(map(tuple, ep_tok.tolist())):
@@ -256,7 +280,7 @@ class RetrievalSampler:
         for g in groups.values():
             rows = [np.flatnonzero(ds.ep_idx == e) for e in g]
             for j, (e, r_j) in enumerate(zip(g, rows)):
-                s = keys[np.concatenate(rows)] @ keys[r_j].T  # (n_g, T_j)
+                s = similarity(keys[np.concatenate(rows)], keys[r_j], metric)  # (n_g, T_j)
                 best = s.argmax(1)
                 all_rows = np.concatenate(rows)
                 own = ds.ep_idx[all_rows] == e

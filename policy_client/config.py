@@ -111,6 +111,8 @@ class TrainConfig(Config):
     retrieval_pools: tuple = opt((1, 3, 10), "with ModelConfig.retrieval_cond > 0: demos of the same task a training sample "
                                  "retrieves from (one size drawn per sample; the neighbours come from OTHER episodes)",
                                  min=1, min_len=1)
+    retrieval_dims: tuple = opt((), "with ModelConfig.retrieval_cond > 0: observation dims of the retrieval key (a 'goal' key, "
+                                "similarity exp(-L2)); empty = the whole normalised observation, cosine", of="int", min=0)
     log_every: int = opt(50, "steps between loss records in the history", min=1)
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)

@@ -158,7 +158,8 @@ class Trainer:
         if policy.cfg.retrieval_cond > 0:  # neighbours from other episodes of the same task (action_memory.py)
             from .action_memory import RetrievalSampler
 
-            self.retrieval = RetrievalSampler(policy, dataset, policy.cfg.retrieval_cond, cfg.retrieval_pools, cfg.retrieval_drop)
+            self.retrieval = RetrievalSampler(policy, dataset, policy.cfg.retrieval_cond, cfg.retrieval_pools, cfg.retrieval_drop,
+                                              cfg.retrieval_dims or None)
         with torch.random.fork_rng():  # seeded apart: the policy's init and batches stay those of the default run
             torch.manual_seed(cfg.seed + 7_777)
             if self.route_info == "variational":

@@ -28,6 +28,9 @@ Mechanisms (``policy_client.action_memory.Mechanism``)::
     replay-task          base's chunk replaced by the nearest task-filtered neighbour's (lam = 0)
     regent               regent model, task-filtered obs-key retrieval of 2 neighbours as denoiser input
     regent-interp        + REGENT's interpolation toward the nearest neighbour, w = exp(-20 (1 - sim))
+    *-goal               the same with the "goal" key (TCP height, gripper opening, the 8 task-relative goal
+                         features; exp(-L2)): it matches the phase of the task, not the scene; regent-goal is
+                         trained with that key (TrainConfig.retrieval_dims); its interpolation uses lam = 3
 """
 
 from __future__ import annotations
@@ -48,7 +51,18 @@ log = logging.getLogger("skillmemo.fewshot")
 HELD = ("strawberry->plate", "lemon->bowl", "butter->bowl", "chip_bucket->pot")
 SMALL = {"latent_dim": 64, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
          "moe_after_block": 0}
-MODELS: dict[str, tuple[dict, dict]] = {"base": ({}, {}), "regent": ({"retrieval_cond": 2}, {})}
+# the "goal" key: TCP height, gripper opening and the 8 task-relative goal features (sim_bridge.env.OBS_NAMES)
+GOAL_NAMES = ("ee_z", "gripper_opening", "obj_dx", "obj_dy", "obj_dz", "rec_dx", "rec_dy", "rec_dz", "obj_sin2yaw", "obj_cos2yaw")
+
+
+def goal_dims() -> tuple[int, ...]:
+    from skillmemo.sim_bridge.env import OBS_NAMES
+
+    return tuple(OBS_NAMES.index(n) for n in GOAL_NAMES)
+
+
+MODELS: dict[str, tuple[dict, dict]] = {"base": ({}, {}), "regent": ({"retrieval_cond": 2}, {}),
+                                        "regent-goal": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"})}
 KS = (0, 1, 3, 10)
 POOL, TEST = 10, 10  # per held-out pair: memory pool, offline test demos
 # name: (model, bank "task" (k demos per pair) or "mixed" (+ every training demo), key, Mechanism fields)
@@ -60,19 +74,25 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
     "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
     "regent": ("regent", "task", "obs", {"task_filter": True, "conditioned": True}),
     "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_lam": 20.0}),
+    "sdedit-task-goal-s0.3": ("base", "task", "goal", {"prior_strength": 0.3, "task_filter": True}),
+    "sdedit-task-goal-s0.6": ("base", "task", "goal", {"prior_strength": 0.6, "task_filter": True}),
+    "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "regent-goal": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True}),
+    "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
 }
 
 
-def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST) -> tuple[Path, Path]:
+def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST, per_seen_test: int = 5) -> tuple[Path, Path, Path]:
     from skillmemo.sim_bridge.tasks import ALL_PAIRS
 
     train_tasks = ",".join(t.short for t in ALL_PAIRS if t.short not in HELD)
-    demos, held = work / "demos-train", work / "demos-unseen"
-    for out, tasks, n, offset in ((demos, train_tasks, per_train, 0), (held, ",".join(HELD), per_held, 500)):
+    demos, held, seen = work / "demos-train", work / "demos-unseen", work / "demos-seen-test"
+    for out, tasks, n, offset in ((demos, train_tasks, per_train, 0), (held, ",".join(HELD), per_held, 500),
+                                  (seen, train_tasks, per_seen_test, 500)):
         if not (out / "collect.json").exists():
             subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(n),
                             "--seed-offset", str(offset), "--out", str(out), "--quiet"], check=True)
-    return demos, held
+    return demos, held, seen
 
 
 def split_held(held: Path) -> tuple[dict, dict]:
@@ -103,6 +123,7 @@ def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
         return ckpt
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     model, tr = MODELS[name]
+    tr = {**tr, "retrieval_dims": goal_dims()} if tr.get("retrieval_dims") == "goal" else tr
     tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
     res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
     save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
@@ -147,7 +168,7 @@ def _memory(policy, key: str, bank: str, k: int, pool: dict, train_eps: list):
     from skillmemo.policy_client.action_memory import ActionMemory
 
     eps = [e for name in HELD for e in pool[name][:k]] + (train_eps if bank == "mixed" else [])
-    return ActionMemory.from_episodes(policy, eps, key=key) if eps else None
+    return ActionMemory.from_episodes(policy, eps, key=key, dims=goal_dims() if key == "goal" else None) if eps else None
 
 
 def _write(path: Path, obj: dict) -> None:
@@ -253,8 +274,15 @@ def summarise(out: Path) -> str:
              "|---|---|---|" + "---|" * len(KS)]
     for p in sorted((out / "offline").glob("*.json")):
         r = json.loads(p.read_text())
+        if r["mechanism"] == "finetune":
+            r = {**r, "mechanism": f"finetune ({r['steps']} steps, {max(v['train_seconds'] for v in r['k'].values()):.0f} s)"}
         cells = [(_ci(r["k"][str(k)]["diff_vs_no_memory"]) if str(k) in r["k"] else "-") for k in KS]
         lines.append(f"| {r['mechanism']} | {r.get('model', 'base')} | {_ci(r['no_memory'], '{:.3f}')} | " + " | ".join(cells) + " |")
+    if (out / "reference.json").exists():
+        ref = json.loads((out / "reference.json").read_text())
+        lines = ["Open-loop error without memory (the composition gap): " + "; ".join(
+            f"{m}: seen pairs {_ci(r['seen_pairs'], '{:.3f}')}, held-out pairs {_ci(r['held_out_pairs'], '{:.3f}')}"
+            for m, r in ref.items()), ""] + lines
     cl = sorted((out / "closed_loop").glob("*-k*.json")) if (out / "closed_loop").exists() else []
     if cl:
         lines += ["", "| closed loop (val seeds) | k | success | no memory | paired diff [95%] | McNemar p |", "|---|---|---|---|---|---|"]
@@ -293,12 +321,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fewshot: error: unknown mechanism {bad[0]!r}; known: {', '.join(MECHANISMS)}", file=sys.stderr)
         return 2
     work, out = Path(args.work), Path(args.out)
-    demos, held = collect(work)
+    demos, held, seen = collect(work)
     pool, test = split_held(held)
     test_eps = [e for n in HELD for e in test[n]]
     train_eps = load_episodes(str(demos))
     ckpts = {m: train(m, demos, work, args.steps, args.seed) for m in sorted({MECHANISMS[n][0] for n in names} | {"base"})}
     policies = {m: load_checkpoint(p)[0] for m, p in ckpts.items()}
+    ref_path = out / "reference.json"
+    if not ref_path.exists():  # the composition gap: base on seen pairs' new layouts vs the held-out pairs
+        from skillmemo.policy_client.action_memory import Mechanism
+        from skillmemo.policy_client.diagnostics import bootstrap_mean
+
+        _write(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, args.seed)),
+                              "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, args.seed))}
+                          for m, p in policies.items()})
     passed = []
     for n in names:
         t0 = time.perf_counter()

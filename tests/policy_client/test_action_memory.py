@@ -139,3 +139,22 @@ def test_interpolation_and_mechanism_and_closed_loop_wrapper():
     fp.reset("t", eps[0].task_tokens)
     again = [fp.act(o) for o in eps[0].obs[:9]]
     assert all(np.allclose(a, c) for a, c in zip(acts, again))  # seeded per episode: same layout, same noise
+
+
+def test_goal_key_uses_the_given_dims_and_l2_similarity():
+    pol, ds, eps = _policy(2)
+    dims = (0, 1, 2, 4)  # gripper xyz and "held" of the synthetic observation
+    mem = ActionMemory.from_episodes(pol, eps, key="goal", dims=dims)
+    assert mem.keys.shape == (len(mem), 4) and mem.dims == dims
+    q = mem.keys[[3, 40]]
+    idx, sim = mem.retrieve(q, 1)
+    assert np.allclose(sim[:, 0], 1.0, atol=1e-5) and np.allclose(mem.keys[idx[:, 0]], q)  # itself, at distance 0
+    with pytest.raises(ValueError, match="dims"):
+        ActionMemory.from_episodes(pol, eps, key="goal")
+    with pytest.raises(ValueError, match="dims"):
+        ActionMemory.from_episodes(pol, eps, key="goal", dims=(0, 99))
+    rs = RetrievalSampler(pol, ds, 2, drop=0.0, dims=dims)
+    ok = rs.nn_idx >= 0
+    assert ((rs.nn_sim[ok] > 0) & (rs.nn_sim[ok] <= 1)).all()
+    res = Trainer(pol.train(), ds, TrainConfig(steps=3, batch_size=8, progress=False, retrieval_dims=dims)).train()
+    assert res.policy.cfg.retrieval_cond == 2
