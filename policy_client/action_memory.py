@@ -324,14 +324,17 @@ class Mechanism:
 
     @torch.no_grad()
     def chunk(self, policy: EGTSPolicy, memory: ActionMemory | None, obs: np.ndarray, tokens: np.ndarray,
-              generator: torch.Generator | None = None) -> torch.Tensor:
-        """Normalised action chunks (B, H, D_act) for observation windows (B, To, D_obs), tokens (B, K)."""
+              generator: torch.Generator | None = None, stats: dict | None = None) -> torch.Tensor:
+        """Normalised action chunks (B, H, D_act) for observation windows (B, To, D_obs), tokens (B, K).
+        ``stats``, if given, receives ``"similarity"`` (B,): the top-1 similarity (NaN without memory)."""
         plan = policy.plan(torch.from_numpy(np.asarray(obs, np.float32)), torch.from_numpy(np.asarray(tokens, np.int64)))
         prior = retrieved = has = None
         idx = sim = None
         if memory is not None and len(memory):
             n = max(self.top_n, policy.cfg.retrieval_cond if self.conditioned else 1)
             idx, sim = memory.retrieve(memory.query_keys(policy, obs, tokens), n, tokens if self.task_filter else None)
+            if stats is not None:
+                stats["similarity"] = np.where(np.isfinite(sim[:, 0]), sim[:, 0], np.nan)
             if self.prior_strength > 0:
                 ok = idx[:, : self.top_n] >= 0  # (B, n)
                 vals = memory.values[np.maximum(idx[:, : self.top_n], 0)] * ok[..., None, None]  # (B, n, H, D_act)
@@ -362,6 +365,7 @@ class FewShotPolicy:
                  action_steps: int = 0):
         self.policy, self.memory, self.mech, self.seed = policy.eval(), memory, mechanism, seed
         self.ta = action_steps or policy.cfg.action_steps
+        self.similarities = []
         self.reset("", np.zeros(len(policy.cfg.task_vocab), np.int64))
 
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
@@ -369,6 +373,8 @@ class FewShotPolicy:
         self._hist: list[np.ndarray] = []
         self._queue: list[np.ndarray] = []
         self._gen: torch.Generator | None = None
+
+    similarities: list  # top-1 similarity of every chunk planned since construction (NaN without memory)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, np.float32).reshape(-1)
@@ -379,7 +385,9 @@ class FewShotPolicy:
         if not self._queue:
             to = self.policy.cfg.obs_steps
             win = [self._hist[max(0, len(self._hist) - to + i)] for i in range(to)]
-            x = self.mech.chunk(self.policy, self.memory, np.stack(win)[None], self.tokens, self._gen)  # (1, H, D_act)
+            st: dict = {}
+            x = self.mech.chunk(self.policy, self.memory, np.stack(win)[None], self.tokens, self._gen, st)  # (1, H, D_act)
+            self.similarities.append(float(st.get("similarity", [np.nan])[0]))
             a = self.policy.action_norm.unnormalize(x)[0, : self.ta].numpy()  # (Ta, D_act)
             self._queue = list(a)
         return self._queue.pop(0)

@@ -31,6 +31,11 @@ Mechanisms (``policy_client.action_memory.Mechanism``)::
     *-goal               the same with the "goal" key (TCP height, gripper opening, the 8 task-relative goal
                          features; exp(-L2)): it matches the phase of the task, not the scene; regent-goal is
                          trained with that key (TrainConfig.retrieval_dims); its interpolation uses lam = 3
+    regent-goal-mixed    control: regent-goal with the mixed bank and NO task filter (is it the pair's demos
+                         that help, or any demo in the same task-relative state?)
+    recovery             base trained on demos with recovery (expert noise 0.3, DART-like; no memory: compare
+                         it with the base policy)
+    recovery-regent-goal regent-goal trained on the recovery demos; memory = k clean demos of the pair
 """
 
 from __future__ import annotations
@@ -61,8 +66,15 @@ def goal_dims() -> tuple[int, ...]:
     return tuple(OBS_NAMES.index(n) for n in GOAL_NAMES)
 
 
-MODELS: dict[str, tuple[dict, dict]] = {"base": ({}, {}), "regent": ({"retrieval_cond": 2}, {}),
-                                        "regent-goal": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"})}
+NOISE = 0.3  # the recovery demos: the reactive expert with this action noise (sim_bridge collect --noise)
+# name: (ModelConfig fields, TrainConfig fields, training demos: "clean" or "noisy" = with recovery)
+MODELS: dict[str, tuple[dict, dict, str]] = {
+    "base": ({}, {}, "clean"),
+    "regent": ({"retrieval_cond": 2}, {}, "clean"),
+    "regent-goal": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"}, "clean"),
+    "base-noisy": ({}, {}, "noisy"),
+    "regent-goal-noisy": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"}, "noisy"),
+}
 KS = (0, 1, 3, 10)
 POOL, TEST = 10, 10  # per held-out pair: memory pool, offline test demos
 # name: (model, bank "task" (k demos per pair) or "mixed" (+ every training demo), key, Mechanism fields)
@@ -79,6 +91,9 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
     "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
     "regent-goal": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True}),
     "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "regent-goal-mixed": ("regent-goal", "mixed", "goal", {"conditioned": True}),
+    "recovery": ("base-noisy", "task", "obs", {}),
+    "recovery-regent-goal": ("regent-goal-noisy", "task", "goal", {"task_filter": True, "conditioned": True}),
 }
 
 
@@ -87,12 +102,17 @@ def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST, per_se
 
     train_tasks = ",".join(t.short for t in ALL_PAIRS if t.short not in HELD)
     demos, held, seen = work / "demos-train", work / "demos-unseen", work / "demos-seen-test"
-    for out, tasks, n, offset in ((demos, train_tasks, per_train, 0), (held, ",".join(HELD), per_held, 500),
-                                  (seen, train_tasks, per_seen_test, 500)):
+    for out, tasks, n, offset, noise in ((demos, train_tasks, per_train, 0, 0.0), (held, ",".join(HELD), per_held, 500, 0.0),
+                                         (seen, train_tasks, per_seen_test, 500, 0.0),
+                                         (noisy_demos(work), train_tasks, per_train, 0, NOISE)):
         if not (out / "collect.json").exists():
             subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(n),
-                            "--seed-offset", str(offset), "--out", str(out), "--quiet"], check=True)
+                            "--seed-offset", str(offset), "--out", str(out), "--noise", str(noise), "--quiet"], check=True)
     return demos, held, seen
+
+
+def noisy_demos(work: Path) -> Path:
+    return work / f"demos-train-noise{NOISE}"
 
 
 def split_held(held: Path) -> tuple[dict, dict]:
@@ -122,7 +142,8 @@ def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
     if ckpt.exists():
         return ckpt
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    model, tr = MODELS[name]
+    model, tr, data = MODELS[name]
+    demos = noisy_demos(work) if data == "noisy" else demos
     tr = {**tr, "retrieval_dims": goal_dims()} if tr.get("retrieval_dims") == "goal" else tr
     tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
     res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
@@ -231,7 +252,22 @@ def finetune(base_ckpt: Path, pool: dict, test_eps: list, out: Path, seed: int, 
     return rep
 
 
-def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, out: Path, episodes: int, k: int, seed: int) -> dict:
+def _chunk_windows(policy, episodes) -> tuple[np.ndarray, np.ndarray]:
+    """Observation windows (C, To, D_obs) and tokens (C, K) at the chunk starts t = 0, Ta, ... of ``episodes``."""
+    from skillmemo.policy_client.dataset import window_indices
+
+    cfg = policy.cfg
+    obs, tok = [], []
+    for e in episodes:
+        starts = np.arange(0, len(e), cfg.action_steps)
+        o_idx, _ = window_indices(len(e), starts, cfg.obs_steps, 1)
+        obs.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
+        tok.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
+    return np.concatenate(obs), np.concatenate(tok)
+
+
+def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps: list, out: Path, episodes: int, k: int,
+                seed: int) -> dict:
     """Success on validation seeds, paired per (task, seed) against the same model with no memory."""
     from skillmemo.policy_client.action_memory import FewShotPolicy, Mechanism
     from skillmemo.sim_bridge.evaluate import evaluate
@@ -243,26 +279,69 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, out: Pat
         return json.loads(path.read_text())
     tasks = [parse_task(t) for t in HELD]
 
+    sims: list = []
+
     def run(policy, mem, mech) -> dict:
-        rep = evaluate(FewShotPolicy(policy, mem, mech, seed=seed), tasks, episodes=episodes, seeds="val", progress=False)
+        fp = FewShotPolicy(policy, mem, mech, seed=seed)
+        rep = evaluate(fp, tasks, episodes=episodes, seeds="val", progress=False)
+        sims.extend(fp.similarities)
         return {t.task: {str(s): bool(v) for s, v in t.outcomes().items()} for t in rep.tasks}
 
     t0 = time.perf_counter()
-    model, bank, key, fields = MECHANISMS[name] if name != "policy" else ("base", "task", "obs", {})
-    ref_path = out / "closed_loop" / f"policy-{model}.json"
-    if ref_path.exists():
-        ref = json.loads(ref_path.read_text())
-    else:
-        ref = run(policies[model], None, Mechanism())
-        _write(ref_path, ref)
-    arm = run(policies[model], _memory(policies[model], key, bank, k, pool, train_eps), Mechanism(**fields))
+    model, bank, key, fields = MECHANISMS[name]
+    refs = {}
+    for m in sorted({model, "base"}):  # the same model without memory, and the base policy
+        ref_path = out / "closed_loop" / f"policy-{m}-{episodes}.json"
+        if not ref_path.exists():
+            _write(ref_path, run(policies[m], None, Mechanism()))
+        refs[m] = json.loads(ref_path.read_text())
+    ref, base = refs[model], refs["base"]
+    mem = _memory(policies[model], key, bank, k, pool, train_eps)
+    offline_sim = []  # top-1 similarity on the offline test demos' chunk starts (demo states), for the shift
+    if mem is not None:
+        st: dict = {}
+        obs, tok = _chunk_windows(policies[model], test_eps)
+        Mechanism(**fields).chunk(policies[model], mem, obs, tok, None, st)
+        offline_sim = st.get("similarity", np.array([])).tolist()
+    sims.clear()
+    arm = run(policies[model], mem, Mechanism(**fields))
     pairs = [(arm[t][s], ref[t][s]) for t in arm for s in arm[t]]
-    rep = {"mechanism": name, "k": k, "episodes_per_pair": episodes, "seeds": "val",
+    vs_base = [(arm[t][s], base[t][s]) for t in arm for s in arm[t]]
+    rep = {"mechanism": name, "model": model, "k": k, "episodes_per_pair": episodes, "seeds": "val",
            "success": sum(a for a, _ in pairs) / len(pairs), "no_memory_success": sum(b for _, b in pairs) / len(pairs),
-           "paired": paired_difference(pairs), "per_task": {t: [sum(arm[t].values()), sum(ref[t].values()), len(arm[t])] for t in arm},
+           "base_policy_success": sum(b for _, b in vs_base) / len(vs_base),
+           "paired": paired_difference(pairs), "paired_vs_base_policy": paired_difference(vs_base),
+           "per_task": {t: {"memory": sum(arm[t].values()), "no_memory": sum(ref[t].values()), "base": sum(base[t].values()),
+                            "n": len(arm[t])} for t in arm},
+           "top1_similarity": {"closed_loop": float(np.nanmean(sims)) if sims and not np.isnan(sims).all() else None,
+                               "demo_states": float(np.mean(offline_sim)) if offline_sim else None},
            "outcomes": arm, "seconds": time.perf_counter() - t0}
     _write(path, rep)
     return rep
+
+
+SEEN_REF = ("strawberry->bowl", "lemon->plate", "butter->plate", "chip_bucket->bowl")  # training pairs, one per held object
+
+
+def closed_loop_seen(policies: dict, out: Path, episodes: int, seed: int) -> dict:
+    """The reference: the base policy's success on four TRAINING pairs, same val seeds (how good is it at all?)."""
+    from skillmemo.policy_client.action_memory import FewShotPolicy, Mechanism
+    from skillmemo.sim_bridge.evaluate import evaluate
+    from skillmemo.sim_bridge.tasks import parse_task
+
+    path = out / "closed_loop" / f"seen-base-{episodes}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    rep = evaluate(FewShotPolicy(policies["base"], None, Mechanism(), seed=seed), [parse_task(t) for t in SEEN_REF],
+                   episodes=episodes, seeds="val", progress=False)
+    res = {"tasks": {t.task: [t.successes, t.episodes] for t in rep.tasks}}
+    res["success"] = sum(v[0] for v in res["tasks"].values()) / sum(v[1] for v in res["tasks"].values())
+    _write(path, res)
+    return res
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def _ci(d: dict, f: str = "{:+.3f}") -> str:
@@ -283,14 +362,22 @@ def summarise(out: Path) -> str:
         lines = ["Open-loop error without memory (the composition gap): " + "; ".join(
             f"{m}: seen pairs {_ci(r['seen_pairs'], '{:.3f}')}, held-out pairs {_ci(r['held_out_pairs'], '{:.3f}')}"
             for m, r in ref.items()), ""] + lines
+    seen = sorted((out / "closed_loop").glob("seen-base-*.json")) if (out / "closed_loop").exists() else []
+    if seen:
+        r = json.loads(seen[0].read_text())
+        lines += ["", f"Closed loop, base policy on four training pairs (same val seeds): {r['success']:.3f} "
+                  f"({', '.join(f'{t} {a}/{n}' for t, (a, n) in r['tasks'].items())})"]
     cl = sorted((out / "closed_loop").glob("*-k*.json")) if (out / "closed_loop").exists() else []
     if cl:
-        lines += ["", "| closed loop (val seeds) | k | success | no memory | paired diff [95%] | McNemar p |", "|---|---|---|---|---|---|"]
+        lines += ["", "| closed loop (val seeds) | k | n | success | same model, no memory | paired diff [95%], p | "
+                  "base policy | paired diff vs base [95%], p | top-1 sim closed loop / demo states |", "|---|---|---|---|---|---|---|---|---|"]
         for p in cl:
             r = json.loads(p.read_text())
-            d = r["paired"]
-            lines.append(f"| {r['mechanism']} | {r['k']} | {r['success']:.3f} | {r['no_memory_success']:.3f} | "
-                         f"{d['diff']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}] | {d['p_mcnemar']:.3f} |")
+            d, b = r["paired"], r["paired_vs_base_policy"]
+            lines.append(f"| {r['mechanism']} | {r['k']} | {d['n']} | {r['success']:.3f} | {r['no_memory_success']:.3f} | "
+                         f"{d['diff']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}], {d['p_mcnemar']:.3f} | "
+                         f"{r['base_policy_success']:.3f} | {b['diff']:+.3f} [{b['ci'][0]:+.3f}, {b['ci'][1]:+.3f}], {b['p_mcnemar']:.3f} | "
+                         f"{_f(r.get('top1_similarity', {}).get('closed_loop'))} / {_f(r.get('top1_similarity', {}).get('demo_states'))} |")
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
@@ -305,6 +392,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
     ap.add_argument("--val-episodes", type=int, default=20, help="closed-loop episodes per held-out pair (default 20)")
     ap.add_argument("--closed-loop", default="auto", help="'auto' (mechanisms passing offline at k=3), 'none', or a comma list")
+    ap.add_argument("--closed-loop-k", type=int, default=3, choices=KS, help="demos per pair in memory in closed loop (default 3)")
     ap.add_argument("--no-finetune", action="store_true", help="skip the fine-tuning baseline")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -346,9 +434,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_finetune:
         finetune(ckpts["base"], pool, test_eps, out, args.seed)
     cl = passed if args.closed_loop == "auto" else ([] if args.closed_loop == "none" else args.closed_loop.split(","))
+    if cl:
+        closed_loop_seen(policies, out, args.val_episodes, args.seed)
     for n in cl:
         t0 = time.perf_counter()
-        r = closed_loop(n, policies, pool, train_eps, out, args.val_episodes, 3, args.seed)
+        r = closed_loop(n, policies, pool, train_eps, test_eps, out, args.val_episodes, args.closed_loop_k, args.seed)
         log.info("closed loop %s: %.0fs; %+.3f %s", n, time.perf_counter() - t0, r["paired"]["diff"], r["paired"]["ci"])
         summarise(out)
     print(summarise(out))
