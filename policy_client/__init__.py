@@ -19,6 +19,8 @@ Modules (import them directly; this package itself imports nothing heavy, so the
                 predict_action_chunk(obs); load_policy(ckpt, memory=spec, fusion=...) for ``skillmemo-sim eval``
     analysis    does the gate matter? routing information and the chunk's sensitivity to the weights
     diagnostics offline pre-checks P0-P3 with bootstrap intervals (``skillmemo-policy precheck``)
+    action_memory  in-process memories of action chunks (research harness, no wire format): SDEdit prior,
+                task-aware retrieval, retrieval-conditioned denoising (ModelConfig.retrieval_cond, off by default)
     checkpoint  save/load with config, normalisation stats and feature-space id
     cli         ``skillmemo-policy train | build-memory | info | precheck`` (also ``python -m skillmemo.policy_client``)
 

@@ -36,6 +36,7 @@ Mechanisms (``policy_client.action_memory.Mechanism``)::
     recovery             base trained on demos with recovery (expert noise 0.3, DART-like; no memory: compare
                          it with the base policy)
     recovery-regent-goal regent-goal trained on the recovery demos; memory = k clean demos of the pair
+    m-*                  the same mechanisms on a medium model (latent 128, 64 channels, 3000 steps): base-m, regent-goal-m
 """
 
 from __future__ import annotations
@@ -67,13 +68,16 @@ def goal_dims() -> tuple[int, ...]:
 
 
 NOISE = 0.3  # the recovery demos: the reactive expert with this action noise (sim_bridge collect --noise)
-# name: (ModelConfig fields, TrainConfig fields, training demos: "clean" or "noisy" = with recovery)
+MEDIUM = {**SMALL, "latent_dim": 128, "channels": 64, "encoder_hidden": 256, "expert_hidden": 128}
+# name: (ModelConfig fields on top of SMALL, TrainConfig fields, training demos: "clean" or "noisy" = with recovery)
 MODELS: dict[str, tuple[dict, dict, str]] = {
     "base": ({}, {}, "clean"),
     "regent": ({"retrieval_cond": 2}, {}, "clean"),
     "regent-goal": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"}, "clean"),
     "base-noisy": ({}, {}, "noisy"),
     "regent-goal-noisy": ({"retrieval_cond": 2}, {"retrieval_dims": "goal"}, "noisy"),
+    "base-m": (MEDIUM, {"steps": 3000}, "clean"),
+    "regent-goal-m": ({**MEDIUM, "retrieval_cond": 2}, {"retrieval_dims": "goal", "steps": 3000}, "clean"),
 }
 KS = (0, 1, 3, 10)
 POOL, TEST = 10, 10  # per held-out pair: memory pool, offline test demos
@@ -94,6 +98,10 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
     "regent-goal-mixed": ("regent-goal", "mixed", "goal", {"conditioned": True}),
     "recovery": ("base-noisy", "task", "obs", {}),
     "recovery-regent-goal": ("regent-goal-noisy", "task", "goal", {"task_filter": True, "conditioned": True}),
+    "m-sdedit-mixed-s0.6": ("base-m", "mixed", "latent", {"prior_strength": 0.6}),
+    "m-regent-goal": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True}),
+    "m-regent-goal-interp": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "m-regent-goal-mixed": ("regent-goal-m", "mixed", "goal", {"conditioned": True}),
 }
 
 
@@ -210,7 +218,7 @@ def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: li
     policy = policies[model]
     t0 = time.perf_counter()
     ref = chunk_errors(policy, test_eps, Mechanism(), None, seed)  # the same model, no memory
-    base_ref = chunk_errors(policies["base"], test_eps, Mechanism(), None, seed)
+    base_ref = chunk_errors(policies["base-m" if model.endswith("-m") else "base"], test_eps, Mechanism(), None, seed)
     rep = {"mechanism": name, "model": model, "bank": bank, "key": key, "fields": fields,
            "no_memory": bootstrap_mean(ref, seed=seed), "base_policy": bootstrap_mean(base_ref, seed=seed), "k": {}}
     for k in KS:
@@ -290,12 +298,13 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
     t0 = time.perf_counter()
     model, bank, key, fields = MECHANISMS[name]
     refs = {}
-    for m in sorted({model, "base"}):  # the same model without memory, and the base policy
+    base_name = "base-m" if model.endswith("-m") else "base"
+    for m in sorted({model, base_name}):  # the same model without memory, and the base policy (of the same size)
         ref_path = out / "closed_loop" / f"policy-{m}-{episodes}.json"
         if not ref_path.exists():
             _write(ref_path, run(policies[m], None, Mechanism()))
         refs[m] = json.loads(ref_path.read_text())
-    ref, base = refs[model], refs["base"]
+    ref, base = refs[model], refs[base_name]
     mem = _memory(policies[model], key, bank, k, pool, train_eps)
     offline_sim = []  # top-1 similarity on the offline test demos' chunk starts (demo states), for the shift
     if mem is not None:
@@ -413,7 +422,8 @@ def main(argv: list[str] | None = None) -> int:
     pool, test = split_held(held)
     test_eps = [e for n in HELD for e in test[n]]
     train_eps = load_episodes(str(demos))
-    ckpts = {m: train(m, demos, work, args.steps, args.seed) for m in sorted({MECHANISMS[n][0] for n in names} | {"base"})}
+    ckpts = {m: train(m, demos, work, args.steps, args.seed)
+             for m in sorted({MECHANISMS[n][0] for n in names} | {"base"} | {"base-m" for n in names if n.startswith("m-")})}
     policies = {m: load_checkpoint(p)[0] for m, p in ckpts.items()}
     ref_path = out / "reference.json"
     if not ref_path.exists():  # the composition gap: base on seen pairs' new layouts vs the held-out pairs
