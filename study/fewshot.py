@@ -275,14 +275,15 @@ def _chunk_windows(policy, episodes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps: list, out: Path, episodes: int, k: int,
-                seed: int) -> dict:
+                seed: int, offset: int = 0) -> dict:
     """Success on validation seeds, paired per (task, seed) against the same model with no memory."""
     from skillmemo.policy_client.action_memory import FewShotPolicy, Mechanism
     from skillmemo.sim_bridge.evaluate import evaluate
     from skillmemo.sim_bridge.tasks import parse_task
     from skillmemo.study.stats import paired_difference
 
-    path = out / "closed_loop" / f"{name}-k{k}.json"
+    sfx = f"-off{offset}" if offset else ""  # a replication on later val seeds
+    path = out / "closed_loop" / f"{name}-k{k}{sfx}.json"
     if path.exists():
         return json.loads(path.read_text())
     tasks = [parse_task(t) for t in HELD]
@@ -291,7 +292,7 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
 
     def run(policy, mem, mech) -> dict:
         fp = FewShotPolicy(policy, mem, mech, seed=seed)
-        rep = evaluate(fp, tasks, episodes=episodes, seeds="val", progress=False)
+        rep = evaluate(fp, tasks, episodes=episodes, seeds="val", seed_offset=offset, progress=False)
         sims.extend(fp.similarities)
         return {t.task: {str(s): bool(v) for s, v in t.outcomes().items()} for t in rep.tasks}
 
@@ -300,7 +301,7 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
     refs = {}
     base_name = "base-m" if model.endswith("-m") else "base"
     for m in sorted({model, base_name}):  # the same model without memory, and the base policy (of the same size)
-        ref_path = out / "closed_loop" / f"policy-{m}-{episodes}.json"
+        ref_path = out / "closed_loop" / f"policy-{m}-{episodes}{sfx}.json"
         if not ref_path.exists():
             _write(ref_path, run(policies[m], None, Mechanism()))
         refs[m] = json.loads(ref_path.read_text())
@@ -316,7 +317,7 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
     arm = run(policies[model], mem, Mechanism(**fields))
     pairs = [(arm[t][s], ref[t][s]) for t in arm for s in arm[t]]
     vs_base = [(arm[t][s], base[t][s]) for t in arm for s in arm[t]]
-    rep = {"mechanism": name, "model": model, "k": k, "episodes_per_pair": episodes, "seeds": "val",
+    rep = {"mechanism": name, "model": model, "k": k, "episodes_per_pair": episodes, "seeds": "val", "seed_offset": offset,
            "success": sum(a for a, _ in pairs) / len(pairs), "no_memory_success": sum(b for _, b in pairs) / len(pairs),
            "base_policy_success": sum(b for _, b in vs_base) / len(vs_base),
            "paired": paired_difference(pairs), "paired_vs_base_policy": paired_difference(vs_base),
@@ -349,6 +350,37 @@ def closed_loop_seen(policies: dict, out: Path, episodes: int, seed: int) -> dic
     return res
 
 
+def pooled_lines(out: Path, files: list) -> list[str]:
+    """Arms run on several val-seed blocks (``--val-offset``), pooled: paired over every episode."""
+    from skillmemo.study.stats import paired_difference
+
+    groups: dict = {}
+    for p in files:
+        r = json.loads(p.read_text())
+        groups.setdefault((r["mechanism"], r["k"], r["episodes_per_pair"]), []).append(r)
+    lines = []
+    for (name, k, n), reps in sorted(groups.items()):
+        if len(reps) < 2:
+            continue
+        model = reps[0]["model"]
+        base_name = "base-m" if model.endswith("-m") else "base"
+        own, base = [], []
+        for r in reps:
+            sfx = f"-off{r['seed_offset']}" if r.get("seed_offset") else ""
+            ref = json.loads((out / "closed_loop" / f"policy-{model}-{n}{sfx}.json").read_text())
+            bref = json.loads((out / "closed_loop" / f"policy-{base_name}-{n}{sfx}.json").read_text())
+            arm = r["outcomes"]
+            own += [(arm[t][s], ref[t][s]) for t in arm for s in arm[t]]
+            base += [(arm[t][s], bref[t][s]) for t in arm for s in arm[t]]
+        a, b = paired_difference(own), paired_difference(base)
+        lines.append(f"| {name} (pooled over seed offsets {sorted(r.get('seed_offset', 0) for r in reps)}) | {k} | {a['n']} | "
+                     f"{sum(x for x, _ in own) / len(own):.3f} | {sum(y for _, y in own) / len(own):.3f} | "
+                     f"{a['diff']:+.3f} [{a['ci'][0]:+.3f}, {a['ci'][1]:+.3f}], {a['p_mcnemar']:.3f} | "
+                     f"{sum(y for _, y in base) / len(base):.3f} | {b['diff']:+.3f} [{b['ci'][0]:+.3f}, {b['ci'][1]:+.3f}], "
+                     f"{b['p_mcnemar']:.3f} | - |")
+    return lines
+
+
 def _f(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
@@ -378,15 +410,16 @@ def summarise(out: Path) -> str:
                   f"({', '.join(f'{t} {a}/{n}' for t, (a, n) in r['tasks'].items())})"]
     cl = sorted((out / "closed_loop").glob("*-k*.json")) if (out / "closed_loop").exists() else []
     if cl:
-        lines += ["", "| closed loop (val seeds) | k | n | success | same model, no memory | paired diff [95%], p | "
+        lines += ["", "| closed loop (val seeds) | k, seed offset | n | success | same model, no memory | paired diff [95%], p | "
                   "base policy | paired diff vs base [95%], p | top-1 sim closed loop / demo states |", "|---|---|---|---|---|---|---|---|---|"]
         for p in cl:
             r = json.loads(p.read_text())
             d, b = r["paired"], r["paired_vs_base_policy"]
-            lines.append(f"| {r['mechanism']} | {r['k']} | {d['n']} | {r['success']:.3f} | {r['no_memory_success']:.3f} | "
+            lines.append(f"| {r['mechanism']} | {r['k']}, {r.get('seed_offset', 0)} | {d['n']} | {r['success']:.3f} | {r['no_memory_success']:.3f} | "
                          f"{d['diff']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}], {d['p_mcnemar']:.3f} | "
                          f"{r['base_policy_success']:.3f} | {b['diff']:+.3f} [{b['ci'][0]:+.3f}, {b['ci'][1]:+.3f}], {b['p_mcnemar']:.3f} | "
                          f"{_f(r.get('top1_similarity', {}).get('closed_loop'))} / {_f(r.get('top1_similarity', {}).get('demo_states'))} |")
+    lines += pooled_lines(out, cl)
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
@@ -402,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-episodes", type=int, default=20, help="closed-loop episodes per held-out pair (default 20)")
     ap.add_argument("--closed-loop", default="auto", help="'auto' (mechanisms passing offline at k=3), 'none', or a comma list")
     ap.add_argument("--closed-loop-k", type=int, default=3, choices=KS, help="demos per pair in memory in closed loop (default 3)")
+    ap.add_argument("--val-offset", type=int, default=0, help="offset into the val seed range (a replication on fresh seeds)")
     ap.add_argument("--no-finetune", action="store_true", help="skip the fine-tuning baseline")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -448,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
         closed_loop_seen(policies, out, args.val_episodes, args.seed)
     for n in cl:
         t0 = time.perf_counter()
-        r = closed_loop(n, policies, pool, train_eps, test_eps, out, args.val_episodes, args.closed_loop_k, args.seed)
+        r = closed_loop(n, policies, pool, train_eps, test_eps, out, args.val_episodes, args.closed_loop_k, args.seed, args.val_offset)
         log.info("closed loop %s: %.0fs; %+.3f %s", n, time.perf_counter() - t0, r["paired"]["diff"], r["paired"]["ci"])
         summarise(out)
     print(summarise(out))
