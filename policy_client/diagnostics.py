@@ -94,6 +94,24 @@ def routing_with_intervals(policy: EGTSPolicy, episodes: "str | Sequence[Episode
     return out
 
 
+def chunk_windows(episodes: "Sequence[Episode]", obs_steps: int, ta: int):
+    """Every chunk start t = 0, Ta, 2Ta, ... of every episode, as C flat rows:
+    obs (C, To, D_obs) the window the policy sees at t, tok (C, K), act (C, Ta, D_act) the demo's
+    next Ta actions, valid (C, Ta) the steps before the episode's end, ep (C,) the episode index."""
+    obs_l, tok_l, act_l, valid_l, ep_l = [], [], [], [], []
+    for i, e in enumerate(episodes):
+        T = len(e)
+        starts = np.arange(0, T, ta)
+        o_idx, a_idx = window_indices(T, starts, obs_steps, ta)  # (c, To), (c, Ta)
+        obs_l.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
+        act_l.append(np.asarray(e.action, np.float32)[a_idx])  # (c, Ta, D_act)
+        valid_l.append(starts[:, None] + np.arange(ta)[None] < T)  # (c, Ta) steps inside the episode
+        tok_l.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
+        ep_l.append(np.full(len(starts), i))
+    return (np.concatenate(obs_l), np.concatenate(tok_l), np.concatenate(act_l), np.concatenate(valid_l),
+            np.concatenate(ep_l))
+
+
 @torch.no_grad()
 def open_loop_error(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", seed: int = 0, memory: Memory | None = None,
                     bank: str = "", top_n: int = defaults.TOP_N, lam: float = defaults.LAM, delta: float | None = None,
@@ -109,20 +127,8 @@ def open_loop_error(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", see
     from the own ones, mean per step).
     """
     eps = load_episodes(episodes)
-    cfg = policy.cfg
-    ta = action_steps or cfg.action_steps
-    obs_l, tok_l, act_l, valid_l, ep_l = [], [], [], [], []
-    for i, e in enumerate(eps):
-        T = len(e)
-        starts = np.arange(0, T, ta)
-        o_idx, a_idx = window_indices(T, starts, cfg.obs_steps, ta)  # (c, To), (c, Ta)
-        obs_l.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
-        act_l.append(np.asarray(e.action, np.float32)[a_idx])  # (c, Ta, D_act)
-        valid_l.append(starts[:, None] + np.arange(ta)[None] < T)  # (c, Ta) steps inside the episode
-        tok_l.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
-        ep_l.append(np.full(len(starts), i))
-    obs, tok = np.concatenate(obs_l), np.concatenate(tok_l)
-    act, valid, ep = np.concatenate(act_l), np.concatenate(valid_l), np.concatenate(ep_l)
+    ta = action_steps or policy.cfg.action_steps
+    obs, tok, act, valid, ep = chunk_windows(eps, policy.cfg.obs_steps, ta)
     gen = torch.Generator().manual_seed(seed)
     err = np.zeros(len(ep))  # (C,)
     reliable, l1 = [], []
@@ -136,7 +142,7 @@ def open_loop_error(policy: EGTSPolicy, episodes: "str | Sequence[Episode]", see
             for i, r in enumerate(res):
                 reliable.append(bool(r.reliable))
                 if r.reliable and r.values is not None and len(r.ids):
-                    prior = torch.from_numpy(memory_prior(r.values, cfg.horizon, align, align_offset))  # (H, N)
+                    prior = torch.from_numpy(memory_prior(r.values, policy.cfg.horizon, align, align_offset))  # (H, N)
                     fused[i] = fuse(plan.gate.probs[i], prior, lam)
         w = policy.moe.weights_for(plan.gate, fused)  # (b, H, N)
         if fused is not None:

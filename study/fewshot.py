@@ -142,22 +142,15 @@ def _short(e) -> str:
 
 
 def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
-    from skillmemo.policy_client.checkpoint import save_checkpoint
-    from skillmemo.policy_client.config import TrainConfig
-    from skillmemo.policy_client.trainer import train_policy
+    from .prechecks import train_checkpoint
 
     ckpt = work / "ckpt" / f"{name}.pt"
     if ckpt.exists():
         return ckpt
-    ckpt.parent.mkdir(parents=True, exist_ok=True)
     model, tr, data = MODELS[name]
     demos = noisy_demos(work) if data == "noisy" else demos
     tr = {**tr, "retrieval_dims": goal_dims()} if tr.get("retrieval_dims") == "goal" else tr
-    tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
-    res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
-    save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
-    log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
-    return ckpt
+    return train_checkpoint(ckpt, name, demos, {**SMALL, **model}, tr, steps, seed)
 
 
 def chunk_errors(policy, episodes, mech, memory, seed: int = 0, batch: int = 256) -> np.ndarray:
@@ -166,22 +159,10 @@ def chunk_errors(policy, episodes, mech, memory, seed: int = 0, batch: int = 256
     The initial noise is drawn from ``seed`` in the same order whatever the mechanism."""
     import torch
 
-    from skillmemo.policy_client.dataset import window_indices
+    from skillmemo.policy_client.diagnostics import chunk_windows
 
-    cfg = policy.cfg
-    ta = cfg.action_steps
-    obs_l, tok_l, act_l, valid_l, ep_l = [], [], [], [], []
-    for i, e in enumerate(episodes):
-        T = len(e)
-        starts = np.arange(0, T, ta)
-        o_idx, a_idx = window_indices(T, starts, cfg.obs_steps, ta)  # (c, To), (c, Ta)
-        obs_l.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
-        act_l.append(np.asarray(e.action, np.float32)[a_idx])  # (c, Ta, D_act)
-        valid_l.append(starts[:, None] + np.arange(ta)[None] < T)  # (c, Ta)
-        tok_l.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
-        ep_l.append(np.full(len(starts), i))
-    obs, tok, act = np.concatenate(obs_l), np.concatenate(tok_l), np.concatenate(act_l)
-    valid, ep = np.concatenate(valid_l), np.concatenate(ep_l)
+    ta = policy.cfg.action_steps
+    obs, tok, act, valid, ep = chunk_windows(episodes, policy.cfg.obs_steps, ta)  # (C, To, D), (C, K), (C, Ta, A), (C, Ta), (C,)
     gen = torch.Generator().manual_seed(seed)
     err = np.zeros(len(ep))  # (C,)
     for s in range(0, len(ep), batch):

@@ -86,21 +86,27 @@ def collect(work: Path, episodes: int, obs: str = "task") -> tuple[Path, Path]:
     return demos, unseen
 
 
-def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
+def train_checkpoint(ckpt: Path, name: str, demos: Path, model: dict, train: dict, steps: int, seed: int) -> Path:
+    """Train one small model on ``demos`` (one thread, no progress bar) and save it to ``ckpt``:
+    ModelConfig fields ``model``, TrainConfig fields ``train`` on top of steps and seed."""
     from skillmemo.policy_client.checkpoint import save_checkpoint
     from skillmemo.policy_client.config import TrainConfig
     from skillmemo.policy_client.trainer import train_policy
 
-    ckpt = work / "ckpt" / f"{name}.pt"
-    if ckpt.exists():
-        return ckpt
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    model, tr, _ = VARIANTS[name]
-    tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **tr})
-    res, ds = train_policy(str(demos), {**SMALL, **model}, tc)
+    tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **train})
+    res, ds = train_policy(str(demos), model, tc)
     save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
     log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
     return ckpt
+
+
+def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
+    ckpt = work / "ckpt" / f"{name}.pt"
+    if ckpt.exists():
+        return ckpt
+    model, tr, _ = VARIANTS[name]
+    return train_checkpoint(ckpt, name, demos, {**SMALL, **model}, tr, steps, seed)
 
 
 def check(name: str, layout: str, ckpt: Path, demos: Path, unseen: Path, out: Path, seed: int) -> Path:

@@ -112,7 +112,9 @@ def test_fused_inference_with_memd_and_fallback(memd):
             memd.proc.send_signal(signal.SIGCONT)
         statuses = [(s, round(t, 3)) for _, s, t, _ in frozen]
         assert {s for _, s, _, _ in frozen} <= {"late", "busy", "unavailable"}, statuses
-        assert frozen[0][1] == "late", statuses
+        # the first frozen chunk ends at the deadline either way: the policy stops waiting ("late")
+        # or the client's own call, given the same deadline, ends first ("unavailable")
+        assert frozen[0][1] in ("late", "unavailable"), statuses
         assert max(t for _, _, t, _ in frozen) < DEADLINE + 0.5, statuses
         for (a, *_), (b, *_) in zip(frozen, base):
             np.testing.assert_array_equal(a, b)  # policy-only gating, same actions as no memory
