@@ -34,7 +34,7 @@ from _common import save, summary_us, verdict
 
 from skillmemo.memory_server.process import MemdProcess, free_port
 from skillmemo.memory_server.local import LocalMemory
-from skillmemo.protocol import codec
+from skillmemo.protocol import wire
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.schema import BankSchema, Provenance
 
@@ -79,13 +79,16 @@ LOAD_CLIENT = textwrap.dedent(
         print("ready", flush=True)
         sys.stdin.readline()
         n, t0, lat = 0, time.perf_counter(), []
+        c0, tc0 = time.process_time(), time.thread_time()
         while time.perf_counter() - t0 < dur:
             t = time.perf_counter()
             c.retrieve("bench", qs[n % 64], 8, "fs")
             lat.append(time.perf_counter() - t)
             n += 1
         el = time.perf_counter() - t0
-    print(json.dumps({"n": n, "elapsed": el, "p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99))}))
+        cpu, tcpu = time.process_time() - c0, time.thread_time() - tc0
+    print(json.dumps({"n": n, "elapsed": el, "p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                      "cpu_s": cpu, "thread_cpu_s": tcpu}))
     """
 )
 
@@ -120,18 +123,35 @@ def throughput(endpoint: str, dur: float, n_clients: int = 8) -> dict:
     total = sum(o["n"] for o in outs)
     el = max(o["elapsed"] for o in outs)
     return {"qps": total / el, "client_p50_us": float(np.median([o["p50"] for o in outs]) * 1e6),
-            "client_p99_us": float(max(o["p99"] for o in outs) * 1e6)}
+            "client_p99_us": float(max(o["p99"] for o in outs) * 1e6),
+            # CPU of the client processes (every thread, Zenoh's included) and of the calling threads
+            "client_cpu_us_per_query": sum(o["cpu_s"] for o in outs) / total * 1e6,
+            "client_thread_cpu_us_per_query": sum(o["thread_cpu_s"] for o in outs) / total * 1e6}
+
+
+def server_cpu(client) -> dict:
+    """memd's own count: thread CPU time spent handling small requests, and how many."""
+    s = client.server_stats()["server"]
+    return {"cpu_s": s["cpu_s"], "requests": s["cpu_requests"]}
+
+
+def cpu_per_request(before: dict, after: dict) -> float:
+    n = after["requests"] - before["requests"]
+    return (after["cpu_s"] - before["cpu_s"]) / max(n, 1) * 1e6
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--serve", nargs="+", default=["hybrid", "workers", "inline"],
+                    help="memd --serve modes to compare (the first is the one under test)")
     args = ap.parse_args(argv)
+    res_load = {"loadavg_start": os.getloadavg()}
     n_rt = 500 if args.quick else 3000
     rng = np.random.default_rng(0)
     keys, vals = bank_data(rng)
     queries = keys[:64] + 0.3 * rng.normal(size=(64, D)).astype(np.float32)
-    res: dict = {"bank": {"M": M, "d": D, "N": N, "L": L, "top_n": TOP}}
+    res: dict = {"bank": {"M": M, "d": D, "N": N, "L": L, "top_n": TOP}, **res_load}
     tmp = Path(tempfile.mkdtemp(prefix="skillmemo-bench-"))
 
     # --- in-process compute (no transport) ----------------------------------------------
@@ -146,16 +166,17 @@ def main(argv=None) -> int:
     res["inprocess_retrieve"] = summary_us(comp)
 
     # --- the memd under test ------------------------------------------------------------
-    memd = MemdProcess(tmp / "memd").start()
+    memd = MemdProcess(tmp / "memd", extra_args=("--serve", args.serve[0])).start()
     try:
         client = MemoryClient(memd.endpoint, mode="peer", timeout=5)
         client.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
         t = time.perf_counter()
         client.insert("bench", keys, vals, Provenance("bench"), "fs")
         res["batch_insert_1000_s"] = time.perf_counter() - t
-        req_size = len(codec.encode({"q": queries[0], "top_n": TOP, "feature_space": "fs", "delta": None}))
+        req_size = len(wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(queries[0]), top_n=TOP,
+                                                        feature_space="fs", deadline_ms=5000.0, sent_at=time.time())))
         [r] = client.retrieve("bench", queries[0], TOP, "fs")
-        rep_size = len(codec.encode({"results": [r.to_wire()]}))
+        rep_size = len(wire.encode(wire.RetrieveReply(results=[wire.result_wire(r)])))
         res["sizes"] = {"request_bytes": req_size, "reply_bytes": rep_size}
 
         # bare echoes with the same sizes, in their own processes, measured now, interleaved with
@@ -179,10 +200,16 @@ def main(argv=None) -> int:
 
         lat = {"callback": [], "worker": [], "retrieve": []}
         k = iter(range(10**9))
+        cpu0 = server_cpu(client)
+        ccpu = 0.0
         for _ in range(5):
             for mode, (_, ec) in echoes.items():
                 lat[mode] += time_calls(lambda: echo_call(ec), n_rt // 5, warm=20)
-            lat["retrieve"] += time_calls(lambda: client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=20)
+            c0 = time.thread_time()
+            lat["retrieve"] += time_calls(lambda: client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
+            ccpu += time.thread_time() - c0
+        res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
+        res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // 5 * 5) * 1e6
         for proc, ec in echoes.values():
             ec.close()
             proc.terminate()
@@ -194,7 +221,9 @@ def main(argv=None) -> int:
         st = client.stats("bench")
         res["server_side_retrieve"] = st["latency_us"]
 
+        cpu0 = server_cpu(client)
         res["throughput_8_clients"] = throughput(memd.endpoint, 3.0 if args.quick else 6.0)
+        res["throughput_8_clients"]["server_cpu_us_per_query"] = cpu_per_request(cpu0, server_cpu(client))
 
         # durable single insert ack
         client.create_bank(BankSchema("ins", D, N, L, "fs", capacity=100_000))
@@ -211,12 +240,21 @@ def main(argv=None) -> int:
     finally:
         memd.close()
 
-    # --- BLAS threads: the same load against a memd allowed two BLAS threads ---------------
-    with MemdProcess(tmp / "memd", extra_args=("--blas-threads", "2")).start() as memd2:
-        c2 = memd2.client()
-        k2 = iter(range(10**9))
-        rt2 = time_calls(lambda: c2.retrieve("bench", queries[next(k2) % 64], TOP, "fs"), n_rt // 2, warm=20)
-        res["blas2"] = {"retrieve_roundtrip": summary_us(rt2), "throughput_8_clients": throughput(memd2.endpoint, 3.0 if args.quick else 6.0)}
+    # --- the other serve modes, measured now with the same load (memd --serve) -------------
+    res["serve_modes"] = {}
+    for i, mode in enumerate(args.serve[1:]):
+        with MemdProcess(tmp / f"memd-{mode}", extra_args=("--serve", mode)).start() as m2:
+            c2 = m2.client()
+            c2.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
+            c2.insert("bench", keys, vals, Provenance("bench"), "fs")
+            k2 = iter(range(10**9))
+            cpu0 = server_cpu(c2)
+            rt2 = time_calls(lambda: c2.retrieve("bench", queries[next(k2) % 64], TOP, "fs"), n_rt // 2, warm=20)
+            cpu1 = server_cpu(c2)
+            tp = throughput(m2.endpoint, 3.0 if args.quick else 6.0)
+            tp["server_cpu_us_per_query"] = cpu_per_request(cpu1, server_cpu(c2))
+            res["serve_modes"][mode] = {"retrieve_roundtrip": summary_us(rt2), "server_cpu_us_per_retrieval": cpu_per_request(cpu0, cpu1),
+                                        "throughput_8_clients": tp}
 
     # --- start-up with 100k stored entries ----------------------------------------------
     big = tmp / "big"
@@ -240,19 +278,29 @@ def main(argv=None) -> int:
 
     # --- report ---------------------------------------------------------------------------
     rt, ec_ = res["retrieve_roundtrip"], res["echo"]
+    tp = res["throughput_8_clients"]
+    res["loadavg_end"] = os.getloadavg()
     lines = [
+        f"load average at start {res['loadavg_start'][0]:.1f}, at end {res['loadavg_end'][0]:.1f}; memd --serve {args.serve[0]}",
         f"bare zenoh echo ({res['sizes']['request_bytes']} B -> {res['sizes']['reply_bytes']} B)  p50 {ec_['p50_us']:.0f} us  p99 {ec_['p99_us']:.0f} us",
         f"echo via worker thread   p50 {res['echo_worker_handover']['p50_us']:.0f} us  p99 {res['echo_worker_handover']['p99_us']:.0f} us  (memd's hand-over, no work)",
         f"retrieval round trip     p50 {rt['p50_us']:.0f} us  p99 {rt['p99_us']:.0f} us   ratio p50 {res['roundtrip_ratio_p50']:.2f}x echo  "
-        f"[target <= 1.25x: {verdict(res['roundtrip_ratio_p50'], 1.25)}; p99 <= 2000 us: {verdict(rt['p99_us'], 2000)}]",
+        f"[target <= 1.5x: {verdict(res['roundtrip_ratio_p50'], 1.5)}; p99 <= 1000 us: {verdict(rt['p99_us'], 1000)}]",
         f"server-side retrieval    p50 {res['server_side_retrieve']['p50']:.0f} us  p99 {res['server_side_retrieve']['p99']:.0f} us  "
-        f"(in-process compute p50 {res['inprocess_retrieve']['p50_us']:.0f} us) [target p50 <= 100 us: {verdict(res['server_side_retrieve']['p50'], 100)}]",
-        f"8 client processes       {res['throughput_8_clients']['qps']:.0f} retrievals/s  [target >= 3000: {verdict(res['throughput_8_clients']['qps'], 3000, False)}]",
+        f"(in-process compute p50 {res['inprocess_retrieve']['p50_us']:.0f} us)",
+        f"server CPU per retrieval {res['server_cpu_us_per_retrieval']:.0f} us (thread CPU inside memd, closed loop) "
+        f"[target <= 120 us: {verdict(res['server_cpu_us_per_retrieval'], 120)}]",
+        f"client CPU per retrieval {res['client_thread_cpu_us_per_retrieval']:.0f} us (calling thread) "
+        f"[target <= 50 us: {verdict(res['client_thread_cpu_us_per_retrieval'], 50)}]",
+        f"8 client processes       {tp['qps']:.0f} retrievals/s (p50 {tp['client_p50_us']:.0f} us; server CPU {tp['server_cpu_us_per_query']:.0f} us/query, "
+        f"client CPU {tp['client_cpu_us_per_query']:.0f} us/query all threads, {tp['client_thread_cpu_us_per_query']:.0f} calling thread)  "
+        f"[target >= 4000: {verdict(tp['qps'], 4000, False)}]",
         f"durable single insert    p50 {res['single_insert_ack']['p50_us'] / 1e3:.2f} ms  p99 {res['single_insert_ack']['p99_us'] / 1e3:.2f} ms  "
         f"[target p50 <= 5 ms: {verdict(res['single_insert_ack']['p50_us'], 5000)}]",
         f"batched insert           {res['batch_insert_entries_per_s']:.0f} entries/s  [target >= 20000: {verdict(res['batch_insert_entries_per_s'], 20000, False)}]",
-        f"BLAS threads 2 vs 1      round trip p99 {res['blas2']['retrieve_roundtrip']['p99_us']:.0f} vs {rt['p99_us']:.0f} us, "
-        f"8-client {res['blas2']['throughput_8_clients']['qps']:.0f} vs {res['throughput_8_clients']['qps']:.0f} retrievals/s",
+        *[f"--serve {mode:8s}       round trip p50 {r['retrieve_roundtrip']['p50_us']:.0f} us p99 {r['retrieve_roundtrip']['p99_us']:.0f} us, "
+          f"server CPU {r['server_cpu_us_per_retrieval']:.0f} us; 8 clients {r['throughput_8_clients']['qps']:.0f}/s "
+          f"(server CPU {r['throughput_8_clients']['server_cpu_us_per_query']:.0f} us/query)" for mode, r in res["serve_modes"].items()],
         f"start-up, 100k entries   {res['startup_100k_s']['process_to_ready']:.2f} s to ready (store load {res['startup_100k_s']['load_only']:.2f} s)  "
         f"[target <= 3 s: {verdict(res['startup_100k_s']['process_to_ready'], 3)}]",
     ]

@@ -55,6 +55,9 @@ class MemdConfig(Config):
                                   gt=0.0, flag="--flush-interval")
     half_life_s: float = opt(defaults.HALF_LIFE_S, "half-life of an entry's recency in the pruning utility, seconds",
                              gt=0.0, flag="--half-life")
+    serve: str = opt("hybrid", "how small retrievals are answered: hybrid (on Zenoh's thread when idle, batched by the workers "
+                     "under a backlog), workers (always handed to the workers), inline (always on Zenoh's thread)",
+                     choices=("hybrid", "workers", "inline"))
     blas_threads: int = opt(1, "BLAS threads for search (1 keeps tail latency low under concurrent load)", min=1)
     clock_tolerance_s: float = opt(1.0, "how far robots' clocks may disagree with memd's, seconds: a request older than its "
                                    "deadline by more than this when memd reads it is dropped as expired", min=0.0,
@@ -109,7 +112,8 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
         log.error("cannot open the Zenoh session (%s): %s", cfg.zenoh, exc)
         memory.close()
         return 2
-    service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s)
+    service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s,
+                            serve=cfg.serve)
     service.start()
     banks = memory.stats()["banks"]
     log.info(

@@ -1,15 +1,18 @@
 """The Zenoh face of a :class:`~.local.LocalMemory`: one queryable, worker threads, errors as data.
 
-One queryable on ``skillmemo/v1/**`` receives every request.  Its callback only stamps the
-query and puts it on a queue; worker threads decode, call the memory, encode and reply, and
-every query is finished (``with query:``) whatever happens, so no client waits for its timeout.
-A bad request is answered with ``reply_err`` carrying ``{"code", "message"}``; the memory
-validates before it changes anything, so a rejected request changes nothing.
+One queryable on ``skillmemo/v1/**`` receives every request.  How a request is served
+(``serve``): ``"hybrid"`` (the default) answers a small retrieval on Zenoh's callback thread
+when no worker is busy and nothing is queued, and hands everything else to the workers, which
+batch what has piled up; ``"workers"`` always hands over (the callback only stamps and queues);
+``"inline"`` answers every small retrieval on the callback thread.  Every query is finished
+(``with query:``) whatever happens, so no client waits for its timeout.  A bad request is
+answered with ``reply_err`` carrying ``{"code", "message"}``; the memory validates before it
+changes anything, so a rejected request changes nothing.
 
-Request maps are read with :mod:`skillmemo.protocol.schema`'s field readers where the wire
-fixes a type (arrays, maps, flags); values the memory validates itself (``top_n``, ``delta``,
-``feature_space``, ids, offsets, ``request_id``) are handed over as they came, so a bad one gets
-exactly the error :class:`~.local.LocalMemory` gives in-process.
+Requests are decoded straight into their typed messages (:mod:`skillmemo.protocol.wire`:
+strict types, unknown fields refused, wrong schema version -> ``bad_version``); ranges the
+memory checks itself (``top_n``, ``delta``, ``feature_space``, ids, offsets, ``request_id``)
+are handed over, so a bad one gets exactly the error :class:`~.local.LocalMemory` gives in-process.
 
 Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
 
@@ -52,12 +55,10 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from skillmemo.protocol import codec, defaults, keys, limits
+from skillmemo.protocol import codec, defaults, keys, limits, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.interface import RetrievalRequest
-from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance, read_deadline
-from skillmemo.protocol.schema import read_field as _req
-from skillmemo.protocol.schema import read_optional_field as _opt
+from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
 from .local import LocalMemory
 
@@ -71,12 +72,13 @@ _MSGPACK = zenoh.Encoding("application/msgpack")
 _NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a payload
 
 
+SERVE_MODES = ("hybrid", "workers", "inline")  # see MemoryService
+
+
 def _provenance(p) -> Provenance | list[Provenance]:
-    if isinstance(p, dict):
-        return Provenance.from_wire(p)
     if isinstance(p, list):
-        return [Provenance.from_wire(x) for x in p]
-    raise reject(ErrorCode.BAD_REQUEST, "field 'prov' must be a map or a list of maps")
+        return [Provenance(x.robot_id, x.task, x.episode, x.created) for x in p]
+    return Provenance(p.robot_id, p.task, p.episode, p.created)
 
 
 @dataclass
@@ -88,7 +90,7 @@ class _Item:
     key: str
     bank: str  # "" for the stats wildcard
     op: str
-    msg: dict
+    msg: wire.Request  # the typed request (protocol/wire.py)
     expires: float | None  # perf_counter() after which nobody waits for the answer
     cells: int = 1  # similarities a retrieval needs (queries x entries)
     large: bool = False
@@ -118,13 +120,16 @@ class _RejectionLog:
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock_tolerance_s: float = CLOCK_TOLERANCE_S):
+                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid"):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         if large_workers < 1:
             raise ValueError(f"large_workers={large_workers} must be >= 1")
         if not clock_tolerance_s >= 0:
             raise ValueError(f"clock_tolerance_s={clock_tolerance_s} must be >= 0")
+        if serve not in SERVE_MODES:
+            raise ValueError(f"serve={serve!r} must be one of {list(SERVE_MODES)}")
+        self.serve = serve
         self.clock_tolerance_s = float(clock_tolerance_s)
         self.memory = memory
         self.session = session
@@ -140,6 +145,10 @@ class MemoryService:
         self.handled = 0
         self.batched = 0  # retrievals answered as part of a batch of several
         self.large = 0  # requests served by the large lane
+        self.inline = 0  # retrievals answered on Zenoh's callback thread
+        self.cpu_s = 0.0  # thread CPU time spent on small requests (decode to reply), and how many
+        self.cpu_requests = 0
+        self._busy = 0  # small-lane workers in the middle of a batch (changed under _count_lock; read as a hint)
         self.rejected: Counter = Counter()  # by error code (expired included)
         self._rejections = _RejectionLog(log_interval_s)
 
@@ -151,11 +160,29 @@ class MemoryService:
         self._token = self.session.liveliness().declare_token(keys.memd_liveliness(self.server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
-        # Runs on a Zenoh thread: stamp and hand over, nothing else (a big payload goes
-        # straight to the large lane, without being decoded here).
+        # Runs on a Zenoh thread.  A small retrieval with no backlog (serve="hybrid") is
+        # answered right here: no hand-over to a worker, whose wake-up costs more than the
+        # search.  Anything else is stamped and handed over (a big payload straight to the large
+        # lane, without being decoded here); with a backlog the workers batch it.
         t0 = time.perf_counter()
         p = query.payload
-        (self._large if p is not None and len(p) > limits.LARGE_PAYLOAD_BYTES else self._queue).put((t0, query))
+        n = 0 if p is None else len(p)
+        if n > limits.LARGE_PAYLOAD_BYTES:
+            self._large.put((t0, query))
+            return
+        if self.serve != "workers" and (self.serve == "inline" or (self._busy == 0 and self._queue.empty())):
+            if str(query.key_expr).endswith("/retrieve"):
+                c0 = time.thread_time()
+                it = self._prepare(t0, query)
+                if it is None:
+                    return
+                if it.large:
+                    self._large.put(it)
+                    return
+                self._run([it])
+                self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
+                return
+        self._queue.put((t0, query))
 
     def stop(self) -> None:
         """Stop taking queries, finish the queued ones, and join the workers."""
@@ -174,11 +201,15 @@ class MemoryService:
         for t in self._large_threads:
             t.join()
 
-    def _count(self, handled: int = 0, batched: int = 0, large: int = 0) -> None:
+    def _count(self, handled: int = 0, batched: int = 0, large: int = 0, inline: int = 0, cpu_s: float = 0.0,
+               cpu_requests: int = 0) -> None:
         with self._count_lock:
+            self.cpu_s += cpu_s
+            self.cpu_requests += cpu_requests
             self.handled += handled
             self.batched += batched
             self.large += large
+            self.inline += inline
 
     # ------------------------------------------------------------------ workers
     def _work(self) -> None:
@@ -186,6 +217,7 @@ class MemoryService:
             item = self._queue.get()
             if item is None:
                 return
+            c0 = time.thread_time()
             batch: list[_Item] = []
             cells = 0
             stop = False
@@ -208,7 +240,14 @@ class MemoryService:
                     stop = True
                     break
             if batch:
-                self._run(batch)
+                with self._count_lock:
+                    self._busy += 1
+                try:
+                    self._run(batch)
+                finally:
+                    with self._count_lock:
+                        self._busy -= 1
+            self._count(cpu_s=time.thread_time() - c0, cpu_requests=len(batch))
             if stop:
                 self._queue.put(None)  # not ours to swallow: one sentinel per worker
                 return
@@ -241,8 +280,11 @@ class MemoryService:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
                     keys.check_name(bank, "bank")
             p = query.payload
-            msg = {} if p is None and op in _NO_PAYLOAD_OPS + ("stats*",) else codec.decode(p.to_bytes() if p is not None else None)
-            ms, sent_at = read_deadline(msg)
+            if p is None and op in _NO_PAYLOAD_OPS + ("stats*",):
+                msg = wire.EmptyRequest(v=wire.SCHEMA_VERSION)
+            else:
+                msg = wire.decode_request(op, p.to_bytes() if p is not None else None)
+            ms, sent_at = msg.deadline_ms, msg.sent_at
             expires = None
             if ms is not None:
                 expires = t0 + ms / 1e3  # waited in our queue
@@ -252,14 +294,14 @@ class MemoryService:
             if self._expired(it):
                 return None
             if op == "retrieve":
-                q, top_n = msg.get("q"), msg.get("top_n")
-                n_q = (q.shape[0] if q.ndim == 2 else 1) if isinstance(q, np.ndarray) else 1
+                q = msg.q = wire.ndarray(msg.q, "q")  # (d,) or (Q, d), a view of the payload
+                n_q = q.shape[0] if q.ndim == 2 else 1
                 try:
                     entries = self.memory.bank(bank).n
                 except MemoryRejected:
                     entries = 0  # refused with the memory's own message when it runs
                 it.cells = n_q * max(entries, 1)
-                results = n_q * (top_n if isinstance(top_n, int) and not isinstance(top_n, bool) and top_n > 0 else 1)
+                results = n_q * max(msg.top_n, 1)
                 it.large = it.cells > limits.LARGE_CELLS or results > limits.LARGE_RESULTS
             it.large = it.large or lane_large
             return it
@@ -302,10 +344,7 @@ class MemoryService:
                 stack.enter_context(it.query)
                 m = it.msg
                 try:
-                    requests.append(RetrievalRequest(
-                        it.bank, _req(m, "q", np.ndarray, "retrieve"), m.get("top_n"), m.get("feature_space"), m.get("delta"),
-                        received=it.t0,
-                    ))
+                    requests.append(RetrievalRequest(it.bank, m.q, m.top_n, m.feature_space, m.delta, received=it.t0))
                 except Exception as exc:  # MemoryRejected, or a bug: both answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue
@@ -323,7 +362,7 @@ class MemoryService:
                     self._reply_error(it.query, it.key, ans)
                     continue
                 try:
-                    body = codec.encode_list({}, "results", [r.to_wire() for r in ans])  # one result at a time
+                    body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in ans]))
                 except Exception as exc:  # a bug: answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue
@@ -361,8 +400,10 @@ class MemoryService:
 
     # ------------------------------------------------------------------ admin
     def _admin_create(self, m):
-        schema = BankSchema.from_wire(_req(m, "schema", dict, "create"))
-        out = self.memory.create_bank(schema, exist_ok=_opt(m, "exist_ok", bool, "create", False))
+        s = m.schema
+        schema = BankSchema.from_wire({k: v for k, v in zip(s.__struct_fields__, (getattr(s, f) for f in s.__struct_fields__))
+                                       if v is not None})
+        out = self.memory.create_bank(schema, exist_ok=m.exist_ok)
         log.info("bank %s created: %s", out.name, out.to_wire())
         return codec.encode({"schema": out.to_wire()})
 
@@ -374,7 +415,8 @@ class MemoryService:
         with self._count_lock:
             rejected = dict(sorted(self.rejected.items()))
             st["server"] = {"id": self.server_id, "handled": self.handled, "batched_retrievals": self.batched,
-                            "large": self.large, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
+                            "large": self.large, "inline": self.inline, "serve": self.serve,
+                            "cpu_s": self.cpu_s, "cpu_requests": self.cpu_requests, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
                             "expired": rejected.get(ErrorCode.EXPIRED.value, 0), "rejected": rejected}
         return json.dumps(st)
 
@@ -388,39 +430,33 @@ class MemoryService:
     # ------------------------------------------------------------------ bank ops
     def _op_insert(self, m, bank):
         ids = self.memory.insert(
-            bank,
-            _req(m, "keys", np.ndarray, "insert"),
-            _req(m, "values", np.ndarray, "insert"),
-            _provenance(_req(m, "prov", (dict, list), "insert")),
-            m.get("feature_space"),
-            request_id=m.get("request_id"),
+            bank, wire.ndarray(m.keys, "keys"), wire.ndarray(m.values, "values"), _provenance(m.prov), m.feature_space,
+            request_id=m.request_id,
         )
-        return codec.encode({"ids": np.asarray(ids, np.int64)})
+        return wire.encode(wire.InsertReply(ids=wire.array(np.asarray(ids, np.int64))))
 
     def _op_feedback(self, m, bank):
-        return codec.encode({"found": self.memory.feedback(bank, m.get("ids"), m.get("success"))})
+        return codec.encode({"found": self.memory.feedback(bank, m.ids, m.success)})
 
     def _op_prune(self, m, bank):
-        crit = PruneCriteria.from_wire(_req(m, "criteria", dict, "prune"))
-        rep = self.memory.prune(bank, crit, dry_run=_opt(m, "dry_run", bool, "prune", False))
+        crit = PruneCriteria.from_wire(m.criteria)
+        rep = self.memory.prune(bank, crit, dry_run=m.dry_run)
         if rep.ids and not rep.dry_run:
             log.info("bank %s pruned %d entries (%s)", bank, len(rep.ids), _count(rep.reasons))
         return codec.encode(rep.to_wire())
 
     def _op_delete(self, m, bank):
-        return codec.encode({"deleted": self.memory.delete(bank, m.get("ids"))})
+        return codec.encode({"deleted": self.memory.delete(bank, m.ids)})
 
     def _op_stats(self, m, bank):
         return json.dumps(self.memory.stats(bank))
 
     def _op_entries(self, m, bank):
-        es = self.memory.entries(
-            bank, m.get("offset", 0), m.get("limit", 100), _opt(m, "with_arrays", bool, "entries", False)
-        )
+        es = self.memory.entries(bank, m.offset, m.limit, m.with_arrays)
         return codec.encode({"entries": [e.to_wire() for e in es]})
 
     def _op_entry(self, m, bank):
-        return codec.encode({"entry": self.memory.entry(bank, m.get("id")).to_wire()})
+        return codec.encode({"entry": self.memory.entry(bank, m.id).to_wire()})
 
 
 def _count(reasons) -> str:

@@ -43,13 +43,14 @@ from typing import Sequence
 import numpy as np
 import zenoh
 
-from . import codec, limits
+import msgspec
+
+from . import codec, limits, wire
 from . import keys as _keys  # (``keys`` is also the name of insert's parameter)
 from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from .interface import Memory, RetrievalRequest, check_timeout
 from .schema import (
     DEADLINE_MS,
-    REQUEST_ID,
     SENT_AT,
     BankSchema,
     EntryInfo,
@@ -107,6 +108,7 @@ class MemoryClient(Memory):
         self._connected = threading.Event()
         self._sender: ThreadPoolExecutor | None = None  # started on the first large request
         self._sender_lock = threading.Lock()
+        self._keys: dict[str, str] = {}  # bank -> its retrieve key expression, built once
         self.session: zenoh.Session | None = session
         if session is None:
             if zenoh_args is None:
@@ -151,14 +153,20 @@ class MemoryClient(Memory):
             raise MemoryUnavailable(f"not connected to a skillmemo-memd within {t * 1e3:.0f} ms (retrying in the background)")
 
     @staticmethod
-    def _encode(msg: dict | None, remaining: float | None = None) -> bytes:
-        """The request on the wire; with ``remaining`` (seconds) its ``deadline_ms``."""
-        body = dict(msg or {})
-        if remaining is not None:
-            body[DEADLINE_MS] = max(remaining, 1e-3) * 1e3
-            body[SENT_AT] = time.time()
+    def _encode(msg: dict | wire.Request | None, remaining: float | None = None) -> bytes:
+        """The request on the wire (a typed message, or a map for the generic codec); with
+        ``remaining`` (seconds) its ``deadline_ms``."""
         try:
-            payload = codec.encode(body)
+            if isinstance(msg, wire.Request):
+                if remaining is not None:
+                    msg.deadline_ms, msg.sent_at = max(remaining, 1e-3) * 1e3, time.time()
+                payload = wire.encode(msg)
+            else:
+                body = dict(msg or {})
+                if remaining is not None:
+                    body[DEADLINE_MS] = max(remaining, 1e-3) * 1e3
+                    body[SENT_AT] = time.time()
+                payload = codec.encode(body)
         except TypeError as exc:  # an argument msgpack cannot carry
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"request does not encode: {exc}") from None
         if len(payload) > limits.MAX_PAYLOAD_BYTES:
@@ -205,14 +213,17 @@ class MemoryClient(Memory):
         return self._query(key, payload, remaining, cc)
 
     @staticmethod
-    def _answer(key: str, replies, t: float, json_reply: bool = False):
-        """(True, decoded reply) for the first reply, or (False, None) when there was none.
+    def _answer(key: str, replies, t: float, json_reply: bool = False, reply_type: type | None = None):
+        """(True, decoded reply) for the first reply, or (False, None) when there was none;
+        ``reply_type`` a typed reply of :mod:`~skillmemo.protocol.wire`, else a map.
         A server refusal raises MemoryRejected; Zenoh's timeout MemoryUnavailable."""
         for reply in replies:
             if reply.ok is not None:
                 data = reply.ok.payload.to_bytes()
                 if json_reply:
                     return True, json.loads(data)
+                if reply_type is not None:
+                    return True, wire.decode_reply(reply_type, data)
                 try:
                     return True, codec.decode(data)
                 except MemoryRejected as exc:
@@ -224,7 +235,8 @@ class MemoryClient(Memory):
             raise codec.decode_error(err)
         return False, None
 
-    def _call(self, key: str, msg: dict | None, t: float, json_reply: bool = False):
+    def _call(self, key: str, msg: dict | wire.Request | None, t: float, json_reply: bool = False,
+              reply_type: type | None = None):
         """One request with ``t`` seconds (already validated) for the whole exchange."""
         deadline = time.monotonic() + t
         payload = self._encode(msg, t)  # refuse what does not encode before waiting for a connection
@@ -237,7 +249,7 @@ class MemoryClient(Memory):
             if not first or remaining < t - 0.001:  # tell the server the time that is really left
                 payload = self._encode(msg, remaining)
             first = False
-            answered, value = self._answer(key, self._get(key, payload, deadline, t), t, json_reply)
+            answered, value = self._answer(key, self._get(key, payload, deadline, t), t, json_reply, reply_type)
             if answered:
                 return value
             # No reply and the deadline not reached: Zenoh had no route to a server (not
@@ -265,20 +277,26 @@ class MemoryClient(Memory):
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         key = _keys.bank_key(bank, "insert")
         if isinstance(provenance, Provenance):
-            prov = provenance.to_wire()
+            prov = _prov(provenance)
         elif isinstance(provenance, (list, tuple)) and all(isinstance(p, Provenance) for p in provenance):
-            prov = [p.to_wire() for p in provenance]
+            prov = [_prov(p) for p in provenance]
         else:
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
-        msg = {"keys": _f32(keys, "keys"), "values": _f32(values, "values"), "prov": prov, "feature_space": feature_space,
-               REQUEST_ID: rid}
-        return np.asarray(self._call(key, msg, t)["ids"]).tolist()
+        msg = wire.InsertRequest(v=wire.SCHEMA_VERSION, keys=_arr(keys, "keys"), values=_arr(values, "values"), prov=prov,
+                                 feature_space=_plain(feature_space), request_id=rid)
+        return wire.ndarray(self._call(key, msg, t, reply_type=wire.InsertReply).ids, "ids").tolist()
 
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
         t = self._deadline(timeout)
-        key = _keys.bank_key(bank, "retrieve")
-        r = self._call(key, _retrieve_msg(queries, top_n, feature_space, delta), t)
-        return [RetrievalResult.from_wire(x) for x in r["results"]]
+        key = (self._keys.get(bank) if type(bank) is str else None) or self._retrieve_key(bank)
+        r = self._call(key, _retrieve_msg(queries, top_n, feature_space, delta), t, reply_type=wire.RetrieveReply)
+        return [wire.result(x) for x in r.results]
+
+    def _retrieve_key(self, bank) -> str:
+        key = _keys.bank_key(bank, "retrieve")  # refuses a bad name
+        if len(self._keys) < 1024:
+            self._keys[bank] = key
+        return key
 
     def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
         """Send every request at once (memd answers a backlog with one search per group), then
@@ -289,7 +307,7 @@ class MemoryClient(Memory):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
         deadline = time.monotonic() + t
         out: list = [None] * len(requests)
-        todo: dict[int, tuple[str, dict]] = {}
+        todo: dict[int, tuple[str, wire.RetrieveRequest]] = {}
         for i, r in enumerate(requests):
             try:
                 key = _keys.bank_key(r.bank, "retrieve")
@@ -307,12 +325,12 @@ class MemoryClient(Memory):
                        for i, (key, msg) in todo.items()}  # all in flight
             for i, replies in handles.items():
                 try:
-                    answered, value = self._answer(todo[i][0], replies, t)
+                    answered, value = self._answer(todo[i][0], replies, t, reply_type=wire.RetrieveReply)
                 except MemoryRejected as exc:
                     out[i], answered = exc, True
                 else:
                     if answered:
-                        out[i] = [RetrievalResult.from_wire(x) for x in value["results"]]
+                        out[i] = [wire.result(x) for x in value.results]
                 if answered:
                     del todo[i]
             if todo:  # no route yet for some: as in _call, retry until the deadline
@@ -395,9 +413,23 @@ def _f32(x, what: str) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
-def _retrieve_msg(queries, top_n, feature_space, delta) -> dict:
-    # top_n, feature_space and delta travel as given: the server's memory validates them
-    return {"q": _f32(queries, "queries"), "top_n": top_n, "feature_space": feature_space, "delta": delta}
+def _arr(x, what: str) -> msgspec.msgpack.Ext:
+    return wire.array(x if type(x) is np.ndarray and x.dtype == np.float32 and x.flags.c_contiguous else _f32(x, what))
+
+
+def _plain(x):
+    """A numpy scalar as its Python value (what the generic codec did); anything else as it is."""
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def _prov(p: Provenance) -> wire.ProvenanceWire:
+    return wire.ProvenanceWire(p.robot_id, p.task, p.episode, p.created)
+
+
+def _retrieve_msg(queries, top_n, feature_space, delta) -> wire.RetrieveRequest:
+    # top_n, feature_space and delta travel as given: the server validates them
+    return wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=_arr(queries, "queries"), top_n=_plain(top_n),
+                                feature_space=_plain(feature_space), delta=_plain(delta))
 
 
 def _ids(ids):

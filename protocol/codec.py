@@ -1,6 +1,8 @@
 """The explicit, versioned wire codec: msgpack maps with numpy arrays as an extension type.
 
-Every message is a msgpack map carrying ``"v": SCHEMA_VERSION``.  An ndarray travels as
+Every message is a msgpack map carrying ``"v": SCHEMA_VERSION``.  The requests and the hot-path
+replies are also declared as typed Structs in :mod:`~skillmemo.protocol.wire`, which decodes
+them straight into their types; this module is the generic reader/writer of the same format.  An ndarray travels as
 msgpack extension type ``ARRAY_EXT`` whose data is itself msgpack ``[dtype, shape, raw]``:
 
 * ``dtype`` one of :data:`ALLOWED_DTYPES`, little-endian numpy dtype strings (``"<f4"``);
@@ -85,7 +87,7 @@ def encode_list(msg: dict, field: str, items: list) -> bytes:
 
 
 def decode(data: bytes | bytearray | memoryview | None) -> dict:
-    """Decode one message, refusing anything that is not exactly a v1 message map."""
+    """Decode one message, refusing anything that is not exactly a message map of this version."""
     if data is None:
         raise reject(ErrorCode.BAD_PAYLOAD, "empty payload")
     n = len(data)
@@ -106,7 +108,8 @@ def decode(data: bytes | bytearray | memoryview | None) -> dict:
         raise reject(ErrorCode.BAD_PAYLOAD, f"payload must be a map, got {type(msg).__name__}")
     v = msg.pop("v", None)
     if v != SCHEMA_VERSION:
-        raise reject(ErrorCode.BAD_PAYLOAD, f"schema version {v!r} not supported (this side speaks {SCHEMA_VERSION})")
+        raise reject(ErrorCode.BAD_VERSION, f"schema version {v!r} not supported: this side speaks v{SCHEMA_VERSION} "
+                     "(upgrade the client or server so both speak the same version)")
     return msg
 
 

@@ -13,7 +13,8 @@ import enum
 class ErrorCode(str, enum.Enum):
     """Stable, machine-readable reasons a request was refused."""
 
-    BAD_PAYLOAD = "bad_payload"  # not decodable: garbage, truncated, wrong schema version
+    BAD_PAYLOAD = "bad_payload"  # not decodable: garbage, truncated, not a map
+    BAD_VERSION = "bad_version"  # a message of another schema version (an old or foreign client)
     BAD_REQUEST = "bad_request"  # decodable but a field is missing or of the wrong type/range
     TOO_LARGE = "too_large"  # payload, batch or top_n beyond the limits in limits.py
     UNKNOWN_BANK = "unknown_bank"

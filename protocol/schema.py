@@ -28,7 +28,8 @@ from .config import is_int, is_number
 from .errors import ErrorCode, reject
 from .keys import check_name
 
-SCHEMA_VERSION = 1
+# 2: typed messages (protocol/wire.py); same map layout, arrays as before, strict field types
+SCHEMA_VERSION = 2
 
 # Every timestamp on the wire (Unix seconds) lies in [0, MAX_TIMESTAMP]: 9999-12-31 23:59:59 UTC,
 # a fixed bound (not "now + slack"), so validation never depends on a clock and every accepted

@@ -7,7 +7,7 @@ import zenoh
 
 from skillmemo.protocol import codec, keys, limits
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
-from skillmemo.protocol.schema import BankSchema, Provenance
+from skillmemo.protocol.schema import SCHEMA_VERSION, BankSchema, Provenance
 from skillmemo.protocol.session import ZenohArgs
 
 D, N, L = 16, 5, 4
@@ -91,8 +91,14 @@ RAW = [
     ("garbage", b"\x00\xffgarbage\x13"),
     ("truncated", codec.encode({"q": np.ones(D, np.float32), "top_n": 4, "feature_space": "fs"})[:-9]),
     ("wrong version", msgpack.packb({"v": 7, "q": [1.0]})),
+    ("v1 client", msgpack.packb({"v": 1, "q": msgpack.ExtType(1, msgpack.packb(["<f4", [D], b"\x00" * 4 * D])), "top_n": 4,
+                                 "feature_space": "fs", "keys": 1})),
+    ("no version", msgpack.packb({"top_n": 4, "feature_space": "fs"})),
+    ("bool for int", codec.encode({"q": np.ones(D, np.float32), "top_n": True, "feature_space": "fs"})),
+    ("unknown field", codec.encode({"q": np.ones(D, np.float32), "top_n": 4, "feature_space": "fs", "junk": 1})),
+    ("NaN deadline", codec.encode({"q": np.ones(D, np.float32), "top_n": 4, "feature_space": "fs", "deadline_ms": float("nan")})),
     ("not a map", msgpack.packb([1, 2])),
-    ("array lies about size", msgpack.packb({"v": 1, "q": msgpack.ExtType(1, msgpack.packb(["<f4", [D], b"\x00" * 8])), "top_n": 4, "feature_space": "fs"})),
+    ("array lies about size", msgpack.packb({"v": SCHEMA_VERSION, "q": msgpack.ExtType(1, msgpack.packb(["<f4", [D], b"\x00" * 8])), "top_n": 4, "feature_space": "fs"})),
     ("list instead of array", codec.encode({"q": [1.0] * D, "top_n": 4, "feature_space": "fs"})),
     ("missing field", codec.encode({"top_n": 4, "feature_space": "fs"})),
     ("empty", None),
@@ -106,7 +112,13 @@ def test_garbage_payloads_get_structured_errors(memd, bank, op, name, payload):
     reply = _raw_get(memd, keys.bank_key("b", op), payload)
     assert reply.err is not None
     err = codec.decode_error(reply.err.payload.to_bytes())
-    assert err.code in (ErrorCode.BAD_PAYLOAD, ErrorCode.BAD_REQUEST), err
+    if "version" in name or "v1" in name:
+        assert err.code is ErrorCode.BAD_VERSION, err  # an old or foreign client is told so
+    else:
+        assert err.code in (ErrorCode.BAD_PAYLOAD, ErrorCode.BAD_REQUEST), err
+    if op == "retrieve" and name in ("bool for int", "unknown field", "NaN deadline"):
+        field = {"bool for int": "top_n", "unknown field": "junk", "NaN deadline": "deadline_ms"}[name]
+        assert field in err.message, err  # the error names the field
     assert snapshot(bank) == before
     assert bank.retrieve("b", np.ones(D), 2, "fs", delta=-1)[0].reliable
 

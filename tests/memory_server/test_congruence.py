@@ -151,7 +151,21 @@ def test_local_and_remote_agree(memd):
     remote = _scenario(memd.client())
     assert len(local) == len(remote)
     for i, (a, b) in enumerate(zip(local, remote)):
-        assert a == b, f"step {i} differs:\nlocal  {a}\nremote {b}"
+        assert _wire_typed(a, b) == a, f"step {i} differs:\nlocal  {a}\nremote {b}"
+
+
+def _wire_typed(local, remote):
+    """The remote answers with the local message replaced where the typed wire format refused
+    the request before the memory saw it (same code; the message names the field instead, e.g.
+    "retrieve request: Expected `int`, got `str` - at `$.top_n`")."""
+    if not (isinstance(local, list) and isinstance(remote, list) and len(local) == len(remote)):
+        return remote
+    out = []
+    for x, y in zip(local, remote):
+        typed = (isinstance(x, tuple) and isinstance(y, tuple) and len(x) == len(y) == 2 and x[0] == y[0]
+                 and isinstance(y[1], str) and (" request: Expected `" in y[1] or y[1].startswith("request does not encode")))
+        out.append(x if typed else y)
+    return out
 
 
 def _params(fn):

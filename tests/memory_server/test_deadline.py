@@ -122,7 +122,7 @@ def test_a_bad_deadline_is_refused_by_name(memd, field, value):
            "prov": Provenance().to_wire(), "feature_space": "fs", field: value}
     [r] = list(_raw(c, "b", "insert", msg, 5))
     err = codec.decode_error(r.err.payload.to_bytes())
-    assert err.code is ErrorCode.BAD_REQUEST and f"{field}=" in err.message
+    assert err.code is ErrorCode.BAD_REQUEST and f"$.{field}" in err.message, err  # the typed message names the field
     assert c.stats("b")["entries"] == 0
 
 

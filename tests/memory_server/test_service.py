@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from skillmemo.memory_server.local import LocalMemory
+from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol import codec, keys
 from skillmemo.protocol.errors import ErrorCode
 from skillmemo.protocol.schema import BankSchema, Provenance, RetrievalResult
@@ -11,7 +12,16 @@ from skillmemo.protocol.schema import BankSchema, Provenance, RetrievalResult
 D, N, L = 24, 4, 6
 
 
-def test_backlog_of_retrievals_is_answered_like_single_calls(memd):
+@pytest.mark.parametrize("serve", ["workers", "hybrid", "inline"])
+def test_backlog_of_retrievals_is_answered_like_single_calls(tmp_path, serve):
+    memd = MemdProcess(tmp_path / "memd", extra_args=("--serve", serve)).start()
+    try:
+        _backlog(memd, serve)
+    finally:
+        memd.close()
+
+
+def _backlog(memd, serve):
     rng = np.random.default_rng(0)
     keys_ = rng.normal(size=(80, D)).astype(np.float32)
     vals = rng.dirichlet(np.ones(N), size=(80, L)).astype(np.float32)
@@ -46,4 +56,9 @@ def test_backlog_of_retrievals_is_answered_like_single_calls(memd):
     b = {e.id: (e.uses, e.failures) for e in ref.entries("b", limit=100)}
     assert a == b
     assert client.stats("b")["retrievals"] == ref.stats("b")["retrievals"] == 36
-    assert client.server_stats()["server"]["batched_retrievals"] > 0  # the batch path ran
+    server = client.server_stats()["server"]
+    assert server["serve"] == serve
+    if serve == "workers":
+        assert server["batched_retrievals"] > 0 and server["inline"] == 0  # the batch path ran
+    elif serve == "inline":
+        assert server["inline"] == 36 + 4 and server["batched_retrievals"] == 0  # (4 bad ones answered inline too)

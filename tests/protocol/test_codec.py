@@ -6,7 +6,7 @@ import pytest
 
 from skillmemo.protocol import codec, limits
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
-from skillmemo.protocol.schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
+from skillmemo.protocol.schema import SCHEMA_VERSION, BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
 
 rng = np.random.default_rng(0)
 
@@ -78,7 +78,7 @@ def test_schema_types_round_trip():
 
 
 def _ext(dtype, shape, raw):
-    return msgpack.packb({"v": 1, "x": msgpack.ExtType(codec.ARRAY_EXT, msgpack.packb([dtype, shape, raw]))})
+    return msgpack.packb({"v": SCHEMA_VERSION, "x": msgpack.ExtType(codec.ARRAY_EXT, msgpack.packb([dtype, shape, raw]))})
 
 
 BAD = [
@@ -86,16 +86,14 @@ BAD = [
     ("garbage", b"\xc1\xff\x00garbage"),
     ("truncated", codec.encode({"q": np.ones(256, np.float32)})[:-7]),
     ("not a map", msgpack.packb([1, 2, 3])),
-    ("no version", msgpack.packb({"a": 1})),
-    ("future version", msgpack.packb({"v": 99})),
     ("object dtype", _ext("|O", [1], b"\x00" * 8)),
     ("short array data", _ext("<f4", [4], b"\x00" * 15)),
     ("long array data", _ext("<f4", [4], b"\x00" * 17)),
     ("negative shape", _ext("<f4", [-1], b"")),
     ("too many dims", _ext("<f4", [1] * 9, b"\x00" * 4)),
-    ("unknown ext", msgpack.packb({"v": 1, "x": msgpack.ExtType(42, b"abc")})),
+    ("unknown ext", msgpack.packb({"v": SCHEMA_VERSION, "x": msgpack.ExtType(42, b"abc")})),
     ("trailing bytes", codec.encode({}) + b"\x00"),
-    ("int map key", msgpack.packb({1: 2, "v": 1})),
+    ("int map key", msgpack.packb({1: 2, "v": SCHEMA_VERSION})),
 ]
 
 
@@ -105,6 +103,14 @@ def test_bad_payloads_are_refused(name, data):
         codec.decode(data)
     assert ei.value.code is ErrorCode.BAD_PAYLOAD
     assert ei.value.message
+
+
+@pytest.mark.parametrize("data", [msgpack.packb({"a": 1}), msgpack.packb({"v": 99}), msgpack.packb({"v": 1, "q": 1})],
+                         ids=["no version", "future version", "v1"])
+def test_other_versions_are_bad_version(data):
+    with pytest.raises(MemoryRejected) as ei:
+        codec.decode(data)
+    assert ei.value.code is ErrorCode.BAD_VERSION and "v2" in ei.value.message
 
 
 def test_oversized_payload_is_too_large(monkeypatch):
