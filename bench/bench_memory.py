@@ -71,26 +71,32 @@ LOAD_CLIENT = textwrap.dedent(
     """
     import sys, time, json, numpy as np
     from skillmemo.protocol.client import MemoryClient
+    from skillmemo.protocol.errors import MemoryUnavailable
     ep, dur, d = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
     rng = np.random.default_rng(int(sys.argv[4]))
     qs = rng.normal(size=(64, d)).astype(np.float32)
     with MemoryClient(ep, mode="peer", timeout=5) as c:
         c.retrieve("bench", qs[0], 8, "fs")
+        c.timeout = RETRIEVE_TIMEOUT  # a robot's deadline (sent from the calling thread, CongestionControl.DROP)
+        missed = 0
         print("ready", flush=True)
         sys.stdin.readline()
         n, t0, lat = 0, time.perf_counter(), []
         c0, tc0 = time.process_time(), time.thread_time()
         while time.perf_counter() - t0 < dur:
             t = time.perf_counter()
-            c.retrieve("bench", qs[n % 64], 8, "fs")
+            try:
+                c.retrieve("bench", qs[n % 64], 8, "fs")
+            except MemoryUnavailable:
+                missed += 1
             lat.append(time.perf_counter() - t)
             n += 1
         el = time.perf_counter() - t0
         cpu, tcpu = time.process_time() - c0, time.thread_time() - tc0
     print(json.dumps({"n": n, "elapsed": el, "p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
-                      "cpu_s": cpu, "thread_cpu_s": tcpu}))
+                      "cpu_s": cpu, "thread_cpu_s": tcpu, "missed": missed}))
     """
-)
+).replace("RETRIEVE_TIMEOUT", "0.1")
 
 
 def bank_data(rng, m=M):
@@ -126,7 +132,8 @@ def throughput(endpoint: str, dur: float, n_clients: int = 8) -> dict:
             "client_p99_us": float(max(o["p99"] for o in outs) * 1e6),
             # CPU of the client processes (every thread, Zenoh's included) and of the calling threads
             "client_cpu_us_per_query": sum(o["cpu_s"] for o in outs) / total * 1e6,
-            "client_thread_cpu_us_per_query": sum(o["thread_cpu_s"] for o in outs) / total * 1e6}
+            "client_thread_cpu_us_per_query": sum(o["thread_cpu_s"] for o in outs) / total * 1e6,
+            "missed_deadline": sum(o["missed"] for o in outs)}
 
 
 def server_cpu(client) -> dict:
@@ -169,6 +176,10 @@ def main(argv=None) -> int:
     memd = MemdProcess(tmp / "memd", extra_args=("--serve", args.serve[0])).start()
     try:
         client = MemoryClient(memd.endpoint, mode="peer", timeout=5)
+        # retrievals go out as a robot's do: a 100 ms deadline, so from the calling thread with
+        # CongestionControl.DROP (a deadline >= BLOCK_FROM_S would route every call through the
+        # client's sender thread, a hand-over that costs ~100 us of client CPU)
+        rclient = MemoryClient(memd.endpoint, mode="peer", timeout=0.1)
         client.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
         t = time.perf_counter()
         client.insert("bench", keys, vals, Provenance("bench"), "fs")
@@ -176,6 +187,7 @@ def main(argv=None) -> int:
         req_size = len(wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(queries[0]), top_n=TOP,
                                                         feature_space="fs", deadline_ms=5000.0, sent_at=time.time())))
         [r] = client.retrieve("bench", queries[0], TOP, "fs")
+        rclient.retrieve("bench", queries[0], TOP, "fs")
         rep_size = len(wire.encode(wire.RetrieveReply(results=[wire.result_wire(r)])))
         res["sizes"] = {"request_bytes": req_size, "reply_bytes": rep_size}
 
@@ -201,15 +213,19 @@ def main(argv=None) -> int:
         lat = {"callback": [], "worker": [], "retrieve": []}
         k = iter(range(10**9))
         cpu0 = server_cpu(client)
-        ccpu = 0.0
+        ccpu = ecpu = 0.0
         for _ in range(5):
             for mode, (_, ec) in echoes.items():
-                lat[mode] += time_calls(lambda: echo_call(ec), n_rt // 5, warm=20)
+                e0 = time.thread_time()
+                lat[mode] += time_calls(lambda: echo_call(ec), n_rt // 5, warm=0)
+                if mode == "callback":
+                    ecpu += time.thread_time() - e0
             c0 = time.thread_time()
-            lat["retrieve"] += time_calls(lambda: client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
+            lat["retrieve"] += time_calls(lambda: rclient.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
             ccpu += time.thread_time() - c0
         res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
         res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // 5 * 5) * 1e6
+        res["echo_client_thread_cpu_us"] = ecpu / (n_rt // 5 * 5) * 1e6  # the same for a bare get: the floor
         for proc, ec in echoes.values():
             ec.close()
             proc.terminate()
@@ -237,6 +253,7 @@ def main(argv=None) -> int:
             client.insert("ins", bk, bv, Provenance("bench"), "fs")
         res["batch_insert_entries_per_s"] = 25_000 / (time.perf_counter() - t)
         client.close()
+        rclient.close()
     finally:
         memd.close()
 
@@ -247,6 +264,8 @@ def main(argv=None) -> int:
             c2 = m2.client()
             c2.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
             c2.insert("bench", keys, vals, Provenance("bench"), "fs")
+            c2.retrieve("bench", queries[0], TOP, "fs")
+            c2.timeout = 0.1
             k2 = iter(range(10**9))
             cpu0 = server_cpu(c2)
             rt2 = time_calls(lambda: c2.retrieve("bench", queries[next(k2) % 64], TOP, "fs"), n_rt // 2, warm=20)
@@ -291,9 +310,10 @@ def main(argv=None) -> int:
         f"server CPU per retrieval {res['server_cpu_us_per_retrieval']:.0f} us (thread CPU inside memd, closed loop) "
         f"[target <= 120 us: {verdict(res['server_cpu_us_per_retrieval'], 120)}]",
         f"client CPU per retrieval {res['client_thread_cpu_us_per_retrieval']:.0f} us (calling thread) "
-        f"[target <= 50 us: {verdict(res['client_thread_cpu_us_per_retrieval'], 50)}]",
+        f"(a bare echo get: {res['echo_client_thread_cpu_us']:.0f} us) [target <= 50 us: {verdict(res['client_thread_cpu_us_per_retrieval'], 50)}]",
         f"8 client processes       {tp['qps']:.0f} retrievals/s (p50 {tp['client_p50_us']:.0f} us; server CPU {tp['server_cpu_us_per_query']:.0f} us/query, "
-        f"client CPU {tp['client_cpu_us_per_query']:.0f} us/query all threads, {tp['client_thread_cpu_us_per_query']:.0f} calling thread)  "
+        f"client CPU {tp['client_cpu_us_per_query']:.0f} us/query all threads, {tp['client_thread_cpu_us_per_query']:.0f} calling thread; "
+        f"{tp['missed_deadline']} past the 100 ms deadline)  "
         f"[target >= 4000: {verdict(tp['qps'], 4000, False)}]",
         f"durable single insert    p50 {res['single_insert_ack']['p50_us'] / 1e3:.2f} ms  p99 {res['single_insert_ack']['p99_us'] / 1e3:.2f} ms  "
         f"[target p50 <= 5 ms: {verdict(res['single_insert_ack']['p50_us'], 5000)}]",

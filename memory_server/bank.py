@@ -385,6 +385,12 @@ class Bank:
     def validate_queries(self, queries, top_n, feature_space: str, delta):
         """Check a retrieval; returns (unit queries (Q, d), top_n, delta). No lock needed."""
         self._check_space(feature_space)
+        if (type(queries) is np.ndarray and queries.dtype == np.float32 and queries.shape == (self.schema.key_dim,)
+                and is_int(top_n) and 1 <= top_n <= limits.MAX_TOP_N and delta is None):
+            # the hot path (one float32 query, the bank's delta): one dot product checks finiteness and gives the norm
+            ss = float(np.dot(queries, queries))
+            if 1e-24 < ss < math.inf:
+                return (queries * np.float32(1.0 / math.sqrt(ss)))[None], int(top_n), self.schema.delta  # (1, d)
         q = _as_float_array(queries, "queries")
         if q.ndim == 1:
             q = q[None]
@@ -530,7 +536,7 @@ class Bank:
         self._counters_dirty = True
         if Q == 1:  # one query (the common case): scalars, and its k slots are distinct
             s0 = slots[0]
-            mean = float(sims[0].mean())
+            mean = float(sims[0].sum()) / k  # (np.mean's Python wrapper costs more than the sum)
             ok = mean >= delta
             if ok:
                 self._uses[s0] += 1

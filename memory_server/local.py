@@ -120,9 +120,9 @@ class LocalMemory(Memory):
 
     def bank(self, name: str) -> Bank:
         self._guard()
-        check_name(name, "bank")
-        b = self._banks.get(name)
+        b = self._banks.get(name) if type(name) is str else None  # a bank's name is valid: no regex on a hit
         if b is None:
+            check_name(name, "bank")
             raise reject(ErrorCode.UNKNOWN_BANK, f"no bank named {name!r}")
         return b
 

@@ -68,6 +68,11 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
 CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at)
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon
+# serve="hybrid": a retrieval arriving sooner than this after the previous one means a backlog
+# is forming (Zenoh holds further queries while its thread answers one inline), so it goes to
+# the workers, which batch; a client in a closed loop is never this fast (a round trip is longer)
+INLINE_GAP_S = 0.0002
+_KEY_CACHE = 4096  # key expressions whose (bank, op) split is remembered
 _MSGPACK = zenoh.Encoding("application/msgpack")
 _NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a payload
 
@@ -148,6 +153,8 @@ class MemoryService:
         self.inline = 0  # retrievals answered on Zenoh's callback thread
         self.cpu_s = 0.0  # thread CPU time spent on small requests (decode to reply), and how many
         self.cpu_requests = 0
+        self._last_arrival = 0.0  # perf_counter() of the last query (hybrid's backlog hint)
+        self._parsed: dict[str, tuple[str, str]] = {}  # key expression -> (bank, op), valid ones only
         self._busy = 0  # small-lane workers in the middle of a batch (changed under _count_lock; read as a hint)
         self.rejected: Counter = Counter()  # by error code (expired included)
         self._rejections = _RejectionLog(log_interval_s)
@@ -170,7 +177,9 @@ class MemoryService:
         if n > limits.LARGE_PAYLOAD_BYTES:
             self._large.put((t0, query))
             return
-        if self.serve != "workers" and (self.serve == "inline" or (self._busy == 0 and self._queue.empty())):
+        gap, self._last_arrival = t0 - self._last_arrival, t0
+        if self.serve != "workers" and (self.serve == "inline" or (
+                gap > INLINE_GAP_S and self._busy == 0 and self._queue.empty())):
             if str(query.key_expr).endswith("/retrieve"):
                 c0 = time.thread_time()
                 it = self._prepare(t0, query)
@@ -268,7 +277,9 @@ class MemoryService:
         key = str(query.key_expr)
         try:
             parts = key.split("/")
-            if len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
+            if key in self._parsed:
+                bank, op = self._parsed[key]
+            elif len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
                 bank, op = "", "stats*"
             else:
                 bank, op = keys.parse_bank_key(key)
@@ -279,6 +290,8 @@ class MemoryService:
                     if op not in keys.BANK_OPS:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
                     keys.check_name(bank, "bank")
+                if len(self._parsed) < _KEY_CACHE:
+                    self._parsed[key] = (bank, op)
             p = query.payload
             if p is None and op in _NO_PAYLOAD_OPS + ("stats*",):
                 msg = wire.EmptyRequest(v=wire.SCHEMA_VERSION)
