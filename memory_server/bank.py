@@ -383,15 +383,12 @@ class Bank:
         return k, v, provs
 
     def validate_queries(self, queries, top_n, feature_space: str, delta):
-        """Check a retrieval; returns (unit queries (Q, d), top_n, delta). No lock needed."""
+        """Check a retrieval; returns (unit queries (Q, d), top_n, delta). No lock needed.
+
+        One pass gives the squared norms; finiteness is checked on them (a NaN or Inf in a query
+        makes its norm non-finite), so a good query costs one reduction and one division."""
         self._check_space(feature_space)
-        if (type(queries) is np.ndarray and queries.dtype == np.float32 and queries.shape == (self.schema.key_dim,)
-                and is_int(top_n) and 1 <= top_n <= limits.MAX_TOP_N and delta is None):
-            # the hot path (one float32 query, the bank's delta): one dot product checks finiteness and gives the norm
-            ss = float(np.dot(queries, queries))
-            if 1e-24 < ss < math.inf:
-                return (queries * np.float32(1.0 / math.sqrt(ss)))[None], int(top_n), self.schema.delta  # (1, d)
-        q = _as_float_array(queries, "queries")
+        q = queries if type(queries) is np.ndarray and queries.dtype == np.float32 else _as_float_array(queries, "queries")
         if q.ndim == 1:
             q = q[None]
         if q.ndim != 2 or q.shape[1] != self.schema.key_dim:
@@ -403,10 +400,12 @@ class Bank:
             raise reject(ErrorCode.BAD_REQUEST, "retrieve with zero queries")
         if q.shape[0] > limits.MAX_QUERY_BATCH:
             raise reject(ErrorCode.TOO_LARGE, f"{q.shape[0]} queries exceed the batch limit {limits.MAX_QUERY_BATCH}")
-        if not np.isfinite(q).all():
-            raise reject(ErrorCode.NOT_FINITE, "queries contain NaN or Inf")
-        norms = np.linalg.norm(q, axis=1)
-        if (norms <= 1e-12).any() or not np.isfinite(norms).all():
+        ss = np.einsum("ij,ij->i", q, q)  # (Q,) squared norms, row by row (the same for a row alone or in a batch)
+        if not np.isfinite(ss).all():
+            if not np.isfinite(q).all():
+                raise reject(ErrorCode.NOT_FINITE, "queries contain NaN or Inf")
+            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
+        if (ss <= 1e-24).any():
             raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
         if not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
             raise reject(ErrorCode.BAD_REQUEST if not is_int(top_n) or top_n < 1 else ErrorCode.TOO_LARGE,
@@ -415,7 +414,7 @@ class Bank:
             delta = self.schema.delta
         elif not is_number(delta) or not -1 <= delta <= 1:
             raise reject(ErrorCode.BAD_REQUEST, f"delta={delta!r} must be a finite number in [-1, 1]")
-        return (q / norms[:, None]).astype(np.float32, copy=False), int(top_n), float(delta)
+        return q / np.sqrt(ss)[:, None], int(top_n), float(delta)  # (Q, d) float32
 
     # ------------------------------------------------------------------ mutations
     def plan_insert(self, k: np.ndarray, v: np.ndarray, provs: list[Provenance], now: float) -> tuple[list[int], WriteOp]:
@@ -536,7 +535,7 @@ class Bank:
         self._counters_dirty = True
         if Q == 1:  # one query (the common case): scalars, and its k slots are distinct
             s0 = slots[0]
-            mean = float(sims[0].sum()) / k  # (np.mean's Python wrapper costs more than the sum)
+            mean = float(sims[0].sum() / k)  # what np.mean computes (float32), without its Python wrapper
             ok = mean >= delta
             if ok:
                 self._uses[s0] += 1
