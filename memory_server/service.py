@@ -68,9 +68,10 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
 CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at)
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon
-# serve="hybrid": a retrieval arriving sooner than this after the previous one means a backlog
-# is forming (Zenoh holds further queries while its thread answers one inline), so it goes to
-# the workers, which batch; a client in a closed loop is never this fast (a round trip is longer)
+# serve="hybrid": a retrieval arriving sooner than this after the previous one arrived, or after
+# the last inline answer was sent, means a backlog is forming (Zenoh holds further queries while
+# its thread answers one inline), so it goes to the workers, which batch; one client in a closed
+# loop is never this fast (its round trip is longer)
 INLINE_GAP_S = 0.0002
 _KEY_CACHE = 4096  # key expressions whose (bank, op) split is remembered
 _MSGPACK = zenoh.Encoding("application/msgpack")
@@ -190,6 +191,7 @@ class MemoryService:
                     return
                 self._run([it])
                 self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
+                self._last_arrival = time.perf_counter()  # a query waiting meanwhile arrives "now": a backlog
                 return
         self._queue.put((t0, query))
 
