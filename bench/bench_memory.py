@@ -2,6 +2,7 @@
 
     python bench/bench_memory.py            # full run, about 1-2 minutes on 2 cores
     python bench/bench_memory.py --quick    # fewer samples
+    python bench/bench_memory.py --quick --serve workers hybrid   # memd --serve modes to compare
 
 Bank: M = 1000, d = 256, N = 5, L = 16, top-8.  Prints one line per figure with its target and
 writes bench/results/memory.json.
@@ -11,7 +12,10 @@ writes bench/results/memory.json.
 * retrieval round trip p50/p99 through MemoryClient to a real skillmemo-memd, and its ratio to
   the echo;
 * server-side retrieval latency (what memd's stats report) and the bare in-process compute;
-* throughput with 8 concurrent client processes;
+* server CPU per retrieval (memd's own thread-CPU count) and MemoryClient CPU per retrieval
+  (the calling thread; a bare get of the echo beside it);
+* throughput with 8 concurrent client processes (and the server's and clients' CPU per query);
+* the other ``--serve`` modes of memd, each in its own memd, with the same load;
 * durable single-insert acknowledgement, batched insert rate;
 * start-up time of memd with 100,000 stored entries.
 """
