@@ -40,10 +40,9 @@ from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Sequence
 
+import msgspec
 import numpy as np
 import zenoh
-
-import msgspec
 
 from . import codec, limits, wire
 from . import keys as _keys  # (``keys`` is also the name of insert's parameter)

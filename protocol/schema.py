@@ -2,6 +2,7 @@
 
 Every message is a msgpack map (see :mod:`skillmemo.protocol.codec`) with ``"v": SCHEMA_VERSION``.
 The dataclasses below are the typed views; ``to_wire`` gives the map, ``from_wire`` validates one.
+The requests themselves, as memd decodes them, are the msgspec Structs of :mod:`skillmemo.protocol.wire`.
 Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
 
 Shapes, for a bank with key dim d, N experts and segment length L:
@@ -15,7 +16,6 @@ Shapes, for a bank with key dim d, N experts and segment length L:
 
 from __future__ import annotations
 
-import math
 import re
 import time
 from dataclasses import asdict, dataclass, field
@@ -58,10 +58,6 @@ def _opt(d: dict, name: str, types, what: str, default=None):
     return _req(d, name, types, what)
 
 
-# The field readers under public names, for the server's request maps (the memory service).
-read_field = _req
-read_optional_field = _opt
-
 # ---------------------------------------------------------------------------- request envelope
 # Two fields any request map may carry besides its own:
 #
@@ -75,6 +71,7 @@ read_optional_field = _opt
 #   (its own clock: no agreement needed), or whose ``sent_at + deadline_ms`` has passed on memd's
 #   clock by more than memd's clock tolerance (catches requests that waited before memd read
 #   them, e.g. in a socket while memd was stopped; needs clocks that agree within it).
+#   Both are declared, with their ranges, on every typed request (protocol/wire.py, Request).
 REQUEST_ID = "request_id"
 DEADLINE_MS = "deadline_ms"
 SENT_AT = "sent_at"
@@ -87,19 +84,6 @@ def check_request_id(request_id: Any) -> str:
         raise reject(ErrorCode.BAD_REQUEST, f"request_id={request_id!r} must be a string of 1 to "
                      f"{limits.MAX_REQUEST_ID_LEN} characters [A-Za-z0-9_.:-]")
     return request_id
-
-
-def read_deadline(msg: dict) -> tuple[float | None, float | None]:
-    """A request map's ``(deadline_ms, sent_at)``, both removed from the map; each None when
-    absent.  ``deadline_ms`` in (0, MAX_DEADLINE_MS], ``sent_at`` Unix seconds in [0, MAX_TIMESTAMP]."""
-    ms, at = msg.pop(DEADLINE_MS, None), msg.pop(SENT_AT, None)
-    if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms)
-                           or not 0 < ms <= limits.MAX_DEADLINE_MS):
-        raise reject(ErrorCode.BAD_REQUEST, f"{DEADLINE_MS}={ms!r} must be a number of milliseconds in (0, {limits.MAX_DEADLINE_MS:.0f}]")
-    if at is not None and (isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at)
-                           or not 0 <= at <= MAX_TIMESTAMP):
-        raise reject(ErrorCode.BAD_REQUEST, f"{SENT_AT}={at!r} must be Unix seconds in [0, {MAX_TIMESTAMP:.0f}]")
-    return (None if ms is None else float(ms)), (None if at is None else float(at))
 
 
 def _tag(value: Any, name: str) -> str:
