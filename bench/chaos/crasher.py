@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import command, write_report  # a sibling module: bench/chaos is on sys.path when a drill runs
+
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "chaos"
 D, N, L = 32, 4, 8
@@ -332,12 +334,6 @@ def report_section(crash: CrashResult, usage: list[UsageResult], command: str) -
     return "\n".join(lines) + "\n"
 
 
-def write_report(path: Path, section: str) -> None:
-    text = path.read_text() if path.exists() else f"# Reliability\n\n{REPORT_BEGIN}\n{REPORT_END}\n"
-    a, b = text.index(REPORT_BEGIN), text.index(REPORT_END) + len(REPORT_END) + 1
-    path.write_text(text[:a] + section + text[b:])
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd")
@@ -366,11 +362,10 @@ def main(argv=None) -> int:
         usage = measure_usage_loss(work, args.usage_trials, args.flush_interval, seed=args.seed)
         for u in usage:
             print(json.dumps(asdict(u)))
-    cmd = "python bench/chaos/crasher.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    section = report_section(crash, usage, cmd.strip())
+    section = report_section(crash, usage, command("crasher.py", argv))
     print(section)
     if not args.no_report:
-        write_report(Path(args.report), section)
+        write_report(Path(args.report), section, REPORT_BEGIN, REPORT_END)
     return 0 if crash.ok() else 1
 
 

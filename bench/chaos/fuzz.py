@@ -28,7 +28,7 @@ import json
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hypothesis
@@ -36,6 +36,8 @@ import msgpack
 import numpy as np
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
+
+from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "fz"
@@ -328,14 +330,6 @@ def report_section(r: FuzzResult, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(path: Path, section: str, begin: str = REPORT_BEGIN, end: str = REPORT_END) -> None:
-    text = path.read_text()
-    if begin not in text:
-        text += f"\n{begin}\n{end}\n"
-    a, b = text.index(begin), text.index(end) + len(end) + 1
-    path.write_text(text[:a] + section + text[b:])
-
-
 RSS_BOUND_MB = 300.0  # the documented bound on memd's peak RSS under the fuzzer
 
 
@@ -349,13 +343,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="skillmemo-fuzz-") as tmp:
         res = run_fuzz(Path(args.workdir or tmp), args.messages, args.seed)
-    print(json.dumps(asdict(res), indent=2))
-    cmd = "python bench/chaos/fuzz.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    section = report_section(res, cmd.strip())
-    print(section)
-    if not args.no_report:
-        write_report(Path(args.report), section)
-    return 0 if res.ok_overall() and res.hwm_mb <= RSS_BOUND_MB else 1
+    return finish(res, report_section, "fuzz.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END,
+                  res.ok_overall() and res.hwm_mb <= RSS_BOUND_MB)
 
 
 if __name__ == "__main__":

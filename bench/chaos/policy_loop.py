@@ -19,16 +19,17 @@ same data directory.  Checked:
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import tempfile
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_BEGIN = "<!-- policy:begin -->"
@@ -167,16 +168,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="skillmemo-policy-") as tmp:
         res = run_policy_loop(Path(args.workdir or tmp), args.cycles, args.down, args.seed)
-    print(json.dumps(asdict(res), indent=2))
-    cmd = "python bench/chaos/policy_loop.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    section = report_section(res, cmd.strip())
-    print(section)
-    if not args.no_report:
-        sys.path.insert(0, str(Path(__file__).parent))
-        from fuzz import write_report
-
-        write_report(Path(args.report), section, REPORT_BEGIN, REPORT_END)
-    return 0 if res.ok() else 1
+    return finish(res, report_section, "policy_loop.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END, res.ok())
 
 
 if __name__ == "__main__":

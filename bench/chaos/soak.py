@@ -28,12 +28,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from skillmemo.memory_server.bank import PRUNE_BATCH
+
+from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "soak"
@@ -214,16 +216,7 @@ def main(argv=None) -> int:
         return robot_main(args)
     with tempfile.TemporaryDirectory(prefix="skillmemo-soak-") as tmp:
         res = run_soak(Path(args.workdir or tmp), args.robots, args.seconds, args.seed)
-    print(json.dumps(asdict(res), indent=2))
-    cmd = "python bench/chaos/soak.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    section = report_section(res, cmd.strip())
-    print(section)
-    if not args.no_report:
-        sys.path.insert(0, str(Path(__file__).parent))
-        from fuzz import write_report
-
-        write_report(Path(args.report), section, REPORT_BEGIN, REPORT_END)
-    return 0 if res.ok() else 1
+    return finish(res, report_section, "soak.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END, res.ok())
 
 
 if __name__ == "__main__":
