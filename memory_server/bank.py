@@ -332,6 +332,8 @@ class Bank:
 
     # ------------------------------------------------------------------ validation
     def _check_space(self, feature_space: str) -> None:
+        if not isinstance(feature_space, str):
+            raise reject(ErrorCode.BAD_REQUEST, f"feature_space={feature_space!r} must be a string (a feature-space id)")
         if feature_space != self.schema.feature_space:
             raise reject(
                 ErrorCode.FEATURE_SPACE_MISMATCH,

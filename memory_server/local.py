@@ -159,7 +159,6 @@ class LocalMemory(Memory):
         check_timeout(timeout)
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         b = self.bank(bank)
-        _check_feature_space(feature_space)
         k, v, provs = b.validate_insert(keys, values, provenance, feature_space)
         digest = _digest(k, v, provs, feature_space)
         if self.store is not None:
@@ -227,7 +226,6 @@ class LocalMemory(Memory):
         for i, r in enumerate(requests):
             try:
                 b = self.bank(r.bank)
-                _check_feature_space(r.feature_space)
                 q, top_n, delta = b.validate_queries(r.queries, r.top_n, r.feature_space, r.delta)  # q (Q_i, d) unit rows
             except MemoryRejected as exc:
                 out[i] = exc
@@ -323,12 +321,6 @@ class LocalMemory(Memory):
         self._closed = True
         if self.store is not None:
             self.store.close()
-
-
-def _check_feature_space(fs) -> None:
-    """A feature-space id must be a string (the bank compares it with its own)."""
-    if not isinstance(fs, str):
-        raise reject(ErrorCode.BAD_REQUEST, f"feature_space={fs!r} must be a string (a feature-space id)")
 
 
 def _chunk_rows(entries: int, key_dim: int, top_n: int) -> int:

@@ -278,8 +278,8 @@ class MemoryService:
         or expired request).  Sets ``large`` for a retrieval beyond the small lane's bounds."""
         key = str(query.key_expr)
         try:
-            parts = key.split("/")
-            if key in self._parsed:
+            parts = None if key in self._parsed else key.split("/")  # (a known key is not split again)
+            if parts is None:
                 bank, op = self._parsed[key]
             elif len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
                 bank, op = "", "stats*"

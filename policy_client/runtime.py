@@ -377,15 +377,15 @@ class SkillMemoPolicy:
         t3 = time.perf_counter()
         self.counters[status] += 1
         fused = None
-        if status == "ok" and res is not None and res.values is not None and len(res.ids):
+        ids = [int(i) for i in res.ids] if res is not None else []
+        if status == "ok" and res is not None and res.values is not None and ids:
             prior = memory_prior(res.values, self.horizon, self.cfg.align, self.cfg.align_offset)  # (H, N)
             fused = fuse(gate.probs, torch.from_numpy(prior), self.cfg.lam)  # (1, H, N)
-            self._used_ids.update(int(i) for i in res.ids)
+            self._used_ids.update(ids)
         w = pol.moe.weights_for(gate, fused)  # (1, H, N)
         t4 = time.perf_counter()
         actions = pol.sample(ChunkPlan(h=h, cond=cond, gate=gate), w, self._gen, self.ddim_steps)[0].numpy()  # (H, D_act)
         t5 = time.perf_counter()
-        ids = [int(i) for i in res.ids] if res is not None else []
         last = {
             "similarity": float(res.mean_similarity) if res is not None else float("nan"),
             "reliable": bool(res.reliable) if res is not None else False,
