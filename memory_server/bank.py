@@ -86,6 +86,7 @@ IVF_MIN_ENTRIES = 5_000  # "auto" banks switch to IVF at this many entries (cros
 REBUILD_FACTOR = 4.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
 REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
 REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
+ID_END = 1 << 63  # entry ids are int64 (SQLite INTEGER)
 
 
 def utility(
@@ -149,6 +150,7 @@ class Bank:
         self._episode = np.empty(cap0, object)
         self._slot: dict[int, int] = {}
         self.next_id = int(next_id)
+        self.id_end = ID_END  # ids are allocated below this (a shard's id space: claim_id_space)
         # usage dirtied since the last flush (ids), and counters
         self._dirty: set[int] = set()
         self.counters: dict[str, float] = {
@@ -157,6 +159,7 @@ class Bank:
             "reliable": 0,
             "similarity_sum": 0.0,
             "feedback": 0,
+            "shard_searches": 0,  # ungated searches for a sharded client (usage comes with "usage" reports)
             **{f"prunes.{r}": 0 for r in PRUNE_REASONS},
         }
         self._counters_dirty = False
@@ -236,6 +239,22 @@ class Bank:
                 self.next_id = max(self.next_id, int(np.max(ids)) + 1)
             if build_index:
                 self._maintain(background=False)
+
+    def claim_id_space(self, base: int, end: int) -> None:
+        """Allocate ids in ``[base, end)`` only: the id space of one shard of a sharded bank, so
+        ids stay unique across shards (see protocol/sharded.py).  Lock held (or not yet shared).
+        A bank already holding an id outside it (written by another shard, or by an unsharded
+        memd) is refused with ValueError naming the bank and the id: its ids would route elsewhere."""
+        if not 1 <= base < end <= ID_END:
+            raise ValueError(f"id space [{base}, {end}) must lie within [1, {ID_END})")
+        if self.n:
+            lo, hi = int(self._ids[: self.n].min()), int(self._ids[: self.n].max())
+            if lo < base or hi >= end:
+                bad = lo if lo < base else hi
+                raise ValueError(f"bank {self.schema.name!r} holds entry id {bad}, outside this shard's id space "
+                                 f"[{base}, {end}): its store was written by another shard or by an unsharded memd")
+        self.next_id = max(self.next_id, base)
+        self.id_end = end
 
     def finish_load(self) -> None:
         """After a load in chunks (``build_index=False``): build the index the bank needs, now. Takes the lock."""
@@ -425,6 +444,9 @@ class Bank:
         Call with ``self.lock`` held.
         """
         B = k.shape[0]
+        if self.next_id + B > self.id_end:  # checked before anything changes
+            raise reject(ErrorCode.TOO_LARGE, f"bank {self.schema.name!r}: insert of {B} entries would pass the end of "
+                         f"its id space ({self.id_end}); next id {self.next_id}")
         op = WriteOp(self.schema.name)
         cap = self.schema.capacity
         overflow = self.n + B - cap
@@ -515,11 +537,17 @@ class Bank:
         return len(found), WriteOp(self.schema.name, deletes=found, next_id=self.next_id)
 
     # ------------------------------------------------------------------ queries
-    def retrieve(self, q_unit: np.ndarray, top_n: int, delta: float, now: float) -> list[RetrievalResult]:
+    def retrieve(self, q_unit: np.ndarray, top_n: int, delta: float, now: float,
+                 ungated: bool = False) -> list[RetrievalResult]:
         """Top-N by cosine for each (already validated, normalised) query; updates usage. Lock held.
 
         Ties in similarity are broken by the lower entry id, so results are deterministic.
+        ``ungated`` (one shard of a sharded bank): every result carries its values, and no use,
+        failure or gate counter is recorded (the client gates the merged top-N and reports back
+        through :meth:`record_usage`); only ``shard_searches`` counts the queries.
         """
+        if ungated:
+            return self._retrieve_ungated(q_unit, top_n, delta)
         n = self.n
         out: list[RetrievalResult] = []
         if n == 0:
@@ -563,6 +591,53 @@ class Bank:
             out.append(RetrievalResult(ids[qi], sims[qi], float(mean[qi]), ok, delta, vals[r] if ok else None))
             r += ok
         return out
+
+    def _retrieve_ungated(self, q_unit: np.ndarray, top_n: int, delta: float) -> list[RetrievalResult]:
+        """The shard's side of a sharded retrieval (see :meth:`retrieve`). Lock held."""
+        n, Q = self.n, q_unit.shape[0]
+        self.counters["shard_searches"] += Q
+        self._counters_dirty = True
+        if n == 0:
+            empty_i, empty_f = np.zeros(0, np.int64), np.zeros(0, np.float32)
+            sc = self.schema
+            empty_v = np.zeros((0, sc.segment_len, sc.n_experts), np.float32)
+            return [RetrievalResult(empty_i, empty_f, 0.0, False, delta, empty_v) for _ in range(Q)]
+        k = min(top_n, n)
+        slots, sims = self.index.search(q_unit, k, self._ids[:n])  # (Q, k), (Q, k)
+        ids = self._ids[slots]  # (Q, k)
+        vals = self._values[slots]  # (Q, k, L, N) a copy (fancy indexing)
+        mean = sims.mean(axis=1)  # (Q,) this shard's own mean: informative only, the client gates
+        return [RetrievalResult(ids[qi], sims[qi], float(mean[qi]), bool(mean[qi] >= delta), delta, vals[qi])
+                for qi in range(Q)]
+
+    def record_usage(self, used: Sequence[int], failed: Sequence[int], now: float, retrievals: int = 0,
+                     reliable: int = 0, similarity_sum: float = 0.0) -> int:
+        """Count what a sharded client used after merging: a use (and ``last_used = now``) per id
+        in ``used``, a reliability failure per id in ``failed``, an id listed n times n times
+        (as n retrievals of one memd would).  ``retrievals``, ``reliable`` and ``similarity_sum``
+        are the merged retrievals' gate counters (the client reports each retrieval to one shard
+        only, so the shards' counters sum to the fleet's).  Unknown ids (pruned meanwhile) are
+        skipped; returns how many ids were found. Lock held."""
+        if retrievals or reliable or similarity_sum:
+            self.counters["retrievals"] += retrievals
+            self.counters["reliable"] += reliable
+            self.counters["similarity_sum"] += similarity_sum
+            self._counters_dirty = True
+        found = 0
+        for eid in used:
+            s = self._slot.get(int(eid))
+            if s is not None:
+                self._uses[s] += 1
+                self._last_used[s] = now
+                self._dirty.add(int(eid))
+                found += 1
+        for eid in failed:
+            s = self._slot.get(int(eid))
+            if s is not None:
+                self._failures[s] += 1
+                self._dirty.add(int(eid))
+                found += 1
+        return found
 
     def feedback(self, ids: Sequence[int], success: bool) -> int:
         """Count an episode outcome against entries (unknown ids are skipped); returns how many. Lock held."""
@@ -626,6 +701,7 @@ class Bank:
             "reliable_fraction": (c["reliable"] / retr) if retr else None,
             "mean_similarity": (c["similarity_sum"] / retr) if retr else None,
             "feedback": int(c["feedback"]),
+            "shard_searches": int(c["shard_searches"]),
             "prunes": {r: int(c[f"prunes.{r}"]) for r in PRUNE_REASONS},
             "robots": {str(r): int(k) for r, k in zip(robots, counts)},
             "index": {**self.index.info(), "rebuilding": self._job is not None, "rebuilds": self._rebuilds,

@@ -9,6 +9,12 @@ Examples::
     skillmemo-memd                                   # loopback, default data dir
     skillmemo-memd --data /tmp/mem --listen tcp/127.0.0.1:7448
     skillmemo-memd --config fleet/memd.json5         # TLS, auth and ACL from a Zenoh config
+    skillmemo-memd --shard b --data /srv/mem-b --mode peer --listen tcp/0.0.0.0:7448 --connect tcp/router:7447
+
+With ``--shard NAME`` memd serves one shard of sharded banks: only the keys under
+``skillmemo/v1/_shard/NAME/``, with entry ids in the shard's own id space; clients reach the
+shards with ``ShardedMemory`` (``open_memory("zenoh-shards:tcp/router:7447#a,b,c")``).  A data
+directory belongs to one shard for good: memd refuses to start on a store with ids of another.
 
 SIGINT and SIGTERM stop it cleanly: no new queries, queued ones answered, usage flushed.
 
@@ -64,6 +70,8 @@ class MemdConfig(Config):
                                    flag="--clock-tolerance")
     request_id_window: int = opt(limits.REQUEST_ID_WINDOW, "insert request ids remembered per bank, so that inserts are exactly once "
                                  "(the retry of an older id is a new insert)", min=1, flag="--request-id-window")
+    shard: str = opt(None, "serve one shard of sharded banks under this name (keys skillmemo/v1/_shard/NAME/**, "
+                     "ids in its own id space); none: the one memd of its banks", kind="name")
     log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
     zenoh: ZenohArgs = opt(factory=_default_zenoh, help="Zenoh session settings (the zenoh flags)", cli=False)
 
@@ -94,6 +102,8 @@ def parse_args(argv=None) -> MemdConfig:
 def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     from threadpoolctl import threadpool_limits
 
+    from skillmemo.protocol.sharded import id_space
+
     from .local import LocalMemory
     from .service import MemoryService, bank_summary
     from .store import DataDirLocked, StoreCorrupt
@@ -102,8 +112,9 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     threadpool_limits(cfg.blas_threads)
     try:
         memory = LocalMemory(cfg.data, half_life_s=cfg.half_life_s, flush_interval_s=cfg.flush_interval_s,
-                             request_id_window=cfg.request_id_window)
-    except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES
+                             request_id_window=cfg.request_id_window,
+                             id_space=None if cfg.shard is None else id_space(cfg.shard))
+    except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES, ids of another shard
         log.error("%s", exc)
         return 2
     try:
@@ -113,12 +124,12 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
         memory.close()
         return 2
     service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s,
-                            serve=cfg.serve)
+                            serve=cfg.serve, shard=cfg.shard)
     service.start()
     banks = memory.stats()["banks"]
     log.info(
-        "skillmemo-memd %s ready: data=%s mode=%s listen=%s connect=%s banks=%d pid=%d",
-        service.server_id, cfg.data, cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, len(banks), os.getpid(),
+        "skillmemo-memd %s ready: shard=%s data=%s mode=%s listen=%s connect=%s banks=%d pid=%d",
+        service.server_id, cfg.shard or "-", cfg.data, cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, len(banks), os.getpid(),
     )
     for st in banks.values():
         log.info("%s", bank_summary(st))

@@ -91,10 +91,13 @@ def _digest(k: np.ndarray, v: np.ndarray, provs: list[Provenance], feature_space
 
 class LocalMemory(Memory):
     def __init__(self, data_dir: str | Path | None = None, half_life_s: float = defaults.HALF_LIFE_S, flush_interval_s: float = defaults.FLUSH_INTERVAL_S,
-                 request_id_window: int = limits.REQUEST_ID_WINDOW):
-        """``request_id_window``: how many insert request ids per bank are remembered."""
+                 request_id_window: int = limits.REQUEST_ID_WINDOW, id_space: tuple[int, int] | None = None):
+        """``request_id_window``: how many insert request ids per bank are remembered.
+        ``id_space``: ``(base, end)``, the ids of one shard (``protocol.sharded.id_space``): every
+        bank allocates its ids there, and a stored bank holding others is refused (ValueError)."""
         if isinstance(request_id_window, bool) or not isinstance(request_id_window, int) or request_id_window < 1:
             raise ValueError(f"request_id_window={request_id_window!r} must be an integer >= 1")
+        self.id_space = None if id_space is None else (int(id_space[0]), int(id_space[1]))
         self.request_id_window = request_id_window
         self.half_life_s = half_life_s
         self._lock = threading.Lock()  # guards the bank dict
@@ -107,6 +110,13 @@ class LocalMemory(Memory):
         if data_dir is not None:
             self.store = Store(data_dir, flush_interval_s=flush_interval_s)
             self._banks = self.store.load(half_life_s)
+            if self.id_space is not None:
+                try:
+                    for b in self._banks.values():
+                        b.claim_id_space(*self.id_space)
+                except ValueError:
+                    self.store.close()
+                    raise
             stored = self.store.load_requests(request_id_window)
             for name in self._banks:
                 self._requests[name] = OrderedDict(
@@ -146,7 +156,10 @@ class LocalMemory(Memory):
             if self.store is not None:
                 self._wait(self.store.create_bank(schema))
             self._requests[schema.name] = OrderedDict()
-            self._banks[schema.name] = Bank(schema, half_life_s=self.half_life_s)
+            bank = Bank(schema, half_life_s=self.half_life_s)
+            if self.id_space is not None:
+                bank.claim_id_space(*self.id_space)
+            self._banks[schema.name] = bank
         return schema
 
     def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from skillmemo.protocol import keys
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.errors import MemoryUnavailable
 
@@ -33,8 +34,10 @@ class MemdProcess:
     """Start, stop, kill and restart a memd on ``tcp/127.0.0.1:<port>`` with data in ``data_dir``."""
 
     def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None,
-                 env: dict[str, str] | None = None):
-        """``env`` adds variables to the daemon's environment (e.g. ``SKILLMEMO_MAX_DB_PAGES``)."""
+                 env: dict[str, str] | None = None, shard: str | None = None):
+        """``env`` adds variables to the daemon's environment (e.g. ``SKILLMEMO_MAX_DB_PAGES``);
+        ``shard`` runs it as that shard (``--shard``), probed on the shard's own keys."""
+        self.shard = shard
         self.data_dir = Path(data_dir)
         self.env = dict(env or {})
         self.port = port or free_port()
@@ -46,7 +49,7 @@ class MemdProcess:
 
     def command(self) -> list[str]:
         return [sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(self.data_dir),
-                "--listen", self.endpoint, *self.extra_args]
+                "--listen", self.endpoint, *(("--shard", self.shard) if self.shard else ()), *self.extra_args]
 
     def start(self, wait: float = 20.0) -> "MemdProcess":
         self.log = open(self.log_path, "ab")
@@ -59,7 +62,10 @@ class MemdProcess:
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"memd exited with {self.proc.returncode}: {self.read_log()[-2000:]}")
                 try:
-                    probe.list_banks()
+                    if self.shard is None:
+                        probe.list_banks()
+                    else:
+                        probe._call(keys.shard_admin_key(self.shard, "banks"), {}, 0.5)
                     return self
                 except MemoryUnavailable:
                     if time.monotonic() > deadline:

@@ -37,6 +37,18 @@ Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool ca
 
     z_get -s 'skillmemo/v1/_admin/stats'     # every bank
     z_get -s 'skillmemo/v1/*/stats'          # one reply per bank, on its own key
+
+A shard (``shard="a"``, ``skillmemo-memd --shard a``) serves ``skillmemo/v1/_shard/a/**`` only
+(:mod:`skillmemo.protocol.keys`), answers each query on its own concrete key (so a fan-out query
+``skillmemo/v1/_shard/*/<bank>/retrieve`` tells the client which shard answered), names itself
+in every error reply (``{"code", "message", "shard"}``), allocates entry ids in its own id space
+(:func:`skillmemo.protocol.sharded.id_space`, set on the LocalMemory by memd), and declares a
+second liveliness token ``skillmemo/v1/_alive/shard/a/<server_id>``.  A retrieval marked
+``ungated`` (a sharded client's) is answered with this shard's top-N, values included, and no
+usage counted; the client reports what made the merged top-N with a ``usage`` request
+(:meth:`~.bank.Bank.record_usage`).
+
+    z_get -s 'skillmemo/v1/_shard/*/_admin/stats'   # one reply per shard
 """
 
 from __future__ import annotations
@@ -60,7 +72,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.interface import RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
-from .local import LocalMemory
+from .local import LocalMemory, _chunk_rows
 
 log = logging.getLogger("skillmemo.memd")
 
@@ -126,7 +138,7 @@ class _RejectionLog:
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid"):
+                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid", shard: str | None = None):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         if large_workers < 1:
@@ -136,6 +148,7 @@ class MemoryService:
         if serve not in SERVE_MODES:
             raise ValueError(f"serve={serve!r} must be one of {list(SERVE_MODES)}")
         self.serve = serve
+        self.shard = None if shard is None else keys.check_name(shard, "shard")
         self.clock_tolerance_s = float(clock_tolerance_s)
         self.memory = memory
         self.session = session
@@ -147,6 +160,7 @@ class MemoryService:
                                for i in range(large_workers)]
         self._queryable = None
         self._token = None
+        self._shard_token = None
         self._count_lock = threading.Lock()
         self.handled = 0
         self.batched = 0  # retrievals answered as part of a batch of several
@@ -155,7 +169,7 @@ class MemoryService:
         self.cpu_s = 0.0  # thread CPU time spent on small requests (decode to reply), and how many
         self.cpu_requests = 0
         self._last_arrival = 0.0  # perf_counter() of the last query (hybrid's backlog hint)
-        self._parsed: dict[str, tuple[str, str]] = {}  # key expression -> (bank, op), valid ones only
+        self._parsed: dict[str, tuple[str, str, str]] = {}  # key expression -> (bank, op, reply key), valid ones only
         self._busy = 0  # small-lane workers in the middle of a batch (changed under _count_lock; read as a hint)
         self.rejected: Counter = Counter()  # by error code (expired included)
         self._rejections = _RejectionLog(log_interval_s)
@@ -164,8 +178,11 @@ class MemoryService:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         for t in self._threads + self._large_threads:
             t.start()
-        self._queryable = self.session.declare_queryable(f"{keys.PREFIX}/**", self._on_query)
+        served = f"{keys.PREFIX}/**" if self.shard is None else keys.shard_queryable(self.shard)
+        self._queryable = self.session.declare_queryable(served, self._on_query)
         self._token = self.session.liveliness().declare_token(keys.memd_liveliness(self.server_id))
+        if self.shard is not None:
+            self._shard_token = self.session.liveliness().declare_token(keys.shard_liveliness(self.shard, self.server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
         # Runs on a Zenoh thread.  A small retrieval with no backlog (serve="hybrid") is
@@ -200,6 +217,9 @@ class MemoryService:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+        if self._shard_token is not None:
+            self._shard_token.undeclare()
+            self._shard_token = None
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
@@ -279,12 +299,19 @@ class MemoryService:
         key = str(query.key_expr)
         try:
             parts = None if key in self._parsed else key.split("/")  # (a known key is not split again)
+            reply_key = key
             if parts is None:
-                bank, op = self._parsed[key]
-            elif len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
+                bank, op, reply_key = self._parsed[key]
+            elif self.shard is None and len(parts) == 4 and "*" in parts[2] and parts[3] == "stats":
                 bank, op = "", "stats*"
             else:
-                bank, op = keys.parse_bank_key(key)
+                if self.shard is None:
+                    bank, op = keys.parse_bank_key(key)
+                else:  # skillmemo/v1/_shard/<this shard, or a wildcard>/<bank>/<op>
+                    _, bank, op = keys.parse_shard_key(key)
+                    if "*" in bank:
+                        raise reject(ErrorCode.BAD_REQUEST, f"a shard answers one bank per query, not {bank!r}: "
+                                     f"ask {keys.PREFIX}/{keys.SHARD}/*/{keys.ADMIN}/stats for every bank")
                 if bank == keys.ADMIN:
                     if op not in keys.ADMIN_OPS:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
@@ -292,8 +319,11 @@ class MemoryService:
                     if op not in keys.BANK_OPS:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown op {op!r}")
                     keys.check_name(bank, "bank")
+                if self.shard is not None:  # answered on this shard's own key, whatever the query's pattern
+                    reply_key = (keys.shard_admin_key(self.shard, op) if bank == keys.ADMIN
+                                 else keys.shard_bank_key(self.shard, bank, op))
                 if len(self._parsed) < _KEY_CACHE:
-                    self._parsed[key] = (bank, op)
+                    self._parsed[key] = (bank, op, reply_key)
             p = query.payload
             if p is None and op in _NO_PAYLOAD_OPS + ("stats*",):
                 msg = wire.EmptyRequest(v=wire.SCHEMA_VERSION)
@@ -305,7 +335,7 @@ class MemoryService:
                 expires = t0 + ms / 1e3  # waited in our queue
                 if sent_at is not None:  # waited before we read it (the clocks agree within the tolerance)
                     expires = min(expires, t0 + (sent_at + ms / 1e3 + self.clock_tolerance_s - time.time()))
-            it = _Item(t0, query, key, bank, op, msg, expires)
+            it = _Item(t0, query, reply_key, bank, op, msg, expires)
             if self._expired(it):
                 return None
             if op == "retrieve":
@@ -352,6 +382,13 @@ class MemoryService:
         """Answer retrieve queries (one or several) through :meth:`LocalMemory.retrieve_many`,
         which searches once per (bank, top_n, delta) group and records each query's latency
         from the moment it was queued."""
+        if any(it.msg.ungated for it in items):
+            for it in [it for it in items if it.msg.ungated]:
+                with it.query:
+                    self._retrieve_ungated(it)
+            items = [it for it in items if not it.msg.ungated]
+            if not items:
+                return
         with contextlib.ExitStack() as stack:
             requests: list[RetrievalRequest] = []
             pending: list[_Item] = []
@@ -383,6 +420,25 @@ class MemoryService:
                     continue
                 it.query.reply(it.key, body, encoding=_MSGPACK)
 
+    def _retrieve_ungated(self, it: _Item) -> None:
+        """One shard's top-N for a sharded client: ungated, values included, no usage counted
+        (:meth:`Bank.retrieve` with ``ungated``), in chunks as LocalMemory searches."""
+        m = it.msg
+        try:
+            b = self.memory.bank(it.bank)
+            q, top_n, delta = b.validate_queries(m.q, m.top_n, m.feature_space, m.delta)  # (Q, d) unit rows
+            results = []
+            step = _chunk_rows(b.n, b.schema.key_dim, top_n)
+            for a in range(0, q.shape[0], step):
+                with b.lock:
+                    results += b.retrieve(q[a : a + step], top_n, delta, time.time(), ungated=True)  # chunk (<= step, d)
+            b.record_latency(time.perf_counter() - it.t0)
+            body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in results]))
+        except Exception as exc:  # MemoryRejected, or a bug: both answered as data
+            self._reply_error(it.query, it.key, exc)
+            return
+        it.query.reply(it.key, body, encoding=_MSGPACK)
+
     def _handle(self, it: _Item) -> None:
         query, key = it.query, it.key
         try:
@@ -411,7 +467,10 @@ class MemoryService:
                 log.info("rejected %s: %s%s", key, err, more)
             else:
                 log.error("internal error on %s%s", key, more, exc_info=exc)
-        query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
+        if self.shard is None:
+            query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
+        else:  # the client of a fan-out query learns which shard refused
+            query.reply_err(codec.encode({**err.to_wire(), "shard": self.shard}), encoding=_MSGPACK)
 
     # ------------------------------------------------------------------ admin
     def _admin_create(self, m):
@@ -429,7 +488,7 @@ class MemoryService:
         st = self.memory.stats()
         with self._count_lock:
             rejected = dict(sorted(self.rejected.items()))
-            st["server"] = {"id": self.server_id, "handled": self.handled, "batched_retrievals": self.batched,
+            st["server"] = {"id": self.server_id, "shard": self.shard, "handled": self.handled, "batched_retrievals": self.batched,
                             "large": self.large, "inline": self.inline, "serve": self.serve,
                             "cpu_s": self.cpu_s, "cpu_requests": self.cpu_requests, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
                             "expired": rejected.get(ErrorCode.EXPIRED.value, 0), "rejected": rejected}
@@ -449,6 +508,22 @@ class MemoryService:
             request_id=m.request_id,
         )
         return wire.encode(wire.InsertReply(ids=wire.array(np.asarray(ids, np.int64))))
+
+    def _op_usage(self, m, bank):
+        """A sharded client's report of what made its merged top-N (see Bank.record_usage)."""
+        b = self.memory.bank(bank)
+        cap = limits.MAX_INSERT_BATCH
+        if len(m.used) > cap or len(m.failed) > cap:
+            raise reject(ErrorCode.TOO_LARGE, f"usage report of {len(m.used)} used and {len(m.failed)} failed ids "
+                         f"exceeds {cap} each")
+        if not 0 <= m.reliable <= m.retrievals:
+            raise reject(ErrorCode.BAD_REQUEST, f"usage report: reliable={m.reliable} must be in [0, retrievals={m.retrievals}]")
+        if not (np.isfinite(m.similarity_sum) and abs(m.similarity_sum) <= m.retrievals):
+            raise reject(ErrorCode.BAD_REQUEST, f"usage report: similarity_sum={m.similarity_sum!r} must be finite "
+                         f"and within [-retrievals, retrievals] (retrievals={m.retrievals})")
+        with b.lock:
+            found = b.record_usage(m.used, m.failed, time.time(), m.retrievals, m.reliable, float(m.similarity_sum))
+        return codec.encode({"found": found})
 
     def _op_feedback(self, m, bank):
         return codec.encode({"found": self.memory.feedback(bank, m.ids, m.success)})

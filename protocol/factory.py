@@ -8,6 +8,8 @@ Specs::
     zenoh:tcp/a:7447,tcp/b:7447  several endpoints
     zenoh:/etc/robot.json5       a Zenoh JSON5 config file       MemoryClient(zenoh_args=ZenohArgs(config=...))
     /etc/robot.json5             the same (any path ending in .json5)
+    zenoh-shards:tcp/127.0.0.1:7447#a,b,c   a bank sharded over memd shards a, b, c   ShardedMemory(["a", "b", "c"], ...)
+    zenoh-shards:/etc/robot.json5#a,b,c     the same through a Zenoh config file
 
 Keyword overrides: ``timeout`` (the client's default per-call deadline, seconds; validated and
 ignored by a local memory) and ``mode`` (the Zenoh mode of a remote one; default ``client`` for
@@ -39,7 +41,7 @@ from .interface import Memory, check_timeout
 
 ENTRY_POINT_GROUP = "skillmemo.memory"
 SPEC_FORMS = ("local", "local:/path/to/dir", "zenoh:tcp/HOST:PORT[,tcp/HOST:PORT...]", "zenoh:/path/config.json5",
-              "/path/config.json5")
+              "/path/config.json5", "zenoh-shards:tcp/HOST:PORT[,...]#SHARD,SHARD...", "zenoh-shards:/path/config.json5#SHARD,...")
 _ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")  # tcp/127.0.0.1:7447, tls/host:7447, ...
 
 
@@ -87,6 +89,8 @@ def open_memory(spec: str | os.PathLike, *, timeout: float | None = None, mode: 
             raise _bad(spec, "has an empty directory after 'local:'")
         cls = implementation("local")
         return cls(rest) if rest else cls()
+    if kind == "zenoh-shards":
+        return _open_shards(spec, rest, t, mode)
     if kind != "zenoh":
         raise _bad(spec, f"has an unknown kind {kind!r}")
     if not rest:
@@ -104,3 +108,29 @@ def open_memory(spec: str | os.PathLike, *, timeout: float | None = None, mode: 
         if not _ENDPOINT_RE.match(ep):
             raise _bad(spec, f"has {ep!r}, which is neither a Zenoh endpoint (tcp/HOST:PORT) nor a .json5 config file")
     return MemoryClient(zenoh_args=ZenohArgs(mode=mode or "client", connect=endpoints), **kw)
+
+
+def _open_shards(spec: str, rest: str, t: float | None, mode: str | None) -> Memory:
+    """``zenoh-shards:<endpoints or config file>#<shard>,<shard>...`` -> ShardedMemory."""
+    where, sep, names = rest.rpartition("#")
+    if not sep or not names.strip():
+        raise _bad(spec, "names no shards: end it with '#' and the shard names, e.g. '#a,b,c'")
+    if not where:
+        raise _bad(spec, "names no endpoint or config file between 'zenoh-shards:' and '#'")
+    from .sharded import ShardedMemory, check_shards
+    from .session import ZenohArgs
+
+    try:
+        shards = check_shards([n.strip() for n in names.split(",")])
+    except ValueError as exc:
+        raise _bad(spec, f"has bad shard names ({exc})") from None
+    kw = {} if t is None else {"timeout": t}
+    if where.endswith(".json5"):
+        if not Path(where).is_file():
+            raise _bad(spec, f"names the Zenoh config file {where!r}, which does not exist")
+        return ShardedMemory(shards, zenoh_args=ZenohArgs(mode=mode, config=where), **kw)
+    endpoints = [e.strip() for e in where.split(",")]
+    for ep in endpoints:
+        if not _ENDPOINT_RE.match(ep):
+            raise _bad(spec, f"has {ep!r}, which is neither a Zenoh endpoint (tcp/HOST:PORT) nor a .json5 config file")
+    return ShardedMemory(shards, zenoh_args=ZenohArgs(mode=mode or "client", connect=endpoints), **kw)

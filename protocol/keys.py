@@ -15,7 +15,19 @@ Layout (``<bank>`` matches :data:`NAME_PATTERN`, ``[A-Za-z0-9][A-Za-z0-9_.-]{0,6
     skillmemo/v1/<bank>/stats            GET  stats of one bank (JSON)
     skillmemo/v1/<bank>/entries          GET  page through entry metadata
     skillmemo/v1/<bank>/entry            GET  one entry with its arrays
+    skillmemo/v1/<bank>/usage            GET  uses / failures a sharded client reports after merging
     skillmemo/v1/_alive/memd/<server_id> liveliness token of a running memd
+
+A bank sharded over several memd processes (``skillmemo-memd --shard <shard>``; ``<shard>``
+matches :data:`NAME_PATTERN` too) is served under a per-shard prefix instead; a shard's memd
+declares its queryable on ``skillmemo/v1/_shard/<shard>/**`` only, so it never answers the
+unsharded keys above (an insert there would reach every shard)::
+
+    skillmemo/v1/_shard/<shard>/<bank>/<op>      GET  <op> of BANK_OPS on one shard (insert, feedback, ...)
+    skillmemo/v1/_shard/<shard>/_admin/<op>      GET  <op> of ADMIN_OPS on one shard (create, banks, stats)
+    skillmemo/v1/_shard/*/<bank>/retrieve        GET  ONE query every shard answers, each on its own key
+    skillmemo/v1/_shard/*/_admin/stats           GET  every shard's stats (JSON, one reply per shard)
+    skillmemo/v1/_alive/shard/<shard>/<server_id> liveliness token of the memd serving <shard>
 """
 
 from __future__ import annotations
@@ -30,7 +42,8 @@ PREFIX = f"skillmemo/v{PROTOCOL_VERSION}"
 
 ADMIN = "_admin"
 ALIVE = "_alive"
-BANK_OPS = ("insert", "retrieve", "feedback", "prune", "delete", "stats", "entries", "entry")
+SHARD = "_shard"
+BANK_OPS = ("insert", "retrieve", "feedback", "prune", "delete", "stats", "entries", "entry", "usage")
 ADMIN_OPS = ("create", "banks", "stats")
 
 # bank names, feature-space ids and the name fields of configs: 1 to MAX_NAME_LEN characters
@@ -76,3 +89,63 @@ def memd_liveliness(server_id: str) -> str:
 
 def memd_liveliness_wildcard() -> str:
     return f"{PREFIX}/{ALIVE}/memd/*"
+
+
+# ---------------------------------------------------------------------------- shards
+def _shard_prefix(shard: str) -> str:
+    return f"{PREFIX}/{SHARD}/{check_name(shard, 'shard')}"
+
+
+def shard_bank_key(shard: str, bank: str, op: str) -> str:
+    """``skillmemo/v1/_shard/<shard>/<bank>/<op>``: one bank op on one shard."""
+    if op not in BANK_OPS:
+        raise ValueError(f"unknown bank op {op!r}")
+    return f"{_shard_prefix(shard)}/{check_name(bank)}/{op}"
+
+
+def shard_admin_key(shard: str, op: str) -> str:
+    """``skillmemo/v1/_shard/<shard>/_admin/<op>``: one admin op on one shard."""
+    if op not in ADMIN_OPS:
+        raise ValueError(f"unknown admin op {op!r}")
+    return f"{_shard_prefix(shard)}/{ADMIN}/{op}"
+
+
+def shard_fanout_key(bank: str, op: str = "retrieve") -> str:
+    """``skillmemo/v1/_shard/*/<bank>/<op>``: one query that reaches every shard (each replies on
+    its own :func:`shard_bank_key`); ``bank`` may be ``_admin`` for an admin op."""
+    ops = ADMIN_OPS if bank == ADMIN else BANK_OPS
+    if op not in ops:
+        raise ValueError(f"unknown op {op!r}")
+    return f"{PREFIX}/{SHARD}/*/{bank if bank == ADMIN else check_name(bank)}/{op}"
+
+
+def shard_queryable(shard: str) -> str:
+    """What the memd serving ``shard`` declares its queryable on."""
+    return f"{_shard_prefix(shard)}/**"
+
+
+def parse_shard_key(key: str) -> tuple[str, str, str]:
+    """Split ``skillmemo/v1/_shard/<shard>/<bank>/<op>`` into (shard, bank, op); ``shard`` may be a
+    wildcard chunk (a fan-out query), ``bank`` may be ``_admin``.  Names are not checked here."""
+    parts = str(key).split("/")
+    if len(parts) != 6 or "/".join(parts[:2]) != PREFIX or parts[2] != SHARD:
+        raise reject(ErrorCode.BAD_REQUEST, f"not a skillmemo v{PROTOCOL_VERSION} shard key "
+                     f"({PREFIX}/{SHARD}/<shard>/<bank>/<op>): {key!r}")
+    return parts[3], parts[4], parts[5]
+
+
+def shard_liveliness(shard: str, server_id: str) -> str:
+    """The liveliness token the memd serving ``shard`` declares (besides its memd token)."""
+    return f"{PREFIX}/{ALIVE}/shard/{check_name(shard, 'shard')}/{server_id}"
+
+
+def shard_liveliness_wildcard() -> str:
+    return f"{PREFIX}/{ALIVE}/shard/*/*"
+
+
+def parse_shard_liveliness(key: str) -> tuple[str, str]:
+    """(shard, server_id) of a :func:`shard_liveliness` key."""
+    parts = str(key).split("/")
+    if len(parts) != 6 or "/".join(parts[:4]) != f"{PREFIX}/{ALIVE}/shard":
+        raise reject(ErrorCode.BAD_REQUEST, f"not a shard liveliness key: {key!r}")
+    return parts[4], parts[5]

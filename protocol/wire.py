@@ -72,6 +72,25 @@ class RetrieveRequest(Request, kw_only=True):
     top_n: int
     feature_space: str
     delta: Optional[float] = None
+    # True: a sharded client asks one shard for its own top-N to merge (protocol/sharded.py):
+    # every result carries its values whatever its mean, and the shard counts no use or failure
+    # (the client gates the merged set and reports what it used with a UsageRequest).
+    # Absent or False: the one-memd retrieval, gated and counted by the server.
+    ungated: Optional[bool] = None
+
+
+class UsageRequest(Request, kw_only=True):
+    """What a sharded client used of one shard's entries after merging: each id in ``used``
+    counts a use (a reliable merged retrieval), each in ``failed`` a reliability failure; an id
+    listed n times counts n times, as n single-memd retrievals would."""
+
+    used: list[int] = []
+    failed: list[int] = []
+    # the gate counters of the merged retrievals this report stands for (each merged retrieval is
+    # reported to exactly one shard, so the shards' bank counters sum to the fleet's)
+    retrievals: int = 0
+    reliable: int = 0
+    similarity_sum: float = 0.0
 
 
 class ProvenanceWire(msgspec.Struct, forbid_unknown_fields=True):
@@ -137,7 +156,7 @@ class EmptyRequest(Request, kw_only=True):
 
 
 REQUESTS: dict[str, type[Request]] = {
-    "retrieve": RetrieveRequest, "insert": InsertRequest, "feedback": FeedbackRequest, "delete": DeleteRequest,
+    "retrieve": RetrieveRequest, "usage": UsageRequest, "insert": InsertRequest, "feedback": FeedbackRequest, "delete": DeleteRequest,
     "prune": PruneRequest, "entries": EntriesRequest, "entry": EntryRequest, "create": CreateRequest,
     "banks": EmptyRequest, "stats": EmptyRequest, "stats*": EmptyRequest,
 }
