@@ -1,0 +1,367 @@
+"""One bank served by three memd shards (real processes on loopback) against one memd.
+
+Shard ``a`` is the Zenoh router (memd's default mode) on its own port; ``b`` and ``c`` are memd
+routers connected to it; the sharded client connects to ``a``.  Scouting is off everywhere and
+every process is stopped at the end.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from skillmemo.memory_server.process import MemdProcess
+from skillmemo.protocol import codec, keys, wire
+from skillmemo.protocol.client import MemoryClient
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.factory import open_memory
+from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
+from skillmemo.protocol.session import ZenohArgs
+from skillmemo.protocol.sharded import ShardedMemory, ShardedResult, id_space, owner_of_robot, tag_of_id
+
+D, N, L = 16, 4, 5
+SCHEMA = BankSchema("skills", key_dim=D, n_experts=N, segment_len=L, feature_space="fs-1", capacity=1000, delta=0.55)
+SHARDS = ("a", "b", "c")
+ROBOTS = [f"robot-{i}" for i in range(9)]
+
+
+def _entries(n: int = 72, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(6, D))  # (6, d) skills; entries scatter around them
+    k = (centres[rng.integers(0, 6, n)] + 0.6 * rng.normal(size=(n, D))).astype(np.float32)  # (n, d)
+    logits = rng.normal(size=(n, L, N))
+    v = (np.exp(logits) / np.exp(logits).sum(axis=2, keepdims=True)).astype(np.float32)  # (n, L, N)
+    prov = [Provenance(ROBOTS[i % len(ROBOTS)], task=f"t{i % 3}", episode=f"ep{i}") for i in range(n)]
+    queries = np.concatenate([centres + 0.3 * rng.normal(size=(6, D)), rng.normal(size=(10, D))]).astype(np.float32)  # (16, d)
+    return k, v, prov, queries
+
+
+def _insert_both(sharded, single, k, v, prov):
+    """The same entries through both memories: a per-robot batch, a mixed batch, single rows.
+    Returns the id map single -> sharded."""
+    ids_s, ids_1 = [], []
+    a, b = 0, 24
+    # one robot's batch (one shard), then a batch of every robot (split over the shards), then one by one
+    one = [i for i in range(a, b) if prov[i].robot_id == ROBOTS[0]]
+    ids_s += sharded.insert("skills", k[one], v[one], [prov[i] for i in one], "fs-1")
+    ids_1 += single.insert("skills", k[one], v[one], [prov[i] for i in one], "fs-1")
+    rest = [i for i in range(a, b) if i not in one]
+    ids_s += sharded.insert("skills", k[rest], v[rest], [prov[i] for i in rest], "fs-1", request_id="mixed-1")
+    ids_1 += single.insert("skills", k[rest], v[rest], [prov[i] for i in rest], "fs-1", request_id="mixed-1")
+    for i in range(b, len(k)):
+        ids_s += sharded.insert("skills", k[i], v[i], prov[i], "fs-1")
+        ids_1 += single.insert("skills", k[i], v[i], prov[i], "fs-1")
+    return dict(zip(ids_1, ids_s))
+
+
+def _start_shards(tmp_path, names=SHARDS, first=None):
+    procs = []
+    try:
+        for name in names:
+            connect = () if not procs and first is None else ("--connect", (first or procs[0]).endpoint)
+            procs.append(MemdProcess(tmp_path / f"shard-{name}", shard=name, extra_args=connect).start())
+    except BaseException:
+        for p in procs:
+            p.close()
+        raise
+    return procs
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    """Three shards, one plain memd, a sharded client and a plain client, all closed afterwards."""
+    procs = _start_shards(tmp_path)
+    single = MemdProcess(tmp_path / "single")
+    mems = []
+    try:
+        single.start()
+        sharded = ShardedMemory(SHARDS, connect=procs[0].endpoint, timeout=3.0, report_interval_s=0.02)
+        mems.append(sharded)
+        plain = single.client(timeout=3.0)
+        for m in (sharded, plain):
+            m.create_bank(SCHEMA)
+        yield procs, sharded, plain
+    finally:
+        for m in mems:
+            m.close()
+        single.close()
+        for p in reversed(procs):
+            p.close()
+
+
+def _mapped(ids, idmap):
+    return [idmap[i] for i in ids]
+
+
+def _assert_same(rs, r1, idmap):
+    assert len(rs) == len(r1)
+    for s, o in zip(rs, r1):
+        assert isinstance(s, ShardedResult) and not s.partial and s.shards == SHARDS and s.missing == ()
+        assert s.ids.tolist() == _mapped(o.ids.tolist(), idmap)
+        np.testing.assert_allclose(s.similarities, o.similarities, rtol=0, atol=2e-6)
+        assert s.mean_similarity == pytest.approx(o.mean_similarity, abs=2e-6)
+        assert s.reliable == o.reliable and s.delta == o.delta
+        if o.reliable:
+            np.testing.assert_array_equal(s.values, o.values)
+        else:
+            assert s.values is None
+
+
+def test_three_shards_answer_as_one_memd(fleet):
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries()
+    idmap = _insert_both(sharded, plain, k, v, prov)
+    # every shard holds entries, each in its own id space, and each robot's entries on its shard
+    per = {s: sharded.stats("skills")["shards"][s]["entries"] for s in SHARDS}
+    assert all(n > 0 for n in per.values()) and sum(per.values()) == len(k)
+    for i1, i_s in idmap.items():
+        owner = sharded.owner_of_id(i_s)
+        base, end = id_space(owner)
+        assert base <= i_s < end
+        assert owner == owner_of_robot(plain.entry("skills", i1).provenance.robot_id, SHARDS)
+    assert len(set(idmap.values())) == len(idmap)
+
+    reliable = 0
+    for q in queries:  # one query at a time, top_n 1 .. 12 (beyond one shard's share)
+        for top_n in (1, 5, 12):
+            rs, r1 = sharded.retrieve("skills", q, top_n, "fs-1"), plain.retrieve("skills", q, top_n, "fs-1")
+            _assert_same(rs, r1, idmap)
+            reliable += r1[0].reliable
+    assert 0 < reliable < 3 * len(queries)  # both gate decisions are exercised
+    # a batch of queries, another delta, and retrieve_many
+    _assert_same(sharded.retrieve("skills", queries, 8, "fs-1", delta=0.3), plain.retrieve("skills", queries, 8, "fs-1", delta=0.3), idmap)
+    from skillmemo.protocol.interface import RetrievalRequest
+    reqs = [RetrievalRequest("skills", queries[:4], 6, "fs-1"), RetrievalRequest("skills", queries[5], 3, "fs-1", 0.9),
+            RetrievalRequest("skills", queries[0], 3, "fs-2")]
+    many_s, many_1 = sharded.retrieve_many(reqs), plain.retrieve_many(reqs)
+    _assert_same(many_s[0], many_1[0], idmap)
+    _assert_same(many_s[1], many_1[1], idmap)
+    assert isinstance(many_s[2], MemoryRejected) and many_s[2].code is ErrorCode.FEATURE_SPACE_MISMATCH
+    assert "shard" in many_s[2].message
+
+    # usage: the shards count exactly what the one memd counts (reported after merging)
+    sharded.flush_usage()
+    deadline = time.monotonic() + 10
+    while True:
+        pairs = [(plain.entry("skills", i1), sharded.entry("skills", i_s)) for i1, i_s in idmap.items()]
+        same = all((o.uses, o.failures) == (s.uses, s.failures) for o, s in pairs)
+        if same or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert same, [(o.id, o.uses, o.failures, s.uses, s.failures) for o, s in pairs if (o.uses, o.failures) != (s.uses, s.failures)]
+    assert sum(o.uses + o.failures for o, _ in pairs) > 0
+    st_s, st_1 = sharded.stats("skills"), plain.stats("skills")
+    for f in ("entries", "inserts", "retrievals", "reliable"):
+        assert st_s[f] == st_1[f], f
+    assert st_s["mean_similarity"] == pytest.approx(st_1["mean_similarity"], abs=1e-5)
+    assert st_s["robots"] == st_1["robots"]
+
+    # feedback, entries, delete route to the owners
+    used = _mapped(list(idmap)[:10], idmap)
+    assert sharded.feedback("skills", used + [5], True) == plain.feedback("skills", list(idmap)[:10] + [5], True) == 10
+    page_s = [e.id for e in sharded.entries("skills", 0, 1000)]
+    assert page_s == sorted(idmap.values())
+    assert [e.id for e in sharded.entries("skills", 30, 20)] == page_s[30:50]
+    assert sharded.delete("skills", used[:3]) == 3
+    assert sharded.stats("skills")["entries"] == len(k) - 3
+    rep = sharded.prune("skills", PruneCriteria(older_than_s=0.0), dry_run=True)
+    assert sorted(rep.ids) == sorted(page_s[i] for i in range(len(page_s)) if page_s[i] not in used[:3])
+    # an insert retried with its request id is not stored twice, split over shards or not
+    again = sharded.insert("skills", k[:24][[i for i in range(24) if prov[i].robot_id != ROBOTS[0]]],
+                           v[:24][[i for i in range(24) if prov[i].robot_id != ROBOTS[0]]],
+                           [p for p in prov[:24] if p.robot_id != ROBOTS[0]], "fs-1", request_id="mixed-1")
+    assert sharded.stats("skills")["entries"] == len(k) - 3
+    assert again == [idmap[i] for i in list(idmap)[3:24]]
+
+
+def test_a_shard_down_gives_partial_replies_within_the_deadline_and_recovers(fleet):
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries(seed=1)
+    idmap = _insert_both(sharded, plain, k, v, prov)
+    before = [sharded.retrieve("skills", q, 10, "fs-1")[0] for q in queries]
+    c = procs[2]
+    c_ids = {i for i in idmap.values() if sharded.owner_of_id(i) == "c"}
+    assert c_ids
+
+    c.kill()  # SIGKILL: no clean shutdown
+    for q, full in zip(queries, before):
+        t0 = time.monotonic()
+        [r] = sharded.retrieve("skills", q, 10, "fs-1", timeout=0.5)
+        wall = time.monotonic() - t0
+        assert wall < 0.65, wall
+        assert r.partial and r.missing == ("c",) and r.shards == ("a", "b")
+        assert not (set(r.ids.tolist()) & c_ids)
+        kept = [i for i in full.ids.tolist() if i not in c_ids]  # the full top-10 without c's, then a's and b's next best
+        assert r.ids.tolist()[: len(kept)] == kept and len(r.ids) == 10
+    robot_c = next(p for p in prov if owner_of_robot(p.robot_id, SHARDS) == "c")
+    with pytest.raises(MemoryUnavailable, match="shard 'c'"):
+        sharded.insert("skills", k[0], v[0], robot_c, "fs-1", timeout=0.3)
+    assert sharded.stats("skills")["missing"] == ["c"]
+    assert sharded.shards_alive(timeout=0.5)["c"] == []
+
+    c.start()  # the same store directory: every acked entry is back
+    deadline = time.monotonic() + 15
+    while True:
+        [r] = sharded.retrieve("skills", queries[0], 10, "fs-1", timeout=0.5)
+        if not r.partial or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert not r.partial
+    for q, full in zip(queries, before):
+        [r] = sharded.retrieve("skills", q, 10, "fs-1")
+        assert r.ids.tolist() == full.ids.tolist() and r.reliable == full.reliable
+    assert {e.id for e in sharded.entries("skills", 0, 1000)} == set(idmap.values())
+    assert sharded.shards_alive()["c"]
+
+
+def test_a_frozen_shard_answers_partial_at_the_deadline(fleet):
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries(seed=2)
+    _insert_both(sharded, plain, k, v, prov)
+    b = procs[1]
+    b.proc.send_signal(signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        [r] = sharded.retrieve("skills", queries[0], 8, "fs-1", timeout=0.4)
+        wall = time.monotonic() - t0
+    finally:
+        b.proc.send_signal(signal.SIGCONT)
+    assert 0.3 < wall < 0.6, wall
+    assert r.partial and r.missing == ("b",)
+
+
+def test_unknown_and_foreign_shards_and_garbage(fleet, tmp_path):
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries(seed=3)
+    _insert_both(sharded, plain, k, v, prov)
+    full = sharded.retrieve("skills", queries[0], 8, "fs-1")[0]
+
+    # a configured shard that does not exist: partial, missing named; no shard at all: unavailable
+    with ShardedMemory(SHARDS + ("d",), connect=procs[0].endpoint, timeout=0.5) as mem:
+        [r] = mem.retrieve("skills", queries[0], 8, "fs-1")
+        assert r.partial and r.missing == ("d",) and r.ids.tolist() == full.ids.tolist()
+    with ShardedMemory(["nobody"], connect=procs[0].endpoint, timeout=0.3) as mem:
+        t0 = time.monotonic()
+        with pytest.raises(MemoryUnavailable):
+            mem.retrieve("skills", queries[0], 8, "fs-1")
+        assert time.monotonic() - t0 < 0.5
+        with pytest.raises(MemoryRejected) as ei:
+            mem.entry("skills", id_space("a")[0])  # an id of shard a, which this client does not know
+        assert ei.value.code is ErrorCode.NOT_FOUND and "belongs to no shard" in ei.value.message
+
+    # a shard answering garbage, and one outside the configured set answering well
+    zs = ZenohArgs(mode="peer", connect=[procs[0].endpoint]).open()
+    try:
+        def garbage(query):
+            with query:
+                query.reply(keys.shard_bank_key("g", "skills", "retrieve"), b"\x93not msgpack")
+
+        def foreign(query):  # a well-formed answer from shard "x", which nobody configured
+            with query:
+                res = wire.RetrieveReply(results=[wire.ResultWire(wire.array(np.array([7], np.int64)),
+                                         wire.array(np.array([1.0], np.float32)), 1.0, True, 0.5,
+                                         wire.array(np.full((1, L, N), 1 / N, np.float32)))])
+                query.reply(keys.shard_bank_key("x", "skills", "retrieve"), wire.encode(res))
+
+        q1 = zs.declare_queryable(keys.shard_queryable("g"), garbage)
+        q2 = zs.declare_queryable(keys.shard_queryable("x"), foreign)
+        time.sleep(0.3)
+        with ShardedMemory(SHARDS + ("g",), connect=procs[0].endpoint, timeout=1.0) as mem:
+            [r] = mem.retrieve("skills", queries[0], 8, "fs-1")
+            assert r.partial and r.missing == ("g",) and r.ids.tolist() == full.ids.tolist()
+            assert r.errors and r.errors[0][0] == "g" and "does not decode" in r.errors[0][1]
+        with ShardedMemory(["g"], connect=procs[0].endpoint, timeout=1.0) as mem:
+            with pytest.raises(MemoryRejected) as ei:
+                mem.retrieve("skills", queries[0], 8, "fs-1")
+            assert ei.value.code is ErrorCode.INTERNAL and "g: answer does not decode" in ei.value.message
+        [r] = sharded.retrieve("skills", queries[0], 8, "fs-1")  # x is ignored: 7 is not merged
+        assert r.ids.tolist() == full.ids.tolist() and not r.partial
+        q1.undeclare()
+        q2.undeclare()
+    finally:
+        zs.close()
+
+    # a refusal of the request itself names the shard; nothing is partial about it
+    with pytest.raises(MemoryRejected) as ei:
+        sharded.retrieve("skills", np.ones(D + 1), 8, "fs-1")
+    assert ei.value.code is ErrorCode.DIM_MISMATCH and "shard '" in ei.value.message
+    with pytest.raises(MemoryRejected) as ei:
+        sharded.retrieve("nobank", queries[0], 8, "fs-1")
+    assert ei.value.code is ErrorCode.UNKNOWN_BANK
+    with pytest.raises(MemoryRejected) as ei:
+        sharded.prune("skills", PruneCriteria(keep=10))
+    assert ei.value.code is ErrorCode.BAD_REQUEST and "keep" in ei.value.message
+
+
+def test_usage_reports_are_checked(fleet):
+    procs, sharded, plain = fleet
+    k, v, prov, _ = _entries(seed=4)
+    ids = sharded.insert("skills", k[:3], v[:3], prov[0], "fs-1")
+    s = sharded.owner_of_id(ids[0])
+    key = keys.shard_bank_key(s, "skills", "usage")
+    client = sharded._client
+    for bad, what in ((dict(retrievals=1, reliable=2), "reliable=2"), (dict(retrievals=1, similarity_sum=3.0), "similarity_sum"),
+                      (dict(retrievals=-1), "reliable=0")):
+        with pytest.raises(MemoryRejected) as ei:
+            client._call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0]], **bad), 2.0)
+        assert ei.value.code is ErrorCode.BAD_REQUEST and what in ei.value.message
+    with pytest.raises(MemoryRejected) as ei:
+        client._call(key, {"used": ["x"]}, 2.0)
+    assert ei.value.code is ErrorCode.BAD_REQUEST and "used" in ei.value.message
+    assert sharded.entry("skills", ids[0]).uses == 0  # nothing changed
+    r = client._call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0], ids[0]], failed=[ids[1], 12345]), 2.0)
+    assert r["found"] == 3
+    e0, e1 = sharded.entry("skills", ids[0]), sharded.entry("skills", ids[1])
+    assert (e0.uses, e0.failures, e1.uses, e1.failures) == (2, 0, 0, 1) and e0.last_used > 0
+    # a plain client's keys are not served by a shard: nothing answers them
+    with MemoryClient(procs[0].endpoint, timeout=0.3) as to_shard, pytest.raises(MemoryUnavailable):
+        to_shard.list_banks()
+
+
+def test_a_store_belongs_to_its_shard(tmp_path):
+    [a] = _start_shards(tmp_path, names=("a",))
+    try:
+        with ShardedMemory(["a"], connect=a.endpoint, timeout=3.0) as mem:
+            mem.create_bank(SCHEMA)
+            k, v, prov, _ = _entries(n=4, seed=5)
+            ids = mem.insert("skills", k, v, prov, "fs-1")
+            assert all(tag_of_id(i) == tag_of_id(id_space("a")[0]) for i in ids)
+    finally:
+        a.close()
+    wrong = MemdProcess(tmp_path / "shard-a", shard="b")
+    with pytest.raises(RuntimeError, match="exited with 2"):
+        wrong.start(wait=10)
+    assert "outside this shard's id space" in wrong.read_log()
+    wrong.close()
+    unsharded_into_shard = MemdProcess(tmp_path / "shard-a")  # an unsharded memd may read it (ids stay unique)
+    with unsharded_into_shard.start() as memd:
+        assert memd.client().stats("skills")["entries"] == 4
+
+
+def test_open_memory_zenoh_shards_spec(fleet):
+    procs, sharded, plain = fleet
+    with open_memory(f"zenoh-shards:{procs[0].endpoint}#a,b,c", timeout=2.0) as mem:
+        assert isinstance(mem, ShardedMemory) and mem.remote and mem.shards == SHARDS
+        assert [b.name for b in mem.list_banks()] == ["skills"]
+    for spec, why in ((f"zenoh-shards:{procs[0].endpoint}", "names no shards"), ("zenoh-shards:#a", "no endpoint"),
+                      (f"zenoh-shards:{procs[0].endpoint}#a,a", "twice"), (f"zenoh-shards:{procs[0].endpoint}#a,b*", "must match"),
+                      ("zenoh-shards:/no/such.json5#a", "does not exist"), ("zenoh-shards:nonsense#a", "neither a Zenoh endpoint")):
+        with pytest.raises(ValueError, match=why):
+            open_memory(spec)
+
+
+def test_error_replies_of_a_shard_name_it(fleet):
+    procs, sharded, plain = fleet
+    s = ZenohArgs(mode="client", connect=[procs[0].endpoint]).open()
+    try:
+        replies = list(s.get(keys.shard_fanout_key("skills", "retrieve"), payload=b"garbage", timeout=2.0,
+                             target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE))
+    finally:
+        s.close()
+    errs = [codec.decode(r.err.payload.to_bytes()) for r in replies if r.err is not None]
+    assert sorted(e["shard"] for e in errs) == list(SHARDS)
+    assert {e["code"] for e in errs} == {"bad_payload"}
