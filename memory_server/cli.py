@@ -12,6 +12,7 @@ Examples (memd on the default endpoint, tcp/127.0.0.1:7447)::
     skillmemo-mem delete skills 42 43
     skillmemo-mem export skills skills.mcap
     skillmemo-mem import skills.mcap --as skills-copy
+    skillmemo-mem --shards a,b,c stats        # a bank sharded over memd shards a, b, c: totals, then each shard
 
 Exit status: 0 on success, 1 when the server refused the request, 2 on bad usage or a bad
 value (a flag, a file that is not a bank export), 3 when no server answered.
@@ -97,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="skillmemo-mem", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_zenoh_args(p, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each reply (default 5)")
+    p.add_argument("--shards", default=None, metavar="A,B,C",
+                   help="the banks are sharded over memd shards with these names (skillmemo-memd --shard): "
+                        "talk to all of them (default: one unsharded memd)")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("stats", help="per-bank statistics")
@@ -162,7 +166,31 @@ def cmd_stats(args, mem, pr) -> None:
     st = mem.stats(args.bank)
     if args.bank:
         st = {"banks": {args.bank: st}}
-    pr(json.dumps(st, indent=2) if args.json else stats_table(st))
+    alive = mem.shards_alive(timeout=min(args.timeout, 1.0)) if hasattr(mem, "shards_alive") else None
+    if alive is not None:
+        st["alive"] = alive
+    if args.json:
+        pr(json.dumps(st, indent=2))
+        return
+    pr(stats_table(st))
+    if alive is not None:
+        pr("")
+        pr(shards_table(st, alive))
+
+
+def shards_table(stats: dict, alive: dict[str, list[str]]) -> str:
+    """Per shard of a sharded memory: up (its liveliness token) or down, its memd ids, and its
+    entries per bank (``-`` when it did not answer)."""
+    names = sorted(stats["banks"])
+    lines = []
+    for shard, servers in alive.items():
+        per = []
+        for n in names:
+            s = stats["banks"][n]["shards"].get(shard)
+            per.append(f"{n}={s['entries'] if s is not None else '-'}")
+        state = "up" if servers else "DOWN"
+        lines.append(f"shard {shard}: {state:<4} memd={','.join(servers) or '-'}  " + (" ".join(per) or "no banks"))
+    return "\n".join(lines)
 
 
 def cmd_banks(args, mem, pr) -> None:
@@ -254,7 +282,19 @@ def main(argv=None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        with MemoryClient(zenoh_args=zargs, timeout=args.timeout) as mem:
+        if args.shards is not None:
+            from skillmemo.protocol.sharded import ShardedMemory
+
+            from skillmemo.protocol.sharded import check_shards
+
+            try:
+                shards = check_shards(args.shards)
+            except ValueError as exc:
+                parser.error(f"--shards: {exc}")
+            mem_cm = ShardedMemory(shards, zenoh_args=zargs, timeout=args.timeout)
+        else:
+            mem_cm = MemoryClient(zenoh_args=zargs, timeout=args.timeout)
+        with mem_cm as mem:
             return run(args, mem)
     except MemoryRejected as exc:
         print(f"skillmemo-mem: refused: {exc}", file=sys.stderr)

@@ -365,3 +365,38 @@ def test_error_replies_of_a_shard_name_it(fleet):
     errs = [codec.decode(r.err.payload.to_bytes()) for r in replies if r.err is not None]
     assert sorted(e["shard"] for e in errs) == list(SHARDS)
     assert {e["code"] for e in errs} == {"bad_payload"}
+
+
+def _mem_cli(endpoint, *args):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = shutil.which("skillmemo-mem") or str(Path(sys.executable).with_name("skillmemo-mem"))
+    return subprocess.run([exe, "--connect", endpoint, "--timeout", "3", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_cli_stats_shows_shards_and_totals(fleet):
+    import json
+
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries(seed=6)
+    _insert_both(sharded, plain, k, v, prov)
+    sharded.retrieve("skills", queries, 5, "fs-1")
+    sharded.flush_usage()
+    p = _mem_cli(procs[0].endpoint, "--shards", "a,b,c", "stats")
+    assert p.returncode == 0, p.stderr
+    row = next(line for line in p.stdout.splitlines() if line.startswith("skills"))
+    assert f"{len(k)}/3000" in row  # the entries and capacity of all three shards
+    per = sharded.stats("skills")["shards"]
+    for s in SHARDS:
+        assert f"shard {s}: up" in p.stdout and f"skills={per[s]['entries']}" in p.stdout
+    procs[1].kill()
+    p = _mem_cli(procs[0].endpoint, "--shards", "a,b,c", "stats", "--json")
+    assert p.returncode == 0, p.stderr
+    st = json.loads(p.stdout)
+    assert st["missing"] == ["b"] and st["partial"] and st["alive"]["b"] == [] and st["alive"]["a"]
+    assert st["banks"]["skills"]["entries"] == len(k) - per["b"]["entries"]
+    p = _mem_cli(procs[0].endpoint, "--shards", "a,a", "stats")
+    assert p.returncode == 2 and "names a shard twice" in p.stderr
