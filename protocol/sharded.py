@@ -174,10 +174,10 @@ class ShardedMemory(Memory):
         self._reports: dict[tuple[str, str], list] = {}  # (shard, bank) -> [used, failed, retrievals, reliable, sim_sum]
         self._report_wake = threading.Event()
         self._closed = False
-        self._reporter = threading.Thread(target=self._report_loop, name="skillmemo-sharded-usage", daemon=True)
-        self._reporter.start()
         self.reports_sent = 0  # usage reports sent (one per shard and bank per interval)
         self.reports_dropped = 0  # reports that could not be sent (no session yet, or a send error)
+        self._reporter = threading.Thread(target=self._report_loop, name="skillmemo-sharded-usage", daemon=True)
+        self._reporter.start()
 
     @property
     def session(self) -> zenoh.Session | None:

@@ -400,3 +400,16 @@ def test_cli_stats_shows_shards_and_totals(fleet):
     assert st["banks"]["skills"]["entries"] == len(k) - per["b"]["entries"]
     p = _mem_cli(procs[0].endpoint, "--shards", "a,a", "stats")
     assert p.returncode == 2 and "names a shard twice" in p.stderr
+
+
+@pytest.mark.parametrize("name", sorted(__import__("skillmemo.protocol.interface", fromlist=["Memory"]).Memory.__abstractmethods__))
+def test_sharded_signatures_are_the_interface(name):
+    import inspect
+
+    from skillmemo.protocol.interface import Memory
+
+    def params(fn):
+        return [(p.name, p.kind, p.default) for p in inspect.signature(fn).parameters.values()]
+
+    assert params(getattr(ShardedMemory, name)) == params(getattr(Memory, name)), f"ShardedMemory.{name}"
+    assert ShardedMemory.remote is True
