@@ -74,7 +74,7 @@ from skillmemo.protocol.schema import (
     RetrievalResult,
 )
 
-from .index import ExactIndex, IVFIndex, compaction_moves, topk_rows
+from .index import ExactIndex, IndexFileError, IVFIndex, compaction_moves, topk_rows
 
 log = logging.getLogger("skillmemo.bank")
 
@@ -168,6 +168,8 @@ class Bank:
         self._job: _Rebuild | None = None
         self._rebuilds = 0  # rebuilds swapped in
         self._rebuild_errors = 0
+        self.index_epoch = 0  # bumped by every change to the index (a saved copy is current while equal)
+        self.on_index_rebuilt = None  # called (bank,) without the lock after a background rebuild is swapped in
 
     # ------------------------------------------------------------------ storage
     _ARRAYS = (
@@ -237,19 +239,61 @@ class Bank:
             if build_index:
                 self._maintain(background=False)
 
-    def finish_load(self) -> None:
-        """After a load in chunks (``build_index=False``): build the index the bank needs, now. Takes the lock."""
+    def begin_load(self, count: int) -> None:
+        """Before a load in chunks of ``count`` entries into this new bank: room for all of them,
+        and an exact index that collects their keys (:meth:`finish_load` then makes the index the
+        bank needs). Takes the lock."""
         with self.lock:
+            if self.n == 0 and self.index.kind != "exact":
+                self.index = ExactIndex(self.schema.key_dim, max(count, 1))
+            self._reserve(count)
+
+    def finish_load(self, saved=None) -> str:
+        """After a load in chunks (``build_index=False``): make the index the bank needs, now. Takes the lock.
+
+        ``saved``: a callable giving a saved IVF ``(arrays, meta)`` (:func:`.index.read_index_file`;
+        it may raise :class:`.index.IndexFileError`), called only if the bank needs an IVF: that
+        index is restored over the loaded entries (:meth:`IVFIndex.restore`) instead of trained
+        anew; one that cannot be used is logged and a new one built.  Returns what happened:
+        ``"exact"``, ``"loaded"`` (restored, entries reconciled), ``"built"``."""
+        with self.lock:
+            if saved is not None and self.index.kind == "exact" and self._wanted_index() == "ivf":
+                try:
+                    arrays, meta = saved()
+                    keys, inv = self.index.snapshot(copy=False)()
+                    self.index = IVFIndex.restore(arrays, meta, keys, inv, self._ids[: self.n])
+                except IndexFileError as exc:
+                    log.warning("bank %s: saved index not used, building a new one: %s", self.schema.name, exc)
+                else:
+                    log.info("bank %s: index loaded: %s", self.schema.name, self.index.loaded)
             self._maintain(background=False)
+            self.index_epoch += 1
+            return self.index.origin if self.index.kind == "ivf" else "exact"
+
+    def capture_index(self):
+        """For saving the IVF (lock held; cheap): ``(gather, epoch)``, where ``gather()`` (no lock
+        needed) gives ``(arrays, meta)`` for :func:`.index.write_index_file`; None for an exact index."""
+        if self.index.kind != "ivf":
+            return None
+        grab = self.index.capture(self._ids[: self.n])
+        extra = {"bank": self.schema.name, "schema": self.schema.to_wire()}
+
+        def gather():
+            arrays, meta = grab()
+            return arrays, {**meta, **extra}
+
+        return gather, self.index_epoch
 
     # ------------------------------------------------------------------ index
     def _index_add(self, keys: np.ndarray, inv: np.ndarray) -> None:
         self.index.add(keys, inv)
+        self.index_epoch += 1
         if self._job is not None:  # the rebuild replays it on the new index
             self._job.journal.append(("add", keys.copy(), inv.copy()))
 
     def _index_remove(self, slots: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
         self.index.remove(slots, src, dst)
+        self.index_epoch += 1
         if self._job is not None:
             self._job.journal.append(("remove", slots, src, dst))
 
@@ -275,6 +319,7 @@ class Bank:
                 ex = ExactIndex(self.schema.key_dim, max(n, 1024))
                 ex.add(keys, inv)
                 self.index = ex
+                self.index_epoch += 1
             return
         if idx.kind == "ivf":
             grown = n > REBUILD_FACTOR * max(idx.trained_on, 16)
@@ -302,17 +347,21 @@ class Bank:
     def _rebuild_in_background(self, job: "_Rebuild") -> None:
         job.run()
         with self.lock:
-            self._finish_rebuild(job)
+            swapped = self._finish_rebuild(job)
+            hook = self.on_index_rebuilt
+        if swapped and hook is not None:
+            hook(self)
 
-    def _finish_rebuild(self, job: "_Rebuild") -> None:
-        """Swap a finished rebuild in (lock held), replaying what changed since its snapshot."""
+    def _finish_rebuild(self, job: "_Rebuild") -> bool:
+        """Swap a finished rebuild in (lock held), replaying what changed since its snapshot.
+        True if it was swapped in."""
         if self._job is not job:
-            return
+            return False
         self._job = None
         if job.error is not None:
             self._rebuild_errors += 1
             log.error("bank %s: index rebuild failed, the old index keeps serving: %s", self.schema.name, job.error)
-            return
+            return False
         new = job.result
         for op in job.journal:
             if op[0] == "add":
@@ -322,6 +371,8 @@ class Bank:
         assert new.n == self.n, (new.n, self.n)
         self.index = new
         self._rebuilds += 1
+        self.index_epoch += 1
+        return True
 
     def wait_index(self, timeout: float | None = None) -> bool:
         """Wait (WITHOUT the lock) for a background rebuild in flight; True when none is left."""

@@ -38,7 +38,12 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import zipfile
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -311,6 +316,8 @@ class IVFIndex:
         self.dead = 0  # tombstones in the lists
         self.trained_on = 0  # entries at build (the rebuild policy compares against it)
         self.built_imbalance = 1.0  # imbalance() right after the build
+        self.origin = "built"  # or "loaded": restored from a saved index (:meth:`restore`)
+        self.loaded: dict | None = None  # what the restore kept, added, dropped
         self._vec: list[np.ndarray] = []  # per list (cap_j, d) raw keys
         self._inv: list[np.ndarray] = []  # per list (cap_j,) 1/||key||
         self._slot: list[np.ndarray] = []  # per list (cap_j,) bank slot, -1 = tombstone
@@ -344,11 +351,14 @@ class IVFIndex:
         idx.built_imbalance = idx.imbalance()
         return idx
 
-    def _lay_out(self, keys: np.ndarray, inv: np.ndarray, lists: np.ndarray) -> None:
-        """Fill the lists with slots 0..M-1 (assigned to ``lists`` (M,)), with spare room."""
+    def _lay_out(self, keys: np.ndarray, inv: np.ndarray, lists: np.ndarray, order: np.ndarray | None = None) -> None:
+        """Fill the lists with slots 0..M-1 (assigned to ``lists`` (M,)), with spare room.
+        ``order`` (M,): the slots grouped by list, in the row order wanted inside each list
+        (default: ascending)."""
         M = keys.shape[0]
         counts = np.bincount(lists, minlength=self.nlist)  # (nlist,)
-        order = np.argsort(lists, kind="stable")  # slots grouped by list, ascending within
+        if order is None:
+            order = np.argsort(lists, kind="stable")  # slots grouped by list, ascending within
         starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
         rank = np.empty(M, np.int64)
         rank[order] = np.arange(M) - np.repeat(starts, counts)
@@ -456,6 +466,84 @@ class IVFIndex:
 
         return gather
 
+    # -------------------------------------------------------------- persistence
+    def capture(self, ids: np.ndarray) -> Callable[[], tuple[dict, dict]]:
+        """What :func:`write_index_file` saves, taken with the bank's lock held and cheap: the
+        entry ids of each list's live rows in row order (``ids`` (n,) is the entry id of each
+        slot).  The rows themselves are read by the returned callable, which needs no lock
+        (rows below a list's size are never rewritten, as for :meth:`snapshot`); it gives
+        ``(arrays, meta)``."""
+        parts = []
+        for j in range(self.nlist):
+            s = self._slot[j][: self._size[j]]
+            live = np.nonzero(s >= 0)[0]  # (live_j,) rows
+            parts.append((self._vec[j], live, ids[s[live]]))
+        q = self.q
+        meta = {"d": self.d, "nlist": self.nlist, "nprobe": self.nprobe, "trained_on": int(self.trained_on),
+                "built_imbalance": float(self.built_imbalance)}
+
+        def gather() -> tuple[dict, dict]:
+            eids = np.concatenate([e for _, _, e in parts]).astype(np.int64)  # (n,) list by list
+            fps = np.concatenate([key_fingerprints(v[live]) for v, live, _ in parts])  # (n,)
+            arrays = {"top": q.top, "centroids": q.centroids, "bounds": q.bounds, "ids": eids,
+                      "counts": np.array([len(e) for _, _, e in parts], np.int64), "fingerprints": fps}
+            return arrays, {**meta, "entries": int(eids.size), "min_id": int(eids.min()) if eids.size else 0,
+                            "max_id": int(eids.max()) if eids.size else 0}
+
+        return gather
+
+    @classmethod
+    def restore(cls, arrays: dict, meta: dict, keys: np.ndarray, inv: np.ndarray,
+                ids: np.ndarray) -> "IVFIndex":
+        """An index from a saved one (:func:`read_index_file`) over the bank's entries as they
+        are now: ``keys`` (n, d) raw, ``inv`` (n,), ``ids`` (n,) the entry id of each slot.
+
+        A saved entry still stored with the same key (its fingerprint) keeps its list and row;
+        entries the file does not cover (inserted after the save, or whose key differs) go to
+        their nearest list, after those; saved entries no longer stored are dropped.  So the
+        index holds exactly the stored entries, whatever file it came from.  Raises
+        :class:`IndexFileError` when fewer than ``STALE_KEEP`` of them are covered (the caller
+        builds a new index then).  ``loaded`` reports the counts."""
+        n, d = keys.shape
+        quant = _Quantizer(arrays["top"], arrays["centroids"], arrays["bounds"])
+        idx = cls(d, quant, int(meta["nprobe"]))
+        sids, counts = arrays["ids"], arrays["counts"]  # (S,), (nlist,)
+        S = sids.size
+        if n:
+            sorter = np.argsort(ids, kind="stable")
+            pos = np.minimum(np.searchsorted(ids, sids, sorter=sorter), n - 1)  # (S,)
+            slot = sorter[pos]  # (S,) the slot of each saved id, where found
+            found = ids[slot] == sids  # (S,)
+        else:
+            slot, found = np.zeros(S, np.int64), np.zeros(S, bool)
+        fp = key_fingerprints(keys)  # (n,)
+        same = found.copy()
+        same[found] = fp[slot[found]] == arrays["fingerprints"][found]
+        kept = slot[same]  # (K,) in saved order
+        kept_list = np.repeat(np.arange(idx.nlist), counts)[same]  # (K,)
+        covered = np.zeros(n, bool)
+        covered[kept] = True
+        new = np.nonzero(~covered)[0]  # (A,) slots to assign now
+        changed = int((found & ~same).sum())
+        report = {"kept": int(kept.size), "added": int(new.size) - changed, "changed": changed,
+                  "dropped": int(S - found.sum())}
+        if n and kept.size < STALE_KEEP * n:
+            raise IndexFileError(f"covers only {kept.size} of the {n} stored entries ({report}): stale")
+        new_list = np.empty(new.size, np.int64)  # (A,)
+        step = 131072
+        for a in range(0, new.size, step):  # normalised in chunks, as in build
+            r = new[a : a + step]
+            new_list[a : a + step] = _assign(keys[r] * inv[r, None], quant.centroids)
+        lists = np.empty(n, np.int64)  # (n,) list of each slot
+        lists[kept], lists[new] = kept_list, new_list
+        slots = np.concatenate([kept, new])  # saved rows first, then the new ones
+        order = slots[np.argsort(np.concatenate([kept_list, new_list]), kind="stable")]
+        idx._lay_out(keys, inv, lists, order)
+        idx.trained_on = int(meta["trained_on"])
+        idx.built_imbalance = float(meta["built_imbalance"])
+        idx.origin, idx.loaded = "loaded", report
+        return idx
+
     # -------------------------------------------------------------- search
     def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Q = q.shape[0]
@@ -554,4 +642,109 @@ class IVFIndex:
         nbytes = sum(b.nbytes for b in blocks.values())  # the build's block plus lists grown since
         return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe,
                 "tombstones": int(self.dead), "trained_on": int(self.trained_on),
-                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes)}
+                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin,
+                **({"loaded": dict(self.loaded)} if self.loaded is not None else {})}
+
+
+# ---------------------------------------------------------------------------- persistence
+INDEX_FILE_VERSION = 1
+STALE_KEEP = 0.5  # a saved index is used only if it covers at least this fraction of the stored entries
+_SAVED_ARRAYS = ("top", "centroids", "bounds", "ids", "counts", "fingerprints")
+
+
+class IndexFileError(Exception):
+    """A saved index that cannot be used (missing, truncated, corrupt, for another schema, or
+    stale); the message says why.  The bank builds a new index instead."""
+
+
+def key_fingerprints(keys: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each key's bytes: keys (n, d) float32 -> (n,) uint64.
+
+    Integer arithmetic (wrapping mod 2^64, so the same bytes give the same value wherever the
+    row sits); a change of any one 64-bit word of a key always changes it."""
+    k = np.ascontiguousarray(keys, np.float32)  # (n, d)
+    n, d = k.shape
+    w = d // 2 if d % 2 == 0 else d
+    mult = (np.arange(1, w + 1, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) | np.uint64(1)  # (w,) odd
+    out = np.empty(n, np.uint64)
+    step = 4096
+    for a in range(0, n, step):
+        blk = k[a : a + step]
+        words = blk.view(np.uint64) if d % 2 == 0 else blk.view(np.uint32).astype(np.uint64)  # (chunk, w)
+        out[a : a + step] = np.einsum("ij,j->i", words, mult)
+    return out
+
+
+def _checksum(arrays: dict, meta: dict) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(json.dumps({k: v for k, v in meta.items() if k != "checksum"}, sort_keys=True).encode())
+    for name in _SAVED_ARRAYS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_index_file(path: str | os.PathLike, arrays: dict, meta: dict) -> int:
+    """Write a saved index atomically: a temporary file, fsync, ``os.replace``, fsync of the
+    directory; a crash leaves the old file or the new one.  ``meta`` gets the format version and
+    a checksum of everything.  Returns the bytes written."""
+    path = Path(path)
+    meta = {**meta, "version": INDEX_FILE_VERSION}
+    meta["checksum"] = _checksum(arrays, meta)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **{n: arrays[n] for n in _SAVED_ARRAYS})
+        f.flush()
+        os.fsync(f.fileno())
+        size = f.tell()
+    os.replace(tmp, path)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+    return size
+
+
+def read_index_file(path: str | os.PathLike, expect: dict) -> tuple[dict, dict]:
+    """Read and check a saved index: ``(arrays, meta)``.  ``expect`` are meta fields that must
+    match (the bank's name and schema, for example).  Raises :class:`IndexFileError` saying
+    why the file cannot be used: missing, unreadable or truncated, a checksum that does not
+    match, another version or schema, or arrays that do not fit together."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {n: z[n] for n in _SAVED_ARRAYS}
+            meta = json.loads(bytes(z["meta"]).decode())
+    except FileNotFoundError:
+        raise IndexFileError(f"{path} does not exist") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        raise IndexFileError(f"{path} is unreadable (truncated or overwritten?): {type(exc).__name__}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise IndexFileError(f"{path}: its metadata is not a JSON object")
+    if meta.get("version") != INDEX_FILE_VERSION:
+        raise IndexFileError(f"{path}: format version {meta.get('version')!r}, this build reads {INDEX_FILE_VERSION}")
+    if meta.get("checksum") != _checksum(arrays, meta):
+        raise IndexFileError(f"{path}: checksum mismatch (corrupt)")
+    for k, v in expect.items():
+        if meta.get(k) != v:
+            raise IndexFileError(f"{path} was saved for {k}={meta.get(k)!r}, the bank has {k}={v!r}")
+    top, cen, bounds, ids, counts, fps = (arrays[n] for n in _SAVED_ARRAYS)
+    d, nlist = meta.get("d"), meta.get("nlist")
+    ok = (
+        cen.dtype == np.float32 and top.dtype == np.float32 and cen.ndim == 2 and top.ndim == 2
+        and cen.shape == (nlist, d) and top.shape[1:] == (d,) and top.shape[0] >= 1
+        and bounds.dtype == np.int64 and bounds.shape == (top.shape[0] + 1,) and bounds[0] == 0
+        and bounds[-1] == nlist and (np.diff(bounds) >= 0).all()
+        and counts.dtype == np.int64 and counts.shape == (nlist,) and (counts >= 0).all()
+        and ids.dtype == np.int64 and ids.shape == (int(counts.sum()),) == (meta.get("entries"),)
+        and fps.dtype == np.uint64 and fps.shape == ids.shape
+        and isinstance(meta.get("nprobe"), int) and meta["nprobe"] >= 1
+        and isinstance(meta.get("trained_on"), int) and isinstance(meta.get("built_imbalance"), float)
+    )
+    if not ok:
+        raise IndexFileError(f"{path}: arrays do not fit together (nlist={nlist!r}, d={d!r})")
+    if np.unique(ids).size != ids.size:
+        raise IndexFileError(f"{path}: an entry id appears twice")
+    return arrays, meta

@@ -146,7 +146,9 @@ class LocalMemory(Memory):
             if self.store is not None:
                 self._wait(self.store.create_bank(schema))
             self._requests[schema.name] = OrderedDict()
-            self._banks[schema.name] = Bank(schema, half_life_s=self.half_life_s)
+            bank = self._banks[schema.name] = Bank(schema, half_life_s=self.half_life_s)
+            if self.store is not None:
+                self.store.attach(bank)  # its IVF is saved after each rebuild
         return schema
 
     def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:

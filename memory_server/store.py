@@ -62,11 +62,13 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
 from .bank import Bank, WriteOp
+from .index import IndexFileError, read_index_file, write_index_file
 
 log = logging.getLogger("skillmemo.store")
 
 DB_NAME = "skillmemo.sqlite"
 LOCK_NAME = "LOCK"
+INDEX_DIR = "index"  # <data>/index/<bank>.npz: each IVF bank's saved index
 MAX_OPS_PER_COMMIT = 4096
 LOAD_CHUNK = 20_000  # entries read per step on start-up
 MAX_PAGES_ENV = "SKILLMEMO_MAX_DB_PAGES"
@@ -173,6 +175,12 @@ class Store:
         self.storage_full = 0  # mutations refused with storage_full
         self._usage_retry: dict[tuple[str, int], tuple] = {}  # usage rows a full disk refused
         self._counters_retry: dict[str, dict] = {}
+        # saved IVF indexes: the bank's index_epoch each file was saved at; a thread saves after rebuilds
+        self._index_saved: dict[str, int] = {}
+        self._save_lock = threading.Lock()
+        self._saves: queue.Queue = queue.Queue()
+        self._saver = threading.Thread(target=self._run_saver, name="skillmemo-index-saver", daemon=True)
+        self.index_saves = 0  # index files written (for tests and benchmarks)
 
     # ------------------------------------------------------------------ start-up
     def load(self, half_life_s: float) -> dict[str, Bank]:
@@ -197,11 +205,17 @@ class Store:
             bank = Bank(schema, half_life_s=half_life_s, next_id=next_id)
             # in chunks into arrays reserved at once: peak memory stays near the bank's own size
             [count] = cur.execute("SELECT COUNT(*) FROM entries WHERE bank=?", (name,)).fetchone()
-            bank._reserve(count)
+            bank.begin_load(count)
             rows_cur = self._conn.execute(f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? ORDER BY id", (name,))
             while rows := rows_cur.fetchmany(LOAD_CHUNK):
                 _load_rows(bank, rows, build_index=False)
-            bank.finish_load()
+            how = bank.finish_load(lambda: read_index_file(self.index_path(name), {"bank": name, "schema": schema.to_wire()}))
+            loaded = getattr(bank.index, "loaded", None)
+            if how == "loaded" and loaded["kept"] == bank.n and not loaded["dropped"]:
+                self._index_saved[name] = bank.index_epoch  # the file is current
+            elif how != "exact":
+                self._saves.put(name)  # built, or reconciled: saved again once the writer runs
+            self.attach(bank)
             for cname, value in cur.execute("SELECT name, value FROM counters WHERE bank=?", (name,)):
                 if cname in bank.counters:
                     bank.counters[cname] = value
@@ -230,9 +244,58 @@ class Store:
         return out
 
     def start(self, banks_fn: Callable[[], list[Bank]]) -> None:
-        """Start the writer; ``banks_fn`` lists the live banks whose usage it flushes."""
+        """Start the writer; ``banks_fn`` lists the live banks whose usage it flushes (and whose
+        IVF indexes are saved)."""
         self._banks_fn = banks_fn
         self._writer.start()
+        self._saver.start()
+
+    # ------------------------------------------------------------------ saved indexes
+    def index_path(self, bank: str) -> Path:
+        return self.path / INDEX_DIR / f"{bank}.npz"
+
+    def attach(self, bank: Bank) -> None:
+        """Save ``bank``'s IVF after each background rebuild (LocalMemory calls it for new banks)."""
+        bank.on_index_rebuilt = lambda b: self._saves.put(b.schema.name)
+
+    def save_index(self, bank: Bank) -> bool:
+        """Write ``bank``'s IVF to ``<data>/index/<bank>.npz`` unless the file is current (the same
+        index epoch). The lock is held only to list the entry ids of each inverted list; the keys
+        are read and the file is written without it.  A bank with an exact index has its stale
+        file removed.  A write that fails (a full disk) is logged and changes nothing: the next
+        start-up uses the older file, reconciled with the stored entries, or builds a new index.
+        True if a file was written."""
+        name = bank.schema.name
+        path = self.index_path(name)
+        with self._save_lock:
+            with bank.lock:
+                cap = bank.capture_index()
+            if cap is None:
+                if self._index_saved.pop(name, None) is not None or path.exists():
+                    path.unlink(missing_ok=True)
+                return False
+            gather, epoch = cap
+            if self._index_saved.get(name) == epoch:
+                return False
+            t = time.perf_counter()
+            try:
+                arrays, meta = gather()
+                path.parent.mkdir(exist_ok=True)
+                size = write_index_file(path, arrays, meta)
+            except OSError as exc:
+                log.error("bank %s: index not saved to %s: %s", name, path, exc)
+                return False
+            self._index_saved[name] = epoch
+            self.index_saves += 1
+            log.info("bank %s: index saved to %s (%d entries, %d lists, %.1f MB) in %.2f s", name, path,
+                     meta["entries"], meta["nlist"], size / 1e6, time.perf_counter() - t)
+            return True
+
+    def _run_saver(self) -> None:
+        while (name := self._saves.get()) is not None:
+            bank = next((b for b in self._banks_fn() if b.schema.name == name), None)
+            if bank is not None:
+                self.save_index(bank)
 
     # ------------------------------------------------------------------ API
     def check_writable(self) -> None:
@@ -263,6 +326,11 @@ class Store:
             self._writer.join()
         else:
             self._flush(ops=[], usage=True)
+        self._saves.put(None)
+        if self._saver.is_alive():
+            self._saver.join()
+        for bank in self._banks_fn():  # clean shutdown: every IVF as it is now (a rebuild in flight is not awaited)
+            self.save_index(bank)
         self._conn.close()
         _release_lock(self._lock_fd)
 
