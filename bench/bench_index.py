@@ -18,10 +18,11 @@ Per M, in-process, through ``Bank.retrieve`` with the lock held, single-query p5
 * insert into a full bank (capacity M): validate + plan_insert, p50 / p99 / max, ivf bank;
 * the crossover: exact vs ivf p50 at the M above (``auto`` switches at ``IVF_MIN_ENTRIES``).
 
-Start-up: a data directory with ``--startup-m`` stored entries (written through LocalMemory),
-then a fresh process opens it (``LocalMemory(dir)``: SQLite load and index build) and reports
-the time, its RSS and peak RSS against the raw key + value bytes.  Writes
-bench/results/index.json.
+Start-up: a data directory with ``--startup-m`` stored entries (written through LocalMemory,
+whose close saves the IVF index), then a fresh process opens it (``LocalMemory(dir)``: SQLite
+load and the saved index restored) and reports the time, its RSS and peak RSS against the raw
+key + value bytes; twice, then twice more without the saved index (the rebuild path: the
+index trained and laid out anew), side by side.  Writes bench/results/index.json.
 """
 
 from __future__ import annotations
@@ -210,13 +211,22 @@ STARTUP = textwrap.dedent(
         mem = LocalMemory(sys.argv[1])
     t2 = time.perf_counter()
     st = mem.stats("big")
-    print(json.dumps({"import_s": t1 - t0, "open_s": t2 - t1, "entries": st["entries"], "index": st["index"],
-                      "rss": psutil.Process().memory_info().rss,
-                      # VmHWM: this process's own peak (ru_maxrss keeps the parent's across exec)
-                      "peak_rss": int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) * 1024}))
-    mem.close()
+    out = {"import_s": t1 - t0, "open_s": t2 - t1, "entries": st["entries"], "index": st["index"],
+           "rss": psutil.Process().memory_info().rss,
+           # VmHWM: this process's own peak (ru_maxrss keeps the parent's across exec)
+           "peak_rss": int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) * 1024,
+           "load": open("/proc/loadavg").read().split()[0]}
+    t3 = time.perf_counter()
+    mem.close()  # saves the index if it is not current (after a rebuild at open)
+    out["close_s"] = time.perf_counter() - t3
+    print(json.dumps(out))
     """
 )
+
+
+def _open(d: Path) -> dict:
+    return json.loads(subprocess.run([sys.executable, "-c", STARTUP, str(d)], capture_output=True, text=True,
+                                     check=True).stdout)
 
 
 def startup(m: int, tmp: Path, rng) -> dict:
@@ -231,13 +241,21 @@ def startup(m: int, tmp: Path, rng) -> dict:
             b = min(m, a + 50_000)
             mem.insert("big", clustered(rng, b - a, centres), gates(rng, b - a), Provenance("bench"), "fs")
         mem.bank("big").wait_index()
-    fill = time.perf_counter() - t
-    runs = [json.loads(subprocess.run([sys.executable, "-c", STARTUP, str(d)], capture_output=True, text=True,
-                                      check=True).stdout) for _ in range(2)]
-    best = min(runs, key=lambda r: r["open_s"])
+    fill = time.perf_counter() - t  # the close above saved the index (<data>/index/big.npz)
+    saved = d / "index" / "big.npz"
+    index_file_bytes = saved.stat().st_size
+    loaded = [_open(d) for _ in range(2)]  # the saved index restored
+    rebuilt = []
+    for _ in range(2):  # the rebuild path: no saved index (each open saves one at close, removed again)
+        saved.unlink()
+        rebuilt.append(_open(d))
+    best = min(loaded, key=lambda r: r["open_s"])
+    best_rb = min(rebuilt, key=lambda r: r["open_s"])
     raw = m * (D + L * N) * 4
     return {"M": m, "fill_s": fill, **best, "raw_key_value_bytes": raw, "rss_ratio": best["rss"] / raw,
-            "peak_rss_ratio": best["peak_rss"] / raw}
+            "peak_rss_ratio": best["peak_rss"] / raw, "index_file_bytes": index_file_bytes,
+            "loaded_runs": loaded, "rebuilt_runs": rebuilt,
+            "rebuilt": {**best_rb, "rss_ratio": best_rb["rss"] / raw, "peak_rss_ratio": best_rb["peak_rss"] / raw}}
 
 
 def main(argv=None) -> int:
@@ -289,11 +307,23 @@ def main(argv=None) -> int:
         tmp = Path(tempfile.mkdtemp(prefix="skillmemo-bench-index-"))
         s = startup(st_m, tmp, rng)
         res["startup"] = s
+        rb = s["rebuilt"]
+
+        def runs(key):
+            return (", ".join(f"{r['open_s']:.1f}" for r in s[key]) + " s at load "
+                    + ", ".join(r["load"] for r in s[key]))
+
         lines.append(
-            f"start-up with {st_m} stored entries: open {s['open_s']:.1f} s (+{s['import_s']:.1f} s imports), index "
-            f"{s['index']['kind']} nlist {s['index'].get('nlist')}; RSS {s['rss'] / 2**30:.2f} GiB = {s['rss_ratio']:.2f}x raw "
-            f"key+value ({s['raw_key_value_bytes'] / 2**30:.2f} GiB), peak {s['peak_rss_ratio']:.2f}x  "
+            f"start-up with {st_m} stored entries, saved index: open {s['open_s']:.1f} s (+{s['import_s']:.1f} s imports; "
+            f"runs {runs('loaded_runs')}), index {s['index']['kind']} {s['index'].get('origin')} nlist "
+            f"{s['index'].get('nlist')}, file {s['index_file_bytes'] / 2**20:.0f} MiB; RSS {s['rss'] / 2**30:.2f} GiB = "
+            f"{s['rss_ratio']:.2f}x raw key+value ({s['raw_key_value_bytes'] / 2**30:.2f} GiB), peak {s['peak_rss_ratio']:.2f}x  "
             f"[open <= 20 s: {verdict(s['open_s'], 20)}; RSS <= 1.5x: {verdict(s['rss_ratio'], 1.5)}]")
+        print(lines[-1], flush=True)
+        lines.append(
+            f"start-up with {st_m} stored entries, no saved index (rebuild): open {rb['open_s']:.1f} s (runs "
+            f"{runs('rebuilt_runs')}), index {rb['index'].get('origin')}, close (saves it) {rb['close_s']:.1f} s; "
+            f"RSS {rb['rss_ratio']:.2f}x, peak {rb['peak_rss_ratio']:.2f}x")
         print(lines[-1], flush=True)
         import shutil
 
