@@ -240,7 +240,10 @@ def startup(m: int, tmp: Path, rng) -> dict:
         for a in range(0, m, 50_000):
             b = min(m, a + 50_000)
             mem.insert("big", clustered(rng, b - a, centres), gates(rng, b - a), Provenance("bench"), "fs")
-        mem.bank("big").wait_index()
+        bk = mem.bank("big")
+        bk.wait_index()
+        with bk.lock:  # the last growth retrain was at 1/4 of m: train on all m, as the rebuild path below does
+            bk.rebuild_index(background=False)
     fill = time.perf_counter() - t  # the close above saved the index (<data>/index/big.npz)
     saved = d / "index" / "big.npz"
     index_file_bytes = saved.stat().st_size

@@ -74,7 +74,7 @@ from skillmemo.protocol.schema import (
     RetrievalResult,
 )
 
-from .index import ExactIndex, IndexFileError, IVFIndex, compaction_moves, topk_rows
+from .index import STALE_KEEP, ExactIndex, IndexFileError, IVFIndex, RestoringIndex, compaction_moves, topk_rows
 
 log = logging.getLogger("skillmemo.bank")
 
@@ -194,9 +194,9 @@ class Bank:
         m = len(ids)
         a, b = self.n, self.n + m
         keys = np.asarray(keys, np.float32)
+        self._ids[a:b] = ids  # first: a restoring index reads them (RestoringIndex)
         self._index_add(keys, (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32))
         self._values[a:b] = values
-        self._ids[a:b] = ids
         self._created[a:b] = created
         self._last_used[a:b] = last_used
         self._uses[a:b] = uses
@@ -239,33 +239,44 @@ class Bank:
             if build_index:
                 self._maintain(background=False)
 
-    def begin_load(self, count: int) -> None:
+    def begin_load(self, count: int, saved=None) -> None:
         """Before a load in chunks of ``count`` entries into this new bank: room for all of them,
-        and an exact index that collects their keys (:meth:`finish_load` then makes the index the
-        bank needs). Takes the lock."""
-        with self.lock:
-            if self.n == 0 and self.index.kind != "exact":
-                self.index = ExactIndex(self.schema.key_dim, max(count, 1))
-            self._reserve(count)
-
-    def finish_load(self, saved=None) -> str:
-        """After a load in chunks (``build_index=False``): make the index the bank needs, now. Takes the lock.
+        and the index that collects their keys. Takes the lock.
 
         ``saved``: a callable giving a saved IVF ``(arrays, meta)`` (:func:`.index.read_index_file`;
-        it may raise :class:`.index.IndexFileError`), called only if the bank needs an IVF: that
-        index is restored over the loaded entries (:meth:`IVFIndex.restore`) instead of trained
-        anew; one that cannot be used is logged and a new one built.  Returns what happened:
-        ``"exact"``, ``"loaded"`` (restored, entries reconciled), ``"built"``."""
+        it may raise :class:`.index.IndexFileError`), called only if the bank will need an IVF.
+        Then each loaded key goes straight to its saved list (:class:`.index.RestoringIndex`)
+        instead of an exact index that :meth:`finish_load` would lay out anew; a file that
+        cannot be used is logged and the index built at :meth:`finish_load`."""
         with self.lock:
-            if saved is not None and self.index.kind == "exact" and self._wanted_index() == "ivf":
-                try:
-                    arrays, meta = saved()
-                    keys, inv = self.index.snapshot(copy=False)()
-                    self.index = IVFIndex.restore(arrays, meta, keys, inv, self._ids[: self.n])
-                except IndexFileError as exc:
-                    log.warning("bank %s: saved index not used, building a new one: %s", self.schema.name, exc)
+            if self.n == 0:
+                self.index = ExactIndex(self.schema.key_dim, max(count, 1))
+                kind = self.schema.index
+                if saved is not None and (kind == "ivf" or (kind == "auto" and count >= IVF_MIN_ENTRIES)):
+                    try:
+                        arrays, meta = saved()
+                    except IndexFileError as exc:
+                        log.warning("bank %s: saved index not used, building a new one: %s", self.schema.name, exc)
+                    else:
+                        self.index = RestoringIndex(arrays, meta, lambda a, b: self._ids[a:b])
+            self._reserve(count)
+
+    def finish_load(self) -> str:
+        """After a load in chunks (``build_index=False``): make the index the bank needs, now. Takes the lock.
+
+        A restored index that covers fewer than ``STALE_KEEP`` of the entries is logged and
+        rebuilt.  Returns what the bank has now: ``"exact"``, ``"loaded"`` (a saved IVF,
+        reconciled with the entries) or ``"built"``."""
+        with self.lock:
+            if isinstance(self.index, RestoringIndex):
+                self.index = self.index.finish()
+                rep = self.index.loaded
+                if self.n and rep["kept"] < STALE_KEEP * self.n:
+                    log.warning("bank %s: saved index not used, building a new one: it covers only %d of the %d "
+                                "stored entries (%s): stale", self.schema.name, rep["kept"], self.n, rep)
+                    self.rebuild_index(background=False)
                 else:
-                    log.info("bank %s: index loaded: %s", self.schema.name, self.index.loaded)
+                    log.info("bank %s: index loaded: %s", self.schema.name, rep)
             self._maintain(background=False)
             self.index_epoch += 1
             return self.index.origin if self.index.kind == "ivf" else "exact"

@@ -388,12 +388,21 @@ class IVFIndex:
     # -------------------------------------------------------------- mutations
     def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
         b = keys.shape[0]
+        self._place(np.arange(self.n, self.n + b), keys, inv)
+        self.n += b
+
+    def _place(self, slots: np.ndarray, keys: np.ndarray, inv: np.ndarray) -> None:
+        """Append the rows of ``slots`` (B,) to their nearest lists (exact assignment)."""
+        b = keys.shape[0]
+        if not b:
+            return
         lists = _assign(keys * inv[:, None], self.q.centroids)  # (B,) nearest list, exact
-        a0 = self.n
-        if self._where_list.shape[0] < a0 + b:
-            new = max(a0 + b, 2 * self._where_list.shape[0], 1024)
+        top = int(slots.max()) + 1
+        if self._where_list.shape[0] < top:
+            old = self._where_list.shape[0]
+            new = max(top, 2 * old, 1024)
             wl, wp = np.zeros(new, np.int32), np.zeros(new, np.int64)
-            wl[:a0], wp[:a0] = self._where_list[:a0], self._where_pos[:a0]
+            wl[:old], wp[:old] = self._where_list, self._where_pos
             self._where_list, self._where_pos = wl, wp
         for j in np.unique(lists).tolist():
             rows = np.nonzero(lists == j)[0]  # (r,) of this batch
@@ -402,11 +411,10 @@ class IVFIndex:
             e = s + len(rows)
             self._vec[j][s:e] = keys[rows]
             self._inv[j][s:e] = inv[rows]
-            self._slot[j][s:e] = a0 + rows
-            self._where_list[a0 + rows] = j
-            self._where_pos[a0 + rows] = np.arange(s, e)
+            self._slot[j][s:e] = slots[rows]
+            self._where_list[slots[rows]] = j
+            self._where_pos[slots[rows]] = np.arange(s, e)
             self._size[j] = e
-        self.n += b
 
     def _make_room(self, j: int, extra: int) -> None:
         """Ensure list j has ``extra`` free rows: compact it if it carries many tombstones, grow
@@ -498,53 +506,15 @@ class IVFIndex:
     def restore(cls, arrays: dict, meta: dict, keys: np.ndarray, inv: np.ndarray,
                 ids: np.ndarray) -> "IVFIndex":
         """An index from a saved one (:func:`read_index_file`) over the bank's entries as they
-        are now: ``keys`` (n, d) raw, ``inv`` (n,), ``ids`` (n,) the entry id of each slot.
-
-        A saved entry still stored with the same key (its fingerprint) keeps its list and row;
-        entries the file does not cover (inserted after the save, or whose key differs) go to
-        their nearest list, after those; saved entries no longer stored are dropped.  So the
-        index holds exactly the stored entries, whatever file it came from.  Raises
-        :class:`IndexFileError` when fewer than ``STALE_KEEP`` of them are covered (the caller
-        builds a new index then).  ``loaded`` reports the counts."""
-        n, d = keys.shape
-        quant = _Quantizer(arrays["top"], arrays["centroids"], arrays["bounds"])
-        idx = cls(d, quant, int(meta["nprobe"]))
-        sids, counts = arrays["ids"], arrays["counts"]  # (S,), (nlist,)
-        S = sids.size
-        if n:  # a loaded bank's slots are in id order: no sorter needed then
-            asc = n == 1 or bool((ids[1:] > ids[:-1]).all())
-            sorter = np.arange(n) if asc else np.argsort(ids, kind="stable")
-            pos = np.minimum(np.searchsorted(ids, sids) if asc else np.searchsorted(ids, sids, sorter=sorter), n - 1)  # (S,)
-            slot = sorter[pos]  # (S,) the slot of each saved id, where found
-            found = ids[slot] == sids  # (S,)
-        else:
-            slot, found = np.zeros(S, np.int64), np.zeros(S, bool)
-        fp = key_fingerprints(keys)  # (n,)
-        same = found.copy()
-        same[found] = fp[slot[found]] == arrays["fingerprints"][found]
-        kept = slot[same]  # (K,) in saved order
-        kept_list = np.repeat(np.arange(idx.nlist), counts)[same]  # (K,)
-        covered = np.zeros(n, bool)
-        covered[kept] = True
-        new = np.nonzero(~covered)[0]  # (A,) slots to assign now
-        changed = int((found & ~same).sum())
-        report = {"kept": int(kept.size), "added": int(new.size) - changed, "changed": changed,
-                  "dropped": int(S - found.sum())}
-        if n and kept.size < STALE_KEEP * n:
-            raise IndexFileError(f"covers only {kept.size} of the {n} stored entries ({report}): stale")
-        new_list = np.empty(new.size, np.int64)  # (A,)
-        step = 131072
-        for a in range(0, new.size, step):  # normalised in chunks, as in build
-            r = new[a : a + step]
-            new_list[a : a + step] = _assign(keys[r] * inv[r, None], quant.centroids)
-        lists = np.empty(n, np.int64)  # (n,) list of each slot
-        lists[kept], lists[new] = kept_list, new_list
-        slots = np.concatenate([kept, new])  # saved rows first, then the new ones
-        order = slots[np.argsort(np.concatenate([kept_list, new_list]), kind="stable")]
-        idx._lay_out(keys, inv, lists, order)
-        idx.trained_on = int(meta["trained_on"])
-        idx.built_imbalance = float(meta["built_imbalance"])
-        idx.origin, idx.loaded = "loaded", report
+        are now: ``keys`` (n, d) raw, ``inv`` (n,), ``ids`` (n,) the entry id of each slot
+        (what :class:`RestoringIndex` does while a bank loads, in one step).  Raises
+        :class:`IndexFileError` when it covers fewer than ``STALE_KEEP`` of the entries."""
+        r = RestoringIndex(arrays, meta, lambda a, b: ids[a:b])
+        r.reserve(keys.shape[0])
+        r.add(keys, inv)
+        idx = r.finish()
+        if idx.n and idx.loaded["kept"] < STALE_KEEP * idx.n:
+            raise IndexFileError(f"covers only {idx.loaded['kept']} of the {idx.n} stored entries ({idx.loaded}): stale")
         return idx
 
     # -------------------------------------------------------------- search
@@ -647,6 +617,109 @@ class IVFIndex:
                 "tombstones": int(self.dead), "trained_on": int(self.trained_on),
                 "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin,
                 **({"loaded": dict(self.loaded)} if self.loaded is not None else {})}
+
+
+class RestoringIndex:
+    """A saved IVF being restored while its bank loads (``Bank.begin_load`` .. ``finish_load``).
+
+    The bank's load adds its entries in slots 0, 1, ...; each key whose entry id the file has,
+    with the same fingerprint, is written straight into its saved list and row (no exact copy
+    of the keys first); the others (inserted after the save, or changed) are kept aside.
+    :meth:`finish` gives the :class:`IVFIndex`: saved entries that were not loaded (removed
+    since the save) are tombstones, the kept-aside ones are appended to their nearest lists.
+    So it holds exactly the loaded entries, whatever file it came from, and ``loaded`` counts
+    what was kept, added, changed and dropped.  ``ids_of(a, b)`` gives the entry ids of slots
+    a..b-1 (the bank writes them before it adds the keys)."""
+
+    kind = "restoring"
+
+    def __init__(self, arrays: dict, meta: dict, ids_of: Callable[[int, int], np.ndarray]):
+        counts = arrays["counts"]  # (nlist,)
+        self.idx = idx = IVFIndex(int(meta["d"]), _Quantizer(arrays["top"], arrays["centroids"], arrays["bounds"]),
+                                  int(meta["nprobe"]))
+        idx.trained_on, idx.built_imbalance = int(meta["trained_on"]), float(meta["built_imbalance"])
+        self.ids_of = ids_of
+        self.n = 0
+        nl = idx.nlist
+        caps = counts + np.ceil(counts * LIST_SLACK).astype(np.int64) + 4  # (nlist,) as a build lays out
+        offs = np.concatenate(([0], np.cumsum(caps)[:-1]))
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        self.base = np.empty((int(caps.sum()), idx.d), np.float32)  # all lists in one block
+        self.base.fill(0.0)  # touched in order now, so the scattered writes below do not fault pages at random
+        self.binv = np.zeros(self.base.shape[0], np.float32)
+        self.bslot = np.full(self.base.shape[0], -1, np.int64)  # -1: a saved entry not (yet) loaded
+        sids = arrays["ids"]  # (S,) list by list, in row order
+        self.list_of = np.repeat(np.arange(nl), counts)  # (S,) saved list of each saved entry
+        self.row_of = np.arange(sids.size) - np.repeat(starts, counts)  # (S,) its row in that list
+        self.dest = offs[self.list_of] + self.row_of  # (S,) its row in the block
+        self.sorter = np.argsort(sids, kind="stable")
+        self.sorted_ids = sids[self.sorter]
+        self.fps = arrays["fingerprints"]  # (S,)
+        self.found = np.zeros(sids.size, bool)
+        self.changed = 0
+        self.aside: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (slots, keys, inv) to assign at finish
+        self.caps, self.offs, self.counts = caps, offs, counts
+        self.where_list = np.zeros(0, np.int32)
+        self.where_pos = np.zeros(0, np.int64)
+
+    def reserve(self, rows: int) -> None:
+        if self.where_list.shape[0] < rows:
+            wl, wp = np.zeros(rows, np.int32), np.zeros(rows, np.int64)
+            wl[: self.n], wp[: self.n] = self.where_list[: self.n], self.where_pos[: self.n]
+            self.where_list, self.where_pos = wl, wp
+
+    def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
+        b = keys.shape[0]
+        a0 = self.n
+        self.reserve(a0 + b)
+        ids = self.ids_of(a0, a0 + b)  # (B,)
+        S = self.sorted_ids.size
+        if S:
+            pos = np.minimum(np.searchsorted(self.sorted_ids, ids), S - 1)  # (B,)
+            k = self.sorter[pos]  # (B,) index into the saved arrays, where found
+            hit = self.sorted_ids[pos] == ids
+            same = hit & (key_fingerprints(keys) == self.fps[k])  # (B,)
+            self.changed += int((hit & ~same).sum())
+        else:
+            k, same = np.zeros(b, np.int64), np.zeros(b, bool)
+        r = np.nonzero(same)[0]  # (K,) rows of this batch going to their saved place
+        kk = k[r]
+        dest = self.dest[kk]
+        self.base[dest] = keys[r]
+        self.binv[dest] = inv[r]
+        self.bslot[dest] = a0 + r
+        self.found[kk] = True
+        self.where_list[a0 + r] = self.list_of[kk]
+        self.where_pos[a0 + r] = self.row_of[kk]
+        miss = np.nonzero(~same)[0]
+        if miss.size:
+            self.aside.append((a0 + miss, keys[miss].copy(), inv[miss].copy()))
+        self.n += b
+
+    def finish(self) -> IVFIndex:
+        idx = self.idx
+        idx._vec, idx._inv, idx._slot = [], [], []
+        for j in range(idx.nlist):  # views: each list contiguous inside the block
+            o, c = self.offs[j], self.caps[j]
+            idx._vec.append(self.base[o : o + c])
+            idx._inv.append(self.binv[o : o + c])
+            idx._slot.append(self.bslot[o : o + c])
+        idx._size = self.counts.astype(np.int64).copy()
+        idx._dead = np.bincount(self.list_of[~self.found], minlength=idx.nlist).astype(np.int64)  # removed since the save
+        idx.dead = int(idx._dead.sum())
+        idx._where_list, idx._where_pos = self.where_list, self.where_pos
+        kept = int(self.found.sum())
+        idx.n = self.n  # the aside rows are placed next (their slots are below n)
+        added = 0
+        for slots, keys, inv in self.aside:
+            idx._place(slots, keys, inv)
+            added += len(slots)
+        idx.origin = "loaded"
+        idx.loaded = {"kept": kept, "added": added - self.changed, "changed": self.changed,
+                      "dropped": int(self.found.size - kept - self.changed)}
+        self.base = self.binv = self.bslot = None
+        self.aside = []
+        return idx
 
 
 # ---------------------------------------------------------------------------- persistence

@@ -62,7 +62,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
 from .bank import Bank, WriteOp
-from .index import IndexFileError, read_index_file, write_index_file
+from .index import read_index_file, write_index_file
 
 log = logging.getLogger("skillmemo.store")
 
@@ -205,11 +205,11 @@ class Store:
             bank = Bank(schema, half_life_s=half_life_s, next_id=next_id)
             # in chunks into arrays reserved at once: peak memory stays near the bank's own size
             [count] = cur.execute("SELECT COUNT(*) FROM entries WHERE bank=?", (name,)).fetchone()
-            bank.begin_load(count)
+            bank.begin_load(count, lambda: read_index_file(self.index_path(name), {"bank": name, "schema": schema.to_wire()}))
             rows_cur = self._conn.execute(f"SELECT {_ENTRY_COLS} FROM entries WHERE bank=? ORDER BY id", (name,))
             while rows := rows_cur.fetchmany(LOAD_CHUNK):
                 _load_rows(bank, rows, build_index=False)
-            how = bank.finish_load(lambda: read_index_file(self.index_path(name), {"bank": name, "schema": schema.to_wire()}))
+            how = bank.finish_load()
             loaded = getattr(bank.index, "loaded", None)
             if how == "loaded" and loaded["kept"] == bank.n and not loaded["dropped"]:
                 self._index_saved[name] = bank.index_epoch  # the file is current

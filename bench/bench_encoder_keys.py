@@ -1,0 +1,242 @@
+"""Retrieval on keys from a trained policy's encoder: exact vs IVF (vs faiss when installed).
+
+    python bench/bench_encoder_keys.py            # grown to 1e5 and 1e6 keys; ~6-10 min on 2 cores, first run
+    python bench/bench_encoder_keys.py --quick    # 1e5 only
+    python bench/bench_encoder_keys.py --sizes 100000,300000 --alpha 0.25
+
+What it does (everything cached under ``runs/bench-encoder-keys/``, which is not in git):
+
+1. demos: ``skillmemo-sim collect`` of every all_pairs task (the key episodes, which are also
+   the policy's training set: 20 pairs, ``--key-episodes`` each, train seeds) and held-out
+   episodes of every pair (2 each, train seeds from 500: the queries);
+2. a small policy (study/prechecks.py's SMALL model at latent_dim 256, the default key size)
+   trained for ``--steps`` steps on one thread on the key episodes; a checkpoint already there
+   is loaded instead;
+3. real keys: every key episode through the encoder, cut into segments of L = horizon steps with
+   stride 1 (overlapping; key = the segment's mean latent, the paper's layout); queries: the
+   per-step latents h_t of the held-out episodes, as the runtime queries at a chunk start;
+4. growth to M keys by perturbing: each grown key is a random real key plus Gaussian noise of
+   expected norm ``alpha`` x the median nearest-neighbour distance between the real keys (each
+   real key kept once, as is); values are the source key's;
+5. per M, in-process through ``Bank.retrieve`` with the lock held (1 BLAS thread): single-query
+   p50 of exact and IVF and recall@8 of IVF against exact, and faiss-cpu ``IndexIVFFlat`` with
+   the same nlist / nprobe (search call only) when ``import faiss`` works (never a dependency).
+
+The real keys alone (M = the real count) are measured too.  Writes
+bench/results/encoder_keys.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from _common import save
+
+from skillmemo.memory_server.bank import Bank
+from skillmemo.protocol.schema import BankSchema
+
+ROOT = Path(__file__).resolve().parent.parent
+WORK = ROOT / "runs" / "bench-encoder-keys"
+TOP = 8
+MODEL = {"latent_dim": 256, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
+         "moe_after_block": 0}  # study/prechecks.py SMALL, with the default key size
+
+
+def collect(out: Path, tasks: str, episodes: int, seed_offset: int) -> Path:
+    if not (out / "collect.json").exists():
+        subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes",
+                        str(episodes), "--seed-offset", str(seed_offset), "--out", str(out), "--quiet"], check=True)
+    return out
+
+
+def checkpoint(demos: Path, steps: int, episodes: int) -> Path:
+    ckpt = WORK / f"policy-{steps}-e{episodes}.pt"
+    if ckpt.exists():
+        return ckpt
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.trainer import train_policy
+
+    tc = TrainConfig(steps=steps, seed=0, progress=False, num_threads=1, log_every=100)
+    res, ds = train_policy(str(demos), MODEL, tc)
+    save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
+    print(f"trained {steps} steps in {res.seconds:.0f} s (final mse {res.history[-1]['mse']:.4f})", flush=True)
+    return ckpt
+
+
+def encoder_keys(ckpt: Path, key_demos: Path, query_demos: Path) -> dict:
+    """Real keys (S, d) / values (S, L, N) from the key episodes and queries (Q, d), cached."""
+    cache = WORK / f"keys-{ckpt.stem}.npz"
+    if cache.exists():
+        z = np.load(cache)
+        return {k: z[k] for k in z.files}
+    import torch
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.dataset import load_episodes
+    from skillmemo.policy_client.memory import segment, trajectory_features
+
+    torch.set_num_threads(1)
+    policy, _ = load_checkpoint(ckpt)
+    L = policy.cfg.horizon
+    keys, values, queries = [], [], []
+    for ep in load_episodes(str(key_demos)):
+        h, g = trajectory_features(policy, ep.obs, ep.task_tokens)  # (T, d), (T, N)
+        k, v, _ = segment(h, g, L, stride=1)  # (S_e, d), (S_e, L, N)
+        keys.append(k)
+        values.append(v)
+    for ep in load_episodes(str(query_demos)):
+        h, _ = trajectory_features(policy, ep.obs, ep.task_tokens)  # (T, d)
+        queries.append(h)
+    out = {"keys": np.concatenate(keys), "values": np.concatenate(values), "queries": np.concatenate(queries)}
+    np.savez(cache, **out)
+    return out
+
+
+def nn_distance(keys: np.ndarray, rng, sample: int = 2000) -> float:
+    """Median Euclidean distance from a sample of keys to their nearest other key."""
+    pick = rng.choice(len(keys), min(sample, len(keys)), replace=False)
+    sq = (keys**2).sum(axis=1)  # (S,)
+    d2 = sq[pick, None] + sq[None] - 2.0 * keys[pick] @ keys.T  # (P, S)
+    d2[np.arange(len(pick)), pick] = np.inf
+    return float(np.median(np.sqrt(np.maximum(d2.min(axis=1), 0.0))))
+
+
+def grow(keys: np.ndarray, values: np.ndarray, m: int, scale: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """m keys: the real ones once, then random real keys plus N(0, (scale / sqrt(d))^2 I) noise."""
+    S, d = keys.shape
+    if m <= S:
+        return keys[:m], values[:m]
+    src = np.concatenate([np.arange(S), rng.integers(0, S, m - S)])  # (m,)
+    out = keys[src]  # (m, d)
+    for a in range(S, m, 100_000):
+        b = min(m, a + 100_000)
+        out[a:b] += (scale / np.sqrt(d)) * rng.standard_normal((b - a, d), dtype=np.float32)
+    return out, values[src]
+
+
+def make_bank(kind: str, keys: np.ndarray, values: np.ndarray) -> Bank:
+    m, d = keys.shape
+    _, L, N = values.shape
+    b = Bank(BankSchema(f"b-{kind}", d, N, L, "fs", capacity=m, delta=-1.0, index=kind))
+    b.load_arrays(np.arange(1, m + 1), keys, values, np.full(m, time.time()), np.zeros(m), np.zeros(m, np.int64),
+                  np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m, np.int64),
+                  np.full(m, "r", object), np.full(m, "t", object), np.full(m, "e", object))
+    return b
+
+
+def p50_us(fn, qs: np.ndarray, n: int) -> float:
+    ts = []
+    for i in range(n):
+        q = qs[i % len(qs)][None]  # (1, d)
+        t = time.perf_counter()
+        fn(q)
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e6)
+
+
+def recall(ref: np.ndarray, got: np.ndarray) -> float:
+    return float(np.mean([len(set(a) & set(b)) / ref.shape[1] for a, b in zip(ref.tolist(), got.tolist())]))
+
+
+def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, rng) -> dict:
+    m = len(keys)
+    t = time.perf_counter()
+    ivf = make_bank("ivf", keys, values)
+    out: dict = {"M": m, "ivf_build_s": time.perf_counter() - t, "ivf_info": ivf.index.info()}
+    ex = make_bank("exact", keys, values)
+    out["exact_p50_us"] = p50_us(lambda q: ex.retrieve(q, TOP, -1.0, 1.0), qs, n_q if m < 1_000_000 else max(30, n_q // 10))
+    out["ivf_p50_us"] = p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q)
+    ref = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (Q, 8) entry ids
+    got = ivf._ids[ivf.index.search(qs, TOP, ivf._ids[:m])[0]]
+    out["recall_at_8"] = recall(ref, got)
+    for p in (8, 32):  # the recall / latency trade at other nprobe
+        ivf.index.nprobe = p
+        out[f"nprobe{p}"] = {"p50_us": p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q),
+                             "recall_at_8": recall(ref, ivf._ids[ivf.index.search(qs, TOP, ivf._ids[:m])[0]])}
+    nl, npb = ivf.index.nlist, 16
+    del ex, ivf
+    try:
+        import faiss  # optional, never a dependency
+    except ImportError:
+        out["faiss"] = None
+    else:
+        faiss.omp_set_num_threads(1)
+        unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)
+        fi = faiss.IndexIVFFlat(faiss.IndexFlatIP(keys.shape[1]), keys.shape[1], nl, faiss.METRIC_INNER_PRODUCT)
+        t = time.perf_counter()
+        fi.train(unit[rng.choice(m, min(m, 32 * nl), replace=False)])
+        fi.add(unit)
+        fb = time.perf_counter() - t
+        fi.nprobe = npb
+        fids = fi.search(qs, TOP)[1] + 1
+        out["faiss"] = {"p50_us": p50_us(lambda q: fi.search(q, TOP), qs, n_q), "recall_at_8": recall(ref, fids), "build_s": fb}
+        del unit, fi
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="grow to 1e5 only")
+    ap.add_argument("--sizes", default=None, help="comma list of grown sizes (default 100000,1000000)")
+    ap.add_argument("--alpha", type=float, default=0.5, help="perturbation norm / median nearest-neighbour distance")
+    ap.add_argument("--steps", type=int, default=300, help="training steps of the policy")
+    ap.add_argument("--key-episodes", type=int, default=20, help="key episodes per all_pairs task")
+    ap.add_argument("--queries", type=int, default=256, help="query latents measured")
+    ap.add_argument("--out", default="encoder_keys", help="results name: bench/results/<out>.json")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
+    n_q = 100 if args.quick else 300
+    WORK.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    key_demos = collect(WORK / f"demos-keys-{args.key_episodes}", "all_pairs", args.key_episodes, 0)
+    query_demos = collect(WORK / "demos-queries", "all_pairs", 2, 500)
+    t1 = time.perf_counter()
+    ckpt = checkpoint(key_demos, args.steps, args.key_episodes)
+    t2 = time.perf_counter()
+    data = encoder_keys(ckpt, key_demos, query_demos)
+    t3 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    real, vals = data["keys"], data["values"]  # (S, d), (S, L, N)
+    qs = data["queries"][rng.choice(len(data["queries"]), min(args.queries, len(data["queries"])), replace=False)]
+    qs = (qs / np.linalg.norm(qs, axis=1, keepdims=True)).astype(np.float32)  # (Q, d) unit
+    nn = nn_distance(real, rng)
+    norms = np.linalg.norm(real, axis=1)
+    res: dict = {"d": int(real.shape[1]), "L": int(vals.shape[1]), "N": int(vals.shape[2]), "top_n": TOP, "blas_threads": 1,
+                 "real_keys": int(len(real)), "queries": int(len(qs)), "alpha": args.alpha, "nn_median": nn,
+                 "key_norm_median": float(np.median(norms)), "steps": args.steps, "checkpoint": str(ckpt.relative_to(ROOT)),
+                 "seconds": {"collect": t1 - t0, "train": t2 - t1, "features": t3 - t2}, "sizes": []}
+    lines = [f"{len(real)} real keys (d={real.shape[1]}) from {args.key_episodes} episodes x 20 pairs, {len(qs)} queries; "
+             f"median NN distance {nn:.3f} (median key norm {np.median(norms):.2f}); grown by noise of norm {args.alpha} x NN"]
+    print(lines[-1], flush=True)
+    with threadpool_limits(1):
+        for m in [len(real)] + sizes:
+            keys, values = grow(real, vals, m, args.alpha * nn, rng)
+            r = one_size(keys, values, qs, n_q, rng)
+            del keys, values
+            res["sizes"].append(r)
+            f = r["faiss"]
+            lines.append(
+                f"M={m:>8}: exact p50 {r['exact_p50_us']:8.0f} us  ivf p50 {r['ivf_p50_us']:6.0f} us "
+                f"({r['ivf_p50_us'] / r['exact_p50_us']:.3f}x)  recall@8 {r['recall_at_8']:.3f}  nlist {r['ivf_info']['nlist']}"
+                f"  build {r['ivf_build_s']:.1f} s  | nprobe 8: {r['nprobe8']['p50_us']:.0f} us / {r['nprobe8']['recall_at_8']:.3f}"
+                f", 32: {r['nprobe32']['p50_us']:.0f} us / {r['nprobe32']['recall_at_8']:.3f}  | "
+                + (f"faiss p50 {f['p50_us']:.0f} us recall {f['recall_at_8']:.3f} build {f['build_s']:.1f} s" if f else "faiss: not installed"))
+            print(lines[-1], flush=True)
+    res["seconds"]["total"] = time.perf_counter() - t0
+    res["report"] = lines
+    print(f"total {res['seconds']['total']:.0f} s")
+    print(f"wrote {save(args.out, res)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
