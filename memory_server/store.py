@@ -12,6 +12,15 @@
   retrieval; they are kept in RAM and written by the same writer at most every
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
   usage accounting; it never loses an acknowledged entry.
+* Saved IVF indexes: ``<data>/index/<bank>.npz`` (:func:`.index.write_index_file`: atomic,
+  checksummed) holds a bank's coarse quantizer, the entry ids of each inverted list in row order
+  and a fingerprint of each key, never the keys (SQLite has them).  It is written by a saver
+  thread after each background retrain, after a start-up that had to build or reconcile the
+  index, and at :meth:`Store.close`.  :meth:`Store.load` restores it while the rows load
+  (:meth:`.bank.Bank.begin_load`); entries stored after the save are assigned to their lists,
+  entries removed since become tombstones, and a file that does not fit (corrupt, truncated,
+  another schema, stale) is logged and the index built anew.  It is never needed for
+  correctness: without it memd trains the index as before.
 * Exactly-once inserts: an insert with a request id (:class:`InsertRequest`) writes the id,
   a digest of its content and its ids to ``requests`` in the same transaction as its entries,
   and drops the ids that fell out of the bank's window (``limits.REQUEST_ID_WINDOW``) in it
