@@ -38,7 +38,12 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import zipfile
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -311,6 +316,8 @@ class IVFIndex:
         self.dead = 0  # tombstones in the lists
         self.trained_on = 0  # entries at build (the rebuild policy compares against it)
         self.built_imbalance = 1.0  # imbalance() right after the build
+        self.origin = "built"  # or "loaded": restored from a saved index (:meth:`restore`)
+        self.loaded: dict | None = None  # what the restore kept, added, dropped
         self._vec: list[np.ndarray] = []  # per list (cap_j, d) raw keys
         self._inv: list[np.ndarray] = []  # per list (cap_j,) 1/||key||
         self._slot: list[np.ndarray] = []  # per list (cap_j,) bank slot, -1 = tombstone
@@ -344,11 +351,14 @@ class IVFIndex:
         idx.built_imbalance = idx.imbalance()
         return idx
 
-    def _lay_out(self, keys: np.ndarray, inv: np.ndarray, lists: np.ndarray) -> None:
-        """Fill the lists with slots 0..M-1 (assigned to ``lists`` (M,)), with spare room."""
+    def _lay_out(self, keys: np.ndarray, inv: np.ndarray, lists: np.ndarray, order: np.ndarray | None = None) -> None:
+        """Fill the lists with slots 0..M-1 (assigned to ``lists`` (M,)), with spare room.
+        ``order`` (M,): the slots grouped by list, in the row order wanted inside each list
+        (default: ascending)."""
         M = keys.shape[0]
         counts = np.bincount(lists, minlength=self.nlist)  # (nlist,)
-        order = np.argsort(lists, kind="stable")  # slots grouped by list, ascending within
+        if order is None:
+            order = np.argsort(lists, kind="stable")  # slots grouped by list, ascending within
         starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
         rank = np.empty(M, np.int64)
         rank[order] = np.arange(M) - np.repeat(starts, counts)
@@ -356,7 +366,9 @@ class IVFIndex:
         offs = np.concatenate(([0], np.cumsum(caps)[:-1]))
         base = np.empty((int(caps.sum()), self.d), np.float32)  # all lists in one block
         dest = offs[lists] + rank  # (M,)
-        base[dest] = keys
+        for j in np.nonzero(counts)[0].tolist():  # a gather per list into its rows: 4x faster than one scatter
+            s0, c, o = starts[j], counts[j], offs[j]
+            np.take(keys, order[s0 : s0 + c], axis=0, out=base[o : o + c])  # (c, d)
         binv = np.zeros(base.shape[0], np.float32)
         binv[dest] = inv
         bslot = np.full(base.shape[0], -1, np.int64)
@@ -376,12 +388,21 @@ class IVFIndex:
     # -------------------------------------------------------------- mutations
     def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
         b = keys.shape[0]
+        self._place(np.arange(self.n, self.n + b), keys, inv)
+        self.n += b
+
+    def _place(self, slots: np.ndarray, keys: np.ndarray, inv: np.ndarray) -> None:
+        """Append the rows of ``slots`` (B,) to their nearest lists (exact assignment)."""
+        b = keys.shape[0]
+        if not b:
+            return
         lists = _assign(keys * inv[:, None], self.q.centroids)  # (B,) nearest list, exact
-        a0 = self.n
-        if self._where_list.shape[0] < a0 + b:
-            new = max(a0 + b, 2 * self._where_list.shape[0], 1024)
+        top = int(slots.max()) + 1
+        if self._where_list.shape[0] < top:
+            old = self._where_list.shape[0]
+            new = max(top, 2 * old, 1024)
             wl, wp = np.zeros(new, np.int32), np.zeros(new, np.int64)
-            wl[:a0], wp[:a0] = self._where_list[:a0], self._where_pos[:a0]
+            wl[:old], wp[:old] = self._where_list, self._where_pos
             self._where_list, self._where_pos = wl, wp
         for j in np.unique(lists).tolist():
             rows = np.nonzero(lists == j)[0]  # (r,) of this batch
@@ -390,11 +411,10 @@ class IVFIndex:
             e = s + len(rows)
             self._vec[j][s:e] = keys[rows]
             self._inv[j][s:e] = inv[rows]
-            self._slot[j][s:e] = a0 + rows
-            self._where_list[a0 + rows] = j
-            self._where_pos[a0 + rows] = np.arange(s, e)
+            self._slot[j][s:e] = slots[rows]
+            self._where_list[slots[rows]] = j
+            self._where_pos[slots[rows]] = np.arange(s, e)
             self._size[j] = e
-        self.n += b
 
     def _make_room(self, j: int, extra: int) -> None:
         """Ensure list j has ``extra`` free rows: compact it if it carries many tombstones, grow
@@ -455,6 +475,47 @@ class IVFIndex:
             return keys, inv
 
         return gather
+
+    # -------------------------------------------------------------- persistence
+    def capture(self, ids: np.ndarray) -> Callable[[], tuple[dict, dict]]:
+        """What :func:`write_index_file` saves, taken with the bank's lock held and cheap: the
+        entry ids of each list's live rows in row order (``ids`` (n,) is the entry id of each
+        slot).  The rows themselves are read by the returned callable, which needs no lock
+        (rows below a list's size are never rewritten, as for :meth:`snapshot`); it gives
+        ``(arrays, meta)``."""
+        parts = []
+        for j in range(self.nlist):
+            s = self._slot[j][: self._size[j]]
+            live = np.nonzero(s >= 0)[0]  # (live_j,) rows
+            parts.append((self._vec[j], live, ids[s[live]]))
+        q = self.q
+        meta = {"d": self.d, "nlist": self.nlist, "nprobe": self.nprobe, "trained_on": int(self.trained_on),
+                "built_imbalance": float(self.built_imbalance)}
+
+        def gather() -> tuple[dict, dict]:
+            eids = np.concatenate([e for _, _, e in parts]).astype(np.int64)  # (n,) list by list
+            fps = np.concatenate([key_fingerprints(v[live]) for v, live, _ in parts])  # (n,)
+            arrays = {"top": q.top, "centroids": q.centroids, "bounds": q.bounds, "ids": eids,
+                      "counts": np.array([len(e) for _, _, e in parts], np.int64), "fingerprints": fps}
+            return arrays, {**meta, "entries": int(eids.size), "min_id": int(eids.min()) if eids.size else 0,
+                            "max_id": int(eids.max()) if eids.size else 0}
+
+        return gather
+
+    @classmethod
+    def restore(cls, arrays: dict, meta: dict, keys: np.ndarray, inv: np.ndarray,
+                ids: np.ndarray) -> "IVFIndex":
+        """An index from a saved one (:func:`read_index_file`) over the bank's entries as they
+        are now: ``keys`` (n, d) raw, ``inv`` (n,), ``ids`` (n,) the entry id of each slot
+        (what :class:`RestoringIndex` does while a bank loads, in one step).  Raises
+        :class:`IndexFileError` when it covers fewer than ``STALE_KEEP`` of the entries."""
+        r = RestoringIndex(arrays, meta, lambda a, b: ids[a:b])
+        r.reserve(keys.shape[0])
+        r.add(keys, inv)
+        idx = r.finish()
+        if idx.n and idx.loaded["kept"] < STALE_KEEP * idx.n:
+            raise IndexFileError(f"covers only {idx.loaded['kept']} of the {idx.n} stored entries ({idx.loaded}): stale")
+        return idx
 
     # -------------------------------------------------------------- search
     def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -554,4 +615,213 @@ class IVFIndex:
         nbytes = sum(b.nbytes for b in blocks.values())  # the build's block plus lists grown since
         return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe,
                 "tombstones": int(self.dead), "trained_on": int(self.trained_on),
-                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes)}
+                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin,
+                **({"loaded": dict(self.loaded)} if self.loaded is not None else {})}
+
+
+class RestoringIndex:
+    """A saved IVF being restored while its bank loads (``Bank.begin_load`` .. ``finish_load``).
+
+    The bank's load adds its entries in slots 0, 1, ...; each key whose entry id the file has,
+    with the same fingerprint, is written straight into its saved list and row (no exact copy
+    of the keys first); the others (inserted after the save, or changed) are kept aside.
+    :meth:`finish` gives the :class:`IVFIndex`: saved entries that were not loaded (removed
+    since the save) are tombstones, the kept-aside ones are appended to their nearest lists.
+    So it holds exactly the loaded entries, whatever file it came from, and ``loaded`` counts
+    what was kept, added, changed and dropped.  ``ids_of(a, b)`` gives the entry ids of slots
+    a..b-1 (the bank writes them before it adds the keys)."""
+
+    kind = "restoring"
+
+    def __init__(self, arrays: dict, meta: dict, ids_of: Callable[[int, int], np.ndarray]):
+        counts = arrays["counts"]  # (nlist,)
+        self.idx = idx = IVFIndex(int(meta["d"]), _Quantizer(arrays["top"], arrays["centroids"], arrays["bounds"]),
+                                  int(meta["nprobe"]))
+        idx.trained_on, idx.built_imbalance = int(meta["trained_on"]), float(meta["built_imbalance"])
+        self.ids_of = ids_of
+        self.n = 0
+        nl = idx.nlist
+        caps = counts + np.ceil(counts * LIST_SLACK).astype(np.int64) + 4  # (nlist,) as a build lays out
+        offs = np.concatenate(([0], np.cumsum(caps)[:-1]))
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        self.base = np.empty((int(caps.sum()), idx.d), np.float32)  # all lists in one block
+        self.base.fill(0.0)  # touched in order now, so the scattered writes below do not fault pages at random
+        self.binv = np.zeros(self.base.shape[0], np.float32)
+        self.bslot = np.full(self.base.shape[0], -1, np.int64)  # -1: a saved entry not (yet) loaded
+        sids = arrays["ids"]  # (S,) list by list, in row order
+        self.list_of = np.repeat(np.arange(nl), counts)  # (S,) saved list of each saved entry
+        self.row_of = np.arange(sids.size) - np.repeat(starts, counts)  # (S,) its row in that list
+        self.dest = offs[self.list_of] + self.row_of  # (S,) its row in the block
+        self.sorter = np.argsort(sids, kind="stable")
+        self.sorted_ids = sids[self.sorter]
+        self.fps = arrays["fingerprints"]  # (S,)
+        self.found = np.zeros(sids.size, bool)
+        self.changed = 0
+        self.aside: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (slots, keys, inv) to assign at finish
+        self.caps, self.offs, self.counts = caps, offs, counts
+        self.where_list = np.zeros(0, np.int32)
+        self.where_pos = np.zeros(0, np.int64)
+
+    def reserve(self, rows: int) -> None:
+        if self.where_list.shape[0] < rows:
+            wl, wp = np.zeros(rows, np.int32), np.zeros(rows, np.int64)
+            wl[: self.n], wp[: self.n] = self.where_list[: self.n], self.where_pos[: self.n]
+            self.where_list, self.where_pos = wl, wp
+
+    def add(self, keys: np.ndarray, inv: np.ndarray) -> None:
+        b = keys.shape[0]
+        a0 = self.n
+        self.reserve(a0 + b)
+        ids = self.ids_of(a0, a0 + b)  # (B,)
+        S = self.sorted_ids.size
+        if S:
+            pos = np.minimum(np.searchsorted(self.sorted_ids, ids), S - 1)  # (B,)
+            k = self.sorter[pos]  # (B,) index into the saved arrays, where found
+            hit = self.sorted_ids[pos] == ids
+            same = hit & (key_fingerprints(keys) == self.fps[k])  # (B,)
+            self.changed += int((hit & ~same).sum())
+        else:
+            k, same = np.zeros(b, np.int64), np.zeros(b, bool)
+        r = np.nonzero(same)[0]  # (K,) rows of this batch going to their saved place
+        kk = k[r]
+        dest = self.dest[kk]
+        self.base[dest] = keys[r]
+        self.binv[dest] = inv[r]
+        self.bslot[dest] = a0 + r
+        self.found[kk] = True
+        self.where_list[a0 + r] = self.list_of[kk]
+        self.where_pos[a0 + r] = self.row_of[kk]
+        miss = np.nonzero(~same)[0]
+        if miss.size:
+            self.aside.append((a0 + miss, keys[miss].copy(), inv[miss].copy()))
+        self.n += b
+
+    def finish(self) -> IVFIndex:
+        idx = self.idx
+        idx._vec, idx._inv, idx._slot = [], [], []
+        for j in range(idx.nlist):  # views: each list contiguous inside the block
+            o, c = self.offs[j], self.caps[j]
+            idx._vec.append(self.base[o : o + c])
+            idx._inv.append(self.binv[o : o + c])
+            idx._slot.append(self.bslot[o : o + c])
+        idx._size = self.counts.astype(np.int64).copy()
+        idx._dead = np.bincount(self.list_of[~self.found], minlength=idx.nlist).astype(np.int64)  # removed since the save
+        idx.dead = int(idx._dead.sum())
+        idx._where_list, idx._where_pos = self.where_list, self.where_pos
+        kept = int(self.found.sum())
+        idx.n = self.n  # the aside rows are placed next (their slots are below n)
+        added = 0
+        for slots, keys, inv in self.aside:
+            idx._place(slots, keys, inv)
+            added += len(slots)
+        idx.origin = "loaded"
+        idx.loaded = {"kept": kept, "added": added - self.changed, "changed": self.changed,
+                      "dropped": int(self.found.size - kept - self.changed)}
+        self.base = self.binv = self.bslot = None
+        self.aside = []
+        return idx
+
+
+# ---------------------------------------------------------------------------- persistence
+INDEX_FILE_VERSION = 1
+STALE_KEEP = 0.5  # a saved index is used only if it covers at least this fraction of the stored entries
+_SAVED_ARRAYS = ("top", "centroids", "bounds", "ids", "counts", "fingerprints")
+
+
+class IndexFileError(Exception):
+    """A saved index that cannot be used (missing, truncated, corrupt, for another schema, or
+    stale); the message says why.  The bank builds a new index instead."""
+
+
+def key_fingerprints(keys: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each key's bytes: keys (n, d) float32 -> (n,) uint64.
+
+    Integer arithmetic (wrapping mod 2^64, so the same bytes give the same value wherever the
+    row sits); a change of any one 64-bit word of a key always changes it."""
+    k = np.ascontiguousarray(keys, np.float32)  # (n, d)
+    n, d = k.shape
+    w = d // 2 if d % 2 == 0 else d
+    mult = (np.arange(1, w + 1, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) | np.uint64(1)  # (w,) odd
+    out = np.empty(n, np.uint64)
+    step = 4096
+    for a in range(0, n, step):
+        blk = k[a : a + step]
+        words = blk.view(np.uint64) if d % 2 == 0 else blk.view(np.uint32).astype(np.uint64)  # (chunk, w)
+        out[a : a + step] = np.einsum("ij,j->i", words, mult)
+    return out
+
+
+def _checksum(arrays: dict, meta: dict) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(json.dumps({k: v for k, v in meta.items() if k != "checksum"}, sort_keys=True).encode())
+    for name in _SAVED_ARRAYS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_index_file(path: str | os.PathLike, arrays: dict, meta: dict) -> int:
+    """Write a saved index atomically: a temporary file, fsync, ``os.replace``, fsync of the
+    directory; a crash leaves the old file or the new one.  ``meta`` gets the format version and
+    a checksum of everything.  Returns the bytes written."""
+    path = Path(path)
+    meta = {**meta, "version": INDEX_FILE_VERSION}
+    meta["checksum"] = _checksum(arrays, meta)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **{n: arrays[n] for n in _SAVED_ARRAYS})
+        f.flush()
+        os.fsync(f.fileno())
+        size = f.tell()
+    os.replace(tmp, path)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+    return size
+
+
+def read_index_file(path: str | os.PathLike, expect: dict) -> tuple[dict, dict]:
+    """Read and check a saved index: ``(arrays, meta)``.  ``expect`` are meta fields that must
+    match (the bank's name and schema, for example).  Raises :class:`IndexFileError` saying
+    why the file cannot be used: missing, unreadable or truncated, a checksum that does not
+    match, another version or schema, or arrays that do not fit together."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {n: z[n] for n in _SAVED_ARRAYS}
+            meta = json.loads(bytes(z["meta"]).decode())
+    except FileNotFoundError:
+        raise IndexFileError(f"{path} does not exist") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        raise IndexFileError(f"{path} is unreadable (truncated or overwritten?): {type(exc).__name__}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise IndexFileError(f"{path}: its metadata is not a JSON object")
+    if meta.get("version") != INDEX_FILE_VERSION:
+        raise IndexFileError(f"{path}: format version {meta.get('version')!r}, this build reads {INDEX_FILE_VERSION}")
+    if meta.get("checksum") != _checksum(arrays, meta):
+        raise IndexFileError(f"{path}: checksum mismatch (corrupt)")
+    for k, v in expect.items():
+        if meta.get(k) != v:
+            raise IndexFileError(f"{path} was saved for {k}={meta.get(k)!r}, the bank has {k}={v!r}")
+    top, cen, bounds, ids, counts, fps = (arrays[n] for n in _SAVED_ARRAYS)
+    d, nlist = meta.get("d"), meta.get("nlist")
+    ok = (
+        cen.dtype == np.float32 and top.dtype == np.float32 and cen.ndim == 2 and top.ndim == 2
+        and cen.shape == (nlist, d) and top.shape[1:] == (d,) and top.shape[0] >= 1
+        and bounds.dtype == np.int64 and bounds.shape == (top.shape[0] + 1,) and bounds[0] == 0
+        and bounds[-1] == nlist and (np.diff(bounds) >= 0).all()
+        and counts.dtype == np.int64 and counts.shape == (nlist,) and (counts >= 0).all()
+        and ids.dtype == np.int64 and ids.shape == (int(counts.sum()),) == (meta.get("entries"),)
+        and fps.dtype == np.uint64 and fps.shape == ids.shape
+        and isinstance(meta.get("nprobe"), int) and meta["nprobe"] >= 1
+        and isinstance(meta.get("trained_on"), int) and isinstance(meta.get("built_imbalance"), float)
+    )
+    if not ok:
+        raise IndexFileError(f"{path}: arrays do not fit together (nlist={nlist!r}, d={d!r})")
+    srt = np.sort(ids)  # (S,)
+    if srt.size > 1 and not (srt[1:] > srt[:-1]).all():
+        raise IndexFileError(f"{path}: an entry id appears twice")
+    return arrays, meta

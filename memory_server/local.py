@@ -160,6 +160,8 @@ class LocalMemory(Memory):
             if self.id_space is not None:
                 bank.claim_id_space(*self.id_space)
             self._banks[schema.name] = bank
+            if self.store is not None:
+                self.store.attach(bank)  # its IVF is saved after each rebuild
         return schema
 
     def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:
