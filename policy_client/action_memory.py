@@ -37,6 +37,7 @@ Example::
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -373,6 +374,15 @@ class FewShotPolicy:
         self._hist: list[np.ndarray] = []
         self._queue: list[np.ndarray] = []
         self._gen: torch.Generator | None = None
+        self._chunk, self._last_sim, self._chunk_ms = -1, float("nan"), float("nan")
+
+    def telemetry(self) -> dict:
+        """Per-step telemetry in the runtime policy's vocabulary (``sim_bridge.evaluate`` counts a
+        chunk once): chunk index, memory status ("ok" when a memory was consulted, else "off"), the
+        top-1 similarity and the chunk's planning time in ms."""
+        on = self.memory is not None and len(self.memory) > 0
+        return {"chunk": self._chunk, "memory_status": "ok" if on else "off", "memory_used": on,
+                "similarity": self._last_sim, "chunk_ms": self._chunk_ms}
 
     similarities: list  # top-1 similarity of every chunk planned since construction (NaN without memory)
 
@@ -386,8 +396,12 @@ class FewShotPolicy:
             to = self.policy.cfg.obs_steps
             win = [self._hist[max(0, len(self._hist) - to + i)] for i in range(to)]
             st: dict = {}
+            t0 = time.perf_counter()
             x = self.mech.chunk(self.policy, self.memory, np.stack(win)[None], self.tokens, self._gen, st)  # (1, H, D_act)
-            self.similarities.append(float(st.get("similarity", [np.nan])[0]))
+            self._chunk_ms = (time.perf_counter() - t0) * 1e3
+            self._chunk += 1
+            self._last_sim = float(st.get("similarity", [np.nan])[0])
+            self.similarities.append(self._last_sim)
             a = self.policy.action_norm.unnormalize(x)[0, : self.ta].numpy()  # (Ta, D_act)
             self._queue = list(a)
         return self._queue.pop(0)

@@ -590,38 +590,60 @@ def _test_seed(i: int) -> int:
 
 # ---------------------------------------------------------------------------- fleet
 def run_fleet(exp: Experiment) -> FleetRun:
-    """Robots as separate processes share one small bank through memd; sample its stats."""
+    """Robots as separate processes share one small bank through memd; sample its stats.
+
+    The study's fleet: the fleet split's eval tasks, a bank seeded half full from its demos."""
     from skillmemo.policy_client.checkpoint import load_checkpoint
-    from skillmemo.policy_client.config import MemoryBuildConfig
-    from skillmemo.policy_client.memory import build_memory
     from skillmemo.protocol.episodes import read_episodes
-    from skillmemo.protocol.schema import PruneCriteria
 
     cfg = exp.cfg
     split, seed = cfg.fleet_split, cfg.seeds[0]
-    memd = exp.start_memd()
-    mem = memd.client(timeout=30)
-    bank = f"fleet-{split}"
     ckpt = exp.work.ckpt(split, "egts", seed)
     if not ckpt.exists():
         raise RuntimeError(f"fleet needs the EGTS checkpoint of split {split} seed {seed}")
+    L = load_checkpoint(ckpt)[0].cfg.horizon
+    bank = f"fleet-{split}"
+    fusion = exp.fusion(split, seed, bank=bank, robot_id="robot", insert_on_success=True, report_feedback=True)
+    return fleet_processes(exp.start_memd(), ckpt, seed_half_full(read_episodes(exp.work.demos(split)), cfg.fleet_capacity, L),
+                           fusion=fusion, capacity=cfg.fleet_capacity, robots=cfg.fleet_robots, episodes=cfg.fleet_episodes,
+                           logs=[exp.work.fleet_log(i) for i in range(cfg.fleet_robots)], task_args=["--split", split])
+
+
+def seed_half_full(episodes, capacity: int, segment_len: int) -> list:
+    """Demos to seed a fleet bank about half full (tasks round robin), so the fleet's own
+    successful episodes fill it and capacity pruning then has to choose what to keep."""
+    by_task: dict[str, list] = {}
+    for e in episodes:
+        by_task.setdefault(e.task, []).append(e)
+    seed_eps, segs = [], 0
+    for group in zip(*by_task.values()):
+        if segs >= capacity // 2:
+            break
+        seed_eps += list(group)
+        segs += sum(len(e) // segment_len for e in group)
+    return seed_eps
+
+
+def fleet_processes(memd, ckpt: Path, seed_episodes: list, *, fusion, capacity: int, robots: int, episodes: int,
+                    logs: list[Path], task_args: list[str]) -> FleetRun:
+    """The fleet itself: build ``fusion.bank`` (capacity ``capacity``) from ``seed_episodes`` with
+    robot id "demos" (a bank left by an earlier run is emptied first), start ``robots``
+    ``skillmemo-robot`` processes against ``memd`` (each ``episodes`` test episodes of the tasks
+    ``task_args`` names, ``--split S`` or ``--tasks a->b,..``; robot i from test seed i * episodes,
+    FusionConfig ``fusion`` with robot id ``robot-i``), sample the bank's stats every second."""
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+    from skillmemo.policy_client.config import MemoryBuildConfig
+    from skillmemo.policy_client.memory import build_memory
+    from skillmemo.protocol.schema import PruneCriteria
+
+    mem = memd.client(timeout=30)
+    bank = fusion.bank
     policy, _ = load_checkpoint(ckpt)
     if bank in [b.name for b in mem.list_banks()]:
         mem.prune(bank, PruneCriteria(keep=0))  # a rerun starts from the demos again
-    choice = exp.choice
-    # Seed the bank half full from the demos (tasks round robin), so the fleet's own successful
-    # episodes fill it and capacity pruning then has to choose what to keep.
-    by_task: dict[str, list] = {}
-    for e in read_episodes(exp.work.demos(split)):
-        by_task.setdefault(e.task, []).append(e)
-    seed_eps, segs, L = [], 0, policy.cfg.horizon
-    for group in zip(*by_task.values()):
-        if segs >= cfg.fleet_capacity // 2:
-            break
-        seed_eps += list(group)
-        segs += sum(len(e) // L for e in group)
-    build_memory(policy, seed_eps, mem, MemoryBuildConfig(bank=bank, segment_len=L, capacity=cfg.fleet_capacity,
-                                                          delta=choice.delta, robot_id="demos"))
+    build_memory(policy, seed_episodes, mem, MemoryBuildConfig(bank=bank, segment_len=policy.cfg.horizon, capacity=capacity,
+                                                               delta=fusion.delta if fusion.delta is not None else defaults.DELTA,
+                                                               robot_id="demos"))
     samples: list[dict] = []
     stop = threading.Event()
     t0 = time.time()  # sample times are relative to this; episode t_end values are absolute
@@ -633,19 +655,18 @@ def run_fleet(exp: Experiment) -> FleetRun:
                             "reliable_fraction": st["reliable_fraction"], "robots": st["robots"],
                             "server_p50_us": st["latency_us"]["p50"]})
 
-    logs = [exp.work.fleet_log(i) for i in range(cfg.fleet_robots)]
     for p in logs:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.unlink(missing_ok=True)
     mon = threading.Thread(target=monitor, daemon=True)
     mon.start()
     procs = []
-    for i in range(cfg.fleet_robots):
+    for i in range(robots):
         # one typed FusionConfig per robot, handed over whole; the robot's own flags go on top of it
-        fusion = exp.fusion(split, seed, bank=bank, robot_id=f"robot-{i}", insert_on_success=True, report_feedback=True)
-        cmd = [sys.executable, "-m", "skillmemo.study.fleet", "--ckpt", str(ckpt), "--split", split,
-               "--episodes", str(cfg.fleet_episodes), "--seed-offset", str(i * cfg.fleet_episodes),
-               "--fusion-json", json.dumps(fusion.to_dict()), "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
+        rf = replace(fusion, robot_id=f"robot-{i}")
+        cmd = [sys.executable, "-m", "skillmemo.study.fleet", "--ckpt", str(ckpt), *task_args,
+               "--episodes", str(episodes), "--seed-offset", str(i * episodes),
+               "--fusion-json", json.dumps(rf.to_dict()), "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
         procs.append(subprocess.Popen(cmd))
     for p in procs:
         if p.wait() != 0:
@@ -653,9 +674,9 @@ def run_fleet(exp: Experiment) -> FleetRun:
     stop.set()
     mon.join()
     st = mem.stats(bank)
-    episodes = []
+    eps = []
     for p in logs:
-        episodes += [FleetEpisode.from_json(json.loads(line)) for line in p.read_text().splitlines() if line.strip()]
-    episodes.sort(key=lambda e: e.t_end)
-    return FleetRun(bank=bank, capacity=cfg.fleet_capacity, robots=cfg.fleet_robots, final=st, t0=t0, samples=samples,
-                    episodes=episodes, lam=choice.lam, delta=choice.delta)
+        eps += [FleetEpisode.from_json(json.loads(line)) for line in p.read_text().splitlines() if line.strip()]
+    eps.sort(key=lambda e: e.t_end)
+    return FleetRun(bank=bank, capacity=capacity, robots=robots, final=st, t0=t0, samples=samples,
+                    episodes=eps, lam=fusion.lam, delta=fusion.delta)

@@ -105,15 +105,25 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
 }
 
 
-def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST, per_seen_test: int = 5) -> tuple[Path, Path, Path]:
+DEMO_SETS = ("train", "held", "seen", "noisy")  # the demo directories collect() makes
+
+
+def collect(work: Path, per_train: int = 30, per_held: int = POOL + TEST, per_seen_test: int = 5,
+            only: tuple[str, ...] = DEMO_SETS) -> tuple[Path, Path, Path]:
+    """Collect the demo sets ``only`` (of DEMO_SETS) that are missing; returns the train, held-out
+    and seen-test directories."""
     from skillmemo.sim_bridge.tasks import ALL_PAIRS
 
+    bad = [x for x in only if x not in DEMO_SETS]
+    if bad:
+        raise ValueError(f"collect only={only!r}: {bad[0]!r} is not one of {DEMO_SETS}")
     train_tasks = ",".join(t.short for t in ALL_PAIRS if t.short not in HELD)
     demos, held, seen = work / "demos-train", work / "demos-unseen", work / "demos-seen-test"
-    for out, tasks, n, offset, noise in ((demos, train_tasks, per_train, 0, 0.0), (held, ",".join(HELD), per_held, 500, 0.0),
-                                         (seen, train_tasks, per_seen_test, 500, 0.0),
-                                         (noisy_demos(work), train_tasks, per_train, 0, NOISE)):
-        if not (out / "collect.json").exists():
+    for name, out, tasks, n, offset, noise in (("train", demos, train_tasks, per_train, 0, 0.0),
+                                               ("held", held, ",".join(HELD), per_held, 500, 0.0),
+                                               ("seen", seen, train_tasks, per_seen_test, 500, 0.0),
+                                               ("noisy", noisy_demos(work), train_tasks, per_train, 0, NOISE)):
+        if name in only and not (out / "collect.json").exists():
             subprocess.run([sys.executable, "-m", "skillmemo.sim_bridge.cli", "collect", "--tasks", tasks, "--episodes", str(n),
                             "--seed-offset", str(offset), "--out", str(out), "--noise", str(noise), "--quiet"], check=True)
     return demos, held, seen
@@ -141,7 +151,9 @@ def _short(e) -> str:
     return Task.from_tokens(e.task_tokens).short
 
 
-def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
+def train(name: str, demos: Path, work: Path, steps: int, seed: int, force_steps: int | None = None) -> Path:
+    """The checkpoint of model ``name`` (MODELS), trained if missing: ``steps`` unless the model
+    sets its own (the medium ones: 3000); ``force_steps`` overrides both (tiny test runs)."""
     from .prechecks import train_checkpoint
 
     ckpt = work / "ckpt" / f"{name}.pt"
@@ -150,6 +162,7 @@ def train(name: str, demos: Path, work: Path, steps: int, seed: int) -> Path:
     model, tr, data = MODELS[name]
     demos = noisy_demos(work) if data == "noisy" else demos
     tr = {**tr, "retrieval_dims": goal_dims()} if tr.get("retrieval_dims") == "goal" else tr
+    tr = tr if force_steps is None else {**tr, "steps": force_steps}
     return train_checkpoint(ckpt, name, demos, {**SMALL, **model}, tr, steps, seed)
 
 

@@ -10,6 +10,11 @@ Example (memd running on the default endpoint, a trained EGTS checkpoint at egts
 
     skillmemo-robot --robot-id robot-1 --ckpt egts.pt --bank fleet \\
         --split comp1 --episodes 20 --log robot-1.jsonl --lam 0.5 --top-n 4
+    skillmemo-robot --robot-id robot-2 --ckpt egts.pt --bank fleet \\
+        --tasks "strawberry->plate,lemon->bowl" --episodes 20 --log robot-2.jsonl
+
+``--tasks`` runs those pairs instead of a split's eval tasks (e.g. pairs no split holds); their
+log ``group`` is then "seen"/"unseen" only if ``--split`` is given too, else "".
 
 The memory fusion is one :class:`~skillmemo.policy_client.config.FusionConfig`: every field is a
 flag (``--lam``, ``--delta``, ``--top-n``, ``--deadline-s``, ``--no-insert-on-success`` ...), and
@@ -43,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="skillmemo-robot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", required=True, help="EGTS policy checkpoint")
-    ap.add_argument("--split", default="comp1", help="run this split's eval tasks, round robin")
+    ap.add_argument("--split", default=None, help="run this split's eval tasks, round robin (default comp1, unless --tasks)")
+    ap.add_argument("--tasks", default=None, metavar="A->B,...",
+                    help="comma list of object->receptacle pairs to run instead of the split's eval tasks, round robin")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed-offset", type=int, default=0, help="first test seed index (give each robot its own)")
     ap.add_argument("--log", required=True, help="JSON lines, one per episode")
@@ -72,12 +79,30 @@ def fusion_from_args(args: argparse.Namespace):
     return config_from_args(FusionConfig, args, **base)
 
 
+def tasks_from_args(args: argparse.Namespace) -> tuple[list, "object | None"]:
+    """The robot's tasks and the split that names their group (None: no group): ``--tasks`` if
+    given, else the eval tasks of ``--split`` (default comp1).  Bad names raise ValueError."""
+    from skillmemo.sim_bridge.tasks import get_split, parse_task
+
+    split = get_split(args.split or "comp1") if args.split or not args.tasks else None
+    if not args.tasks:
+        return list(split.eval_tasks), split
+    names = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not names:
+        raise ValueError(f"--tasks {args.tasks!r} names no task")
+    tasks = [parse_task(t) for t in names]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"--tasks {args.tasks!r} repeats a task")
+    return tasks, split
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
         fusion = fusion_from_args(args)
+        tasks, split = tasks_from_args(args)
     except (ValueError, json.JSONDecodeError) as e:
         ap.error(str(e))
     import torch
@@ -89,11 +114,9 @@ def main(argv=None) -> int:
     from skillmemo.protocol.session import zenoh_args_from
     from skillmemo.sim_bridge.env import TabletopEnv
     from skillmemo.protocol.rollout import run_episode
-    from skillmemo.sim_bridge.tasks import get_split, seeds_for
+    from skillmemo.sim_bridge.tasks import seeds_for
 
     torch.set_num_threads(1)
-    split = get_split(args.split)
-    tasks = split.eval_tasks
     seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
     mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(fusion.deadline_s, 0.05))
     policy, _ = load_checkpoint(args.ckpt)
@@ -111,8 +134,9 @@ def main(argv=None) -> int:
                 r = run_episode(env, robot, seeds[i], policy_name=fusion.robot_id, episode_id=f"{fusion.robot_id}-{i}")
                 lat = np.asarray(list(robot.latencies_s)[n_lat:], dtype=np.float64) * 1e3
                 end = r.end or {}
+                group = "" if split is None else ("seen" if split.is_seen(task) else "unseen")
                 rec = FleetEpisode(
-                    robot=fusion.robot_id, episode=i, task=task.short, group="seen" if split.is_seen(task) else "unseen",
+                    robot=fusion.robot_id, episode=i, task=task.short, group=group,
                     seed=seeds[i], success=bool(r.success), steps=r.steps, t_end=time.time(),
                     inserted=len(end.get("inserted") or []), feedback=end.get("feedback"),
                     status={k: int(v - before.get(k, 0)) for k, v in robot.counters.items() if v - before.get(k, 0)},

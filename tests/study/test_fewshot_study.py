@@ -1,0 +1,101 @@
+"""study/fewshot_study.py at its smallest: one pair, one episode per arm, k in {0, 1}, a few training
+steps, a two-robot fleet against a real memd; every result file, the summary, a resumed run that
+redoes nothing, and bad input refused before any work.  study/fleet.py's --tasks."""
+
+import json
+import time
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from skillmemo.study import fewshot_study as fs  # noqa: E402
+from skillmemo.study.fleet import build_parser, tasks_from_args  # noqa: E402
+
+PAIR = "strawberry->plate"
+TINY = ["--pairs", PAIR, "--ks", "0,1", "--episodes", "1", "--force-steps", "5", "--finetune-steps", "3", "--per-train", "1",
+        "--per-held", "1", "--workers", "1", "--fleet-robots", "2", "--fleet-episodes", "1", "--fleet-capacity", "8"]
+
+
+def test_tiny_study_writes_every_result_and_resumes(tmp_path, capsys):
+    work, out = tmp_path / "work", tmp_path / "out"
+    args = ["--work", str(work), "--out", str(out), *TINY]
+    assert fs.main(args) == 0
+    arms = {p.stem for p in (out / "arms").glob("*.json")}
+    # k-free arms once; fine-tuning has no k = 0 arm (it is `none`)
+    assert arms == {"none", "none-own", "gate-k0", "gate-k1", "mechanism-k0", "mechanism-k1", "finetune-k1"}
+    for name in arms:
+        r = json.loads((out / "arms" / f"{name}.json").read_text())
+        assert list(r["outcomes"]) == [PAIR] and len(r["outcomes"][PAIR]) == 1 and r["n"] == 1
+        assert int(next(iter(r["outcomes"][PAIR]))) >= 2_000_000  # a test seed (sim_bridge.tasks.SEED_RANGES)
+    mem = lambda name: json.loads((out / "arms" / f"{name}.json").read_text())["memory"][PAIR]  # noqa: E731
+    for name in ("none", "none-own", "finetune-k1"):  # memory off: every chunk says so
+        assert mem(name)["status"] == {"off": mem(name)["chunks"]} and mem(name)["chunks"] > 0
+    g = mem("gate-k1")
+    assert g["chunks"] > 0 and g["status"].get("ok", 0) + g["status"].get("unreliable", 0) == g["chunks"]  # queried every chunk
+    assert mem("mechanism-k0")["mean_similarity"] is not None
+    assert json.loads((out / "arms" / "finetune-k1.json").read_text())["finetune_seconds"] > 0
+    ins = json.loads((out / "insert_seconds.json").read_text())
+    assert ins["1"]["gate_entries_added"] >= 1  # the pair's demo really went into the bank
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["rates"]["finetune"]["0"]["ran"] == "= none" and s["rates"]["gate"]["1"]["n"] == 1
+    got = {(d["a"], d["b"], d["k"]) for d in s["paired"]}
+    assert {("gate", "none", 0), ("gate", "none", 1), ("mechanism", "none-own", 1), ("finetune", "none", 1),
+            ("gate", "finetune", 1), ("mechanism", "finetune", 1)} <= got
+    assert all(d["n"] == 1 for d in s["paired"])
+    md = (out / "summary.md").read_text()
+    assert "| method | k = 0 | k = 1 |" in md and "| gate | none | 1 | 1 |" in md and "## Fleet from k = 0" in md
+    assert (out / "success_vs_k.png").stat().st_size > 1000
+
+    fleet = json.loads((out / "fleet" / "fleet.json").read_text())
+    assert {e["robot"] for e in fleet["episodes"]} == {"robot-0", "robot-1"}
+    assert {e["task"] for e in fleet["episodes"]} == {PAIR} and {e["group"] for e in fleet["episodes"]} == {""}
+    assert fleet["final"]["retrievals"] > 0 and fleet["capacity"] == 8
+    # seeded from training demos only: every seeded entry is the demos' and none of a held-out pair
+    assert s["fleet"]["entries_by_origin"].get("demos", 0) > 0 and s["fleet"]["seeded_episodes"] > 0
+
+    # resumed: nothing is rerun, only the summary rewritten
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "arms").glob("*.json")}
+    fleet_stamp = (out / "fleet" / "fleet.json").stat().st_mtime_ns
+    t0 = time.perf_counter()
+    capsys.readouterr()
+    assert fs.main(args) == 0
+    assert time.perf_counter() - t0 < 20
+    assert stamps == {p: p.stat().st_mtime_ns for p in (out / "arms").glob("*.json")}
+    assert (out / "fleet" / "fleet.json").stat().st_mtime_ns == fleet_stamp
+    assert len(json.loads((out / "timing.json").read_text())["invocations"]) == 2
+
+    # another scale on the same --out is refused, naming the file, instead of mixing results
+    assert fs.main([*args, "--episodes", "2"]) == 2
+    assert "holds 1 episodes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, value, words", [
+    ("--pairs", "corn->bowl", "FewShotStudyConfig.pairs=('corn->bowl',) names 'corn->bowl', not a held-out pair"),
+    ("--ks", "0,11", "FewShotStudyConfig.ks=(0, 11) asks for more demos than the memory pool holds"),
+    ("--methods", "none,replay", "FewShotStudyConfig.methods=('none', 'replay') names 'replay'"),
+    ("--episodes", "0", "FewShotStudyConfig.episodes=0 must be >= 1"),
+])
+def test_bad_config_is_refused_before_any_work(tmp_path, capsys, flag, value, words):
+    assert fs.main(["--work", str(tmp_path / "w"), "--out", str(tmp_path / "o"), flag, value]) == 2
+    assert words in capsys.readouterr().err
+    assert not (tmp_path / "w").exists() and not (tmp_path / "o").exists()
+
+
+def test_robot_tasks_flag():
+    ap = build_parser()
+    base = ["--ckpt", "x.pt", "--log", "l.jsonl", "--bank", "b", "--robot-id", "r"]
+    tasks, split = tasks_from_args(ap.parse_args(base))
+    assert split.name == "comp1" and tasks == list(split.eval_tasks)
+    tasks, split = tasks_from_args(ap.parse_args([*base, "--tasks", "strawberry->plate, lemon->bowl"]))
+    assert [t.short for t in tasks] == ["strawberry->plate", "lemon->bowl"] and split is None
+    tasks, split = tasks_from_args(ap.parse_args([*base, "--tasks", "strawberry->plate", "--split", "comp1"]))
+    assert split.name == "comp1" and not split.is_seen(tasks[0])  # comp1's unseen pair, so its group is "unseen"
+    with pytest.raises(ValueError, match="Task.obj='nope'"):
+        tasks_from_args(ap.parse_args([*base, "--tasks", "nope->plate"]))
+    with pytest.raises(ValueError, match="repeats a task"):
+        tasks_from_args(ap.parse_args([*base, "--tasks", "lemon->bowl,lemon->bowl"]))
+    with pytest.raises(ValueError, match="names no task"):
+        tasks_from_args(ap.parse_args([*base, "--tasks", " , "]))
