@@ -99,3 +99,31 @@ def test_robot_tasks_flag():
         tasks_from_args(ap.parse_args([*base, "--tasks", "lemon->bowl,lemon->bowl"]))
     with pytest.raises(ValueError, match="names no task"):
         tasks_from_args(ap.parse_args([*base, "--tasks", " , "]))
+
+
+def test_bench_fewshot_reply_sizes_and_chunk_timing(tmp_path):
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).parents[2] / "bench"))
+    import bench_fewshot as bf
+
+    from skillmemo.protocol import wire
+
+    r = bf.reply_bytes(top_n=2, L=16, A=7, N=5)
+    assert r["action_raw_bytes"] == 2 * 16 * 7 * 4
+    assert r["no_values"] < r["gate_reply"] < r["action_reply"] < r["gate_and_action_reply"]
+    # the framing of one values array: gates + actions cost the raw action bytes and at most a few header bytes more
+    assert r["action_raw_bytes"] <= r["added_by_actions"] <= r["action_raw_bytes"] + 4
+    # what was measured is a reply memd's client decodes back
+    res = bf.RetrievalResult(np.arange(2), np.full(2, 0.9, np.float32), 0.9, True, 0.5, np.ones((2, 16, 7), np.float32))
+    back = wire.result(wire.decode_reply(wire.RetrieveReply, wire.encode(wire.RetrieveReply(results=[wire.result_wire(res)])))
+                       .results[0])
+    assert back.values.shape == (2, 16, 7)
+    # no study data under tmp_path: untrained models of the study's sizes and a random bank
+    t = bf.bench_chunks(tmp_path, reps=3, entries=300)
+    assert not t["real_models_and_bank"] and t["bank_entries"] == 300 and t["reps"] == 3
+    assert set(t["arms"]) == {"base-m off", "base-m gate", "regent-goal-m off", "regent-goal-m + memory", "retrieval alone"}
+    assert all(v["p50_ms"] > 0 for v in t["arms"].values()) and t["ratio_mechanism_vs_own_off"] > 0
