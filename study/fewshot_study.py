@@ -404,6 +404,13 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
                 continue
             d = paired_difference(_pairs_of(a, b))
             paired.append({"a": a_name, "b": b_name, "k": None if a_name in K_FREE else k, **d})
+    for m in ("gate", "mechanism"):  # the few-shot question itself: do the pair's demos add anything to k = 0?
+        if m not in cfg.methods or 0 not in cfg.ks:
+            continue
+        for k in cfg.ks:
+            a, b = arm_at(arms, m, k), arm_at(arms, m, 0)
+            if k and a is not None and b is not None:
+                paired.append({"a": m, "b": f"{m} k=0", "k": k, **paired_difference(_pairs_of(a, b))})
     fleet_p = out / "fleet" / "fleet.json"
     fleet = fleet_summary(json.loads(fleet_p.read_text())) if fleet_p.exists() else None
     costs = json.loads((out / "insert_seconds.json").read_text()) if (out / "insert_seconds.json").exists() else {}
