@@ -281,6 +281,36 @@ def insert_seconds(work: Path, pairs: tuple, ks: tuple, delta: float) -> dict:
     return out
 
 
+def retrieval_share(work: Path, pairs: tuple, ks: tuple) -> dict:
+    """Offline, on the held-out pairs' offline test demos (study/fewshot.py TEST, never in memory):
+    how often the mechanism's R nearest entries come from the k demos of the query's own pair,
+    against their share of the mixed bank.  Does the pair's handful of demos even get retrieved?"""
+    import torch
+
+    from skillmemo.policy_client.action_memory import ActionMemory
+    from skillmemo.policy_client.checkpoint import load_checkpoint
+
+    torch.set_num_threads(1)
+    _, test = fewshot.split_held(work / "demos-unseen")
+    train_eps, pool = _data(work, pairs)
+    own = load_checkpoint(work / "ckpt" / f"{fewshot.MECHANISMS[MECHANISM][0]}.pt")[0]
+    test_eps = [e for p in pairs for e in test[p]]
+    if not test_eps:
+        return {}
+    obs, tok = fewshot._chunk_windows(own, test_eps)  # (C, To, D_obs), (C, K)
+    out = {}
+    for k in sorted(x for x in ks if x > 0):
+        kd = _k_demos(pool, k)
+        mem = ActionMemory.from_episodes(own, kd + train_eps, key="goal", dims=fewshot.goal_dims())
+        idx, _ = mem.retrieve(mem.query_keys(own, obs, tok), own.cfg.retrieval_cond)  # (C, R)
+        own_pair = (mem.episode[idx] < len(kd)) & (mem.tokens[idx] == tok[:, None, :]).all(-1)  # (C, R) the k demos come first
+        mine = mem.episode < len(kd)  # (M,) entries of the k demos (of every pair)
+        own_share = (mem.tokens[mine][None] == tok[:, None, :]).all(-1).sum(1) / len(mem)  # (C,) the query's pair's share
+        out[str(k)] = {"entries": len(mem), "pair_entries": int(mine.sum()) // len(pairs), "bank_share": float(own_share.mean()),
+                       "retrieved_share": float(own_pair.mean()), "queries": int(len(obs))}
+    return out
+
+
 def run_fleet(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
     """The fleet from k = 0: robots on the held-out pairs, a bank seeded from the training demos only."""
     from skillmemo.memory_server.process import MemdProcess
@@ -415,8 +445,9 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
     fleet = fleet_summary(json.loads(fleet_p.read_text())) if fleet_p.exists() else None
     costs = json.loads((out / "insert_seconds.json").read_text()) if (out / "insert_seconds.json").exists() else {}
     timing = json.loads((out / "timing.json").read_text()) if (out / "timing.json").exists() else {}
+    share = json.loads((out / "retrieval_share.json").read_text()) if (out / "retrieval_share.json").exists() else {}
     s = {"config": cfg.to_dict(), "base": BASE, "mechanism": MECHANISM, "rates": rows, "paired": paired, "fleet": fleet,
-         "insert_seconds": costs, "timing": timing,
+         "insert_seconds": costs, "timing": timing, "retrieval_share": share,
          "finetune_seconds": {str(r["k"]): r["finetune_seconds"] for (m, _), r in arms.items() if m == "finetune"},
          "memory": {f"{m}" + ("" if k is None else f"-k{k}"): r["memory"] for (m, k), r in arms.items()},
          "per_pair": {f"{m}" + ("" if k is None else f"-k{k}"): r["per_pair"] for (m, k), r in arms.items()}}
@@ -490,6 +521,12 @@ def to_markdown(s: dict, png: Path | None) -> str:
             g, mech = ins.get("gate_seconds"), ins.get("mechanism_seconds")
             L.append(f"| {k} | {'-' if ft is None else f'{ft:.1f} s'} | {'-' if g is None else f'{g:.2f} s'} | "
                      f"{'-' if mech is None else f'{mech:.3f} s'} |")
+    if s.get("retrieval_share"):
+        L += ["", "Offline, on the held-out pairs' test demos (never in memory): how often the mechanism's nearest "
+                  "entries are the k demos of the query's own pair, against their share of the bank:", "",
+              "| k | bank entries | entries of one pair (mean) | the query's pair's share of the bank | its share of the retrieved |", "|---|---|---|---|---|"]
+        for k, r in s["retrieval_share"].items():
+            L.append(f"| {k} | {r['entries']} | {r['pair_entries']} | {100 * r['bank_share']:.1f}% | {100 * r['retrieved_share']:.1f}% |")
     L += ["", "Per pair (successes / episodes):", "", "| arm | " + " | ".join(cfg["pairs"]) + " |", "|---|" + "---|" * len(cfg["pairs"])]
     for name, pp in s["per_pair"].items():
         L.append(f"| {name} | " + " | ".join(f"{pp[p][0]}/{pp[p][1]}" if p in pp else "-" for p in cfg["pairs"]) + " |")
@@ -564,6 +601,9 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
         ins = out / "insert_seconds.json"
         if not ins.exists() and {"gate", "mechanism"} & set(cfg.methods):
             fewshot._write(ins, stage("insert_seconds", lambda: insert_seconds(work, cfg.pairs, cfg.ks, cfg.delta)))
+        share = out / "retrieval_share.json"
+        if not share.exists() and "mechanism" in cfg.methods:
+            fewshot._write(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
         todo = [("none", cfg.ks[0])] + [(m, k) for m in cfg.methods if m != "none" for k in cfg.ks
                                          if not (m in K_FREE and k != cfg.ks[0]) and not (m == "finetune" and k == 0)]
         for i, (m, k) in enumerate(todo):

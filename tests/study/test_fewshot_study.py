@@ -38,6 +38,7 @@ def test_tiny_study_writes_every_result_and_resumes(tmp_path, capsys):
     assert json.loads((out / "arms" / "finetune-k1.json").read_text())["finetune_seconds"] > 0
     ins = json.loads((out / "insert_seconds.json").read_text())
     assert ins["1"]["gate_entries_added"] >= 1  # the pair's demo really went into the bank
+    assert (out / "retrieval_share.json").exists()  # written even when the pair has no offline test demo (here: {})
 
     s = json.loads((out / "summary.json").read_text())
     assert s["rates"]["finetune"]["0"]["ran"] == "= none" and s["rates"]["gate"]["1"]["n"] == 1
