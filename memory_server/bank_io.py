@@ -102,7 +102,10 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
     """Write ``bank`` to ``path`` (MCAP); returns the number of entries written.
 
     Entries are fetched in pages of :func:`page_size` (``max_message_bytes`` defaults to
-    ``limits.MAX_PAYLOAD_BYTES``, the largest reply a client decodes)."""
+    the memory's own ``max_message_bytes`` when it has one, such as a low-latency
+    MemoryClient's, else ``limits.MAX_PAYLOAD_BYTES``, the largest reply a client decodes)."""
+    if max_message_bytes is None:
+        max_message_bytes = getattr(mem, "max_message_bytes", None)
     schema = next((s for s in mem.list_banks() if s.name == bank), None)
     if schema is None:
         mem.stats(bank)  # raises MemoryRejected(unknown_bank) with the server's message
@@ -171,6 +174,8 @@ def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progre
         except MemoryRejected as exc:
             raise reject(exc.code, f"{path}: entry {e.id}: {exc.message}") from None
     mem.create_bank(schema, exist_ok=True)
+    if max_message_bytes is None:  # a low-latency MemoryClient carries smaller messages
+        max_message_bytes = getattr(mem, "max_message_bytes", None)
     ids: list[int] = []
     step = page_size(schema, max_message_bytes)
     for i in range(0, len(entries), step):

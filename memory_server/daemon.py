@@ -113,12 +113,13 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
         memory.close()
         return 2
     service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s,
-                            serve=cfg.serve)
+                            serve=cfg.serve, max_reply_bytes=cfg.zenoh.max_message_bytes())
     service.start()
     banks = memory.stats()["banks"]
     log.info(
-        "skillmemo-memd %s ready: data=%s mode=%s listen=%s connect=%s banks=%d pid=%d",
-        service.server_id, cfg.data, cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, len(banks), os.getpid(),
+        "skillmemo-memd %s ready: data=%s mode=%s listen=%s connect=%s low_latency=%s banks=%d pid=%d",
+        service.server_id, cfg.data, cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.low_latency, len(banks),
+        os.getpid(),
     )
     for st in banks.values():
         log.info("%s", bank_summary(st))

@@ -33,6 +33,13 @@ counted (``server.expired``).
 Rejections are counted by code (``server.rejected``) and logged at most once per code every
 ``log_interval_s`` seconds, with the count of the ones not logged in between.
 
+Reply sizes: no reply is larger than ``max_reply_bytes`` (memd sets it to its session's
+:func:`~skillmemo.protocol.session.message_limit`: 64 MB on zenoh's ordinary transport, about
+40 KB on the low-latency one, which does not fragment and whose link an oversized message
+breaks).  An ``entries`` page is cut short to fit (a shorter page is still a page: the next
+one starts after it); a reply that cannot shrink (a retrieval of too many queries, one
+entry's arrays) is refused with ``payload_too_large`` naming its size and the limit.
+
 Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
 
     z_get -s 'skillmemo/v1/_admin/stats'     # every bank
@@ -126,7 +133,8 @@ class _RejectionLog:
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid"):
+                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid",
+                 max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         if large_workers < 1:
@@ -135,6 +143,9 @@ class MemoryService:
             raise ValueError(f"clock_tolerance_s={clock_tolerance_s} must be >= 0")
         if serve not in SERVE_MODES:
             raise ValueError(f"serve={serve!r} must be one of {list(SERVE_MODES)}")
+        if not (type(max_reply_bytes) is int and 0 < max_reply_bytes <= limits.MAX_PAYLOAD_BYTES):
+            raise ValueError(f"max_reply_bytes={max_reply_bytes!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
+        self.max_reply_bytes = max_reply_bytes
         self.serve = serve
         self.clock_tolerance_s = float(clock_tolerance_s)
         self.memory = memory
@@ -378,7 +389,8 @@ class MemoryService:
                     continue
                 try:
                     body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in ans]))
-                except Exception as exc:  # a bug: answered as data
+                    self._check_reply(body, "retrieve fewer queries per request")
+                except Exception as exc:  # too large for the transport, or a bug: answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue
                 it.query.reply(it.key, body, encoding=_MSGPACK)
@@ -393,9 +405,17 @@ class MemoryService:
                 body = getattr(self, f"_admin_{it.op}")(it.msg)
             else:
                 body = getattr(self, f"_op_{it.op}")(it.msg, it.bank)
+            self._check_reply(body, f"the {it.op} reply cannot be split")
             query.reply(key, body, encoding=_JSON if isinstance(body, str) else _MSGPACK)
         except Exception as exc:  # MemoryRejected, or a bug: both answered as data, and we keep serving
             self._reply_error(query, key, exc)
+
+    def _check_reply(self, body: bytes | str, advice: str) -> None:
+        """Refuse (``payload_too_large``) a reply the transport would not carry."""
+        n = len(body) if isinstance(body, bytes) else len(body.encode())
+        if n > self.max_reply_bytes:
+            raise reject(ErrorCode.PAYLOAD_TOO_LARGE, f"reply of {n} bytes exceeds this server's message limit of "
+                         f"{self.max_reply_bytes} bytes (zenoh's low-latency transport does not fragment): {advice}")
 
     def _reply_error(self, query: zenoh.Query, key: str, exc: Exception) -> None:
         """Answer with reply_err: a MemoryRejected as it is, anything else as an INTERNAL error.
@@ -440,7 +460,9 @@ class MemoryService:
         for b in self.memory.list_banks():
             k = zenoh.KeyExpr(keys.bank_key(b.name, "stats"))
             if ke.intersects(k):
-                query.reply(k, json.dumps(self.memory.stats(b.name)), encoding=_JSON)
+                body = json.dumps(self.memory.stats(b.name))
+                self._check_reply(body, "read the bank's stats on its own key")
+                query.reply(k, body, encoding=_JSON)
 
     # ------------------------------------------------------------------ bank ops
     def _op_insert(self, m, bank):
@@ -467,8 +489,13 @@ class MemoryService:
         return json.dumps(self.memory.stats(bank))
 
     def _op_entries(self, m, bank):
-        es = self.memory.entries(bank, m.offset, m.limit, m.with_arrays)
-        return codec.encode({"entries": [e.to_wire() for e in es]})
+        es = [e.to_wire() for e in self.memory.entries(bank, m.offset, m.limit, m.with_arrays)]
+        body = codec.encode({"entries": es})
+        while len(body) > self.max_reply_bytes and len(es) > 1:  # a shorter page that fits
+            keep = min(len(es) - 1, max(1, int(len(es) * self.max_reply_bytes / len(body) * 0.95)))
+            es = es[:keep]
+            body = codec.encode({"entries": es})
+        return body
 
     def _op_entry(self, m, bank):
         return codec.encode({"entry": self.memory.entry(bank, m.id).to_wire()})

@@ -18,6 +18,10 @@ in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the ne
   caller passes its own), so the client's own re-send after a lost reply, and a caller's retry
   with the same id, are answered with the original ids.
 * A refusal raises :class:`MemoryRejected` with the server's code and message.
+* A request larger than the session carries is refused before it is sent, with
+  ``payload_too_large`` naming its size and the limit (:attr:`MemoryClient.max_message_bytes`:
+  64 MB on zenoh's ordinary transport; about 40 KB on the low-latency one, which does not
+  fragment and whose link an oversized message would break; see :mod:`.session`).
 * The session reconnects on its own: Zenoh retries the connect endpoints in the background
   (``connect/exit_on_failure`` is off), so a client opened before memd, or across a memd
   restart, starts working as soon as the server is back.
@@ -97,10 +101,19 @@ class MemoryClient(Memory):
         zenoh_args: ZenohArgs | None = None,
         timeout: float = 1.0,
         session: zenoh.Session | None = None,
+        max_message_bytes: int | None = None,
     ):
-        """Open a session (or borrow ``session``).  ``connect`` defaults to tcp/127.0.0.1:7447."""
+        """Open a session (or borrow ``session``).  ``connect`` defaults to tcp/127.0.0.1:7447.
+
+        ``max_message_bytes`` is the largest request this client sends; by default what the
+        session's transport carries (``zenoh_args.max_message_bytes()``), or
+        ``limits.MAX_PAYLOAD_BYTES`` for a borrowed ``session`` (pass
+        ``limits.LOW_LATENCY_MAX_PAYLOAD_BYTES`` for a borrowed low-latency one)."""
         if not (isinstance(timeout, (int, float)) and timeout > 0):
             raise ValueError(f"timeout={timeout!r} must be a positive number of seconds")
+        if max_message_bytes is not None and not (
+                type(max_message_bytes) is int and 0 < max_message_bytes <= limits.MAX_PAYLOAD_BYTES):
+            raise ValueError(f"max_message_bytes={max_message_bytes!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
         self.timeout = float(timeout)
         self._own_session = session is None
         self._closed = False
@@ -109,11 +122,14 @@ class MemoryClient(Memory):
         self._sender_lock = threading.Lock()
         self._keys: dict[str, str] = {}  # bank -> its retrieve key expression, built once
         self.session: zenoh.Session | None = session
+        self.max_message_bytes = limits.MAX_PAYLOAD_BYTES
         if session is None:
             if zenoh_args is None:
                 eps = [connect] if isinstance(connect, str) else list(connect or [DEFAULT_ENDPOINT])
                 zenoh_args = ZenohArgs(mode=mode, connect=eps)
             self._zargs = zenoh_args
+            if max_message_bytes is None:
+                max_message_bytes = zenoh_args.max_message_bytes()
             try:
                 self.session = zenoh_args.open()
             except zenoh.ZError as exc:
@@ -122,6 +138,8 @@ class MemoryClient(Memory):
                 log.warning("memory server not reachable yet (%s); retrying in the background", exc)
                 self._opener = threading.Thread(target=self._open_loop, name="skillmemo-client-open", daemon=True)
                 self._opener.start()
+        if max_message_bytes is not None:
+            self.max_message_bytes = max_message_bytes
 
     def _open_loop(self) -> None:
         delay = 0.05
@@ -151,10 +169,10 @@ class MemoryClient(Memory):
         if self.session is None and not self._connected.wait(max(deadline - time.monotonic(), 0.0)):
             raise MemoryUnavailable(f"not connected to a skillmemo-memd within {t * 1e3:.0f} ms (retrying in the background)")
 
-    @staticmethod
-    def _encode(msg: dict | wire.Request | None, remaining: float | None = None) -> bytes:
+    def _encode(self, msg: dict | wire.Request | None, remaining: float | None = None) -> bytes:
         """The request on the wire (a typed message, or a map for the generic codec); with
-        ``remaining`` (seconds) its ``deadline_ms``."""
+        ``remaining`` (seconds) its ``deadline_ms``.  Refused if larger than the protocol allows
+        (``too_large``) or than this session's transport carries (``payload_too_large``)."""
         try:
             if isinstance(msg, wire.Request):
                 if remaining is not None:
@@ -168,8 +186,13 @@ class MemoryClient(Memory):
                 payload = codec.encode(body)
         except TypeError as exc:  # an argument msgpack cannot carry
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"request does not encode: {exc}") from None
-        if len(payload) > limits.MAX_PAYLOAD_BYTES:
-            raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {len(payload)} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")
+        n = len(payload)
+        if n > self.max_message_bytes:
+            if n > limits.MAX_PAYLOAD_BYTES:
+                raise MemoryRejected(ErrorCode.TOO_LARGE, f"request of {n} bytes exceeds {limits.MAX_PAYLOAD_BYTES}")
+            raise MemoryRejected(ErrorCode.PAYLOAD_TOO_LARGE, f"request of {n} bytes exceeds this session's message limit of "
+                                 f"{self.max_message_bytes} bytes (zenoh's low-latency transport does not fragment): "
+                                 "not sent; split it into smaller requests")
         return payload
 
     def _query(self, key: str, payload: bytes, remaining: float, cc: zenoh.CongestionControl):

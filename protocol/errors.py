@@ -17,6 +17,9 @@ class ErrorCode(str, enum.Enum):
     BAD_VERSION = "bad_version"  # a message of another schema version (an old or foreign client)
     BAD_REQUEST = "bad_request"  # decodable but a field is missing or of the wrong type/range
     TOO_LARGE = "too_large"  # payload, batch or top_n beyond the limits in limits.py
+    # a message bigger than the transport carries (zenoh's low-latency transport does not
+    # fragment: see session.message_limit); nothing was sent, or the reply was not: split it
+    PAYLOAD_TOO_LARGE = "payload_too_large"
     UNKNOWN_BANK = "unknown_bank"
     BANK_EXISTS = "bank_exists"  # create with a different schema than the existing bank
     DIM_MISMATCH = "dim_mismatch"  # key/value shape does not fit the bank schema

@@ -3,6 +3,14 @@ and the bounds memd keeps on the work one request may cause (the README's Durabi
 states them in one place)."""
 
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # one request on the wire
+# On zenoh's low-latency transport (``--low-latency``), which does not fragment, one message must
+# fit one batch: with the default 64 KB batch, a message above about 49,150 bytes (payload, key
+# expression and headers) was not delivered and broke the link (zenoh 1.10, loopback, shared
+# memory off).  Requests and replies there are held to this payload size, which leaves
+# LOW_LATENCY_HEADROOM_BYTES under the batch for the key expression, encoding and headers
+# (session.message_limit lowers it for a smaller configured batch).
+LOW_LATENCY_MAX_PAYLOAD_BYTES = 40 * 1024
+LOW_LATENCY_HEADROOM_BYTES = 16 * 1024
 MAX_INSERT_BATCH = 50_000  # entries per insert request
 MAX_QUERY_BATCH = 1024  # queries per retrieve request
 MAX_TOP_N = 256

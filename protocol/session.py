@@ -4,6 +4,18 @@
 tools.  ``--config`` is a Zenoh JSON5 file passed through untouched, so TLS, user/password
 authentication and access control come from Zenoh itself; the other flags are applied on top
 of it.  Multicast scouting is off unless the config file turns it on: endpoints are explicit.
+
+``--low-latency`` switches on zenoh's low-latency unicast transport (``transport/unicast/lowlatency``,
+which needs ``transport/unicast/qos/enabled`` off).  It takes effect on a link only when both
+ends ask for it (otherwise the two negotiate the ordinary transport), so memd and its robots
+set it together.  It does not fragment: a message bigger than one batch is not delivered and
+breaks the link (measured with zenoh 1.10 and the default 64 KB batch: a request or reply above
+about 49,150 bytes got no answer, and no further query on that session got one either).  So a
+low-latency session carries at most :func:`message_limit` bytes per message
+(``limits.LOW_LATENCY_MAX_PAYLOAD_BYTES`` by default): :class:`~skillmemo.protocol.client.MemoryClient`
+refuses a larger request before sending it (``payload_too_large``, naming the size and the
+limit), and memd sizes its replies under it (shorter ``entries`` pages; ``payload_too_large``
+for a reply that cannot shrink, such as a retrieval of too many queries at once).
 """
 
 from __future__ import annotations
@@ -14,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
+
+from . import limits
 
 MODES = ("peer", "router", "client")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -26,6 +40,9 @@ class ZenohArgs:
     listen: list[str] = field(default_factory=list, metadata={"help": "endpoints to listen on, e.g. tcp/127.0.0.1:7447"})
     config: str | None = field(default=None, metadata={"help": "Zenoh JSON5 config file (TLS, auth, access control)"})
     retry_max_ms: int = field(default=1000, metadata={"help": "longest wait between reconnection attempts, ms"})
+    low_latency: bool = field(default=False, metadata={
+        "help": "zenoh's low-latency transport (QoS off; no fragmentation, so messages are limited to "
+                "message_limit() bytes); effective only when both ends set it"})
 
     def __post_init__(self):
         if self.mode is not None and self.mode not in MODES:
@@ -42,6 +59,8 @@ class ZenohArgs:
             raise ValueError(f"config={self.config!r} is not a file")
         if self.retry_max_ms < 10:
             raise ValueError(f"retry_max_ms={self.retry_max_ms} must be >= 10")
+        if not isinstance(self.low_latency, bool):
+            raise ValueError(f"low_latency={self.low_latency!r} must be True or False")
 
     def to_config(self) -> zenoh.Config:
         """Build the zenoh.Config: the file (if any), then these flags on top."""
@@ -63,10 +82,36 @@ class ZenohArgs:
             "connect/retry",
             json.dumps({"period_init_ms": 50, "period_max_ms": self.retry_max_ms, "period_increase_factor": 2}),
         )
+        if self.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")  # zenoh refuses lowlatency with QoS on
         return conf
+
+    def max_message_bytes(self) -> int:
+        """The largest message (request or reply payload) a session opened from these settings
+        may carry: :func:`message_limit` of :meth:`to_config`."""
+        return message_limit(self.to_config())
 
     def open(self) -> zenoh.Session:
         return zenoh.open(self.to_config())
+
+
+def message_limit(conf: zenoh.Config) -> int:
+    """Largest payload of one message on a session opened with ``conf``, in bytes.
+
+    ``limits.MAX_PAYLOAD_BYTES`` on the ordinary transport (it fragments); with
+    ``transport/unicast/lowlatency`` on (from ``--low-latency`` or a config file), which does not
+    fragment, ``limits.LOW_LATENCY_MAX_PAYLOAD_BYTES``, lowered further when the config file's
+    ``transport/link/tx/batch_size`` leaves less than that after ``LOW_LATENCY_HEADROOM_BYTES``
+    of key expression and headers.
+
+    >>> message_limit(ZenohArgs(low_latency=True).to_config()) == limits.LOW_LATENCY_MAX_PAYLOAD_BYTES
+    True
+    """
+    if json.loads(conf.get_json("transport/unicast/lowlatency")) is not True:
+        return limits.MAX_PAYLOAD_BYTES
+    batch = int(json.loads(conf.get_json("transport/link/tx/batch_size")))
+    return max(0, min(limits.LOW_LATENCY_MAX_PAYLOAD_BYTES, batch - limits.LOW_LATENCY_HEADROOM_BYTES))
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str, default_connect=(), default_listen=()) -> None:
@@ -79,6 +124,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str, defaul
                    help=f"endpoint to listen on; repeatable (default {list(default_listen) or 'none'})")
     g.add_argument("--config", "-c", default=None, metavar="FILE",
                    help="Zenoh JSON5 config file, passed through (TLS, auth, access control)")
+    g.add_argument("--low-latency", action="store_true", default=False,
+                   help="zenoh's low-latency transport (QoS off); memd and its robots must all set it. It does not "
+                        f"fragment, so a message is limited to {limits.LOW_LATENCY_MAX_PAYLOAD_BYTES} bytes: larger "
+                        "requests are refused before sending, and bulk work (import, export) goes in smaller pages")
     parser.set_defaults(_zenoh_defaults=(default_mode, list(default_connect), list(default_listen)))
 
 
@@ -88,4 +137,5 @@ def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
     mode = ns.mode if ns.mode is not None else (None if ns.config else dm)
     connect = ns.connect if ns.connect is not None else ([] if ns.config else dc)
     listen = ns.listen if ns.listen is not None else ([] if ns.config else dl)
-    return ZenohArgs(mode=mode, connect=connect, listen=listen, config=ns.config)
+    return ZenohArgs(mode=mode, connect=connect, listen=listen, config=ns.config,
+                     low_latency=bool(getattr(ns, "low_latency", False)))
