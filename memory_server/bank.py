@@ -58,6 +58,7 @@ import logging
 import math
 import threading
 from collections import deque
+from itertools import repeat
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -147,10 +148,12 @@ class Bank:
         self._robot = np.empty(cap0, object)
         self._task = np.empty(cap0, object)
         self._episode = np.empty(cap0, object)
+        # usage dirtied since the last flush, one flag per row: set with fancy indexing on the
+        # hot path, moved with the rows on removal, taken and cleared by take_dirty
+        self._dirty = np.zeros(cap0, bool)  # (cap,)
         self._slot: dict[int, int] = {}
         self.next_id = int(next_id)
-        # usage dirtied since the last flush (ids), and counters
-        self._dirty: set[int] = set()
+        # counters, and whether they changed since the last flush
         self.counters: dict[str, float] = {
             "inserts": 0,
             "retrievals": 0,
@@ -172,7 +175,7 @@ class Bank:
     # ------------------------------------------------------------------ storage
     _ARRAYS = (
         "_values", "_ids", "_created", "_last_used", "_uses",
-        "_failures", "_succ", "_ofail", "_robot", "_task", "_episode",
+        "_failures", "_succ", "_ofail", "_robot", "_task", "_episode", "_dirty",
     )
 
     def _reserve(self, rows: int) -> None:
@@ -204,6 +207,7 @@ class Bank:
         self._robot[a:b] = robot
         self._task[a:b] = task
         self._episode[a:b] = episode
+        self._dirty[a:b] = False  # stored as given: nothing to flush yet
         self._slot.update(zip(np.asarray(ids).tolist(), range(a, b)))
         self.n = b
 
@@ -219,9 +223,9 @@ class Bank:
             arr[dst] = arr[src]
         self._slot.update(zip(self._ids[dst].tolist(), dst.tolist()))
         self._robot[new_n:n] = self._task[new_n:n] = self._episode[new_n:n] = None
+        self._dirty[new_n:n] = False  # the removed entries' flags went with them; moved ones moved
         self._index_remove(slots, src, dst)
         self.n = new_n
-        self._dirty.difference_update(entry_ids)
 
     def load_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode,
                     build_index: bool = True):
@@ -545,7 +549,7 @@ class Bank:
                 self.counters["reliable"] += 1
             else:
                 self._failures[s0] += 1
-            self._dirty.update(ids[0].tolist())
+            self._dirty[s0] = True
             self.counters["similarity_sum"] += mean
             return [RetrievalResult(ids[0], sims[0], mean, ok, delta, self._values[s0] if ok else None)]
         mean = sims.mean(axis=1)  # (Q,)
@@ -555,7 +559,7 @@ class Bank:
         self._last_used[used] = now
         np.add.at(self._failures, failed, 1)
         vals = self._values[slots[reliable]]  # (R, k, L, N), R reliable queries
-        self._dirty.update(ids.ravel().tolist())
+        self._dirty[slots] = True
         self.counters["reliable"] += int(reliable.sum())
         self.counters["similarity_sum"] += float(mean.sum(dtype=np.float64))
         r = 0
@@ -575,7 +579,7 @@ class Bank:
                 self._succ[s] += 1
             else:
                 self._ofail[s] += 1
-            self._dirty.add(eid)
+            self._dirty[s] = True
             found += 1
         self.counters["feedback"] += 1
         self._counters_dirty = True
@@ -639,15 +643,16 @@ class Bank:
 
     # ------------------------------------------------------------------ persistence hooks
     def take_dirty(self) -> tuple[list[tuple], dict | None]:
-        """Usage rows and counters changed since the last call, as absolute values. Lock held."""
-        rows = []
-        for eid in self._dirty:
-            s = self._slot.get(eid)
-            if s is None:
-                continue
-            rows.append((int(self._uses[s]), int(self._failures[s]), float(self._last_used[s]),
-                         int(self._succ[s]), int(self._ofail[s]), self.schema.name, eid))
-        self._dirty.clear()
+        """Usage rows and counters changed since the last call, as absolute values. Lock held.
+
+        A row is ``(uses, failures, last_used, successes, outcome_failures, bank, id)``, in slot
+        order; the flags of the rows taken are cleared."""
+        s = np.flatnonzero(self._dirty[: self.n])  # (R,) slots
+        rows: list[tuple] = []
+        if s.size:
+            self._dirty[s] = False
+            rows = list(zip(self._uses[s].tolist(), self._failures[s].tolist(), self._last_used[s].tolist(),
+                            self._succ[s].tolist(), self._ofail[s].tolist(), repeat(self.schema.name), self._ids[s].tolist()))
         counters = dict(self.counters) if self._counters_dirty else None
         self._counters_dirty = False
         return rows, counters
