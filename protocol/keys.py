@@ -16,6 +16,14 @@ Layout (``<bank>`` matches :data:`NAME_PATTERN`, ``[A-Za-z0-9][A-Za-z0-9_.-]{0,6
     skillmemo/v1/<bank>/entries          GET  page through entry metadata
     skillmemo/v1/<bank>/entry            GET  one entry with its arrays
     skillmemo/v1/_alive/memd/<server_id> liveliness token of a running memd
+
+Why the prefix stays ``v1`` while the message schema is v2 (:data:`~skillmemo.protocol.wire.SCHEMA_VERSION`):
+the *key layout* above has not changed, only the messages did.  A server on the same keys can
+answer an old client's v1 message with ``bad_version`` ("upgrade the client or server"), which
+``tests/memory_server/test_bad_inputs.py`` (the "v1 client" payload) and
+``tests/memory_server/test_low_latency.py`` check.  Had the prefix moved to ``v2``, an old
+client on ``skillmemo/v1/...`` would reach no queryable and just time out, told nothing.
+``PROTOCOL_VERSION`` changes only when the key layout does.
 """
 
 from __future__ import annotations

@@ -178,3 +178,28 @@ def _all(c, name):
         out += page
         off += len(page)
     return out
+
+
+# ---------------------------------------------------------------------- versions
+def test_a_v1_message_on_the_v1_keys_gets_bad_version(ll_memd, bank):
+    """The key prefix stays skillmemo/v1 (the key layout did not change) so that an old client
+    still reaches memd and is told to upgrade, instead of timing out (see protocol/keys.py)."""
+    import msgpack
+
+    from skillmemo.protocol import keys, wire
+
+    _, name = bank
+    key = f"skillmemo/v1/{name}/retrieve"
+    assert keys.PREFIX == "skillmemo/v1" and keys.bank_key(name, "retrieve") == key and wire.SCHEMA_VERSION == 2
+    old = msgpack.packb({"v": 1, "q": msgpack.ExtType(1, msgpack.packb(["<f4", [D], b"\x00" * 4 * D])), "top_n": 4,
+                         "feature_space": "fs"})
+    s = ZenohArgs(mode="peer", connect=[ll_memd.endpoint]).open()
+    try:
+        deadline, reply = time.monotonic() + 5, None
+        while reply is None and time.monotonic() < deadline:
+            reply = next(iter(s.get(key, payload=old, timeout=2)), None)
+    finally:
+        s.close()
+    assert reply is not None and reply.err is not None
+    err = codec.decode_error(reply.err.payload.to_bytes())
+    assert err.code is ErrorCode.BAD_VERSION and "v2" in err.message and "1" in err.message
