@@ -15,6 +15,8 @@ writes bench/results/memory.json.
 * server CPU per retrieval (memd's own thread-CPU count) and MemoryClient CPU per retrieval
   (the calling thread; a bare get of the echo beside it);
 * throughput with 8 concurrent client processes (and the server's and clients' CPU per query);
+* zenoh's low-latency transport (``--low-latency``, QoS off) side by side: a second memd and a
+  second echo with it, interleaved in the same rounds as the ordinary ones;
 * the other ``--serve`` modes of memd, each in its own memd, with the same load;
 * durable single-insert acknowledgement, batched insert rate;
 * start-up time of memd with 100,000 stored entries.
@@ -41,6 +43,7 @@ from skillmemo.memory_server.local import LocalMemory
 from skillmemo.protocol import wire
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.schema import BankSchema, Provenance
+from skillmemo.protocol.session import ZenohArgs
 
 M, D, N, L, TOP = 1000, 256, 5, 16, 8
 
@@ -48,9 +51,9 @@ ECHO_SERVER = textwrap.dedent(
     """
     import queue, sys, threading, zenoh
     from skillmemo.protocol.session import ZenohArgs
-    ep, size, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    ep, size, mode, ll = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4] == "1"
     reply = b"x" * size
-    s = ZenohArgs(mode="router", listen=[ep]).open()
+    s = ZenohArgs(mode="router", listen=[ep], low_latency=ll).open()
     if mode == "callback":          # the floor: reply from Zenoh's own thread
         def cb(q):
             with q:
@@ -178,7 +181,16 @@ def main(argv=None) -> int:
 
     # --- the memd under test ------------------------------------------------------------
     memd = MemdProcess(tmp / "memd", extra_args=("--serve", args.serve[0])).start()
+    ll_memd = MemdProcess(tmp / "memd-ll", extra_args=("--serve", args.serve[0], "--low-latency")).start()
     try:
+        # the low-latency memd: its bank loaded by an ordinary client (the link negotiates the
+        # ordinary transport, which fragments), queried by a low-latency one, as a robot would
+        with ll_memd.client() as c_ll:
+            c_ll.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
+            c_ll.insert("bench", keys, vals, Provenance("bench"), "fs")
+        ll_client = MemoryClient(zenoh_args=ZenohArgs(mode="peer", connect=[ll_memd.endpoint], low_latency=True), timeout=0.1)
+        for _ in range(50):
+            ll_client.retrieve("bench", queries[0], TOP, "fs", timeout=5)
         client = MemoryClient(memd.endpoint, mode="peer", timeout=5)
         # retrievals go out as a robot's do: a 100 ms deadline, so from the calling thread with
         # CongestionControl.DROP (a deadline >= BLOCK_FROM_S would route every call through the
@@ -198,12 +210,14 @@ def main(argv=None) -> int:
         # bare echoes with the same sizes, in their own processes, measured now, interleaved with
         # the retrievals so all three see the same machine state
         echoes = {}
-        for mode in ("callback", "worker"):
+        for mode in ("callback", "worker", "callback-ll"):
             eport = free_port()
-            proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, f"tcp/127.0.0.1:{eport}", str(rep_size), mode],
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            ll = mode.endswith("-ll")
+            proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, f"tcp/127.0.0.1:{eport}", str(rep_size), mode.removesuffix("-ll"),
+                                     "1" if ll else "0"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
             assert proc.stdout.readline().strip() == "ready"
-            echoes[mode] = (proc, MemoryClient(f"tcp/127.0.0.1:{eport}", mode="peer", timeout=5))
+            echoes[mode] = (proc, MemoryClient(zenoh_args=ZenohArgs(mode="peer", connect=[f"tcp/127.0.0.1:{eport}"], low_latency=ll),
+                                               timeout=5))
         payload = b"q" * req_size
 
         def echo_call(ec):
@@ -214,7 +228,7 @@ def main(argv=None) -> int:
                 time.sleep(0.005)  # no route yet
             raise RuntimeError("no echo")
 
-        lat = {"callback": [], "worker": [], "retrieve": []}
+        lat = {"callback": [], "worker": [], "callback-ll": [], "retrieve": [], "retrieve-ll": []}
         k = iter(range(10**9))
         cpu0 = server_cpu(client)
         ccpu = ecpu = 0.0
@@ -227,6 +241,7 @@ def main(argv=None) -> int:
             c0 = time.thread_time()
             lat["retrieve"] += time_calls(lambda: rclient.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
             ccpu += time.thread_time() - c0
+            lat["retrieve-ll"] += time_calls(lambda: ll_client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
         res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
         res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // 5 * 5) * 1e6
         res["echo_client_thread_cpu_us"] = ecpu / (n_rt // 5 * 5) * 1e6  # the same for a bare get: the floor
@@ -238,6 +253,10 @@ def main(argv=None) -> int:
         res["echo_worker_handover"] = summary_us(lat["worker"])
         res["retrieve_roundtrip"] = summary_us(lat["retrieve"])
         res["roundtrip_ratio_p50"] = res["retrieve_roundtrip"]["p50_us"] / res["echo"]["p50_us"]
+        res["low_latency"] = {"echo": summary_us(lat["callback-ll"]), "retrieve_roundtrip": summary_us(lat["retrieve-ll"])}
+        res["low_latency"]["roundtrip_ratio_p50"] = res["low_latency"]["retrieve_roundtrip"]["p50_us"] / res["echo"]["p50_us"]
+        res["low_latency"]["vs_ordinary_p50"] = res["low_latency"]["retrieve_roundtrip"]["p50_us"] / res["retrieve_roundtrip"]["p50_us"]
+        ll_client.close()
         st = client.stats("bench")
         res["server_side_retrieve"] = st["latency_us"]
 
@@ -260,6 +279,7 @@ def main(argv=None) -> int:
         rclient.close()
     finally:
         memd.close()
+        ll_memd.close()
 
     # --- the other serve modes, measured now with the same load (memd --serve) -------------
     res["serve_modes"] = {}
@@ -322,6 +342,10 @@ def main(argv=None) -> int:
         f"durable single insert    p50 {res['single_insert_ack']['p50_us'] / 1e3:.2f} ms  p99 {res['single_insert_ack']['p99_us'] / 1e3:.2f} ms  "
         f"[target p50 <= 5 ms: {verdict(res['single_insert_ack']['p50_us'], 5000)}]",
         f"batched insert           {res['batch_insert_entries_per_s']:.0f} entries/s  [target >= 20000: {verdict(res['batch_insert_entries_per_s'], 20000, False)}]",
+        f"low-latency transport    echo p50 {res['low_latency']['echo']['p50_us']:.0f} us p99 {res['low_latency']['echo']['p99_us']:.0f} us; "
+        f"retrieval p50 {res['low_latency']['retrieve_roundtrip']['p50_us']:.0f} us p99 {res['low_latency']['retrieve_roundtrip']['p99_us']:.0f} us "
+        f"= {res['low_latency']['roundtrip_ratio_p50']:.2f}x the ordinary echo, {res['low_latency']['vs_ordinary_p50']:.2f}x the ordinary retrieval "
+        f"[target <= 1.5x echo: {verdict(res['low_latency']['roundtrip_ratio_p50'], 1.5)}]",
         *[f"--serve {mode:8s}       round trip p50 {r['retrieve_roundtrip']['p50_us']:.0f} us p99 {r['retrieve_roundtrip']['p99_us']:.0f} us, "
           f"server CPU {r['server_cpu_us_per_retrieval']:.0f} us; 8 clients {r['throughput_8_clients']['qps']:.0f}/s "
           f"(server CPU {r['throughput_8_clients']['server_cpu_us_per_query']:.0f} us/query)" for mode, r in res["serve_modes"].items()],
