@@ -28,6 +28,14 @@ unsharded keys above (an insert there would reach every shard)::
     skillmemo/v1/_shard/*/<bank>/retrieve        GET  ONE query every shard answers, each on its own key
     skillmemo/v1/_shard/*/_admin/stats           GET  every shard's stats (JSON, one reply per shard)
     skillmemo/v1/_alive/shard/<shard>/<server_id> liveliness token of the memd serving <shard>
+
+Why the prefix stays ``v1`` while the message schema is v2 (:data:`~skillmemo.protocol.wire.SCHEMA_VERSION`):
+the *key layout* above has changed only by additions (the ``usage`` op, the shard keys), the messages incompatibly.  A server on the same keys can
+answer an old client's v1 message with ``bad_version`` ("upgrade the client or server"), which
+``tests/memory_server/test_bad_inputs.py`` (the "v1 client" payload) and
+``tests/memory_server/test_low_latency.py`` check.  Had the prefix moved to ``v2``, an old
+client on ``skillmemo/v1/...`` would reach no queryable and just time out, told nothing.
+``PROTOCOL_VERSION`` changes only when the key layout does.
 """
 
 from __future__ import annotations
