@@ -774,13 +774,19 @@ def write_index_file(path: str | os.PathLike, arrays: dict, meta: dict) -> int:
         f.flush()
         os.fsync(f.fileno())
         size = f.tell()
+    replace_durably(tmp, path)
+    return size
+
+
+def replace_durably(tmp: Path, path: Path) -> None:
+    """``os.replace(tmp, path)`` and fsync the directory, so the rename survives a crash
+    (``tmp`` must already be fsync'd).  The store's own atomic file writes use it too."""
     os.replace(tmp, path)
     dfd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(dfd)
     finally:
         os.close(dfd)
-    return size
 
 
 def read_index_file(path: str | os.PathLike, expect: dict) -> tuple[dict, dict]:

@@ -50,6 +50,8 @@ from skillmemo.protocol.schema import (
     PruneReport,
     Provenance,
     RetrievalResult,
+    check_ids,
+    check_int_arg,
     check_request_id,
 )
 
@@ -218,12 +220,6 @@ class LocalMemory(Memory):
             self._replayed[bank] = self._replayed.get(bank, 0) + 1
         return prev.ids()
 
-    def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
-        [res] = self.retrieve_many([RetrievalRequest(bank, queries, top_n, feature_space, delta)], timeout=timeout)
-        if isinstance(res, MemoryRejected):
-            raise res
-        return res
-
     def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
         """Validate every request, then one search per (bank, top_n, delta) group.
 
@@ -265,7 +261,7 @@ class LocalMemory(Memory):
     def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
         check_timeout(timeout)
         b = self.bank(bank)
-        ids = _check_ids(ids)
+        ids = check_ids(ids)
         if not isinstance(success, bool):
             raise reject(ErrorCode.BAD_REQUEST, f"success={success!r} must be a bool")
         with b.lock:
@@ -291,7 +287,7 @@ class LocalMemory(Memory):
     def delete(self, bank, ids, *, timeout: float | None = None) -> int:
         check_timeout(timeout)
         b = self.bank(bank)
-        ids = _check_ids(ids)
+        ids = check_ids(ids)
         fut = None
         with b.lock:
             found, op = b.apply_delete(ids)
@@ -318,15 +314,15 @@ class LocalMemory(Memory):
     def entries(self, bank, offset=0, limit=100, with_arrays=False, *, timeout: float | None = None) -> list[EntryInfo]:
         check_timeout(timeout)
         b = self.bank(bank)
-        offset = _integer(offset, "offset", 0)
-        limit = _integer(limit, "limit", 0, limits.MAX_LIST_LIMIT)
+        offset = check_int_arg(offset, "offset", 0)
+        limit = check_int_arg(limit, "limit", 0, limits.MAX_LIST_LIMIT)
         with b.lock:
             return [b.info(i, with_arrays) for i in b.list_ids(offset, limit)]
 
     def entry(self, bank, entry_id, *, timeout: float | None = None) -> EntryInfo:
         check_timeout(timeout)
         b = self.bank(bank)
-        entry_id = _integer(entry_id, "entry id")
+        entry_id = check_int_arg(entry_id, "entry id")
         with b.lock:
             return b.info(entry_id, True)
 
@@ -341,29 +337,6 @@ class LocalMemory(Memory):
 def _chunk_rows(entries: int, key_dim: int, top_n: int) -> int:
     """Queries per search step: at most SEARCH_CHUNK_WORK multiply-adds and SEARCH_CHUNK_RESULTS results."""
     return max(1, min(limits.SEARCH_CHUNK_WORK // max(entries * key_dim, 1), limits.SEARCH_CHUNK_RESULTS // max(top_n, 1)))
-
-
-def _integer(v, what: str, lo: int | None = None, hi: int | None = None) -> int:
-    """An integer argument (not a bool) within [lo, hi]: beyond ``hi`` is ``too_large``."""
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or (lo is not None and v < lo):
-        bound = f" >= {lo}" if lo is not None else ""
-        raise reject(ErrorCode.BAD_REQUEST, f"{what}={v!r} must be an integer{bound}" + (f" and <= {hi}" if hi is not None else ""))
-    if hi is not None and v > hi:
-        raise reject(ErrorCode.TOO_LARGE, f"{what}={v!r} must be an integer >= {lo} and <= {hi}")
-    return int(v)
-
-
-def _check_ids(ids) -> list[int]:
-    if isinstance(ids, np.ndarray):
-        ids = ids.tolist()
-    if not isinstance(ids, (list, tuple)):
-        raise reject(ErrorCode.BAD_REQUEST, f"ids must be a list of integers, got {type(ids).__name__}")
-    if len(ids) > limits.MAX_INSERT_BATCH:
-        raise reject(ErrorCode.TOO_LARGE, f"{len(ids)} ids exceed the limit {limits.MAX_INSERT_BATCH}")
-    for i in ids:
-        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
-            raise reject(ErrorCode.BAD_REQUEST, f"ids must be integers, got {i!r}")
-    return [int(i) for i in ids]
 
 
 __all__ = ["LocalMemory", "Provenance", "BankSchema"]

@@ -71,7 +71,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
 from .bank import Bank, WriteOp
-from .index import read_index_file, write_index_file
+from .index import read_index_file, replace_durably, write_index_file
 
 log = logging.getLogger("skillmemo.store")
 
@@ -590,12 +590,7 @@ def _create_db(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-    os.replace(tmp, path)
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    replace_durably(tmp, path)
 
 
 def _check_header(path: Path) -> None:

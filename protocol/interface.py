@@ -94,7 +94,6 @@ class Memory(abc.ABC):
         of its first attempt.  The same id with different content is refused
         (``request_id_reused``).  The last ``limits.REQUEST_ID_WINDOW`` ids of a bank are kept."""
 
-    @abc.abstractmethod
     def retrieve(
         self,
         bank: str,
@@ -105,7 +104,13 @@ class Memory(abc.ABC):
         *,
         timeout: float | None = None,
     ) -> list[RetrievalResult]:
-        """Top-N cosine retrieval with the reliability gate, one result per query."""
+        """Top-N cosine retrieval with the reliability gate, one result per query.  By default one
+        :meth:`retrieve_many` request whose rejection is raised; a client with a faster single path
+        overrides it."""
+        [res] = self.retrieve_many([RetrievalRequest(bank, queries, top_n, feature_space, delta)], timeout=timeout)
+        if isinstance(res, MemoryRejected):
+            raise res
+        return res
 
     @abc.abstractmethod
     def retrieve_many(

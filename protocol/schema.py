@@ -86,6 +86,32 @@ def check_request_id(request_id: Any) -> str:
     return request_id
 
 
+def check_ids(ids: Any) -> list[int]:
+    """An id list argument (feedback, delete): a list, tuple or array of at most MAX_INSERT_BATCH
+    integers (not bools).  In-process and sharded memories check it alike, with the same messages."""
+    if isinstance(ids, np.ndarray):
+        ids = ids.tolist()
+    if not isinstance(ids, (list, tuple)):
+        raise reject(ErrorCode.BAD_REQUEST, f"ids must be a list of integers, got {type(ids).__name__}")
+    if len(ids) > limits.MAX_INSERT_BATCH:
+        raise reject(ErrorCode.TOO_LARGE, f"{len(ids)} ids exceed the limit {limits.MAX_INSERT_BATCH}")
+    for i in ids:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+            raise reject(ErrorCode.BAD_REQUEST, f"ids must be integers, got {i!r}")
+    return [int(i) for i in ids]
+
+
+def check_int_arg(v: Any, what: str, lo: int | None = None, hi: int | None = None) -> int:
+    """An integer argument (not a bool) within [lo, hi]: below ``lo`` or not an integer is
+    ``bad_request``, beyond ``hi`` is ``too_large``."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or (lo is not None and v < lo):
+        bound = f" >= {lo}" if lo is not None else ""
+        raise reject(ErrorCode.BAD_REQUEST, f"{what}={v!r} must be an integer{bound}" + (f" and <= {hi}" if hi is not None else ""))
+    if hi is not None and v > hi:
+        raise reject(ErrorCode.TOO_LARGE, f"{what}={v!r} must be an integer >= {lo} and <= {hi}")
+    return int(v)
+
+
 def _tag(value: Any, name: str) -> str:
     if not isinstance(value, str):
         raise reject(ErrorCode.BAD_REQUEST, f"provenance.{name} must be a string, got {type(value).__name__}")

@@ -67,7 +67,7 @@ from . import keys as _keys
 from .client import BLOCK_FROM_S, INLINE_SEND_BYTES, TIMER_LEAD_S, MemoryClient, _arr, _plain, _prov
 from .errors import ErrorCode, MemoryRejected, MemoryUnavailable, reject
 from .interface import Memory, RetrievalRequest, check_timeout
-from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult, check_request_id
+from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult, check_ids, check_int_arg, check_request_id
 from .session import ZenohArgs
 
 log = logging.getLogger("skillmemo.sharded")
@@ -326,12 +326,6 @@ class ShardedMemory(Memory):
         return out
 
     # ------------------------------------------------------------------ Memory: retrieval
-    def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
-        [res] = self.retrieve_many([RetrievalRequest(bank, queries, top_n, feature_space, delta)], timeout=timeout)
-        if isinstance(res, MemoryRejected):
-            raise res
-        return res
-
     def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
         """Every request as one fan-out query, all in flight at once; merged per request.  A
         request no shard answered raises MemoryUnavailable (as MemoryClient does)."""
@@ -519,7 +513,7 @@ class ShardedMemory(Memory):
         return whole if whole is not None else [out[i] for i in range(len(out))]
 
     def _by_owner(self, ids) -> dict[str, list[int]]:
-        ids = _check_ids(ids)
+        ids = check_ids(ids)
         groups: dict[str, list[int]] = {}
         for i in ids:
             s = self.owner_of_id(i)
@@ -583,7 +577,7 @@ class ShardedMemory(Memory):
         time; every shard must answer (their sizes place the page)."""
         t = self._t(timeout)
         _keys.check_name(bank)
-        offset, limit = _page_arg(offset, "offset", 0), _page_arg(limit, "limit", 0, limits.MAX_LIST_LIMIT)
+        offset, limit = check_int_arg(offset, "offset", 0), check_int_arg(limit, "limit", 0, limits.MAX_LIST_LIMIT)
         sizes = self._each("stats", lambda s: {}, t, bank=bank, json_reply=True)
         out: list[EntryInfo] = []
         start = 0
@@ -600,7 +594,7 @@ class ShardedMemory(Memory):
     def entry(self, bank, entry_id, *, timeout: float | None = None) -> EntryInfo:
         t = self._t(timeout)
         _keys.check_name(bank)
-        eid = _page_arg(entry_id, "entry id")
+        eid = check_int_arg(entry_id, "entry id")
         s = self.owner_of_id(eid)
         if s is None:
             raise MemoryRejected(ErrorCode.NOT_FOUND, f"entry id {eid} belongs to no shard of {list(self.shards)} "
@@ -653,29 +647,6 @@ def _error_of(data: bytes) -> tuple[str | None, MemoryRejected]:
         return None, codec.decode_error(data)
     shard = body.get("shard")
     return (shard if isinstance(shard, str) else None), MemoryRejected.from_wire(body)
-
-
-def _check_ids(ids) -> list[int]:
-    """An id list, checked as LocalMemory checks it (the same messages)."""
-    if isinstance(ids, np.ndarray):
-        ids = ids.tolist()
-    if not isinstance(ids, (list, tuple)):
-        raise reject(ErrorCode.BAD_REQUEST, f"ids must be a list of integers, got {type(ids).__name__}")
-    if len(ids) > limits.MAX_INSERT_BATCH:
-        raise reject(ErrorCode.TOO_LARGE, f"{len(ids)} ids exceed the limit {limits.MAX_INSERT_BATCH}")
-    for i in ids:
-        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
-            raise reject(ErrorCode.BAD_REQUEST, f"ids must be integers, got {i!r}")
-    return [int(i) for i in ids]
-
-
-def _page_arg(v, what: str, lo: int | None = None, hi: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or (lo is not None and v < lo):
-        bound = f" >= {lo}" if lo is not None else ""
-        raise reject(ErrorCode.BAD_REQUEST, f"{what}={v!r} must be an integer{bound}" + (f" and <= {hi}" if hi is not None else ""))
-    if hi is not None and v > hi:
-        raise reject(ErrorCode.TOO_LARGE, f"{what}={v!r} must be an integer >= {lo} and <= {hi}")
-    return int(v)
 
 
 _SUMMED = ("entries", "capacity", "inserts", "retrievals", "reliable", "feedback", "shard_searches")
