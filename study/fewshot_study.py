@@ -23,10 +23,13 @@ are those of ``study/fewshot.py`` and are collected or trained only when missing
        none-own   regent-goal-m with an empty memory (the mechanism's own model alone)
        finetune   base-m fine-tuned on the k demos of each pair (--finetune-steps, lr 3e-4), no memory;
                   k = 0 is ``none`` (nothing to fine-tune on) and is not rerun
+       finetune-mix  the same fine-tuning with rehearsal: the k demos of each pair replicated so that they
+                  make up about half of the sampled windows, the training demos the other half (the
+                  trainer samples windows uniformly and has no weighted sampler); same steps, lr, seed
 
 4. Paired differences (Newcombe interval, exact McNemar; ``study/stats.py``): every method
    against ``none`` at the same k, the mechanism against ``none-own``, memory against
-   fine-tuning; ``summary.md``, ``summary.json`` and ``success_vs_k.png`` in ``--out``.
+   both fine-tunings, rehearsal against naive fine-tuning; ``summary.md``, ``summary.json`` and ``success_vs_k.png`` in ``--out``.
 5. A fleet run from k = 0 (``--fleet-robots`` > 0): ``skillmemo-robot`` processes on the
    held-out pairs against one real memd, a bank of capacity ``--fleet-capacity`` seeded about
    half full from the training demos only (no demo of a held-out pair), growing with the
@@ -59,8 +62,10 @@ log = logging.getLogger("skillmemo.fewshot_study")
 
 BASE = "base-m"  # the product's policy: the medium EGTS model (N = 5 experts)
 MECHANISM = "m-regent-goal-mixed"  # chosen on the validation seeds (module docstring)
-METHODS = ("none", "gate", "mechanism", "none-own", "finetune")
+METHODS = ("none", "gate", "mechanism", "none-own", "finetune", "finetune-mix")
 K_FREE = ("none", "none-own")  # arms that do not depend on k: run once
+FINETUNE = ("finetune", "finetune-mix")  # fine-tuned base-m, no memory; k = 0 is ``none``
+FT_LR = 3e-4  # study/fewshot.py finetune's learning rate
 FACTORY = "skillmemo.study.fewshot_study:arm_policy"
 
 
@@ -104,7 +109,9 @@ class FewShotStudyConfig(Config):
 
 
 class ScaleMismatch(ValueError):
-    """A result file under --out was made at another scale (episodes, pairs) than this run asks for."""
+    """A result file under --out was made at another scale (episodes, pairs; fine-tuning steps for a
+    fine-tuned arm) than this run asks for.  A method or k that has no result file yet is not a
+    scale change: its arms run and join the others (resuming with a longer ``--methods``)."""
 
 
 # ---------------------------------------------------------------------------- data, models
@@ -120,28 +127,56 @@ def _k_demos(pool: dict, k: int) -> list:
     return [e for p in pool for e in pool[p][:k]]
 
 
-def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int) -> tuple[Path, float]:
+def mix_copies(k_demos: list, train_eps: list) -> int:
+    """How many times to replicate the k demos so that they make up about half of the windows
+    (EpisodeDataset has one window per step, sampled uniformly): round(train windows / k windows)."""
+    k_win = sum(len(e) for e in k_demos)
+    if not k_win:
+        raise ValueError("mix_copies: the k demos hold no step (k = 0 has nothing to fine-tune on)")
+    return max(1, round(sum(len(e) for e in train_eps) / k_win))
+
+
+def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: bool = False) -> tuple[Path, float, dict]:
     """base-m fine-tuned on the k demos of each pair (the settings of study/fewshot.py finetune),
-    saved under ``work/ckpt``; returns the checkpoint and its training seconds (kept beside it)."""
+    saved under ``work/ckpt``; returns the checkpoint, its training seconds and its meta (kept
+    beside it).  ``mix``: rehearsal, the k demos replicated (:func:`mix_copies`) among the training
+    demos, so each batch is about half new pairs and half training pairs; same steps, lr and seed.
+
+    Example::
+
+        ck, secs, meta = finetune_ckpt(Path("runs/fewshot"), fewshot.HELD, 3, 300, 0, mix=True)
+    """
     from skillmemo.policy_client.checkpoint import load_checkpoint, save_checkpoint
     from skillmemo.policy_client.config import TrainConfig
     from skillmemo.policy_client.dataset import EpisodeDataset
     from skillmemo.policy_client.trainer import Trainer
 
     tag = "" if tuple(pairs) == fewshot.HELD else "-" + "-".join(p.replace("->", "_") for p in pairs)
-    ckpt = work / "ckpt" / f"finetune-{BASE}-k{k}-s{steps}{tag}.pt"
+    name = "finetune-mix" if mix else "finetune"
+    ckpt = work / "ckpt" / f"{name}-{BASE}-k{k}-s{steps}{tag}.pt"
     meta = ckpt.with_suffix(".json")
     if ckpt.exists() and meta.exists():
-        return ckpt, json.loads(meta.read_text())["train_seconds"]
+        m = json.loads(meta.read_text())
+        return ckpt, m["train_seconds"], m
     policy, m = load_checkpoint(work / "ckpt" / f"{BASE}.pt")
-    _, pool = _data(work, pairs)
-    ds = EpisodeDataset(_k_demos(pool, k), policy.cfg.obs_steps, policy.cfg.horizon)
-    tc = TrainConfig(steps=steps, seed=seed, lr=3e-4, warmup_steps=10, progress=False, num_threads=1, ema_decay=0.0,
+    train_eps, pool = _data(work, pairs)
+    new = _k_demos(pool, k)
+    info: dict = {"k_demos": len(new)}
+    if mix:
+        r = mix_copies(new, train_eps)
+        k_win, t_win = r * sum(len(e) for e in new), sum(len(e) for e in train_eps)
+        eps = new * r + train_eps
+        info.update(copies=r, train_demos=len(train_eps), k_window_share=k_win / (k_win + t_win))
+    else:
+        eps = new
+    ds = EpisodeDataset(eps, policy.cfg.obs_steps, policy.cfg.horizon)
+    tc = TrainConfig(steps=steps, seed=seed, lr=FT_LR, warmup_steps=10, progress=False, num_threads=1, ema_decay=0.0,
                      pid_weight=0.0, log_every=100)
     res = Trainer(policy.train(), ds, tc).train()
-    save_checkpoint(ckpt, res.policy, tc, m.task_names, extra={"finetune_of": BASE, "k": k, "seconds": res.seconds})
-    fewshot._write(meta, {"train_seconds": res.seconds, "k": k, "steps": steps, "pairs": list(pairs)})
-    return ckpt, res.seconds
+    save_checkpoint(ckpt, res.policy, tc, m.task_names, extra={"finetune_of": BASE, "k": k, "seconds": res.seconds, "mix": mix})
+    info = {"train_seconds": res.seconds, "k": k, "steps": steps, "lr": FT_LR, "pairs": list(pairs), "mix": mix, **info}
+    fewshot._write(meta, info)
+    return ckpt, res.seconds, info
 
 
 # ---------------------------------------------------------------------------- the arms' policies
@@ -167,9 +202,9 @@ def arm_policy(work: str, method: str, k: int, pairs: list, seed: int = 0, lam: 
     off = FusionConfig(use_memory=False, seed=seed, report_feedback=False)
     if method == "none":
         return SkillMemoPolicy(load_checkpoint(w / "ckpt" / f"{BASE}.pt")[0], None, off)
-    if method == "finetune":
+    if method in FINETUNE:
         if ckpt is None:
-            raise ValueError("arm_policy method='finetune' needs ckpt= (the fine-tuned checkpoint)")
+            raise ValueError(f"arm_policy method={method!r} needs ckpt= (the fine-tuned checkpoint)")
         return SkillMemoPolicy(load_checkpoint(ckpt)[0], None, off)
     model, bank, key, fields = fewshot.MECHANISMS[MECHANISM]
     if method == "none-own":
@@ -229,14 +264,19 @@ def run_arm(cfg: FewShotStudyConfig, work: Path, out: Path, method: str, k: int)
         if r["episodes_per_pair"] != cfg.episodes or sorted(r["outcomes"]) != sorted(cfg.pairs):
             raise ScaleMismatch(f"{path} holds {r['episodes_per_pair']} episodes of {sorted(r['outcomes'])}, this run asks for "
                              f"{cfg.episodes} of {sorted(cfg.pairs)}: give another --out")
+        if method in FINETUNE and r.get("finetune_steps") != cfg.finetune_steps:
+            raise ScaleMismatch(f"{path} was fine-tuned {r.get('finetune_steps')} steps, this run asks for "
+                                f"finetune_steps={cfg.finetune_steps}: give another --out")
         return r
     extra: dict = {}
     kw = {"work": str(work), "method": method, "k": k, "pairs": list(cfg.pairs), "seed": cfg.seed, "lam": cfg.lam,
           "delta": cfg.delta, "top_n": cfg.top_n}
-    if method == "finetune":
-        ck, secs = finetune_ckpt(work, cfg.pairs, k, cfg.finetune_steps, cfg.seed)
+    if method in FINETUNE:
+        ck, secs, meta = finetune_ckpt(work, cfg.pairs, k, cfg.finetune_steps, cfg.seed, mix=method == "finetune-mix")
         kw["ckpt"] = str(ck)
         extra = {"finetune_steps": cfg.finetune_steps, "finetune_seconds": secs}
+        if method == "finetune-mix":
+            extra["finetune_mix"] = {x: meta[x] for x in ("copies", "train_demos", "k_demos", "k_window_share")}
     t0 = time.perf_counter()
     rep = evaluate(PolicySpec(FACTORY, kw), [parse_task(p) for p in cfg.pairs], episodes=cfg.episodes, seeds="test",
                    policy_name=method if method in K_FREE else f"{method} k={k}", progress=True, workers=cfg.workers)
@@ -372,10 +412,10 @@ def load_arms(out: Path) -> dict:
 
 
 def arm_at(arms: dict, method: str, k: int) -> dict | None:
-    """The arm a method runs at k: k-free arms at any k, fine-tuning at k = 0 is ``none``."""
+    """The arm a method runs at k: k-free arms at any k, fine-tuning (either) at k = 0 is ``none``."""
     if method in K_FREE:
         return arms.get((method, None))
-    if method == "finetune" and k == 0:
+    if method in FINETUNE and k == 0:
         return arms.get(("none", None))
     return arms.get((method, k))
 
@@ -418,17 +458,16 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
                 continue
             lo, hi = wilson_interval(a["successes"], a["n"])
             rows[m][str(k)] = {"success": a["success"], "n": a["n"], "ci": [lo, hi],
-                               "ran": "k-free" if m in K_FREE else ("= none" if (m == "finetune" and k == 0) else "own arm")}
-    comps = [("gate", "none"), ("mechanism", "none"), ("finetune", "none"), ("mechanism", "none-own"), ("none-own", "none"),
-             ("gate", "finetune"), ("mechanism", "finetune")]
+                               "ran": "k-free" if m in K_FREE else ("= none" if (m in FINETUNE and k == 0) else "own arm")}
+    comps = [("gate", "none"), ("mechanism", "none"), ("finetune", "none"), ("finetune-mix", "none"), ("mechanism", "none-own"),
+             ("none-own", "none"), ("gate", "finetune"), ("mechanism", "finetune"), ("gate", "finetune-mix"),
+             ("mechanism", "finetune-mix"), ("finetune-mix", "finetune")]
     for a_name, b_name in comps:
         if a_name not in cfg.methods or b_name not in cfg.methods + ("none",):
             continue
         for k in cfg.ks:
-            if (a_name == "none-own" and k != cfg.ks[0]) or ("finetune" in (a_name, b_name) and k == 0 and b_name != "none"):
-                continue
-            if a_name == "finetune" and k == 0:
-                continue
+            if (a_name == "none-own" and k != cfg.ks[0]) or ({a_name, b_name} & set(FINETUNE) and k == 0):
+                continue  # at k = 0 a fine-tuned arm is `none`: nothing to compare
             a, b = arm_at(arms, a_name, k), arm_at(arms, b_name, k)
             if a is None or b is None:
                 continue
@@ -449,6 +488,8 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
     s = {"config": cfg.to_dict(), "base": BASE, "mechanism": MECHANISM, "rates": rows, "paired": paired, "fleet": fleet,
          "insert_seconds": costs, "timing": timing, "retrieval_share": share,
          "finetune_seconds": {str(r["k"]): r["finetune_seconds"] for (m, _), r in arms.items() if m == "finetune"},
+         "finetune_mix_seconds": {str(r["k"]): r["finetune_seconds"] for (m, _), r in arms.items() if m == "finetune-mix"},
+         "finetune_mix": {str(r["k"]): r["finetune_mix"] for (m, _), r in arms.items() if m == "finetune-mix"},
          "memory": {f"{m}" + ("" if k is None else f"-k{k}"): r["memory"] for (m, k), r in arms.items()},
          "per_pair": {f"{m}" + ("" if k is None else f"-k{k}"): r["per_pair"] for (m, k), r in arms.items()}}
     fewshot._write(out / "summary.json", s)
@@ -465,7 +506,7 @@ def plot(s: dict, path: Path) -> Path | None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     styles = {"none": ("k", "--"), "none-own": ("grey", ":"), "gate": ("tab:blue", "-"), "mechanism": ("tab:red", "-"),
-              "finetune": ("tab:green", "-")}
+              "finetune": ("tab:green", "-"), "finetune-mix": ("tab:olive", "-.")}
     for i, (m, row) in enumerate(s["rates"].items()):
         ks = sorted(int(k) for k in row)
         if not ks:
@@ -473,10 +514,11 @@ def plot(s: dict, path: Path) -> Path | None:
         y = np.array([100 * row[str(k)]["success"] for k in ks])  # (n_k,)
         lo = np.array([100 * row[str(k)]["ci"][0] for k in ks])
         hi = np.array([100 * row[str(k)]["ci"][1] for k in ks])
-        x = np.arange(len(ks)) + (i - 2) * 0.06  # k on a categorical axis, methods dodged
+        x = np.arange(len(ks)) + (i - 2.5) * 0.06  # k on a categorical axis, methods dodged
         c, ls = styles.get(m, ("tab:purple", "-"))
         label = {"gate": "gate memory (base-m)", "mechanism": MECHANISM, "none": "no memory (base-m)",
-                 "none-own": "regent-goal-m, no memory", "finetune": "fine-tuned on k demos"}.get(m, m)
+                 "none-own": "regent-goal-m, no memory", "finetune": "fine-tuned on k demos",
+                 "finetune-mix": "fine-tuned, k demos + training demos"}.get(m, m)
         ax.errorbar(x, y, yerr=[y - lo, hi - y], color=c, ls=ls, marker="o", capsize=3, label=label)
         ax.set_xticks(np.arange(len(ks)), [str(k) for k in ks])
     ax.set_xlabel("k demos of each held-out pair")
@@ -506,20 +548,27 @@ def to_markdown(s: dict, png: Path | None) -> str:
             cells.append("-" if r is None else f"{_pct(r['success'])} [{_pct(r['ci'][0])}, {_pct(r['ci'][1])}] (n = {r['n']})"
                          + (" (= none)" if r["ran"] == "= none" else ""))
         L.append(f"| {m} | " + " | ".join(cells) + " |")
-    L += ["", "k-free arms (none, none-own) ran once and are shown at every k; fine-tuning at k = 0 is `none`.", "",
+    L += ["", "k-free arms (none, none-own) ran once and are shown at every k; fine-tuning (either) at k = 0 is `none`. "
+          "finetune: on the k demos only; finetune-mix: the same steps, lr and seed with rehearsal, the k demos replicated "
+          "to about half of the sampled windows, the training demos the other half.", "",
           "Paired differences (points, A - B, Newcombe 95% interval, exact McNemar p), matched on (pair, test seed):", "",
           "| A | B | k | n | A - B [95%], p |", "|---|---|---|---|---|"]
     for d in s["paired"]:
         L.append(f"| {d['a']} | {d['b']} | {'-' if d['k'] is None else d['k']} | {d['n']} | {_diff(d)} |")
-    if s["finetune_seconds"] or s["insert_seconds"]:
-        L += ["", "| k | fine-tuning wall time | gate memory: insert the k demos | mechanism: add the k demos |", "|---|---|---|---|"]
+    mix, mix_s = s.get("finetune_mix", {}), s.get("finetune_mix_seconds", {})
+    if s["finetune_seconds"] or mix_s or s["insert_seconds"]:
+        L += ["", "| k | fine-tuning wall time | fine-tuning with rehearsal: wall time (k demos x copies + training demos, "
+                  "k demos' share of windows) | gate memory: insert the k demos | mechanism: add the k demos |",
+              "|---|---|---|---|---|"]
         for k in ks:
             if k == "0":
                 continue
-            ft = s["finetune_seconds"].get(k)
+            ft, fm, mx = s["finetune_seconds"].get(k), mix_s.get(k), mix.get(k)
             ins = s["insert_seconds"].get(k, {})
             g, mech = ins.get("gate_seconds"), ins.get("mechanism_seconds")
-            L.append(f"| {k} | {'-' if ft is None else f'{ft:.1f} s'} | {'-' if g is None else f'{g:.2f} s'} | "
+            fm_cell = "-" if fm is None else (f"{fm:.1f} s ({mx['k_demos']} x {mx['copies']} + {mx['train_demos']}, "
+                                             f"{100 * mx['k_window_share']:.0f}%)")
+            L.append(f"| {k} | {'-' if ft is None else f'{ft:.1f} s'} | {fm_cell} | {'-' if g is None else f'{g:.2f} s'} | "
                      f"{'-' if mech is None else f'{mech:.3f} s'} |")
     if s.get("retrieval_share"):
         L += ["", "Offline, on the held-out pairs' test demos (never in memory): how often the mechanism's nearest "
@@ -605,7 +654,7 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
         if not share.exists() and "mechanism" in cfg.methods:
             fewshot._write(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
         todo = [("none", cfg.ks[0])] + [(m, k) for m in cfg.methods if m != "none" for k in cfg.ks
-                                         if not (m in K_FREE and k != cfg.ks[0]) and not (m == "finetune" and k == 0)]
+                                         if not (m in K_FREE and k != cfg.ks[0]) and not (m in FINETUNE and k == 0)]
         for i, (m, k) in enumerate(todo):
             log.info("arm %d/%d: %s%s", i + 1, len(todo), m, "" if m in K_FREE else f" k={k}")
             stage("arms", lambda: run_arm(cfg, work, out, m, k))
