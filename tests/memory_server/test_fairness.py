@@ -94,7 +94,8 @@ def test_small_retrievals_stay_fast_and_memory_bounded_while_large_ones_run(memd
 def test_search_is_chunked_and_answers_as_one_piece():
     """A retrieval bigger than one search step is answered exactly as step by step."""
     mem = LocalMemory()
-    mem.create_bank(BankSchema("b", 64, 2, 3, "fs", capacity=5000))
+    # exact: an "auto" bank of 5000 entries would switch to IVF in the background mid-test (IVF_MIN_ENTRIES)
+    mem.create_bank(BankSchema("b", 64, 2, 3, "fs", capacity=5000, index="exact"))
     rng = np.random.default_rng(1)
     mem.insert("b", rng.normal(size=(5000, 64)), rng.dirichlet(np.ones(2), size=(5000, 3)), Provenance(), "fs")
     q = rng.normal(size=(300, 64)).astype(np.float32)  # 300 x 5000 x 64 = 96 M multiply-adds: several steps
