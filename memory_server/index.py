@@ -54,6 +54,7 @@ LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely r
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
 TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
 KMEANS_ITERS = 8
+ASSIGN_TOP = 4  # bulk assignment: each key against the children of its this many best top centroids
 
 
 def nlist_for(m: int) -> int:
@@ -234,8 +235,9 @@ def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int
 
 class _Quantizer:
     """Two-level coarse quantizer: ``top`` (K1, d) centroids, each owning a range of the flat
-    ``centroids`` (nlist, d).  Bulk assignment looks at the 2 best top centroids' children
-    (M * (K1 + 2 * nlist / K1) products instead of M * nlist); queries score every list."""
+    ``centroids`` (nlist, d).  Bulk assignment looks at the ``ASSIGN_TOP`` best top centroids'
+    children (M * (K1 + ASSIGN_TOP * nlist / K1) products instead of M * nlist); queries score
+    every list."""
 
     def __init__(self, top: np.ndarray, centroids: np.ndarray, bounds: np.ndarray):
         self.top, self.centroids, self.bounds = top, centroids, bounds  # bounds (K1 + 1,)
@@ -258,21 +260,23 @@ class _Quantizer:
             bounds.append(bounds[-1] + subs[-1].shape[0])
         return cls(top, np.concatenate(subs).astype(np.float32), np.asarray(bounds, np.int64))
 
-    def assign_bulk(self, x: np.ndarray) -> np.ndarray:
-        """Approximate nearest list of unit rows x (n, d). Returns (n,) int64."""
+    def assign_bulk(self, x: np.ndarray, top: int | None = None) -> np.ndarray:
+        """Approximate nearest list of unit rows x (n, d): the best child of the ``top`` (default
+        ``ASSIGN_TOP``) best top centroids; exact when ``top`` >= K1. Returns (n,) int64."""
         n = x.shape[0]
         K1 = self.top.shape[0]
         if K1 == 1 or self.centroids.shape[0] <= 64:
             return _assign(x, self.centroids)
-        two = np.empty((n, 2), np.int64)  # (n, 2) the 2 best top centroids of each row
+        T = max(1, min(ASSIGN_TOP if top is None else int(top), K1))
+        tops = np.empty((n, T), np.int64)  # (n, T) the T best top centroids of each row
         step = _q_chunk(K1)
         for a in range(0, n, step):
             t = x[a : a + step] @ self.top.T  # (chunk, K1)
-            two[a : a + step] = np.argpartition(-t, 1, axis=1)[:, :2]
+            tops[a : a + step] = np.argpartition(-t, T - 1, axis=1)[:, :T] if T < K1 else np.arange(K1)
         best = np.full(n, -np.inf, np.float32)
         out = np.zeros(n, np.int64)
-        for r in range(2):  # then each row against the children of those two
-            g_of = two[:, r]
+        for r in range(T):  # then each row against the children of those T
+            g_of = tops[:, r]
             order = np.argsort(g_of, kind="stable")
             gs, starts = np.unique(g_of[order], return_index=True)
             ends = np.append(starts[1:], n)

@@ -1,0 +1,45 @@
+"""The IVF's bulk assignment (two-level quantizer): how close it comes to the exact nearest list.
+
+Keys with more natural clusters than lists (2,000 Gaussian centres, 563 lists), the regime of
+the 1e6 benchmark where the 2-top-centroid assignment misplaced keys and cost recall."""
+
+import numpy as np
+import pytest
+
+from skillmemo.memory_server import index as ix
+
+
+@pytest.fixture(scope="module")
+def built():
+    rng = np.random.default_rng(1)
+    m, d = 20_000, 64
+    centres = rng.standard_normal((2_000, d), dtype=np.float32)
+    keys = centres[rng.integers(0, 2_000, m)] + 0.5 * rng.standard_normal((m, d), dtype=np.float32)  # (m, d)
+    inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)  # (m,)
+    idx = ix.IVFIndex.build(keys, inv, seed=0)
+    unit = keys * inv[:, None]  # (m, d)
+    return idx, unit, ix._assign(unit, idx.q.centroids)  # exact nearest list (m,)
+
+
+def test_all_top_centroids_is_the_exact_assignment(built):
+    idx, unit, exact = built
+    k1 = idx.q.top.shape[0]
+    assert k1 > 8 and idx.nlist > 64  # the two-level path, not the small-bank exact one
+    np.testing.assert_array_equal(idx.q.assign_bulk(unit, top=k1), exact)
+    np.testing.assert_array_equal(idx.q.assign_bulk(unit, top=k1 + 5), exact)  # clipped to K1
+
+
+def test_more_top_centroids_agree_more_with_exact(built):
+    idx, unit, exact = built
+    agree = [float((idx.q.assign_bulk(unit, top=t) == exact).mean()) for t in (1, 2, 4, 8)]
+    assert agree == sorted(agree) and agree[0] < agree[-1], agree
+    assert agree[1] < 0.93 < agree[2], agree  # measured 0.89 with 2, 0.96 with 4
+
+
+def test_build_places_keys_in_their_exact_nearest_list(built):
+    idx, _, exact = built
+    assert ix.ASSIGN_TOP >= 4
+    placed = idx._where_list[: idx.n]  # (m,) the list each slot was laid into
+    assert float((placed == exact).mean()) >= 0.95  # 0.96 with ASSIGN_TOP 4 (0.89 with 2)
+    # every key is in exactly one list, and the lists hold all of them
+    assert int(idx._size.sum()) == idx.n == len(exact)
