@@ -3,6 +3,8 @@
     python bench/bench_index.py               # M = 1e3, 1e4, 1e5, 1e6 and start-up with 1e6; ~8 min
     python bench/bench_index.py --quick       # M up to 1e5, start-up with 1e5
     python bench/bench_index.py --max-m 100000 --startup-m 200000
+    python bench/bench_index.py --pareto      # recall / latency curve vs faiss IVF at M = 1e6; ~4 min
+    python bench/bench_index.py --pareto --quick   # the same at M = 1e5; ~1 min
 
 d = 256, N = 5, L = 16, top-8, 1 BLAS thread (threadpoolctl), synthetic clustered keys
 (M / 100 Gaussian centres, noise 0.5 per dimension; queries are keys plus the same noise).
@@ -23,6 +25,16 @@ whose close saves the IVF index), then a fresh process opens it (``LocalMemory(d
 load and the saved index restored) and reports the time, its RSS and peak RSS against the raw
 key + value bytes; twice, then twice more without the saved index (the rebuild path: the
 index trained and laid out anew), side by side.  Writes bench/results/index.json.
+
+``--pareto`` (only this, no other figure): the recall / latency curve of our IVF and faiss
+IndexIVFFlat (same nlist, trained on the same keys, 1 OpenMP thread) over nprobe in
+``--nprobes``, ours built once per ``--assign-top`` value (``index.ASSIGN_TOP``: how many top
+centroids a key's bulk assignment looks under), measured alternately per nprobe in one run: single-query p50 of ``Bank.retrieve``
+(server compute) and of ``IVFIndex.search`` alone (the like of faiss's search call), and
+recall@8 against exact.  Then the latency of each at recall@8 0.95 and 0.99 (linear in recall
+between the two measured points around the target; ``next`` is the measured point at or
+above it) and the ratio ours / faiss.  Writes bench/results/index-pareto.json and, when
+matplotlib imports, bench/results/index-pareto.png.
 """
 
 from __future__ import annotations
@@ -199,6 +211,175 @@ def crossover(rng, n_q: int) -> list[dict]:
     return out
 
 
+def recall_at(ref_ids: np.ndarray, got_ids: np.ndarray) -> float:
+    """Mean overlap of the rows of got_ids with ref_ids (Q, k), over k."""
+    k = ref_ids.shape[1]
+    return float(np.mean([len(set(a) & set(b)) / k for a, b in zip(ref_ids.tolist(), got_ids.tolist())]))
+
+
+def at_recall(points: list[dict], target: float, key: str) -> dict | None:
+    """Latency ``key`` of a curve (points by nprobe ascending, each with recall_at_8) at recall
+    ``target``: linear in recall between the last point below and the first at or above it
+    (that point's own latency as ``next``); None if no point reaches it.  ``bound``: the first
+    point already reaches it, so the latency there is an upper bound."""
+    for i, p in enumerate(points):
+        if p["recall_at_8"] >= target:
+            if i == 0 or p["recall_at_8"] == points[i - 1]["recall_at_8"]:
+                interp = p[key]
+            else:
+                a = points[i - 1]
+                w = (target - a["recall_at_8"]) / (p["recall_at_8"] - a["recall_at_8"])
+                interp = a[key] + w * (p[key] - a[key])
+            return {"interp_us": float(interp), "next_us": float(p[key]), "next_nprobe": p["nprobe"],
+                    "next_recall": p["recall_at_8"], "bound": i == 0}
+    return None
+
+
+def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) -> dict:
+    """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``) and faiss IndexIVFFlat
+    over ``nprobes`` on one bank of m synthetic keys; per nprobe ours and faiss alternately."""
+    import faiss  # optional, never a dependency: --pareto needs it
+
+    from skillmemo.memory_server import index as index_mod
+
+    faiss.omp_set_num_threads(1)
+    centres = rng.standard_normal((max(16, m // 100), D), dtype=np.float32)
+    t = time.perf_counter()
+    keys = clustered(rng, m, centres)
+    vals = gates(rng, m)
+    qs = clustered(rng, 256, keys[rng.integers(0, m, 256)])
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # (256, d) unit queries
+    out: dict = {"M": m, "n_queries": n_q, "nprobes": nprobes, "keys_s": time.perf_counter() - t}
+    ex = make_bank("exact", keys, vals, m)
+    ref_ids = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) exact entry ids
+    del ex
+    unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)  # (m, d)
+    nl = index_mod.nlist_for(m)  # what our build asks for (the two-level split can round it by a few)
+    fi = faiss.IndexIVFFlat(faiss.IndexFlatIP(D), D, nl, faiss.METRIC_INNER_PRODUCT)
+    t = time.perf_counter()
+    fi.train(unit[rng.choice(m, min(m, index_mod.TRAIN_PER_LIST * nl), replace=False)])  # our sample size
+    fi.add(unit)
+    out["faiss_build_s"] = time.perf_counter() - t
+    out["faiss_version"], out["faiss_nlist"] = faiss.__version__, nl
+    del unit
+    default_top = index_mod.ASSIGN_TOP
+    out["default_assign_top"], out["runs"] = default_top, []
+    try:
+        for top in assign_tops:
+            index_mod.ASSIGN_TOP = top
+            t = time.perf_counter()
+            ivf = make_bank("ivf", keys, vals, m)
+            run: dict = {"assign_top": top, "ivf_build_s": time.perf_counter() - t, "ivf_info": ivf.index.info()}
+            ids = ivf._ids[: ivf.n]
+            ours, theirs = [], []
+            for p in nprobes:  # alternately, so load drift hits both curves alike
+                ivf.index.nprobe = p
+                fi.nprobe = p
+                bank_us, _ = p50_us(lambda q: ivf.retrieve(q, TOP, 0.0, 1.0), qs, n_q)
+                search_us, _ = p50_us(lambda q: ivf.index.search(q, TOP, ids), qs, n_q)
+                f_us, _ = p50_us(lambda q: fi.search(q, TOP), qs, n_q)
+                got = ivf._ids[ivf.index.search(qs, TOP, ids)[0]]  # (256, 8)
+                ours.append({"nprobe": p, "bank_p50_us": bank_us, "search_p50_us": search_us,
+                             "recall_at_8": recall_at(ref_ids, got)})
+                theirs.append({"nprobe": p, "search_p50_us": f_us,
+                               "recall_at_8": recall_at(ref_ids, fi.search(qs, TOP)[1] + 1)})
+                print(f"  assign_top {top} nprobe {p:>3}: ours bank {bank_us:7.0f} us  search {search_us:7.0f} us  "
+                      f"recall {ours[-1]['recall_at_8']:.3f}  | faiss {f_us:7.0f} us  recall "
+                      f"{theirs[-1]['recall_at_8']:.3f}", flush=True)
+            run["ours"], run["faiss"] = ours, theirs
+            run["at_recall"] = {}
+            for target in (0.95, 0.99):
+                f = at_recall(theirs, target, "search_p50_us")
+                row = {"faiss": f}
+                for key in ("bank_p50_us", "search_p50_us"):
+                    o = at_recall(ours, target, key)
+                    row[f"ours_{key[:-7]}"] = o
+                    row[f"ratio_{key[:-7]}"] = o["interp_us"] / f["interp_us"] if o and f else None
+                run["at_recall"][str(target)] = row
+            out["runs"].append(run)
+            del ivf
+    finally:
+        index_mod.ASSIGN_TOP = default_top
+    return out
+
+
+def pareto_plot(r: dict, path: Path) -> Path | None:
+    """Recall@8 against p50 (log) of the curves, nprobe labelled; None without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    main = next((x for x in r["runs"] if x["assign_top"] == r["default_assign_top"]), r["runs"][0])
+    curves = [(f"faiss {r['faiss_version']} IndexIVFFlat", main["faiss"], "search_p50_us", "C3", "^-", True)]
+    for i, run in enumerate(r["runs"]):
+        tag = " (default)" if run is main else ""
+        curves.append((f"ours, Bank.retrieve, ASSIGN_TOP {run['assign_top']}{tag}", run["ours"], "bank_p50_us",
+                       f"C{i}" if i < 3 else f"C{i + 1}", "o-", True))
+        if run is main:
+            curves.append(("ours, IVFIndex.search alone" + tag, run["ours"], "search_p50_us", f"C{i}", "s:", False))
+    for label, pts, key, colour, style, labels in curves:
+        x, y = [p["recall_at_8"] for p in pts], [p[key] for p in pts]
+        ax.plot(x, y, style, color=colour, label=label, ms=4)
+        if labels:
+            for p, xi, yi in zip(pts, x, y):
+                ax.annotate(str(p["nprobe"]), (xi, yi), textcoords="offset points", xytext=(4, -9), fontsize=7,
+                            color=colour)
+    for t in (0.95, 0.99):
+        ax.axvline(t, color="grey", lw=0.6, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("recall@8 against exact")
+    ax.set_ylabel("single-query p50 (us), 1 thread")
+    ax.set_title(f"IVF-flat, M = {r['M']:.0e}, d = {D}, nlist ~ {r['faiss_nlist']}, synthetic clustered keys "
+                 "(labels: nprobe)", fontsize=8)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main_pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], out_name: str) -> int:
+    from _common import RESULTS
+
+    rng = np.random.default_rng(0)
+    load0 = open("/proc/loadavg").read().split()[:3]
+    print(f"pareto: M={m}, nprobe {nprobes}, ASSIGN_TOP {assign_tops}, {n_q} single queries per point, "
+          f"load {' '.join(load0)}", flush=True)
+    with threadpool_limits(1):
+        r = pareto(m, n_q, nprobes, assign_tops, rng)
+    r["load_before"], r["load_after"] = load0, open("/proc/loadavg").read().split()[:3]
+    lines = [f"M={m}: faiss train + add {r['faiss_build_s']:.1f} s, nlist {r['faiss_nlist']}; load "
+             f"{' '.join(r['load_before'])} -> {' '.join(r['load_after'])}"]
+
+    def fmt(x):
+        if not x:
+            return "not reached"
+        return (f"{x['interp_us']:.0f} us (next: nprobe {x['next_nprobe']} {x['next_us']:.0f} us at "
+                f"{x['next_recall']:.3f}" + (", the smallest nprobe: an upper bound" if x["bound"] else "") + ")")
+
+    for run in r["runs"]:
+        lines.append(f"ASSIGN_TOP {run['assign_top']}" + (" (default)" if run["assign_top"] == r["default_assign_top"]
+                     else "") + f": ivf build {run['ivf_build_s']:.1f} s, nlist {run['ivf_info']['nlist']}")
+        for t, row in run["at_recall"].items():
+            lines.append(f"  at recall@8 {t}: faiss {fmt(row['faiss'])}; ours search {fmt(row['ours_search'])}; "
+                         f"ours bank {fmt(row['ours_bank'])}")
+            if row["ratio_search"] is not None:
+                lines.append(f"    ours / faiss: search {row['ratio_search']:.2f}x, bank {row['ratio_bank']:.2f}x  "
+                             f"[no slower than faiss: {verdict(row['ratio_bank'], 1.0)}]")
+    r["report"] = lines
+    print("\n".join(lines))
+    png = pareto_plot(r, RESULTS / f"{out_name}.png")
+    r["plot"] = png.name if png else None
+    print(f"wrote {save(out_name, r)}" + (f" and {png}" if png else ""))
+    return 0
+
+
 STARTUP = textwrap.dedent(
     """
     import json, sys, time
@@ -266,8 +447,30 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--max-m", type=int, default=None, help="largest bank size (default 1e6, 1e5 with --quick)")
     ap.add_argument("--startup-m", type=int, default=None, help="stored entries for the start-up figure (0 = skip)")
-    ap.add_argument("--out", default="index", help="results name: bench/results/<out>.json")
+    ap.add_argument("--out", default=None, help="results name: bench/results/<out>.json (default index, "
+                    "index-pareto with --pareto)")
+    ap.add_argument("--pareto", action="store_true", help="only the recall / latency sweep against faiss IVF "
+                    "(needs faiss-cpu); at --max-m (default 1e6, 1e5 with --quick)")
+    ap.add_argument("--nprobes", default="1,2,4,8,16,32,64", help="nprobe values of the --pareto sweep, comma-separated")
+    ap.add_argument("--assign-top", default="2,4,8", help="--pareto: build our IVF once per value of index.ASSIGN_TOP "
+                    "(top centroids a key's bulk assignment looks under), comma-separated")
     args = ap.parse_args(argv)
+    if args.pareto:
+        try:
+            nprobes = sorted({int(x) for x in args.nprobes.split(",")})
+        except ValueError:
+            ap.error(f"--nprobes must be comma-separated integers, got {args.nprobes!r}")
+        if not nprobes or nprobes[0] < 1:
+            ap.error(f"--nprobes must be >= 1, got {args.nprobes!r}")
+        try:
+            tops = [int(x) for x in args.assign_top.split(",")]
+        except ValueError:
+            ap.error(f"--assign-top must be comma-separated integers, got {args.assign_top!r}")
+        if not tops or min(tops) < 1:
+            ap.error(f"--assign-top must be >= 1, got {args.assign_top!r}")
+        return main_pareto(args.max_m or (100_000 if args.quick else 1_000_000), 100 if args.quick else 300,
+                           nprobes, tops, args.out or "index-pareto")
+    args.out = args.out or "index"
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)
     n_q = 100 if args.quick else 300
