@@ -457,6 +457,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.pareto:
         try:
+            import faiss  # noqa: F401  (optional, never a dependency)
+        except ImportError:
+            ap.error("--pareto compares against faiss: install faiss-cpu in this environment (pip install faiss-cpu)")
+        try:
             nprobes = sorted({int(x) for x in args.nprobes.split(",")})
         except ValueError:
             ap.error(f"--nprobes must be comma-separated integers, got {args.nprobes!r}")
