@@ -39,3 +39,23 @@ def save(name: str, payload: dict) -> Path:
 def verdict(value: float, target: float, lower_is_better: bool = True) -> str:
     ok = value <= target if lower_is_better else value >= target
     return "meets" if ok else "MISSES"
+
+
+def faiss_ivf(keys, nlist: int, rng, train_per_list: int = 32):
+    """faiss-cpu IndexIVFFlat over the unit-normalised ``keys`` (M, d), inner product, 1 OpenMP
+    thread, trained on a sample of ``train_per_list * nlist`` keys: the comparison the index
+    benchmarks make.  Returns ``(index, build seconds)``; raises ImportError without faiss
+    (an optional benchmark dependency, never a runtime one)."""
+    import time
+
+    import faiss
+    import numpy as np
+
+    faiss.omp_set_num_threads(1)
+    m, d = keys.shape
+    unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)  # (M, d)
+    fi = faiss.IndexIVFFlat(faiss.IndexFlatIP(d), d, nlist, faiss.METRIC_INNER_PRODUCT)
+    t = time.perf_counter()
+    fi.train(unit[rng.choice(m, min(m, train_per_list * nlist), replace=False)])
+    fi.add(unit)
+    return fi, time.perf_counter() - t

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import save
+from _common import faiss_ivf, save
 
 from skillmemo.memory_server.bank import Bank
 from skillmemo.protocol.schema import BankSchema
@@ -165,21 +165,14 @@ def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, rng
     nl, npb = ivf.index.nlist, 16
     del ex, ivf
     try:
-        import faiss  # optional, never a dependency
+        fi, fb = faiss_ivf(keys, nl, rng)  # optional, never a dependency
     except ImportError:
         out["faiss"] = None
     else:
-        faiss.omp_set_num_threads(1)
-        unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)
-        fi = faiss.IndexIVFFlat(faiss.IndexFlatIP(keys.shape[1]), keys.shape[1], nl, faiss.METRIC_INNER_PRODUCT)
-        t = time.perf_counter()
-        fi.train(unit[rng.choice(m, min(m, 32 * nl), replace=False)])
-        fi.add(unit)
-        fb = time.perf_counter() - t
         fi.nprobe = npb
         fids = fi.search(qs, TOP)[1] + 1
         out["faiss"] = {"p50_us": p50_us(lambda q: fi.search(q, TOP), qs, n_q), "recall_at_8": recall(ref, fids), "build_s": fb}
-        del unit, fi
+        del fi
     return out
 
 

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import save, verdict
+from _common import faiss_ivf, save, verdict
 
 from skillmemo.memory_server.bank import IVF_MIN_ENTRIES, Bank
 from skillmemo.protocol.schema import BankSchema, Provenance
@@ -158,25 +158,16 @@ def one_size(m: int, n_q: int, rng) -> dict:
     out["recall_at_8"] = float(np.mean([len(set(a) & set(b)) / TOP for a, b in zip(ref_ids.tolist(), got_ids.tolist())]))
     del ex
     try:
-        import faiss  # optional, never a dependency
+        fi, fb = faiss_ivf(keys, ivf.index.nlist, rng)  # optional, never a dependency
     except ImportError:
         out["faiss"] = None
     else:
-        faiss.omp_set_num_threads(1)
-        unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)
-        nl = ivf.index.nlist
-        qz = faiss.IndexFlatIP(D)
-        fi = faiss.IndexIVFFlat(qz, D, nl, faiss.METRIC_INNER_PRODUCT)
-        t = time.perf_counter()
-        fi.train(unit[rng.choice(m, min(m, 32 * nl), replace=False)])
-        fi.add(unit)
-        fb = time.perf_counter() - t
         fi.nprobe = ivf.index.nprobe
         fp50, _ = p50_us(lambda q: fi.search(q, TOP), qs, n_q)
         fids = fi.search(qs, TOP)[1] + 1
         frec = float(np.mean([len(set(a) & set(b)) / TOP for a, b in zip(ref_ids.tolist(), fids.tolist())]))
         out["faiss"] = {"p50_us": fp50, "recall_at_8": frec, "build_s": fb}
-        del unit, fi
+        del fi
     # insert into the full ivf bank (capacity m): validate + plan_insert, single entries
     ins_keys = clustered(rng, 400, centres)
     ins_vals = gates(rng, 400)
@@ -253,15 +244,9 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) ->
     ex = make_bank("exact", keys, vals, m)
     ref_ids = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) exact entry ids
     del ex
-    unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)  # (m, d)
     nl = index_mod.nlist_for(m)  # what our build asks for (the two-level split can round it by a few)
-    fi = faiss.IndexIVFFlat(faiss.IndexFlatIP(D), D, nl, faiss.METRIC_INNER_PRODUCT)
-    t = time.perf_counter()
-    fi.train(unit[rng.choice(m, min(m, index_mod.TRAIN_PER_LIST * nl), replace=False)])  # our sample size
-    fi.add(unit)
-    out["faiss_build_s"] = time.perf_counter() - t
+    fi, out["faiss_build_s"] = faiss_ivf(keys, nl, rng, index_mod.TRAIN_PER_LIST)  # our sample size
     out["faiss_version"], out["faiss_nlist"] = faiss.__version__, nl
-    del unit
     default_top = index_mod.ASSIGN_TOP
     out["default_assign_top"], out["runs"] = default_top, []
     try:
