@@ -103,6 +103,27 @@ class MemdProcess:
         """SIGKILL: no flush, no clean shutdown (a crash)."""
         self.stop(signal.SIGKILL)
 
+    def freeze(self, wait: float = 5.0) -> None:
+        """SIGSTOP (memd accepts and answers nothing), and wait until the kernel reports every
+        thread stopped: delivery is asynchronous, and a request sent right after the signal could
+        otherwise still be served.  :meth:`thaw` resumes it."""
+        self.proc.send_signal(signal.SIGSTOP)
+        tasks = Path(f"/proc/{self.proc.pid}/task")
+        t_end = time.monotonic() + wait
+        while time.monotonic() < t_end:
+            try:
+                states = [(t / "stat").read_text().rsplit(")", 1)[1].split()[0] for t in tasks.iterdir()]
+            except (FileNotFoundError, ProcessLookupError):
+                return  # gone (or a thread ended meanwhile: look again next time)
+            if states and all(st in ("T", "t") for st in states):
+                return
+            time.sleep(0.002)
+        raise RuntimeError(f"memd pid {self.proc.pid} did not stop within {wait} s of SIGSTOP")
+
+    def thaw(self) -> None:
+        """SIGCONT after :meth:`freeze`."""
+        self.proc.send_signal(signal.SIGCONT)
+
     def restart(self) -> "MemdProcess":
         self.stop()
         return self.start()

@@ -8,8 +8,6 @@
 * rejections are counted by code and logged at most once per code per interval.
 """
 
-import os
-import signal
 import time
 
 import numpy as np
@@ -30,14 +28,6 @@ BAR = DEADLINE + 0.005  # the promise: no call waits past its deadline plus a fe
 SLACK = 0.100
 
 
-def _frozen(proc):
-    os.kill(proc.proc.pid, signal.SIGSTOP)
-
-
-def _thawed(proc):
-    os.kill(proc.proc.pid, signal.SIGCONT)
-
-
 def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
     d = 1024
     c = memd.client(timeout=5)
@@ -47,7 +37,7 @@ def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
     v = np.full((64, 8, 4), 0.25, np.float32)  # (64, L, N)
     c.insert("big", k, v, Provenance("r"), "fs")
     times = []
-    _frozen(memd)
+    memd.freeze()
     try:
         for i in range(200):  # ~50 MB: far more than the socket buffers hold
             t0 = time.perf_counter()
@@ -58,7 +48,7 @@ def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
                     c.retrieve("big", k, 8, "fs", timeout=DEADLINE)
             times.append(time.perf_counter() - t0)
     finally:
-        _thawed(memd)
+        memd.thaw()
     times = np.asarray(times)
     print(f"frozen memd, 256 KB calls with a {DEADLINE * 1e3:.0f} ms deadline: max {times.max() * 1e3:.1f} ms, "
           f"p95 {np.percentile(times, 95) * 1e3:.1f} ms, p50 {np.median(times) * 1e3:.1f} ms")
@@ -80,7 +70,7 @@ def test_backlog_that_outlived_its_deadline_is_dropped_and_counted(tmp_path):
         rng = np.random.default_rng(0)
         v = np.full((1, 3, 2), 0.5, np.float32)  # (1, L, N)
         c.insert("b", rng.normal(size=(1, 8)), v, Provenance("seed"), "fs")
-        _frozen(memd)
+        memd.freeze()
         try:
             stale, live = [], []
             for i in range(40):
@@ -96,7 +86,7 @@ def test_backlog_that_outlived_its_deadline_is_dropped_and_counted(tmp_path):
                 live.append(_raw(c, "b", "insert", msg, 20))
             time.sleep(0.5)  # every stale deadline passes while memd is stopped
         finally:
-            _thawed(memd)
+            memd.thaw()
         for h in live:
             [r] = list(h)
             assert r.ok is not None and len(codec.decode(r.ok.payload.to_bytes())["ids"]) == 1

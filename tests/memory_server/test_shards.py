@@ -7,7 +7,6 @@ every process is stopped at the end.
 
 from __future__ import annotations
 
-import signal
 import time
 
 import numpy as np
@@ -223,13 +222,13 @@ def test_a_frozen_shard_answers_partial_at_the_deadline(fleet):
     k, v, prov, queries = _entries(seed=2)
     _insert_both(sharded, plain, k, v, prov)
     b = procs[1]
-    b.proc.send_signal(signal.SIGSTOP)
+    b.freeze()
     try:
         t0 = time.monotonic()
         [r] = sharded.retrieve("skills", queries[0], 8, "fs-1", timeout=0.4)
         wall = time.monotonic() - t0
     finally:
-        b.proc.send_signal(signal.SIGCONT)
+        b.thaw()
     assert 0.3 < wall < 0.6, wall
     assert r.partial and r.missing == ("b",)
 

@@ -7,9 +7,7 @@ use the memory again once the server answers.
 """
 
 import logging
-import signal
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -45,17 +43,6 @@ def _ready(client, wait=10.0):
             if time.monotonic() > t_end:
                 raise
             time.sleep(0.05)
-
-
-def _freeze(proc, wait=5.0):
-    """SIGSTOP memd and wait until the kernel reports it stopped (delivery is asynchronous)."""
-    proc.send_signal(signal.SIGSTOP)
-    stat = Path(f"/proc/{proc.pid}/stat")
-    t_end = time.monotonic() + wait
-    while stat.exists() and time.monotonic() < t_end:
-        if stat.read_text().rsplit(")", 1)[1].split()[0] in ("T", "t"):
-            return
-        time.sleep(0.005)
 
 
 def _chunks(rt, obs, n_chunks, ta=4):
@@ -104,12 +91,12 @@ def test_fused_inference_with_memd_and_fallback(memd):
         np.testing.assert_allclose(rt._chunk_gate, fuse(g, memory_prior(res.values, 8), 0.25), atol=1e-5)
 
         # 2. server frozen: late answers are dropped, no chunk waits past the deadline
-        _freeze(memd.proc)
+        memd.freeze()
         try:
             frozen = _chunks(rt, e.obs, 4)
             base = _chunks(ref, e.obs, 4)
         finally:
-            memd.proc.send_signal(signal.SIGCONT)
+            memd.thaw()
         statuses = [(s, round(t, 3)) for _, s, t, _ in frozen]
         assert {s for _, s, _, _ in frozen} <= {"late", "busy", "unavailable"}, statuses
         # the first frozen chunk ends at the deadline either way: the policy stops waiting ("late")
