@@ -36,6 +36,7 @@ import time
 import uuid
 from collections import OrderedDict
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -233,7 +234,7 @@ class LocalMemory(Memory):
         if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
             raise reject(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
         out: list = [None] * len(requests)
-        groups: dict[tuple[str, int, float], list[tuple[int, np.ndarray, float]]] = {}
+        groups: dict[tuple[str, int, float, bool], list[tuple[int, np.ndarray, float]]] = {}
         for i, r in enumerate(requests):
             try:
                 b = self.bank(r.bank)
@@ -241,15 +242,16 @@ class LocalMemory(Memory):
             except MemoryRejected as exc:
                 out[i] = exc
                 continue
-            groups.setdefault((r.bank, top_n, delta), []).append((i, q, t_call if r.received is None else r.received))
-        for (name, top_n, delta), members in groups.items():
+            groups.setdefault((r.bank, top_n, delta, bool(r.ungated)), []).append(
+                (i, q, t_call if r.received is None else r.received))
+        for (name, top_n, delta, ungated), members in groups.items():
             b = self._banks[name]  # banks are never removed, and bank() found it above
             qs = np.concatenate([q for _, q, _ in members]) if len(members) > 1 else members[0][1]  # (sum Q_i, d)
             results = []
             step = _chunk_rows(b.n, b.schema.key_dim, top_n)
             for a in range(0, qs.shape[0], step):
                 with b.lock:  # released between chunks: other requests on this bank run in between
-                    results += b.retrieve(qs[a : a + step], top_n, delta, time.time())  # chunk (<= step, d)
+                    results += b.retrieve(qs[a : a + step], top_n, delta, time.time(), ungated=ungated)  # chunk (<= step, d)
             t_done = time.perf_counter()
             at = 0
             for i, q, t0 in members:
@@ -257,6 +259,22 @@ class LocalMemory(Memory):
                 at += q.shape[0]
                 b.record_latency(t_done - t0)
         return out
+
+    def record_usage(self, bank: str, used: Sequence[int], failed: Sequence[int], retrievals: int = 0, reliable: int = 0,
+                     similarity_sum: float = 0.0) -> int:
+        """A sharded client's report of what made its merged top-N (:meth:`.bank.Bank.record_usage`):
+        checked, then counted; returns how many of the ids were found."""
+        b = self.bank(bank)
+        cap = limits.MAX_INSERT_BATCH
+        if len(used) > cap or len(failed) > cap:
+            raise reject(ErrorCode.TOO_LARGE, f"usage report of {len(used)} used and {len(failed)} failed ids exceeds {cap} each")
+        if not 0 <= reliable <= retrievals:
+            raise reject(ErrorCode.BAD_REQUEST, f"usage report: reliable={reliable} must be in [0, retrievals={retrievals}]")
+        if not (np.isfinite(similarity_sum) and abs(similarity_sum) <= retrievals):
+            raise reject(ErrorCode.BAD_REQUEST, f"usage report: similarity_sum={similarity_sum!r} must be finite "
+                         f"and within [-retrievals, retrievals] (retrievals={retrievals})")
+        with b.lock:
+            return b.record_usage(used, failed, time.time(), retrievals, reliable, float(similarity_sum))
 
     def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
         check_timeout(timeout)

@@ -79,7 +79,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.interface import RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
-from .local import LocalMemory, _chunk_rows
+from .local import LocalMemory
 
 log = logging.getLogger("skillmemo.memd")
 
@@ -393,13 +393,6 @@ class MemoryService:
         """Answer retrieve queries (one or several) through :meth:`LocalMemory.retrieve_many`,
         which searches once per (bank, top_n, delta) group and records each query's latency
         from the moment it was queued."""
-        if any(it.msg.ungated for it in items):
-            for it in [it for it in items if it.msg.ungated]:
-                with it.query:
-                    self._retrieve_ungated(it)
-            items = [it for it in items if not it.msg.ungated]
-            if not items:
-                return
         with contextlib.ExitStack() as stack:
             requests: list[RetrievalRequest] = []
             pending: list[_Item] = []
@@ -407,7 +400,8 @@ class MemoryService:
                 stack.enter_context(it.query)
                 m = it.msg
                 try:
-                    requests.append(RetrievalRequest(it.bank, m.q, m.top_n, m.feature_space, m.delta, received=it.t0))
+                    requests.append(RetrievalRequest(it.bank, m.q, m.top_n, m.feature_space, m.delta, received=it.t0,
+                                                     ungated=bool(m.ungated)))
                 except Exception as exc:  # MemoryRejected, or a bug: both answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue
@@ -431,25 +425,6 @@ class MemoryService:
                     self._reply_error(it.query, it.key, exc)
                     continue
                 it.query.reply(it.key, body, encoding=_MSGPACK)
-
-    def _retrieve_ungated(self, it: _Item) -> None:
-        """One shard's top-N for a sharded client: ungated, values included, no usage counted
-        (:meth:`Bank.retrieve` with ``ungated``), in chunks as LocalMemory searches."""
-        m = it.msg
-        try:
-            b = self.memory.bank(it.bank)
-            q, top_n, delta = b.validate_queries(m.q, m.top_n, m.feature_space, m.delta)  # (Q, d) unit rows
-            results = []
-            step = _chunk_rows(b.n, b.schema.key_dim, top_n)
-            for a in range(0, q.shape[0], step):
-                with b.lock:
-                    results += b.retrieve(q[a : a + step], top_n, delta, time.time(), ungated=True)  # chunk (<= step, d)
-            b.record_latency(time.perf_counter() - it.t0)
-            body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in results]))
-        except Exception as exc:  # MemoryRejected, or a bug: both answered as data
-            self._reply_error(it.query, it.key, exc)
-            return
-        it.query.reply(it.key, body, encoding=_MSGPACK)
 
     def _handle(self, it: _Item) -> None:
         query, key = it.query, it.key
@@ -532,19 +507,8 @@ class MemoryService:
         return wire.encode(wire.InsertReply(ids=wire.array(np.asarray(ids, np.int64))))
 
     def _op_usage(self, m, bank):
-        """A sharded client's report of what made its merged top-N (see Bank.record_usage)."""
-        b = self.memory.bank(bank)
-        cap = limits.MAX_INSERT_BATCH
-        if len(m.used) > cap or len(m.failed) > cap:
-            raise reject(ErrorCode.TOO_LARGE, f"usage report of {len(m.used)} used and {len(m.failed)} failed ids "
-                         f"exceeds {cap} each")
-        if not 0 <= m.reliable <= m.retrievals:
-            raise reject(ErrorCode.BAD_REQUEST, f"usage report: reliable={m.reliable} must be in [0, retrievals={m.retrievals}]")
-        if not (np.isfinite(m.similarity_sum) and abs(m.similarity_sum) <= m.retrievals):
-            raise reject(ErrorCode.BAD_REQUEST, f"usage report: similarity_sum={m.similarity_sum!r} must be finite "
-                         f"and within [-retrievals, retrievals] (retrievals={m.retrievals})")
-        with b.lock:
-            found = b.record_usage(m.used, m.failed, time.time(), m.retrievals, m.reliable, float(m.similarity_sum))
+        """A sharded client's report of what made its merged top-N (LocalMemory.record_usage)."""
+        found = self.memory.record_usage(bank, m.used, m.failed, m.retrievals, m.reliable, m.similarity_sum)
         return codec.encode({"found": found})
 
     def _op_feedback(self, m, bank):
