@@ -370,7 +370,7 @@ class FewShotPolicy:
         self.reset("", np.zeros(len(policy.cfg.task_vocab), np.int64))
 
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
-        self.task, self.tokens = task, np.asarray(task_tokens, np.int64).reshape(1, -1)  # (1, K)
+        self.task, self.tokens = task, self.policy.check_task(task, task_tokens).reshape(1, -1)  # (1, K)
         self._hist: list[np.ndarray] = []
         self._queue: list[np.ndarray] = []
         self._gen: torch.Generator | None = None

@@ -9,8 +9,13 @@ a file never runs code)::
       "state_dict": {...},                 # the inference (EMA) weights, normalisers included
       "normalization": {"obs": {"scale", "offset"}, "action": {"scale", "offset"}},
       "feature_space": "<16 hex>",         # fingerprint of the encoder; must match on load
-      "train_config": {...} | None, "task_names": [...] | None, "extra": {...}
+      "train_config": {...} | None, "task_names": [...] | None, "extra": {...},
+      "task_tokens": {"<task>": [tokens], ...} | None   # the task -> token map the model was trained with
     }
+
+``task_tokens`` lets a policy refuse, by name, an environment that numbers its tasks in another
+order than the demos did (:meth:`EGTSPolicy.check_task`); files written before it existed load
+with no map, and then only the vocabulary range is checked.
 
 On load the fingerprint is recomputed from the loaded encoder and compared with the stored one,
 so a corrupted or edited file is refused rather than silently producing keys in another space.
@@ -37,6 +42,7 @@ class CheckpointMeta:
     feature_space: str
     train_config: TrainConfig | None = None
     task_names: list[str] | None = None
+    task_tokens: dict[str, list[int]] | None = None
     normalization: dict = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -60,6 +66,7 @@ def save_checkpoint(
         "train_config": train_config.to_dict() if train_config is not None else None,
         "task_names": list(task_names) if task_names is not None else None,
         "extra": dict(extra or {}),
+        "task_tokens": ({t: list(v) for t, v in policy.trained_tasks.items()} if policy.trained_tasks is not None else None),
     }
     path = os.fspath(path)
     tmp = f"{path}.tmp-{os.getpid()}"
@@ -85,12 +92,15 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[EGTSPolicy, CheckpointMeta
     fs = policy.feature_space()
     if fs != blob["feature_space"]:
         raise ValueError(f"{path}: encoder fingerprint {fs} != stored feature_space {blob['feature_space']}")
+    tt = blob.get("task_tokens")
+    policy.trained_tasks = {str(t): tuple(int(x) for x in v) for t, v in tt.items()} if tt is not None else None
     tc = blob.get("train_config")
     meta = CheckpointMeta(
         model_config=cfg,
         feature_space=fs,
         train_config=TrainConfig.from_dict(tc) if tc is not None else None,
         task_names=blob.get("task_names"),
+        task_tokens={t: list(v) for t, v in policy.trained_tasks.items()} if policy.trained_tasks is not None else None,
         normalization=blob.get("normalization", {}),
         extra=blob.get("extra", {}),
     )

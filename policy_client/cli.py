@@ -147,7 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an EGTS diffusion policy on demonstrations")
     t.add_argument("--demos", required=True, help="MCAP file or directory of recorded episodes")
     t.add_argument("--out", required=True, help="checkpoint path to write")
-    add_config_flags(t, ModelConfig, "model (ModelConfig)")
+    add_config_flags(t, ModelConfig, "model (ModelConfig)",
+                     default_text={"obs_dim": "inferred from the demos", "action_dim": "inferred from the demos",
+                                   "task_vocab": "inferred from the demos' tokens"})
     add_config_flags(t, TrainConfig, "training (TrainConfig)")
     t.set_defaults(fn=cmd_train)
 

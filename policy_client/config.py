@@ -25,8 +25,8 @@ __all__ = ["ModelConfig", "TrainConfig", "MemoryBuildConfig", "FusionConfig", "d
 class ModelConfig(Config):
     """Architecture of the EGTS diffusion policy (stored in checkpoints)."""
 
-    obs_dim: int = opt(70, "observation vector size D_obs (default: sim_bridge tabletop state)", min=1)
-    action_dim: int = opt(5, "action vector size D_act (default: sim_bridge dx, dy, dz, dyaw, grip)", min=1)
+    obs_dim: int = opt(70, "observation vector size D_obs (70 is the sim_bridge tabletop state)", min=1)
+    action_dim: int = opt(5, "action vector size D_act (5 is the sim_bridge dx, dy, dz, dyaw, grip)", min=1)
     task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", min=1, min_len=1)
     obs_steps: int = opt(2, "To: observations the policy conditions on", min=1, max=64)
     horizon: int = opt(16, "H: actions predicted per chunk", min=1, max=256)

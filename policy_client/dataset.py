@@ -92,6 +92,7 @@ class EpisodeDataset:
         self.act_idx = np.concatenate(act_idx)  # (n, H)
         self.ep_idx = np.concatenate(ep_idx)  # (n,)
         self.tokens = np.stack([e.task_tokens for e in eps])  # (E, K)
+        self.task_tokens = task_token_map(eps)  # task name -> its tokens, as the demos numbered them
         self.task_ids = np.array([task_index[e.task] for e in eps], dtype=np.int64)  # (E,)
 
     def __len__(self) -> int:
@@ -118,3 +119,16 @@ class EpisodeDataset:
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         b = self.batch(np.array([i]))
         return {k: v[0] for k, v in b.items()}
+
+
+def task_token_map(episodes: Sequence[Episode]) -> dict[str, tuple[int, ...]]:
+    """``{task name: its (K,) tokens}`` over ``episodes``; a task recorded with two different
+    token vectors is refused by name (its demos came from envs that number tasks differently)."""
+    out: dict[str, tuple[int, ...]] = {}
+    for e in episodes:
+        tok = tuple(int(v) for v in np.asarray(e.task_tokens).reshape(-1))
+        seen = out.setdefault(e.task, tok)
+        if seen != tok:
+            raise ValueError(f"task {e.task!r} has tokens {list(seen)} in one demo and {list(tok)} in episode "
+                             f"{e.episode_id!r}: the demos were recorded by environments that number their tasks differently")
+    return out

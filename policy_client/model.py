@@ -236,6 +236,31 @@ class EGTSPolicy(nn.Module):
         self.denoiser = ConditionalDenoiser(cfg, cond_dim)
         self.action_norm = Normalizer(cfg.action_dim)
         self.schedule = NoiseSchedule(cfg.diffusion_steps, cfg.beta_schedule, cfg.clip_sample, cfg.prediction)
+        # task name -> tokens this model was trained with (set by the trainer, saved in the
+        # checkpoint); None for a model of unknown provenance
+        self.trained_tasks: dict[str, tuple[int, ...]] | None = None
+
+    def check_task(self, task: str, task_tokens) -> np.ndarray:
+        """The (K,) int64 tokens of ``task`` if this model can be conditioned on them, else a
+        ValueError that names the task: wrong slot count, a token outside the vocabulary, or a
+        task the model was trained on under other tokens (an env that numbers its tasks in
+        another order than the demos did would otherwise condition on another task's token)."""
+        tok = np.asarray(task_tokens, dtype=np.int64).reshape(-1)
+        vocab = tuple(int(v) for v in self.cfg.task_vocab)
+        known = sorted(self.trained_tasks or ())
+        names = f"the checkpoint's tasks: {known}" if known else "the checkpoint records no task names"
+        if tok.shape[0] != len(vocab):
+            raise ValueError(f"task {task!r}: task_tokens {tok.tolist()} must have {len(vocab)} slots ({names})")
+        bad = [(i, int(v)) for i, v in enumerate(tok) if not 0 <= v < vocab[i]]
+        if bad:
+            i, v = bad[0]
+            raise ValueError(f"task {task!r}: token {v} in slot {i} is outside the checkpoint's vocabulary {list(vocab)} ({names})")
+        want = (self.trained_tasks or {}).get(task)
+        if want is not None and tuple(tok.tolist()) != tuple(want):
+            raise ValueError(f"task {task!r}: the environment gives tokens {tok.tolist()}, but the checkpoint was trained "
+                             f"with {list(want)} for it, so the env numbers its tasks differently from the demos ({names}); "
+                             "evaluate with the env the demos were recorded with, or retrain on demos of this env")
+        return tok
 
     # ----------------------------------------------------------------- once per chunk
     @property

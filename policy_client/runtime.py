@@ -127,9 +127,7 @@ class SkillMemoPolicy:
 
     # ------------------------------------------------------------------ episode API
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
-        tok = np.asarray(task_tokens, dtype=np.int64).reshape(-1)
-        if tok.shape[0] != len(self.policy.cfg.task_vocab):
-            raise ValueError(f"task_tokens {tok.tolist()} must have {len(self.policy.cfg.task_vocab)} slots")
+        tok = self.policy.check_task(task, task_tokens)  # (K,); refuses another env's task numbering by name
         self.task, self.tokens = task, tok
         self._tok_t = torch.from_numpy(tok[None])  # (1, K)
         self._obs_hist: collections.deque = collections.deque(maxlen=self.policy.cfg.obs_steps)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass, field, fields
 from typing import Mapping
@@ -49,6 +50,7 @@ log = logging.getLogger(__name__)
 
 
 DATA_FIELDS = ("obs_dim", "action_dim", "task_vocab")
+HEARTBEAT_S = 30.0  # seconds between heartbeat lines of a training run without a progress bar
 
 
 def _fits(name: str, value, data_value) -> bool:
@@ -202,7 +204,14 @@ class Trainer:
         t0 = time.perf_counter()
         bar = tqdm(range(c.steps), desc="train", disable=not c.progress, dynamic_ncols=True)
         n = len(ds)
+        beat = t0  # without a bar, a heartbeat line on stderr every HEARTBEAT_S with an estimate of what is left
         for step in bar:
+            if not c.progress and step and time.perf_counter() - beat >= HEARTBEAT_S:
+                beat = time.perf_counter()
+                spent = beat - t0
+                last = f", mse {history[-1]['mse']:.4f}" if history else ""
+                print(f"train: step {step}/{c.steps}{last}, {spent:.0f} s so far, about {spent * (c.steps - step) / step:.0f} s left",
+                      file=sys.stderr, flush=True)
             for g in opt.param_groups:
                 g["lr"] = self._lr(step)
             idx = rng.integers(0, n, size=c.batch_size)
@@ -268,6 +277,13 @@ class Trainer:
         policy.eval()
         final = ema.shadow if ema is not None else policy
         final.eval()
+        # the task -> tokens map the model has now seen (a fine-tune keeps its base model's)
+        base = dict(self.policy.trained_tasks or {})
+        for task, tok in ds.task_tokens.items():
+            if base.get(task, tok) != tok:
+                raise ValueError(f"task {task!r}: the training demos give tokens {list(tok)}, the model was trained with {list(base[task])}")
+            base[task] = tok
+        final.trained_tasks = policy.trained_tasks = base
         return TrainResult(
             policy=final, raw=policy, history=history, seconds=secs, samples_per_s=c.steps * c.batch_size / max(secs, 1e-9)
         )

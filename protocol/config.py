@@ -277,8 +277,12 @@ def flag_name(f) -> str:
     return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
 
 
-def add_config_flags(ap: argparse.ArgumentParser, cls: type, title: str | None = None, skip: tuple[str, ...] = ()):
+def add_config_flags(ap: argparse.ArgumentParser, cls: type, title: str | None = None, skip: tuple[str, ...] = (),
+                     default_text: dict[str, str] | None = None):
     """One flag per :func:`opt` field of ``cls`` (except ``cli=False`` ones and ``skip``).
+
+    ``default_text`` replaces the shown default of some fields, e.g. ``{"obs_dim": "from the
+    demos"}`` where the command fills the field from its input when the flag is not given.
 
     A flag not given leaves the dataclass default (it is absent from the namespace); the
     values are checked once, by the config itself, in :func:`config_from_args`.  Returns the
@@ -291,7 +295,8 @@ def add_config_flags(ap: argparse.ArgumentParser, cls: type, title: str | None =
             continue
         kind, nullable = m["kind"], m["nullable"]
         shown = f" (one of {', '.join(map(str, m['choices']))})" if "choices" in m else ""
-        helptext = f"{m.get('help', '')}{shown} (default {field_default(f)!r})".replace("%", "%%")
+        dflt = (default_text or {}).get(f.name, repr(field_default(f)))
+        helptext = f"{m.get('help', '')}{shown} (default {dflt})".replace("%", "%%")
         kw: dict[str, Any] = dict(dest=f.name, default=argparse.SUPPRESS, help=helptext)
         if kind == "bool":
             g.add_argument(flag_name(f), action=argparse.BooleanOptionalAction, **kw)

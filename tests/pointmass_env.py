@@ -29,10 +29,15 @@ class PointMassConfig:
     n_targets: int = 3
     control_hz: float = 10.0
     max_steps: int = 60
+    # token of task "target k" is token_order[k] (default: k); another order stands for an env
+    # that numbers its tasks differently from the one the demos came from
+    token_order: tuple | None = None
 
     def __post_init__(self):
         if not (1 <= self.n_targets <= 8):
             raise ValueError(f"PointMassConfig.n_targets={self.n_targets!r}: must be in [1, 8]")
+        if self.token_order is not None and sorted(self.token_order) != list(range(self.n_targets)):
+            raise ValueError(f"PointMassConfig.token_order={self.token_order!r}: must be a permutation of 0..{self.n_targets - 1}")
         if self.max_steps < 1:
             raise ValueError(f"PointMassConfig.max_steps={self.max_steps!r}: must be >= 1")
 
@@ -65,7 +70,8 @@ class PointMassEnv:
 
     @property
     def task_tokens(self) -> np.ndarray:
-        return np.array([self._k], np.int64)
+        order = self.config.token_order
+        return np.array([order[self._k] if order is not None else self._k], np.int64)
 
     def set_task(self, task: str) -> None:
         if task not in self.tasks:

@@ -198,3 +198,36 @@ def test_cli_env_flag_errors(tmp_path, capsys):
     assert "PointMassConfig.n_targets=0" in capsys.readouterr().err
     assert main(["eval", "--env-factory", "nope", "--policy", "pointmass_env:make_oracle", "--out", str(tmp_path), "--quiet"]) == 2
     assert "environment 'nope': use 'package.module:factory' or the name of an entry point" in capsys.readouterr().err
+
+
+def test_eval_refuses_an_env_that_numbers_its_tasks_differently(tmp_path, capsys):
+    """The checkpoint carries the task -> token map of its demos; an env that gives a known task
+    another token is refused by name (before this, the policy silently ran on another task's token)."""
+    from skillmemo.policy_client.checkpoint import load_checkpoint, save_checkpoint
+    from skillmemo.sim_bridge.cli import main
+
+    collect_demos(["target 0", "target 1", "target 2"], 1, tmp_path / "demos", env_factory=P.make_env,
+                  demonstrator=P.make_demonstrator, progress=False)
+    res, ds = train_policy(tmp_path / "demos", TINY_PY, TrainConfig(steps=2, batch_size=8, progress=False))
+    assert ds.task_tokens == {"target 0": (0,), "target 1": (1,), "target 2": (2,)}
+    ck = tmp_path / "p.pt"
+    save_checkpoint(ck, res.policy, task_names=ds.task_names)
+    pol, meta = load_checkpoint(ck)
+    assert meta.task_tokens == {"target 0": [0], "target 1": [1], "target 2": [2]}
+    assert pol.check_task("target 2", [2]).tolist() == [2]
+    with pytest.raises(ValueError, match=r"task 'target 2': the environment gives tokens \[0\], but the checkpoint was trained with \[2\]"):
+        pol.check_task("target 2", [0])
+    with pytest.raises(ValueError, match=r"task 'target 9': token 5 in slot 0 is outside the checkpoint's vocabulary \[3\] "
+                                         r"\(the checkpoint's tasks: \['target 0', 'target 1', 'target 2'\]\)"):
+        pol.check_task("target 9", [5])
+    with pytest.raises(ValueError, match="the checkpoint was trained with"):  # the runtime policy refuses it too
+        SkillMemoPolicy(pol, None, FusionConfig(use_memory=False)).reset("target 1", np.array([2]))
+
+    argv = ["eval", "--env-factory", "pointmass_env:make_env", "--tasks", "target 1", "--episodes", "1",
+            "--policy", "skillmemo.policy_client.runtime:load_policy", "--policy-arg", f"ckpt={ck}", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "same")]) == 0  # the env the demos came from
+    capsys.readouterr()
+    rc = main([*argv, "--env-arg", "token_order=[2,0,1]", "--out", str(tmp_path / "permuted")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "task 'target 1': the environment gives tokens [0], but the checkpoint was trained with [1]" in err, err
+    assert "Traceback" not in err

@@ -48,3 +48,28 @@ def test_baseline_trains_with_same_trainer():
     pol = build_policy(ModelConfig(**{**CFG, "n_experts": 1, "top_k": 1}), ds)
     res = Trainer(pol, ds, TrainConfig(steps=20, batch_size=16, progress=False)).train()
     assert all(r["lb"] == 0 and r["pid"] == 0 for r in res.history)
+
+
+def test_no_progress_prints_a_heartbeat_with_an_estimate(monkeypatch, capsys):
+    import skillmemo.policy_client.trainer as T
+
+    monkeypatch.setattr(T, "HEARTBEAT_S", 0.0)  # a line every step, so the test needs no clock
+    train_policy(make_episodes(1), ModelConfig(**CFG), TrainConfig(steps=4, batch_size=8, log_every=1, progress=False))
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("train: step ")]
+    assert [ln.split()[2].rstrip(",") for ln in lines] == ["1/4", "2/4", "3/4"], lines
+    assert all("s left" in ln and "mse" in ln for ln in lines), lines
+
+
+def test_the_trained_model_carries_the_demos_task_token_map():
+    eps = make_episodes(2)
+    res, ds = train_policy(eps, ModelConfig(**CFG), TrainConfig(steps=2, batch_size=8, progress=False))
+    assert res.policy.trained_tasks == ds.task_tokens and ds.task_tokens
+    import dataclasses
+
+    e = eps[0]
+    other = dataclasses.replace(e, episode_id="other", task_tokens=e.task_tokens + 1)  # same task, other numbering
+    import re
+
+    with pytest.raises(ValueError, match=re.escape(f"task {e.task!r} has tokens {e.task_tokens.tolist()} in one demo and "
+                                                   f"{(e.task_tokens + 1).tolist()} in episode 'other'")):
+        EpisodeDataset([e, other], 2, 16)
