@@ -10,5 +10,7 @@ PY="${PYTHON:-python3}"
 .venv/bin/python -m pip install --quiet --upgrade pip
 # torch==2.13.0 (the policy extra) is the CPU build that lies on this machine's disk.
 if [ "$EXTRAS" = core ]; then SPEC="."; else SPEC=".[${EXTRAS}]"; fi
+# the policy extra accepts torch 2.11-2.14: pin the CPU build first, so pip never picks a CUDA one
+case ",$EXTRAS," in *,all,*|*,policy,*) .venv/bin/python -m pip install --quiet torch==2.13.0 ;; esac
 .venv/bin/python -m pip install --quiet -e "$SPEC"
 .venv/bin/python -c "import skillmemo.protocol, skillmemo.memory_server; print('skillmemo installed with extras: ${EXTRAS}')"
