@@ -12,6 +12,16 @@ provenance, in batches; ids are assigned anew by the receiving bank, and usage s
 there (it described the old bank's robots).  Works with any
 :class:`~skillmemo.protocol.interface.Memory`, local or remote.
 
+Import is idempotent: an entry is identified by its content and provenance
+(:func:`entry_identity`: key, value, robot id, task, episode and creation time, which an
+export keeps and an import restores), and an entry of the file that the bank already holds is
+not inserted again.  Importing a file twice, or again after an import that stopped half-way,
+leaves the bank as one import does (a file that holds the same entry k times is imported as k
+copies, once).  Into an existing bank this reads the bank's entries first (one export's worth of
+traffic).  Each insert carries a request id derived from the bank and its entries' identities,
+so two imports of one file racing each other do not store a page twice either (exactly-once
+inserts, within the bank's request-id window).
+
 Pages are sized in bytes, not entries: one page of entries (export) or one insert (import) must
 fit in one message, ``limits.MAX_PAYLOAD_BYTES`` (64 MB) by default, and an entry of a bank with
 d=256, L=1024, N=256 alone is 1 MB.  :func:`page_size` takes the entry size from the bank's
@@ -20,11 +30,13 @@ schema and keeps each page under half the limit; ``max_message_bytes`` lowers it
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import struct
 import time
 from pathlib import Path
+from collections import Counter
 from typing import Callable, Iterator
 
 import numpy as np
@@ -135,6 +147,16 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
     return n
 
 
+def entry_identity(key: np.ndarray, value: np.ndarray, prov: Provenance) -> bytes:
+    """What identifies an entry across export and import: key (d,) and value (L, N) as <f4
+    bytes, robot id, task, episode and creation time (ids and usage are not kept by an import)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(key, "<f4").tobytes())
+    h.update(np.ascontiguousarray(value, "<f4").tobytes())
+    h.update(json.dumps([prov.robot_id, prov.task, prov.episode, float(prov.created)]).encode())
+    return h.digest()
+
+
 def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
     """Read an export; raises BankFileError if it is not one."""
     schema = None
@@ -163,7 +185,10 @@ def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progre
                 max_message_bytes: int | None = None) -> tuple[BankSchema, list[int]]:
     """Create the bank from ``path`` (optionally under another name) and insert its entries,
     in inserts of :func:`page_size` entries.  Every provenance is checked as a new record
-    (timestamps in range) before anything is created."""
+    (timestamps in range) before anything is created.
+
+    Idempotent (see the module docstring): entries the bank already holds are skipped.  Returns
+    the schema and the ids of the entries inserted now (none when the file was imported before)."""
     schema, entries = read_bank_file(path)
     if rename:
         schema = BankSchema(**{**schema.to_wire(), "name": rename})
@@ -173,20 +198,35 @@ def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progre
             provs.append(Provenance.from_wire(e.provenance.to_wire()))
         except MemoryRejected as exc:
             raise reject(exc.code, f"{path}: entry {e.id}: {exc.message}") from None
+    existed = any(s.name == schema.name for s in mem.list_banks())
     mem.create_bank(schema, exist_ok=True)
     if max_message_bytes is None:  # a low-latency MemoryClient carries smaller messages
         max_message_bytes = getattr(mem, "max_message_bytes", None)
-    ids: list[int] = []
     step = page_size(schema, max_message_bytes)
-    for i in range(0, len(entries), step):
-        page = entries[i : i + step]
+    idents = [entry_identity(e.key, e.value, p) for e, p in zip(entries, provs)]
+    todo = list(range(len(entries)))
+    if existed:  # skip what the bank holds already (an earlier import of this file, whole or in part)
+        stored = Counter(entry_identity(e.key, e.value, e.provenance) for page in _pages(mem, schema.name, step) for e in page)
+        todo = []
+        for i, ident in enumerate(idents):
+            if stored[ident] > 0:
+                stored[ident] -= 1
+            else:
+                todo.append(i)
+        if progress and len(todo) < len(entries):
+            progress(len(entries) - len(todo))
+    ids: list[int] = []
+    for a in range(0, len(todo), step):
+        rows = todo[a : a + step]
+        rid = hashlib.blake2b(schema.name.encode() + b"".join(idents[i] for i in rows), digest_size=16).hexdigest()
         ids += mem.insert(
             schema.name,
-            np.stack([e.key for e in page]),  # (B, d)
-            np.stack([e.value for e in page]),  # (B, L, N)
-            provs[i : i + step],
+            np.stack([entries[i].key for i in rows]),  # (B, d)
+            np.stack([entries[i].value for i in rows]),  # (B, L, N)
+            [provs[i] for i in rows],
             schema.feature_space,
+            request_id=f"import:{rid}",
         )
         if progress:
-            progress(len(page))
+            progress(len(rows))
     return schema, ids

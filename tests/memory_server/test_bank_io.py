@@ -100,3 +100,82 @@ def test_export_clamps_out_of_range_creation_times(tmp_path):
     assert sorted(e.provenance.created for e in entries) == [2e11, 1e300]
     with pytest.raises(MemoryRejected, match="provenance.created=1e"):
         import_bank(LocalMemory(), f)  # an import is a new insert: the bound applies
+
+
+def _bank_with_entries(n: int = 100, seed: int = 0) -> LocalMemory:
+    rng = np.random.default_rng(seed)
+    mem = LocalMemory()
+    mem.create_bank(BankSchema("s", 8, 3, 4, "fs", capacity=1000))
+    provs = [Provenance(f"r{i % 3}", "t", f"ep{i}", 1e9 + i) for i in range(n)]
+    mem.insert("s", rng.normal(size=(n, 8)), rng.dirichlet(np.ones(3), size=(n, 4)), provs, "fs")
+    return mem
+
+
+def test_importing_a_file_again_adds_nothing(tmp_path):
+    src = _bank_with_entries()
+    f = tmp_path / "s.mcap"
+    export_bank(src, "s", f)
+    dst = LocalMemory(tmp_path / "dst")
+    _, first = import_bank(dst, f)
+    assert len(first) == 100
+    for _ in range(2):
+        _, again = import_bank(dst, f, max_message_bytes=20_000)  # other pages: identity is per entry
+        assert again == [] and dst.stats("s")["entries"] == 100
+    dst.close()
+    dst = LocalMemory(tmp_path / "dst")  # also after a restart (nothing lives in RAM only)
+    assert import_bank(dst, f)[1] == [] and dst.stats("s")["entries"] == 100
+    dst.close()
+
+
+def test_an_import_cut_short_is_completed_by_the_next(tmp_path):
+    src = _bank_with_entries()
+    f = tmp_path / "s.mcap"
+    export_bank(src, "s", f)
+    dst = LocalMemory()
+    dst.create_bank(src.list_banks()[0])
+    part = src.entries("s", 0, 37, with_arrays=True)  # as if the first import stopped after 37 entries
+    dst.insert("s", np.stack([e.key for e in part]), np.stack([e.value for e in part]), [e.provenance for e in part], "fs")
+    _, ids = import_bank(dst, f)
+    assert len(ids) == 63 and dst.stats("s")["entries"] == 100
+    got = sorted(e.provenance.episode for e in dst.entries("s", limit=1000))
+    assert got == sorted(f"ep{i}" for i in range(100))
+
+
+def test_import_identity_is_content_and_provenance(tmp_path):
+    """An entry differing only in its value, or only in its creation time, is another entry; a
+    file that holds one entry twice is imported as two copies, once."""
+    src = _bank_with_entries(n=3)
+    e = src.entry("s", 1)
+    src.insert("s", e.key, e.value, e.provenance, "fs")  # the same entry twice in the source bank
+    src.insert("s", e.key, e.value[::-1], e.provenance, "fs")  # same provenance, another value
+    src.insert("s", e.key, e.value, Provenance(e.provenance.robot_id, e.provenance.task, e.provenance.episode, 2e9), "fs")
+    f = tmp_path / "s.mcap"
+    assert export_bank(src, "s", f) == 6
+    dst = LocalMemory()
+    assert len(import_bank(dst, f)[1]) == 6
+    assert import_bank(dst, f)[1] == [] and dst.stats("s")["entries"] == 6
+    # into a bank that holds one copy of the doubled entry already: the second copy is added
+    dst2 = LocalMemory()
+    dst2.create_bank(src.list_banks()[0])
+    dst2.insert("s", e.key, e.value, e.provenance, "fs")
+    assert len(import_bank(dst2, f)[1]) == 5 and dst2.stats("s")["entries"] == 6
+
+
+def test_cli_import_three_times_through_memd(memd, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = _bank_with_entries()
+    f = tmp_path / "s.mcap"
+    export_bank(src, "s", f)
+    exe = shutil.which("skillmemo-mem") or str(Path(sys.executable).with_name("skillmemo-mem"))
+    counts = []
+    for _ in range(3):
+        p = subprocess.run([exe, "--connect", memd.endpoint, "--timeout", "10", "import", str(f)],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        counts.append(memd.client().stats("s")["entries"])
+    assert counts == [100, 100, 100]
+    assert "imported 0 entries" in p.stdout
