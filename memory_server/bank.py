@@ -25,13 +25,23 @@ its :class:`WriteOp` to the store, for example):
   :meth:`Bank.record_latency`;
 * need no lock (they read only the immutable schema): :meth:`Bank.validate_insert`,
   :meth:`Bank.validate_queries`;
-* caller holds ``bank.lock``: :meth:`Bank.plan_insert`, :meth:`Bank.plan_prune`,
+* caller holds ``bank.lock``: :meth:`Bank.plan_insert`, :meth:`Bank.publish_insert`,
+  :meth:`Bank.discard_insert`, :meth:`Bank.plan_prune`,
   :meth:`Bank.apply_prune`, :meth:`Bank.apply_delete`, :meth:`Bank.retrieve`,
   :meth:`Bank.feedback`, :meth:`Bank.info`, :meth:`Bank.list_ids`, :meth:`Bank.stats`,
   :meth:`Bank.take_dirty`.
 
 Persistence is not done here; the bank returns what changed (:class:`WriteOp`) and the caller
 makes it durable.
+
+Visibility: an insert into a durable bank is planned first (:meth:`Bank.plan_insert` with
+``publish=False``: ids given, capacity pruned, nothing searchable yet) and published after
+its commit (:meth:`Bank.publish_insert`), or dropped if the commit failed
+(:meth:`Bank.discard_insert`).  So no retrieval, ``entries``, ``entry``, ``stats`` or feedback
+ever sees an entry before its commit, and an id a client was ever shown names a committed
+entry: after a crash the restart loads it again under the same id (the ids of inserts that did
+not commit are given out again, but nobody ever saw them).  Until then the planned rows count
+against the capacity (``in_flight`` in the stats).
 
 Utility (what capacity pruning removes first, lowest first)::
 
@@ -116,6 +126,8 @@ class InsertBatch:
     keys: np.ndarray  # (B, d) float32, as inserted (not normalised)
     values: np.ndarray  # (B, L, N) float32
     provenance: list[Provenance]  # B records, created stamped
+    visible: bool = False  # published into the bank's arrays (searchable)
+    pending: bool = False  # planned, waiting for its commit (counted in Bank.in_flight)
 
 
 @dataclass
@@ -138,6 +150,7 @@ class Bank:
         d, L, N = schema.key_dim, schema.segment_len, schema.n_experts
         cap0 = min(schema.capacity, 1024)
         self.n = 0
+        self.in_flight = 0  # entries planned and not yet published (their commit is in flight)
         self._values = np.zeros((cap0, L, N), np.float32)
         self._ids = np.zeros(cap0, np.int64)
         self._created = np.zeros(cap0, np.float64)
@@ -504,9 +517,12 @@ class Bank:
         return q / np.sqrt(ss)[:, None], int(top_n), float(delta)  # (Q, d) float32
 
     # ------------------------------------------------------------------ mutations
-    def plan_insert(self, k: np.ndarray, v: np.ndarray, provs: list[Provenance], now: float) -> tuple[list[int], WriteOp]:
-        """Apply a validated insert to RAM (pruning to capacity first); return ids and the WriteOp.
+    def plan_insert(self, k: np.ndarray, v: np.ndarray, provs: list[Provenance], now: float,
+                    publish: bool = True) -> tuple[list[int], WriteOp]:
+        """Plan a validated insert (ids, pruning to capacity first); return ids and the WriteOp.
 
+        ``publish``: make the entries visible now (a bank in RAM only); else they stay invisible
+        until :meth:`publish_insert` (after the store committed ``op``) or :meth:`discard_insert`.
         Call with ``self.lock`` held.
         """
         B = k.shape[0]
@@ -515,7 +531,7 @@ class Bank:
                          f"its id space ({self.id_end}); next id {self.next_id}")
         op = WriteOp(self.schema.name)
         cap = self.schema.capacity
-        overflow = self.n + B - cap
+        overflow = self.n + self.in_flight + B - cap
         if overflow > 0:  # batched: one pass over the bank frees room for the next inserts too
             count = min(self.n, max(overflow, math.ceil(PRUNE_BATCH * cap)))
             victims, reasons = self._lowest_utility(count, now)
@@ -524,22 +540,43 @@ class Bank:
                 self.counters[f"prunes.{why}"] += 1
             op.deletes.extend(victims)
             self._counters_dirty = True
-        self._reserve(self.n + B)
         ids = np.arange(self.next_id, self.next_id + B, dtype=np.int64)
         self.next_id += B
         provs = [p.stamped(now) for p in provs]
+        op.insert = InsertBatch(ids, k.copy(), v.copy(), provs)  # copies: the caller may reuse its arrays
+        op.next_id = self.next_id
+        self.in_flight += B
+        op.insert.pending = True
+        if publish:
+            self.publish_insert(op.insert)
+        elif op.deletes:
+            self._maintain()
+        return ids.tolist(), op
+
+    def publish_insert(self, batch: InsertBatch) -> None:
+        """Make a planned insert's entries visible (searchable), once its commit is done. Lock held."""
+        if batch.visible or not batch.pending:
+            return
+        B = len(batch.ids)
+        batch.pending, batch.visible = False, True
+        self.in_flight -= B
+        self._reserve(self.n + B)
         zeros_i, zeros_f = np.zeros(B, np.int64), np.zeros(B, np.float64)
+        provs = batch.provenance
         self._append_arrays(
-            ids, k, v, np.array([p.created for p in provs]), zeros_f, zeros_i, zeros_i, zeros_i, zeros_i,
-            np.array([p.robot_id for p in provs], dtype=object), np.array([p.task for p in provs], dtype=object),
+            batch.ids, batch.keys, batch.values, np.array([p.created for p in provs]), zeros_f, zeros_i, zeros_i, zeros_i,
+            zeros_i, np.array([p.robot_id for p in provs], dtype=object), np.array([p.task for p in provs], dtype=object),
             np.array([p.episode for p in provs], dtype=object),
         )
-        op.insert = InsertBatch(ids, k.copy(), v.copy(), provs)  # copies: the caller may reuse its arrays
         self.counters["inserts"] += B
         self._counters_dirty = True
-        op.next_id = self.next_id
         self._maintain()
-        return ids.tolist(), op
+
+    def discard_insert(self, batch: InsertBatch) -> None:
+        """Drop a planned insert whose commit failed: its entries were never visible. Lock held."""
+        if batch.pending:
+            batch.pending = False
+            self.in_flight -= len(batch.ids)
 
     def _lowest_utility(self, count: int, now: float) -> tuple[list[int], list[str]]:
         """The ``count`` entries of lowest utility (then oldest id), in that order: one partition."""
@@ -760,6 +797,7 @@ class Bank:
             "name": self.schema.name,
             "schema": self.schema.to_wire(),
             "entries": n,
+            "in_flight": self.in_flight,
             "capacity": self.schema.capacity,
             "inserts": int(c["inserts"]),
             "retrievals": retr,

@@ -23,6 +23,10 @@ ignored: an in-process call has no deadline (``remote`` is False, so the policy 
 ``limits.SEARCH_CHUNK_RESULTS`` results, with the bank's lock released in between; ``skillmemo-memd``
 answers its backlog of queries through it.
 
+With a store, an insert's entries become visible (searchable, listed, counted) only once
+their commit is done, just before the insert is answered (:meth:`.bank.Bank.publish_insert`):
+no retrieval shows an entry a crash could take back, or an id a restart could give to another.
+
 Inserts are exactly once per ``request_id`` (see :meth:`Memory.insert`): the last
 ``limits.REQUEST_ID_WINDOW`` request ids of each bank are remembered with a digest of their
 content and their ids, in RAM and (with a store) in the insert's own transaction.
@@ -186,7 +190,8 @@ class LocalMemory(Memory):
         with b.lock:
             prev = seen.get(rid)
             if prev is None:
-                ids, op = b.plan_insert(k, v, provs, time.time())
+                # with a store the entries stay invisible until their commit (publish_insert below)
+                ids, op = b.plan_insert(k, v, provs, time.time(), publish=self.store is None)
                 forget = []
                 while len(seen) >= self.request_id_window:
                     forget.append(seen.popitem(last=False)[0])
@@ -200,10 +205,13 @@ class LocalMemory(Memory):
                 self._wait(fut)
             except MemoryRejected as exc:  # not written (and undone in RAM): forget the id too
                 with b.lock:
+                    b.discard_insert(op.insert)
                     if seen.get(rid) is rec:
                         del seen[rid]
                 rec.decided(exc)
                 raise
+            with b.lock:  # committed: searchable from now on, and only now
+                b.publish_insert(op.insert)
             rec.decided()
         return ids
 

@@ -7,7 +7,12 @@
 * One writer thread owns the connection.  Mutations (:class:`~.bank.WriteOp`) are queued with a
   future; the writer drains everything queued, writes it in ONE transaction and commits, then
   resolves the futures.  That is group commit: an insert is acknowledged only after its
-  commit, and concurrent inserts share one fsync.
+  commit, and concurrent inserts share one fsync.  An insert's entries are published into the
+  bank's search arrays only after that (:class:`~.local.LocalMemory`), so nothing a crash can
+  take back is ever shown.
+* :meth:`Store.hold_commits` (fault injection, for tests and drills: a disk that stalls on
+  demand): while held the writer commits nothing; everything queued waits, and is committed in
+  order when :meth:`Store.release_commits` is called.
 * Usage counters (uses, failures, last_used, outcomes) and bank counters change on every
   retrieval; they are kept in RAM and written by the same writer at most every
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
@@ -179,6 +184,8 @@ class Store:
         self._closed = False
         self._failed: BaseException | None = None
         self._stop = threading.Event()
+        self._go = threading.Event()  # cleared by hold_commits (fault injection)
+        self._go.set()
         self._writer = threading.Thread(target=self._run, name="skillmemo-store-writer", daemon=True)
         self.commits = 0  # transactions committed (for tests and benchmarks)
         self.storage_full = 0  # mutations refused with storage_full
@@ -330,6 +337,7 @@ class Store:
             return
         self._closed = True
         self._stop.set()
+        self._go.set()  # commits held (fault injection) are released: close commits everything
         self._queue.put(None)
         if self._writer.is_alive():
             self._writer.join()
@@ -353,8 +361,8 @@ class Store:
                 first = None
             stopping = self._stop.is_set()
             due = stopping or time.monotonic() - last_flush >= self.flush_interval_s
-            # Take the usage snapshot BEFORE draining: every entry dirtied in it was made
-            # visible after its insert was queued, so that insert is in this batch or earlier.
+            # Every entry dirtied in the usage snapshot is committed already: entries become
+            # visible (and so can be used) only after their insert's commit.
             usage = self._take_usage() if due else ([], {})
             ops = [] if first is None else [first]
             while len(ops) < MAX_OPS_PER_COMMIT:
@@ -387,8 +395,16 @@ class Store:
     def _flush(self, ops, usage: bool) -> None:
         self._write(ops, self._take_usage() if usage else ([], {}))
 
+    def hold_commits(self) -> None:
+        """Fault injection (tests, drills): the writer commits nothing until :meth:`release_commits`."""
+        self._go.clear()
+
+    def release_commits(self) -> None:
+        self._go.set()
+
     def _write(self, ops: list, usage) -> None:
         """Commit ``ops`` and ``usage`` in one transaction and resolve the futures."""
+        self._go.wait()
         try:
             self._commit(ops, usage)
         except sqlite3.Error as exc:
@@ -504,7 +520,7 @@ class Store:
         if bank is None:
             return
         with bank.lock:
-            if op.insert is not None:
+            if op.insert is not None and op.insert.visible:  # (LocalMemory publishes only after the commit)
                 found, _ = bank.apply_delete(op.insert.ids.tolist())
                 bank.counters["inserts"] -= found
             if op.deletes:
