@@ -319,10 +319,14 @@ class MemoryService:
                 if self.shard is None:
                     bank, op = keys.parse_bank_key(key)
                 else:  # skillmemo/v1/_shard/<this shard, or a wildcard>/<bank>/<op>
-                    _, bank, op = keys.parse_shard_key(key)
+                    shard, bank, op = keys.parse_shard_key(key)
                     if "*" in bank:
                         raise reject(ErrorCode.BAD_REQUEST, f"a shard answers one bank per query, not {bank!r}: "
                                      f"ask {keys.PREFIX}/{keys.SHARD}/*/{keys.ADMIN}/stats for every bank")
+                    if shard != self.shard and op not in keys.SHARD_FANOUT_OPS:  # a write to every shard at once
+                        raise reject(ErrorCode.BAD_REQUEST, f"{op} on the wildcard shard name {shard!r} refused: a wildcard "
+                                     f"shard name is for {', '.join(keys.SHARD_FANOUT_OPS)} only; a write names its shard "
+                                     f"({keys.PREFIX}/{keys.SHARD}/{self.shard}/{bank}/{op}); nothing was done")
                 if bank == keys.ADMIN:
                     if op not in keys.ADMIN_OPS:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")

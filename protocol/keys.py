@@ -26,7 +26,14 @@ unsharded keys above (an insert there would reach every shard)::
     skillmemo/v1/_shard/<shard>/<bank>/<op>      GET  <op> of BANK_OPS on one shard (insert, feedback, ...)
     skillmemo/v1/_shard/<shard>/_admin/<op>      GET  <op> of ADMIN_OPS on one shard (create, banks, stats)
     skillmemo/v1/_shard/*/<bank>/retrieve        GET  ONE query every shard answers, each on its own key
+    skillmemo/v1/_shard/*/<bank>/stats           GET  every shard's stats of one bank (JSON)
     skillmemo/v1/_shard/*/_admin/stats           GET  every shard's stats (JSON, one reply per shard)
+    skillmemo/v1/_shard/*/_admin/banks           GET  every shard's banks
+
+A wildcard shard name is for these fan-out reads only (:data:`SHARD_FANOUT_OPS`): a shard
+refuses any other op (insert, feedback, usage, delete, prune, entries, entry, create) with
+``bad_request`` unless the key names the shard itself, so a write sent to ``_shard/*`` is
+stored nowhere instead of on every shard.
     skillmemo/v1/_alive/shard/<shard>/<server_id> liveliness token of the memd serving <shard>
 
 Why the prefix stays ``v1`` while the message schema is v2 (:data:`~skillmemo.protocol.wire.SCHEMA_VERSION`):
@@ -53,6 +60,7 @@ ALIVE = "_alive"
 SHARD = "_shard"
 BANK_OPS = ("insert", "retrieve", "feedback", "prune", "delete", "stats", "entries", "entry", "usage")
 ADMIN_OPS = ("create", "banks", "stats")
+SHARD_FANOUT_OPS = ("retrieve", "stats", "banks")  # the only ops a shard answers on a wildcard shard name
 
 # bank names, feature-space ids and the name fields of configs: 1 to MAX_NAME_LEN characters
 NAME_PATTERN = f"[A-Za-z0-9][A-Za-z0-9_.-]{{0,{limits.MAX_NAME_LEN - 1}}}"
@@ -124,6 +132,8 @@ def shard_fanout_key(bank: str, op: str = "retrieve") -> str:
     ops = ADMIN_OPS if bank == ADMIN else BANK_OPS
     if op not in ops:
         raise ValueError(f"unknown op {op!r}")
+    if op not in SHARD_FANOUT_OPS:
+        raise ValueError(f"{op!r} is not a fan-out op ({', '.join(SHARD_FANOUT_OPS)}): a write names its shard")
     return f"{PREFIX}/{SHARD}/*/{bank if bank == ADMIN else check_name(bank)}/{op}"
 
 

@@ -412,3 +412,60 @@ def test_sharded_signatures_are_the_interface(name):
 
     assert params(getattr(ShardedMemory, name)) == params(getattr(Memory, name)), f"ShardedMemory.{name}"
     assert ShardedMemory.remote is True
+
+
+def test_a_write_on_a_wildcard_shard_name_is_refused_by_every_shard_and_stored_nowhere(fleet):
+    """insert (and every other op but the fan-out reads) on ``_shard/*``: each shard refuses it
+    (bad_request naming the wildcard); retrieve and stats on ``_shard/*`` still fan out."""
+    procs, sharded, plain = fleet
+    k, v, prov, queries = _entries(n=9, seed=7)
+    ids = sharded.insert("skills", k, v, prov, "fs-1")
+    V = wire.SCHEMA_VERSION
+    payloads = {
+        "insert": wire.encode(wire.InsertRequest(v=V, keys=wire.array(k[:1]), values=wire.array(v[:1]),
+                                                 prov=wire.ProvenanceWire("robot-0"), feature_space="fs-1", request_id="wild")),
+        "feedback": wire.encode(wire.FeedbackRequest(v=V, ids=ids, success=True)),
+        "usage": wire.encode(wire.UsageRequest(v=V, used=ids)),
+        "delete": wire.encode(wire.DeleteRequest(v=V, ids=ids)),
+        "prune": wire.encode(wire.PruneRequest(v=V, criteria={"older_than_s": 0.0})),
+        "entries": wire.encode(wire.EntriesRequest(v=V)),
+        "entry": wire.encode(wire.EntryRequest(v=V, id=ids[0])),
+        "create": wire.encode(wire.CreateRequest(v=V, schema=wire.SchemaWire(name="other", key_dim=D, n_experts=N,
+                                                                               segment_len=L, feature_space="fs-1"))),
+    }
+    s = ZenohArgs(mode="client", connect=[procs[0].endpoint]).open()
+
+    def get(key, payload=None):
+        return list(s.get(key, payload=payload, timeout=3.0, target=zenoh.QueryTarget.ALL,
+                          consolidation=zenoh.ConsolidationMode.NONE))
+
+    try:
+        for op, payload in payloads.items():
+            bank = keys.ADMIN if op == "create" else "skills"
+            for wild in ("*", "**"):
+                replies = get(f"{keys.PREFIX}/{keys.SHARD}/{wild}/{bank}/{op}", payload)
+                assert all(r.err is not None for r in replies), op
+                errs = [codec.decode(r.err.payload.to_bytes()) for r in replies]
+                assert sorted(e["shard"] for e in errs) == list(SHARDS), (op, errs)
+                assert {e["code"] for e in errs} == {"bad_request"}
+                assert all("wildcard shard name" in e["message"] and f"_shard/{e['shard']}/{bank}/{op}" in e["message"]
+                           for e in errs)
+        # stored nowhere, changed nowhere
+        st = sharded.stats("skills")
+        assert st["entries"] == 9 and all(st["shards"][x]["inserts"] == st["shards"][x]["entries"] for x in SHARDS)
+        assert [b.name for b in sharded.list_banks()] == ["skills"]
+        assert all((e.uses, e.failures, e.successes) == (0, 0, 0) for e in sharded.entries("skills", 0, 100))
+        # the fan-out reads: one ok answer per shard
+        q = wire.encode(wire.RetrieveRequest(v=V, q=wire.array(queries[0]), top_n=3, feature_space="fs-1", ungated=True))
+        for key, payload in ((keys.shard_fanout_key("skills", "retrieve"), q), (keys.shard_fanout_key("skills", "stats"), None),
+                             (keys.shard_fanout_key(keys.ADMIN, "stats"), None), (keys.shard_fanout_key(keys.ADMIN, "banks"), None)):
+            replies = get(key, payload)
+            assert len(replies) == 3 and all(r.ok is not None for r in replies), key
+            assert sorted(str(r.ok.key_expr).split("/")[3] for r in replies) == list(SHARDS)
+        # the same insert on a shard's own key is served
+        [r] = get(keys.shard_bank_key("a", "skills", "insert"), payloads["insert"])
+        assert r.ok is not None and sharded.stats("skills")["entries"] == 10
+    finally:
+        s.close()
+    with pytest.raises(ValueError, match="not a fan-out op"):
+        keys.shard_fanout_key("skills", "insert")
