@@ -1,9 +1,13 @@
 """Every long chaos drill, one after the other, each rewriting its section of RELIABILITY.md.
 
-    .venv/bin/python bench/chaos/run_all.py          # about 15 minutes on a 2-core machine
+    .venv/bin/python bench/chaos/run_all.py          # about 25 minutes on a 2-core machine
     .venv/bin/python bench/chaos/run_all.py --quick  # a few minutes, nothing written
 
-* ``crasher.py``: kill -9 under inserts (25 cycles) and under retrievals (usage accounting);
+* ``crasher.py``: kill -9 under inserts and retrievals (25 cycles: acknowledged entries, and ids
+  shown by a retrieval, checked after every kill) and under retrievals (usage accounting);
+* ``crasher.py --shards a,b,c``: the same over three memd shards, one killed per cycle;
+* ``wildcard.py``: every write op on a wildcard shard name, refused by every shard, stored nowhere;
+* ``import_replay.py``: ``skillmemo-mem import`` replayed, and cut short (CLI or memd killed) and re-run;
 * ``fuzz.py``: >= 100,000 hostile wire messages;
 * ``soak.py``: 8 robot processes for 120 s on a full bank;
 * ``policy_loop.py``: a policy's control loop through 5 freezes and 5 kills of memd.
@@ -22,8 +26,10 @@ sys.path.insert(0, str(HERE))
 
 import crasher  # noqa: E402
 import fuzz  # noqa: E402
+import import_replay  # noqa: E402
 import policy_loop  # noqa: E402
 import soak  # noqa: E402
+import wildcard  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -33,6 +39,9 @@ def main(argv=None) -> int:
     extra = ["--no-report"] if args.quick else []
     runs = [
         ("crasher", crasher.main, ["--cycles", "5", "--usage-trials", "1"] if args.quick else []),
+        ("crasher-shards", crasher.main, ["--shards", "a,b,c", "--usage-trials", "0"] + (["--cycles", "5"] if args.quick else [])),
+        ("wildcard", wildcard.main, ["--rounds", "2"] if args.quick else []),
+        ("import_replay", import_replay.main, ["--entries", "3000", "--cuts", "2"] if args.quick else []),
         ("fuzz", fuzz.main, ["--messages", "5000"] if args.quick else []),
         ("soak", soak.main, ["--seconds", "20"] if args.quick else []),
         ("policy_loop", policy_loop.main, ["--cycles", "1"] if args.quick else []),

@@ -21,6 +21,19 @@ def test_kill_9_under_inserts_loses_no_acknowledged_entry_and_stores_none_twice(
     # MemoryUnavailable), always with the insert's request id, so nothing is stored twice.
     record_property("duplicates", res.duplicates)
     assert res.duplicates == 0
+    # an id once shown names the same entry after every crash (shown only after its commit)
+    assert res.shown_ids > 0 and res.shown_checks == 7
+    assert res.shown_vanished == 0 and res.shown_renamed == 0
+
+
+@pytest.mark.slow
+def test_kill_9_of_shards_under_inserts_and_retrievals(tmp_path):
+    res = crasher.run_crasher(tmp_path, cycles=4, clients=2, up_s=(0.3, 1.0), seed=3, shards=("a", "b", "c"))
+    print(res)
+    assert res.refused_restarts == 0 and len(res.killed) == 4 and set(res.killed) <= {"a", "b", "c"}
+    assert res.acked_entries > 0 and res.lost == 0 and res.mismatched == 0 and res.duplicates == 0
+    assert res.rejected_stored == 0 and res.invalid_acked == 0 and res.integrity == "ok"
+    assert res.shown_ids > 0 and res.shown_vanished == 0 and res.shown_renamed == 0
 
 
 @pytest.mark.slow
