@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -17,6 +18,11 @@ def write_report(path: Path, section: str, begin: str, end: str) -> None:
         text += f"\n{begin}\n{end}\n"
     a, b = text.index(begin), text.index(end) + len(end) + 1
     path.write_text(text[:a] + section + text[b:])
+
+
+def load_average() -> str:
+    """The machine's load now, as the reports quote it next to their figures."""
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def command(script: str, argv: list[str] | None) -> str:

@@ -21,8 +21,8 @@ after cycle.  Then the database is read directly and checked:
   after a crash) and ``shown_renamed`` (shown, then holding another entry) must be 0.
 
 Sharded variant (``--shards a,b,c``): the same clients through a :class:`ShardedMemory` over
-three memd shards (``a`` the router, ``b`` and ``c`` connected to it, every client connected
-to all three); each cycle kills one shard at random, checks its database, and restarts it.
+three memd shards (``a`` the router, ``b`` and ``c`` connected to it, every client a Zenoh
+client of one of them at a time, the next when its router is killed); each cycle kills one shard at random, checks its database, and restarts it.
 
 Usage drill (:func:`measure_usage_loss`): one client retrieves at a steady rate and tallies
 the uses and failures memd's answers imply; memd is killed at a random moment and restarted;
@@ -43,7 +43,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import random
 import sqlite3
 import subprocess
@@ -57,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import command, write_report  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import command, load_average, write_report  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "chaos"
@@ -89,8 +88,9 @@ def _open(args):
     from skillmemo.protocol.sharded import ShardedMemory
 
     endpoints = args.endpoint.split(",")
-    if args.shards:
-        return ShardedMemory(args.shards, connect=endpoints, mode="peer", timeout=args.timeout)
+    if args.shards:  # client mode: one router at a time, the next on failure (a peer linked to several
+        # routers gets each query delivered once per route: a shard would do a feedback twice)
+        return ShardedMemory(args.shards, connect=endpoints, mode="client", timeout=args.timeout)
     return MemoryClient(endpoints[0], mode="peer", timeout=args.timeout)
 
 
@@ -321,7 +321,7 @@ def run_crasher(workdir: str | Path, cycles: int = 25, clients: int = 3, up_s: t
         endpoints = ",".join(m.endpoint for m in memds.values())
         schema = BankSchema(BANK, D, N, L, "fs", capacity=1_000_000)
         if shards:
-            with ShardedMemory(shards, connect=endpoints.split(","), mode="peer", timeout=10) as setup:
+            with ShardedMemory(shards, connect=endpoints.split(","), mode="client", timeout=10) as setup:
                 setup.create_bank(schema, exist_ok=True)
         else:
             setup = memds[""].client(timeout=10)
@@ -470,10 +470,6 @@ def measure_usage_loss(workdir: str | Path, trials: int = 5, flush_interval: flo
 
 
 # ---------------------------------------------------------------------------- report
-def _load() -> str:
-    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
 def report_section(crash: CrashResult, usage: list[UsageResult], command: str, load: str = "") -> str:
     c = crash
     restart = f"{np.median(c.restart_s):.2f} s median, {max(c.restart_s):.2f} s max" if c.restart_s else "-"
@@ -537,7 +533,7 @@ def main(argv=None) -> int:
         shards = tuple(s for s in args.shards.split(",") if s)
         crash = run_crasher(work / "inserts", args.cycles, args.clients, seed=args.seed, flush_interval=args.flush_interval,
                             shards=shards)
-        load = _load()
+        load = load_average()
         print(json.dumps(asdict(crash), indent=2))
         usage = measure_usage_loss(work, args.usage_trials, args.flush_interval, seed=args.seed) if args.usage_trials else []
         for u in usage:

@@ -22,7 +22,6 @@ MCAP and then imported with the CLI (``skillmemo-mem import FILE --as copy``):
 from __future__ import annotations
 
 import argparse
-import os
 import random
 import shutil
 import subprocess
@@ -35,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import finish, load_average  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 D, N, L = 16, 4, 8
@@ -159,7 +158,7 @@ def run(workdir: Path, entries: int = 20_000, replays: int = 3, cuts: int = 6, s
         check("orig")
     finally:
         memd.close()
-    res.load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+    res.load = load_average()
     res.seconds = round(time.monotonic() - t0, 1)
     return res
 

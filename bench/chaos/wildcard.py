@@ -21,7 +21,6 @@ Bars:
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import finish, load_average  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 BANK = "wild"
@@ -160,7 +159,7 @@ def run(workdir: Path, rounds: int = 20) -> WildcardResult:
     finally:
         for p in reversed(procs):
             p.close()
-    res.load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+    res.load = load_average()
     res.seconds = round(time.monotonic() - t0, 1)
     return res
 
