@@ -272,6 +272,8 @@ class MemoryService:
                 elif it is not None:
                     batch.append(it)
                     cells += it.cells
+                    if it.op != "retrieve":  # merged no further: a write waits for its commit, and
+                        break  # nothing queued after it may wait with it (it runs after the retrievals)
                 if len(batch) >= limits.MAX_MERGED or cells >= limits.MERGE_CELLS:
                     break
                 try:
@@ -385,12 +387,12 @@ class MemoryService:
     def _run(self, batch: list[_Item]) -> None:
         live = [it for it in batch if not self._expired(it)]
         retrieves = [it for it in live if it.op == "retrieve"]
+        if retrieves:  # first: a write in the batch may wait for its commit
+            self._retrieve_batch(retrieves)
         for it in live:
             if it.op != "retrieve":
                 with it.query:
                     self._handle(it)
-        if retrieves:
-            self._retrieve_batch(retrieves)
         self._count(handled=len(batch), batched=len(retrieves) if len(retrieves) > 1 else 0)
 
     def _retrieve_batch(self, items: list[_Item]) -> None:

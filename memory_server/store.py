@@ -12,7 +12,8 @@
   take back is ever shown.
 * :meth:`Store.hold_commits` (fault injection, for tests and drills: a disk that stalls on
   demand): while held the writer commits nothing; everything queued waits, and is committed in
-  order when :meth:`Store.release_commits` is called.
+  order when :meth:`Store.release_commits` is called.  ``SKILLMEMO_HOLD_COMMITS=<path>`` does
+  the same from outside a process (memd): commits wait while the file ``<path>`` exists.
 * Usage counters (uses, failures, last_used, outcomes) and bank counters change on every
   retrieval; they are kept in RAM and written by the same writer at most every
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
@@ -86,6 +87,7 @@ INDEX_DIR = "index"  # <data>/index/<bank>.npz: each IVF bank's saved index
 MAX_OPS_PER_COMMIT = 4096
 LOAD_CHUNK = 20_000  # entries read per step on start-up
 MAX_PAGES_ENV = "SKILLMEMO_MAX_DB_PAGES"
+HOLD_ENV = "SKILLMEMO_HOLD_COMMITS"  # fault injection: commits wait while this file exists
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _ENTRY_COLS = ("id, key, value, created, last_used, uses, failures, successes, outcome_failures,"
                " robot_id, task, episode")
@@ -186,6 +188,7 @@ class Store:
         self._stop = threading.Event()
         self._go = threading.Event()  # cleared by hold_commits (fault injection)
         self._go.set()
+        self._hold_file = Path(os.environ[HOLD_ENV]) if os.environ.get(HOLD_ENV) else None
         self._writer = threading.Thread(target=self._run, name="skillmemo-store-writer", daemon=True)
         self.commits = 0  # transactions committed (for tests and benchmarks)
         self.storage_full = 0  # mutations refused with storage_full
@@ -405,6 +408,8 @@ class Store:
     def _write(self, ops: list, usage) -> None:
         """Commit ``ops`` and ``usage`` in one transaction and resolve the futures."""
         self._go.wait()
+        while self._hold_file is not None and not self._stop.is_set() and self._hold_file.exists():
+            time.sleep(0.005)  # SKILLMEMO_HOLD_COMMITS (fault injection)
         try:
             self._commit(ops, usage)
         except sqlite3.Error as exc:

@@ -138,3 +138,74 @@ def test_a_refused_commit_never_shows_its_entries(tmp_path, monkeypatch):
         assert mem.stats("big")["in_flight"] == 0 and mem.stats("big")["entries"] == n
     finally:
         mem.close()
+
+
+def test_through_memd_an_insert_is_not_retrievable_before_it_is_acknowledged(tmp_path):
+    """The same through a real memd and MemoryClients: the commit is held from outside
+    (``SKILLMEMO_HOLD_COMMITS``: commits wait while the file exists)."""
+    from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.memory_server.store import HOLD_ENV
+
+    hold = tmp_path / "HOLD"
+    with MemdProcess(tmp_path / "memd", env={HOLD_ENV: str(hold)}).start() as memd:
+        writer, reader = memd.client(timeout=60), memd.client(timeout=10)
+        writer.create_bank(SCHEMA)
+        k0, v0 = _entry(0)
+        [first] = writer.insert("b", k0, v0, Provenance("r"), "fs")
+        k, v = _entry(1)
+        hold.touch()
+        out: dict = {}
+        t = threading.Thread(target=lambda: out.setdefault("ids", writer.insert("b", k, v, Provenance("r"), "fs")))
+        try:
+            t.start()
+            _wait_until(lambda: reader.stats("b")["in_flight"] == 1, "memd planned the insert")
+            [r] = reader.retrieve("b", k, 2, "fs", delta=-1.0)
+            assert r.ids.tolist() == [first] and "ids" not in out
+            assert [e.id for e in reader.entries("b")] == [first]
+        finally:
+            hold.unlink()
+            t.join(60)
+        [r] = reader.retrieve("b", k, 1, "fs")
+        assert out["ids"] == [first + 1] and r.ids.tolist() == out["ids"]
+
+
+def test_a_stalled_commit_delays_no_request_queued_behind_its_insert(tmp_path):
+    """memd merges the requests queued behind one into a worker's batch; a write in it waits for
+    its commit, so nothing may be merged after a write, and its retrievals run first.  memd is
+    frozen while an insert and then retrievals and stats are sent, so that they are queued
+    together when it resumes; the commit stays held until every other answer is in."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.memory_server.store import HOLD_ENV
+
+    hold = tmp_path / "HOLD"
+    with MemdProcess(tmp_path / "memd", env={HOLD_ENV: str(hold)}, extra_args=("--workers", "2")).start() as memd:
+        writer = memd.client(timeout=120)
+        readers = [memd.client(timeout=30) for _ in range(6)]
+        writer.create_bank(SCHEMA)
+        k0, v0 = _entry(0)
+        [first] = writer.insert("b", k0, v0, Provenance("r"), "fs")
+        for r in readers:
+            r.stats("b")  # connected
+        hold.touch()
+        with ThreadPoolExecutor(8) as pool:
+            try:
+                memd.freeze()
+                ins = pool.submit(writer.insert, "b", *_entry(1), Provenance("r"), "fs")
+                time.sleep(0.2)  # (not a bound: only makes it likely that the insert is queued first)
+                calls = [pool.submit(r.stats, "b") if i % 2 else pool.submit(r.retrieve, "b", k0, 1, "fs")
+                         for i, r in enumerate(readers)]
+                time.sleep(0.2)
+                memd.thaw()
+                answers = [c.result(60) for c in calls]  # answered while the insert's commit is held
+                assert not ins.done()
+            finally:
+                hold.unlink(missing_ok=True)
+                memd.thaw()
+            assert ins.result(60) == [first + 1]
+        for i, a in enumerate(answers):
+            if i % 2:
+                assert a["entries"] == 1
+            else:
+                assert a[0].ids.tolist() == [first]
