@@ -41,7 +41,9 @@ its commit (:meth:`Bank.publish_insert`), or dropped if the commit failed
 ever sees an entry before its commit, and an id a client was ever shown names a committed
 entry: after a crash the restart loads it again under the same id (the ids of inserts that did
 not commit are given out again, but nobody ever saw them).  Until then the planned rows count
-against the capacity (``in_flight`` in the stats).
+against the capacity (``in_flight`` in the stats); when more rows are in flight than visible
+rows can be pruned for (a tiny bank under many concurrent inserts), the bank holds more than
+its capacity until the next insert prunes it back.
 
 Utility (what capacity pruning removes first, lowest first)::
 

@@ -22,7 +22,8 @@ after cycle.  Then the database is read directly and checked:
 
 Sharded variant (``--shards a,b,c``): the same clients through a :class:`ShardedMemory` over
 three memd shards (``a`` the router, ``b`` and ``c`` connected to it, every client a Zenoh
-client of one of them at a time, the next when its router is killed); each cycle kills one shard at random, checks its database, and restarts it.
+client of one of them at a time, the next when its router is killed); each cycle kills one
+shard at random, checks every shard's database, and restarts it.
 
 Usage drill (:func:`measure_usage_loss`): one client retrieves at a steady rate and tallies
 the uses and failures memd's answers imply; memd is killed at a random moment and restarted;
