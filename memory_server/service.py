@@ -272,6 +272,8 @@ class MemoryService:
                 elif it is not None:
                     batch.append(it)
                     cells += it.cells
+                    if it.op != "retrieve":  # merged no further: a write waits for its commit, and
+                        break  # nothing queued after it may wait with it (it runs after the retrievals)
                 if len(batch) >= limits.MAX_MERGED or cells >= limits.MERGE_CELLS:
                     break
                 try:
@@ -319,10 +321,14 @@ class MemoryService:
                 if self.shard is None:
                     bank, op = keys.parse_bank_key(key)
                 else:  # skillmemo/v1/_shard/<this shard, or a wildcard>/<bank>/<op>
-                    _, bank, op = keys.parse_shard_key(key)
+                    shard, bank, op = keys.parse_shard_key(key)
                     if "*" in bank:
                         raise reject(ErrorCode.BAD_REQUEST, f"a shard answers one bank per query, not {bank!r}: "
                                      f"ask {keys.PREFIX}/{keys.SHARD}/*/{keys.ADMIN}/stats for every bank")
+                    if shard != self.shard and op not in keys.SHARD_FANOUT_OPS:  # a write to every shard at once
+                        raise reject(ErrorCode.BAD_REQUEST, f"{op} on the wildcard shard name {shard!r} refused: a wildcard "
+                                     f"shard name is for {', '.join(keys.SHARD_FANOUT_OPS)} only; a write names its shard "
+                                     f"({keys.PREFIX}/{keys.SHARD}/{self.shard}/{bank}/{op}); nothing was done")
                 if bank == keys.ADMIN:
                     if op not in keys.ADMIN_OPS:
                         raise reject(ErrorCode.BAD_REQUEST, f"unknown admin op {op!r}")
@@ -381,12 +387,12 @@ class MemoryService:
     def _run(self, batch: list[_Item]) -> None:
         live = [it for it in batch if not self._expired(it)]
         retrieves = [it for it in live if it.op == "retrieve"]
+        if retrieves:  # first: a write in the batch may wait for its commit
+            self._retrieve_batch(retrieves)
         for it in live:
             if it.op != "retrieve":
                 with it.query:
                     self._handle(it)
-        if retrieves:
-            self._retrieve_batch(retrieves)
         self._count(handled=len(batch), batched=len(retrieves) if len(retrieves) > 1 else 0)
 
     def _retrieve_batch(self, items: list[_Item]) -> None:
