@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed-offset", type=int, default=0, help="first test seed index (give each robot its own)")
     ap.add_argument("--log", required=True, help="JSON lines, one per episode")
+    ap.add_argument("--env-factory", default=None, metavar="SPEC",
+                    help="environment: 'package.module:factory' or an entry point of skillmemo.envs, e.g. 'ur5e' "
+                         "(default tabletop)")
+    ap.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="argument for the env factory, JSON-parsed (repeatable)")
     ap.add_argument("--fusion-json", default=None, metavar="JSON",
                     help="a whole FusionConfig as a JSON object (FusionConfig.to_dict()); the flags below go on top")
     add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; --bank and --robot-id are required)")
@@ -112,8 +116,9 @@ def main(argv=None) -> int:
     from skillmemo.policy_client.runtime import SkillMemoPolicy
     from skillmemo.protocol.client import MemoryClient
     from skillmemo.protocol.session import zenoh_args_from
-    from skillmemo.sim_bridge.env import TabletopEnv
+    from skillmemo.protocol.contracts import parse_factory_args
     from skillmemo.protocol.rollout import run_episode
+    from skillmemo.sim_bridge.policy_api import load_env
     from skillmemo.sim_bridge.tasks import seeds_for
 
     torch.set_num_threads(1)
@@ -121,7 +126,7 @@ def main(argv=None) -> int:
     mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(fusion.deadline_s, 0.05))
     policy, _ = load_checkpoint(args.ckpt)
     robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
-    env = TabletopEnv()
+    env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
     log_path = Path(args.log)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     try:

@@ -1,5 +1,5 @@
 """The import graph: protocol at the bottom; memory_server, policy_client and sim_bridge on it;
-the study on top; and no part reaches into another part's private names."""
+robot_bridge on protocol only; the study on top; and no part reaches into another part's private names."""
 
 import ast
 from pathlib import Path
@@ -13,7 +13,8 @@ ALLOWED = {
     "memory_server": {"protocol"},
     "policy_client": {"protocol"},
     "sim_bridge": {"protocol"},
-    "study": {"protocol", "memory_server", "policy_client", "sim_bridge"},
+    "robot_bridge": {"protocol"},
+    "study": {"protocol", "memory_server", "policy_client", "sim_bridge", "robot_bridge"},
 }
 
 

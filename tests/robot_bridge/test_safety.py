@@ -1,0 +1,103 @@
+"""The safety layer: whatever the policy outputs (NaN, 1e30, wild orientations), every command
+it lets through is within the limits; checked by limits computed here, independently of
+safety.violations, and by violations itself."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from skillmemo.protocol.arm import quat_to_matrix, rotvec_to_quat, topdown_rotvec, yaw_tilt
+from skillmemo.robot_bridge.safety import SafetyFilter, SafetyLimits, violations
+
+DT = 1.0 / 125.0
+START = np.r_[0.45, 0.0, 0.25, topdown_rotvec(0.2)]
+# slack for float64 round-off on metre- and radian-scale numbers after a few matrix products
+TOL_M, TOL_RAD = 1e-9, 1e-6
+
+wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                 st.floats(min_value=-3.0, max_value=3.0), st.sampled_from([0.0, 1e30, -1e30, math.nan]))
+targets = st.lists(st.one_of(st.none(), st.lists(wild, min_size=6, max_size=6)), min_size=1, max_size=40)
+
+
+def _rot_angle(rv_a, rv_b) -> float:
+    ma, mb = quat_to_matrix(rotvec_to_quat(rv_a)), quat_to_matrix(rotvec_to_quat(rv_b))
+    c = (np.trace(mb @ ma.T) - 1.0) / 2.0
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
+def _check(prev, cmd, lim):
+    assert cmd.shape == (6,) and np.isfinite(cmd).all()
+    assert (cmd[:3] >= lim.lo - TOL_M).all() and (cmd[:3] <= lim.hi + TOL_M).all()
+    assert cmd[2] >= lim.z_floor - TOL_M
+    assert np.linalg.norm(cmd[:3] - prev[:3]) <= lim.speed * DT + TOL_M
+    assert _rot_angle(prev[3:], cmd[3:]) <= lim.rot_speed * DT + TOL_RAD
+    yaw, tilt = yaw_tilt(cmd[3:])
+    assert tilt <= lim.max_tilt + TOL_RAD and abs(yaw) <= lim.yaw_limit + TOL_RAD
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seq=targets, scale=st.sampled_from([1.0, 0.25]), yaw_limit=st.sampled_from([math.pi, 1.0]))
+def test_every_command_within_limits(seq, scale, yaw_limit):
+    lim = SafetyLimits(speed_scale=scale, yaw_limit=yaw_limit)
+    f = SafetyFilter(lim, START)
+    for t in seq:
+        prev = f.prev_pose.copy()
+        cmd = f.step(None if t is None else np.asarray(t, dtype=np.float64), DT)
+        _check(prev, cmd, lim)
+        assert violations(prev, cmd, lim, DT) == []
+
+
+@settings(max_examples=30, deadline=None)
+@given(goals=st.lists(st.tuples(st.floats(0.2, 0.8), st.floats(-0.45, 0.45), st.floats(0.0, 0.35),
+                                st.floats(-3.2, 3.2), st.floats(0.0, 1.2)), min_size=1, max_size=5))
+def test_acceleration_cap_holds_off_the_boundary(goals):
+    """Reachable goals inside the box: speed changes by at most max_acc*dt per cycle, except on
+    the cycles the filter counts as acc_overridden."""
+    lim = SafetyLimits()
+    f = SafetyFilter(lim, START)
+    v_prev = np.zeros(3)
+    for x, y, z, yaw, tilt in goals:
+        rv = topdown_rotvec(yaw)
+        for _ in range(40):
+            prev = f.prev_pose.copy()
+            over = f.counts["acc_overridden"]
+            cmd = f.step(np.r_[x, y, z, rv], DT)
+            v = (cmd[:3] - prev[:3]) / DT
+            if f.counts["acc_overridden"] == over:
+                assert np.linalg.norm(v - v_prev) <= lim.acc * DT + 1e-6
+            v_prev = v
+
+
+def test_nan_target_holds_and_is_counted():
+    f = SafetyFilter(SafetyLimits(), START)
+    cmd = f.step(np.array([np.nan, 0, 0, 0, 0, 0]), DT)
+    assert np.allclose(cmd[:3], START[:3]) and _rot_angle(cmd[3:], START[3:]) < 1e-9 and f.counts["rejected"] == 1
+
+
+def test_target_reached_within_limits():
+    lim = SafetyLimits()
+    f = SafetyFilter(lim, START)
+    goal = np.r_[0.55, 0.1, 0.15, topdown_rotvec(0.5)]
+    for _ in range(int(3.0 / DT)):  # 0.17 m at 0.25 m/s and 0.3 rad at 0.16 rad/s: under 3 s
+        cmd = f.step(goal, DT)
+    assert np.allclose(cmd[:3], goal[:3], atol=1e-4)
+    assert _rot_angle(cmd[3:], goal[3:]) < 1e-3
+
+
+def test_speed_scale_slows_everything():
+    lim = SafetyLimits(speed_scale=0.25)
+    f = SafetyFilter(lim, START)
+    cmd = f.step(np.r_[0.8, 0.0, 0.25, START[3:]], DT)
+    assert np.linalg.norm(cmd[:3] - START[:3]) <= 0.25 * 0.25 * DT + TOL_M
+
+
+def test_limits_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="SafetyLimits.max_speed"):
+        SafetyLimits(max_speed=5.0)
+    with pytest.raises(ValueError, match="SafetyLimits.z_floor"):
+        SafetyLimits(z_floor=-1.0)
+    with pytest.raises(ValueError, match="workspace_hi"):
+        SafetyLimits(workspace_hi=(0.1, 0.45, 0.35))
