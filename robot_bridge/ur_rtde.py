@@ -8,9 +8,12 @@ and never answers)::
         then RTDE's own handshake (REQUEST_PROTOCOL_VERSION 2): a peer that accepts and says
         nothing is a RobotConnectionError after connect_timeout_s
     probe(host, 30001): the primary interface RTDEControlInterface uploads its script through
-    RTDEReceiveInterface(host, frequency) and RTDEControlInterface(host, frequency), each built
-        in a daemon thread joined for construct_timeout_s: still blocked -> RobotConnectionError
-        (the thread cannot be killed; it stays blocked until the process exits)
+    RTDEReceiveInterface(host, frequency) built once in a child process killed after
+        construct_timeout_s: blocked or failed -> RobotConnectionError (a thread cannot do it:
+        the constructors hold the GIL while they block, so the whole interpreter would hang)
+    then both interfaces in this process (a controller that goes silent in the few ms between
+        the check and these can still block them: SIGKILL is then the way out; the arm is not
+        moving, as nothing has been sent)
     setWatchdog(min_frequency): the controller stops the arm when kicks stop
 
 One servo cycle (``servo``): ``servoL(pose, 0.0, 0.0, dt, lookahead_time, gain)`` with
@@ -40,7 +43,8 @@ from __future__ import annotations
 import logging
 import socket
 import struct
-import threading
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -99,26 +103,26 @@ def probe_rtde(host: str, timeout: float, port: int = RTDE_PORT) -> None:
         sock.close()
 
 
-def construct_with_timeout(factory, timeout: float, what: str):
-    """``factory()`` in a daemon thread, joined for ``timeout`` s; RobotConnectionError when it
-    raises or is still blocked."""
-    box: dict = {}
+def construct_with_timeout(module: str, cls: str, host: str, frequency: float, timeout: float) -> None:
+    """Build ``module.cls(host, frequency)`` in a child process, killed after ``timeout`` s;
+    RobotConnectionError when it fails or is still blocked.
 
-    def run():
-        try:
-            box["value"] = factory()
-        except RuntimeError as e:  # ur-rtde raises RuntimeError for connection failures
-            box["error"] = e
-
-    t = threading.Thread(target=run, name=f"connect-{what}", daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        raise RobotConnectionError(f"{what}: no answer within {timeout:.1f} s (the controller accepted the connection "
-                                   "and said nothing; the constructor thread is left blocked)")
-    if "error" in box:
-        raise RobotConnectionError(f"{what}: {box['error']}") from None
-    return box["value"]
+    A child process, not a thread: ur-rtde's constructors hold the GIL while they block, so a
+    thread with a deadline would hang the whole interpreter with it (measured).
+    """
+    code = (f"import {module}, sys\n"
+            f"o = {module}.{cls}(sys.argv[1], float(sys.argv[2]))\n"
+            "o.disconnect()\n")
+    what = f"{cls}({host})"
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, host, str(frequency)], capture_output=True, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise RobotConnectionError(f"{what}: no answer within {timeout:.1f} s (the controller accepted the "
+                                   "connection and said nothing)") from None
+    if proc.returncode != 0:
+        lines = [ln for ln in (proc.stderr or "").strip().splitlines() if ln.strip()]
+        raise RobotConnectionError(f"{what}: {lines[-1] if lines else f'exit code {proc.returncode}'}")
 
 
 class URRtdeArm:
@@ -166,11 +170,11 @@ class URRtdeArm:
             raise ImportError("URRtdeArm needs ur-rtde: pip install 'skillmemo[robot]' (ur-rtde==1.6.5)") from e
         probe_rtde(self.host, connect_timeout_s)
         probe_port(self.host, PRIMARY_PORT, connect_timeout_s).close()
-        hz = self.control_hz
-        self.rtde_r = construct_with_timeout(lambda: rtde_receive.RTDEReceiveInterface(self.host, hz),
-                                             construct_timeout_s, f"RTDEReceiveInterface({self.host})")
-        self.rtde_c = construct_with_timeout(lambda: rtde_control.RTDEControlInterface(self.host, hz),
-                                             construct_timeout_s, f"RTDEControlInterface({self.host})")
+        # the read-only receive interface, built once in a child process under the deadline:
+        # the controller answers a whole RTDE session, not only the handshake
+        construct_with_timeout("rtde_receive", "RTDEReceiveInterface", self.host, self.control_hz, construct_timeout_s)
+        self.rtde_r = rtde_receive.RTDEReceiveInterface(self.host, self.control_hz)
+        self.rtde_c = rtde_control.RTDEControlInterface(self.host, self.control_hz)
 
     # ------------------------------------------------------------------ the arm contract
     def state(self) -> ArmState:
