@@ -89,6 +89,7 @@ class UR5eEnvConfig(Config):
     start_pose: tuple = opt((0.45, 0.0, 0.25, 0.0), "real arm: x, y, z (m), yaw (rad) the TCP servos to at reset", of="float")
     start_tol_m: float = opt(0.005, "real arm: reset is done when the TCP is this close to start_pose (m)", gt=0.0)
     start_timeout_s: float = opt(30.0, "real arm: longest move to start_pose (s)", gt=0.0)
+    rt_priority: int = opt(0, "servo thread SCHED_FIFO priority (1-99; 0 = normal scheduling; needs CAP_SYS_NICE)", min=0, max=99)
     speed_scale: float = opt(1.0, "multiplies every speed and acceleration cap (0.25 for a first run)", gt=0.0, max=1.0)
     safety: dict = opt({}, "SafetyLimits fields (workspace_lo, workspace_hi, z_floor, max_speed, ...)", kind="dict")
     objects: tuple = opt(DEFAULT_OBJECTS, "object slots of the observation, in order", of="name")
@@ -164,7 +165,7 @@ class UR5eEnv:
             self._task = self.obs_builder.task(cfg.task)
             self.limits = cfg.limits()
             self.servo = ServoLoop(self.arm, self.limits, hold_after_s=cfg.hold_after_s, stop_after_s=cfg.stop_after_s,
-                                   interp_s=1.0 / self.control_hz)
+                                   interp_s=1.0 / self.control_hz, rt_priority=cfg.rt_priority)
             if session is None:
                 from skillmemo.protocol.session import ZenohArgs
 
@@ -325,7 +326,8 @@ class UR5eEnv:
         p50, p99 = st.jitter_ms(self.servo.dt)
         return {"cycles": st.cycles, "rate_hz": st.rate_hz, "nominal_hz": 1.0 / self.servo.dt, "jitter_ms_p50": p50,
                 "jitter_ms_p99": p99, "overruns": st.overruns, "holds": st.holds, "outside_limits": st.outside_limits,
-                "sent": st.sent, "fault": self.servo.fault, "step_overruns": self.step_overruns}
+                "sent": st.sent, "fault": self.servo.fault, "step_overruns": self.step_overruns,
+                "realtime": self.servo.rt_active}
 
     def close(self) -> None:
         if self._closed:

@@ -4,7 +4,8 @@ so ``act()`` never waits for planning after an episode's first chunk.
 :class:`AsyncPlanner` wraps any policy with ``predict_action_chunk(obs) -> (Ta, D_act)``
 (``SkillMemoPolicy`` has it: encode, memory query sent as soon as the key is known, fusion,
 DDIM sampling) and is itself a ``Policy`` for the rollout loop.  Timeline, Ta actions per chunk,
-``lead`` steps of look-ahead (default Ta // 2)::
+``lead`` steps of look-ahead ("auto": the slowest of the last 8 plans in control periods,
+plus one; an int fixes it; None is Ta // 2)::
 
     act(o_0)           no chunk yet: plan chunk 0 from o_0 now (the arm is still; reset gave the time)
     act(o_k)           return the next action of the current chunk
@@ -51,7 +52,7 @@ def hold_deltas(keep_dims: tuple[int, ...] = (4,)) -> Callable[[np.ndarray], np.
 class AsyncPlanner:
     """Plan chunks ahead in a thread; see the module docstring."""
 
-    def __init__(self, policy: Any, *, lead: int | None = None, hold_action: Callable[[np.ndarray], np.ndarray] | None = None,
+    def __init__(self, policy: Any, *, lead: int | str | None = "auto", hold_action: Callable[[np.ndarray], np.ndarray] | None = None,
                  owns_policy: bool = True):
         if not callable(getattr(policy, "predict_action_chunk", None)):
             raise TypeError(f"AsyncPlanner needs a policy with predict_action_chunk(obs); {type(policy).__name__} has none")
@@ -66,6 +67,8 @@ class AsyncPlanner:
         self._reset_state()
 
     def _reset_state(self) -> None:
+        self._t_act: float | None = None
+        self._periods: collections.deque = collections.deque(maxlen=50)  # s between act() calls
         self._chunk: collections.deque = collections.deque()
         self._pending: cf.Future | None = None
         self._last: np.ndarray | None = None
@@ -99,11 +102,26 @@ class AsyncPlanner:
         if status:
             self.counters[f"memory_{status}"] += 1
         self._chunk = collections.deque(acts)
-        self._lead = self.lead if self.lead is not None else max(1, len(acts) // 2)
+        self._lead = self._choose_lead(len(acts))
         self._tel = {"chunk_age_ms": age * 1e3, "plan_ms": dt * 1e3, "memory_status": status}
+
+    def _choose_lead(self, ta: int) -> int:
+        """Steps before a chunk's end at which the next is planned: fixed, Ta // 2 (None), or
+        "auto": the slowest of the last 8 plans in act() periods, plus one, within [1, Ta - 1]."""
+        if isinstance(self.lead, int):
+            return self.lead
+        if self.lead is None or not self._periods or not self.plan_s:
+            return max(1, ta // 2)
+        period = float(np.median(self._periods))
+        need = int(np.ceil(max(self.plan_s[-8:]) / max(period, 1e-3))) + 1
+        return int(min(max(1, need), max(1, ta - 1)))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
+        now = time.monotonic()
+        if self._t_act is not None:
+            self._periods.append(now - self._t_act)
+        self._t_act = now
         tel: dict = {"late_steps": self.counters["late"]}
         if not self._chunk:
             if self._pending is None and self._last is None:  # the episode's first chunk
@@ -127,6 +145,16 @@ class AsyncPlanner:
         self._last = a
         self._tel = tel
         return a
+
+    def wait_plan(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the chunk being planned; True when none is left in flight."""
+        if self._pending is None:
+            return True
+        try:
+            self._pending.result(timeout=timeout)
+        except cf.TimeoutError:
+            return False
+        return True
 
     def telemetry(self) -> dict:
         inner = getattr(self.policy, "telemetry", None)

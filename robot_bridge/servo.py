@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -73,12 +74,18 @@ class ServoLoop:
     """Servo ``arm`` in a thread; see the module docstring."""
 
     def __init__(self, arm: Arm, limits: SafetyLimits, *, hold_after_s: float = 0.25, stop_after_s: float = 1.0,
-                 interp_s: float = 0.1):
+                 interp_s: float = 0.1, rt_priority: int = 0):
+        """``rt_priority`` > 0: the loop thread asks for SCHED_FIFO at that priority (1-99; needs
+        CAP_SYS_NICE or root, as ur-rtde's own ``rt_priority``); refused -> a warning, normal priority."""
         if not 0 < hold_after_s < stop_after_s:
             raise ValueError(f"ServoLoop needs 0 < hold_after_s={hold_after_s} < stop_after_s={stop_after_s}")
         self.arm, self.limits = arm, limits
         self.dt = 1.0 / float(arm.control_hz)
         self.hold_after_s, self.stop_after_s, self.interp_s = hold_after_s, stop_after_s, max(interp_s, self.dt)
+        if not 0 <= int(rt_priority) <= 99:
+            raise ValueError(f"ServoLoop rt_priority={rt_priority!r} must be 0 (off) or 1-99")
+        self.rt_priority = int(rt_priority)
+        self.rt_active = False
         self.stats = ServoStats()
         self.fault = ""  # why the loop stopped the arm ("" while running)
         self._lock = threading.Lock()
@@ -149,7 +156,17 @@ class ServoLoop:
             self.fault = fault
             log.warning("servo loop stopped the arm: %s", fault)
 
+    def _realtime(self) -> None:
+        if not self.rt_priority or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))  # 0: this thread (Linux)
+            self.rt_active = True
+        except OSError as e:
+            log.warning("servo loop: SCHED_FIFO priority %d refused (%s); running at normal priority", self.rt_priority, e)
+
     def _run(self) -> None:
+        self._realtime()
         arm, st, dt = self.arm, self.stats, self.dt
         st.t_start = time.monotonic()
         deadline = st.t_start
