@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from skillmemo.protocol.arm import quat_to_matrix, quat_to_rotvec, rotvec_to_quat, topdown_rotvec, yaw_tilt
+from skillmemo.protocol.arm import matrix_to_quat, quat_to_matrix, quat_to_rotvec, rotvec_to_quat, topdown_rotvec, yaw_tilt
 from skillmemo.protocol.config import Config, config_error, opt, validate
 
 EPS_M = 1e-9  # m, slack of the hard-limit checks (float64 arithmetic on metre-scale poses)
@@ -113,19 +113,9 @@ def _mat(rv) -> np.ndarray:
 
 
 def _log(m: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (3, 3)."""
-    tr = float(np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0))
-    a = math.acos(tr)
-    if a < 1e-9:
-        return np.zeros(3)
-    if a > math.pi - 1e-6:  # near pi: from the quaternion, which stays well conditioned
-        w = math.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
-        x = math.copysign(math.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
-        y = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
-        z = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
-        return quat_to_rotvec((x, y, z, w))
-    v = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
-    return v * (a / (2.0 * math.sin(a)))
+    """Rotation vector of a rotation matrix (3, 3), angle in [0, pi] (well conditioned at a half
+    turn, where every top-down tool orientation lies)."""
+    return quat_to_rotvec(matrix_to_quat(m))
 
 
 def _exp(rv) -> np.ndarray:
@@ -164,9 +154,7 @@ def limit_orientation(rv, lim: SafetyLimits) -> tuple[np.ndarray, bool]:
 
 
 def _quat_of(m: np.ndarray) -> np.ndarray:
-    """(4,) quaternion (x, y, z, w) of a rotation matrix."""
-    rv = _log(m)
-    return rotvec_to_quat(rv)
+    return matrix_to_quat(m)
 
 
 def _orientation_ok(rv, lim: SafetyLimits) -> bool:

@@ -106,6 +106,7 @@ class ServoLoop:
         self._gripper = st.gripper_opening
         self._gripper_sent = None
         self.fault = ""
+        self.rt_active = False
         self.stats = ServoStats()
         self._stop_evt.clear()
         self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)

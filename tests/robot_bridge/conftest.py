@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-pytest.importorskip("pybullet")
-pytest.importorskip("airo_models")
-
-from skillmemo.memory_server.process import free_port  # noqa: E402
-from skillmemo.protocol.session import ZenohArgs  # noqa: E402
+from skillmemo.memory_server.process import free_port
+from skillmemo.protocol.session import ZenohArgs
 
 # Generous timing for tests that hold at any load: the command watchdog and the staleness limit
 # trip only where a test means them to (a frozen policy, a paused publisher).
@@ -45,6 +42,8 @@ class Rig:
 
 @pytest.fixture
 def rig():
+    pytest.importorskip("pybullet")
+    pytest.importorskip("airo_models")
     r = Rig()
     try:
         yield r

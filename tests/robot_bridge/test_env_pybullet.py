@@ -10,6 +10,9 @@ import time
 import numpy as np
 import pytest
 
+pytest.importorskip("pybullet")
+pytest.importorskip("airo_models")
+
 from skillmemo.protocol.rollout import run_episode
 from skillmemo.robot_bridge.observation import TabletopObservation
 

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+
+pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -48,6 +50,33 @@ def test_every_command_within_limits(seq, scale, yaw_limit):
         cmd = f.step(None if t is None else np.asarray(t, dtype=np.float64), DT)
         _check(prev, cmd, lim)
         assert violations(prev, cmd, lim, DT) == []
+
+
+near_topdown = st.builds(lambda yaw, d: np.r_[0.5, 0.0, 0.2, topdown_rotvec(yaw)] + np.r_[0, 0, 0, d],
+                         st.floats(-3.3, 3.3), st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3))
+
+
+@settings(max_examples=100, deadline=None)
+@given(start_yaw=st.sampled_from([0.0, math.pi, -math.pi + 1e-9, 0.3]), seq=st.lists(near_topdown, min_size=1, max_size=30))
+def test_top_down_orientations_at_a_half_turn(start_yaw, seq):
+    """Every top-down tool orientation is a half turn (rotation vector of norm pi), where the
+    rotation-vector conversions are ill conditioned: targets around there stay within limits."""
+    lim = SafetyLimits()
+    f = SafetyFilter(lim, np.r_[0.45, 0.0, 0.25, topdown_rotvec(start_yaw)])
+    for t in seq:
+        for _ in range(3):
+            prev = f.prev_pose.copy()
+            cmd = f.step(t, DT)
+            _check(prev, cmd, lim)
+
+
+def test_the_benchmarks_half_turn_case():
+    """Found by bench_robot: a command near yaw 0 (rotation vector about (pi, 0.31, 0)) broke rot_speed."""
+    lim = SafetyLimits()
+    f = SafetyFilter(lim, np.r_[0.64, 0.0126, 0.118, 3.1262, 0.3100, 0.0])
+    for yaw in np.linspace(-0.2, 0.2, 41):
+        prev = f.prev_pose.copy()
+        _check(prev, f.step(np.r_[0.64, 0.0126, 0.118, topdown_rotvec(yaw)], DT), lim)
 
 
 @settings(max_examples=30, deadline=None)
@@ -101,3 +130,19 @@ def test_limits_config_errors_name_the_field():
         SafetyLimits(z_floor=-1.0)
     with pytest.raises(ValueError, match="workspace_hi"):
         SafetyLimits(workspace_hi=(0.1, 0.45, 0.35))
+
+
+def test_rotation_conversions_hold_at_a_half_turn():
+    """matrix -> quaternion -> matrix is exact to round-off for rotations within 1e-12..1e-3 rad of
+    a half turn (the first version lost the axis' signs there; bench_robot's run found it)."""
+    from skillmemo.protocol.arm import matrix_to_quat
+    from skillmemo.robot_bridge.safety import angle_between
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        rv = ax * (math.pi - 10 ** rng.uniform(-12, -3))
+        m = quat_to_matrix(rotvec_to_quat(rv))
+        np.testing.assert_allclose(quat_to_matrix(matrix_to_quat(m)), m, atol=1e-9)
+        assert angle_between(rv, rv) < 1e-7
