@@ -10,6 +10,7 @@ late chunks and the chunk age when its first action is applied (planner runs).
 Runs, in one process, same machine, same load (``uptime`` recorded next to each):
 * ``idle``: the servo loop holding still, no policy (the baseline: what the loop costs alone);
 * ``expert``: the scripted expert (act() in microseconds) for --episodes episodes;
+(the runs below keep the servo thread at SCHED_FIFO 50, the setting a robot PC should use)
 * ``egts_sync``: an untrained EGTS policy of the default size with a real memd, planning each
   chunk inside act() (today's runtime);
 * ``expert_rt``: the same with the servo thread at SCHED_FIFO priority 50 (``rt_priority``);
@@ -162,7 +163,6 @@ def main(argv=None) -> int:
         env.servo.rt_priority = 50
         res["expert_rt"] = run_episodes(env, ScriptedExpert(), seeds, "expert_rt")
         res["expert_rt"]["realtime"] = env.servo.rt_active
-        env.servo.rt_priority = 0
         with tempfile.TemporaryDirectory() as d:
             policy, memd = egts(d)
             try:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,8 @@ from skillmemo.protocol.arm import Arm, ArmState
 from .safety import SafetyFilter, SafetyLimits, violations
 
 log = logging.getLogger(__name__)
+
+RT_SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while a real-time loop runs (default 5 ms)
 
 
 @dataclass
@@ -76,7 +79,8 @@ class ServoLoop:
     def __init__(self, arm: Arm, limits: SafetyLimits, *, hold_after_s: float = 0.25, stop_after_s: float = 1.0,
                  interp_s: float = 0.1, rt_priority: int = 0):
         """``rt_priority`` > 0: the loop thread asks for SCHED_FIFO at that priority (1-99; needs
-        CAP_SYS_NICE or root, as ur-rtde's own ``rt_priority``); refused -> a warning, normal priority."""
+        CAP_SYS_NICE or root, as ur-rtde's own ``rt_priority``), and the interpreter's GIL switch
+        interval drops to RT_SWITCH_INTERVAL_S for the process; refused -> a warning, normal priority."""
         if not 0 < hold_after_s < stop_after_s:
             raise ValueError(f"ServoLoop needs 0 < hold_after_s={hold_after_s} < stop_after_s={stop_after_s}")
         self.arm, self.limits = arm, limits
@@ -163,6 +167,8 @@ class ServoLoop:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))  # 0: this thread (Linux)
             self.rt_active = True
+            # a thread that wakes on time still waits for the GIL: have holders hand it over sooner
+            sys.setswitchinterval(min(sys.getswitchinterval(), RT_SWITCH_INTERVAL_S))
         except OSError as e:
             log.warning("servo loop: SCHED_FIFO priority %d refused (%s); running at normal priority", self.rt_priority, e)
 
