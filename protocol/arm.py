@@ -25,9 +25,10 @@ Example (runs as is)::
 
     import numpy as np
     from skillmemo.protocol.arm import SafetyStatus, rotvec_to_quat, quat_to_rotvec, topdown_rotvec, yaw_tilt
-    rv = topdown_rotvec(0.3)
+    rv = np.array([0.1, -0.2, 0.3])
     assert np.allclose(quat_to_rotvec(rotvec_to_quat(rv)), rv)
-    yaw, tilt = yaw_tilt(rv)
+    yaw, tilt = yaw_tilt(topdown_rotvec(0.3))   # a top-down tool is a half turn: rv and -rv are the same
+
     assert abs(yaw - 0.3) < 1e-9 and tilt < 1e-9
     assert SafetyStatus.from_bits(1 << 2).protective_stop
 """
