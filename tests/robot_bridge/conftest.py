@@ -3,10 +3,15 @@ session on loopback, and a UR5eEnv reading it from a second session."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 
 from skillmemo.memory_server.process import free_port
 from skillmemo.protocol.session import ZenohArgs
+
+sys.path.insert(0, str(Path(__file__).parent))  # test_gripper imports test_ur_rtde's test doubles
 
 # Generous timing for tests that hold at any load: the command watchdog and the staleness limit
 # trip only where a test means them to (a frozen policy, a paused publisher).
