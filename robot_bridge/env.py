@@ -230,6 +230,7 @@ class UR5eEnv:
         if st.safety.stopped:
             raise RuntimeError(f"UR5eEnv.reset: the controller reports {st.safety.reason} (bits {st.safety.bits:#x}); "
                                "clear it on the pendant first")
+        self._check_inside(st.tcp_pose)
         self.servo.start()
         if not hasattr(self.arm, "reset"):
             self._move_to_start()
@@ -247,6 +248,15 @@ class UR5eEnv:
         self._next_tick = None
         self.last_info = {}
         return self.obs_builder.build(st, frame, self._task)
+
+    def _check_inside(self, pose) -> None:
+        """Refuse to start from a TCP outside the safety limits: the filter would have to jump."""
+        lim, tol = self.limits, 1e-3
+        yaw, tilt = yaw_tilt(pose[3:])
+        if (pose[:3] < lim.lo - tol).any() or (pose[:3] > lim.hi + tol).any() or tilt > lim.max_tilt or abs(yaw) > lim.yaw_limit:
+            raise RuntimeError(f"UR5eEnv.reset: the TCP {np.round(pose, 4).tolist()} (tilt {tilt:.3f} rad) is outside the "
+                               f"safety limits (box {lim.lo.tolist()}..{lim.hi.tolist()}, max_tilt {lim.max_tilt}); "
+                               "jog it into the workspace first")
 
     def _move_to_start(self) -> None:
         cfg = self.config

@@ -57,7 +57,7 @@ class PerceptionSubscriber:
                 log.warning("perception on %s: %s (%d bad frames so far)", self.key, e, self.bad_frames)
             return
         with self._lock:
-            if self._frame is None or frame.seq != self._frame.seq or frame.stamp >= self._frame.stamp:
+            if self._frame is None or frame.stamp >= self._frame.stamp:  # the newest measurement wins
                 self._frame = frame
             self._received += 1
 
