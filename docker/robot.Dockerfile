@@ -8,6 +8,7 @@ COPY protocol protocol
 COPY memory_server memory_server
 COPY policy_client policy_client
 COPY sim_bridge sim_bridge
+COPY robot_bridge robot_bridge
 COPY study study
 COPY scripts scripts
 RUN EXTRAS=policy,sim bash scripts/setup.sh
