@@ -2,7 +2,6 @@
 real time) with a real memd, the rest of its flags unchanged."""
 
 import json
-import time
 
 import pytest
 
@@ -11,12 +10,11 @@ pytest.importorskip("airo_models")
 torch = pytest.importorskip("torch")
 
 from skillmemo.memory_server.process import free_port  # noqa: E402
-from skillmemo.protocol.errors import MemoryUnavailable  # noqa: E402
 
 
 @pytest.mark.timeout(600)
 def test_fleet_robot_on_the_ur5e_env(memd, tmp_path):
-    from test_policy_memd import MODEL, _episodes
+    from test_policy_memd import MODEL, _episodes, _ready
 
     from skillmemo.policy_client.checkpoint import save_checkpoint
     from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig
@@ -29,14 +27,7 @@ def test_fleet_robot_on_the_ur5e_env(memd, tmp_path):
     ckpt = tmp_path / "egts.pt"
     save_checkpoint(ckpt, pol)
     client = memd.client(timeout=2.0)
-    t_end = time.monotonic() + 30
-    while True:
-        try:
-            client.list_banks()
-            break
-        except MemoryUnavailable:
-            assert time.monotonic() < t_end
-            time.sleep(0.05)
+    _ready(client)
     build_memory(pol, _episodes(), client, MemoryBuildConfig(bank="fleet", segment_len=8, robot_id="demo"))
     client.close()
     log = tmp_path / "ur5e.jsonl"
