@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 
 from skillmemo.memory_server.process import MemdProcess
+
+sys.path.insert(0, str(Path(__file__).parent))  # float_tol.py: tolerances the arithmetic justifies
 
 
 @pytest.fixture

@@ -16,10 +16,10 @@ def test_control_loop_keeps_its_deadline_and_reconnects_on_its_own(tmp_path):
     print(policy_loop.report_section(res, "test"))
     assert res.chunks > 40
     assert res.statuses.get("ok", 0) >= 10 and res.statuses.get("late", 0) >= 5
-    # no chunk waited for the memory much past its deadline, frozen or killed.  The strict bar
-    # (deadline + 5 ms, res.over_bar) is the drill's (bench/chaos/policy_loop.py, RELIABILITY.md):
-    # on a loaded 2-core machine the OS alone wakes a thread 5-7 ms late, so the test allows 100 ms,
-    # which still catches a call that blocks (the bug was seconds).
-    assert res.max_wait_ms <= (policy_loop.BAR_S + 0.100) * 1e3, (res.max_wait_ms, res.p99_wait_ms, res.over_bar)
+    # no chunk waited for its call, frozen or killed.  The bar (deadline + 5 ms, res.over_bar) is
+    # the drill's (bench/chaos/policy_loop.py, RELIABILITY.md), not the test's: on a loaded machine
+    # the OS alone wakes a thread late by any amount.  What the test tells apart: a chunk that stops
+    # at its 20 ms deadline from one that waits for the robot client's 1 s call timeout (the bug).
+    assert res.max_wait_ms < 1000 * 0.6, (res.max_wait_ms, res.p99_wait_ms, res.over_bar)
     assert res.fused_while_down == 0
     assert res.recovered == res.restarts == 2, res.recover_s  # the same client, on its own

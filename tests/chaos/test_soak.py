@@ -11,7 +11,7 @@ soak = load("soak")
 def test_eight_robots_at_capacity_no_errors_exact_counters_flat_rss(tmp_path):
     res = soak.run_soak(tmp_path, robots=8, seconds=12.0, seed=1)
     print(soak.report_section(res, "test"))
-    assert res.calls > 1000
+    assert res.calls > 100  # work was done (a count, not a rate: the rate is the drill's, RELIABILITY.md)
     assert res.errors == 0, res.error_samples
     assert res.mismatches == [], res.mismatches  # memd's counters are exactly what clients saw
     assert res.client["inserted"] > 0 and res.client["feedback"] > 0

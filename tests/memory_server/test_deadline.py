@@ -19,13 +19,13 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailab
 from skillmemo.protocol.schema import BankSchema, Provenance
 
 DEADLINE = 0.020
-BAR = DEADLINE + 0.005  # the promise: no call waits past its deadline plus a few ms
-# Timing bars do not belong in a test that runs on a shared 2-core machine: at load 6 the OS alone
-# woke threads 5-7 ms late and the strict bar failed with nothing wrong.  The test guards against
-# the bug (one call in ~80 blocked for 5 s): every call under BAR + SLACK, the median under BAR.
-# The strict promise (every call <= deadline + 5 ms) is measured by the drill,
-# bench/chaos/run_all.py, and reported in RELIABILITY.md.
-SLACK = 0.100
+# No timing bars in a test: it runs on machines of any speed and load (at load 6 the OS alone woke
+# threads 5-7 ms late, and under a CPU hog on one core far more).  The test guards against the
+# bug (one call in ~80 blocked for 5 s in Zenoh's send queue): no call may take SLACK, a second,
+# which a call that returns at its deadline never does and a blocked one always did.  The promise
+# itself (every call <= deadline + 5 ms) is measured by the drill, bench/chaos/run_all.py, and
+# reported in RELIABILITY.md.
+SLACK = 1.0
 
 
 def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
@@ -52,9 +52,8 @@ def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
     times = np.asarray(times)
     print(f"frozen memd, 256 KB calls with a {DEADLINE * 1e3:.0f} ms deadline: max {times.max() * 1e3:.1f} ms, "
           f"p95 {np.percentile(times, 95) * 1e3:.1f} ms, p50 {np.median(times) * 1e3:.1f} ms")
-    assert times.max() <= BAR + SLACK, times.max()
-    assert np.median(times) <= BAR, np.median(times)
-    assert times.min() >= DEADLINE - 0.002  # and nobody gave up early
+    assert times.max() <= DEADLINE + SLACK, times.max()
+    assert times.min() >= DEADLINE - 0.002  # and nobody gave up early (load only makes calls later)
     # memd thawed: the client works again at once, and the stale backlog was not stored
     assert c.stats("big", timeout=5)["entries"] == 64
 

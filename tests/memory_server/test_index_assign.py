@@ -8,6 +8,8 @@ import pytest
 
 from skillmemo.memory_server import index as ix
 
+from float_tol import cosine_tol  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def built():
@@ -25,8 +27,15 @@ def test_all_top_centroids_is_the_exact_assignment(built):
     idx, unit, exact = built
     k1 = idx.q.top.shape[0]
     assert k1 > 8 and idx.nlist > 64  # the two-level path, not the small-bank exact one
-    np.testing.assert_array_equal(idx.q.assign_bulk(unit, top=k1), exact)
-    np.testing.assert_array_equal(idx.q.assign_bulk(unit, top=k1 + 5), exact)  # clipped to K1
+    for top in (k1, k1 + 5):  # k1 + 5: clipped to K1
+        got = idx.q.assign_bulk(unit, top=top)
+        # The two-level route scores a key against the centroids in other matrix products than the
+        # exact one, so BLAS may sum in another order: a key between two lists whose scores are
+        # within float32 rounding (cosine_tol) may go to either.  Any other difference is a bug.
+        diff = np.flatnonzero(got != exact)
+        c = idx.q.centroids.astype(np.float64)
+        gap = np.abs(np.einsum("id,id->i", unit[diff], c[got[diff]] - c[exact[diff]]))  # (n_diff,) in float64
+        assert (gap <= cosine_tol(unit.shape[1])).all(), (len(diff), gap.max(initial=0))
 
 
 def test_more_top_centroids_agree_more_with_exact(built):

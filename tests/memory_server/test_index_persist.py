@@ -19,6 +19,8 @@ from skillmemo.memory_server.local import LocalMemory
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol.schema import BankSchema, Provenance
 
+from float_tol import assert_same_answers, cosine_tol  # noqa: E402
+
 D, N, L = 16, 3, 4
 
 
@@ -50,8 +52,11 @@ def answers(mem, q, name="b"):
 
 
 def assert_same(a, b):
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(x, y)
+    """The same answers up to float32 rounding: a restored index holds the same keys, but its
+    lists may be laid out in another order, so BLAS sums the dot products in another order
+    (observed: 16 of 512 similarities 1 ulp apart, 1.19e-07, on an AMD EPYC).  Ids must agree
+    except where two similarities are within that rounding of each other."""
+    assert_same_answers(a, b, cosine_tol(D))
 
 
 def assert_finds_itself(mem, stored, name="b"):

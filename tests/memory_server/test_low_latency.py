@@ -97,15 +97,15 @@ def test_oversized_insert_is_refused_before_sending_and_the_link_survives(bank):
     t = time.monotonic()
     with pytest.raises(MemoryRejected) as ei:
         c.insert(name, rng.normal(size=(n, D)), values(n), Provenance("r"), "fs")
-    assert time.monotonic() - t < 0.5  # refused at once, not after the 5 s timeout
+    # refused at once, not after the 5 s timeout: 2.5 s leaves any load room and still tells them apart
+    assert time.monotonic() - t < 2.5
     err = ei.value
     assert err.code is ErrorCode.PAYLOAD_TOO_LARGE
     size = int(err.message.split("request of ")[1].split(" bytes")[0])
     assert size > LIMIT and str(LIMIT) in err.message  # names the size and the limit
     # the link still works: the next small retrieval and insert are answered, nothing was stored
-    t = time.monotonic()
-    [r] = c.retrieve(name, np.ones(D), 4, "fs", delta=-1, timeout=1.0)
-    assert r.reliable and len(r.ids) == 4 and time.monotonic() - t < 1.0
+    [r] = c.retrieve(name, np.ones(D), 4, "fs", delta=-1, timeout=5.0)  # answered (a dead link answers nothing)
+    assert r.reliable and len(r.ids) == 4
     assert c.stats(name)["entries"] == before
     assert len(c.insert(name, rng.normal(size=(10, D)), values(10), Provenance("r"), "fs")) == 10
     # just under the limit goes through

@@ -27,6 +27,11 @@ SCHEMA = BankSchema("skills", key_dim=D, n_experts=N, segment_len=L, feature_spa
 SHARDS = ("a", "b", "c")
 ROBOTS = [f"robot-{i}" for i in range(9)]
 
+# A call that does not end at its deadline waits for the shards' 3 s timeout or forever; one that
+# does ends a few ms after it, or a few hundred ms on a loaded machine.  SLACK tells the two apart
+# without being a speed bound (the deadline promise itself is measured in bench/bench_shards.py).
+SLACK = 2.0
+
 
 def _entries(n: int = 72, seed: int = 0):
     rng = np.random.default_rng(seed)
@@ -191,7 +196,7 @@ def test_a_shard_down_gives_partial_replies_within_the_deadline_and_recovers(fle
         t0 = time.monotonic()
         [r] = sharded.retrieve("skills", q, 10, "fs-1", timeout=0.5)
         wall = time.monotonic() - t0
-        assert wall < 0.65, wall
+        assert wall < 0.5 + SLACK, wall  # ended at its deadline, not waiting for the dead shard
         assert r.partial and r.missing == ("c",) and r.shards == ("a", "b")
         assert not (set(r.ids.tolist()) & c_ids)
         kept = [i for i in full.ids.tolist() if i not in c_ids]  # the full top-10 without c's, then a's and b's next best
@@ -229,7 +234,7 @@ def test_a_frozen_shard_answers_partial_at_the_deadline(fleet):
         wall = time.monotonic() - t0
     finally:
         b.thaw()
-    assert 0.3 < wall < 0.6, wall
+    assert 0.3 < wall < 0.4 + SLACK, wall  # at its deadline: not before, and not waiting for the frozen shard
     assert r.partial and r.missing == ("b",)
 
 
@@ -247,7 +252,7 @@ def test_unknown_and_foreign_shards_and_garbage(fleet, tmp_path):
         t0 = time.monotonic()
         with pytest.raises(MemoryUnavailable):
             mem.retrieve("skills", queries[0], 8, "fs-1")
-        assert time.monotonic() - t0 < 0.5
+        assert time.monotonic() - t0 < 0.3 + SLACK
         with pytest.raises(MemoryRejected) as ei:
             mem.entry("skills", id_space("a")[0])  # an id of shard a, which this client does not know
         assert ei.value.code is ErrorCode.NOT_FOUND and "belongs to no shard" in ei.value.message

@@ -73,11 +73,15 @@ def test_single_expert_is_dense_ffn():
 def test_loss_values():
     uniform = torch.full((10, 4), 0.25)
     # uniform probabilities: N * sum f_i * 1/N = 1 whatever f is
-    assert load_balancing_loss(uniform, 1).item() == pytest.approx(1.0)
+    # float32 means over 10 rows and 4 experts and a product: a few dozen roundings of eps / 2 at
+    # most, in whatever order the kernel sums, so rel = 64 eps = 7.6e-06 (pytest's default, 1e-06,
+    # is only ~8 eps)
+    rel = 64 * torch.finfo(torch.float32).eps
+    assert load_balancing_loss(uniform, 1).item() == pytest.approx(1.0, rel=rel)
     collapsed = torch.tensor([[0.97, 0.01, 0.01, 0.01]]).repeat(10, 1)
-    assert load_balancing_loss(collapsed, 1).item() == pytest.approx(4 * 0.97)
+    assert load_balancing_loss(collapsed, 1).item() == pytest.approx(4 * 0.97, rel=rel)
     logits = torch.zeros(3, 4)
-    assert router_z_loss(logits).item() == pytest.approx(torch.log(torch.tensor(4.0)).item() ** 2)
+    assert router_z_loss(logits).item() == pytest.approx(torch.log(torch.tensor(4.0)).item() ** 2, rel=rel)
     assert torch.allclose(combine_weights(uniform, 4), uniform)
 
 

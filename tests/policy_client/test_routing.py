@@ -1,6 +1,8 @@
 """Routing objectives: exact plug-in values, a gradient at independence, schedules, and toys where
 the right routing is known (the expert choice must follow a task-token slot)."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -34,7 +36,12 @@ def test_plugin_slot_information_exact_values():
     assert info[0] == pytest.approx(1.0, abs=0.01)  # H(slot 0) = 1 bit, all of it in the gate
     assert info[1] == pytest.approx(0.0, abs=0.01)  # slot 1 independent of the gate
     uniform = torch.full((400, 3), 1 / 3)
-    assert slot_information(uniform, tok, (2, 2)).abs().max() < 1e-6
+    # Exactly 0 in real arithmetic; in float32 each joint p(e, v) is a sum of M = 400 rows and its
+    # marginals sums of those, each off by at most ~M * eps relative (the summation order is the
+    # kernel's: 1.7e-06 seen on an AMD EPYC, 0 here), so log(p / (pe pv)) is off by at most ~3 M eps
+    # and I = sum p log(..) / ln 2 by at most 3 M eps / ln 2 = 2.1e-04.
+    tol = 3 * 400 * torch.finfo(torch.float32).eps / math.log(2)
+    assert slot_information(uniform, tok, (2, 2)).abs().max() <= tol
     # (B, H, N) gates take (B, K) tokens repeated over the chunk
     assert slot_information(follows0[:, None].expand(400, 4, 3), tok, (2, 2))[0] == pytest.approx(info[0])
     with pytest.raises(ValueError, match="do not match"):

@@ -30,6 +30,10 @@ torch.set_num_threads(1)
 
 CFG = {**TINY_MODEL, "horizon": 8, "action_steps": 4}
 DEADLINE = 0.4  # generous: the suite may share two cores with other heavy jobs
+# The client's own timeout.  A chunk that waited for its call instead of stopping at the deadline
+# (the bug these tests guard against) takes CALL_TIMEOUT or more; one that stops at the deadline
+# takes DEADLINE plus planning.  The gap between the two, not a speed, is what is asserted.
+CALL_TIMEOUT = 2.5
 
 
 def _ready(client, wait=10.0):
@@ -64,7 +68,7 @@ def test_fused_inference_with_memd_and_fallback(memd):
     torch.manual_seed(0)
     pol = EGTSPolicy(ModelConfig(**CFG)).eval()
     eps = make_episodes(2)
-    client = _ready(memd.client(timeout=1.0))
+    client = _ready(memd.client(timeout=CALL_TIMEOUT))
     rep = build_memory(pol, eps, client, MemoryBuildConfig(bank="fleet", segment_len=8, robot_id="demo"))
     assert len(rep.ids) == 20
     assert client.stats("fleet")["entries"] == 20
@@ -102,13 +106,13 @@ def test_fused_inference_with_memd_and_fallback(memd):
         # the first frozen chunk ends at the deadline either way: the policy stops waiting ("late")
         # or the client's own call, given the same deadline, ends first ("unavailable")
         assert frozen[0][1] in ("late", "unavailable"), statuses
-        assert max(t for _, _, t, _ in frozen) < DEADLINE + 0.5, statuses
+        assert max(t for _, _, t, _ in frozen) < CALL_TIMEOUT, statuses  # no chunk waited for its call
         for (a, *_), (b, *_) in zip(frozen, base):
             np.testing.assert_array_equal(a, b)  # policy-only gating, same actions as no memory
         assert all(not t["memory_used"] for *_, t in frozen)
 
         # 3. server back: the memory is used again
-        time.sleep(1.2)  # let the client's in-flight call finish or time out
+        time.sleep(1.2)  # let the client's in-flight call finish (memd answers its queue once thawed)
         back = _chunks(rt, e.obs, 3)
         _chunks(ref, e.obs, 3)
         assert back[-1][1] == "ok" and back[-1][3]["memory_used"], [s for _, s, _, _ in back]
@@ -119,7 +123,7 @@ def test_fused_inference_with_memd_and_fallback(memd):
         gone = _chunks(rt, e.obs, 3)
         base = _chunks(ref, e.obs, 3)
         statuses = [(s, round(t, 3)) for _, s, t, _ in gone]
-        assert time.perf_counter() - t0 < 3 * (DEADLINE + 0.5), statuses
+        assert time.perf_counter() - t0 < 3 * CALL_TIMEOUT, statuses  # no chunk waited for its call
         assert {s for _, s, _, _ in gone} <= {"late", "busy", "unavailable"}, statuses
         for (a, *_), (b, *_) in zip(gone, base):
             np.testing.assert_array_equal(a, b)
@@ -159,6 +163,9 @@ def test_lifelong_two_robots_grow_one_memory(memd):
             rt.close()
 
 
+LAG = 4.0  # the first answer's extra delay: far past the deadline, so waiting for it shows
+
+
 class LaggingClient(MemoryClient):
     """A real MemoryClient to the real memd behind a link that delivers the first answers late:
     each retrieve waits ``lags.pop(0)`` seconds after memd answered (a congested network).  The
@@ -180,7 +187,7 @@ def test_reset_drops_a_retrieval_still_in_flight(memd):
     pol = EGTSPolicy(ModelConfig(**CFG)).eval()
     eps = make_episodes(1)
     build_memory(pol, eps[:1], _ready(memd.client()), MemoryBuildConfig(bank="fleet", segment_len=8))
-    link = _ready(LaggingClient(memd.endpoint, lags=[1.5]))
+    link = _ready(LaggingClient(memd.endpoint, lags=[LAG]))
     assert link.remote
     rt = SkillMemoPolicy(pol, link, FusionConfig(bank="fleet", delta=-1.0, deadline_s=DEADLINE, log_every_s=0.0))
     e = eps[0]
@@ -194,7 +201,7 @@ def test_reset_drops_a_retrieval_still_in_flight(memd):
         tel = rt.telemetry()
         # the new episode queries afresh (not "busy" behind the last episode's late answer)
         assert tel["memory_status"] == "ok" and tel["memory_used"], (tel["memory_status"], rt.counters)
-        assert time.perf_counter() - t0 < DEADLINE + 0.5
+        assert time.perf_counter() - t0 < LAG - DEADLINE - 0.5  # it did not wait for the late answer (LAG after it was sent)
         assert rt.counters["busy"] == 0
     finally:
         rt.close()

@@ -25,7 +25,7 @@ def test_late_server_is_unavailable_not_an_internal_error():
         t = time.perf_counter()
         with pytest.raises(MemoryUnavailable, match="within 300 ms"):
             c.list_banks()
-        assert time.perf_counter() - t < 2.0
+        assert time.perf_counter() - t < 2.5  # ended at its 0.3 s deadline (the held query is never answered)
         assert held  # the query did reach the server
         c.close()
     finally:
