@@ -49,6 +49,37 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return lo, hi
 
 
+# Below this share of chunks with memory fused, a memory arm's success rate is mostly the policy's
+# own: the report and eval.md say so next to it ("not a measurement of memory").
+LOW_FUSED_SHARE = 0.5
+
+
+def fused_share(memories: list[dict]) -> dict | None:
+    """Of the chunks whose memory was queried (``chunk_memory_stats`` records), the share where
+    memory was fused, and why the others were not: ``{"chunks", "fused", "share", "status",
+    "low"}``; None when memory was off (or never queried) in all of them."""
+    mems = [m for m in memories if m and m.get("chunks") and set(m.get("status", {})) - {"off"}]
+    if not mems:
+        return None
+    n = sum(m["chunks"] for m in mems)
+    fused = round(sum(m["used_fraction"] * m["chunks"] for m in mems))
+    status: dict[str, int] = {}
+    for m in mems:
+        for k, v in m["status"].items():
+            status[k] = status.get(k, 0) + v
+    return {"chunks": n, "fused": fused, "share": fused / n, "status": status, "low": fused / n < LOW_FUSED_SHARE}
+
+
+def fused_note(f: dict | None) -> str:
+    """``fused_share``'s figure for a table cell: "93% of 120", with the flag when low."""
+    if f is None:
+        return "-"
+    why = ", ".join(f"{k} {100 * v / f['chunks']:.0f}%" for k, v in sorted(f["status"].items(), key=lambda kv: -kv[1])
+                    if k != "ok")
+    s = f"{100 * f['share']:.0f}% of {f['chunks']}"
+    return f"**{s}: not a measurement of memory** ({why})" if f["low"] else s
+
+
 @dataclass
 class TaskResult:
     task: str  # short name, e.g. "strawberry->bowl"
@@ -123,19 +154,25 @@ class EvalReport:
             f"Policy `{self.policy}`, split `{self.split or '-'}`, seeds `{self.seed_range}` from offset {self.seed_offset}, "
             f"success rate with 95% Wilson interval.",
             "",
-            "| task | group | episodes | successes | success rate | 95% CI | mean steps |",
-            "|---|---|---:|---:|---:|---|---:|",
+            "| task | group | episodes | successes | success rate | 95% CI | memory fused (of chunks) | mean steps |",
+            "|---|---|---:|---:|---:|---|---|---:|",
         ]
         for t in self.tasks:
             lines.append(
                 f"| {t.task} | {t.group or '-'} | {t.episodes} | {t.successes} | {100 * t.rate:.1f}% | "
-                f"[{100 * t.ci_low:.1f}, {100 * t.ci_high:.1f}] | {t.mean_steps:.1f} |"
+                f"[{100 * t.ci_low:.1f}, {100 * t.ci_high:.1f}] | {fused_note(fused_share([t.memory]))} | {t.mean_steps:.1f} |"
             )
         for g, s in self.group_summary().items():
+            f = fused_share([t.memory for t in self.tasks if g == "all" or t.group == g])
             lines.append(
                 f"| **{g}** | | {s['episodes']} | {s['successes']} | {100 * s['rate']:.1f}% | "
-                f"[{100 * s['ci_low']:.1f}, {100 * s['ci_high']:.1f}] | |"
+                f"[{100 * s['ci_low']:.1f}, {100 * s['ci_high']:.1f}] | {fused_note(f)} | |"
             )
+        f = fused_share([t.memory for t in self.tasks])
+        if f is not None and f["low"]:
+            lines += ["", f"Memory was fused in only {100 * f['share']:.0f}% of the {f['chunks']} chunks it was queried for "
+                          f"(under {100 * LOW_FUSED_SHARE:.0f}%): this success rate is mostly the policy's own, not a "
+                          f"measurement of memory."]
         return "\n".join(lines) + "\n"
 
     def save(self, out_dir: "str | Path", stem: str = "eval") -> tuple[Path, Path]:

@@ -33,6 +33,7 @@ import concurrent.futures as cf
 import json
 import logging
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 import threading
@@ -496,7 +497,12 @@ class Experiment:
         """config.json: the config, and the time of every invocation (a resumed run adds one)."""
         prev_run = self.results.load_run()
         prev = [p for p in (prev_run.invocations if prev_run else []) if p.get("started") != self.started]
-        inv = prev + [{"started": self.started, "wall_seconds": time.perf_counter() - self.t0, "stage_seconds": self.timings}]
+        try:
+            load = round(os.getloadavg()[0], 1)  # what the wall time was measured at
+        except OSError:
+            load = None
+        inv = prev + [{"started": self.started, "wall_seconds": time.perf_counter() - self.t0, "stage_seconds": self.timings,
+                       "load": load, "cpus": os.cpu_count()}]
         stages: dict[str, float] = {}
         for i in inv:
             for k, v in i["stage_seconds"].items():

@@ -16,7 +16,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from skillmemo.sim_bridge.evaluate import EvalReport
+from skillmemo.sim_bridge.evaluate import LOW_FUSED_SHARE, EvalReport, fused_note, fused_share
 
 from .layout import METHODS, FleetRun, ResultLayout
 from .stats import paired_difference, wilson_interval
@@ -76,6 +76,9 @@ def summarise(res: "Path | ResultLayout", cfg) -> dict:
             for t, (s, n, g) in per.items():
                 lo, hi = wilson_interval(s, n)
                 tasks.setdefault(t, {"group": g})[method] = {"successes": s, "episodes": n, "rate": s / n, "ci": [lo, hi]}
+        for method, r in rows.items():  # of the chunks memory was queried for, the share it was fused in
+            reps = [x for x in (lay.load_eval(split, method, s) for s in cfg.seeds) if x]
+            r["fused"] = fused_share([t.memory for x in reps for t in x.tasks])
         out["splits"][split] = rows
         out["per_task"][split] = tasks
         out.setdefault("paired", {})[split] = _paired(lay, split, cfg.seeds)
@@ -102,6 +105,9 @@ def summarise(res: "Path | ResultLayout", cfg) -> dict:
     out["fleet"] = _fleet_summary(lay.load_fleet())
     run = lay.load_run()
     out["wall_seconds"] = run.wall_seconds if run else None
+    loads = [i["load"] for i in (run.invocations if run else []) if i.get("load") is not None]
+    out["load"] = max(loads) if loads else None  # the highest 1-minute load average any invocation ended at
+    out["cpus"] = next((i["cpus"] for i in (run.invocations if run else []) if i.get("cpus")), None)
     out["claims"] = _claims(out)
     return out
 
@@ -291,12 +297,16 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
             for i, (m, r) in enumerate(rows.items()):
                 rate = [100 * (r[g]["rate"] or 0) for g in groups]
                 err = [[100 * ((r[g]["rate"] or 0) - r[g]["ci"][0]) for g in groups], [100 * (r[g]["ci"][1] - (r[g]["rate"] or 0)) for g in groups]]
-                ax.bar(x + (i - (len(rows) - 1) / 2) * w, rate, w, yerr=err, capsize=3, label=m, color=colors.get(m))
+                bars = ax.bar(x + (i - (len(rows) - 1) / 2) * w, rate, w, yerr=err, capsize=3, label=m, color=colors.get(m),
+                              edgecolor="k", linewidth=0.6)
+                # the value on every bar: a 0% bar has no height, its label and outline still show it
+                ax.bar_label(bars, labels=[f"{v:.0f}%" for v in rate], padding=2, fontsize=7)
+                ax.plot(x + (i - (len(rows) - 1) / 2) * w, rate, "_", color=colors.get(m), markersize=14, mew=2.5)
             ax.set_xticks(x, groups)
-            ax.set_ylim(0, 105)
+            ax.set_ylim(0, 110)
             ax.set_title(sp)
             ax.set_ylabel("success rate (%)")
-        axes[0][0].legend(loc="lower left", fontsize=8)
+        axes[0][0].legend(loc="upper left", fontsize=8, ncol=len(s["splits"][splits[0]]))
         fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals", fontsize=10)
         made.append(_save(fig, lay.figure("success_rates")))
     # paired differences: a forest plot, one row per split / group / comparison
@@ -326,13 +336,17 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
             if g.size:
                 ax.stackplot(np.arange(g.shape[0]), g.T, labels=[f"expert {i}" for i in range(g.shape[1])])
             used = [k for k, t in enumerate(tr[m]["trace"]) if t["memory_used"]]
-            if used:
-                ax.plot(used, [1.02] * len(used), "k|", markersize=6, label="memory fused")
-            ax.set_ylim(0, 1.05)
+            if used:  # a strip above the gates: the control steps whose gate memory fused
+                ax.plot(used, [1.05] * len(used), "k|", markersize=7)
+                ax.text(1.0, 1.05, "  memory fused", transform=ax.get_yaxis_transform(), va="center", fontsize=7)
+            n_steps = len(tr[m]["trace"])
+            mem_note = (f"memory fused at {len(used)} of {n_steps} steps (strip above)" if used else
+                        "memory off" if m == "egts" else f"memory fused at none of {n_steps} steps")
+            ax.set_ylim(0, 1.1)
             ax.set_ylabel("gate weight")
-            ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'})", fontsize=9)
+            ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'}); {mem_note}", fontsize=9)
         axes[-1, 0].set_xlabel("control step")
-        axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
+        axes[0, 0].legend(loc="lower right", fontsize=7, ncol=3, framealpha=0.8)
         made.append(_save(fig, lay.figure("gate_weights")))
     # expert ablation
     abl = s.get("ablation_experts") or {}
@@ -349,35 +363,68 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
         ax2.plot([int(n) for n in ns], [abl[n]["chunk_p50_ms"] or 0 for n in ns], "s--", color="#dd8452")
         ax2.set_ylabel("chunk inference p50 (ms)", color="#dd8452")
         made.append(_save(fig, lay.figure("ablation_experts")))
-    # fleet
+    # fleet: one time axis (s since the fleet started) for every panel
     f = lay.load_fleet()
     if f and f.samples:
-        sm = f.samples
-        t = [x["t"] for x in sm]
-        fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
-        axes[0, 0].plot(t, [x["entries"] for x in sm])
-        axes[0, 0].axhline(f.capacity, ls=":", c="k")
-        axes[0, 0].set_title("bank size (entries)")
-        for reason in ("age", "unused", "failure", "keep"):
-            axes[0, 1].plot(t, [x["prunes"][reason] for x in sm], label=reason)
-        axes[0, 1].set_title("prunes by reason (cumulative)")
-        axes[0, 1].legend(fontsize=7)
-        axes[1, 0].plot(t, [x["reliable_fraction"] or 0 for x in sm])
-        axes[1, 0].set_title("reliable fraction of retrievals")
-        eps = f.episodes
-        t0 = eps[0].t_end if eps else 0
-        k = max(1, len(eps) // 10)
-        succ = np.convolve([float(e.success) for e in eps], np.ones(k) / k, mode="valid") if eps else []
-        axes[1, 1].plot([e.t_end - t0 for e in eps][k - 1:], 100 * np.asarray(succ), label=f"success (rolling {k})")
-        lat = [e.latency_ms_p50 for e in eps]
-        ax2 = axes[1, 1].twinx()
-        ax2.plot([e.t_end - t0 for e in eps], [x if x is not None else np.nan for x in lat], ".", color="#dd8452", ms=3)
-        ax2.set_ylabel("robot retrieval p50 (ms)", color="#dd8452")
-        axes[1, 1].set_title("fleet success rate (%)")
-        for ax in axes.flat:
-            ax.set_xlabel("s")
-        made.append(_save(fig, lay.figure("fleet")))
+        made.append(_fleet_plot(f, lay.figure("fleet")))
     return made
+
+
+def _fleet_plot(f: FleetRun, path: Path) -> Path:
+    """Bank size, prunes, reliable fraction and success over one time axis (s since the fleet
+    started); counts from 0 and fractions on 0-100%, so flat or zero series read as such, and
+    no reliable fraction before the first retrieval."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    sm = f.samples
+    t = np.array([x["t"] for x in sm], float)
+    eps = f.episodes
+    t0 = f.t0 if f.t0 is not None else (eps[0].t_end - sm[0]["t"] if eps else 0.0)  # older results: no t0
+    t_ep = np.array([e.t_end - t0 for e in eps], float)
+    t_max = max([t.max() if t.size else 0.0] + ([t_ep.max()] if t_ep.size else [])) or 1.0
+    fig, axes = plt.subplots(2, 2, figsize=(9, 5.5), sharex=True)
+    ent = [x["entries"] for x in sm]
+    axes[0, 0].plot(t, ent)
+    axes[0, 0].axhline(f.capacity, ls=":", c="k", label=f"capacity {f.capacity}")
+    axes[0, 0].set_ylim(0, 1.1 * max([f.capacity, *ent]))
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    axes[0, 0].set_title("bank size (entries)")
+    top = 0
+    for reason in ("age", "unused", "failure", "keep"):
+        ys = [x["prunes"].get(reason, 0) for x in sm]
+        top = max(top, *ys)
+        axes[0, 1].plot(t, ys, label=reason)
+    axes[0, 1].set_ylim(0, max(top, 1) * 1.15)  # all zero: a flat line at 0 on 0-1, not +-0.04
+    axes[0, 1].yaxis.get_major_locator().set_params(integer=True)
+    axes[0, 1].set_title("prunes by reason (cumulative)" + ("" if top else ": none"))
+    axes[0, 1].legend(fontsize=7, ncol=4, loc="upper left")
+    # None until the bank has answered a retrieval: not plotted (a gap), never 0
+    rf = np.array([np.nan if x["reliable_fraction"] is None or not x.get("retrievals") else 100 * x["reliable_fraction"]
+                   for x in sm], float)
+    axes[1, 0].plot(t, rf, ".-", ms=3)
+    axes[1, 0].set_ylim(0, 105)
+    first = next((x["t"] for x in sm if x.get("retrievals")), None)
+    if first is not None and first > t[0]:
+        axes[1, 0].axvspan(0, first, color="0.9")
+        axes[1, 0].text(first / 2, 50, "no retrieval yet", ha="center", fontsize=7, color="0.4")
+    axes[1, 0].set_title("reliable share of retrievals so far (%)")
+    if eps:
+        k = max(1, len(eps) // 10)
+        succ = np.convolve([float(e.success) for e in eps], np.ones(k) / k, mode="valid")
+        axes[1, 1].plot(t_ep[k - 1:], 100 * succ, "o-", ms=3, label=f"success (rolling {k})" if k > 1 else "success")
+        ax2 = axes[1, 1].twinx()
+        lat = np.array([np.nan if e.latency_ms_p50 is None else e.latency_ms_p50 for e in eps], float)
+        ax2.plot(t_ep, lat, ".", color="#dd8452", ms=4)
+        ax2.set_ylim(0, 1.2 * np.nanmax(lat) if np.isfinite(lat).any() else 1.0)
+        ax2.set_ylabel("robot retrieval p50 (ms)", color="#dd8452")
+    axes[1, 1].set_ylim(-3, 105)
+    axes[1, 1].set_title(f"episode success (%), at each episode's end; {sum(e.success for e in eps)} of {len(eps)}")
+    for ax in axes.flat:
+        ax.set_xlim(0, t_max * 1.02)
+    for ax in axes[1]:
+        ax.set_xlabel("s since the fleet started")
+    return _save(fig, path)
 
 
 # ---------------------------------------------------------------------------- markdown
@@ -410,13 +457,39 @@ def _split_details(s: dict, split: str) -> list[str]:
     return L
 
 
+SMOKE_BANNER = (
+    "> **This is a smoke run: a plumbing check, not a result.** Each model trains {steps} steps on {demos} demos per "
+    "task and is tested on {eps} episodes per task, so a success rate of 0% for every method is expected and no "
+    "difference below is a finding. What it checks: demos, training, a real `skillmemo-memd`, evaluation with and "
+    "without memory, the fleet and this report all run end to end. A real run is `skillmemo-study --preset paper "
+    "--out runs/paper` (3000 steps, 100 demos per task, 40 test episodes per task and seed, 3 seeds; hours on 2 "
+    "cores, resumable); its results are in EXPERIMENTS.md.")
+
+
+def _pct0(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+def _counts(d: dict | None) -> str:
+    """{'ok': 85, 'late': 5} -> "ok 85, late 5" (largest first)."""
+    return ", ".join(f"{k} {v}" for k, v in sorted((d or {}).items(), key=lambda kv: -kv[1])) or "none"
+
+
+def _ms(x: float | None) -> str:
+    return "-" if x is None else (f"{x:.1f} ms" if x < 100 else f"{x:.0f} ms")
+
+
 def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
     L = [f"# SkillMemo vs Diffusion Policy: preset `{cfg.preset}`", ""]
+    if cfg.preset == "smoke":
+        L += [SMOKE_BANNER.format(steps=cfg.train_steps, demos=cfg.demos_per_task, eps=cfg.eval_episodes), ""]
     L.append(f"Training seeds {list(cfg.seeds)}; {cfg.demos_per_task} demos per training task; {cfg.train_steps} steps of batch "
              f"{cfg.batch_size}; {cfg.eval_episodes} test episodes per task per seed (held-out test seed range). "
              f"Rates pool all seeds; brackets are 95% Wilson intervals; per-seed rates follow.")
     if s.get("wall_seconds"):
-        L.append(f"Wall time of the run: {s['wall_seconds'] / 60:.1f} min.")
+        L.append(f"Wall time of the run: {s['wall_seconds'] / 60:.1f} min (1-minute load average up to {s['load']:.1f} "
+                 f"at the end of a run, on {s['cpus']} CPUs)." if s.get("load") is not None else
+                 f"Wall time of the run: {s['wall_seconds'] / 60:.1f} min.")
     ch = s.get("fusion_choice")
     if ch:
         L += ["", f"lambda = {ch['lam']}, delta = {ch['delta']}: chosen on the validation seeds of {ch['split']} "
@@ -424,10 +497,16 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
     for split, rows in s["splits"].items():
         if not rows:
             continue
-        L += ["", f"## {split}", "", "| method | seen | unseen | all | per-seed (all) |", "|---|---|---|---|---|"]
+        L += ["", f"## {split}", "", "| method | seen | unseen | all | per-seed (all) | memory fused (of chunks) |",
+              "|---|---|---|---|---|---|"]
         for m, r in rows.items():
             L.append(f"| {m} | {_pct(r['seen'])} | {_pct(r['unseen'])} | {_pct(r['all'])} | "
-                     f"{', '.join(f'{100 * x:.0f}%' for x in r['all']['per_seed'])} |")
+                     f"{', '.join(f'{100 * x:.0f}%' for x in r['all']['per_seed'])} | {fused_note(r.get('fused'))} |")
+        low = [m for m, r in rows.items() if (r.get("fused") or {}).get("low")]
+        if low:
+            L += ["", f"Memory was fused in fewer than {100 * LOW_FUSED_SHARE:.0f}% of the chunks of {', '.join(low)} (late "
+                      f"answers, errors or unreliable retrievals): those rates are mostly the policy's own and are not a "
+                      f"measurement of memory."]
         tasks = s["per_task"][split]
         methods = list(rows)
         L += ["", "| task | group | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
@@ -483,11 +562,13 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
                      f"| {n} | {_pct(a['all'])} | {_pct(a['unseen'])} | - |")
     f = s.get("fleet")
     if f:
+        pr = f["prunes"] or {}
         L += ["", "## Lifelong fleet", "",
               f"{f['robots']} robot processes, {f['episodes']} episodes, one bank of capacity {f['capacity']}: "
-              f"{f['inserted']} segments inserted, {f['final_entries']} entries at the end, prunes {f['prunes']}, "
-              f"reliable fraction {f['reliable_fraction']}, memory status counts {f['status_counts']}, "
-              f"median robot-side retrieval p50 {f['robot_latency_ms_p50_median']} ms.",
+              f"{f['inserted']} segments inserted, {f['final_entries']} entries at the end, pruned "
+              f"{sum(pr.values())} ({_counts({k: v for k, v in pr.items() if v})}), "
+              f"{_pct0(f['reliable_fraction'])} of retrievals reliable; chunks by memory status: {_counts(f['status_counts'])}; "
+              f"median robot-side retrieval p50 {_ms(f['robot_latency_ms_p50_median'])}.",
               f"Success in the first half {_pct(f['first_half'])}, second half {_pct(f['second_half'])}."]
         if f.get("windows"):
             L += ["", "| episodes (in finishing order) | success | inserted | bank entries after | prunes after (age/unused/failure) | "

@@ -152,3 +152,22 @@ def test_policy_built_from_spec_is_closed():
     pol = ClosingIdle()
     evaluate(pol, tasks=["lemon->bowl"], episodes=1, seeds="val", progress=False, env_overrides={"max_steps": 3})
     assert ClosingIdle.closed == 1  # a policy passed in stays the caller's to close
+
+
+def test_eval_markdown_shows_the_fused_share_and_flags_a_low_one():
+    from skillmemo.sim_bridge.evaluate import EvalReport, TaskResult
+
+    def rep(used):
+        mem = {"chunks": 20, "status": {"ok": int(20 * used), "late": 20 - int(20 * used)}, "used_fraction": used}
+        return EvalReport("skillmemo", "comp1", "test", 0, [TaskResult("lemon->bowl", "lemon->bowl", "unseen", 2, 1, 0.5,
+                                                                        0.1, 0.9, 100.0, 1.0, [1, 2], [2], mem)], 1.0)
+
+    low = rep(0.4).to_markdown()
+    assert "| lemon->bowl | unseen | 2 | 1 | 50.0% | [10.0, 90.0] | **40% of 20: not a measurement of memory** (late 60%) |" in low
+    assert "Memory was fused in only 40% of the 20 chunks" in low
+    high = rep(0.9).to_markdown()
+    assert "| 90% of 20 |" in high and "not a measurement" not in high
+    off = EvalReport("egts", "comp1", "test", 0, [TaskResult("lemon->bowl", "lemon->bowl", "unseen", 2, 1, 0.5, 0.1, 0.9,
+                                                             100.0, 1.0, [1, 2], [2], {"chunks": 20, "status": {"off": 20},
+                                                                                      "used_fraction": 0.0})], 1.0)
+    assert "| 50.0% | [10.0, 90.0] | - |" in off.to_markdown()

@@ -64,3 +64,56 @@ def test_unpaired_seeds_are_not_matched(tmp_path):
     pd = summarise(tmp_path, cfg)["paired"]["comp1"]
     assert pd["skillmemo-egts/all"]["n"] == 20 and pd["skillmemo-egts/unseen"]["diff"] == 1.0
     assert "skillmemo-dp/all" not in pd
+
+
+def _fleet(res):
+    """A fleet result as run_fleet writes it: no retrieval in the first samples, no prunes."""
+    from skillmemo.study.layout import FleetEpisode, FleetRun, ResultLayout, write_json
+
+    zero = {"age": 0, "unused": 0, "failure": 0, "keep": 0}
+    samples = [{"t": float(t), "entries": 22, "prunes": zero, "retrievals": 0 if t < 3 else 10 * t,
+                "reliable_fraction": None if t < 3 else 0.9, "robots": {}, "server_p50_us": 300.0} for t in range(1, 8)]
+    eps = [FleetEpisode(robot=f"robot-{i % 2}", episode=i // 2, task="lemon->bowl", group="unseen", seed=i, success=False,
+                        steps=120, t_end=1000.0 + 3 + i, inserted=0, feedback=None, status={"ok": 14, "late": 1},
+                        latency_ms_p50=9.441461000051277, latency_ms_p99=20.0) for i in range(4)]
+    run = FleetRun(bank="fleet-comp1", capacity=40, robots=2, final={"entries": 22, "prunes": zero, "reliable_fraction": 0.9},
+                   t0=1000.0, samples=samples, episodes=eps, lam=0.5, delta=0.0)
+    write_json(ResultLayout(res).fleet, run.to_json())
+
+
+def test_smoke_report_says_it_is_a_plumbing_check_rounds_and_flags_a_low_fused_share(tmp_path):
+    cfg = ExperimentConfig(preset="smoke", seeds=(0,))
+    zeros = [False] * 3
+    low = {"chunks": 40, "status": {"ok": 10, "late": 26, "error": 4}, "used_fraction": 0.25, "mean_similarity": 0.5,
+           "chunk_ms_p50": 12.345678}
+    _write(tmp_path, "dp", 0, zeros, zeros)
+    _write(tmp_path, "egts", 0, zeros, zeros, {"chunks": 40, "status": {"off": 40}, "used_fraction": 0.0})
+    _write(tmp_path, "skillmemo", 0, zeros, zeros, low)
+    _fleet(tmp_path)
+    report = write_report(tmp_path, cfg).read_text()
+    head = report.split("## comp1")[0]
+    assert "smoke run: a plumbing check, not a result" in head and "0% for every method is expected" in head
+    assert "--preset paper" in head  # and what a real run is
+    # the fused share beside the rate, flagged when low; memory-off arms show none
+    assert "| skillmemo | 0.0% [0, 56] (n=3) | 0.0% [0, 56] (n=3) | 0.0% [0, 39] (n=6) | 0% | " \
+           "**25% of 80: not a measurement of memory** (late 65%, error 10%) |" in report
+    assert "| egts | 0.0% [0, 56] (n=3) | 0.0% [0, 56] (n=3) | 0.0% [0, 39] (n=6) | 0% | - |" in report
+    assert "those rates are mostly the policy's own and are not a measurement of memory" in report
+    # numbers rounded to what they mean, no raw Python dicts
+    fleet = report.split("## Lifelong fleet")[1]
+    assert "median robot-side retrieval p50 9.4 ms" in fleet and "9.44146" not in report
+    assert "90% of retrievals reliable" in fleet and "chunks by memory status: ok 56, late 4" in fleet
+    assert "pruned 0 (none)" in fleet
+    assert "{'" not in report and "'}" not in report
+    for png in ("success_rates.png", "fleet.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+
+
+def test_a_real_preset_has_no_smoke_banner_and_a_high_fused_share_no_flag(tmp_path):
+    cfg = ExperimentConfig(preset="paper", seeds=(0,))
+    ok = {"chunks": 40, "status": {"ok": 38, "late": 2}, "used_fraction": 0.95, "mean_similarity": 0.5}
+    _write(tmp_path, "egts", 0, [True, False], [False, False], {"chunks": 40, "status": {"off": 40}, "used_fraction": 0.0})
+    _write(tmp_path, "skillmemo", 0, [True, False], [False, False], ok)
+    report = write_report(tmp_path, cfg).read_text()
+    assert "plumbing check" not in report and "not a measurement of memory" not in report
+    assert "| 95% of 80 |" in report
