@@ -40,8 +40,8 @@ fi
 step 2 "upgrading pip"
 .venv/bin/python -m pip install "${PIP_QUIET[@]}" --upgrade pip
 case "$EXTRAS" in
-    core) SPEC="."; WHAT="the core (eclipse-zenoh, numpy, msgspec, mcap; a few seconds)" ;;
-    dev) SPEC=".[dev]"; WHAT="the core and the test tools (no torch, no pybullet; under a minute)" ;;
+    core) SPEC="."; WHAT="the core (eclipse-zenoh, numpy, msgspec, mcap; about 1 min)" ;;
+    dev) SPEC=".[dev]"; WHAT="the core and the test tools (no torch, no pybullet; 1-2 min)" ;;
     *) SPEC=".[${EXTRAS}]"
        # torch==2.13.0 (the policy extra) is the CPU build that lies on this machine's disk.
        WHAT="skillmemo[${EXTRAS}]: torch 2.13.0 CPU, pybullet, airo-models, rerun-sdk, matplotlib (the longest step: about 5 min on 2 shared cores)" ;;
