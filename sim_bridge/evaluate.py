@@ -259,6 +259,72 @@ def _worker_run(job):
     return run_episode(env, policy, seed, policy_name=policy_name)
 
 
+def _kept_worker_init() -> None:
+    from threadpoolctl import threadpool_limits
+
+    _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
+    from multiprocessing.util import Finalize
+
+    Finalize(None, _worker_close, exitpriority=10)
+
+
+def _kept_worker_run(job):
+    """An episode in a kept worker: the env is rebuilt only when its spec changes, the policy once
+    per :func:`evaluate` call (``call``), as a fresh pool would."""
+    call, policy_spec, env_spec, task_name, seed, policy_name = job
+    if _WORKER.get("env_spec") != env_spec:
+        env = _WORKER.pop("env", None)
+        if env is not None:
+            env.close()
+        _WORKER["env"], _WORKER["env_spec"] = env_spec.build(), env_spec
+    if _WORKER.get("call") != call:
+        pol = _WORKER.pop("policy", None)
+        if pol is not None and hasattr(pol, "close"):
+            pol.close()
+        _WORKER["policy"], _WORKER["call"] = policy_spec.build(), call
+        torch = sys.modules.get("torch")
+        if torch is not None:
+            torch.set_num_threads(1)
+    select_task(_WORKER["env"], task_name)
+    return run_episode(_WORKER["env"], _WORKER["policy"], seed, policy_name=policy_name)
+
+
+class EvalWorkers:
+    """``n`` spawned evaluation processes kept across :func:`evaluate` calls (``workers=EvalWorkers(2)``).
+
+    A fresh pool per call pays each worker's start-up again (Python, torch and pybullet imports,
+    the scene), which at a few episodes per call is most of an evaluation's time on a loaded
+    machine.  Kept workers pay it once; each call still gets its own policy in every worker,
+    built from its PolicySpec and closed when the next call starts, so results are those of a
+    fresh pool.  Close it (or use ``with``) when done.
+
+        with EvalWorkers(2) as w:
+            a = evaluate(PolicySpec("expert"), split="comp1", episodes=2, workers=w)
+            b = evaluate(PolicySpec("expert"), split="comp2", episodes=2, workers=w)
+    """
+
+    def __init__(self, n: int):
+        import multiprocessing as mp
+
+        if n < 2:
+            raise ValueError(f"EvalWorkers(n={n}): kept workers are for n >= 2 (n = 1 runs in this process)")
+        self.n = n
+        self.calls = 0
+        self.pool = mp.get_context("spawn").Pool(n, initializer=_kept_worker_init)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()  # workers close their policy and env on the way out
+            self.pool.join()
+            self.pool = None
+
+    def __enter__(self) -> "EvalWorkers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def evaluate(
     policy: "Policy | PolicySpec",
     tasks: "list[Task | str] | None" = None,
@@ -276,7 +342,7 @@ def evaluate(
     rrd_episodes: int = 1,
     allow_train_seeds: bool = False,
     progress: bool = True,
-    workers: int = 1,
+    workers: "int | EvalWorkers" = 1,
     on_episode: Callable[..., Any] | None = None,
 ) -> EvalReport:
     """Run ``policy`` for ``episodes`` episodes on each task; see the module docstring.
@@ -286,7 +352,8 @@ def evaluate(
     are identical to a serial run for a stateless policy, since each episode is fixed by its
     seed; a policy that learns across episodes (lifelong memory) sees the episodes in another
     order, as a fleet of robots would.  The .rrd of a parallel run shows the gripper, not the
-    arm links, which only the live env knows.
+    arm links, which only the live env knows.  ``workers`` may also be an :class:`EvalWorkers`,
+    processes kept across calls (their start-up paid once).
 
     ``env_factory`` (a ``module:factory`` spec, a :class:`FactorySpec` or a callable; ``None`` is
     the tabletop with TabletopConfig ``env_overrides``) is called as ``env_factory(**env_args)``;
@@ -301,6 +368,11 @@ def evaluate(
         raise ValueError("evaluating on training seeds: pass allow_train_seeds=True if you really mean it")
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
+    kept = workers if isinstance(workers, EvalWorkers) else None
+    if kept is not None:
+        if kept.pool is None:
+            raise ValueError("workers: this EvalWorkers is closed")
+        workers = kept.n
     if workers < 1:
         raise ValueError(f"workers={workers} must be >= 1")
     if workers > 1 and not isinstance(policy, PolicySpec):
@@ -360,11 +432,18 @@ def evaluate(
         else:
             import multiprocessing as mp
 
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
             jobs = [(t, i, s) for t in task_list for i, s in enumerate(seed_list)]
+            names = [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs]
+            if kept is not None:
+                kept.calls += 1
+                run_in, args = kept.pool, [(kept.calls, policy, env_spec, *a) for a in names]
+                fn = _kept_worker_run
+            else:
+                pool = run_in = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
+                fn, args = _worker_run, names
 
             def results():
-                it = pool.imap(_worker_run, [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs])
+                it = run_in.imap(fn, args)
                 for (task, i, seed), r in zip(jobs, it):
                     if viz is not None and i < rrd_episodes:
                         viz.log_episode(r.episode, name=f"{task.obj}-{task.receptacle}/{i}")

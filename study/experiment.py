@@ -170,6 +170,7 @@ class Experiment:
         self.work.root.mkdir(parents=True, exist_ok=True)
         self.results.root.mkdir(parents=True, exist_ok=True)
         self.memd = None
+        self._eval_workers = None  # evaluation processes kept for the whole run (start-up paid once)
         self.t0 = time.perf_counter()
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.timings: dict[str, float] = {}
@@ -320,7 +321,7 @@ class Experiment:
             return EvalReport.from_json(json.loads(result.read_text()))
         if rrd is None:
             rep = evaluate(spec, list(tasks), split=split, episodes=episodes, seeds=seeds, policy_name=name, progress=True,
-                           workers=self.cfg.workers)
+                           workers=self.eval_workers())
         else:  # a recorded run is serial: the .rrd shows the live arm
             rrd.parent.mkdir(parents=True, exist_ok=True)
             pol = spec.build()
@@ -482,7 +483,22 @@ class Experiment:
             return
         write_json(self.results.fleet, run_fleet(self).to_json())
 
+    def eval_workers(self):
+        """The evaluation processes (sim_bridge.evaluate.EvalWorkers), started on first use and
+        kept until close(): each one imports torch and pybullet and builds its scene once for the
+        whole run, not once per evaluation (at smoke size that start-up was most of an evaluation)."""
+        from skillmemo.sim_bridge.evaluate import EvalWorkers
+
+        if self.cfg.workers < 2:
+            return 1
+        if self._eval_workers is None:
+            self._eval_workers = EvalWorkers(self.cfg.workers)
+        return self._eval_workers
+
     def close(self) -> None:
+        if self._eval_workers is not None:
+            self._eval_workers.close()
+            self._eval_workers = None
         if self.memd is not None:
             self.memd.close()
             self.memd = None

@@ -171,3 +171,23 @@ def test_eval_markdown_shows_the_fused_share_and_flags_a_low_one():
                                                              100.0, 1.0, [1, 2], [2], {"chunks": 20, "status": {"off": 20},
                                                                                       "used_fraction": 0.0})], 1.0)
     assert "| 50.0% | [10.0, 90.0] | - |" in off.to_markdown()
+
+
+def test_kept_workers_match_serial_across_calls(tmp_path):
+    """EvalWorkers: the same processes serve several evaluate calls (start-up paid once), each
+    call with a policy of its own, and every episode is the serial run's."""
+    from skillmemo.sim_bridge.evaluate import EvalWorkers, PolicySpec
+
+    kw = dict(episodes=1, seeds="val", progress=False)
+    with EvalWorkers(2) as w:
+        runs = [(tasks, off, evaluate(PolicySpec("expert"), tasks=tasks, seed_offset=off, workers=w,
+                                      mcap_path=tmp_path / f"k{off}.mcap", **kw))
+                for tasks, off in ((["lemon->pot", "corn->bowl"], 10), (["corn->bowl", "lemon->plate"], 11))]
+        assert w.calls == 2
+    with pytest.raises(ValueError, match="closed"):
+        evaluate(PolicySpec("expert"), tasks=["corn->bowl"], workers=w, **kw)
+    for tasks, off, par in runs:
+        serial = evaluate(PolicySpec("expert"), tasks=tasks, seed_offset=off, mcap_path=tmp_path / f"s{off}.mcap", **kw)
+        assert [(t.task, t.successes, t.seeds) for t in serial.tasks] == [(t.task, t.successes, t.seeds) for t in par.tasks]
+        for a, b in zip(read_episodes(tmp_path / f"s{off}.mcap"), read_episodes(tmp_path / f"k{off}.mcap")):
+            np.testing.assert_array_equal(a.action, b.action)  # same machine, same code, same seed: bit for bit
