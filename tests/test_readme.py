@@ -78,7 +78,10 @@ def test_cli_lines_parse():
 
 def test_fresh_machine_commands_point_at_real_files():
     root = Path(__file__).resolve().parent.parent
-    assert "bash scripts/setup.sh && .venv/bin/python -m pytest -q" in README
     assert "bash scripts/setup.sh && .venv/bin/skillmemo-study --out runs/smoke" in README
     assert (root / "scripts" / "setup.sh").is_file()
-    assert "bash scripts/setup.sh" in (root / ".ci" / "run").read_text()
+    # .ci/run runs the README's test command exactly: the line after "bash scripts/setup.sh && "
+    [test_cmd] = [ln.split(" && ", 1)[1] for ln in README.splitlines()
+                  if ln.startswith("bash scripts/setup.sh && .venv/bin/python -m pytest")]
+    ci = (root / ".ci" / "run").read_text().splitlines()
+    assert "bash scripts/setup.sh" in ci and test_cmd in ci, (test_cmd, ci)
