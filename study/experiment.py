@@ -29,10 +29,8 @@ result files (JSON, PNG, RRD) are what goes under ``results/``.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import logging
-import multiprocessing as mp
 import os
 import subprocess
 import sys
@@ -240,12 +238,12 @@ class Experiment:
         jobs = self._train_jobs(splits, ablation)
         if not jobs:
             return
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=min(self.cfg.workers, len(jobs)), mp_context=ctx) as pool:
-            futs = [pool.submit(_train_job, j) for j in jobs]
-            for f in tqdm(cf.as_completed(futs), total=len(futs), desc="train", unit="model"):
-                r = f.result()
-                log.info("trained %s %s seed %s N=%s in %.0fs", r["split"], r["method"], r["seed"], r["n_experts"], r["seconds"])
+        # in the run's kept worker processes (the evaluations use the same ones): torch is
+        # imported once per worker for the whole run; one job, or workers=1, trains here
+        w = self.eval_workers() if len(jobs) > 1 else 1
+        done_jobs = w.pool.imap_unordered(_train_job, jobs) if w != 1 else map(_train_job, jobs)
+        for r in tqdm(done_jobs, total=len(jobs), desc="train", unit="model"):
+            log.info("trained %s %s seed %s N=%s in %.0fs", r["split"], r["method"], r["seed"], r["n_experts"], r["seconds"])
 
     def start_memd(self):
         from skillmemo.memory_server.process import MemdProcess

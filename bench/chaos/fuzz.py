@@ -287,7 +287,8 @@ class Fuzzer:
         return self.res
 
 
-def run_fuzz(workdir: str | Path, messages: int = 100_000, seed: int = 0, check_every: int = 500) -> FuzzResult:
+def run_fuzz(workdir: str | Path, messages: int = 100_000, seed: int = 0, check_every: int = 500,
+             timeout: float = 5.0) -> FuzzResult:
     """Send ``messages`` generated messages to a fresh memd; returns the tally."""
     from skillmemo.memory_server.process import MemdProcess
 
@@ -295,7 +296,7 @@ def run_fuzz(workdir: str | Path, messages: int = 100_000, seed: int = 0, check_
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with MemdProcess(work / "data", log_path=work / "memd.log").start(wait=60) as memd:
-        fz = Fuzzer(memd)
+        fz = Fuzzer(memd, timeout=timeout)  # a message unanswered within it is a hang
 
         @settings(max_examples=messages, deadline=None, database=None, derandomize=False, phases=[Phase.generate],
                   suppress_health_check=list(HealthCheck))

@@ -128,7 +128,9 @@ def _rss(pid: int) -> float:
     return 0.0
 
 
-def run_soak(workdir: str | Path, robots: int = 8, seconds: float = 120.0, seed: int = 0) -> SoakResult:
+def run_soak(workdir: str | Path, robots: int = 8, seconds: float = 120.0, seed: int = 0, call_timeout: float = 2.0) -> SoakResult:
+    """``call_timeout``: each robot's MemoryClient timeout; a call past it counts as an error (the
+    drill's 2 s is a speed bar too; the short test gives a loaded machine 30 s)."""
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol.schema import BankSchema, Provenance
 
@@ -144,7 +146,8 @@ def run_soak(workdir: str | Path, robots: int = 8, seconds: float = 120.0, seed:
         c.insert(BANK, rng.normal(size=(CAPACITY, D)), rng.dirichlet(np.ones(N), size=(CAPACITY, L)), Provenance("seed"), "fs")
         before = c.stats(BANK)
         procs = [subprocess.Popen([sys.executable, __file__, "robot", "--endpoint", memd.endpoint, "--robot", str(i),
-                                   "--seed", str(seed * 100 + i), "--seconds", str(seconds)],
+                                   "--seed", str(seed * 100 + i), "--seconds", str(seconds),
+                                   "--timeout", str(call_timeout)],
                                   stdout=subprocess.PIPE, stderr=open(work / f"robot-{i}.err", "wb")) for i in range(robots)]
         t0 = time.monotonic()
         while any(p.poll() is None for p in procs):

@@ -11,7 +11,8 @@ fuzz = load("fuzz")
 
 @pytest.mark.slow
 def test_hostile_wire_messages_get_structured_answers_and_change_nothing_else(tmp_path):
-    res = fuzz.run_fuzz(tmp_path, messages=2500, seed=3, check_every=250)
+    # a hang is no reply in 30 s (the drill: 5 s): under any load a served message is answered well within
+    res = fuzz.run_fuzz(tmp_path, messages=2500, seed=3, check_every=250, timeout=30.0)
     print(res)
     assert res.sent >= 2000
     assert res.ok > 100 and sum(res.errors.values()) > 1000  # both kinds of answer were exercised

@@ -9,7 +9,8 @@ soak = load("soak")
 
 @pytest.mark.slow
 def test_eight_robots_at_capacity_no_errors_exact_counters_flat_rss(tmp_path):
-    res = soak.run_soak(tmp_path, robots=8, seconds=12.0, seed=1)
+    # a 30 s call timeout: an error here is a rejection or a lost request, not a slow machine
+    res = soak.run_soak(tmp_path, robots=8, seconds=12.0, seed=1, call_timeout=30.0)
     print(soak.report_section(res, "test"))
     assert res.calls > 100  # work was done (a count, not a rate: the rate is the drill's, RELIABILITY.md)
     assert res.errors == 0, res.error_samples
