@@ -40,13 +40,13 @@ _LARGE_CLIENT = textwrap.dedent("""
     import json, sys, time, numpy as np
     from pathlib import Path
     from skillmemo.protocol.client import MemoryClient
-    c = MemoryClient(sys.argv[1], mode="peer", timeout=120)
+    c = MemoryClient(sys.argv[1], mode="peer", timeout=600)  # a large round trip took 53 s at load 30
     q = np.random.default_rng(int(sys.argv[3])).normal(size=(1024, 8)).astype(np.float32)  # (1024, d): 32 KB
     Path(sys.argv[4]).touch()  # connected: about to send
     rtt = []
     while not Path(sys.argv[2]).exists():
         t = time.perf_counter()
-        c.retrieve("b", q, 256, "fs", delta=-1.0, timeout=120)  # every result reliable: values included
+        c.retrieve("b", q, 256, "fs", delta=-1.0, timeout=600)  # every result reliable: values included
         rtt.append(time.perf_counter() - t)
     print(json.dumps(rtt))
 """)
@@ -120,7 +120,7 @@ def run_fairness(memd, tmp: Path, *, large: int = 4, small: int = 150, ready_tim
         during = small_round_trips(c, rng, small)
     finally:
         stop.touch()
-        outs = [p.communicate(timeout=300)[0] for p in procs]
+        outs = [p.communicate(timeout=900)[0] for p in procs]
     large_s = [x for o in outs for x in json.loads(o or "[]")]
     return FairnessResult(alone_s=alone, during_s=during, large_s=large_s, base_rss_mb=base_rss,
                           peak_rss_mb=vm_mb(memd.proc.pid, "VmHWM"), reply_mb=1024 * 256 * L * N * 4 / 2**20,

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["bench_memory.py", "bench_kernel.py", "bench_shards.py", "bench_index.py", "bench_encoder_keys.py",
+SCRIPTS = ["bench_memory.py", "bench_kernel.py", "bench_fairness.py", "bench_shards.py", "bench_index.py", "bench_encoder_keys.py",
            "bench_policy.py", "bench_fewshot.py", "bench_sim.py"]
 
 

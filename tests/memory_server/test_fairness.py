@@ -27,7 +27,7 @@ _spec.loader.exec_module(fairness)  # the drill: bench/bench_fairness.py (its sp
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1800)  # at load 30 one large round trip took 53 s
 def test_small_retrievals_are_not_held_behind_large_ones_and_memory_is_bounded(memd, tmp_path):
     res = fairness.run_fairness(memd, tmp_path, large=4, small=150)
     print(res.line())
