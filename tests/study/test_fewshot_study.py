@@ -4,7 +4,6 @@ a method (fine-tuning with rehearsal) and redoes nothing else, a real scale chan
 input refused before any work.  study/fleet.py's --tasks."""
 
 import json
-import time
 
 import pytest
 
