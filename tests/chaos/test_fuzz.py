@@ -10,6 +10,7 @@ fuzz = load("fuzz")
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # 2500 messages: 302 s on one core beside a CPU hog (the 300 s default ended it)
 def test_hostile_wire_messages_get_structured_answers_and_change_nothing_else(tmp_path):
     # a hang is no reply in 30 s (the drill: 5 s): under any load a served message is answered well within
     res = fuzz.run_fuzz(tmp_path, messages=2500, seed=3, check_every=250, timeout=30.0)

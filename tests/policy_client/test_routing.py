@@ -117,6 +117,7 @@ def test_router_toy_learns_to_route_by_the_slots(kind):
     assert on.sum() > 1.0, (kind, on)  # of the 2 bits the two slots hold
 
 
+@pytest.mark.timeout(1200)  # 188 s on one core beside a CPU hog: a deadline for a loaded machine
 def test_trainer_route_info_makes_routing_carry_the_task():
     eps = make_episodes(3, pairs=((0, 0), (0, 1), (1, 0), (1, 1)))  # every pair: the task is 2 bits
     model = {**TINY_MODEL, "horizon": 8, "action_steps": 4}
