@@ -346,7 +346,7 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
             ax.set_ylabel("gate weight")
             ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'}); {mem_note}", fontsize=9)
         axes[-1, 0].set_xlabel("control step")
-        axes[0, 0].legend(loc="lower right", fontsize=7, ncol=3, framealpha=0.8)
+        axes[0, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # beside the plot, not over it
         made.append(_save(fig, lay.figure("gate_weights")))
     # expert ablation
     abl = s.get("ablation_experts") or {}
@@ -406,8 +406,8 @@ def _fleet_plot(f: FleetRun, path: Path) -> Path:
     axes[1, 0].set_ylim(0, 105)
     first = next((x["t"] for x in sm if x.get("retrievals")), None)
     if first is not None and first > t[0]:
-        axes[1, 0].axvspan(0, first, color="0.9")
-        axes[1, 0].text(first / 2, 50, "no retrieval yet", ha="center", fontsize=7, color="0.4")
+        axes[1, 0].axvspan(0, first, color="0.9", label="no retrieval yet")
+        axes[1, 0].legend(fontsize=7, loc="lower right")
     axes[1, 0].set_title("reliable share of retrievals so far (%)")
     if eps:
         k = max(1, len(eps) // 10)
