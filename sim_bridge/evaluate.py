@@ -49,6 +49,37 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return lo, hi
 
 
+# Below this share of chunks with memory fused, a memory arm's success rate is mostly the policy's
+# own: the report and eval.md say so next to it ("not a measurement of memory").
+LOW_FUSED_SHARE = 0.5
+
+
+def fused_share(memories: list[dict]) -> dict | None:
+    """Of the chunks whose memory was queried (``chunk_memory_stats`` records), the share where
+    memory was fused, and why the others were not: ``{"chunks", "fused", "share", "status",
+    "low"}``; None when memory was off (or never queried) in all of them."""
+    mems = [m for m in memories if m and m.get("chunks") and set(m.get("status", {})) - {"off"}]
+    if not mems:
+        return None
+    n = sum(m["chunks"] for m in mems)
+    fused = round(sum(m["used_fraction"] * m["chunks"] for m in mems))
+    status: dict[str, int] = {}
+    for m in mems:
+        for k, v in m["status"].items():
+            status[k] = status.get(k, 0) + v
+    return {"chunks": n, "fused": fused, "share": fused / n, "status": status, "low": fused / n < LOW_FUSED_SHARE}
+
+
+def fused_note(f: dict | None) -> str:
+    """``fused_share``'s figure for a table cell: "93% of 120", with the flag when low."""
+    if f is None:
+        return "-"
+    why = ", ".join(f"{k} {100 * v / f['chunks']:.0f}%" for k, v in sorted(f["status"].items(), key=lambda kv: -kv[1])
+                    if k != "ok")
+    s = f"{100 * f['share']:.0f}% of {f['chunks']}"
+    return f"**{s}: not a measurement of memory** ({why})" if f["low"] else s
+
+
 @dataclass
 class TaskResult:
     task: str  # short name, e.g. "strawberry->bowl"
@@ -123,19 +154,25 @@ class EvalReport:
             f"Policy `{self.policy}`, split `{self.split or '-'}`, seeds `{self.seed_range}` from offset {self.seed_offset}, "
             f"success rate with 95% Wilson interval.",
             "",
-            "| task | group | episodes | successes | success rate | 95% CI | mean steps |",
-            "|---|---|---:|---:|---:|---|---:|",
+            "| task | group | episodes | successes | success rate | 95% CI | memory fused (of chunks) | mean steps |",
+            "|---|---|---:|---:|---:|---|---|---:|",
         ]
         for t in self.tasks:
             lines.append(
                 f"| {t.task} | {t.group or '-'} | {t.episodes} | {t.successes} | {100 * t.rate:.1f}% | "
-                f"[{100 * t.ci_low:.1f}, {100 * t.ci_high:.1f}] | {t.mean_steps:.1f} |"
+                f"[{100 * t.ci_low:.1f}, {100 * t.ci_high:.1f}] | {fused_note(fused_share([t.memory]))} | {t.mean_steps:.1f} |"
             )
         for g, s in self.group_summary().items():
+            f = fused_share([t.memory for t in self.tasks if g == "all" or t.group == g])
             lines.append(
                 f"| **{g}** | | {s['episodes']} | {s['successes']} | {100 * s['rate']:.1f}% | "
-                f"[{100 * s['ci_low']:.1f}, {100 * s['ci_high']:.1f}] | |"
+                f"[{100 * s['ci_low']:.1f}, {100 * s['ci_high']:.1f}] | {fused_note(f)} | |"
             )
+        f = fused_share([t.memory for t in self.tasks])
+        if f is not None and f["low"]:
+            lines += ["", f"Memory was fused in only {100 * f['share']:.0f}% of the {f['chunks']} chunks it was queried for "
+                          f"(under {100 * LOW_FUSED_SHARE:.0f}%): this success rate is mostly the policy's own, not a "
+                          f"measurement of memory."]
         return "\n".join(lines) + "\n"
 
     def save(self, out_dir: "str | Path", stem: str = "eval") -> tuple[Path, Path]:
@@ -222,6 +259,72 @@ def _worker_run(job):
     return run_episode(env, policy, seed, policy_name=policy_name)
 
 
+def _kept_worker_init() -> None:
+    from threadpoolctl import threadpool_limits
+
+    _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
+    from multiprocessing.util import Finalize
+
+    Finalize(None, _worker_close, exitpriority=10)
+
+
+def _kept_worker_run(job):
+    """An episode in a kept worker: the env is rebuilt only when its spec changes, the policy once
+    per :func:`evaluate` call (``call``), as a fresh pool would."""
+    call, policy_spec, env_spec, task_name, seed, policy_name = job
+    if _WORKER.get("env_spec") != env_spec:
+        env = _WORKER.pop("env", None)
+        if env is not None:
+            env.close()
+        _WORKER["env"], _WORKER["env_spec"] = env_spec.build(), env_spec
+    if _WORKER.get("call") != call:
+        pol = _WORKER.pop("policy", None)
+        if pol is not None and hasattr(pol, "close"):
+            pol.close()
+        _WORKER["policy"], _WORKER["call"] = policy_spec.build(), call
+        torch = sys.modules.get("torch")
+        if torch is not None:
+            torch.set_num_threads(1)
+    select_task(_WORKER["env"], task_name)
+    return run_episode(_WORKER["env"], _WORKER["policy"], seed, policy_name=policy_name)
+
+
+class EvalWorkers:
+    """``n`` spawned evaluation processes kept across :func:`evaluate` calls (``workers=EvalWorkers(2)``).
+
+    A fresh pool per call pays each worker's start-up again (Python, torch and pybullet imports,
+    the scene), which at a few episodes per call is most of an evaluation's time on a loaded
+    machine.  Kept workers pay it once; each call still gets its own policy in every worker,
+    built from its PolicySpec and closed when the next call starts, so results are those of a
+    fresh pool.  Close it (or use ``with``) when done.
+
+        with EvalWorkers(2) as w:
+            a = evaluate(PolicySpec("expert"), split="comp1", episodes=2, workers=w)
+            b = evaluate(PolicySpec("expert"), split="comp2", episodes=2, workers=w)
+    """
+
+    def __init__(self, n: int):
+        import multiprocessing as mp
+
+        if n < 2:
+            raise ValueError(f"EvalWorkers(n={n}): kept workers are for n >= 2 (n = 1 runs in this process)")
+        self.n = n
+        self.calls = 0
+        self.pool = mp.get_context("spawn").Pool(n, initializer=_kept_worker_init)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()  # workers close their policy and env on the way out
+            self.pool.join()
+            self.pool = None
+
+    def __enter__(self) -> "EvalWorkers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def evaluate(
     policy: "Policy | PolicySpec",
     tasks: "list[Task | str] | None" = None,
@@ -239,7 +342,7 @@ def evaluate(
     rrd_episodes: int = 1,
     allow_train_seeds: bool = False,
     progress: bool = True,
-    workers: int = 1,
+    workers: "int | EvalWorkers" = 1,
     on_episode: Callable[..., Any] | None = None,
 ) -> EvalReport:
     """Run ``policy`` for ``episodes`` episodes on each task; see the module docstring.
@@ -249,7 +352,8 @@ def evaluate(
     are identical to a serial run for a stateless policy, since each episode is fixed by its
     seed; a policy that learns across episodes (lifelong memory) sees the episodes in another
     order, as a fleet of robots would.  The .rrd of a parallel run shows the gripper, not the
-    arm links, which only the live env knows.
+    arm links, which only the live env knows.  ``workers`` may also be an :class:`EvalWorkers`,
+    processes kept across calls (their start-up paid once).
 
     ``env_factory`` (a ``module:factory`` spec, a :class:`FactorySpec` or a callable; ``None`` is
     the tabletop with TabletopConfig ``env_overrides``) is called as ``env_factory(**env_args)``;
@@ -264,6 +368,11 @@ def evaluate(
         raise ValueError("evaluating on training seeds: pass allow_train_seeds=True if you really mean it")
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
+    kept = workers if isinstance(workers, EvalWorkers) else None
+    if kept is not None:
+        if kept.pool is None:
+            raise ValueError("workers: this EvalWorkers is closed")
+        workers = kept.n
     if workers < 1:
         raise ValueError(f"workers={workers} must be >= 1")
     if workers > 1 and not isinstance(policy, PolicySpec):
@@ -323,11 +432,18 @@ def evaluate(
         else:
             import multiprocessing as mp
 
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
             jobs = [(t, i, s) for t in task_list for i, s in enumerate(seed_list)]
+            names = [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs]
+            if kept is not None:
+                kept.calls += 1
+                run_in, args = kept.pool, [(kept.calls, policy, env_spec, *a) for a in names]
+                fn = _kept_worker_run
+            else:
+                pool = run_in = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
+                fn, args = _worker_run, names
 
             def results():
-                it = pool.imap(_worker_run, [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs])
+                it = run_in.imap(fn, args)
                 for (task, i, seed), r in zip(jobs, it):
                     if viz is not None and i < rrd_episodes:
                         viz.log_episode(r.episode, name=f"{task.obj}-{task.receptacle}/{i}")

@@ -29,10 +29,9 @@ result files (JSON, PNG, RRD) are what goes under ``results/``.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import logging
-import multiprocessing as mp
+import os
 import subprocess
 import sys
 import threading
@@ -169,6 +168,7 @@ class Experiment:
         self.work.root.mkdir(parents=True, exist_ok=True)
         self.results.root.mkdir(parents=True, exist_ok=True)
         self.memd = None
+        self._eval_workers = None  # evaluation processes kept for the whole run (start-up paid once)
         self.t0 = time.perf_counter()
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.timings: dict[str, float] = {}
@@ -238,12 +238,12 @@ class Experiment:
         jobs = self._train_jobs(splits, ablation)
         if not jobs:
             return
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=min(self.cfg.workers, len(jobs)), mp_context=ctx) as pool:
-            futs = [pool.submit(_train_job, j) for j in jobs]
-            for f in tqdm(cf.as_completed(futs), total=len(futs), desc="train", unit="model"):
-                r = f.result()
-                log.info("trained %s %s seed %s N=%s in %.0fs", r["split"], r["method"], r["seed"], r["n_experts"], r["seconds"])
+        # in the run's kept worker processes (the evaluations use the same ones): torch is
+        # imported once per worker for the whole run; one job, or workers=1, trains here
+        w = self.eval_workers() if len(jobs) > 1 else 1
+        done_jobs = w.pool.imap_unordered(_train_job, jobs) if w != 1 else map(_train_job, jobs)
+        for r in tqdm(done_jobs, total=len(jobs), desc="train", unit="model"):
+            log.info("trained %s %s seed %s N=%s in %.0fs", r["split"], r["method"], r["seed"], r["n_experts"], r["seconds"])
 
     def start_memd(self):
         from skillmemo.memory_server.process import MemdProcess
@@ -319,7 +319,7 @@ class Experiment:
             return EvalReport.from_json(json.loads(result.read_text()))
         if rrd is None:
             rep = evaluate(spec, list(tasks), split=split, episodes=episodes, seeds=seeds, policy_name=name, progress=True,
-                           workers=self.cfg.workers)
+                           workers=self.eval_workers())
         else:  # a recorded run is serial: the .rrd shows the live arm
             rrd.parent.mkdir(parents=True, exist_ok=True)
             pol = spec.build()
@@ -481,7 +481,22 @@ class Experiment:
             return
         write_json(self.results.fleet, run_fleet(self).to_json())
 
+    def eval_workers(self):
+        """The evaluation processes (sim_bridge.evaluate.EvalWorkers), started on first use and
+        kept until close(): each one imports torch and pybullet and builds its scene once for the
+        whole run, not once per evaluation (at smoke size that start-up was most of an evaluation)."""
+        from skillmemo.sim_bridge.evaluate import EvalWorkers
+
+        if self.cfg.workers < 2:
+            return 1
+        if self._eval_workers is None:
+            self._eval_workers = EvalWorkers(self.cfg.workers)
+        return self._eval_workers
+
     def close(self) -> None:
+        if self._eval_workers is not None:
+            self._eval_workers.close()
+            self._eval_workers = None
         if self.memd is not None:
             self.memd.close()
             self.memd = None
@@ -496,7 +511,12 @@ class Experiment:
         """config.json: the config, and the time of every invocation (a resumed run adds one)."""
         prev_run = self.results.load_run()
         prev = [p for p in (prev_run.invocations if prev_run else []) if p.get("started") != self.started]
-        inv = prev + [{"started": self.started, "wall_seconds": time.perf_counter() - self.t0, "stage_seconds": self.timings}]
+        try:
+            load = round(os.getloadavg()[0], 1)  # what the wall time was measured at
+        except OSError:
+            load = None
+        inv = prev + [{"started": self.started, "wall_seconds": time.perf_counter() - self.t0, "stage_seconds": self.timings,
+                       "load": load, "cpus": os.cpu_count()}]
         stages: dict[str, float] = {}
         for i in inv:
             for k, v in i["stage_seconds"].items():
