@@ -59,3 +59,47 @@ def faiss_ivf(keys, nlist: int, rng, train_per_list: int = 32):
     fi.train(unit[rng.choice(m, min(m, train_per_list * nlist), replace=False)])
     fi.add(unit)
     return fi, time.perf_counter() - t
+
+
+def hnsw_index(keys, threads: int = 1, m_links: int = 16, ef_construction: int = 100):
+    """hnswlib HNSW over the unit-normalised ``keys`` (M, d), inner product, ``threads`` threads:
+    the graph index the index benchmarks compare with.  Returns ``(index, build seconds)``;
+    raises ImportError without hnswlib (an optional benchmark dependency, never a runtime one)."""
+    import time
+
+    import hnswlib
+    import numpy as np
+
+    m, d = keys.shape
+    unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)  # (M, d)
+    h = hnswlib.Index(space="ip", dim=d)
+    t = time.perf_counter()
+    h.init_index(max_elements=m, ef_construction=ef_construction, M=m_links, random_seed=0)
+    h.set_num_threads(threads)
+    h.add_items(unit, np.arange(m))
+    h.set_num_threads(1)
+    return h, time.perf_counter() - t
+
+
+def recall_at(ref_ids, got_ids) -> float:
+    """Mean overlap of the rows of got_ids with ref_ids (Q, k), over k."""
+    k = ref_ids.shape[1]
+    return float(np.mean([len(set(a) & set(b)) / k for a, b in zip(ref_ids.tolist(), got_ids.tolist())]))
+
+
+def at_recall(points: list[dict], target: float, key: str) -> dict | None:
+    """Latency ``key`` of a curve (points by cost ascending, each with recall_at_8) at recall
+    ``target``: linear in recall between the last point below and the first at or above it
+    (that point's own latency as ``next``); None if no point reaches it.  ``bound``: the first
+    point already reaches it, so the latency there is an upper bound."""
+    for i, p in enumerate(points):
+        if p["recall_at_8"] >= target:
+            if i == 0 or p["recall_at_8"] <= points[i - 1]["recall_at_8"]:
+                interp = p[key]
+            else:
+                a = points[i - 1]
+                w = (target - a["recall_at_8"]) / (p["recall_at_8"] - a["recall_at_8"])
+                interp = a[key] + w * (p[key] - a[key])
+            return {"interp_us": float(interp), "next_us": float(p[key]), "next_param": p.get("nprobe", p.get("ef")),
+                    "next_recall": p["recall_at_8"], "bound": i == 0}
+    return None

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import faiss_ivf, save, verdict
+from _common import at_recall, faiss_ivf, hnsw_index, recall_at, save, verdict
 
 from skillmemo.memory_server.bank import IVF_MIN_ENTRIES, Bank
 from skillmemo.protocol.schema import BankSchema, Provenance
@@ -202,33 +202,10 @@ def crossover(rng, n_q: int) -> list[dict]:
     return out
 
 
-def recall_at(ref_ids: np.ndarray, got_ids: np.ndarray) -> float:
-    """Mean overlap of the rows of got_ids with ref_ids (Q, k), over k."""
-    k = ref_ids.shape[1]
-    return float(np.mean([len(set(a) & set(b)) / k for a, b in zip(ref_ids.tolist(), got_ids.tolist())]))
-
-
-def at_recall(points: list[dict], target: float, key: str) -> dict | None:
-    """Latency ``key`` of a curve (points by nprobe ascending, each with recall_at_8) at recall
-    ``target``: linear in recall between the last point below and the first at or above it
-    (that point's own latency as ``next``); None if no point reaches it.  ``bound``: the first
-    point already reaches it, so the latency there is an upper bound."""
-    for i, p in enumerate(points):
-        if p["recall_at_8"] >= target:
-            if i == 0 or p["recall_at_8"] == points[i - 1]["recall_at_8"]:
-                interp = p[key]
-            else:
-                a = points[i - 1]
-                w = (target - a["recall_at_8"]) / (p["recall_at_8"] - a["recall_at_8"])
-                interp = a[key] + w * (p[key] - a[key])
-            return {"interp_us": float(interp), "next_us": float(p[key]), "next_nprobe": p["nprobe"],
-                    "next_recall": p["recall_at_8"], "bound": i == 0}
-    return None
-
-
-def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) -> dict:
-    """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``) and faiss IndexIVFFlat
-    over ``nprobes`` on one bank of m synthetic keys; per nprobe ours and faiss alternately."""
+def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int], hnsw_max: int, rng) -> dict:
+    """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``; 0 = exact assignment),
+    faiss IndexIVFFlat over ``nprobes`` (ours and faiss alternately per nprobe) and hnswlib over
+    ``efs`` (when m <= hnsw_max) on one bank of m synthetic clustered keys."""
     import faiss  # optional, never a dependency: --pareto needs it
 
     from skillmemo.memory_server import index as index_mod
@@ -240,13 +217,29 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) ->
     vals = gates(rng, m)
     qs = clustered(rng, 256, keys[rng.integers(0, m, 256)])
     qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # (256, d) unit queries
-    out: dict = {"M": m, "n_queries": n_q, "nprobes": nprobes, "keys_s": time.perf_counter() - t}
+    out: dict = {"M": m, "n_queries": n_q, "nprobes": nprobes, "keys_s": time.perf_counter() - t,
+                 "load_start": open("/proc/loadavg").read().split()[:3]}
     ex = make_bank("exact", keys, vals, m)
     ref_ids = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) exact entry ids
     del ex
     nl = index_mod.nlist_for(m)  # what our build asks for (the two-level split can round it by a few)
     fi, out["faiss_build_s"] = faiss_ivf(keys, nl, rng, index_mod.TRAIN_PER_LIST)  # our sample size
     out["faiss_version"], out["faiss_nlist"] = faiss.__version__, nl
+    out["hnsw"] = None
+    if m <= hnsw_max:
+        try:
+            hi, hb = hnsw_index(keys)
+        except ImportError:
+            print("  hnswlib not installed: no HNSW curve", flush=True)
+        else:
+            pts = []
+            for ef in efs:
+                hi.set_ef(max(ef, TOP))
+                us, _ = p50_us(lambda q: hi.knn_query(q, TOP), qs, n_q)
+                pts.append({"ef": ef, "search_p50_us": us, "recall_at_8": recall_at(ref_ids, hi.knn_query(qs, TOP)[0] + 1)})
+                print(f"  hnswlib ef {ef:>4}: {us:7.0f} us  recall {pts[-1]['recall_at_8']:.3f}", flush=True)
+            out["hnsw"] = {"build_s": hb, "M": 16, "ef_construction": 100, "points": pts, "version": "hnswlib"}
+            del hi
     default_top = index_mod.ASSIGN_TOP
     out["default_assign_top"], out["runs"] = default_top, []
     try:
@@ -268,14 +261,14 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) ->
                              "recall_at_8": recall_at(ref_ids, got)})
                 theirs.append({"nprobe": p, "search_p50_us": f_us,
                                "recall_at_8": recall_at(ref_ids, fi.search(qs, TOP)[1] + 1)})
-                print(f"  assign_top {top} nprobe {p:>3}: ours bank {bank_us:7.0f} us  search {search_us:7.0f} us  "
+                print(f"  M {m} assign_top {top} nprobe {p:>3}: ours bank {bank_us:7.0f} us  search {search_us:7.0f} us  "
                       f"recall {ours[-1]['recall_at_8']:.3f}  | faiss {f_us:7.0f} us  recall "
                       f"{theirs[-1]['recall_at_8']:.3f}", flush=True)
             run["ours"], run["faiss"] = ours, theirs
             run["at_recall"] = {}
             for target in (0.95, 0.99):
                 f = at_recall(theirs, target, "search_p50_us")
-                row = {"faiss": f}
+                row = {"faiss": f, "hnsw": at_recall(out["hnsw"]["points"], target, "search_p50_us") if out["hnsw"] else None}
                 for key in ("bank_p50_us", "search_p50_us"):
                     o = at_recall(ours, target, key)
                     row[f"ours_{key[:-7]}"] = o
@@ -285,11 +278,35 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], rng) ->
             del ivf
     finally:
         index_mod.ASSIGN_TOP = default_top
+    del fi
+    # faiss at the classic 4 * sqrt(M) lists too (our nlist_for was that before): its better
+    # curve is the one the ratios are taken against
+    nl4 = int(round(4.0 * np.sqrt(m)))
+    fi4, out["faiss4_build_s"] = faiss_ivf(keys, nl4, rng, index_mod.TRAIN_PER_LIST)
+    pts = []
+    for p in nprobes:
+        fi4.nprobe = p
+        f_us, _ = p50_us(lambda q: fi4.search(q, TOP), qs, n_q)
+        pts.append({"nprobe": p, "search_p50_us": f_us, "recall_at_8": recall_at(ref_ids, fi4.search(qs, TOP)[1] + 1)})
+        print(f"  M {m} faiss nlist {nl4} nprobe {p:>3}: {f_us:7.0f} us  recall {pts[-1]['recall_at_8']:.3f}", flush=True)
+    out["faiss4"] = {"nlist": nl4, "points": pts}
+    del fi4
+    for run in out["runs"]:
+        for target, row in run["at_recall"].items():
+            f4 = at_recall(pts, float(target), "search_p50_us")
+            row["faiss4"] = f4
+            best = min((x for x in (row["faiss"], f4) if x), key=lambda x: x["interp_us"], default=None)
+            row["faiss_best"] = best
+            for key in ("bank", "search"):
+                o = row[f"ours_{key}"]
+                row[f"ratio_{key}_best"] = o["interp_us"] / best["interp_us"] if o and best else None
+    out["load_end"] = open("/proc/loadavg").read().split()[:3]
     return out
 
 
-def pareto_plot(r: dict, path: Path) -> Path | None:
-    """Recall@8 against p50 (log) of the curves, nprobe labelled; None without matplotlib."""
+def pareto_plot(results: list[dict], path: Path) -> Path | None:
+    """Recall@8 against p50 (log) of the curves, one panel per M, nprobe / ef labelled; None
+    without matplotlib."""
     try:
         import matplotlib
 
@@ -297,31 +314,36 @@ def pareto_plot(r: dict, path: Path) -> Path | None:
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    fig, ax = plt.subplots(figsize=(6.8, 4.4))
-    main = next((x for x in r["runs"] if x["assign_top"] == r["default_assign_top"]), r["runs"][0])
-    curves = [(f"faiss {r['faiss_version']} IndexIVFFlat", main["faiss"], "search_p50_us", "C3", "^-", True)]
-    for i, run in enumerate(r["runs"]):
-        tag = " (default)" if run is main else ""
-        curves.append((f"ours, Bank.retrieve, ASSIGN_TOP {run['assign_top']}{tag}", run["ours"], "bank_p50_us",
-                       f"C{i}" if i < 3 else f"C{i + 1}", "o-", True))
-        if run is main:
-            curves.append(("ours, IVFIndex.search alone" + tag, run["ours"], "search_p50_us", f"C{i}", "s:", False))
-    for label, pts, key, colour, style, labels in curves:
-        x, y = [p["recall_at_8"] for p in pts], [p[key] for p in pts]
-        ax.plot(x, y, style, color=colour, label=label, ms=4)
-        if labels:
-            for p, xi, yi in zip(pts, x, y):
-                ax.annotate(str(p["nprobe"]), (xi, yi), textcoords="offset points", xytext=(4, -9), fontsize=7,
-                            color=colour)
-    for t in (0.95, 0.99):
-        ax.axvline(t, color="grey", lw=0.6, ls=":")
-    ax.set_yscale("log")
-    ax.set_xlabel("recall@8 against exact")
-    ax.set_ylabel("single-query p50 (us), 1 thread")
-    ax.set_title(f"IVF-flat, M = {r['M']:.0e}, d = {D}, nlist ~ {r['faiss_nlist']}, synthetic clustered keys "
-                 "(labels: nprobe)", fontsize=8)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3, which="both")
+    fig, axes = plt.subplots(1, len(results), figsize=(6.4 * len(results), 4.6), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        main = next((x for x in r["runs"] if x["assign_top"] == r["default_assign_top"]), r["runs"][0])
+        curves = [(f"faiss {r['faiss_version']} IndexIVFFlat (nprobe)", main["faiss"], "search_p50_us", "C3", "^-")]
+        curves.append((f"faiss IndexIVFFlat nlist {r['faiss4']['nlist']} (nprobe)", r["faiss4"]["points"],
+                       "search_p50_us", "C1", "v-"))
+        if r.get("hnsw"):
+            curves.append(("hnswlib HNSW M=16 (ef)", r["hnsw"]["points"], "search_p50_us", "C2", "D-"))
+        for i, run in enumerate(r["runs"]):
+            how = "exact assignment" if run["assign_top"] == 0 else f"ASSIGN_TOP {run['assign_top']}"
+            tag = " (default)" if run is main else ""
+            curves.append((f"ours {how}{tag}, Bank.retrieve", run["ours"], "bank_p50_us", "C0" if run is main else "C7", "o-"))
+            if run is main:
+                curves.append((f"ours {how}, IVFIndex.search alone", run["ours"], "search_p50_us", "C0", "s:"))
+        for label, pts, key, colour, style in curves:
+            x, y = [p["recall_at_8"] for p in pts], [p[key] for p in pts]
+            ax.plot(x, y, style, color=colour, label=label, ms=4)
+            if style != "s:":
+                for p, xi, yi in zip(pts, x, y):
+                    ax.annotate(str(p.get("nprobe", p.get("ef"))), (xi, yi), textcoords="offset points",
+                                xytext=(4, -9), fontsize=7, color=colour)
+        for t in (0.95, 0.99):
+            ax.axvline(t, color="grey", lw=0.6, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel("recall@8 against exact")
+        ax.set_ylabel("single-query p50 (us), 1 thread")
+        ax.set_title(f"M = {r['M']:.0e}, d = {D}, nlist ~ {r['faiss_nlist']}, clustered keys; load "
+                     f"{r['load_start'][0]} -> {r['load_end'][0]}", fontsize=8)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -329,40 +351,116 @@ def pareto_plot(r: dict, path: Path) -> Path | None:
     return path
 
 
-def main_pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], out_name: str) -> int:
+def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int],
+                hnsw_max: int, out_name: str) -> int:
     from _common import RESULTS
 
     rng = np.random.default_rng(0)
     load0 = open("/proc/loadavg").read().split()[:3]
-    print(f"pareto: M={m}, nprobe {nprobes}, ASSIGN_TOP {assign_tops}, {n_q} single queries per point, "
-          f"load {' '.join(load0)}", flush=True)
+    print(f"pareto: M {sizes}, nprobe {nprobes}, ASSIGN_TOP {assign_tops}, hnswlib ef {efs} up to M {hnsw_max}, "
+          f"{n_q} single queries per point, load {' '.join(load0)}", flush=True)
+    results = []
     with threadpool_limits(1):
-        r = pareto(m, n_q, nprobes, assign_tops, rng)
-    r["load_before"], r["load_after"] = load0, open("/proc/loadavg").read().split()[:3]
-    lines = [f"M={m}: faiss train + add {r['faiss_build_s']:.1f} s, nlist {r['faiss_nlist']}; load "
-             f"{' '.join(r['load_before'])} -> {' '.join(r['load_after'])}"]
+        for m in sizes:
+            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng))
+    lines = []
 
     def fmt(x):
         if not x:
             return "not reached"
-        return (f"{x['interp_us']:.0f} us (next: nprobe {x['next_nprobe']} {x['next_us']:.0f} us at "
-                f"{x['next_recall']:.3f}" + (", the smallest nprobe: an upper bound" if x["bound"] else "") + ")")
+        return (f"{x['interp_us']:.0f} us (next: {x['next_param']} {x['next_us']:.0f} us at {x['next_recall']:.3f}"
+                + (", the cheapest point: an upper bound" if x["bound"] else "") + ")")
 
-    for run in r["runs"]:
-        lines.append(f"ASSIGN_TOP {run['assign_top']}" + (" (default)" if run["assign_top"] == r["default_assign_top"]
-                     else "") + f": ivf build {run['ivf_build_s']:.1f} s, nlist {run['ivf_info']['nlist']}")
-        for t, row in run["at_recall"].items():
-            lines.append(f"  at recall@8 {t}: faiss {fmt(row['faiss'])}; ours search {fmt(row['ours_search'])}; "
-                         f"ours bank {fmt(row['ours_bank'])}")
-            if row["ratio_search"] is not None:
-                lines.append(f"    ours / faiss: search {row['ratio_search']:.2f}x, bank {row['ratio_bank']:.2f}x  "
-                             f"[no slower than faiss: {verdict(row['ratio_bank'], 1.0)}]")
-    r["report"] = lines
+    for r in results:
+        h = r["hnsw"]
+        lines.append(f"M={r['M']}: faiss train + add {r['faiss_build_s']:.1f} s, nlist {r['faiss_nlist']}"
+                     + (f"; hnswlib build {h['build_s']:.1f} s" if h else "; hnswlib not run")
+                     + f"; load {' '.join(r['load_start'])} -> {' '.join(r['load_end'])}")
+        for run in r["runs"]:
+            how = "exact assignment" if run["assign_top"] == 0 else f"ASSIGN_TOP {run['assign_top']}"
+            lines.append(f"  ours, {how}" + (" (default)" if run["assign_top"] == r["default_assign_top"] else "")
+                         + f": ivf build {run['ivf_build_s']:.1f} s ({run['ivf_build_s'] / r['faiss_build_s']:.2f}x "
+                         f"faiss's), nlist {run['ivf_info']['nlist']}")
+            for t, row in run["at_recall"].items():
+                lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}; hnswlib {fmt(row['hnsw'])}; "
+                             f"ours search {fmt(row['ours_search'])}; ours bank {fmt(row['ours_bank'])}")
+                lines.append(f"      faiss at nlist {r['faiss4']['nlist']}: {fmt(row['faiss4'])}")
+                goal = 1.25 if t == "0.95" else 1.5
+                if row["ratio_search"] is not None:
+                    lines.append(f"      ours / faiss (same nlist): search {row['ratio_search']:.2f}x, bank "
+                                 f"{row['ratio_bank']:.2f}x")
+                if row["ratio_search_best"] is not None:
+                    lines.append(f"      ours / faiss's better nlist: search {row['ratio_search_best']:.2f}x "
+                                 f"[<= {goal}x: {verdict(row['ratio_search_best'], goal)}], bank "
+                                 f"{row['ratio_bank_best']:.2f}x [{verdict(row['ratio_bank_best'], goal)}]")
     print("\n".join(lines))
-    png = pareto_plot(r, RESULTS / f"{out_name}.png")
-    r["plot"] = png.name if png else None
-    print(f"wrote {save(out_name, r)}" + (f" and {png}" if png else ""))
+    png = pareto_plot(results, RESULTS / f"{out_name}.png")
+    print(f"wrote {save(out_name, {'sizes': results, 'report': lines, 'plot': png.name if png else None})}"
+          + (f" and {png}" if png else ""))
     return 0
+
+
+def grow(m: int, batch: int, n_q: int, rng) -> dict:
+    """A bank grown by inserts (``auto`` index, validate + plan_insert of ``batch`` entries at a
+    time, lock held per insert, as memd does) against one bulk-built from the same keys, side
+    by side: p50 and recall@8 of ``Bank.retrieve`` along the growth (the grown bank), at its
+    end, and once the rebuild in flight (if any) is swapped in."""
+    centres = rng.standard_normal((max(16, m // 100), D), dtype=np.float32)
+    keys, vals = clustered(rng, m, centres), gates(rng, m)
+    qs = clustered(rng, 256, keys[rng.integers(0, m, 256)])
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # (256, d) unit
+    ex = make_bank("exact", keys, vals, m)
+    ref = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) entry ids; grown ids are 1.. in order too
+    del ex
+    g = Bank(BankSchema("grown", D, N, L, "fs", capacity=m, delta=0.0, index="auto"))
+    p = Provenance("bench")
+    trace, ins = [], []
+    t0 = time.perf_counter()
+    for a in range(0, m, batch):
+        b = min(m, a + batch)
+        t = time.perf_counter()
+        k, v, provs = g.validate_insert(keys[a:b], vals[a:b], p, "fs")
+        with g.lock:
+            g.plan_insert(k, v, provs, time.time())
+        ins.append(time.perf_counter() - t)
+        if (b // batch) % 6 == 0 or b == m:
+            us, _ = p50_us(lambda q: g.retrieve(q, TOP, 0.0, 1.0), qs, 60)
+            info = g.stats()["index"]
+            trace.append({"n": b, "t_s": time.perf_counter() - t0, "p50_us": us, "kind": info["kind"],
+                          "trained_on": info.get("trained_on"), "nlist": info.get("nlist"), "rebuilding": info["rebuilding"]})
+            print(f"  grown to {b:>7}: p50 {us:6.0f} us  index {info['kind']} trained_on {info.get('trained_on')} nlist "
+                  f"{info.get('nlist')} rebuilding {info['rebuilding']}  ({trace[-1]['t_s']:.0f} s)", flush=True)
+    out: dict = {"M": m, "batch": batch, "grow_s": time.perf_counter() - t0, "trace": trace,
+                 "insert_ms": {"p50": float(np.median(ins) * 1e3), "max": float(np.max(ins) * 1e3)}}
+    t = time.perf_counter()
+    bulk = make_bank("auto", keys, vals, m)
+    out["bulk_build_s"] = time.perf_counter() - t
+
+    def side_by_side(tag: str) -> dict:
+        gs, bs = [], []
+        for _ in range(3):  # alternately, so load drift hits both alike
+            gs.append(p50_us(lambda q: g.retrieve(q, TOP, 0.0, 1.0), qs, n_q)[0])
+            bs.append(p50_us(lambda q: bulk.retrieve(q, TOP, 0.0, 1.0), qs, n_q)[0])
+        gi, bi = g.stats()["index"], bulk.stats()["index"]
+        r = {"grown_p50_us": float(np.median(gs)), "bulk_p50_us": float(np.median(bs)),
+             "grown_recall": recall_at(ref, g._ids[g.index.search(qs, TOP, g._ids[: g.n])[0]]),
+             "bulk_recall": recall_at(ref, bulk._ids[bulk.index.search(qs, TOP, bulk._ids[: bulk.n])[0]]),
+             "grown_index": gi, "bulk_index": bi, "load": open("/proc/loadavg").read().split()[:3]}
+        r["ratio"] = r["grown_p50_us"] / r["bulk_p50_us"]
+        print(f"  {tag}: grown p50 {r['grown_p50_us']:.0f} us recall {r['grown_recall']:.3f} ({gi['kind']} trained_on "
+              f"{gi.get('trained_on')} nlist {gi.get('nlist')} rebuilding {gi['rebuilding']}) | bulk {r['bulk_p50_us']:.0f} "
+              f"us recall {r['bulk_recall']:.3f} (trained_on {bi.get('trained_on')} nlist {bi.get('nlist')}) | "
+              f"ratio {r['ratio']:.2f}x [<= 1.25x: {verdict(r['ratio'], 1.25)}]", flush=True)
+        return r
+
+    out["at_end"] = side_by_side("at the end of the growth")
+    t = time.perf_counter()
+    g.wait_index()
+    with g.lock:
+        g.maintain_index(background=False)  # a retrain the sizes now ask for (no write came after the swap)
+    out["settle_s"] = time.perf_counter() - t
+    out["settled"] = side_by_side(f"settled (+{out['settle_s']:.1f} s)")
+    return out
 
 
 STARTUP = textwrap.dedent(
@@ -434,31 +532,49 @@ def main(argv=None) -> int:
     ap.add_argument("--startup-m", type=int, default=None, help="stored entries for the start-up figure (0 = skip)")
     ap.add_argument("--out", default=None, help="results name: bench/results/<out>.json (default index, "
                     "index-pareto with --pareto)")
-    ap.add_argument("--pareto", action="store_true", help="only the recall / latency sweep against faiss IVF "
-                    "(needs faiss-cpu); at --max-m (default 1e6, 1e5 with --quick)")
-    ap.add_argument("--nprobes", default="1,2,4,8,16,32,64", help="nprobe values of the --pareto sweep, comma-separated")
-    ap.add_argument("--assign-top", default="2,4,8", help="--pareto: build our IVF once per value of index.ASSIGN_TOP "
-                    "(top centroids a key's bulk assignment looks under), comma-separated")
+    ap.add_argument("--pareto", action="store_true", help="only the recall / latency sweep against faiss IVF and "
+                    "hnswlib (needs faiss-cpu; hnswlib optional) at --sizes")
+    ap.add_argument("--sizes", default=None, help="--pareto: bank sizes, comma-separated (default 100000,1000000; "
+                    "100000 with --quick)")
+    ap.add_argument("--nprobes", default="1,2,4,8,16,32", help="nprobe values of the --pareto sweep, comma-separated")
+    ap.add_argument("--assign-top", default="0,4", help="--pareto: build our IVF once per value of index.ASSIGN_TOP "
+                    "(0: exact assignment; T: under the T best top centroids only), comma-separated")
+    ap.add_argument("--efs", default="16,32,64,128,256", help="--pareto: hnswlib ef values, comma-separated")
+    ap.add_argument("--hnsw-max", type=int, default=200_000, help="--pareto: largest M with an hnswlib curve (its "
+                    "single-thread build at 1e6 takes longer than the whole sweep)")
+    ap.add_argument("--grow", type=int, default=None, metavar="M", help="only the growth figure: a bank grown by "
+                    "inserts to M entries against one bulk-built from the same keys")
+    ap.add_argument("--batch", type=int, default=5000, help="--grow: entries per insert")
     args = ap.parse_args(argv)
+
+    def ints(text: str, what: str, low: int) -> list[int]:
+        try:
+            vals = [int(x) for x in text.split(",")]
+        except ValueError:
+            ap.error(f"{what} must be comma-separated integers, got {text!r}")
+        if not vals or min(vals) < low:
+            ap.error(f"{what} must be >= {low}, got {text!r}")
+        return vals
+
+    if args.grow is not None:
+        if args.grow < IVF_MIN_ENTRIES or args.batch < 1:
+            ap.error(f"--grow must be >= {IVF_MIN_ENTRIES} and --batch >= 1, got {args.grow} and {args.batch}")
+        load0 = open("/proc/loadavg").read().split()[:3]
+        print(f"grow: to M={args.grow} by inserts of {args.batch}, load {' '.join(load0)}", flush=True)
+        with threadpool_limits(1):
+            r = grow(args.grow, args.batch, 300, np.random.default_rng(0))
+        r["load_start"] = load0
+        print(f"wrote {save(args.out or 'index-grow', r)}")
+        return 0
     if args.pareto:
         try:
             import faiss  # noqa: F401  (optional, never a dependency)
         except ImportError:
             ap.error("--pareto compares against faiss: install faiss-cpu in this environment (pip install faiss-cpu)")
-        try:
-            nprobes = sorted({int(x) for x in args.nprobes.split(",")})
-        except ValueError:
-            ap.error(f"--nprobes must be comma-separated integers, got {args.nprobes!r}")
-        if not nprobes or nprobes[0] < 1:
-            ap.error(f"--nprobes must be >= 1, got {args.nprobes!r}")
-        try:
-            tops = [int(x) for x in args.assign_top.split(",")]
-        except ValueError:
-            ap.error(f"--assign-top must be comma-separated integers, got {args.assign_top!r}")
-        if not tops or min(tops) < 1:
-            ap.error(f"--assign-top must be >= 1, got {args.assign_top!r}")
-        return main_pareto(args.max_m or (100_000 if args.quick else 1_000_000), 100 if args.quick else 300,
-                           nprobes, tops, args.out or "index-pareto")
+        sizes = ints(args.sizes, "--sizes", 1000) if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
+        return main_pareto(sizes, 100 if args.quick else 300, sorted(set(ints(args.nprobes, "--nprobes", 1))),
+                           ints(args.assign_top, "--assign-top", 0), sorted(set(ints(args.efs, "--efs", 1))),
+                           args.hnsw_max, args.out or "index-pareto")
     args.out = args.out or "index"
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)

@@ -84,7 +84,7 @@ LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
 PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
 IVF_MIN_ENTRIES = 5_000  # "auto" banks switch to IVF at this many entries (crossover in BENCHMARKS.md)
-REBUILD_FACTOR = 4.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
+REBUILD_FACTOR = 2.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
 REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
 REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
 ID_END = 1 << 63  # entry ids are int64 (SQLite INTEGER)
@@ -343,9 +343,15 @@ class Bank:
         """Switch or rebuild the index when it no longer fits the bank. Lock held.
 
         Going to exact is synchronous (the bank is small then); building an IVF runs in a
-        background thread unless ``background`` is false (start-up)."""
-        if self._job is not None:
-            return
+        background thread unless ``background`` is false (start-up).  A background build that has
+        finished is swapped in here, by the writer that holds the lock, so a stream of writes
+        cannot starve the build's own thread of the lock (a bank grown by back-to-back inserts
+        kept a finished build waiting while it grew 50-fold); then the sizes are checked again."""
+        job = self._job
+        if job is not None:
+            if not job.done.is_set():
+                return
+            self._finish_rebuild(job)
         want, idx, n = self._wanted_index(), self.index, self.n
         if want == "exact":
             if idx.kind != "exact":
@@ -364,6 +370,11 @@ class Bank:
                 return
         self.rebuild_index(background)
 
+    def maintain_index(self, background: bool = True) -> None:
+        """What every write does after its change (lock held): swap in a finished background
+        rebuild, then switch or retrain the index if the bank's size or lists ask for it."""
+        self._maintain(background)
+
     def rebuild_index(self, background: bool = True) -> "_Rebuild":
         """Build a fresh IVF from the current keys (lock held). In the background the current
         index keeps answering; the new one replaces it, with the changes made meanwhile."""
@@ -380,10 +391,10 @@ class Bank:
 
     def _rebuild_in_background(self, job: "_Rebuild") -> None:
         job.run()
-        with self.lock:
-            swapped = self._finish_rebuild(job)
+        with self.lock:  # unless a writer's _maintain swapped it in first
+            self._finish_rebuild(job)
             hook = self.on_index_rebuilt
-        if swapped and hook is not None:
+        if job.swapped and hook is not None:
             hook(self)
 
     def _finish_rebuild(self, job: "_Rebuild") -> bool:
@@ -404,6 +415,7 @@ class Bank:
                 new.remove(op[1], op[2], op[3])
         assert new.n == self.n, (new.n, self.n)
         self.index = new
+        job.swapped = True
         self._rebuilds += 1
         self.index_epoch += 1
         return True
@@ -809,6 +821,8 @@ class _Rebuild:
         self.result: IVFIndex | None = None
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
+        self.done = threading.Event()  # run() has returned: the bank may swap it in
+        self.swapped = False
 
     def run(self) -> None:
         try:
@@ -816,6 +830,8 @@ class _Rebuild:
             self.result = IVFIndex.build(keys, inv, seed=self.seed)
         except (MemoryError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.error = exc  # the bank logs it and keeps the old index
+        finally:
+            self.done.set()
 
 
 def _as_float_array(x, what: str) -> np.ndarray:

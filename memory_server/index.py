@@ -49,17 +49,20 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
-NPROBE = 16  # lists probed per query
+NPROBE = 8  # lists probed per query (as many keys as 16 of the 4 * sqrt(M) lists before)
 LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
 TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
 KMEANS_ITERS = 8
-ASSIGN_TOP = 4  # bulk assignment: each key against the children of its this many best top centroids
+ASSIGN_TOP = 0  # bulk assignment: 0 = exact (every key against every list, blocked products); T > 0 = each
+#                key against the children of its T best top centroids only (cheaper, misplaces keys)
 
 
 def nlist_for(m: int) -> int:
-    """Inverted lists for ``m`` entries: about 4 * sqrt(m), at least 1."""
-    return max(1, int(round(4.0 * math.sqrt(max(m, 1)))))
+    """Inverted lists for ``m`` entries: about 2 * sqrt(m), at least 1 (4 * sqrt(m) before: half
+    the lists halve the exact assignment and the pass over the centroids, which is most of a
+    query at small nprobe; BENCHMARKS.md)."""
+    return max(1, int(round(2.0 * math.sqrt(max(m, 1)))))
 
 
 def compaction_moves(n: int, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,6 +76,20 @@ def compaction_moves(n: int, removed: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return movers, holes
 
 
+def kth_largest(x: np.ndarray, k: int):
+    """The k-th largest value of a 1-D array x (n,), 1 <= k <= n: what
+    ``np.partition(x, n - k)[n - k]`` gives, about 3x faster on a few thousand float32 values
+    (numpy's introselect is slow there).  The k largest block maxima (blocks of 32) bound it
+    from below, so only the values at or above their k-th take part in the final partition."""
+    n = x.shape[0]
+    nb = n // 32
+    if n <= 512 or k * 4 > nb:
+        return np.partition(x, n - k)[n - k]
+    bm = x[: nb * 32].reshape(nb, 32).max(axis=1)  # (nb,) block maxima
+    cand = x[x >= np.partition(bm, nb - k)[nb - k]]  # (C,) C >= k: holds the k largest of x
+    return np.partition(cand, cand.shape[0] - k)[cand.shape[0] - k]
+
+
 def topk_rows(s: np.ndarray, key: np.ndarray, k: int) -> np.ndarray:
     """Columns of the k best of each row of ``s`` (Q, n), best first: similarity descending,
     then ``key`` ascending (``key`` is (n,) or (Q, n) int64).  Every row needs k entries above
@@ -81,8 +98,7 @@ def topk_rows(s: np.ndarray, key: np.ndarray, k: int) -> np.ndarray:
     Q, n = s.shape
     if Q == 1 and k < n:  # the common single query: the same steps on one row
         row = s[0]
-        thr = np.partition(row, n - k)[n - k]
-        c = np.nonzero(row >= thr)[0]  # k, more on a tie at the cut
+        c = np.nonzero(row >= kth_largest(row, k))[0]  # k, more on a tie at the cut
         kk = key[c] if key.ndim == 1 else key[0, c]
         return c[np.lexsort((kk, -row[c]))[:k]][None]  # (1, k)
     if k < n:
@@ -242,6 +258,17 @@ class _Quantizer:
     def __init__(self, top: np.ndarray, centroids: np.ndarray, bounds: np.ndarray):
         self.top, self.centroids, self.bounds = top, centroids, bounds  # bounds (K1 + 1,)
 
+    def probes(self, qq: np.ndarray, P: int) -> np.ndarray:
+        """The ``P`` best lists of each unit query qq (Qc, d), scored against every list: (Qc, P)
+        int64, unordered; for one query with P == 1 an argmax (no partition)."""
+        nl = self.centroids.shape[0]
+        if P >= nl:
+            return np.broadcast_to(np.arange(nl), (qq.shape[0], nl))
+        s = qq @ self.centroids.T  # (Qc, nlist)
+        if P == 1:
+            return np.argmax(s, axis=1)[:, None]
+        return np.argpartition(-s, P - 1, axis=1)[:, :P]  # (Qc, P)
+
     @classmethod
     def train(cls, sample: np.ndarray, nlist: int, rng: np.random.Generator) -> "_Quantizer":
         S = sample.shape[0]
@@ -261,13 +288,16 @@ class _Quantizer:
         return cls(top, np.concatenate(subs).astype(np.float32), np.asarray(bounds, np.int64))
 
     def assign_bulk(self, x: np.ndarray, top: int | None = None) -> np.ndarray:
-        """Approximate nearest list of unit rows x (n, d): the best child of the ``top`` (default
-        ``ASSIGN_TOP``) best top centroids; exact when ``top`` >= K1. Returns (n,) int64."""
+        """Nearest list of unit rows x (n, d).  ``top`` (default ``ASSIGN_TOP``) 0: exact, one
+        blocked product against every list (M x nlist x d multiply-adds, as faiss's add);
+        T > 0: the best child of the T best top centroids only, approximate (exact when
+        T >= K1).  Returns (n,) int64."""
         n = x.shape[0]
         K1 = self.top.shape[0]
-        if K1 == 1 or self.centroids.shape[0] <= 64:
+        T = ASSIGN_TOP if top is None else int(top)
+        if K1 == 1 or self.centroids.shape[0] <= 64 or T <= 0:
             return _assign(x, self.centroids)
-        T = max(1, min(ASSIGN_TOP if top is None else int(top), K1))
+        T = min(T, K1)
         tops = np.empty((n, T), np.int64)  # (n, T) the T best top centroids of each row
         step = _q_chunk(K1)
         for a in range(0, n, step):
@@ -525,18 +555,20 @@ class IVFIndex:
     def search(self, q: np.ndarray, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Q = q.shape[0]
         P = min(self.nprobe, self.nlist)
+        if Q == 1 and P < self.nlist:  # one query (the common case): the fewest numpy calls
+            s = self.q.centroids @ q[0]  # (nlist,)
+            probes = [int(np.argmax(s))] if P == 1 else np.nonzero(s >= kth_largest(s, P))[0][:P].tolist()
+            one = self._probe_one(q[0], probes, k, ids)
+            if one is not None:
+                return one[0][None], one[1][None]
         out_slot = np.empty((Q, k), np.int64)
         out_sim = np.empty((Q, k), np.float32)
         width_est = int(np.sort(self._size)[-P:].sum()) if P < self.nlist else int(self._size.sum())
         qc = _q_chunk(max(self.nlist, width_est))
         for a in range(0, Q, qc):
             qq = q[a : a + qc]  # (Qc, d)
-            if P < self.nlist:
-                coarse = qq @ self.q.centroids.T  # (Qc, nlist)
-                probes = np.argpartition(-coarse, P - 1, axis=1)[:, :P]  # (Qc, P)
-            else:
-                probes = np.broadcast_to(np.arange(self.nlist), (qq.shape[0], self.nlist))
-            if qq.shape[0] == 1:  # one query: concatenate its lists' similarities, one top-k
+            probes = self.q.probes(qq, P)  # (Qc, P)
+            if qq.shape[0] == 1:  # one query: its lists' similarities side by side, one top-k
                 one = self._probe_one(qq[0], probes[0], k, ids)
                 if one is not None:
                     out_slot[a], out_sim[a] = one
@@ -548,26 +580,49 @@ class IVFIndex:
             out_slot[a : a + qc], out_sim[a : a + qc] = sl, sm
         return out_slot, out_sim
 
-    def _probe_one(self, q0: np.ndarray, lists: np.ndarray, k: int, ids: np.ndarray):
-        """Top-k of one unit query (d,) over ``lists`` (P,); None if they hold fewer than k live."""
-        sims, slots = [], []
-        for j in lists.tolist():
-            nj = int(self._size[j])
-            if nj:
-                s = self._vec[j][:nj] @ q0  # (nj,)
-                s *= self._inv[j][:nj]
-                sims.append(s)
-                slots.append(self._slot[j][:nj])
-        if not sims:
+    def _probe_one(self, q0: np.ndarray, lists, k: int, ids: np.ndarray):
+        """Top-k of one unit query (d,) over ``lists`` (P,); None if they hold fewer than k live.
+        One product per list written straight into one candidate buffer, scaled in place; only
+        the k winners are mapped back to their slots (no per-candidate slot copy) unless the
+        lists carry tombstones."""
+        lists = lists if isinstance(lists, list) else lists.tolist()
+        sizes = self._size[lists].tolist()
+        C = sum(sizes)
+        if C < k:
             return None
-        s, sl = np.concatenate(sims), np.concatenate(slots)  # (C,), (C,)
-        if self.dead:
+        s = np.empty(C, np.float32)  # (C,) similarities, list after list
+        if self.dead:  # tombstones: the slots of every candidate, to drop the dead ones
+            sl = np.empty(C, np.int64)
+            o = 0
+            for j, nj in zip(lists, sizes):
+                if nj:
+                    e = o + nj
+                    np.dot(self._vec[j][:nj], q0, out=s[o:e])
+                    np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
+                    sl[o:e] = self._slot[j][:nj]
+                    o = e
             live = sl >= 0
+            if int(live.sum()) < k:
+                return None
             s, sl = s[live], sl[live]
-        if sl.size < k:
-            return None
-        c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
-        return sl[c], s[c]
+            c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
+            return sl[c], s[c]
+        used, starts = [], []
+        o = 0
+        for j, nj in zip(lists, sizes):
+            if nj:
+                e = o + nj
+                np.dot(self._vec[j][:nj], q0, out=s[o:e])
+                np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
+                used.append(j)
+                starts.append(o)
+                o = e
+        c = np.nonzero(s >= kth_largest(s, k))[0]  # (>= k,) k, more on a tie at the cut
+        which = np.searchsorted(starts, c, side="right") - 1  # (>= k,) position in ``used``
+        sl = np.array([self._slot[used[w]][p - starts[w]] for w, p in zip(which.tolist(), c.tolist())], np.int64)
+        sc = s[c]
+        o = np.lexsort((ids[sl], -sc))[:k]  # similarity descending, then entry id
+        return sl[o], sc[o]
 
     def _probe(self, qq: np.ndarray, probes: np.ndarray, k: int, ids: np.ndarray):
         """Top-k of queries qq (Qc, d) over their probed lists (Qc, P). Returns slots (Qc, k),
@@ -617,8 +672,7 @@ class IVFIndex:
     def info(self) -> dict:
         blocks = {id(v.base if v.base is not None else v): (v.base if v.base is not None else v) for v in self._vec}
         nbytes = sum(b.nbytes for b in blocks.values())  # the build's block plus lists grown since
-        return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe,
-                "tombstones": int(self.dead), "trained_on": int(self.trained_on),
+        return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe, "tombstones": int(self.dead), "trained_on": int(self.trained_on),
                 "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin,
                 **({"loaded": dict(self.loaded)} if self.loaded is not None else {})}
 
