@@ -19,8 +19,10 @@ What it does (everything cached under ``runs/bench-encoder-keys/``, which is not
    expected norm ``alpha`` x the median nearest-neighbour distance between the real keys (each
    real key kept once, as is); values are the source key's;
 5. per M, in-process through ``Bank.retrieve`` with the lock held (1 BLAS thread): single-query
-   p50 of exact and IVF and recall@8 of IVF against exact, and faiss-cpu ``IndexIVFFlat`` with
-   the same nlist / nprobe (search call only) when ``import faiss`` works (never a dependency).
+   p50 of exact and IVF and recall@8 of IVF against exact; then the recall / latency curve over
+   ``--nprobes`` of ours and of faiss-cpu ``IndexIVFFlat`` with the same nlist (search call
+   only), alternately per nprobe, and the latency of each at recall@8 0.95 and 0.99, when
+   ``import faiss`` works (never a dependency).
 
 The real keys alone (M = the real count) are measured too.  Writes
 bench/results/encoder_keys.json.
@@ -38,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import faiss_ivf, save
+from _common import at_recall, faiss_ivf, recall_at, save, verdict
 
 from skillmemo.memory_server.bank import Bank
 from skillmemo.protocol.schema import BankSchema
@@ -143,11 +145,10 @@ def p50_us(fn, qs: np.ndarray, n: int) -> float:
     return float(np.median(ts) * 1e6)
 
 
-def recall(ref: np.ndarray, got: np.ndarray) -> float:
-    return float(np.mean([len(set(a) & set(b)) / ref.shape[1] for a, b in zip(ref.tolist(), got.tolist())]))
-
-
-def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, rng) -> dict:
+def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, nprobes: list[int], rng) -> dict:
+    """Exact and IVF banks over ``keys``; the IVF's default nprobe, then the recall / latency
+    curve over ``nprobes`` of ours (``Bank.retrieve`` and ``IVFIndex.search``) and of faiss
+    IndexIVFFlat at the same nlist, alternately per nprobe."""
     m = len(keys)
     t = time.perf_counter()
     ivf = make_bank("ivf", keys, values)
@@ -156,23 +157,41 @@ def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, rng
     out["exact_p50_us"] = p50_us(lambda q: ex.retrieve(q, TOP, -1.0, 1.0), qs, n_q if m < 1_000_000 else max(30, n_q // 10))
     out["ivf_p50_us"] = p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q)
     ref = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (Q, 8) entry ids
-    got = ivf._ids[ivf.index.search(qs, TOP, ivf._ids[:m])[0]]
-    out["recall_at_8"] = recall(ref, got)
-    for p in (8, 32):  # the recall / latency trade at other nprobe
-        ivf.index.nprobe = p
-        out[f"nprobe{p}"] = {"p50_us": p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q),
-                             "recall_at_8": recall(ref, ivf._ids[ivf.index.search(qs, TOP, ivf._ids[:m])[0]])}
-    nl, npb = ivf.index.nlist, 16
-    del ex, ivf
+    ids = ivf._ids[:m]
+    out["recall_at_8"] = recall_at(ref, ivf._ids[ivf.index.search(qs, TOP, ids)[0]])
+    del ex
+    default_np = ivf.index.nprobe
     try:
-        fi, fb = faiss_ivf(keys, nl, rng)  # optional, never a dependency
+        fi, fb = faiss_ivf(keys, ivf.index.nlist, rng)  # optional, never a dependency
     except ImportError:
-        out["faiss"] = None
+        fi, out["faiss"] = None, None
     else:
-        fi.nprobe = npb
-        fids = fi.search(qs, TOP)[1] + 1
-        out["faiss"] = {"p50_us": p50_us(lambda q: fi.search(q, TOP), qs, n_q), "recall_at_8": recall(ref, fids), "build_s": fb}
-        del fi
+        out["faiss"] = {"build_s": fb}
+    ours, theirs = [], []
+    for p in nprobes:  # alternately, so load drift hits both curves alike
+        ivf.index.nprobe = p
+        ours.append({"nprobe": p, "bank_p50_us": p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q),
+                     "search_p50_us": p50_us(lambda q: ivf.index.search(q, TOP, ids), qs, n_q),
+                     "recall_at_8": recall_at(ref, ivf._ids[ivf.index.search(qs, TOP, ids)[0]])})
+        if fi is not None:
+            fi.nprobe = p
+            theirs.append({"nprobe": p, "search_p50_us": p50_us(lambda q: fi.search(q, TOP), qs, n_q),
+                           "recall_at_8": recall_at(ref, fi.search(qs, TOP)[1] + 1)})
+        print(f"    nprobe {p:>3}: ours bank {ours[-1]['bank_p50_us']:6.0f} us search {ours[-1]['search_p50_us']:6.0f} us "
+              f"recall {ours[-1]['recall_at_8']:.3f}" + (f" | faiss {theirs[-1]['search_p50_us']:6.0f} us recall "
+                                                         f"{theirs[-1]['recall_at_8']:.3f}" if theirs else ""), flush=True)
+    out["curve"] = {"ours": ours, "faiss": theirs}
+    if theirs:
+        d = next(x for x in theirs if x["nprobe"] == default_np) if default_np in nprobes else None
+        out["faiss"].update({"p50_us": d["search_p50_us"], "recall_at_8": d["recall_at_8"]} if d else {})
+        out["at_recall"] = {}
+        for target in (0.95, 0.99):
+            f, o = at_recall(theirs, target, "search_p50_us"), at_recall(ours, target, "search_p50_us")
+            ob = at_recall(ours, target, "bank_p50_us")
+            out["at_recall"][str(target)] = {"faiss": f, "ours_search": o, "ours_bank": ob,
+                                             "ratio_search": o["interp_us"] / f["interp_us"] if o and f else None,
+                                             "ratio_bank": ob["interp_us"] / f["interp_us"] if ob and f else None}
+    del ivf, fi
     return out
 
 
@@ -184,10 +203,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=300, help="training steps of the policy")
     ap.add_argument("--key-episodes", type=int, default=20, help="key episodes per all_pairs task")
     ap.add_argument("--queries", type=int, default=256, help="query latents measured")
+    ap.add_argument("--nprobes", default="1,2,4,8,16,32", help="nprobe values of the recall / latency curve")
     ap.add_argument("--out", default="encoder_keys", help="results name: bench/results/<out>.json")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
     n_q = 100 if args.quick else 300
+    nprobes = [int(x) for x in args.nprobes.split(",")]
     WORK.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     key_demos = collect(WORK / f"demos-keys-{args.key_episodes}", "all_pairs", args.key_episodes, 0)
@@ -210,20 +231,30 @@ def main(argv=None) -> int:
     lines = [f"{len(real)} real keys (d={real.shape[1]}) from {args.key_episodes} episodes x 20 pairs, {len(qs)} queries; "
              f"median NN distance {nn:.3f} (median key norm {np.median(norms):.2f}); grown by noise of norm {args.alpha} x NN"]
     print(lines[-1], flush=True)
+    res["load_start"] = open("/proc/loadavg").read().split()[:3]
     with threadpool_limits(1):
         for m in [len(real)] + sizes:
             keys, values = grow(real, vals, m, args.alpha * nn, rng)
-            r = one_size(keys, values, qs, n_q, rng)
+            print(f"M={m}:", flush=True)
+            r = one_size(keys, values, qs, n_q, nprobes, rng)
             del keys, values
             res["sizes"].append(r)
             f = r["faiss"]
             lines.append(
                 f"M={m:>8}: exact p50 {r['exact_p50_us']:8.0f} us  ivf p50 {r['ivf_p50_us']:6.0f} us "
-                f"({r['ivf_p50_us'] / r['exact_p50_us']:.3f}x)  recall@8 {r['recall_at_8']:.3f}  nlist {r['ivf_info']['nlist']}"
-                f"  build {r['ivf_build_s']:.1f} s  | nprobe 8: {r['nprobe8']['p50_us']:.0f} us / {r['nprobe8']['recall_at_8']:.3f}"
-                f", 32: {r['nprobe32']['p50_us']:.0f} us / {r['nprobe32']['recall_at_8']:.3f}  | "
-                + (f"faiss p50 {f['p50_us']:.0f} us recall {f['recall_at_8']:.3f} build {f['build_s']:.1f} s" if f else "faiss: not installed"))
-            print(lines[-1], flush=True)
+                f"({r['ivf_p50_us'] / r['exact_p50_us']:.3f}x) at nprobe {r['ivf_info']['nprobe']}  recall@8 "
+                f"{r['recall_at_8']:.3f}  nlist {r['ivf_info']['nlist']}  build {r['ivf_build_s']:.1f} s  | "
+                + (f"faiss build {f['build_s']:.1f} s" if f else "faiss: not installed"))
+            for t, row in (r.get("at_recall") or {}).items():
+                def fmt(x):
+                    return f"{x['interp_us']:.0f} us" if x else "not reached"
+                goal = 1.25 if t == "0.95" else 1.5
+                lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}, ours search {fmt(row['ours_search'])}, "
+                             f"bank {fmt(row['ours_bank'])}" + (f"; ours / faiss: search {row['ratio_search']:.2f}x "
+                             f"[<= {goal}x: {verdict(row['ratio_search'], goal)}], bank {row['ratio_bank']:.2f}x"
+                             if row["ratio_search"] is not None else ""))
+            print("\n".join(lines[-3:]), flush=True)
+    res["load_end"] = open("/proc/loadavg").read().split()[:3]
     res["seconds"]["total"] = time.perf_counter() - t0
     res["report"] = lines
     print(f"total {res['seconds']['total']:.0f} s")

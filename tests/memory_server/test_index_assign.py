@@ -1,7 +1,8 @@
-"""The IVF's bulk assignment (two-level quantizer): how close it comes to the exact nearest list.
+"""The IVF's bulk assignment: exact by default (``ASSIGN_TOP`` 0, every key against every list),
+and the two-level shortcut (``top`` > 0) that it replaced, against the exact nearest list.
 
-Keys with more natural clusters than lists (2,000 Gaussian centres, 563 lists), the regime of
-the 1e6 benchmark where the 2-top-centroid assignment misplaced keys and cost recall."""
+Keys with more natural clusters than lists (2,000 Gaussian centres, 283 lists), the regime of
+the 1e6 benchmark where the 2- and 4-top-centroid assignments misplaced keys and cost recall."""
 
 import numpy as np
 import pytest
@@ -32,14 +33,14 @@ def test_all_top_centroids_is_the_exact_assignment(built):
 def test_more_top_centroids_agree_more_with_exact(built):
     idx, unit, exact = built
     agree = [float((idx.q.assign_bulk(unit, top=t) == exact).mean()) for t in (1, 2, 4, 8)]
-    assert agree == sorted(agree) and agree[0] < agree[-1], agree
-    assert agree[1] < 0.93 < agree[2], agree  # measured 0.89 with 2, 0.96 with 4
+    assert agree == sorted(agree) and agree[0] < agree[-1] < 1.0, agree  # the shortcut misplaces some keys
+    np.testing.assert_array_equal(idx.q.assign_bulk(unit, top=0), exact)  # 0: exact
 
 
 def test_build_places_keys_in_their_exact_nearest_list(built):
     idx, _, exact = built
-    assert ix.ASSIGN_TOP >= 4
+    assert ix.ASSIGN_TOP == 0  # exact, the default
     placed = idx._where_list[: idx.n]  # (m,) the list each slot was laid into
-    assert float((placed == exact).mean()) >= 0.95  # 0.96 with ASSIGN_TOP 4 (0.89 with 2)
+    np.testing.assert_array_equal(placed, exact)  # the same blocked products: the same argmax
     # every key is in exactly one list, and the lists hold all of them
     assert int(idx._size.sum()) == idx.n == len(exact)
