@@ -202,7 +202,8 @@ def crossover(rng, n_q: int) -> list[dict]:
     return out
 
 
-def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int], hnsw_max: int, rng) -> dict:
+def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int], hnsw_max: int, rng,
+           faiss_alt: bool = False) -> dict:
     """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``; 0 = exact assignment),
     faiss IndexIVFFlat over ``nprobes`` (ours and faiss alternately per nprobe) and hnswlib over
     ``efs`` (when m <= hnsw_max) on one bank of m synthetic clustered keys."""
@@ -279,9 +280,12 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
     finally:
         index_mod.ASSIGN_TOP = default_top
     del fi
-    # faiss at the classic 4 * sqrt(M) lists too (our nlist_for was that before): its better
-    # curve is the one the ratios are taken against
-    nl4 = int(round(4.0 * np.sqrt(m)))
+    if not faiss_alt:
+        out["faiss4"] = None
+        out["load_end"] = open("/proc/loadavg").read().split()[:3]
+        return out
+    # faiss at half our lists too (2 * sqrt(M)): the ratios are taken against its better curve
+    nl4 = int(round(2.0 * np.sqrt(m)))
     fi4, out["faiss4_build_s"] = faiss_ivf(keys, nl4, rng, index_mod.TRAIN_PER_LIST)
     pts = []
     for p in nprobes:
@@ -318,8 +322,9 @@ def pareto_plot(results: list[dict], path: Path) -> Path | None:
     for ax, r in zip(axes[0], results):
         main = next((x for x in r["runs"] if x["assign_top"] == r["default_assign_top"]), r["runs"][0])
         curves = [(f"faiss {r['faiss_version']} IndexIVFFlat (nprobe)", main["faiss"], "search_p50_us", "C3", "^-")]
-        curves.append((f"faiss IndexIVFFlat nlist {r['faiss4']['nlist']} (nprobe)", r["faiss4"]["points"],
-                       "search_p50_us", "C1", "v-"))
+        if r.get("faiss4"):
+            curves.append((f"faiss IndexIVFFlat nlist {r['faiss4']['nlist']} (nprobe)", r["faiss4"]["points"],
+                           "search_p50_us", "C1", "v-"))
         if r.get("hnsw"):
             curves.append(("hnswlib HNSW M=16 (ef)", r["hnsw"]["points"], "search_p50_us", "C2", "D-"))
         for i, run in enumerate(r["runs"]):
@@ -352,7 +357,7 @@ def pareto_plot(results: list[dict], path: Path) -> Path | None:
 
 
 def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int],
-                hnsw_max: int, out_name: str) -> int:
+                hnsw_max: int, out_name: str, faiss_alt: bool = False) -> int:
     from _common import RESULTS
 
     rng = np.random.default_rng(0)
@@ -362,7 +367,7 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
     results = []
     with threadpool_limits(1):
         for m in sizes:
-            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng))
+            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng, faiss_alt))
     lines = []
 
     def fmt(x):
@@ -384,12 +389,14 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
             for t, row in run["at_recall"].items():
                 lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}; hnswlib {fmt(row['hnsw'])}; "
                              f"ours search {fmt(row['ours_search'])}; ours bank {fmt(row['ours_bank'])}")
-                lines.append(f"      faiss at nlist {r['faiss4']['nlist']}: {fmt(row['faiss4'])}")
+                if r.get("faiss4"):
+                    lines.append(f"      faiss at nlist {r['faiss4']['nlist']}: {fmt(row['faiss4'])}")
                 goal = 1.25 if t == "0.95" else 1.5
                 if row["ratio_search"] is not None:
-                    lines.append(f"      ours / faiss (same nlist): search {row['ratio_search']:.2f}x, bank "
-                                 f"{row['ratio_bank']:.2f}x")
-                if row["ratio_search_best"] is not None:
+                    lines.append(f"      ours / faiss (same nlist): search {row['ratio_search']:.2f}x "
+                                 f"[<= {goal}x: {verdict(row['ratio_search'], goal)}], bank {row['ratio_bank']:.2f}x "
+                                 f"[{verdict(row['ratio_bank'], goal)}]")
+                if row.get("ratio_search_best") is not None:
                     lines.append(f"      ours / faiss's better nlist: search {row['ratio_search_best']:.2f}x "
                                  f"[<= {goal}x: {verdict(row['ratio_search_best'], goal)}], bank "
                                  f"{row['ratio_bank_best']:.2f}x [{verdict(row['ratio_bank_best'], goal)}]")
@@ -542,6 +549,7 @@ def main(argv=None) -> int:
     ap.add_argument("--efs", default="16,32,64,128,256", help="--pareto: hnswlib ef values, comma-separated")
     ap.add_argument("--hnsw-max", type=int, default=200_000, help="--pareto: largest M with an hnswlib curve (its "
                     "single-thread build at 1e6 takes longer than the whole sweep)")
+    ap.add_argument("--faiss-alt", action="store_true", help="--pareto: faiss at 2 * sqrt(M) lists too")
     ap.add_argument("--grow", type=int, default=None, metavar="M", help="only the growth figure: a bank grown by "
                     "inserts to M entries against one bulk-built from the same keys")
     ap.add_argument("--batch", type=int, default=5000, help="--grow: entries per insert")
@@ -574,7 +582,7 @@ def main(argv=None) -> int:
         sizes = ints(args.sizes, "--sizes", 1000) if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
         return main_pareto(sizes, 100 if args.quick else 300, sorted(set(ints(args.nprobes, "--nprobes", 1))),
                            ints(args.assign_top, "--assign-top", 0), sorted(set(ints(args.efs, "--efs", 1))),
-                           args.hnsw_max, args.out or "index-pareto")
+                           args.hnsw_max, args.out or "index-pareto", args.faiss_alt)
     args.out = args.out or "index"
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)

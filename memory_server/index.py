@@ -49,7 +49,7 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
-NPROBE = 8  # lists probed per query (as many keys as 16 of the 4 * sqrt(M) lists before)
+NPROBE = 8  # lists probed per query (16 before exact assignment)
 LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
 TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
@@ -59,10 +59,10 @@ ASSIGN_TOP = 0  # bulk assignment: 0 = exact (every key against every list, bloc
 
 
 def nlist_for(m: int) -> int:
-    """Inverted lists for ``m`` entries: about 2 * sqrt(m), at least 1 (4 * sqrt(m) before: half
-    the lists halve the exact assignment and the pass over the centroids, which is most of a
-    query at small nprobe; BENCHMARKS.md)."""
-    return max(1, int(round(2.0 * math.sqrt(max(m, 1)))))
+    """Inverted lists for ``m`` entries: about 4 * sqrt(m), at least 1 (2 * sqrt(m) halves the
+    exact assignment and the pass over the centroids, but cost recall per probe on clustered
+    keys, for faiss too: BENCHMARKS.md)."""
+    return max(1, int(round(4.0 * math.sqrt(max(m, 1)))))
 
 
 def compaction_moves(n: int, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

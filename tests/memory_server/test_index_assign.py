@@ -1,7 +1,7 @@
 """The IVF's bulk assignment: exact by default (``ASSIGN_TOP`` 0, every key against every list),
 and the two-level shortcut (``top`` > 0) that it replaced, against the exact nearest list.
 
-Keys with more natural clusters than lists (2,000 Gaussian centres, 283 lists), the regime of
+Keys with more natural clusters than lists (2,000 Gaussian centres, 566 lists), the regime of
 the 1e6 benchmark where the 2- and 4-top-centroid assignments misplaced keys and cost recall."""
 
 import numpy as np
