@@ -49,7 +49,7 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
-NPROBE = 8  # lists probed per query (16 before exact assignment)
+NPROBE = 16  # lists probed per query (encoder keys need it: recall@8 0.99 at 1e5-1e6 in BENCHMARKS.md)
 LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
 TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
@@ -251,9 +251,11 @@ def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int
 
 class _Quantizer:
     """Two-level coarse quantizer: ``top`` (K1, d) centroids, each owning a range of the flat
-    ``centroids`` (nlist, d).  Bulk assignment looks at the ``ASSIGN_TOP`` best top centroids'
-    children (M * (K1 + ASSIGN_TOP * nlist / K1) products instead of M * nlist); queries score
-    every list."""
+    ``centroids`` (nlist, d); the two levels make training cheap (K1 k-means of about
+    sqrt(nlist) clusters each).  Bulk assignment is exact by default (``ASSIGN_TOP`` 0: M * nlist
+    products in blocks); ``ASSIGN_TOP`` T > 0 looks only under the T best top centroids'
+    children (M * (K1 + T * nlist / K1) products), which misplaces keys and cost recall@8 at
+    10^6 (BENCHMARKS.md).  Queries score every list."""
 
     def __init__(self, top: np.ndarray, centroids: np.ndarray, bounds: np.ndarray):
         self.top, self.centroids, self.bounds = top, centroids, bounds  # bounds (K1 + 1,)
