@@ -593,22 +593,7 @@ class IVFIndex:
         if C < k:
             return None
         s = np.empty(C, np.float32)  # (C,) similarities, list after list
-        if self.dead:  # tombstones: the slots of every candidate, to drop the dead ones
-            sl = np.empty(C, np.int64)
-            o = 0
-            for j, nj in zip(lists, sizes):
-                if nj:
-                    e = o + nj
-                    np.dot(self._vec[j][:nj], q0, out=s[o:e])
-                    np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
-                    sl[o:e] = self._slot[j][:nj]
-                    o = e
-            live = sl >= 0
-            if int(live.sum()) < k:
-                return None
-            s, sl = s[live], sl[live]
-            c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
-            return sl[c], s[c]
+        sl = np.empty(C, np.int64) if self.dead else None  # tombstones: every candidate's slot, to drop the dead
         used, starts = [], []
         o = 0
         for j, nj in zip(lists, sizes):
@@ -616,9 +601,18 @@ class IVFIndex:
                 e = o + nj
                 np.dot(self._vec[j][:nj], q0, out=s[o:e])
                 np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
+                if sl is not None:
+                    sl[o:e] = self._slot[j][:nj]
                 used.append(j)
                 starts.append(o)
                 o = e
+        if sl is not None:
+            live = sl >= 0
+            if int(live.sum()) < k:
+                return None
+            s, sl = s[live], sl[live]
+            c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
+            return sl[c], s[c]
         c = np.nonzero(s >= kth_largest(s, k))[0]  # (>= k,) k, more on a tie at the cut
         which = np.searchsorted(starts, c, side="right") - 1  # (>= k,) position in ``used``
         sl = np.array([self._slot[used[w]][p - starts[w]] for w, p in zip(which.tolist(), c.tolist())], np.int64)
