@@ -3,8 +3,9 @@
     python bench/bench_index.py               # M = 1e3, 1e4, 1e5, 1e6 and start-up with 1e6; ~8 min
     python bench/bench_index.py --quick       # M up to 1e5, start-up with 1e5
     python bench/bench_index.py --max-m 100000 --startup-m 200000
-    python bench/bench_index.py --pareto      # recall / latency curve vs faiss IVF at M = 1e6; ~4 min
-    python bench/bench_index.py --pareto --quick   # the same at M = 1e5; ~1 min
+    python bench/bench_index.py --pareto      # recall / latency curves vs faiss IVF and hnswlib at 1e5 and 1e6
+    python bench/bench_index.py --pareto --sizes 1000000 --assign-top 0 --nprobes 1,2,4,8,16
+    python bench/bench_index.py --grow 300000  # a bank grown by inserts of 5,000 against a bulk-built one
 
 d = 256, N = 5, L = 16, top-8, 1 BLAS thread (threadpoolctl), synthetic clustered keys
 (M / 100 Gaussian centres, noise 0.5 per dimension; queries are keys plus the same noise).
@@ -26,15 +27,22 @@ load and the saved index restored) and reports the time, its RSS and peak RSS ag
 key + value bytes; twice, then twice more without the saved index (the rebuild path: the
 index trained and laid out anew), side by side.  Writes bench/results/index.json.
 
-``--pareto`` (only this, no other figure): the recall / latency curve of our IVF and faiss
-IndexIVFFlat (same nlist, trained on the same keys, 1 OpenMP thread) over nprobe in
-``--nprobes``, ours built once per ``--assign-top`` value (``index.ASSIGN_TOP``: how many top
-centroids a key's bulk assignment looks under), measured alternately per nprobe in one run: single-query p50 of ``Bank.retrieve``
-(server compute) and of ``IVFIndex.search`` alone (the like of faiss's search call), and
-recall@8 against exact.  Then the latency of each at recall@8 0.95 and 0.99 (linear in recall
-between the two measured points around the target; ``next`` is the measured point at or
-above it) and the ratio ours / faiss.  Writes bench/results/index-pareto.json and, when
-matplotlib imports, bench/results/index-pareto.png.
+``--pareto`` (only this, no other figure): per M in ``--sizes``, the recall / latency curve of
+our IVF and faiss IndexIVFFlat (same nlist, trained on a sample of the same size from the same
+keys, 1 OpenMP thread; ``--faiss-alt`` adds faiss at 2 sqrt(M) lists) over ``--nprobes``, ours
+built once per ``--assign-top`` value (``index.ASSIGN_TOP``: 0 = exact assignment, T = under the
+T best top centroids only), measured alternately per nprobe: single-query p50 of
+``Bank.retrieve`` (server compute) and of ``IVFIndex.search`` alone (the like of faiss's search
+call), and recall@8 against exact; and hnswlib (M 16, ef_construction 100, 1 thread) over
+``--efs`` up to ``--hnsw-max`` entries.  Then the latency of each at recall@8 0.95 and 0.99
+(linear in recall between the two measured points around the target; ``next`` is the measured
+point at or above it) and the ratio ours / faiss against the goals (1.25x, 1.5x).  Writes
+bench/results/index-pareto.json and, when matplotlib imports, index-pareto.png.
+
+``--grow M`` (only this): a bank grown by inserts of ``--batch`` entries (``auto`` index,
+validate + plan_insert with the lock held) traced along the growth, then against a bank
+bulk-built from the same keys, side by side, at the end and once no rebuild is left in flight.
+Writes bench/results/index-grow.json.
 """
 
 from __future__ import annotations
