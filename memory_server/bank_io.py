@@ -33,6 +33,11 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
+try:  # the codec of the chunks mcap writes by default; a damaged chunk fails to decompress
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover - mcap then reads no zstd chunk at all (UnsupportedCompressionError)
+    ZstdError = McapError
+
 from skillmemo.protocol import codec, limits
 from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
@@ -111,6 +116,17 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
         mem.stats(bank)  # raises MemoryRejected(unknown_bank) with the server's message
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")
+    try:
+        n = _write_export(mem, bank, schema, tmp, max_message_bytes, progress)
+        tmp.replace(path)  # atomic: a half-written export never takes the real name
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing left beside the target when the export fails or is interrupted
+        raise
+    return n
+
+
+def _write_export(mem: Memory, bank: str, schema: BankSchema, tmp: Path, max_message_bytes: int | None,
+                  progress: Callable[[int], None] | None) -> int:
     n = 0
     with open(tmp, "wb") as f:
         w = Writer(f)
@@ -131,7 +147,6 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
             if progress:
                 progress(1)
         w.finish()
-    tmp.replace(path)  # atomic: a half-written export never takes the real name
     return n
 
 
@@ -150,7 +165,7 @@ def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
                     schema = BankSchema.from_wire(head["schema"])
                 else:
                     entries.append(EntryInfo.from_wire(codec.decode(message.data)))
-    except (McapError, OSError, struct.error, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:  # struct.error: a file shorter than the MCAP magic
+    except (McapError, ZstdError, OSError, struct.error, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:  # struct.error: a file shorter than the MCAP magic
         if isinstance(exc, BankFileError):
             raise
         raise BankFileError(f"{path}: cannot read bank export: {type(exc).__name__}: {exc}") from None

@@ -21,17 +21,21 @@ value (a flag, a file that is not a bank export), 3 when no server answered.
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
+import math
 import re
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from skillmemo.protocol import defaults
 from skillmemo.protocol.client import MemoryClient
-from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.config import ArgumentParser
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import MAX_TIMESTAMP, BankSchema, PruneCriteria
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
 
@@ -95,7 +99,7 @@ def _ts(t: float) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="skillmemo-mem", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="skillmemo-mem", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_zenoh_args(p, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each reply (default 5)")
     p.add_argument("--shards", default=None, metavar="A,B,C",
@@ -193,16 +197,29 @@ def shards_table(stats: dict, alive: dict[str, list[str]]) -> str:
     return "\n".join(lines)
 
 
+NO_BANKS = "no banks (create one with skillmemo-mem create, or skillmemo-policy build-memory)"
+
+
 def cmd_banks(args, mem, pr) -> None:
-    for s in mem.list_banks():
+    banks = mem.list_banks()
+    if not banks:
+        pr(NO_BANKS)
+    for s in banks:
         pr(f"{s.name}  d={s.key_dim} N={s.n_experts} L={s.segment_len} capacity={s.capacity} delta={s.delta} feature_space={s.feature_space}")
 
 
 def cmd_create(args, mem, pr) -> None:
-    s = mem.create_bank(
-        BankSchema(args.name, args.dim, args.experts, args.segment_len, args.feature_space, args.capacity, args.delta),
-        exist_ok=args.exist_ok,
-    )
+    schema = BankSchema(args.name, args.dim, args.experts, args.segment_len, args.feature_space, args.capacity, args.delta)
+    try:
+        s = mem.create_bank(schema, exist_ok=args.exist_ok)
+    except MemoryRejected as exc:
+        if exc.code is not ErrorCode.BANK_EXISTS:
+            raise
+        old = next((b for b in mem.list_banks() if b.name == args.name), None)
+        if old == schema:  # the API's "pass exist_ok" is this flag here
+            raise MemoryRejected(exc.code, f"bank {args.name!r} already exists with this schema: pass --exist-ok to reuse it") from None
+        raise MemoryRejected(exc.code, f"bank {args.name!r} already exists with another schema "
+                             f"({old.to_wire() if old else 'unknown'}): choose another name") from None
     pr(f"created {s.name}: {s.to_wire()}")
 
 
@@ -251,10 +268,36 @@ def cmd_delete(args, mem, pr) -> None:
     pr(f"deleted {n} of {len(args.ids)} ids")
 
 
+class LazyBar:
+    """A tqdm bar on stderr that appears with the first progress, so a command that fails before
+    any (a bad file, an unknown bank) prints its one error line and nothing else."""
+
+    def __init__(self, **kw):
+        self.kw, self.bar = kw, None
+
+    def update(self, n: int) -> None:
+        if self.bar is None:
+            self.bar = tqdm(file=sys.stderr, **self.kw)
+        self.bar.update(n)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.close()
+
+
 def cmd_export(args, mem, pr) -> None:
     from .bank_io import export_bank
 
-    with tqdm(desc=f"export {args.bank}", unit="entry", file=sys.stderr) as bar:
+    out = Path(args.file)
+    if out.is_dir():
+        raise ValueError(f"{out} is a directory: give the export a file name, e.g. {out / (args.bank + '.mcap')}")
+    if not out.parent.is_dir():
+        raise ValueError(f"{out.parent} is not a directory: create it first, or export elsewhere")
+
+    with LazyBar(desc=f"export {args.bank}", unit="entry") as bar:
         n = export_bank(mem, args.bank, args.file, progress=bar.update)
     pr(f"exported {n} entries of {args.bank} to {args.file}")
 
@@ -262,7 +305,7 @@ def cmd_export(args, mem, pr) -> None:
 def cmd_import(args, mem, pr) -> None:
     from .bank_io import import_bank
 
-    with tqdm(desc="import", unit="entry", file=sys.stderr) as bar:
+    with LazyBar(desc="import", unit="entry") as bar:
         schema, ids = import_bank(mem, args.file, rename=args.rename, progress=bar.update)
     pr(f"imported {len(ids)} entries into {schema.name}")
 
@@ -270,8 +313,29 @@ def cmd_import(args, mem, pr) -> None:
 def run(args, mem: MemoryClient, out=None) -> int:
     """Run the parsed command ``args.fn`` against ``mem``, printing to ``out``."""
     out = out if out is not None else sys.stdout  # looked up per call: a default bound at import goes stale
-    args.fn(args, mem, lambda *a: print(*a, file=out))
+    try:
+        args.fn(args, mem, lambda *a: print(*a, file=out))
+    except MemoryRejected as exc:
+        if exc.code is ErrorCode.UNKNOWN_BANK:
+            raise MemoryRejected(exc.code, f"{exc.message}; {_nearest_bank(mem, _bank_arg(args))}") from None
+        raise
     return 0
+
+
+def _bank_arg(args) -> str | None:
+    return getattr(args, "bank", None) or getattr(args, "rename", None)
+
+
+def _nearest_bank(mem, name: str | None) -> str:
+    """What to say after an unknown bank name: the nearest existing name, if one is close."""
+    try:
+        names = [b.name for b in mem.list_banks(timeout=min(mem.timeout, 2.0))]
+    except (MemoryRejected, MemoryUnavailable):
+        names = []
+    near = difflib.get_close_matches(name, names, n=1, cutoff=0.6) if name else []
+    if near:
+        return f"did you mean {near[0]!r}?"
+    return "skillmemo-mem banks lists the banks" if names else "there are no banks yet (skillmemo-mem create makes one)"
 
 
 def main(argv=None) -> int:
@@ -281,6 +345,9 @@ def main(argv=None) -> int:
         zargs = zenoh_args_from(args)
     except ValueError as exc:
         parser.error(str(exc))
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        parser.error(f"--timeout: timeout={args.timeout!r} must be a positive number of seconds")
+    session = None
     try:
         if args.shards is not None:
             from skillmemo.protocol.sharded import ShardedMemory
@@ -291,16 +358,24 @@ def main(argv=None) -> int:
                 shards = check_shards(args.shards)
             except ValueError as exc:
                 parser.error(f"--shards: {exc}")
+            zargs.open_now().close()  # a refused connection fails now, not after --timeout
             mem_cm = ShardedMemory(shards, zenoh_args=zargs, timeout=args.timeout)
         else:
-            mem_cm = MemoryClient(zenoh_args=zargs, timeout=args.timeout)
-        with mem_cm as mem:
-            return run(args, mem)
+            # a command is useless without its server: a refused connection fails now, not after --timeout
+            session = zargs.open_now()
+            mem_cm = MemoryClient(session=session, timeout=args.timeout, max_message_bytes=zargs.max_message_bytes())
+        try:
+            with mem_cm as mem:
+                return run(args, mem)
+        finally:
+            if session is not None:
+                session.close()
     except MemoryRejected as exc:
         print(f"skillmemo-mem: refused: {exc}", file=sys.stderr)
         return 1
     except MemoryUnavailable as exc:
-        print(f"skillmemo-mem: {exc} (is skillmemo-memd running and reachable at {zargs.connect}?)", file=sys.stderr)
+        where = ", ".join(zargs.connect) or f"the endpoints of {zargs.config}"
+        print(f"skillmemo-mem: {exc}; is skillmemo-memd running and reachable at {where}?", file=sys.stderr)
         return 3
     except (ValueError, FileNotFoundError) as exc:  # a bad value: --timeout, a file that is not a bank export ...
         print(f"skillmemo-mem: error: {exc}", file=sys.stderr)

@@ -36,8 +36,8 @@ from pathlib import Path
 import platformdirs
 
 from skillmemo.protocol import defaults, limits
-from skillmemo.protocol.config import Config, add_config_flags, config_from_args, opt
-from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from
+from skillmemo.protocol.config import ArgumentParser, Config, add_config_flags, config_from_args, opt
+from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from, zenoh_error_text
 
 log = logging.getLogger("skillmemo.memd")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -83,7 +83,7 @@ class MemdConfig(Config):
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags of skillmemo-memd: one per MemdConfig field, then the zenoh flags."""
-    p = argparse.ArgumentParser(prog="skillmemo-memd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="skillmemo-memd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_flags(p, MemdConfig, "memd")
     add_zenoh_args(p, default_mode="router", default_listen=[DEFAULT_ENDPOINT])
     return p
@@ -97,6 +97,16 @@ def parse_args(argv=None) -> MemdConfig:
         return config_from_args(MemdConfig, ns, zenoh=zenoh_args_from(ns))
     except ValueError as exc:
         p.error(str(exc))
+
+
+def data_dir_error(data: str, exc: OSError) -> str:
+    """One line on why ``data`` cannot be memd's data directory, and what to do."""
+    where = exc.filename if exc.filename is not None else data
+    if isinstance(exc, (FileExistsError, NotADirectoryError)):
+        return f"--data {data}: {where} is not a directory; give --data a directory (it is created if missing)"
+    if isinstance(exc, PermissionError):
+        return f"--data {data}: permission denied on {where}; give --data a directory this user may write"
+    return f"--data {data}: {exc.strerror or exc} ({where})"
 
 
 def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
@@ -117,10 +127,15 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     except (DataDirLocked, StoreCorrupt, ValueError) as exc:  # ValueError: a bad SKILLMEMO_MAX_DB_PAGES, ids of another shard
         log.error("%s", exc)
         return 2
+    except OSError as exc:  # --data is a file, under a file, or not writable by this user
+        log.error("%s", data_dir_error(cfg.data, exc))
+        return 2
     try:
         session = cfg.zenoh.open()
     except Exception as exc:  # zenoh.ZError and config errors: report and leave the data dir intact
-        log.error("cannot open the Zenoh session (%s): %s", cfg.zenoh, exc)
+        z = cfg.zenoh
+        log.error("cannot open the Zenoh session (mode=%s listen=%s connect=%s config=%s): %s",
+                  z.mode, ",".join(z.listen) or "-", ",".join(z.connect) or "-", z.config or "-", zenoh_error_text(exc))
         memory.close()
         return 2
     service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s,

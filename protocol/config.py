@@ -13,6 +13,9 @@ Torch-free and numpy-free, so memd, the sim and the policy all use it.
   from the flags actually given.
 * :func:`describe` prints the help of a config class.
 * :func:`is_int` / :func:`is_number` are the one scalar check of the project (a bool is neither).
+* :class:`ArgumentParser` is argparse for every console script: a misspelt option is named as
+  an unknown option with the nearest real one (``unknown option --conect; did you mean
+  --connect?``), not as the error argparse meets next (an invalid sub-command choice).
 
 Example::
 
@@ -39,9 +42,11 @@ Example::
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import math
 import numbers
+import sys
 from dataclasses import MISSING, asdict, field, fields
 from typing import Any, Callable
 
@@ -238,6 +243,55 @@ class Config:
 
 
 # ---------------------------------------------------------------------------- command line
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose usage errors are one line and name an unknown option first.
+
+    argparse sets an option it does not know aside and goes on, so ``--conect EP stats`` fails
+    on ``EP`` as an invalid command.  Here any usage error of a command line holding an option
+    that no parser of the command (sub-commands included) knows says so, with the nearest known
+    option (difflib).  Sub-parsers made with ``add_subparsers`` are of this class too.
+
+    >>> ap = ArgumentParser(prog="demo")
+    >>> _ = ap.add_argument("--connect")
+    >>> ap.unknown_option_message(["--conect", "x"])
+    'unknown option --conect; did you mean --connect?'
+    """
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._argv = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
+
+    def _known_options(self) -> set[str]:
+        known = set(self._option_string_actions)
+        for action in self._actions:
+            choices = action.choices if isinstance(action.choices, dict) else {}  # a sub-command action: name -> parser
+            for sub in choices.values():
+                if isinstance(sub, ArgumentParser):
+                    known |= sub._known_options()
+        return known
+
+    def unknown_option_message(self, argv: list[str]) -> str | None:
+        """``unknown option X; did you mean Y?`` for the first option in ``argv`` no parser knows."""
+        known = self._known_options()
+        for tok in argv:
+            if tok == "--":
+                break
+            if not tok.startswith("--") or len(tok) < 3:
+                continue
+            name = tok.split("=", 1)[0]
+            if name in known or (self.allow_abbrev and any(k.startswith(name) for k in known)):
+                continue
+            near = difflib.get_close_matches(name, sorted(k for k in known if k.startswith("--")), n=1, cutoff=0.6)
+            return f"unknown option {name}" + (f"; did you mean {near[0]}?" if near else f" (see {self.prog} --help)")
+        return None
+
+    def error(self, message: str):
+        """One line on stderr, ``PROG: error: WHAT (see PROG --help)``, and exit status 2 (the
+        usage of a command with many flags would bury the line that matters)."""
+        unknown = self.unknown_option_message(getattr(self, "_argv", None) or [])
+        self.exit(2, f"{self.prog}: error: {unknown or message} (see {self.prog} --help)\n")
+
+
 def _parser_of(kind: str, nullable: bool) -> Callable[[str], Any]:
     base: Callable[[str], Any] = {"int": int, "float": float}.get(kind, str)
     if not nullable:

@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 from . import limits
+from .errors import MemoryUnavailable
 
 MODES = ("peer", "router", "client")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -55,8 +57,13 @@ class ZenohArgs:
             for ep in getattr(self, name):
                 if "/" not in ep:
                     raise ValueError(f"{name} endpoint {ep!r} must look like tcp/HOST:PORT")
-        if self.config is not None and not Path(self.config).is_file():
-            raise ValueError(f"config={self.config!r} is not a file")
+        if self.config is not None:
+            if not Path(self.config).is_file():
+                raise ValueError(f"config={self.config!r} is not a file")
+            try:
+                zenoh.Config.from_file(self.config)  # malformed or wrong-typed: said now, in one line
+            except zenoh.ZError as exc:
+                raise ValueError(f"config={self.config!r} is not a valid Zenoh config: {zenoh_error_text(exc)}") from None
         if self.retry_max_ms < 10:
             raise ValueError(f"retry_max_ms={self.retry_max_ms} must be >= 10")
         if not isinstance(self.low_latency, bool):
@@ -94,6 +101,41 @@ class ZenohArgs:
 
     def open(self) -> zenoh.Session:
         return zenoh.open(self.to_config())
+
+    def open_now(self) -> zenoh.Session:
+        """:meth:`open`, for a command that is useless without its server (skillmemo-mem): a
+        client-mode session whose endpoints refuse the connection fails at once with
+        :class:`MemoryUnavailable` (one line, naming the endpoints), instead of retrying in
+        the background until the command's timeout."""
+        try:
+            return self.open()
+        except zenoh.ZError as exc:
+            raise MemoryUnavailable(f"cannot connect to {', '.join(self.connect) or 'the config file endpoints'}: "
+                                    f"{zenoh_error_text(exc)}") from None
+
+
+_RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+\.?\s*$")
+_SERDE = re.compile(r'msg: "(?P<msg>(?:[^"\\]|\\.)*)", location: Some\(Location \{ line: (?P<line>\d+), column: (?P<col>\d+) \}\)')
+_PEST = re.compile(r"-->\s*(?P<line>\d+):(?P<col>\d+).*?=\s*(?P<msg>[^\n]+)", re.S)
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error as one readable line: without the Rust source location, a config parse
+    error as its message and position.
+
+    >>> zenoh_error_text(zenoh.ZError('JSON error: Message { msg: "unknown field `mood`", '
+    ...     'location: Some(Location { line: 1, column: 2 }) } at /src/zenoh-config/src/lib.rs:1484.'))
+    'unknown field `mood` (line 1, column 2)'
+    """
+    text = _RUST_AT.sub("", str(exc).strip())
+    for pat in (_SERDE, _PEST):
+        m = pat.search(text)
+        if m:
+            msg = m.group("msg").replace('\\"', '"').strip()
+            return f"{_RUST_AT.sub('', msg)} (line {m.group('line')}, column {m.group('col')})"
+    text = text.replace("Unable to connect to any of", "unable to connect to any of")
+    text = re.sub(r"Single\(([^)]*)\)", r"\1", text)
+    return " ".join(text.split())
 
 
 def message_limit(conf: zenoh.Config) -> int:
