@@ -110,6 +110,9 @@ class LocalMemory(Memory):
         # per bank: request id -> _Request, oldest first, at most REQUEST_ID_WINDOW (bank.lock)
         self._requests: dict[str, OrderedDict[str, _Request]] = {}
         self._replayed: dict[str, int] = {}  # per bank: inserts answered from a remembered request id
+        # per bank: feedback request id -> (digest of ids and outcome, found), oldest first (bank.lock);
+        # in RAM only, like the outcome counters it guards until their next flush
+        self._feedback_ids: dict[str, OrderedDict[str, tuple[bytes, int]]] = {}
         if data_dir is not None:
             self.store = Store(data_dir, flush_interval_s=flush_interval_s)
             self._banks = self.store.load(half_life_s)
@@ -276,14 +279,27 @@ class LocalMemory(Memory):
         with b.lock:
             return b.record_usage(used, failed, time.time(), retrievals, reliable, float(similarity_sum))
 
-    def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
+    def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
         check_timeout(timeout)
+        rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         b = self.bank(bank)
         ids = check_ids(ids)
         if not isinstance(success, bool):
             raise reject(ErrorCode.BAD_REQUEST, f"success={success!r} must be a bool")
+        digest = hashlib.blake2b(repr((sorted(ids), success)).encode(), digest_size=16).digest()
+        seen = self._feedback_ids.setdefault(bank, OrderedDict())
         with b.lock:
-            return b.feedback(ids, success)
+            prev = seen.get(rid)
+            if prev is not None:  # a retry: counted already
+                if prev[0] != digest:
+                    raise reject(ErrorCode.REQUEST_ID_REUSED, f"request_id={rid!r} was already used in bank {bank!r} for "
+                                 "feedback on other ids or with another outcome; use a new id")
+                return prev[1]
+            found = b.feedback(ids, success)
+            while len(seen) >= self.request_id_window:
+                seen.popitem(last=False)
+            seen[rid] = (digest, found)
+            return found
 
     def prune(self, bank, criteria, dry_run=False, *, timeout: float | None = None) -> PruneReport:
         check_timeout(timeout)

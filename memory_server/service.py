@@ -512,7 +512,7 @@ class MemoryService:
         return codec.encode({"found": found})
 
     def _op_feedback(self, m, bank):
-        return codec.encode({"found": self.memory.feedback(bank, m.ids, m.success)})
+        return codec.encode({"found": self.memory.feedback(bank, m.ids, m.success, request_id=m.request_id)})
 
     def _op_prune(self, m, bank):
         crit = PruneCriteria.from_wire(m.criteria)

@@ -359,9 +359,10 @@ class MemoryClient(Memory):
                 time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
         return out
 
-    def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
+    def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
         t = self._deadline(timeout)
-        return int(self._call(_keys.bank_key(bank, "feedback"), {"ids": _ids(ids), "success": success}, t)["found"])
+        rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
+        return int(self._call(_keys.bank_key(bank, "feedback"), {"ids": _ids(ids), "success": success, "request_id": rid}, t)["found"])
 
     def prune(self, bank, criteria, dry_run=False, *, timeout: float | None = None) -> PruneReport:
         t = self._deadline(timeout)

@@ -124,8 +124,16 @@ class Memory(abc.ABC):
         the same (bank, top_n, delta) share one matrix product in the bank."""
 
     @abc.abstractmethod
-    def feedback(self, bank: str, ids: Sequence[int], success: bool, *, timeout: float | None = None) -> int:
-        """Report an episode outcome against the entries it used; returns how many were found."""
+    def feedback(self, bank: str, ids: Sequence[int], success: bool, *, request_id: str | None = None,
+                 timeout: float | None = None) -> int:
+        """Report an episode outcome against the entries it used; returns how many were found.
+
+        Counted once per ``request_id`` (as :meth:`insert`'s; ``None``: a fresh one per call), so a
+        caller that retries after ``MemoryUnavailable`` passes the id of its first attempt and
+        the outcome is not counted twice; the same id with other ids or outcome is refused
+        (``request_id_reused``).  The last ``limits.REQUEST_ID_WINDOW`` ids of a bank are kept,
+        in memory only: outcomes are usage counters, flushed in batches, and a memd restart
+        forgets the ids with them."""
 
     @abc.abstractmethod
     def prune(self, bank: str, criteria: PruneCriteria, dry_run: bool = False, *, timeout: float | None = None) -> PruneReport: ...

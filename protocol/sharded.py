@@ -521,12 +521,14 @@ class ShardedMemory(Memory):
                 groups.setdefault(s, []).append(i)
         return groups
 
-    def feedback(self, bank, ids, success, *, timeout: float | None = None) -> int:
+    def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
         t = self._t(timeout)
         _keys.check_name(bank)
         if not isinstance(success, bool):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"success={success!r} must be a bool")
-        return sum(int(self._call(s, _keys.shard_bank_key(s, bank, "feedback"), {"ids": g, "success": success}, t)["found"])
+        rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)  # one id: each shard keeps its own
+        return sum(int(self._call(s, _keys.shard_bank_key(s, bank, "feedback"), {"ids": g, "success": success, "request_id": rid},
+                                  t)["found"])
                    for s, g in self._by_owner(ids).items())
 
     def delete(self, bank, ids, *, timeout: float | None = None) -> int:

@@ -111,6 +111,7 @@ class InsertRequest(Request, kw_only=True):
 class FeedbackRequest(Request, kw_only=True):
     ids: list[int]
     success: bool
+    request_id: Optional[str] = None  # a retry with the same id is counted once (Memory.feedback)
 
 
 class DeleteRequest(Request, kw_only=True):

@@ -20,6 +20,23 @@ The memory fusion is one :class:`~skillmemo.policy_client.config.FusionConfig`: 
 flag (``--lam``, ``--delta``, ``--top-n``, ``--deadline-s``, ``--no-insert-on-success`` ...), and
 ``--fusion-json`` hands over a whole one (what the study does), with the flags on top.  A robot
 inserts its successful episodes and reports outcomes unless told otherwise.
+
+Writes (the end-of-episode feedback and inserts, :class:`RobotWrites`) are not held to the
+per-chunk retrieval deadline: each attempt has ``--write-timeout`` seconds, and one that got
+no answer is sent again up to ``--write-retries`` times with the same request id, which memd
+counts once (``Memory.insert`` and ``Memory.feedback`` are exactly once per request id).  Each
+log line carries the episode's retried and undelivered writes, and the robot's last line sums
+them: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; writes: 27 delivered (1 after a
+retry), 0 undelivered``.
+
+Ctrl-C stops it within the current episode: the finished episodes stay in ``--log`` and the
+line printed says how to run the rest (exit status 130).
+
+Where the checkpoint and the bank come from: ``skillmemo-policy train`` writes an EGTS
+checkpoint and ``skillmemo-policy build-memory --ckpt egts.pt --demos DEMOS --bank fleet``
+creates the bank from demonstrations (``skillmemo-sim collect`` records them), both against
+the memd the robots use; ``skillmemo-study`` does all of it (its checkpoints are under
+``OUT/ckpt``).
 """
 
 from __future__ import annotations
@@ -27,17 +44,130 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from skillmemo.protocol.config import ArgumentParser, Config, config_from_args, opt
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.interface import Memory
+from skillmemo.protocol.session import zenoh_args_from
+
 from .layout import FleetEpisode
+
+log = logging.getLogger("skillmemo.robot")
 
 
 # A fleet robot grows the shared memory and reports outcomes unless told otherwise.
 ROBOT_FUSION_DEFAULTS = {"insert_on_success": True, "report_feedback": True}
+
+# memd's answers that mean "not done, send it again": dropped from its queue after the deadline,
+# or refused while it shuts down (a restarted memd takes the retry)
+RETRYABLE = (ErrorCode.EXPIRED, ErrorCode.CLOSED)
+
+
+@dataclass
+class RobotWrites(Config):
+    """How a robot delivers its end-of-episode writes (feedback and inserts)."""
+
+    write_timeout_s: float = opt(2.0, "deadline of each attempt of an end-of-episode write (feedback, insert) and of "
+                                 "the bank lookup before an insert, seconds; retrievals keep --deadline-s", gt=0.0,
+                                 max=600.0, flag="--write-timeout")
+    write_retries: int = opt(3, "times a write that got no answer is sent again, with the same request id "
+                             "(memd counts it once)", min=0, max=100)
+
+
+class RetriedWrites(Memory):
+    """A memory whose writes (``insert``, ``feedback``) are retried with the same request id until
+    one attempt is answered, and counted: ``delivered``, ``retried`` (delivered after a retry)
+    and ``undelivered`` (no answer after every retry), per operation.  ``list_banks`` (the
+    insert's bank lookup) is retried alike; every other call goes to ``memory`` as it is.
+
+    A refusal is an answer: it is raised at once, except memd's ``expired`` and ``closed``
+    (not done: sent again)."""
+
+    def __init__(self, memory: Memory, cfg: RobotWrites, sleep: Callable[[float], None] = time.sleep):
+        self.memory, self.cfg, self._sleep = memory, cfg, sleep
+        self.remote = memory.remote
+        self.delivered: Counter = Counter()
+        self.retried: Counter = Counter()
+        self.undelivered: Counter = Counter()
+
+    def _deliver(self, op: str, call: Callable[[float], object], timeout: float | None):
+        t = self.cfg.write_timeout_s if timeout is None else timeout
+        for attempt in range(self.cfg.write_retries + 1):
+            try:
+                out = call(t)
+            except MemoryUnavailable as exc:
+                why = str(exc)
+            except MemoryRejected as exc:
+                if exc.code not in RETRYABLE:
+                    raise
+                why = str(exc)
+            else:
+                self.delivered[op] += 1
+                if attempt:
+                    self.retried[op] += 1
+                return out
+            if attempt < self.cfg.write_retries:
+                log.warning("%s: attempt %d of %d not delivered (%s); sending it again", op, attempt + 1,
+                            self.cfg.write_retries + 1, why)
+                self._sleep(min(0.05 * 2 ** attempt, 1.0))
+        self.undelivered[op] += 1
+        raise MemoryUnavailable(f"{op} not delivered after {self.cfg.write_retries + 1} attempts of "
+                                f"{t:g} s (--write-timeout, --write-retries): {why}")
+
+    def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
+               timeout: float | None = None) -> list[int]:
+        rid = request_id or uuid.uuid4().hex  # one id for every attempt: memd stores the entries once
+        return self._deliver("insert", lambda t: self.memory.insert(bank, keys, values, provenance, feature_space,
+                                                                    request_id=rid, timeout=t), timeout)
+
+    def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
+        rid = request_id or uuid.uuid4().hex  # one id for every attempt: memd counts the outcome once
+        return self._deliver("feedback", lambda t: self.memory.feedback(bank, ids, success, request_id=rid, timeout=t), timeout)
+
+    def list_banks(self, *, timeout: float | None = None):
+        return self._deliver("list_banks", lambda t: self.memory.list_banks(timeout=t), timeout)
+
+    def summary(self) -> str:
+        d, r, u = (sum(c[op] for op in ("insert", "feedback")) for c in (self.delivered, self.retried, self.undelivered))
+        return f"writes: {d} delivered ({r} after a retry), {u} undelivered"
+
+    # everything else as the wrapped memory does it
+    def create_bank(self, schema, exist_ok=False, *, timeout=None):
+        return self.memory.create_bank(schema, exist_ok, timeout=timeout)
+
+    def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout=None):
+        return self.memory.retrieve(bank, queries, top_n, feature_space, delta, timeout=timeout)
+
+    def retrieve_many(self, requests, *, timeout=None):
+        return self.memory.retrieve_many(requests, timeout=timeout)
+
+    def prune(self, bank, criteria, dry_run=False, *, timeout=None):
+        return self.memory.prune(bank, criteria, dry_run, timeout=timeout)
+
+    def delete(self, bank, ids, *, timeout=None):
+        return self.memory.delete(bank, ids, timeout=timeout)
+
+    def stats(self, bank=None, *, timeout=None):
+        return self.memory.stats(bank, timeout=timeout)
+
+    def entries(self, bank, offset=0, limit=100, with_arrays=False, *, timeout=None):
+        return self.memory.entries(bank, offset, limit, with_arrays, timeout=timeout)
+
+    def entry(self, bank, entry_id, *, timeout=None):
+        return self.memory.entry(bank, entry_id, timeout=timeout)
+
+    def close(self) -> None:
+        self.memory.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     from skillmemo.policy_client.config import FusionConfig
     from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
 
-    ap = argparse.ArgumentParser(prog="skillmemo-robot", description=__doc__,
+    ap = ArgumentParser(prog="skillmemo-robot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", required=True, help="EGTS policy checkpoint")
     ap.add_argument("--split", default=None, help="run this split's eval tasks, round robin (default comp1, unless --tasks)")
@@ -57,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fusion-json", default=None, metavar="JSON",
                     help="a whole FusionConfig as a JSON object (FusionConfig.to_dict()); the flags below go on top")
     add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; --bank and --robot-id are required)")
+    add_config_flags(ap, RobotWrites, "end-of-episode writes (RobotWrites)")
     add_zenoh_args(ap, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
     return ap
 
@@ -102,28 +233,45 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         fusion = fusion_from_args(args)
+        writes = config_from_args(RobotWrites, args)
         tasks, split = tasks_from_args(args)
+        zargs = zenoh_args_from(args)
     except (ValueError, json.JSONDecodeError) as e:
         ap.error(str(e))
+    try:
+        return run(args, fusion, writes, tasks, split, zargs)
+    except KeyboardInterrupt:  # during start-up (imports, checkpoint): nothing was run
+        print(f"{ap.prog}: interrupted before the first episode; nothing written", file=sys.stderr)
+        return 130
+    except MemoryRejected as e:  # the bank does not fit this checkpoint, or does not exist
+        print(f"{ap.prog}: refused: {e} (--bank names the bank; skillmemo-mem banks lists them)", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as e:  # the checkpoint, the log path
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+
+
+def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
     import torch
     from tqdm import tqdm
 
     from skillmemo.policy_client.checkpoint import load_checkpoint
     from skillmemo.policy_client.runtime import SkillMemoPolicy
     from skillmemo.protocol.client import MemoryClient
-    from skillmemo.protocol.session import zenoh_args_from
-    from skillmemo.sim_bridge.env import TabletopEnv
     from skillmemo.protocol.rollout import run_episode
+    from skillmemo.sim_bridge.env import TabletopEnv
     from skillmemo.sim_bridge.tasks import seeds_for
 
     torch.set_num_threads(1)
     seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
-    mem = MemoryClient(zenoh_args=zenoh_args_from(args), timeout=max(fusion.deadline_s, 0.05))
-    policy, _ = load_checkpoint(args.ckpt)
-    robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
-    env = TabletopEnv()
     log_path = Path(args.log)
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    policy, _ = load_checkpoint(args.ckpt)
+    # retrievals pass their own --deadline-s; the writes and the bank lookups take this default
+    mem = RetriedWrites(MemoryClient(zenoh_args=zargs, timeout=writes.write_timeout_s), writes)
+    robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
+    env = TabletopEnv()
+    done = successes = 0
     try:
         with open(log_path, "a") as f:
             for i in tqdm(range(args.episodes), desc=fusion.robot_id, unit="ep"):
@@ -131,6 +279,7 @@ def main(argv=None) -> int:
                 env.set_task(task)
                 n_lat = len(robot.latencies_s)
                 before = dict(robot.counters)
+                retried, undelivered = sum(mem.retried.values()), sum(mem.undelivered.values())
                 r = run_episode(env, robot, seeds[i], policy_name=fusion.robot_id, episode_id=f"{fusion.robot_id}-{i}")
                 lat = np.asarray(list(robot.latencies_s)[n_lat:], dtype=np.float64) * 1e3
                 end = r.end or {}
@@ -142,12 +291,24 @@ def main(argv=None) -> int:
                     status={k: int(v - before.get(k, 0)) for k, v in robot.counters.items() if v - before.get(k, 0)},
                     latency_ms_p50=float(np.median(lat)) if lat.size else None,
                     latency_ms_p99=float(np.percentile(lat, 99)) if lat.size else None,
+                    writes_retried=sum(mem.retried.values()) - retried,
+                    writes_undelivered=sum(mem.undelivered.values()) - undelivered,
                 )
                 f.write(json.dumps(rec.to_json()) + "\n")
                 f.flush()
+                done += 1
+                successes += bool(r.success)
+    except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up below
+        rest = args.episodes - done
+        print(f"\n{fusion.robot_id}: interrupted in episode {done + 1} of {args.episodes}; {done} finished episodes "
+              f"kept in {log_path}; {mem.summary()}; run the other {rest} with the same flags and "
+              f"--seed-offset {args.seed_offset + done} --episodes {rest}", file=sys.stderr)
+        return 130
     finally:
         robot.close()
         env.close()
+    print(f"{fusion.robot_id}: {done} episodes ({successes} successful) in {log_path}; {mem.summary()}", file=sys.stderr)
     return 0
 
 

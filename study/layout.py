@@ -115,6 +115,8 @@ class FleetEpisode(Record):
     status: dict[str, int]  # memory status of each chunk -> count
     latency_ms_p50: float | None
     latency_ms_p99: float | None
+    writes_retried: int = 0  # end-of-episode writes delivered only after a retry (same request id)
+    writes_undelivered: int = 0  # end-of-episode writes not answered after every retry
 
 
 @dataclass

@@ -39,7 +39,7 @@ def test_fleet_config_is_the_shipped_and_tested_file():
     zenoh.Config.from_json5(conf)
 
 
-def test_cli_lines_parse():
+def test_cli_lines_parse(tmp_path):
     from skillmemo.memory_server.cli import build_parser
     from skillmemo.memory_server.daemon import parse_args
 
@@ -70,7 +70,9 @@ def test_cli_lines_parse():
                 seen += 1
             elif line.startswith("skillmemo-memd"):
                 argv = shlex.split(line)[1:]
-                argv = [a if not a.endswith(".json5") else str(Path(__file__)) for a in argv]  # any existing file
+                conf = tmp_path / "any.json5"
+                conf.write_text("{}")  # the README's config files live on the user's machine; any valid one parses
+                argv = [a if not a.endswith(".json5") else str(conf) for a in argv]
                 parse_args(argv)
                 seen += 1
     assert seen >= 10
