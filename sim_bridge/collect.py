@@ -184,7 +184,11 @@ def collect_demos(
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        import signal
+
+        # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
+        with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=signal.signal,
+                                          initargs=(signal.SIGINT, signal.SIG_IGN)) as pool:
             done = list(tqdm(pool.imap(_collect_task, jobs), total=len(jobs), desc="collect", unit="task", disable=not progress))
     for task, (path, kept, attempts, steps) in zip(task_list, done):
         name = task.short if isinstance(task, Task) else task

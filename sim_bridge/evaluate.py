@@ -162,8 +162,11 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(policy_spec: PolicySpec, env_spec: EnvSpec) -> None:
+    import signal
+
     from threadpoolctl import threadpool_limits
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: its pool terminates the workers
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
     _WORKER["env"] = env_spec.build()
     _WORKER["policy"] = policy_spec.build()

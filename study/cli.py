@@ -10,23 +10,28 @@ Examples::
 Every :class:`~skillmemo.study.experiment.ExperimentConfig` field is a flag; the preset gives the
 values of the flags not given.
 
-Exit status: 0 on success, 2 on bad usage or a bad configuration value.
+Ctrl-C stops it within seconds: the steps already finished stay in OUT (each writes its result
+file when it is done), and the same command resumes from there.
+
+Exit status: 0 on success, 2 on bad usage or a bad configuration value, 130 when interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import os
+import signal
 import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from skillmemo.protocol.config import add_config_flags
+    from skillmemo.protocol.config import ArgumentParser, add_config_flags
 
     from .experiment import PRESETS, ExperimentConfig
 
-    p = argparse.ArgumentParser(prog="skillmemo-study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="skillmemo-study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
     p.add_argument("--out", required=True, help="working directory (demos, checkpoints, memd data, results)")
     p.add_argument("--results", default=None, help="where result files go (default OUT/results)")
@@ -48,14 +53,34 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interrupt(signum, frame) -> None:
+    """Ctrl-C: stop the worker processes now (they ignore it, so that none prints a traceback, and a
+    process pool would otherwise finish its running jobs first), then unwind, which stops memd."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up
+    for child in multiprocessing.active_children():
+        child.terminate()
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     args = build_parser().parse_args(argv)
+    before = signal.getsignal(signal.SIGINT)
+    if before is signal.default_int_handler:  # (not when started with SIGINT ignored)
+        signal.signal(signal.SIGINT, _interrupt)
     try:
         return run(args)
     except ValueError as e:
         print(f"skillmemo-study: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        results = args.results or os.path.join(args.out, "results")
+        print(f"\nskillmemo-study: interrupted; the finished steps are kept in {args.out} (results in {results}); "
+              "run the same command again to resume from them", file=sys.stderr)
+        return 130
+    finally:
+        if before is signal.default_int_handler:
+            signal.signal(signal.SIGINT, before)
 
 
 if __name__ == "__main__":

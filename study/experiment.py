@@ -33,6 +33,7 @@ import concurrent.futures as cf
 import json
 import logging
 import multiprocessing as mp
+import signal
 import subprocess
 import sys
 import threading
@@ -239,7 +240,9 @@ class Experiment:
         if not jobs:
             return
         ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=min(self.cfg.workers, len(jobs)), mp_context=ctx) as pool:
+        # the workers leave Ctrl-C to this process, which stops them (study/cli.py): no traceback from each
+        with cf.ProcessPoolExecutor(max_workers=min(self.cfg.workers, len(jobs)), mp_context=ctx,
+                                    initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN)) as pool:
             futs = [pool.submit(_train_job, j) for j in jobs]
             for f in tqdm(cf.as_completed(futs), total=len(futs), desc="train", unit="model"):
                 r = f.result()

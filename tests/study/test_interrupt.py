@@ -1,0 +1,121 @@
+"""Ctrl-C in the long commands (issue 18, point 4): a prompt exit with status 130, one line saying
+what was kept and how to resume, no traceback from the command or its worker processes.
+
+The command runs in its own session and SIGINT goes to its whole process group, as a terminal's
+Ctrl-C does.  Guarded by generous timeouts only: no timing bound.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+GUARD_S = 300  # anything slower than this is a hang, not a slow machine
+
+
+def script(name: str) -> str:
+    return shutil.which(name) or str(Path(sys.executable).with_name(name))
+
+
+class Running:
+    """A console script in its own process group, its stderr collected as it comes."""
+
+    def __init__(self, cmd: list[str]):
+        self.p = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                  start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        self.err = b""
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        while chunk := os.read(self.p.stderr.fileno(), 65536):
+            self.err += chunk
+
+    def wait_for(self, text: str) -> None:
+        t_end = time.monotonic() + GUARD_S
+        while text.encode() not in self.err:
+            if self.p.poll() is not None or time.monotonic() > t_end:
+                self.kill()
+                pytest.fail(f"{text!r} never appeared (exit {self.p.returncode}):\n{self.err.decode(errors='replace')[-3000:]}")
+            time.sleep(0.1)
+
+    def ctrl_c(self) -> tuple[int, str]:
+        os.killpg(self.p.pid, signal.SIGINT)
+        try:
+            rc = self.p.wait(timeout=GUARD_S)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            pytest.fail("did not exit after Ctrl-C")
+        self._t.join(timeout=30)
+        return rc, self.err.decode(errors="replace")
+
+    def group_gone(self) -> bool:
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end:
+            try:
+                os.killpg(self.p.pid, 0)
+            except ProcessLookupError:
+                return True
+            time.sleep(0.2)
+        return False
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def test_ctrl_c_in_the_study_keeps_the_finished_steps_and_says_how_to_resume(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("pybullet")
+    out = tmp_path / "smoke"
+    run = Running([script("skillmemo-study"), "--out", out])
+    try:
+        run.wait_for("stage train")  # collection finished, training (2 worker processes) under way
+        rc, err = run.ctrl_c()
+    finally:
+        gone = run.group_gone()
+        run.kill()
+    assert rc == 130, err[-3000:]
+    assert "Traceback" not in err, err[-5000:]
+    assert f"skillmemo-study: interrupted; the finished steps are kept in {out}" in err
+    assert "run the same command again to resume" in err
+    assert gone, "a worker or memd outlived the study"
+    assert any((out / "demos").rglob("*.mcap"))  # the finished collection is kept
+
+
+def test_ctrl_c_in_the_robot_says_what_was_kept(memd, tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("pybullet")
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig
+    from skillmemo.policy_client.memory import bank_schema
+    from skillmemo.policy_client.model import EGTSPolicy
+
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig()).eval()  # untrained: the tabletop's default sizes
+    ckpt = tmp_path / "p.pt"
+    save_checkpoint(ckpt, pol)
+    memd.client(timeout=20).create_bank(bank_schema(pol, MemoryBuildConfig(bank="fleet")))
+    log = tmp_path / "r.jsonl"
+    run = Running([script("skillmemo-robot"), "--robot-id", "r1", "--ckpt", ckpt, "--bank", "fleet", "--episodes", "50",
+                   "--seed-offset", "7", "--log", log, "--mode", "peer", "--connect", memd.endpoint])
+    try:
+        run.wait_for("r1:   0%")  # the first episode is running (pybullet stepping)
+        rc, err = run.ctrl_c()
+    finally:
+        run.kill()
+    assert rc == 130, err[-3000:]
+    assert "Traceback" not in err, err[-5000:]
+    line = next(ln for ln in err.splitlines() if "interrupted" in ln)
+    assert f"r1: interrupted in episode 1 of 50; 0 finished episodes kept in {log}" in line
+    assert "--seed-offset 7 --episodes 50" in line and "0 undelivered" in line
