@@ -179,7 +179,9 @@ def _add_env_flags(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="skillmemo-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from skillmemo.protocol.config import ArgumentParser
+
+    ap = ArgumentParser(prog="skillmemo-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     c = sub.add_parser("collect", help="scripted-expert demonstrations to MCAP (train seeds)")
@@ -230,12 +232,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args) or 0)
     except (ValueError, FileNotFoundError) as e:
         print(f"skillmemo-sim {args.cmd}: error: {e}", file=sys.stderr)
         return 2
+    except MemoryRejected as e:  # the policy's memory refused it: a bank that does not exist or does not fit
+        hint = ""
+        if e.code in (ErrorCode.UNKNOWN_BANK, ErrorCode.FEATURE_SPACE_MISMATCH, ErrorCode.DIM_MISMATCH):
+            hint = " (name the bank with --policy-arg bank=NAME; skillmemo-mem banks lists them)"
+        print(f"skillmemo-sim {args.cmd}: refused: {e}{hint}", file=sys.stderr)
+        return 1
+    except MemoryUnavailable as e:
+        print(f"skillmemo-sim {args.cmd}: {e} (is skillmemo-memd running? --policy-arg memory=zenoh:ENDPOINT names it)",
+              file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        kept = {"collect": f"{getattr(args, 'out', '')} holds the tasks finished so far and a cut-off file of the one "
+                           "under way; run the same command again (it records every task anew)",
+                "eval": "nothing was written (eval.json is written at the end); run the same command again"}.get(
+                    args.cmd, "nothing was written")
+        print(f"\nskillmemo-sim {args.cmd}: interrupted; {kept}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -77,3 +77,30 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert "no such episode file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "--policy", "expert", "--out", str(tmp_path), "--env", "bogus=1", "--tasks", "corn->pot"])
+
+
+def test_eval_with_a_wrong_bank_says_how_to_name_one(memd, tmp_path, capsys):
+    """issue 18.4: a refusal, exit 1, one line that names the flag (--policy-arg bank=NAME)."""
+    torch = pytest.importorskip("torch")
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig
+    from skillmemo.policy_client.memory import bank_schema
+    from skillmemo.policy_client.model import EGTSPolicy
+
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig()).eval()
+    save_checkpoint(tmp_path / "p.pt", pol)
+    memd.client(timeout=20).create_bank(bank_schema(pol, MemoryBuildConfig(bank="skills")))
+    rc = main(["eval", "--policy", "skillmemo.policy_client.runtime:load_policy", "--policy-arg", f"ckpt={tmp_path / 'p.pt'}",
+               "--policy-arg", f"memory=zenoh:{memd.endpoint}", "--policy-arg", "mode=peer", "--policy-arg", "memory_timeout=20",
+               "--policy-arg", "bank=skils", "--tasks", "lemon->bowl", "--episodes", "1", "--out", str(tmp_path / "ev"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1, err
+    assert len(err.splitlines()) == 1 and "unknown_bank" in err and "--policy-arg bank=NAME" in err and "'skills'" in err
+
+
+def test_misspelt_sim_flag_names_the_nearest(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--polcy", "expert", "--split", "comp1", "--out", "x"])
+    assert e.value.code == 2
+    assert "unknown option --polcy; did you mean --policy?" in capsys.readouterr().err
