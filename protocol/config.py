@@ -243,6 +243,17 @@ class Config:
 
 
 # ---------------------------------------------------------------------------- command line
+def os_error_text(exc: OSError) -> str:
+    """An OSError as a command line prints it: ``PATH: what`` (``str(exc)`` when it names no path).
+
+    >>> os_error_text(NotADirectoryError(20, "Not a directory", "afile/sub"))
+    'afile/sub: Not a directory'
+    """
+    if exc.filename is None or exc.strerror is None:
+        return str(exc)
+    return f"{exc.filename}: {exc.strerror}"
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` whose usage errors are one line and name an unknown option first.
 

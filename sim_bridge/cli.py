@@ -47,10 +47,10 @@ def _env_overrides(pairs: list[str] | None) -> dict:
     out = {}
     for item in pairs or []:
         if "=" not in item:
-            raise SystemExit(f"--env {item!r}: expected key=value")
+            raise ValueError(f"--env {item!r}: expected key=value")
         k, v = (s.strip() for s in item.split("=", 1))
         if k not in types:
-            raise SystemExit(f"--env {k!r}: not a TabletopConfig field; fields: {sorted(types)}")
+            raise ValueError(f"--env {k!r}: not a TabletopConfig field; fields: {sorted(types)}")
         t = str(types[k])
         if "bool" in t:
             out[k] = v.lower() in ("1", "true", "yes", "on")
@@ -71,7 +71,7 @@ def _env_choice(args) -> tuple[str | None, dict, dict]:
 
     spec = EnvSpec(args.env_factory, parse_factory_args(args.env_arg, what="--env-arg"))
     if not spec.is_tabletop and args.env:
-        raise SystemExit(f"--env {args.env[0]!r}: --env overrides TabletopConfig; for {spec.name!r} use --env-arg key=value")
+        raise ValueError(f"--env {args.env[0]!r}: --env overrides TabletopConfig; for {spec.name!r} use --env-arg key=value")
     return spec.factory, spec.kwargs, (_env_overrides(args.env) if spec.is_tabletop else {})
 
 
@@ -122,7 +122,7 @@ def cmd_eval(args) -> int:
     split = args.split or ""
     tasks = _tasks(args, factory is None)
     if factory is None and tasks is None and not split:
-        raise SystemExit("eval: give --split or --tasks")
+        raise ValueError("eval: give --split or --tasks")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -232,13 +232,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from skillmemo.protocol.config import os_error_text
     from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args) or 0)
-    except (ValueError, FileNotFoundError) as e:
+    except ValueError as e:
         print(f"skillmemo-sim {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # --out is a file or under one, not writable, a missing input ...
+        print(f"skillmemo-sim {args.cmd}: error: {os_error_text(e)}", file=sys.stderr)
         return 2
     except MemoryRejected as e:  # the policy's memory refused it: a bank that does not exist or does not fit
         hint = ""

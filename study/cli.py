@@ -63,6 +63,8 @@ def _interrupt(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from skillmemo.protocol.config import os_error_text
+
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     args = build_parser().parse_args(argv)
     before = signal.getsignal(signal.SIGINT)
@@ -72,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except ValueError as e:
         print(f"skillmemo-study: error: {e}", file=sys.stderr)
+        return 2
+    except (FileExistsError, NotADirectoryError, PermissionError) as e:  # --out (or --results) is a file, under one, not writable
+        print(f"skillmemo-study: error: {os_error_text(e)}; --out and --results must be directories this user may write",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         results = args.results or os.path.join(args.out, "results")

@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import pickle
 import signal
 import sys
 import time
@@ -55,7 +56,7 @@ from typing import Callable
 
 import numpy as np
 
-from skillmemo.protocol.config import ArgumentParser, Config, config_from_args, opt
+from skillmemo.protocol.config import ArgumentParser, Config, config_from_args, opt, os_error_text
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.session import zenoh_args_from
@@ -246,8 +247,11 @@ def main(argv=None) -> int:
     except MemoryRejected as e:  # the bank does not fit this checkpoint, or does not exist
         print(f"{ap.prog}: refused: {e} (--bank names the bank; skillmemo-mem banks lists them)", file=sys.stderr)
         return 1
-    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as e:  # the checkpoint, the log path
+    except ValueError as e:  # the checkpoint
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the checkpoint is missing, the log path is a directory or not writable
+        print(f"{ap.prog}: error: {os_error_text(e)}", file=sys.stderr)
         return 2
 
 
@@ -266,7 +270,11 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
     seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
     log_path = Path(args.log)
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    policy, _ = load_checkpoint(args.ckpt)
+    try:
+        policy, _ = load_checkpoint(args.ckpt)
+    except (pickle.UnpicklingError, EOFError, KeyError, RuntimeError) as e:  # torch.load of a file that is not one
+        raise ValueError(f"--ckpt {args.ckpt}: not a SkillMemo checkpoint (torch.load: {type(e).__name__}); "
+                         "skillmemo-policy train writes one") from None
     # retrievals pass their own --deadline-s; the writes and the bank lookups take this default
     mem = RetriedWrites(MemoryClient(zenoh_args=zargs, timeout=writes.write_timeout_s), writes)
     robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)

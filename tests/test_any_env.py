@@ -191,8 +191,8 @@ def test_env_contract_options_and_clear_errors(tmp_path):
 def test_cli_env_flag_errors(tmp_path, capsys):
     from skillmemo.sim_bridge.cli import main
 
-    with pytest.raises(SystemExit, match="--env overrides TabletopConfig"):
-        main(["eval", "--env-factory", "pointmass_env:make_env", "--env", "max_steps=5", "--out", str(tmp_path)])
+    assert main(["eval", "--env-factory", "pointmass_env:make_env", "--env", "max_steps=5", "--out", str(tmp_path)]) == 2
+    assert "--env overrides TabletopConfig" in capsys.readouterr().err
     assert main(["eval", "--env-factory", "pointmass_env:make_env", "--env-arg", "n_targets=0", "--policy",
                  "pointmass_env:make_oracle", "--out", str(tmp_path), "--quiet"]) == 2
     assert "PointMassConfig.n_targets=0" in capsys.readouterr().err

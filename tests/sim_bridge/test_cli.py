@@ -75,8 +75,17 @@ def test_eval_plugged_policy_and_env_override(tmp_path, capsys):
 def test_cli_errors_are_clear(tmp_path, capsys):
     assert main(["view", str(tmp_path / "none.mcap")]) == 2
     assert "no such episode file" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["eval", "--policy", "expert", "--out", str(tmp_path), "--env", "bogus=1", "--tasks", "corn->pot"])
+    # a bad --env is a bad value: exit 2, one line (it was SystemExit(1) with the message)
+    assert main(["eval", "--policy", "expert", "--out", str(tmp_path), "--env", "bogus=1", "--tasks", "corn->pot"]) == 2
+    assert "'bogus': not a TabletopConfig field" in capsys.readouterr().err
+    assert main(["eval", "--out", str(tmp_path)]) == 2
+    assert "give --split or --tasks" in capsys.readouterr().err
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert main(["collect", "--out", str(f / "sub"), "--tasks", "lemon->bowl", "--episodes", "1", "--quiet"]) == 2
+    assert "Not a directory" in capsys.readouterr().err
+    assert main(["eval", "--out", str(f), "--split", "comp1", "--episodes", "1", "--quiet"]) == 2
+    assert "File exists" in capsys.readouterr().err
 
 
 def test_eval_with_a_wrong_bank_says_how_to_name_one(memd, tmp_path, capsys):

@@ -90,3 +90,27 @@ def test_robot_write_flags():
     for bad in (["--write-timeout", "0"], ["--write-retries", "-1"]):
         with pytest.raises(ValueError, match="RobotWrites"):
             config_from_args(RobotWrites, ap.parse_args([*base, *bad]))
+
+
+def test_robot_bad_checkpoint_and_log_are_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from skillmemo.study.fleet import main
+
+    f = tmp_path / "afile"
+    f.write_text("not a checkpoint")
+    base = ["--bank", "b", "--robot-id", "r", "--connect", "tcp/127.0.0.1:9"]
+    assert main(["--ckpt", str(f), "--log", str(tmp_path / "l.jsonl"), *base]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not a SkillMemo checkpoint" in err and len(err.splitlines()) == 1
+    assert main(["--ckpt", str(tmp_path / "missing.pt"), "--log", str(tmp_path / "l.jsonl"), *base]) == 2
+    assert "missing.pt: No such file or directory" in capsys.readouterr().err
+
+
+def test_study_out_is_a_file(tmp_path, capsys):
+    from skillmemo.study.cli import main
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert main(["--out", str(f)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--out and --results must be directories" in err and len(err.splitlines()) == 1
