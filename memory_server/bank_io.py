@@ -115,6 +115,8 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
     if schema is None:
         mem.stats(bank)  # raises MemoryRejected(unknown_bank) with the server's message
     path = Path(path)
+    if path.exists() and not path.is_file():  # the atomic rename below would replace a directory entry, a device ...
+        raise BankFileError(f"{path} exists and is not a regular file: not replaced; give the export a file name")
     tmp = path.with_name(path.name + ".partial")
     try:
         n = _write_export(mem, bank, schema, tmp, max_message_bytes, progress)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from skillmemo.protocol import defaults
 from skillmemo.protocol.client import MemoryClient
-from skillmemo.protocol.config import ArgumentParser
+from skillmemo.protocol.config import ArgumentParser, os_error_text
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import MAX_TIMESTAMP, BankSchema, PruneCriteria
 from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
@@ -377,8 +377,11 @@ def main(argv=None) -> int:
         where = ", ".join(zargs.connect) or f"the endpoints of {zargs.config}"
         print(f"skillmemo-mem: {exc}; is skillmemo-memd running and reachable at {where}?", file=sys.stderr)
         return 3
-    except (ValueError, FileNotFoundError) as exc:  # a bad value: --timeout, a file that is not a bank export ...
+    except ValueError as exc:  # a bad value: a file that is not a bank export, an export onto a directory ...
         print(f"skillmemo-mem: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the export's directory vanished, is not writable, the disk is full ...
+        print(f"skillmemo-mem: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
 
 

@@ -100,3 +100,18 @@ def test_export_clamps_out_of_range_creation_times(tmp_path):
     assert sorted(e.provenance.created for e in entries) == [2e11, 1e300]
     with pytest.raises(MemoryRejected, match="provenance.created=1e"):
         import_bank(LocalMemory(), f)  # an import is a new insert: the bound applies
+
+
+def test_export_never_replaces_what_is_not_a_regular_file(tmp_path):
+    """An export's atomic rename would replace a directory entry of any kind (as root, a device
+    node: ``export b /dev/full`` did): anything but a regular file is refused and left alone."""
+    import os
+
+    src = LocalMemory()
+    src.create_bank(BankSchema("s", 4, 2, 3, "fs"))
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for target in (fifo, tmp_path):
+        with pytest.raises(BankFileError, match="not a regular file"):
+            export_bank(src, "s", target)
+    assert fifo.is_fifo() and not list(tmp_path.glob("*.partial"))
