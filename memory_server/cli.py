@@ -15,7 +15,8 @@ Examples (memd on the default endpoint, tcp/127.0.0.1:7447)::
     skillmemo-mem --shards a,b,c stats        # a bank sharded over memd shards a, b, c: totals, then each shard
 
 Exit status: 0 on success, 1 when the server refused the request, 2 on bad usage or a bad
-value (a flag, a file that is not a bank export), 3 when no server answered.
+value (a flag, a file that is not a bank export), 3 when no server answered (a refused
+connection fails at once), 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -383,6 +384,12 @@ def main(argv=None) -> int:
     except OSError as exc:  # the export's directory vanished, is not writable, the disk is full ...
         print(f"skillmemo-mem: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        kept = {"export": f"nothing written (no {getattr(args, 'file', '')} and no .partial left)",
+                "import": "the entries inserted so far stay in the bank: check with skillmemo-mem stats before importing "
+                          "again, or import under a new name with --as"}.get(args.cmd, "a change already sent may have been made")
+        print(f"\nskillmemo-mem {args.cmd}: interrupted; {kept}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
