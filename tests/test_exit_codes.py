@@ -124,7 +124,11 @@ def test_study_bad_usage_and_values_are_2(tmp_path, capsys):
 
     assert status(main, []) == 2  # --out missing
     assert status(main, ["--out", str(tmp_path), "--preset", "huge"]) == 2
+    capsys.readouterr()
+    # (there is no --set: argparse's "unrecognized arguments: --set train_steps=0" matched the check below by echo)
     assert status(main, ["--out", str(tmp_path), "--set", "train_steps=0"]) == 2
+    assert "unknown option --set" in capsys.readouterr().err
+    assert status(main, ["--out", str(tmp_path), "--train-steps", "0"]) == 2
     assert "train_steps=0" in capsys.readouterr().err
 
 
