@@ -199,8 +199,11 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(policy_spec: PolicySpec, env_spec: EnvSpec) -> None:
+    import signal
+
     from threadpoolctl import threadpool_limits
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: its pool terminates the workers
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
     _WORKER["env"] = env_spec.build()
     _WORKER["policy"] = policy_spec.build()
@@ -260,6 +263,9 @@ def _worker_run(job):
 
 
 def _kept_worker_init() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it terminates the kept workers
     from threadpoolctl import threadpool_limits
 
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included

@@ -179,3 +179,16 @@ def test_cli_import_three_times_through_memd(memd, tmp_path):
         counts.append(memd.client().stats("s")["entries"])
     assert counts == [100, 100, 100]
     assert "imported 0 entries" in p.stdout
+def test_export_never_replaces_what_is_not_a_regular_file(tmp_path):
+    """An export's atomic rename would replace a directory entry of any kind (as root, a device
+    node: ``export b /dev/full`` did): anything but a regular file is refused and left alone."""
+    import os
+
+    src = LocalMemory()
+    src.create_bank(BankSchema("s", 4, 2, 3, "fs"))
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for target in (fifo, tmp_path):
+        with pytest.raises(BankFileError, match="not a regular file"):
+            export_bank(src, "s", target)
+    assert fifo.is_fifo() and not list(tmp_path.glob("*.partial"))
