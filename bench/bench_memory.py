@@ -3,6 +3,7 @@
     python bench/bench_memory.py            # full run, about 1-2 minutes on 2 cores
     python bench/bench_memory.py --quick    # fewer samples
     python bench/bench_memory.py --quick --serve workers hybrid   # memd --serve modes to compare
+    python bench/bench_memory.py --roundtrip-only                 # the interleaved round trips only (~1 min)
 
 Bank: M = 1000, d = 256, N = 5, L = 16, top-8.  Prints one line per figure with its target and
 writes bench/results/memory.json.
@@ -17,6 +18,9 @@ writes bench/results/memory.json.
 * throughput with 8 concurrent client processes (and the server's and clients' CPU per query);
 * zenoh's low-latency transport (``--low-latency``, QoS off) side by side: a second memd and a
   second echo with it, interleaved in the same rounds as the ordinary ones;
+* ``session.get`` per call against a ``session.declare_querier`` declared once per key (the
+  querier fixes its timeout and congestion control at declaration), on the bare echo and on
+  the same encoded retrieval sent straight to memd, interleaved in the same rounds;
 * the other ``--serve`` modes of memd, each in its own memd, with the same load;
 * durable single-insert acknowledgement, batched insert rate;
 * start-up time of memd with 100,000 stored entries.
@@ -40,6 +44,9 @@ from _common import save, summary_us, verdict
 
 from skillmemo.memory_server.process import MemdProcess, free_port
 from skillmemo.memory_server.local import LocalMemory
+import zenoh
+
+from skillmemo.protocol import keys as keys_mod
 from skillmemo.protocol import wire
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.schema import BankSchema, Provenance
@@ -159,6 +166,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--serve", nargs="+", default=["hybrid", "workers", "inline"],
                     help="memd --serve modes to compare (the first is the one under test)")
+    ap.add_argument("--roundtrip-only", action="store_true",
+                    help="only the interleaved round trips (echo, get vs querier, retrieval); results in memory-roundtrip.json")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the round-trip measurement")
     args = ap.parse_args(argv)
     res_load = {"loadavg_start": os.getloadavg()}
     n_rt = 500 if args.quick else 3000
@@ -219,6 +229,25 @@ def main(argv=None) -> int:
             echoes[mode] = (proc, MemoryClient(zenoh_args=ZenohArgs(mode="peer", connect=[f"tcp/127.0.0.1:{eport}"], low_latency=ll),
                                                timeout=5))
         payload = b"q" * req_size
+        # the same calls through a querier declared once per key (timeout and congestion control
+        # fixed at declaration: Querier.get takes neither)
+        echo_q = echoes["callback"][1].session.declare_querier("echo/bench", timeout=5,
+                                                               congestion_control=zenoh.CongestionControl.DROP)
+        raw_session = rclient.session
+        rkey = keys_mod.bank_key("bench", "retrieve")
+        raw_q = raw_session.declare_querier(rkey, timeout=0.1, congestion_control=zenoh.CongestionControl.DROP)
+        raw_reqs = [wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(queries[j]), top_n=TOP, feature_space="fs"))
+                    for j in range(64)]
+
+        def first_reply(replies):
+            for rep in replies:
+                return wire.decode_reply(wire.RetrieveReply, rep.ok.payload.to_bytes())
+            raise RuntimeError("no reply")
+
+        def echo_querier():
+            for rep in echo_q.get(payload=payload):
+                return rep.ok.payload.to_bytes()
+            raise RuntimeError("no echo")
 
         def echo_call(ec):
             deadline = time.monotonic() + 5
@@ -228,23 +257,35 @@ def main(argv=None) -> int:
                 time.sleep(0.005)  # no route yet
             raise RuntimeError("no echo")
 
-        lat = {"callback": [], "worker": [], "callback-ll": [], "retrieve": [], "retrieve-ll": []}
+        lat = {"callback": [], "worker": [], "callback-ll": [], "retrieve": [], "retrieve-ll": [],
+               "echo-querier": [], "raw-get": [], "raw-querier": []}
         k = iter(range(10**9))
+        first_reply(raw_q.get(payload=raw_reqs[0]))  # the querier's route
         cpu0 = server_cpu(client)
         ccpu = ecpu = 0.0
-        for _ in range(5):
+        R = args.rounds
+        for _ in range(R):
             for mode, (_, ec) in echoes.items():
                 e0 = time.thread_time()
-                lat[mode] += time_calls(lambda: echo_call(ec), n_rt // 5, warm=0)
+                lat[mode] += time_calls(lambda: echo_call(ec), n_rt // R, warm=0)
                 if mode == "callback":
                     ecpu += time.thread_time() - e0
+            lat["echo-querier"] += time_calls(echo_querier, n_rt // R, warm=0)
             c0 = time.thread_time()
-            lat["retrieve"] += time_calls(lambda: rclient.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
+            lat["retrieve"] += time_calls(lambda: rclient.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // R, warm=0)
             ccpu += time.thread_time() - c0
-            lat["retrieve-ll"] += time_calls(lambda: ll_client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // 5, warm=0)
+            lat["raw-get"] += time_calls(lambda: first_reply(raw_session.get(
+                rkey, payload=raw_reqs[next(k) % 64], timeout=0.1, congestion_control=zenoh.CongestionControl.DROP)), n_rt // R, warm=0)
+            lat["raw-querier"] += time_calls(lambda: first_reply(raw_q.get(payload=raw_reqs[next(k) % 64])), n_rt // R, warm=0)
+            lat["retrieve-ll"] += time_calls(lambda: ll_client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // R, warm=0)
+        echo_q.undeclare()
+        raw_q.undeclare()
         res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
-        res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // 5 * 5) * 1e6
-        res["echo_client_thread_cpu_us"] = ecpu / (n_rt // 5 * 5) * 1e6  # the same for a bare get: the floor
+        res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // R * R) * 1e6
+        res["echo_client_thread_cpu_us"] = ecpu / (n_rt // R * R) * 1e6  # the same for a bare get: the floor
+        # get per call vs one querier per key: the bare echo, and the encoded retrieval straight to memd
+        res["querier"] = {"echo_get": summary_us(lat["callback"]), "echo_querier": summary_us(lat["echo-querier"]),
+                          "retrieve_raw_get": summary_us(lat["raw-get"]), "retrieve_raw_querier": summary_us(lat["raw-querier"])}
         for proc, ec in echoes.values():
             ec.close()
             proc.terminate()
@@ -259,6 +300,10 @@ def main(argv=None) -> int:
         ll_client.close()
         st = client.stats("bench")
         res["server_side_retrieve"] = st["latency_us"]
+        if args.roundtrip_only:
+            client.close()
+            rclient.close()
+            return _report_roundtrip(res, args)
 
         cpu0 = server_cpu(client)
         res["throughput_8_clients"] = throughput(memd.endpoint, 3.0 if args.quick else 6.0)
@@ -355,6 +400,29 @@ def main(argv=None) -> int:
     res["report"] = lines
     print("\n".join(lines))
     print(f"wrote {save('memory', res)}")
+    return 0
+
+
+def _report_roundtrip(res: dict, args) -> int:
+    """The --roundtrip-only report: echo, get vs querier, retrieval, side by side."""
+    res["loadavg_end"] = os.getloadavg()
+    rt, ec_, q = res["retrieve_roundtrip"], res["echo"], res["querier"]
+    lines = [
+        f"load average at start {res['loadavg_start'][0]:.1f}, at end {res['loadavg_end'][0]:.1f}; memd --serve {args.serve[0]}; "
+        f"{args.rounds} interleaved rounds",
+        f"bare zenoh echo ({res['sizes']['request_bytes']} B -> {res['sizes']['reply_bytes']} B)  get p50 {ec_['p50_us']:.0f} us p99 {ec_['p99_us']:.0f} us; "
+        f"querier p50 {q['echo_querier']['p50_us']:.0f} us p99 {q['echo_querier']['p99_us']:.0f} us",
+        f"encoded retrieval straight to memd  get p50 {q['retrieve_raw_get']['p50_us']:.0f} us p99 {q['retrieve_raw_get']['p99_us']:.0f} us; "
+        f"querier p50 {q['retrieve_raw_querier']['p50_us']:.0f} us p99 {q['retrieve_raw_querier']['p99_us']:.0f} us",
+        f"retrieval round trip (MemoryClient)  p50 {rt['p50_us']:.0f} us  p99 {rt['p99_us']:.0f} us   ratio p50 {res['roundtrip_ratio_p50']:.2f}x echo  "
+        f"[target <= 1.5x: {verdict(res['roundtrip_ratio_p50'], 1.5)}]",
+        f"low-latency retrieval p50 {res['low_latency']['retrieve_roundtrip']['p50_us']:.0f} us = {res['low_latency']['roundtrip_ratio_p50']:.2f}x the ordinary echo",
+        f"server-side retrieval p50 {res['server_side_retrieve']['p50']:.0f} us; server CPU per retrieval {res['server_cpu_us_per_retrieval']:.0f} us; "
+        f"client CPU {res['client_thread_cpu_us_per_retrieval']:.0f} us (bare echo get {res['echo_client_thread_cpu_us']:.0f} us)",
+    ]
+    res["report"] = lines
+    print("\n".join(lines))
+    print(f"wrote {save('memory-roundtrip', res)}")
     return 0
 
 
