@@ -73,6 +73,8 @@ from skillmemo.protocol.schema import (
     PruneCriteria,
     Provenance,
     RetrievalResult,
+    gate,
+    gate_many,
 )
 
 from .index import STALE_KEEP, ExactIndex, IndexFileError, IVFIndex, RestoringIndex, compaction_moves, topk_rows
@@ -183,7 +185,8 @@ class Bank:
         "_failures", "_succ", "_ofail", "_robot", "_task", "_episode", "_dirty",
     )
 
-    def _reserve(self, rows: int) -> None:
+    def reserve(self, rows: int) -> None:
+        """Room for ``rows`` entries (the arrays grow; the store's loader calls it too). Lock held."""
         cap = self._ids.shape[0]
         if rows <= cap:
             return
@@ -195,7 +198,7 @@ class Bank:
             arr[: self.n] = old[: self.n]
             setattr(self, name, arr)
 
-    def _append_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode) -> None:
+    def append_arrays(self, ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode) -> None:
         """Append aligned arrays of entries (room must be reserved). Lock held."""
         m = len(ids)
         a, b = self.n, self.n + m
@@ -239,8 +242,8 @@ class Bank:
         With ``build_index`` (the last chunk of a load), an IVF the bank needs is built now, in
         this thread, so the bank answers from the right index as soon as it is loaded."""
         with self.lock:
-            self._reserve(self.n + len(ids))
-            self._append_arrays(ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode)
+            self.reserve(self.n + len(ids))
+            self.append_arrays(ids, keys, values, created, last_used, uses, failures, succ, ofail, robot, task, episode)
             if len(ids):
                 self.next_id = max(self.next_id, int(np.max(ids)) + 1)
             if build_index:
@@ -282,7 +285,7 @@ class Bank:
                         log.warning("bank %s: saved index not used, building a new one: %s", self.schema.name, exc)
                     else:
                         self.index = RestoringIndex(arrays, meta, lambda a, b: self._ids[a:b])
-            self._reserve(count)
+            self.reserve(count)
 
     def finish_load(self) -> str:
         """After a load in chunks (``build_index=False``): make the index the bank needs, now. Takes the lock.
@@ -524,12 +527,12 @@ class Bank:
                 self.counters[f"prunes.{why}"] += 1
             op.deletes.extend(victims)
             self._counters_dirty = True
-        self._reserve(self.n + B)
+        self.reserve(self.n + B)
         ids = np.arange(self.next_id, self.next_id + B, dtype=np.int64)
         self.next_id += B
         provs = [p.stamped(now) for p in provs]
         zeros_i, zeros_f = np.zeros(B, np.int64), np.zeros(B, np.float64)
-        self._append_arrays(
+        self.append_arrays(
             ids, k, v, np.array([p.created for p in provs]), zeros_f, zeros_i, zeros_i, zeros_i, zeros_i,
             np.array([p.robot_id for p in provs], dtype=object), np.array([p.task for p in provs], dtype=object),
             np.array([p.episode for p in provs], dtype=object),
@@ -631,8 +634,7 @@ class Bank:
         self._counters_dirty = True
         if Q == 1:  # one query (the common case): scalars, and its k slots are distinct
             s0 = slots[0]
-            mean = float(sims[0].sum() / k)  # what np.mean computes (float32), without its Python wrapper
-            ok = mean >= delta
+            mean, ok = gate(sims[0], delta)
             if ok:
                 self._uses[s0] += 1
                 self._last_used[s0] = now
@@ -642,8 +644,7 @@ class Bank:
             self._dirty[s0] = True
             self.counters["similarity_sum"] += mean
             return [RetrievalResult(ids[0], sims[0], mean, ok, delta, self._values[s0] if ok else None)]
-        mean = sims.mean(axis=1)  # (Q,)
-        reliable = mean.astype(np.float64) >= delta  # (Q,) compared in float64, as one float each before
+        mean, reliable = gate_many(sims, delta)  # (Q,), (Q,)
         used, failed = slots[reliable].ravel(), slots[~reliable].ravel()
         np.add.at(self._uses, used, 1)  # a slot may come back for several queries: add.at counts each
         self._last_used[used] = now

@@ -20,6 +20,7 @@ schema and keeps each page under half the limit; ``max_message_bytes`` lowers it
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import struct
@@ -170,7 +171,7 @@ def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progre
     provs = []
     for e in entries:
         try:
-            provs.append(Provenance.from_wire(e.provenance.to_wire()))
+            provs.append(dataclasses.replace(e.provenance))  # checked as a new record
         except MemoryRejected as exc:
             raise reject(exc.code, f"{path}: entry {e.id}: {exc.message}") from None
     mem.create_bank(schema, exist_ok=True)

@@ -238,7 +238,7 @@ def cmd_prune(args, mem, pr) -> None:
     crit = PruneCriteria(args.older_than, args.unused_for, args.failure_ratio, args.min_lookups, args.keep)
     rep = mem.prune(args.bank, crit, dry_run=args.dry_run)
     if args.json:
-        pr(json.dumps(rep.to_wire(), indent=2))
+        pr(json.dumps(vars(rep), indent=2))
         return
     verb = "would remove" if rep.dry_run else "removed"
     pr(f"{verb} {len(rep.ids)} entries")

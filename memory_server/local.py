@@ -35,6 +35,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -58,6 +59,18 @@ from skillmemo.protocol.schema import (
 
 from .bank import Bank
 from .store import InsertRequest, Store
+
+
+@dataclass
+class ServedRetrieval(RetrievalRequest):
+    """A retrieval as memd's service hands it over: the public request plus two server-side fields."""
+
+    # time.perf_counter() when the request arrived, for the latency the bank records (the
+    # service stamps its queue entries); None = when retrieve_many is called
+    received: float | None = None
+    # one shard's answer to a sharded client (protocol/sharded.py): its top-N with values, no
+    # gate applied and no usage counted (the client merges, gates and reports back)
+    ungated: bool = False
 
 
 class _Request:
@@ -226,7 +239,7 @@ class LocalMemory(Memory):
 
         A request that fails validation gets its :class:`MemoryRejected` in its slot and changes
         nothing; the others are answered.  Each answered request's latency (from its
-        ``received`` stamp, or from this call) is recorded in its bank's stats.
+        ``received`` stamp, for a :class:`ServedRetrieval`, or from this call) is recorded in its bank's stats.
         """
         t_call = time.perf_counter()
         check_timeout(timeout)
@@ -242,8 +255,9 @@ class LocalMemory(Memory):
             except MemoryRejected as exc:
                 out[i] = exc
                 continue
-            groups.setdefault((r.bank, top_n, delta, bool(r.ungated)), []).append(
-                (i, q, t_call if r.received is None else r.received))
+            served = r if isinstance(r, ServedRetrieval) else None
+            groups.setdefault((r.bank, top_n, delta, served is not None and served.ungated), []).append(
+                (i, q, t_call if served is None or served.received is None else served.received))
         for (name, top_n, delta, ungated), members in groups.items():
             b = self._banks[name]  # banks are never removed, and bank() found it above
             qs = np.concatenate([q for _, q, _ in members]) if len(members) > 1 else members[0][1]  # (sum Q_i, d)

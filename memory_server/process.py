@@ -19,9 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-from skillmemo.protocol import keys
+from skillmemo.protocol import keys, wire
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.errors import MemoryUnavailable
+from skillmemo.protocol.transport import Transport
 
 
 def free_port() -> int:
@@ -55,17 +56,15 @@ class MemdProcess:
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT,
                                      env={**os.environ, **self.env} if self.env else None)
-        probe = MemoryClient(self.endpoint, mode="peer", timeout=0.5)
+        probe = Transport(self.endpoint, mode="peer", timeout=0.5)
         try:
             deadline = time.monotonic() + wait
             while True:
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"memd exited with {self.proc.returncode}: {self.read_log()[-2000:]}")
                 try:
-                    if self.shard is None:
-                        probe.list_banks()
-                    else:
-                        probe._call(keys.shard_admin_key(self.shard, "banks"), {}, 0.5)
+                    key = keys.admin_key("banks") if self.shard is None else keys.shard_admin_key(self.shard, "banks")
+                    probe.call(key, wire.empty(), wire.BanksReply, 0.5)
                     return self
                 except MemoryUnavailable:
                     if time.monotonic() > deadline:

@@ -6,7 +6,7 @@ when no worker is busy and nothing is queued, and hands everything else to the w
 batch what has piled up; ``"workers"`` always hands over (the callback only stamps and queues);
 ``"inline"`` answers every small retrieval on the callback thread.  Every query is finished
 (``with query:``) whatever happens, so no client waits for its timeout.  A bad request is
-answered with ``reply_err`` carrying ``{"code", "message"}``; the memory validates before it
+answered with ``reply_err`` carrying ``{"v", "code", "message"}`` (``wire.ErrorReply``); the memory validates before it
 changes anything, so a rejected request changes nothing.
 
 Requests are decoded straight into their typed messages (:mod:`skillmemo.protocol.wire`:
@@ -74,12 +74,10 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from skillmemo.protocol import codec, defaults, keys, limits, wire
+from skillmemo.protocol import defaults, keys, limits, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
-from skillmemo.protocol.interface import RetrievalRequest
-from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 
-from .local import LocalMemory
+from .local import LocalMemory, ServedRetrieval
 
 log = logging.getLogger("skillmemo.memd")
 
@@ -98,12 +96,6 @@ _NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a pay
 
 
 SERVE_MODES = ("hybrid", "workers", "inline")  # see MemoryService
-
-
-def _provenance(p) -> Provenance | list[Provenance]:
-    if isinstance(p, list):
-        return [Provenance(x.robot_id, x.task, x.episode, x.created) for x in p]
-    return Provenance(p.robot_id, p.task, p.episode, p.created)
 
 
 @dataclass
@@ -394,14 +386,14 @@ class MemoryService:
         which searches once per (bank, top_n, delta) group and records each query's latency
         from the moment it was queued."""
         with contextlib.ExitStack() as stack:
-            requests: list[RetrievalRequest] = []
+            requests: list[ServedRetrieval] = []
             pending: list[_Item] = []
             for it in items:
                 stack.enter_context(it.query)
                 m = it.msg
                 try:
-                    requests.append(RetrievalRequest(it.bank, m.q, m.top_n, m.feature_space, m.delta, received=it.t0,
-                                                     ungated=bool(m.ungated)))
+                    requests.append(ServedRetrieval(it.bank, m.q, m.top_n, m.feature_space, m.delta, received=it.t0,
+                                                    ungated=bool(m.ungated)))
                 except Exception as exc:  # MemoryRejected, or a bug: both answered as data
                     self._reply_error(it.query, it.key, exc)
                     continue
@@ -462,22 +454,17 @@ class MemoryService:
                 log.info("rejected %s: %s%s", key, err, more)
             else:
                 log.error("internal error on %s%s", key, more, exc_info=exc)
-        if self.shard is None:
-            query.reply_err(codec.encode_error(err), encoding=_MSGPACK)
-        else:  # the client of a fan-out query learns which shard refused
-            query.reply_err(codec.encode({**err.to_wire(), "shard": self.shard}), encoding=_MSGPACK)
+        # a shard names itself: the client of a fan-out query learns which shard refused
+        query.reply_err(wire.encode_error(err, self.shard), encoding=_MSGPACK)
 
     # ------------------------------------------------------------------ admin
     def _admin_create(self, m):
-        s = m.schema
-        schema = BankSchema.from_wire({k: v for k, v in zip(s.__struct_fields__, (getattr(s, f) for f in s.__struct_fields__))
-                                       if v is not None})
-        out = self.memory.create_bank(schema, exist_ok=m.exist_ok)
-        log.info("bank %s created: %s", out.name, out.to_wire())
-        return codec.encode({"schema": out.to_wire()})
+        out = self.memory.create_bank(wire.schema(m.schema), exist_ok=m.exist_ok)
+        log.info("bank %s created: %s", out.name, out)
+        return wire.encode(wire.SchemaReply(schema=wire.schema_wire(out)))
 
     def _admin_banks(self, m):
-        return codec.encode({"banks": [s.to_wire() for s in self.memory.list_banks()]})
+        return wire.encode(wire.BanksReply(banks=[wire.schema_wire(s) for s in self.memory.list_banks()]))
 
     def _admin_stats(self, m):
         st = self.memory.stats()
@@ -501,7 +488,7 @@ class MemoryService:
     # ------------------------------------------------------------------ bank ops
     def _op_insert(self, m, bank):
         ids = self.memory.insert(
-            bank, wire.ndarray(m.keys, "keys"), wire.ndarray(m.values, "values"), _provenance(m.prov), m.feature_space,
+            bank, wire.ndarray(m.keys, "keys"), wire.ndarray(m.values, "values"), wire.provenance(m.prov), m.feature_space,
             request_id=m.request_id,
         )
         return wire.encode(wire.InsertReply(ids=wire.array(np.asarray(ids, np.int64))))
@@ -509,35 +496,34 @@ class MemoryService:
     def _op_usage(self, m, bank):
         """A sharded client's report of what made its merged top-N (LocalMemory.record_usage)."""
         found = self.memory.record_usage(bank, m.used, m.failed, m.retrievals, m.reliable, m.similarity_sum)
-        return codec.encode({"found": found})
+        return wire.encode(wire.FoundReply(found=found))
 
     def _op_feedback(self, m, bank):
-        return codec.encode({"found": self.memory.feedback(bank, m.ids, m.success)})
+        return wire.encode(wire.FoundReply(found=self.memory.feedback(bank, m.ids, m.success)))
 
     def _op_prune(self, m, bank):
-        crit = PruneCriteria.from_wire(m.criteria)
-        rep = self.memory.prune(bank, crit, dry_run=m.dry_run)
+        rep = self.memory.prune(bank, wire.criteria(m.criteria), dry_run=m.dry_run)
         if rep.ids and not rep.dry_run:
             log.info("bank %s pruned %d entries (%s)", bank, len(rep.ids), _count(rep.reasons))
-        return codec.encode(rep.to_wire())
+        return wire.encode(wire.report_wire(rep))
 
     def _op_delete(self, m, bank):
-        return codec.encode({"deleted": self.memory.delete(bank, m.ids)})
+        return wire.encode(wire.DeletedReply(deleted=self.memory.delete(bank, m.ids)))
 
     def _op_stats(self, m, bank):
         return json.dumps(self.memory.stats(bank))
 
     def _op_entries(self, m, bank):
-        es = [e.to_wire() for e in self.memory.entries(bank, m.offset, m.limit, m.with_arrays)]
-        body = codec.encode({"entries": es})
+        es = [wire.entry_wire(e) for e in self.memory.entries(bank, m.offset, m.limit, m.with_arrays)]
+        body = wire.encode(wire.EntriesReply(entries=es))
         while len(body) > self.max_reply_bytes and len(es) > 1:  # a shorter page that fits
             keep = min(len(es) - 1, max(1, int(len(es) * self.max_reply_bytes / len(body) * 0.95)))
             es = es[:keep]
-            body = codec.encode({"entries": es})
+            body = wire.encode(wire.EntriesReply(entries=es))
         return body
 
     def _op_entry(self, m, bank):
-        return codec.encode({"entry": self.memory.entry(bank, m.id).to_wire()})
+        return wire.encode(wire.EntryReply(entry=wire.entry_wire(self.memory.entry(bank, m.id))))
 
 
 def _count(reasons) -> str:

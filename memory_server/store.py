@@ -541,8 +541,8 @@ def _load_rows(bank: Bank, rows: list, locked: bool = False, build_index: bool =
         obj(cols[9]), obj(cols[10]), obj(cols[11]),
     )
     if locked:  # the caller holds bank.lock (load_arrays would take it again)
-        bank._reserve(bank.n + len(rows))
-        bank._append_arrays(*args)
+        bank.reserve(bank.n + len(rows))
+        bank.append_arrays(*args)
     else:
         bank.load_arrays(*args, build_index=build_index)
 

@@ -1,7 +1,7 @@
 """Error codes carried on the wire and the typed client-side exception hierarchy.
 
-The server answers a bad request with ``reply_err`` whose payload is ``{"code", "message"}``
-(see :mod:`skillmemo.protocol.codec`).  The client maps it back to :class:`MemoryRejected`;
+The server answers a bad request with ``reply_err`` whose payload is ``{"v", "code", "message"}``
+(:class:`skillmemo.protocol.wire.ErrorReply`, converted by ``wire.error_wire`` / ``wire.error``).  The client maps it back to :class:`MemoryRejected`;
 no answer by the deadline, or no server at all, is :class:`MemoryUnavailable`.
 """
 
@@ -51,17 +51,6 @@ class MemoryRejected(SkillMemoError):
         self.code = ErrorCode(code)
         self.message = message
         super().__init__(f"[{self.code.value}] {message}")
-
-    def to_wire(self) -> dict:
-        return {"code": self.code.value, "message": self.message}
-
-    @classmethod
-    def from_wire(cls, payload: dict) -> "MemoryRejected":
-        try:
-            code = ErrorCode(payload.get("code", ErrorCode.INTERNAL.value))
-        except ValueError:
-            code = ErrorCode.INTERNAL
-        return cls(code, str(payload.get("message", "")))
 
 
 def reject(code: ErrorCode, message: str) -> MemoryRejected:

@@ -56,12 +56,6 @@ class RetrievalRequest:
     top_n: int
     feature_space: str
     delta: float | None = None
-    # time.perf_counter() when the request arrived, for the latency an in-process memory records
-    # (the server stamps its queue entries); None = when retrieve_many is called.  Never sent.
-    received: float | None = None
-    # one shard's answer to a sharded client (protocol/sharded.py): its top-N with values, no
-    # gate applied and no usage counted (the client merges, gates and reports back).  Server side.
-    ungated: bool = False
 
 
 class Memory(abc.ABC):

@@ -1,9 +1,12 @@
 """Request and reply schemas shared by server and client.
 
-Every message is a msgpack map (see :mod:`skillmemo.protocol.codec`) with ``"v": SCHEMA_VERSION``.
-The dataclasses below are the typed views; ``to_wire`` gives the map, ``from_wire`` validates one.
-The requests themselves, as memd decodes them, are the msgspec Structs of :mod:`skillmemo.protocol.wire`.
-Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
+The dataclasses below are the records every side works with, each with its range checks
+(``__post_init__``).  On the network every message is a msgspec Struct of
+:mod:`skillmemo.protocol.wire` (a msgpack map with ``"v": SCHEMA_VERSION``), and each record
+crosses it through one converter pair there (``wire.schema_wire`` / ``wire.schema`` and so on).
+``BankSchema.to_wire``/``from_wire`` and ``EntryInfo.to_wire``/``from_wire`` are their plain-map
+forms for files and JSON (the store's schema column, stats, bank exports, the CLI), not the
+network's.  Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
 
 Shapes, for a bank with key dim d, N experts and segment length L:
 
@@ -28,7 +31,9 @@ from .config import is_int, is_number
 from .errors import ErrorCode, reject
 from .keys import check_name
 
-# 2: typed messages (protocol/wire.py); same map layout, arrays as before, strict field types
+# 2: typed messages (protocol/wire.py); same map layout, arrays as before, strict field types.
+# Every request and reply is now a declared Struct (issue 20) with the same field names and map
+# layout as the v2 maps before, so peers of either side still understand each other: no bump.
 SCHEMA_VERSION = 2
 
 # Every timestamp on the wire (Unix seconds) lies in [0, MAX_TIMESTAMP]: 9999-12-31 23:59:59 UTC,
@@ -156,6 +161,8 @@ class BankSchema:
             raise reject(ErrorCode.BAD_REQUEST, f"schema.index={self.index!r} must be one of {list(INDEX_KINDS)}")
 
     def to_wire(self) -> dict:
+        """The plain map of the store's schema column, stats and exports (JSON); the network's
+        form is ``wire.SchemaWire`` (``wire.schema_wire`` / ``wire.schema``)."""
         return asdict(self)
 
     @classmethod
@@ -205,19 +212,6 @@ class Provenance:
             return self
         return Provenance(self.robot_id, self.task, self.episode, time.time() if now is None else now)
 
-    def to_wire(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Provenance":
-        if not isinstance(d, dict):
-            raise reject(ErrorCode.BAD_REQUEST, "provenance must be a map")
-        return cls(
-            robot_id=d.get("robot_id", ""),
-            task=d.get("task", ""),
-            episode=d.get("episode", ""),
-            created=d.get("created", 0.0),
-        )
 
 
 @dataclass
@@ -236,28 +230,23 @@ class RetrievalResult:
     delta: float
     values: np.ndarray | None = None
 
-    def to_wire(self) -> dict:
-        return {
-            "ids": self.ids,
-            "sims": self.similarities,
-            "mean": float(self.mean_similarity),
-            "reliable": bool(self.reliable),
-            "delta": float(self.delta),
-            "values": self.values,
-        }
 
-    @classmethod
-    def from_wire(cls, d: dict) -> "RetrievalResult":
-        w = "result"
-        vals = _opt(d, "values", np.ndarray, w)
-        return cls(
-            ids=_req(d, "ids", np.ndarray, w),
-            similarities=_req(d, "sims", np.ndarray, w),
-            mean_similarity=float(_req(d, "mean", (int, float), w)),
-            reliable=bool(_req(d, "reliable", bool, w)),
-            delta=float(_req(d, "delta", (int, float), w)),
-            values=vals,
-        )
+def gate(sims: np.ndarray, delta: float) -> tuple[float, bool]:
+    """The reliability check of one retrieval, the one copy every memory applies (the bank, and
+    the sharded client on its merged top-N): ``sims`` (k,) float32, the top-k similarities ->
+    (their mean, summed in float32, and whether it reaches ``delta``).  No entries: (0.0, False)."""
+    k = sims.shape[0]
+    if k == 0:
+        return 0.0, False
+    mean = float(sims.sum() / k)  # what np.mean computes (float32), without its Python wrapper
+    return mean, mean >= delta
+
+
+def gate_many(sims: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gate` for a batch: ``sims`` (Q, k), k >= 1 -> mean (Q,) float32 and reliable (Q,)
+    bool (the mean compared in float64, as :func:`gate` compares its float)."""
+    mean = sims.mean(axis=1)  # (Q,)
+    return mean, mean.astype(np.float64) >= delta
 
 
 @dataclass(frozen=True)
@@ -300,19 +289,6 @@ class PruneCriteria:
     def is_empty(self) -> bool:
         return all(getattr(self, n) is None for n in ("older_than_s", "unused_for_s", "min_failure_ratio", "keep"))
 
-    def to_wire(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "PruneCriteria":
-        if not isinstance(d, dict):
-            raise reject(ErrorCode.BAD_REQUEST, "prune criteria must be a map")
-        known = {"older_than_s", "unused_for_s", "min_failure_ratio", "min_lookups", "keep"}
-        extra = set(d) - known
-        if extra:
-            raise reject(ErrorCode.BAD_REQUEST, f"unknown prune criteria {sorted(extra)}")
-        return cls(**{k: v for k, v in d.items() if v is not None})
-
 
 @dataclass
 class PruneReport:
@@ -321,13 +297,6 @@ class PruneReport:
     dry_run: bool
     ids: list[int] = field(default_factory=list)
     reasons: list[str] = field(default_factory=list)  # "age" | "unused" | "failure" | "keep"
-
-    def to_wire(self) -> dict:
-        return {"dry_run": self.dry_run, "ids": list(map(int, self.ids)), "reasons": list(self.reasons)}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "PruneReport":
-        return cls(dry_run=bool(d.get("dry_run")), ids=[int(i) for i in d.get("ids", [])], reasons=list(d.get("reasons", [])))
 
 
 @dataclass
@@ -345,9 +314,10 @@ class EntryInfo:
     value: np.ndarray | None = None  # (L, N)
 
     def to_wire(self) -> dict:
+        """The plain map of a bank export's entry record (memory_server/bank_io.py) and the CLI."""
         return {
             "id": int(self.id),
-            "prov": self.provenance.to_wire(),
+            "prov": asdict(self.provenance),
             "uses": int(self.uses),
             "failures": int(self.failures),
             "last_used": float(self.last_used),
@@ -362,7 +332,7 @@ class EntryInfo:
         p = d["prov"]
         return cls(
             id=int(d["id"]),
-            # what the server holds, shown as it is (Provenance.from_wire checks new records)
+            # what the file holds, shown as it is (new records are checked by Provenance itself)
             provenance=Provenance.stored(str(p.get("robot_id", "")), str(p.get("task", "")),
                                          str(p.get("episode", "")), float(p.get("created", 0.0))),
             uses=int(d["uses"]),

@@ -49,34 +49,41 @@ Example (three shards behind the router on the default endpoint)::
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 import zenoh
 
-from . import codec, limits, wire
+from . import limits, wire
 from . import keys as _keys
-from .client import BLOCK_FROM_S, INLINE_SEND_BYTES, TIMER_LEAD_S, MemoryClient, _arr, _plain, _prov
 from .errors import ErrorCode, MemoryRejected, MemoryUnavailable, reject
-from .interface import Memory, RetrievalRequest, check_timeout
-from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult, check_ids, check_int_arg, check_request_id
+from .interface import Memory, RetrievalRequest
+from .schema import (
+    BankSchema,
+    EntryInfo,
+    PruneCriteria,
+    PruneReport,
+    Provenance,
+    RetrievalResult,
+    check_ids,
+    check_int_arg,
+    check_request_id,
+    gate,
+)
 from .session import ZenohArgs
+from .transport import RETRY_PAUSE_S, Transport
 
 log = logging.getLogger("skillmemo.sharded")
 
 ID_SHIFT = 48  # a shard's local ids live below 2**48; its tag sits above
 TAG_BITS = 15  # tags 1 .. 2**15 - 1 (0 is the unsharded id space), so ids stay below 2**63
 REPORT_INTERVAL_S = 0.05  # how often usage reports are sent
-_DROP = zenoh.CongestionControl.DROP
-_BLOCK = zenoh.CongestionControl.BLOCK
 
 
 # ---------------------------------------------------------------------------- id spaces and routing
@@ -166,10 +173,9 @@ class ShardedMemory(Memory):
         if not (isinstance(report_interval_s, (int, float)) and report_interval_s > 0):
             raise ValueError(f"report_interval_s={report_interval_s!r} must be a positive number of seconds")
         self._by_tag = {shard_tag(s): s for s in self.shards}
-        self._client = MemoryClient(connect, mode=mode, zenoh_args=zenoh_args, timeout=timeout, session=session)
-        self.timeout = self._client.timeout
+        self.transport = Transport(connect, mode=mode, zenoh_args=zenoh_args, timeout=timeout, session=session,
+                                   name="skillmemo-memd shard")
         self.report_interval_s = float(report_interval_s)
-        self._sender: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._reports: dict[tuple[str, str], list] = {}  # (shard, bank) -> [used, failed, retrievals, reliable, sim_sum]
         self._report_wake = threading.Event()
@@ -181,7 +187,12 @@ class ShardedMemory(Memory):
 
     @property
     def session(self) -> zenoh.Session | None:
-        return self._client.session
+        return self.transport.session
+
+    @property
+    def timeout(self) -> float:
+        """The default deadline of a call, in seconds."""
+        return self.transport.timeout
 
     # ------------------------------------------------------------------ routing
     def owner_of_id(self, entry_id: int) -> str | None:
@@ -192,24 +203,23 @@ class ShardedMemory(Memory):
         return owner_of_robot(robot_id, self.shards)
 
     def _t(self, timeout) -> float:
-        t = check_timeout(timeout)
-        return self.timeout if t is None else t
+        return self.transport.timeout_of(timeout)
 
-    def _call(self, shard: str, key: str, msg, t: float, **kw):
-        """One request to one shard, as MemoryClient sends it; the refusal names the shard."""
+    def _call(self, shard: str, key: str, msg: wire.Request, reply_type: type, t: float):
+        """One request to one shard; the refusal names the shard."""
         try:
-            return self._client._call(key, msg, t, **kw)
+            return self.transport.call(key, msg, reply_type, t)
         except MemoryRejected as exc:
             raise MemoryRejected(exc.code, f"shard {shard!r}: {exc.message}") from None
         except MemoryUnavailable as exc:
             raise MemoryUnavailable(f"shard {shard!r}: {exc}") from None
 
-    def _each(self, op: str, msg_of, t: float, bank: str | None = None, **kw) -> dict[str, object]:
-        """The same request to every shard in parallel (``msg_of(shard)`` builds it); every shard
-        must answer: a refusal is raised, a missing shard is MemoryUnavailable naming it."""
+    def _each(self, op: str, msg_of, reply_type: type, t: float, bank: str | None = None) -> dict[str, object]:
+        """The same request to every shard in parallel (``msg_of()`` builds one message each);
+        every shard must answer: a refusal is raised, a missing shard is MemoryUnavailable naming it."""
         def one(shard):
             key = _keys.shard_admin_key(shard, op) if bank is None else _keys.shard_bank_key(shard, bank, op)
-            return self._call(shard, key, msg_of(shard), t, **kw)
+            return self._call(shard, key, msg_of(), reply_type, t)
 
         out, errors = {}, {}
         with ThreadPoolExecutor(len(self.shards), thread_name_prefix="skillmemo-sharded-each") as pool:
@@ -228,39 +238,7 @@ class ShardedMemory(Memory):
         return out
 
     # ------------------------------------------------------------------ fan-out queries
-    def _send(self, key: str, payload: bytes, deadline: float, t: float):
-        """One query reaching every shard (target ALL, no consolidation); returns its reply
-        handler, or None when it could not be sent by the deadline."""
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return None
-        cc = _DROP if t < BLOCK_FROM_S else _BLOCK
-
-        def get():
-            rem = deadline - time.monotonic()
-            if rem <= 0:
-                return None
-            try:
-                return self.session.get(key, payload=payload, timeout=max(rem - TIMER_LEAD_S, 0.001), congestion_control=cc,
-                                        target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
-            except zenoh.ZError as exc:
-                raise MemoryUnavailable(f"cannot query {key}: {exc}") from exc
-
-        if cc is _DROP and len(payload) <= INLINE_SEND_BYTES:
-            return get()
-        with self._lock:
-            if self._closed:
-                raise MemoryRejected(ErrorCode.CLOSED, "client is closed")
-            if self._sender is None:
-                self._sender = ThreadPoolExecutor(2, thread_name_prefix="skillmemo-sharded-send")
-            fut = self._sender.submit(get)
-        try:
-            return fut.result(timeout=remaining)
-        except FutureTimeout:
-            fut.cancel()
-            return None
-
-    def _collect(self, replies, reply_type: type | None, done: _Fanout) -> None:
+    def _collect(self, replies, reply_type: type, done: _Fanout) -> None:
         """Read the replies of one fan-out query until every expected shard answered or the
         query ended (its deadline)."""
         expected = set(self.shards)
@@ -275,24 +253,17 @@ class ShardedMemory(Memory):
                 if shard not in expected:
                     log.warning("ignoring a reply on %s: not from an expected shard of %s", key, list(self.shards))
                     continue
-                data = reply.ok.payload.to_bytes()
                 try:
-                    if reply_type is None:
-                        done.ok[shard] = json.loads(data)
-                    elif reply_type is _CODEC:
-                        done.ok[shard] = codec.decode(data)
-                    else:
-                        done.ok[shard] = wire.decode_reply(reply_type, data)
+                    done.ok[shard] = wire.decode_reply(reply_type, reply.ok.payload.to_bytes())
                     done.bad.pop(shard, None)
-                except (MemoryRejected, ValueError) as exc:
-                    why = exc.message if isinstance(exc, MemoryRejected) else f"not JSON: {exc}"
-                    done.bad[shard] = f"answer does not decode: {why}"
-                    log.warning("shard %r answered %s with garbage: %s", shard, key, why)
+                except MemoryRejected as exc:
+                    done.bad[shard] = f"answer does not decode: {exc.message}"
+                    log.warning("shard %r answered %s with garbage: %s", shard, key, exc.message)
             else:
                 data = reply.err.payload.to_bytes()
                 if data.strip() == b"Timeout":
                     break  # Zenoh's own end of the query: the deadline passed
-                shard, err = _error_of(data)
+                shard, err = wire.error_of(data)
                 if shard not in expected:
                     log.warning("ignoring an error reply not from an expected shard of %s: %s", list(self.shards), err)
                     continue
@@ -303,26 +274,27 @@ class ShardedMemory(Memory):
             if expected <= set(done.ok) | set(done.bad) or done.rejected is not None:
                 return
 
-    def _fanout(self, key: str, msgs: list, t: float, reply_type: type | None) -> list[_Fanout]:
+    def _fanout(self, key: str | list[str], msgs: list[wire.Request], t: float, reply_type: type) -> list[_Fanout]:
         """Send every message on ``key`` at once (each one query to all shards) and collect;
         a query nobody answered at all (no route yet) is sent again until the deadline."""
+        tr = self.transport
         deadline = time.monotonic() + t
         for m in msgs:
-            self._client._encode(m)  # refuse what does not encode before waiting for a connection
-        self._client._ready(t, deadline)
+            tr.encode(m)  # refuse what does not encode before waiting for a connection
+        tr.ready(t, deadline)
         out = [_Fanout() for _ in msgs]
         todo = list(range(len(msgs)))
         while todo:
             if deadline - time.monotonic() <= 0:
                 break
-            handles = {i: self._send(key[i] if isinstance(key, list) else key,
-                                     self._client._encode(msgs[i], deadline - time.monotonic()), deadline, t) for i in todo}
+            handles = {i: tr.send(key[i] if isinstance(key, list) else key, tr.encode(msgs[i], deadline - time.monotonic()),
+                                  deadline, t, fanout=True) for i in todo}
             for i, h in handles.items():
                 if h is not None:
                     self._collect(h, reply_type, out[i])
             todo = [i for i in todo if out[i].replies == 0]
             if todo:
-                time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
+                time.sleep(min(RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
         return out
 
     # ------------------------------------------------------------------ Memory: retrieval
@@ -337,8 +309,7 @@ class ShardedMemory(Memory):
         for i, r in enumerate(requests):
             try:
                 key = _keys.shard_fanout_key(r.bank, "retrieve")
-                msg = wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=_arr(r.queries, "queries"), top_n=_plain(r.top_n),
-                                           feature_space=_plain(r.feature_space), delta=_plain(r.delta), ungated=True)
+                msg = wire.retrieve_request(r.queries, r.top_n, r.feature_space, r.delta, ungated=True)
             except MemoryRejected as exc:
                 out[i] = exc
                 continue
@@ -390,11 +361,9 @@ class ShardedMemory(Memory):
             sims = np.concatenate([r.similarities for r in rs]).astype(np.float32, copy=False)  # (S*k,)
             src = np.concatenate([np.full(len(r.ids), j) for j, r in enumerate(rs)])  # (S*k,) index into answered
             order = np.lexsort((ids, -sims))[:top_n]  # (k,) highest similarity first, then the lower id
-            k = len(order)
             delta = float(rs[0].delta)
             s_top = sims[order]  # (k,)
-            mean = float(s_top.sum() / k) if k else 0.0  # float32 sum, as the bank computes it
-            ok = bool(k) and mean >= delta
+            mean, ok = gate(s_top, delta)  # the bank's own gate, on the merged set
             vals = np.concatenate([r.values for r in rs])[order] if ok else None  # (k, L, N)
             out.append(ShardedResult(ids[order], s_top, mean, ok, delta, vals, partial=bool(missing),
                                      shards=tuple(answered), missing=missing, errors=tuple(sorted(f.bad.items()))))
@@ -433,14 +402,10 @@ class ShardedMemory(Memory):
                 msg = wire.UsageRequest(v=wire.SCHEMA_VERSION, used=used[a:a + limits.MAX_INSERT_BATCH],
                                         failed=failed[a:a + limits.MAX_INSERT_BATCH], retrievals=n if first else 0,
                                         reliable=rel if first else 0, similarity_sum=ssum if first else 0.0)
-                if self.session is None:
-                    self.reports_dropped += 1
-                    continue
                 try:
-                    self.session.get(_keys.shard_bank_key(shard, bank, "usage"), _ignore_reply,
-                                     payload=self._client._encode(msg, 5.0), timeout=5.0, congestion_control=_DROP)
+                    self.transport.fire(_keys.shard_bank_key(shard, bank, "usage"), msg, 5.0)
                     sent += 1
-                except (zenoh.ZError, MemoryRejected) as exc:
+                except (MemoryUnavailable, MemoryRejected) as exc:
                     self.reports_dropped += 1
                     log.warning("usage report to shard %r not sent: %s", shard, exc)
         self.reports_sent += sent
@@ -452,21 +417,22 @@ class ShardedMemory(Memory):
         t = self._t(timeout)
         if not isinstance(schema, BankSchema):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"create_bank needs a BankSchema, got {type(schema).__name__}")
-        out = self._each("create", lambda s: {"schema": schema.to_wire(), "exist_ok": bool(exist_ok)}, t)
-        return BankSchema.from_wire(out[self.shards[0]]["schema"])
+        out = self._each("create", lambda: wire.CreateRequest(v=wire.SCHEMA_VERSION, schema=wire.schema_wire(schema),
+                                                              exist_ok=bool(exist_ok)), wire.SchemaReply, t)
+        return wire.schema(out[self.shards[0]].schema)
 
     def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:
         """The banks of every shard that answers (one fan-out query), by name."""
         t = self._t(timeout)
-        [f] = self._fanout(_keys.shard_fanout_key(_keys.ADMIN, "banks"), [{}], t, _CODEC)
+        [f] = self._fanout(_keys.shard_fanout_key(_keys.ADMIN, "banks"), [wire.empty()], t, wire.BanksReply)
         if f.rejected is not None:
             raise f.rejected
         if not f.ok:
             raise MemoryUnavailable(f"no shard of {list(self.shards)} answered within {t * 1e3:.0f} ms")
         banks: dict[str, BankSchema] = {}
         for s in sorted(f.ok):
-            for w in f.ok[s]["banks"]:
-                banks.setdefault(w["name"], BankSchema.from_wire(w))
+            for w in f.ok[s].banks:
+                banks.setdefault(w.name, wire.schema(w))
         return [banks[n] for n in sorted(banks)]
 
     def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
@@ -499,16 +465,13 @@ class ShardedMemory(Memory):
                 raise MemoryUnavailable(f"shard {shard!r}: no answer to the insert within {t * 1e3:.0f} ms "
                                         f"(retry with request_id={rid!r}: stored parts are not stored twice)")
             if rows_of is None:
-                prov = _prov(provenance) if isinstance(provenance, Provenance) else [_prov(p) for p in provenance]
-                msg = wire.InsertRequest(v=wire.SCHEMA_VERSION, keys=_arr(keys, "keys"), values=_arr(values, "values"),
-                                         prov=prov, feature_space=_plain(feature_space), request_id=rid)
-                r = self._call(shard, key, msg, remaining, reply_type=wire.InsertReply)
+                msg = wire.insert_request(keys, values, provenance, feature_space, rid)
+                r = self._call(shard, key, msg, wire.InsertReply, remaining)
                 whole = wire.ndarray(r.ids, "ids").tolist()
                 continue
             sub = hashlib.blake2b(f"{rid}\0{shard}".encode(), digest_size=16).hexdigest()
-            msg = wire.InsertRequest(v=wire.SCHEMA_VERSION, keys=_arr(k_arr[rows_of], "keys"), values=_arr(v_arr[rows_of], "values"),
-                                     prov=[_prov(provenance[i]) for i in rows_of], feature_space=_plain(feature_space), request_id=sub)
-            r = self._call(shard, key, msg, remaining, reply_type=wire.InsertReply)
+            msg = wire.insert_request(k_arr[rows_of], v_arr[rows_of], [provenance[i] for i in rows_of], feature_space, sub)
+            r = self._call(shard, key, msg, wire.InsertReply, remaining)
             out.update(zip(rows_of, wire.ndarray(r.ids, "ids").tolist()))
         return whole if whole is not None else [out[i] for i in range(len(out))]
 
@@ -526,13 +489,15 @@ class ShardedMemory(Memory):
         _keys.check_name(bank)
         if not isinstance(success, bool):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"success={success!r} must be a bool")
-        return sum(int(self._call(s, _keys.shard_bank_key(s, bank, "feedback"), {"ids": g, "success": success}, t)["found"])
+        return sum(self._call(s, _keys.shard_bank_key(s, bank, "feedback"),
+                              wire.FeedbackRequest(v=wire.SCHEMA_VERSION, ids=g, success=success), wire.FoundReply, t).found
                    for s, g in self._by_owner(ids).items())
 
     def delete(self, bank, ids, *, timeout: float | None = None) -> int:
         t = self._t(timeout)
         _keys.check_name(bank)
-        return sum(int(self._call(s, _keys.shard_bank_key(s, bank, "delete"), {"ids": g}, t)["deleted"])
+        return sum(self._call(s, _keys.shard_bank_key(s, bank, "delete"), wire.DeleteRequest(v=wire.SCHEMA_VERSION, ids=g),
+                              wire.DeletedReply, t).deleted
                    for s, g in self._by_owner(ids).items())
 
     def prune(self, bank, criteria, dry_run=False, *, timeout: float | None = None) -> PruneReport:
@@ -545,8 +510,9 @@ class ShardedMemory(Memory):
         if criteria.keep is not None:
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"prune keep={criteria.keep} is per bank and a sharded bank has one "
                                  "per shard: prune by age, usage or failure ratio instead")
-        out = self._each("prune", lambda s: {"criteria": criteria.to_wire(), "dry_run": bool(dry_run)}, t, bank=bank)
-        reps = [PruneReport.from_wire(out[s]) for s in self.shards]
+        out = self._each("prune", lambda: wire.PruneRequest(v=wire.SCHEMA_VERSION, criteria=wire.criteria_wire(criteria),
+                                                            dry_run=bool(dry_run)), wire.PruneReply, t, bank=bank)
+        reps = [wire.report(out[s]) for s in self.shards]
         return PruneReport(dry_run=bool(dry_run), ids=[i for r in reps for i in r.ids], reasons=[w for r in reps for w in r.reasons])
 
     def stats(self, bank=None, *, timeout: float | None = None) -> dict:
@@ -556,9 +522,9 @@ class ShardedMemory(Memory):
         ones, reported back), reliable, feedback, prunes and robots; latency is the slowest shard's."""
         t = self._t(timeout)
         if bank is not None:
-            [f] = self._fanout(_keys.shard_fanout_key(bank, "stats"), [{}], t, None)
+            [f] = self._fanout(_keys.shard_fanout_key(bank, "stats"), [wire.empty()], t, wire.Stats)
         else:
-            [f] = self._fanout(_keys.shard_fanout_key(_keys.ADMIN, "stats"), [{}], t, None)
+            [f] = self._fanout(_keys.shard_fanout_key(_keys.ADMIN, "stats"), [wire.empty()], t, wire.Stats)
         if f.rejected is not None:
             raise f.rejected
         if not f.ok:
@@ -578,16 +544,16 @@ class ShardedMemory(Memory):
         t = self._t(timeout)
         _keys.check_name(bank)
         offset, limit = check_int_arg(offset, "offset", 0), check_int_arg(limit, "limit", 0, limits.MAX_LIST_LIMIT)
-        sizes = self._each("stats", lambda s: {}, t, bank=bank, json_reply=True)
+        sizes = self._each("stats", wire.empty, wire.Stats, t, bank=bank)
         out: list[EntryInfo] = []
         start = 0
         for s in sorted(self.shards, key=shard_tag):
             n = int(sizes[s]["entries"])
             lo, hi = max(offset - start, 0), min(offset + limit - start, n)
             if lo < hi:
-                r = self._call(s, _keys.shard_bank_key(s, bank, "entries"),
-                               {"offset": lo, "limit": hi - lo, "with_arrays": bool(with_arrays)}, t)
-                out += [EntryInfo.from_wire(e) for e in r["entries"]]
+                r = self._call(s, _keys.shard_bank_key(s, bank, "entries"), wire.EntriesRequest(
+                    v=wire.SCHEMA_VERSION, offset=lo, limit=hi - lo, with_arrays=bool(with_arrays)), wire.EntriesReply, t)
+                out += [wire.entry(e) for e in r.entries]
             start += n
         return out
 
@@ -599,7 +565,8 @@ class ShardedMemory(Memory):
         if s is None:
             raise MemoryRejected(ErrorCode.NOT_FOUND, f"entry id {eid} belongs to no shard of {list(self.shards)} "
                                  f"(its id space tag is {tag_of_id(eid)})")
-        return EntryInfo.from_wire(self._call(s, _keys.shard_bank_key(s, bank, "entry"), {"id": eid}, t)["entry"])
+        return wire.entry(self._call(s, _keys.shard_bank_key(s, bank, "entry"), wire.EntryRequest(v=wire.SCHEMA_VERSION, id=eid),
+                                     wire.EntryReply, t).entry)
 
     def shards_alive(self, timeout: float | None = None) -> dict[str, list[str]]:
         """Per expected shard, the ids of the memd servers whose shard liveliness token is
@@ -625,28 +592,7 @@ class ShardedMemory(Memory):
         self._report_wake.set()
         self._reporter.join()
         self.flush_usage()  # what is queued goes out before the session closes
-        with self._lock:
-            sender, self._sender = self._sender, None
-        if sender is not None:
-            sender.shutdown(wait=True, cancel_futures=True)
-        self._client.close()
-
-
-_CODEC = object()  # reply_type of _collect for msgpack maps of the generic codec
-
-
-def _ignore_reply(reply) -> None:
-    """Usage reports are fire and forget: the shard's answer (found ids) is not waited for."""
-
-
-def _error_of(data: bytes) -> tuple[str | None, MemoryRejected]:
-    """(shard named in it, the refusal) of a reply_err payload; a shard adds ``shard`` to the map."""
-    try:
-        body = codec.decode(data)
-    except MemoryRejected:
-        return None, codec.decode_error(data)
-    shard = body.get("shard")
-    return (shard if isinstance(shard, str) else None), MemoryRejected.from_wire(body)
+        self.transport.close()
 
 
 _SUMMED = ("entries", "capacity", "inserts", "retrievals", "reliable", "feedback", "shard_searches")

@@ -1,15 +1,21 @@
-"""Typed wire messages: msgspec Structs that validate as they decode.
+"""Typed wire messages: msgspec Structs that validate as they decode; the one form of every message.
 
-Every request memd accepts, and the two replies on the hot path (retrieve, insert), is a
-declared :class:`msgspec.Struct` below.  A payload is decoded straight into its type by a
+Every request memd accepts, every reply it sends (stats aside: JSON, so any Zenoh tool reads
+them) and its error reply is a declared :class:`msgspec.Struct` below, and each record of
+:mod:`~skillmemo.protocol.schema` crosses the wire through exactly one pair of converters here
+(``schema_wire``/``schema``, ``provenance_wire``/``provenance``, ``criteria_wire``/``criteria``,
+``report_wire``/``report``, ``entry_wire``/``entry``, ``result_wire``/``result``,
+``error_wire``/``error``).  The records keep their range checks (``__post_init__``), so a
+decoded message becomes a record only through them.  A payload is decoded straight into its type by a
 prebuilt :class:`msgspec.msgpack.Decoder` (strict types: no bool for an int, no str for a
 float; unknown fields refused), so a wrong field is refused with a message naming it
 (``Expected `int`, got `str` - at `$.top_n```) before anything runs.
 
-On the wire a message is still a msgpack map with ``"v": SCHEMA_VERSION`` (so the generic
-:mod:`~skillmemo.protocol.codec` and any msgpack tool read it) and an array is still msgpack
+On the wire a message is a msgpack map with ``"v": SCHEMA_VERSION`` (so any msgpack tool, and
+the generic map codec :mod:`~skillmemo.protocol.codec`, read it) and an array is msgpack
 extension ``ARRAY_EXT`` holding ``[dtype, shape, raw]``: the raw little-endian C-order bytes,
-decoded with ``np.frombuffer`` (no copy) after dtype, shape and size are checked.  Finiteness
+decoded with ``np.frombuffer`` (no copy) after dtype, shape and size are checked.  This module
+holds the one array encoding (:func:`array`, :func:`ndarray`); the codec uses it.  Finiteness
 and fit to the bank are checked by the bank (``not_finite``, ``dim_mismatch``).
 
 Errors: bytes that are not msgpack -> ``bad_payload``; a map whose ``v`` is not this version
@@ -37,7 +43,16 @@ import numpy as np
 
 from . import limits
 from .errors import ErrorCode, MemoryRejected, reject
-from .schema import MAX_TIMESTAMP, SCHEMA_VERSION, RetrievalResult
+from .schema import (
+    MAX_TIMESTAMP,
+    SCHEMA_VERSION,
+    BankSchema,
+    EntryInfo,
+    PruneCriteria,
+    PruneReport,
+    Provenance,
+    RetrievalResult,
+)
 
 ARRAY_EXT = 1
 MAX_NDIM = 8
@@ -94,6 +109,8 @@ class UsageRequest(Request, kw_only=True):
 
 
 class ProvenanceWire(msgspec.Struct, forbid_unknown_fields=True):
+    """A Provenance; lengths and the timestamp range are checked by Provenance itself."""
+
     robot_id: str = ""
     task: str = ""
     episode: str = ""
@@ -117,8 +134,18 @@ class DeleteRequest(Request, kw_only=True):
     ids: list[int]
 
 
+class CriteriaWire(msgspec.Struct, forbid_unknown_fields=True):
+    """A PruneCriteria; ranges are checked by PruneCriteria itself."""
+
+    older_than_s: Optional[float] = None
+    unused_for_s: Optional[float] = None
+    min_failure_ratio: Optional[float] = None
+    min_lookups: int = 1
+    keep: Optional[int] = None
+
+
 class PruneRequest(Request, kw_only=True):
-    criteria: dict[str, Any]  # read by PruneCriteria.from_wire
+    criteria: CriteriaWire
     dry_run: bool = False
 
 
@@ -173,17 +200,83 @@ class ResultWire(msgspec.Struct, forbid_unknown_fields=True):
     values: Optional[Ext] = None  # (n, L, N) float32, only when reliable
 
 
-class RetrieveReply(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class Reply(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """The envelope every msgpack reply carries: the version (checked on decode)."""
+
+    v: int = SCHEMA_VERSION
+
+
+class RetrieveReply(Reply, kw_only=True):
     results: list[ResultWire]
-    v: int = SCHEMA_VERSION
 
 
-class InsertReply(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class InsertReply(Reply, kw_only=True):
     ids: Ext  # (B,) int64
-    v: int = SCHEMA_VERSION
 
 
-_REPLY_DECODERS = {t: msgspec.msgpack.Decoder(t) for t in (RetrieveReply, InsertReply)}
+class SchemaReply(Reply, kw_only=True):
+    """create"""
+
+    schema: SchemaWire
+
+
+class BanksReply(Reply, kw_only=True):
+    banks: list[SchemaWire]
+
+
+class FoundReply(Reply, kw_only=True):
+    """feedback, usage: how many of the ids were found"""
+
+    found: int
+
+
+class DeletedReply(Reply, kw_only=True):
+    deleted: int
+
+
+class PruneReply(Reply, kw_only=True):
+    dry_run: bool
+    ids: list[int]
+    reasons: list[str]  # "age" | "unused" | "failure" | "keep", one per id
+
+
+class EntryWire(msgspec.Struct, forbid_unknown_fields=True):
+    id: int
+    prov: ProvenanceWire
+    uses: int
+    failures: int
+    last_used: float
+    successes: int
+    outcome_failures: int
+    key: Optional[Ext] = None  # (d,) float32
+    value: Optional[Ext] = None  # (L, N) float32
+
+
+class EntriesReply(Reply, kw_only=True):
+    entries: list[EntryWire]
+
+
+class EntryReply(Reply, kw_only=True):
+    entry: EntryWire
+
+
+class ErrorReply(Reply, kw_only=True):
+    """The payload of every ``reply_err``; a shard names itself in ``shard``."""
+
+    code: str
+    message: str
+    shard: Optional[str] = None
+
+
+class Stats(msgspec.Struct):
+    """Marker type of a stats reply: JSON (``application/json``), decoded as a plain map, so a
+    generic Zenoh tool reads it too (``z_get -s 'skillmemo/v1/_admin/stats'``)."""
+
+
+_REPLY_DECODERS = {t: msgspec.msgpack.Decoder(t) for t in (RetrieveReply, InsertReply, SchemaReply, BanksReply, FoundReply,
+                                                           DeletedReply, PruneReply, EntriesReply, EntryReply)}
+_JSON_DECODER = msgspec.json.Decoder(dict[str, Any])
+_ERROR_DECODER = msgspec.msgpack.Decoder(ErrorReply)
 _ARRAY_DECODER = msgspec.msgpack.Decoder(_Array)
 
 
@@ -274,8 +367,14 @@ def decode_request(op: str, data) -> Request:
 
 
 def decode_reply(kind: type, data):
-    """Decode a typed reply (RetrieveReply, InsertReply); a reply that does not fit is INTERNAL
-    (a server bug or a foreign server)."""
+    """Decode a typed reply (a :class:`Reply` type, or :class:`Stats` for a JSON map); a reply
+    that does not fit is INTERNAL (a server bug or a foreign server), one of another version
+    ``bad_version``."""
+    if kind is Stats:
+        try:
+            return _JSON_DECODER.decode(data)
+        except msgspec.DecodeError as exc:
+            raise reject(ErrorCode.INTERNAL, f"server stats reply is not a JSON map: {exc}") from None
     try:
         msg = _REPLY_DECODERS[kind].decode(data)
     except msgspec.DecodeError as exc:
@@ -289,7 +388,95 @@ def decode_reply(kind: type, data):
     return msg
 
 
-# ---------------------------------------------------------------------------- results
+# ---------------------------------------------------------------------------- errors
+def error_wire(err: MemoryRejected, shard: str | None = None) -> ErrorReply:
+    return ErrorReply(code=err.code.value, message=err.message, shard=shard)
+
+
+def error(w: ErrorReply) -> MemoryRejected:
+    try:
+        code = ErrorCode(w.code)
+    except ValueError:  # a code this side does not know (a newer server)
+        return MemoryRejected(ErrorCode.INTERNAL, f"[{w.code}] {w.message}")
+    return MemoryRejected(code, w.message)
+
+
+def encode_error(err: MemoryRejected, shard: str | None = None) -> bytes:
+    return _encoder.encode(error_wire(err, shard))
+
+
+def decode_error(data) -> MemoryRejected:
+    """The refusal a ``reply_err`` payload carries (see :func:`error_of`)."""
+    return error_of(data)[1]
+
+
+def error_of(data) -> tuple[str | None, MemoryRejected]:
+    """(the shard named in it, the refusal) of a ``reply_err`` payload; one that is not ours
+    (Zenoh itself answers some failures with plain text) is INTERNAL, quoting it."""
+    try:
+        w = _ERROR_DECODER.decode(data)
+    except msgspec.DecodeError:
+        text = bytes(data[:300]).decode("utf-8", errors="replace")
+        return None, MemoryRejected(ErrorCode.INTERNAL, f"error reply not from skillmemo-memd: {text!r}")
+    if w.v != SCHEMA_VERSION:
+        return w.shard, bad_version(w.v)
+    return w.shard, error(w)
+
+
+# ---------------------------------------------------------------------------- records
+# One converter pair per record: ``<record>_wire`` builds the Struct, ``<record>`` the record
+# (through its own checks).  Nothing else turns a record into a message or back.
+def schema_wire(s: BankSchema) -> SchemaWire:
+    return SchemaWire(s.name, s.key_dim, s.n_experts, s.segment_len, s.feature_space, s.capacity, s.delta, s.index)
+
+
+def schema(w: SchemaWire) -> BankSchema:
+    """Defaults for the optional fields; ranges checked by BankSchema."""
+    opt = {k: v for k, v in (("capacity", w.capacity), ("delta", w.delta), ("index", w.index)) if v is not None}
+    return BankSchema(w.name, w.key_dim, w.n_experts, w.segment_len, w.feature_space, **opt)
+
+
+def provenance_wire(p: Provenance) -> ProvenanceWire:
+    return ProvenanceWire(p.robot_id, p.task, p.episode, p.created)
+
+
+def provenance(w: ProvenanceWire | list[ProvenanceWire]) -> Provenance | list[Provenance]:
+    """A new record (an insert's): checked by Provenance."""
+    if isinstance(w, list):
+        return [Provenance(x.robot_id, x.task, x.episode, x.created) for x in w]
+    return Provenance(w.robot_id, w.task, w.episode, w.created)
+
+
+def criteria_wire(c: PruneCriteria) -> CriteriaWire:
+    return CriteriaWire(c.older_than_s, c.unused_for_s, c.min_failure_ratio, c.min_lookups, c.keep)
+
+
+def criteria(w: CriteriaWire) -> PruneCriteria:
+    return PruneCriteria(w.older_than_s, w.unused_for_s, w.min_failure_ratio, w.min_lookups, w.keep)
+
+
+def report_wire(r: PruneReport) -> PruneReply:
+    return PruneReply(dry_run=bool(r.dry_run), ids=[int(i) for i in r.ids], reasons=list(r.reasons))
+
+
+def report(w: PruneReply) -> PruneReport:
+    return PruneReport(dry_run=w.dry_run, ids=list(w.ids), reasons=list(w.reasons))
+
+
+def entry_wire(e: EntryInfo) -> EntryWire:
+    p = e.provenance
+    return EntryWire(int(e.id), ProvenanceWire(p.robot_id, p.task, p.episode, float(p.created)), int(e.uses), int(e.failures),
+                     float(e.last_used), int(e.successes), int(e.outcome_failures),
+                     None if e.key is None else array(e.key), None if e.value is None else array(e.value))
+
+
+def entry(w: EntryWire) -> EntryInfo:
+    p = w.prov  # what the server holds, shown as it is (Provenance.stored: no insert-time checks)
+    return EntryInfo(w.id, Provenance.stored(p.robot_id, p.task, p.episode, p.created), w.uses, w.failures, w.last_used,
+                     w.successes, w.outcome_failures, None if w.key is None else ndarray(w.key, "key"),
+                     None if w.value is None else ndarray(w.value, "value"))
+
+
 def result_wire(r: RetrievalResult) -> ResultWire:
     return ResultWire(array(r.ids), array(r.similarities), float(r.mean_similarity), bool(r.reliable), float(r.delta),
                       None if r.values is None else array(r.values))
@@ -300,5 +487,54 @@ def result(w: ResultWire) -> RetrievalResult:
                            None if w.values is None else ndarray(w.values, "values"))
 
 
-def provenance_map(p: ProvenanceWire) -> dict:
-    return {"robot_id": p.robot_id, "task": p.task, "episode": p.episode, "created": p.created}
+# ---------------------------------------------------------------------------- building requests
+# What both clients send, built once.  Arguments travel as given where the server validates them
+# (top_n, feature_space, delta, ids: a wrong type is refused by the typed decoder, naming the
+# field); arrays go out as float32, what the bank stores.
+def f32(x, what: str) -> Ext:
+    """An array argument as a float32 ARRAY_EXT; refuses what cannot be a numeric array, with the
+    bank's own message."""
+    if not (type(x) is np.ndarray and x.dtype == np.float32 and x.flags.c_contiguous):
+        try:
+            arr = np.asarray(x)
+        except (ValueError, TypeError) as exc:
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"{what} is not an array: {exc}") from None
+        if arr.dtype.kind not in "fiu":
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
+        x = np.ascontiguousarray(arr, dtype=np.float32)
+    return array(x)
+
+
+def plain(x):
+    """A numpy scalar as its Python value; anything else as it is (for the server to judge)."""
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def id_list(ids):
+    """An id list as a wire list; anything else goes as it is, for the server to refuse."""
+    if isinstance(ids, np.ndarray):
+        return ids.tolist()
+    if isinstance(ids, (list, tuple)):
+        return [int(i) if isinstance(i, np.integer) else i for i in ids]
+    return ids
+
+
+def retrieve_request(queries, top_n, feature_space, delta, ungated: bool | None = None) -> RetrieveRequest:
+    return RetrieveRequest(v=SCHEMA_VERSION, q=f32(queries, "queries"), top_n=plain(top_n), feature_space=plain(feature_space),
+                           delta=plain(delta), ungated=ungated)
+
+
+def insert_request(keys, values, provenance, feature_space, request_id: str) -> InsertRequest:
+    """``provenance`` one Provenance (every row) or one per row; anything else is refused."""
+    if isinstance(provenance, Provenance):
+        prov = provenance_wire(provenance)
+    elif isinstance(provenance, (list, tuple)) and all(isinstance(p, Provenance) for p in provenance):
+        prov = [provenance_wire(p) for p in provenance]
+    else:
+        raise MemoryRejected(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
+    return InsertRequest(v=SCHEMA_VERSION, keys=f32(keys, "keys"), values=f32(values, "values"), prov=prov,
+                         feature_space=plain(feature_space), request_id=request_id)
+
+
+def empty() -> EmptyRequest:
+    return EmptyRequest(v=SCHEMA_VERSION)

@@ -197,8 +197,7 @@ class Fuzzer:
         self.res.messages += 1
         if isinstance(payload, dict):
             try:
-                payload = msgpack.packb(payload, default=codec._default, use_bin_type=True) if "v" in payload \
-                    else codec.encode(payload)
+                payload = codec.encode_raw(payload) if "v" in payload else codec.encode(payload)
             except (TypeError, ValueError, OverflowError):
                 return  # not encodable: nothing to send
         try:

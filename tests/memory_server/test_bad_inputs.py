@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from skillmemo.protocol import codec, keys, limits
+from skillmemo.protocol import codec, keys, limits, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
 from skillmemo.protocol.schema import SCHEMA_VERSION, BankSchema, Provenance
 from skillmemo.protocol.session import ZenohArgs
@@ -111,7 +111,7 @@ def test_garbage_payloads_get_structured_errors(memd, bank, op, name, payload):
     before = snapshot(bank)
     reply = _raw_get(memd, keys.bank_key("b", op), payload)
     assert reply.err is not None
-    err = codec.decode_error(reply.err.payload.to_bytes())
+    err = wire.decode_error(reply.err.payload.to_bytes())
     if "version" in name or "v1" in name:
         assert err.code is ErrorCode.BAD_VERSION, err  # an old or foreign client is told so
     else:
@@ -127,7 +127,7 @@ def test_oversized_request_refused_by_server(memd, bank):
     before = snapshot(bank)
     blob = b"\x00" * (limits.MAX_PAYLOAD_BYTES + 1)
     reply = _raw_get(memd, keys.bank_key("b", "insert"), blob)
-    err = codec.decode_error(reply.err.payload.to_bytes())
+    err = wire.decode_error(reply.err.payload.to_bytes())
     assert err.code is ErrorCode.TOO_LARGE
     assert snapshot(bank) == before
     assert bank.retrieve("b", np.ones(D), 2, "fs", delta=-1)[0].reliable
@@ -142,7 +142,7 @@ def test_oversized_request_refused_by_client_before_sending(bank):
 
 def test_unknown_op_and_foreign_key(memd, bank):
     reply = _raw_get(memd, "skillmemo/v1/b/drop_everything", codec.encode({}))
-    assert codec.decode_error(reply.err.payload.to_bytes()).code is ErrorCode.BAD_REQUEST
+    assert wire.decode_error(reply.err.payload.to_bytes()).code is ErrorCode.BAD_REQUEST
     assert bank.stats("b")["entries"] == 10
 
 

@@ -8,13 +8,14 @@
 * rejections are counted by code and logged at most once per code per interval.
 """
 
+import dataclasses
 import time
 
 import numpy as np
 import pytest
 
 from skillmemo.memory_server.process import MemdProcess
-from skillmemo.protocol import codec, keys
+from skillmemo.protocol import codec, keys, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
 
@@ -74,14 +75,14 @@ def test_backlog_that_outlived_its_deadline_is_dropped_and_counted(tmp_path):
         try:
             stale, live = [], []
             for i in range(40):
-                msg = {"keys": rng.normal(size=(1, 8)).astype(np.float32), "values": v, "prov": Provenance("stale").to_wire(),
+                msg = {"keys": rng.normal(size=(1, 8)).astype(np.float32), "values": v, "prov": dataclasses.asdict(Provenance("stale")),
                        "feature_space": "fs", "request_id": f"stale-{i}", "deadline_ms": 100.0, "sent_at": time.time()}
                 stale.append(_raw(c, "b", "insert", msg, 0.1))
                 q = {"q": rng.normal(size=8).astype(np.float32), "top_n": 1, "feature_space": "fs",
                      "deadline_ms": 100.0, "sent_at": time.time()}
                 stale.append(_raw(c, "b", "retrieve", q, 0.1))
             for i in range(5):
-                msg = {"keys": rng.normal(size=(1, 8)).astype(np.float32), "values": v, "prov": Provenance("live").to_wire(),
+                msg = {"keys": rng.normal(size=(1, 8)).astype(np.float32), "values": v, "prov": dataclasses.asdict(Provenance("live")),
                        "feature_space": "fs", "request_id": f"live-{i}", "deadline_ms": 20_000.0, "sent_at": time.time()}
                 live.append(_raw(c, "b", "insert", msg, 20))
             time.sleep(0.5)  # every stale deadline passes while memd is stopped
@@ -111,9 +112,9 @@ def test_a_bad_deadline_is_refused_by_name(memd, field, value):
     c = memd.client()
     c.create_bank(BankSchema("b", 8, 2, 3, "fs"))
     msg = {"keys": np.ones((1, 8), np.float32), "values": np.full((1, 3, 2), 0.5, np.float32),
-           "prov": Provenance().to_wire(), "feature_space": "fs", field: value}
+           "prov": dataclasses.asdict(Provenance()), "feature_space": "fs", field: value}
     [r] = list(_raw(c, "b", "insert", msg, 5))
-    err = codec.decode_error(r.err.payload.to_bytes())
+    err = wire.decode_error(r.err.payload.to_bytes())
     assert err.code is ErrorCode.BAD_REQUEST and f"$.{field}" in err.message, err  # the typed message names the field
     assert c.stats("b")["entries"] == 0
 

@@ -6,6 +6,7 @@ content is refused; the remembered ids are bounded per bank; and the client's ow
 made every duplicate of the crash drills) carries the id of the first send.
 """
 
+import dataclasses
 import sqlite3
 import threading
 
@@ -165,7 +166,7 @@ def test_memd_answers_a_resent_insert_with_the_original_ids(memd):
     c = memd.client()
     c.create_bank(BankSchema("b", D, N, L, "fs"))
     k, v = _batch(3)
-    payload = codec.encode({"keys": k, "values": v, "prov": Provenance("r").to_wire(), "feature_space": "fs",
+    payload = codec.encode({"keys": k, "values": v, "prov": dataclasses.asdict(Provenance("r")), "feature_space": "fs",
                             "request_id": "wire-1", "deadline_ms": 5000.0})
     answers = []
     for _ in range(3):

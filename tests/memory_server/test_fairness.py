@@ -106,14 +106,3 @@ def test_search_is_chunked_and_answers_as_one_piece():
         assert whole[i].ids.tolist() == one.ids.tolist()
         np.testing.assert_allclose(whole[i].similarities, one.similarities, atol=1e-6)
     assert mem.stats("b")["retrievals"] == 303
-
-
-def test_streamed_reply_encoding_decodes_like_the_plain_one():
-    items = [{"ids": np.arange(i, dtype=np.int64), "mean": 0.5, "values": np.ones((i, 2), np.float32)} for i in range(4)]
-    a = codec.decode(codec.encode({"results": items, "extra": 1}))
-    b = codec.decode(codec.encode_list({"extra": 1}, "results", items))
-    assert a.keys() == b.keys() and a["extra"] == b["extra"] == 1
-    for x, y in zip(a["results"], b["results"]):
-        assert x["ids"].tolist() == y["ids"].tolist() and x["values"].tolist() == y["values"].tolist()
-    with pytest.raises(ValueError):
-        codec.encode_list({"results": 1}, "results", [])

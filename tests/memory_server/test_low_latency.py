@@ -14,7 +14,7 @@ import pytest
 
 from skillmemo.memory_server.bank_io import export_bank, import_bank
 from skillmemo.memory_server.process import MemdProcess
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import codec, limits, wire
 from skillmemo.protocol.client import MemoryClient
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
@@ -201,5 +201,5 @@ def test_a_v1_message_on_the_v1_keys_gets_bad_version(ll_memd, bank):
     finally:
         s.close()
     assert reply is not None and reply.err is not None
-    err = codec.decode_error(reply.err.payload.to_bytes())
+    err = wire.decode_error(reply.err.payload.to_bytes())
     assert err.code is ErrorCode.BAD_VERSION and "v2" in err.message and "1" in err.message

@@ -5,9 +5,9 @@ import pytest
 
 from skillmemo.memory_server.local import LocalMemory
 from skillmemo.memory_server.process import MemdProcess
-from skillmemo.protocol import codec, keys
+from skillmemo.protocol import codec, keys, wire
 from skillmemo.protocol.errors import ErrorCode
-from skillmemo.protocol.schema import BankSchema, Provenance, RetrievalResult
+from skillmemo.protocol.schema import BankSchema, Provenance
 
 D, N, L = 24, 4, 6
 
@@ -44,9 +44,9 @@ def _backlog(memd, serve):
         replies = list(h)
         assert len(replies) == 1
         if i % 10 == 7:
-            assert codec.decode_error(replies[0].err.payload.to_bytes()).code is ErrorCode.NOT_FINITE
+            assert wire.decode_error(replies[0].err.payload.to_bytes()).code is ErrorCode.NOT_FINITE
             continue
-        [got] = [RetrievalResult.from_wire(x) for x in codec.decode(replies[0].ok.payload.to_bytes())["results"]]
+        [got] = [wire.result(x) for x in wire.decode_reply(wire.RetrieveReply, replies[0].ok.payload.to_bytes()).results]
         [want] = ref.retrieve("b", msg["q"], msg["top_n"], "fs", delta=msg["delta"])
         assert got.ids.tolist() == want.ids.tolist()
         np.testing.assert_allclose(got.similarities, want.similarities, atol=1e-6)

@@ -302,18 +302,19 @@ def test_usage_reports_are_checked(fleet):
     ids = sharded.insert("skills", k[:3], v[:3], prov[0], "fs-1")
     s = sharded.owner_of_id(ids[0])
     key = keys.shard_bank_key(s, "skills", "usage")
-    client = sharded._client
+    transport = sharded.transport
     for bad, what in ((dict(retrievals=1, reliable=2), "reliable=2"), (dict(retrievals=1, similarity_sum=3.0), "similarity_sum"),
                       (dict(retrievals=-1), "reliable=0")):
         with pytest.raises(MemoryRejected) as ei:
-            client._call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0]], **bad), 2.0)
+            transport.call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0]], **bad), wire.FoundReply, 2.0)
         assert ei.value.code is ErrorCode.BAD_REQUEST and what in ei.value.message
     with pytest.raises(MemoryRejected) as ei:
-        client._call(key, {"used": ["x"]}, 2.0)
+        transport.call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=["x"]), wire.FoundReply, 2.0)
     assert ei.value.code is ErrorCode.BAD_REQUEST and "used" in ei.value.message
     assert sharded.entry("skills", ids[0]).uses == 0  # nothing changed
-    r = client._call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0], ids[0]], failed=[ids[1], 12345]), 2.0)
-    assert r["found"] == 3
+    r = transport.call(key, wire.UsageRequest(v=wire.SCHEMA_VERSION, used=[ids[0], ids[0]], failed=[ids[1], 12345]),
+                       wire.FoundReply, 2.0)
+    assert r.found == 3
     e0, e1 = sharded.entry("skills", ids[0]), sharded.entry("skills", ids[1])
     assert (e0.uses, e0.failures, e1.uses, e1.failures) == (2, 0, 0, 1) and e0.last_used > 0
     # a plain client's keys are not served by a shard: nothing answers them

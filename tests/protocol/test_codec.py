@@ -1,10 +1,11 @@
 import math
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import codec, limits, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
 from skillmemo.protocol.schema import SCHEMA_VERSION, BankSchema, EntryInfo, PruneCriteria, PruneReport, Provenance, RetrievalResult
 
@@ -59,26 +60,75 @@ def _assert_same(a, b):
         assert a == b
 
 
-def test_schema_types_round_trip():
-    s = BankSchema("b1", 8, 3, 4, "fs", capacity=10, delta=0.25)
-    assert BankSchema.from_wire(codec.decode(codec.encode(s.to_wire()))) == s
-    p = Provenance("r", "put x in y", "ep1", 12.5)
-    assert Provenance.from_wire(codec.decode(codec.encode(p.to_wire()))) == p
-    c = PruneCriteria(older_than_s=5, min_failure_ratio=0.5, keep=3)
-    assert PruneCriteria.from_wire(codec.decode(codec.encode(c.to_wire()))) == c
-    r = PruneReport(True, [1, 2], ["age", "keep"])
-    assert PruneReport.from_wire(codec.decode(codec.encode(r.to_wire()))) == r
+RECORDS = [
+    BankSchema("b1", 8, 3, 4, "fs", capacity=10, delta=0.25, index="exact"),
+    Provenance("r", "put x in y", "ep1", 12.5),
+    PruneCriteria(older_than_s=5, min_failure_ratio=0.5, keep=3),
+    PruneCriteria(unused_for_s=1.5, min_lookups=0),
+    PruneReport(True, [1, 2], ["age", "keep"]),
+]
+_CONVERTERS = {BankSchema: (wire.schema_wire, wire.schema), Provenance: (wire.provenance_wire, wire.provenance),
+               PruneCriteria: (wire.criteria_wire, wire.criteria), PruneReport: (wire.report_wire, wire.report)}
+
+
+@pytest.mark.parametrize("rec", RECORDS, ids=lambda r: type(r).__name__)
+def test_records_round_trip_through_their_one_converter(rec):
+    to, back = _CONVERTERS[type(rec)]
+    w = to(rec)
+    assert back(msgspec.msgpack.decode(wire.encode(w), type=type(w))) == rec
+
+
+def test_result_and_entry_round_trip():
     res = RetrievalResult(np.arange(2), np.ones(2, np.float32), 1.0, True, 0.5, np.ones((2, 4, 3), np.float32) / 3)
-    back = RetrievalResult.from_wire(codec.decode(codec.encode(res.to_wire())))
+    back = wire.result(msgspec.msgpack.decode(wire.encode(wire.result_wire(res)), type=wire.ResultWire))
     np.testing.assert_array_equal(back.values, res.values)
-    assert back.reliable and back.mean_similarity == 1.0
+    assert back.reliable and back.mean_similarity == 1.0 and back.ids.dtype == np.int64
+    p = Provenance("r", "t", "e", 12.5)
     e = EntryInfo(3, p, 1, 2, 3.0, 4, 5, np.ones(8, np.float32), None)
-    eb = EntryInfo.from_wire(codec.decode(codec.encode(e.to_wire())))
-    assert eb.provenance == p and eb.value is None and eb.key.tolist() == [1.0] * 8
+    eb = wire.entry(msgspec.msgpack.decode(wire.encode(wire.entry_wire(e)), type=wire.EntryWire))
+    assert eb.provenance == p and eb.value is None and eb.key.tolist() == [1.0] * 8 and (eb.uses, eb.outcome_failures) == (1, 5)
+    # the bank export's file form (EntryInfo.to_wire, through this generic codec) is the same map
+    assert codec.decode(codec.encode(e.to_wire())).keys() == set(wire.EntryWire.__struct_fields__)
+
+
+def test_record_checks_apply_to_decoded_messages():
+    with pytest.raises(MemoryRejected, match="created"):
+        wire.provenance(wire.ProvenanceWire("r", "t", "e", -1.0))
+    with pytest.raises(MemoryRejected, match="key_dim"):
+        wire.schema(wire.SchemaWire("b", 0, 2, 3, "fs"))
+    with pytest.raises(MemoryRejected, match="min_failure_ratio"):
+        wire.criteria(wire.CriteriaWire(min_failure_ratio=2.0))
+    assert wire.schema(wire.SchemaWire("b", 4, 2, 3, "fs")) == BankSchema("b", 4, 2, 3, "fs")  # defaults fill in
+
+
+# The v2 maps peers wrote before every reply was declared (codec.encode of plain maps) decode
+# as the typed replies, and the typed replies as those maps: the layout did not change, so
+# SCHEMA_VERSION stays 2 and old and new v2 peers understand each other.
+OLD_V2_REPLIES = [
+    (wire.FoundReply, {"found": 3}),
+    (wire.DeletedReply, {"deleted": 0}),
+    (wire.PruneReply, {"dry_run": True, "ids": [1, 2], "reasons": ["age", "keep"]}),
+    (wire.SchemaReply, {"schema": BankSchema("b", 4, 2, 3, "fs").to_wire()}),
+    (wire.BanksReply, {"banks": [BankSchema("b", 4, 2, 3, "fs").to_wire()]}),
+    (wire.EntryReply, {"entry": EntryInfo(1, Provenance("r"), 0, 0, 0.0, 0, 0, np.ones(4, np.float32),
+                                          np.ones((3, 2), np.float32)).to_wire()}),
+    (wire.EntriesReply, {"entries": [EntryInfo(1, Provenance("r"), 0, 0, 0.0, 0, 0).to_wire()]}),
+    (wire.InsertReply, {"ids": np.arange(3, dtype=np.int64)}),
+]
+
+
+@pytest.mark.parametrize("kind,old", OLD_V2_REPLIES, ids=[k.__name__ for k, _ in OLD_V2_REPLIES])
+def test_old_v2_reply_maps_decode_as_typed_replies(kind, old):
+    typed = wire.decode_reply(kind, codec.encode(old))
+    again = codec.decode(wire.encode(typed))
+    assert again.keys() == old.keys()
+    with pytest.raises(MemoryRejected) as ei:  # another version is bad_version, not a garbled reply
+        wire.decode_reply(kind, codec.encode_raw({**old, "v": 1}))
+    assert ei.value.code is ErrorCode.BAD_VERSION
 
 
 def _ext(dtype, shape, raw):
-    return msgpack.packb({"v": SCHEMA_VERSION, "x": msgpack.ExtType(codec.ARRAY_EXT, msgpack.packb([dtype, shape, raw]))})
+    return msgpack.packb({"v": SCHEMA_VERSION, "x": msgpack.ExtType(wire.ARRAY_EXT, msgpack.packb([dtype, shape, raw]))})
 
 
 BAD = [
@@ -122,6 +172,13 @@ def test_oversized_payload_is_too_large(monkeypatch):
 
 def test_error_payload_round_trip():
     err = MemoryRejected(ErrorCode.DIM_MISMATCH, "keys (3,) need (B, 8)")
-    back = codec.decode_error(codec.encode_error(err))
+    back = wire.decode_error(wire.encode_error(err))
     assert back.code is ErrorCode.DIM_MISMATCH and back.message == err.message
-    assert codec.decode_error(b"junk").code is ErrorCode.INTERNAL
+    shard, e2 = wire.error_of(wire.encode_error(err, "a"))
+    assert shard == "a" and (e2.code, e2.message) == (back.code, back.message)
+    assert wire.decode_error(b"junk").code is ErrorCode.INTERNAL
+    # an old v2 error map (no shard) and one with a code this side does not know
+    old = wire.decode_error(codec.encode({"code": "not_found", "message": "no entry 3"}))
+    assert old.code is ErrorCode.NOT_FOUND and old.message == "no entry 3"
+    new = wire.decode_error(codec.encode({"code": "quota", "message": "over"}))
+    assert new.code is ErrorCode.INTERNAL and "quota" in new.message
