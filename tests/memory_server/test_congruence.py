@@ -369,6 +369,15 @@ def scenario_insert_and_retrieve(mem):
                                       feature_space="fs", timeout=T)))
     for delta in (None, 0.95, -1.0):
         out.append(_results(ids, mem.retrieve(bank="s-ret", queries=q, top_n=4, feature_space="fs", delta=delta, timeout=T)))
+    # a delta between two neighbouring means, so the gate decides differently for the queries on
+    # either side (the same delta everywhere: the gap between them is far above float noise)
+    means = sorted(r.mean_similarity for r in mem.retrieve(bank="s-ret", queries=q, top_n=4, feature_space="fs", delta=-1.0))
+    gap = int(np.argmax(np.diff(means[2:7]))) + 2  # (the widest gap among the middle ones)
+    assert means[gap + 1] - means[gap] > 1e-3
+    mid = float(means[gap] + means[gap + 1]) / 2
+    res = mem.retrieve(bank="s-ret", queries=q, top_n=4, feature_space="fs", delta=mid, timeout=T)
+    assert 0 < sum(r.reliable for r in res) < len(res)
+    out.append(_results(ids, res))
     out.append(ids.of(mem.retrieve(bank="s-ret", queries=q[0], top_n=100, feature_space="fs", timeout=T)[0].ids))
     many = mem.retrieve_many(requests=[
         RetrievalRequest("s-ret", q[0], 3, "fs"),
