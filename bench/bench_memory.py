@@ -49,6 +49,7 @@ import zenoh
 from skillmemo.protocol import keys as keys_mod
 from skillmemo.protocol import wire
 from skillmemo.protocol.client import MemoryClient
+from skillmemo.protocol.errors import MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
 from skillmemo.protocol.session import ZenohArgs
 
@@ -244,6 +245,15 @@ def main(argv=None) -> int:
                 return wire.decode_reply(wire.RetrieveReply, rep.ok.payload.to_bytes())
             raise RuntimeError("no reply")
 
+        missed = {"retrieve": 0}
+
+        def robot_call(c):
+            """A robot's retrieval: a 100 ms deadline; a miss (a loaded machine) is counted, not fatal."""
+            try:
+                c.retrieve("bench", queries[next(k) % 64], TOP, "fs")
+            except MemoryUnavailable:
+                missed["retrieve"] += 1
+
         def echo_querier():
             for rep in echo_q.get(payload=payload):
                 return rep.ok.payload.to_bytes()
@@ -272,14 +282,15 @@ def main(argv=None) -> int:
                     ecpu += time.thread_time() - e0
             lat["echo-querier"] += time_calls(echo_querier, n_rt // R, warm=0)
             c0 = time.thread_time()
-            lat["retrieve"] += time_calls(lambda: rclient.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // R, warm=0)
+            lat["retrieve"] += time_calls(lambda: robot_call(rclient), n_rt // R, warm=0)
             ccpu += time.thread_time() - c0
             lat["raw-get"] += time_calls(lambda: first_reply(raw_session.get(
                 rkey, payload=raw_reqs[next(k) % 64], timeout=0.1, congestion_control=zenoh.CongestionControl.DROP)), n_rt // R, warm=0)
             lat["raw-querier"] += time_calls(lambda: first_reply(raw_q.get(payload=raw_reqs[next(k) % 64])), n_rt // R, warm=0)
-            lat["retrieve-ll"] += time_calls(lambda: ll_client.retrieve("bench", queries[next(k) % 64], TOP, "fs"), n_rt // R, warm=0)
+            lat["retrieve-ll"] += time_calls(lambda: robot_call(ll_client), n_rt // R, warm=0)
         echo_q.undeclare()
         raw_q.undeclare()
+        res["missed_100ms_deadline"] = missed["retrieve"]
         res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
         res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // R * R) * 1e6
         res["echo_client_thread_cpu_us"] = ecpu / (n_rt // R * R) * 1e6  # the same for a bare get: the floor
@@ -418,7 +429,8 @@ def _report_roundtrip(res: dict, args) -> int:
         f"[target <= 1.5x: {verdict(res['roundtrip_ratio_p50'], 1.5)}]",
         f"low-latency retrieval p50 {res['low_latency']['retrieve_roundtrip']['p50_us']:.0f} us = {res['low_latency']['roundtrip_ratio_p50']:.2f}x the ordinary echo",
         f"server-side retrieval p50 {res['server_side_retrieve']['p50']:.0f} us; server CPU per retrieval {res['server_cpu_us_per_retrieval']:.0f} us; "
-        f"client CPU {res['client_thread_cpu_us_per_retrieval']:.0f} us (bare echo get {res['echo_client_thread_cpu_us']:.0f} us)",
+        f"client CPU {res['client_thread_cpu_us_per_retrieval']:.0f} us (bare echo get {res['echo_client_thread_cpu_us']:.0f} us); "
+        f"{res['missed_100ms_deadline']} retrievals past their 100 ms deadline",
     ]
     res["report"] = lines
     print("\n".join(lines))
