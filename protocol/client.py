@@ -46,10 +46,10 @@ from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from .interface import Memory, RetrievalRequest
 from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, RetrievalResult, check_request_id
 from .session import ZenohArgs
-from .transport import RETRY_PAUSE_S, Transport
+from .transport import RETRY_PAUSE_S, OverTransport, Transport
 
 
-class MemoryClient(Memory):
+class MemoryClient(OverTransport, Memory):
     remote = True
 
     def __init__(
@@ -71,21 +71,6 @@ class MemoryClient(Memory):
         self.transport = Transport(connect, mode=mode, zenoh_args=zenoh_args, timeout=timeout, session=session,
                                    max_message_bytes=max_message_bytes)
         self._keys: dict[str, str] = {}  # bank -> its retrieve key expression, built once
-
-    @property
-    def session(self) -> zenoh.Session | None:
-        return self.transport.session
-
-    @property
-    def timeout(self) -> float:
-        """The default deadline of a call, in seconds (settable)."""
-        return self.transport.timeout
-
-    @timeout.setter
-    def timeout(self, value: float) -> None:
-        if not (isinstance(value, (int, float)) and value > 0):
-            raise ValueError(f"timeout={value!r} must be a positive number of seconds")
-        self.transport.timeout = float(value)
 
     @property
     def max_message_bytes(self) -> int:

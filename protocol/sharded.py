@@ -77,7 +77,7 @@ from .schema import (
     gate,
 )
 from .session import ZenohArgs
-from .transport import RETRY_PAUSE_S, Transport
+from .transport import RETRY_PAUSE_S, OverTransport, Transport
 
 log = logging.getLogger("skillmemo.sharded")
 
@@ -154,7 +154,7 @@ class _Fanout:
         self.replies = 0  # replies of any kind, foreign ones included
 
 
-class ShardedMemory(Memory):
+class ShardedMemory(OverTransport, Memory):
     remote = True
 
     def __init__(
@@ -184,15 +184,6 @@ class ShardedMemory(Memory):
         self.reports_dropped = 0  # reports that could not be sent (no session yet, or a send error)
         self._reporter = threading.Thread(target=self._report_loop, name="skillmemo-sharded-usage", daemon=True)
         self._reporter.start()
-
-    @property
-    def session(self) -> zenoh.Session | None:
-        return self.transport.session
-
-    @property
-    def timeout(self) -> float:
-        """The default deadline of a call, in seconds."""
-        return self.transport.timeout
 
     # ------------------------------------------------------------------ routing
     def owner_of_id(self, entry_id: int) -> str | None:

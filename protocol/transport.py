@@ -267,6 +267,34 @@ class Transport:
         if self.own_session and self.session is not None:
             self.session.close()
 
+    def __enter__(self) -> "Transport":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class OverTransport:
+    """What a memory client over one :class:`Transport` shows of it: its session and its
+    default deadline (settable, validated as the constructor validates it)."""
+
+    transport: Transport
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        return self.transport.session
+
+    @property
+    def timeout(self) -> float:
+        """The default deadline of a call, in seconds."""
+        return self.transport.timeout
+
+    @timeout.setter
+    def timeout(self, value: float) -> None:
+        if not (isinstance(value, (int, float)) and value > 0):
+            raise ValueError(f"timeout={value!r} must be a positive number of seconds")
+        self.transport.timeout = float(value)
+
 
 def _ignore_reply(reply) -> None:
     """A fire-and-forget query's answer is not waited for."""
