@@ -37,7 +37,7 @@ from mcap.writer import Writer
 from skillmemo.protocol import codec, limits
 from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
-from skillmemo.protocol.schema import BankSchema, EntryInfo, Provenance
+from skillmemo.protocol.schema import BankSchema, EntryInfo
 
 FORMAT = "skillmemo.bank"
 VERSION = 1

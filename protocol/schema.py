@@ -77,9 +77,6 @@ def _opt(d: dict, name: str, types, what: str, default=None):
 #   clock by more than memd's clock tolerance (catches requests that waited before memd read
 #   them, e.g. in a socket while memd was stopped; needs clocks that agree within it).
 #   Both are declared, with their ranges, on every typed request (protocol/wire.py, Request).
-REQUEST_ID = "request_id"
-DEADLINE_MS = "deadline_ms"
-SENT_AT = "sent_at"
 _REQUEST_ID_RE = re.compile(f"[A-Za-z0-9_.:-]{{1,{limits.MAX_REQUEST_ID_LEN}}}")
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from skillmemo.memory_server.local import LocalMemory
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import limits
 from skillmemo.protocol.schema import BankSchema, Provenance
 
 D, N, L, M = 8, 5, 8, 20_000
