@@ -3,7 +3,7 @@
 Layout of the file (profile ``skillmemo.bank``)::
 
     /skillmemo/bank      json     one message: {"format", "version", "schema", "exported_at", "entries"}
-    /skillmemo/entries   msgpack  one message per entry: the protocol codec's EntryInfo map
+    /skillmemo/entries   msgpack  one message per entry: a wire.EntryRecord (the EntryInfo map, with v)
                                   (key (d,) and value (L, N) as dtype/shape/bytes arrays)
 
 Log times are the entries' creation times (clamped to MCAP's uint64 nanoseconds).  Import
@@ -34,7 +34,7 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import limits, wire
 from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.schema import BankSchema, EntryInfo
@@ -127,7 +127,7 @@ def export_bank(mem: Memory, bank: str, path: str | Path, progress: Callable[[in
         w.add_message(bank_ch, log_time=now_ns, publish_time=now_ns, data=json.dumps(header).encode())
         for e in entries:
             t = _log_time(e.provenance.created)
-            w.add_message(entry_ch, log_time=t, publish_time=t, data=codec.encode(e.to_wire()))
+            w.add_message(entry_ch, log_time=t, publish_time=t, data=wire.encode_entry_record(e))
             n += 1
             if progress:
                 progress(1)
@@ -150,7 +150,7 @@ def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
                         raise BankFileError(f"{path}: not a {FORMAT} v{VERSION} file (header {head.get('format')!r} v{head.get('version')!r})")
                     schema = BankSchema.from_wire(head["schema"])
                 else:
-                    entries.append(EntryInfo.from_wire(codec.decode(message.data)))
+                    entries.append(wire.decode_entry_record(message.data))
     except (McapError, OSError, struct.error, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:  # struct.error: a file shorter than the MCAP magic
         if isinstance(exc, BankFileError):
             raise

@@ -4,9 +4,9 @@ The dataclasses below are the records every side works with, each with its range
 (``__post_init__``).  On the network every message is a msgspec Struct of
 :mod:`skillmemo.protocol.wire` (a msgpack map with ``"v": SCHEMA_VERSION``), and each record
 crosses it through one converter pair there (``wire.schema_wire`` / ``wire.schema`` and so on).
-``BankSchema.to_wire``/``from_wire`` and ``EntryInfo.to_wire``/``from_wire`` are their plain-map
-forms for files and JSON (the store's schema column, stats, bank exports, the CLI), not the
-network's.  Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
+``BankSchema.to_wire``/``from_wire`` is the schema's plain-map form for JSON (the store's
+schema column, stats, export headers) and ``EntryInfo.to_wire`` an entry's map for the CLI's
+JSON view; neither is used on the network.  Arrays travel as explicit (dtype, shape, bytes) triples, never pickled.
 
 Shapes, for a bank with key dim d, N experts and segment length L:
 
@@ -311,7 +311,8 @@ class EntryInfo:
     value: np.ndarray | None = None  # (L, N)
 
     def to_wire(self) -> dict:
-        """The plain map of a bank export's entry record (memory_server/bank_io.py) and the CLI."""
+        """The entry as a plain map (the CLI's JSON view); the wire's and export files' form is
+        ``wire.EntryWire`` / ``wire.EntryRecord`` (``wire.entry_wire`` / ``wire.entry``)."""
         return {
             "id": int(self.id),
             "prov": asdict(self.provenance),
@@ -323,20 +324,3 @@ class EntryInfo:
             "key": self.key,
             "value": self.value,
         }
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "EntryInfo":
-        p = d["prov"]
-        return cls(
-            id=int(d["id"]),
-            # what the file holds, shown as it is (new records are checked by Provenance itself)
-            provenance=Provenance.stored(str(p.get("robot_id", "")), str(p.get("task", "")),
-                                         str(p.get("episode", "")), float(p.get("created", 0.0))),
-            uses=int(d["uses"]),
-            failures=int(d["failures"]),
-            last_used=float(d["last_used"]),
-            successes=int(d["successes"]),
-            outcome_failures=int(d["outcome_failures"]),
-            key=d.get("key"),
-            value=d.get("value"),
-        )

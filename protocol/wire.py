@@ -252,6 +252,16 @@ class EntryWire(msgspec.Struct, forbid_unknown_fields=True):
     value: Optional[Ext] = None  # (L, N) float32
 
 
+class EntryRecord(EntryWire, kw_only=True):
+    """One entry of a bank export file (memory_server/bank_io.py): the entry with its version,
+    the same map the export has always held."""
+
+    v: int = SCHEMA_VERSION
+
+
+_RECORD_DECODER = msgspec.msgpack.Decoder(EntryRecord)
+
+
 class EntriesReply(Reply, kw_only=True):
     entries: list[EntryWire]
 
@@ -463,9 +473,10 @@ def report(w: PruneReply) -> PruneReport:
     return PruneReport(dry_run=w.dry_run, ids=list(w.ids), reasons=list(w.reasons))
 
 
-def entry_wire(e: EntryInfo) -> EntryWire:
+def entry_wire(e: EntryInfo, kind: type = EntryWire) -> EntryWire:
+    """``kind`` EntryWire (a reply's), or EntryRecord (an export file's)."""
     p = e.provenance
-    return EntryWire(int(e.id), ProvenanceWire(p.robot_id, p.task, p.episode, float(p.created)), int(e.uses), int(e.failures),
+    return kind(int(e.id), ProvenanceWire(p.robot_id, p.task, p.episode, float(p.created)), int(e.uses), int(e.failures),
                      float(e.last_used), int(e.successes), int(e.outcome_failures),
                      None if e.key is None else array(e.key), None if e.value is None else array(e.value))
 
@@ -475,6 +486,24 @@ def entry(w: EntryWire) -> EntryInfo:
     return EntryInfo(w.id, Provenance.stored(p.robot_id, p.task, p.episode, p.created), w.uses, w.failures, w.last_used,
                      w.successes, w.outcome_failures, None if w.key is None else ndarray(w.key, "key"),
                      None if w.value is None else ndarray(w.value, "value"))
+
+
+def encode_entry_record(e: EntryInfo) -> bytes:
+    """An entry as a bank export's record (see :class:`EntryRecord`)."""
+    return _encoder.encode(entry_wire(e, EntryRecord))
+
+
+def decode_entry_record(data) -> EntryInfo:
+    """A bank export's record back as an EntryInfo; bad_payload / bad_version if it is not one."""
+    try:
+        r = _RECORD_DECODER.decode(data)
+    except msgspec.ValidationError as exc:
+        raise _why(data, "entry record", exc) from None
+    except msgspec.DecodeError as exc:
+        raise reject(ErrorCode.BAD_PAYLOAD, f"entry record does not decode: {exc}") from None
+    if r.v != SCHEMA_VERSION:
+        raise bad_version(r.v)
+    return entry(r)
 
 
 def result_wire(r: RetrievalResult) -> ResultWire:

@@ -87,8 +87,17 @@ def test_result_and_entry_round_trip():
     e = EntryInfo(3, p, 1, 2, 3.0, 4, 5, np.ones(8, np.float32), None)
     eb = wire.entry(msgspec.msgpack.decode(wire.encode(wire.entry_wire(e)), type=wire.EntryWire))
     assert eb.provenance == p and eb.value is None and eb.key.tolist() == [1.0] * 8 and (eb.uses, eb.outcome_failures) == (1, 5)
-    # the bank export's file form (EntryInfo.to_wire, through this generic codec) is the same map
-    assert codec.decode(codec.encode(e.to_wire())).keys() == set(wire.EntryWire.__struct_fields__)
+    # a bank export's record: exports written before (codec.encode of the entry's map) read the same
+    old = codec.encode(e.to_wire())
+    for data in (old, wire.encode_entry_record(e)):
+        r = wire.decode_entry_record(data)
+        assert (r.id, r.provenance, r.uses, r.key.tolist(), r.value) == (3, p, 1, [1.0] * 8, None)
+    assert codec.decode(wire.encode_entry_record(e)).keys() == codec.decode(old).keys()
+    for bad, code in ((codec.encode_raw({**e.to_wire(), "v": 1}), ErrorCode.BAD_VERSION), (b"\xc1", ErrorCode.BAD_PAYLOAD),
+                      (codec.encode({"id": 1}), ErrorCode.BAD_REQUEST)):
+        with pytest.raises(MemoryRejected) as ei:
+            wire.decode_entry_record(bad)
+        assert ei.value.code is code
 
 
 def test_record_checks_apply_to_decoded_messages():
