@@ -240,12 +240,16 @@ def main(argv=None) -> int:
         raw_reqs = [wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(queries[j]), top_n=TOP, feature_space="fs"))
                     for j in range(64)]
 
+        missed = {"retrieve": 0, "raw": 0}
+
         def first_reply(replies):
             for rep in replies:
+                if rep.ok is None:  # Zenoh's timeout (100 ms) on a loaded machine: counted, not fatal
+                    missed["raw"] += 1
+                    return None
                 return wire.decode_reply(wire.RetrieveReply, rep.ok.payload.to_bytes())
-            raise RuntimeError("no reply")
-
-        missed = {"retrieve": 0}
+            missed["raw"] += 1
+            return None
 
         def robot_call(c):
             """A robot's retrieval: a 100 ms deadline; a miss (a loaded machine) is counted, not fatal."""
@@ -291,6 +295,7 @@ def main(argv=None) -> int:
         echo_q.undeclare()
         raw_q.undeclare()
         res["missed_100ms_deadline"] = missed["retrieve"]
+        res["missed_100ms_deadline_raw"] = missed["raw"]
         res["server_cpu_us_per_retrieval"] = cpu_per_request(cpu0, server_cpu(client))
         res["client_thread_cpu_us_per_retrieval"] = ccpu / (n_rt // R * R) * 1e6
         res["echo_client_thread_cpu_us"] = ecpu / (n_rt // R * R) * 1e6  # the same for a bare get: the floor
