@@ -3,7 +3,7 @@
 Layout of the file (profile ``skillmemo.bank``)::
 
     /skillmemo/bank      json     one message: {"format", "version", "schema", "exported_at", "entries"}
-    /skillmemo/entries   msgpack  one message per entry: the protocol codec's EntryInfo map
+    /skillmemo/entries   msgpack  one message per entry: a wire.EntryRecord (the EntryInfo map, with v)
                                   (key (d,) and value (L, N) as dtype/shape/bytes arrays)
 
 Log times are the entries' creation times (clamped to MCAP's uint64 nanoseconds).  Import
@@ -31,6 +31,7 @@ schema and keeps each page under half the limit; ``max_message_bytes`` lowers it
 from __future__ import annotations
 
 import hashlib
+import dataclasses
 import json
 import math
 import struct
@@ -50,10 +51,10 @@ try:  # the codec of the chunks mcap writes by default; a damaged chunk fails to
 except ImportError:  # pragma: no cover - mcap then reads no zstd chunk at all (UnsupportedCompressionError)
     ZstdError = McapError
 
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import limits, wire
 from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
-from skillmemo.protocol.schema import BankSchema, EntryInfo, Provenance
+from skillmemo.protocol.schema import BankSchema, EntryInfo
 
 FORMAT = "skillmemo.bank"
 VERSION = 1
@@ -156,7 +157,7 @@ def _write_export(mem: Memory, bank: str, schema: BankSchema, tmp: Path, max_mes
         w.add_message(bank_ch, log_time=now_ns, publish_time=now_ns, data=json.dumps(header).encode())
         for e in entries:
             t = _log_time(e.provenance.created)
-            w.add_message(entry_ch, log_time=t, publish_time=t, data=codec.encode(e.to_wire()))
+            w.add_message(entry_ch, log_time=t, publish_time=t, data=wire.encode_entry_record(e))
             n += 1
             if progress:
                 progress(1)
@@ -188,7 +189,7 @@ def read_bank_file(path: str | Path) -> tuple[BankSchema, list[EntryInfo]]:
                         raise BankFileError(f"{path}: not a {FORMAT} v{VERSION} file (header {head.get('format')!r} v{head.get('version')!r})")
                     schema = BankSchema.from_wire(head["schema"])
                 else:
-                    entries.append(EntryInfo.from_wire(codec.decode(message.data)))
+                    entries.append(wire.decode_entry_record(message.data))
     except (McapError, ZstdError, OSError, struct.error, json.JSONDecodeError, KeyError, TypeError, ValueError, MemoryRejected) as exc:  # struct.error: a file shorter than the MCAP magic
         if isinstance(exc, BankFileError):
             raise
@@ -212,7 +213,7 @@ def import_bank(mem: Memory, path: str | Path, rename: str | None = None, progre
     provs = []
     for e in entries:
         try:
-            provs.append(Provenance.from_wire(e.provenance.to_wire()))
+            provs.append(dataclasses.replace(e.provenance))  # checked as a new record
         except MemoryRejected as exc:
             raise reject(exc.code, f"{path}: entry {e.id}: {exc.message}") from None
     existed = any(s.name == schema.name for s in mem.list_banks())

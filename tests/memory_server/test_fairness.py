@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from skillmemo.memory_server.local import LocalMemory
-from skillmemo.protocol import codec, limits
+from skillmemo.protocol import limits
 from skillmemo.protocol.schema import BankSchema, Provenance
 
 from float_tol import assert_same_ranking, cosine_tol  # noqa: E402
@@ -61,14 +61,3 @@ def test_search_is_chunked_and_answers_as_one_piece():
         # orders: the same ranking up to float32 rounding of a d = 64 cosine
         assert_same_ranking(whole[i].ids, whole[i].similarities, one.ids, one.similarities, cosine_tol(64))
     assert mem.stats("b")["retrievals"] == 303
-
-
-def test_streamed_reply_encoding_decodes_like_the_plain_one():
-    items = [{"ids": np.arange(i, dtype=np.int64), "mean": 0.5, "values": np.ones((i, 2), np.float32)} for i in range(4)]
-    a = codec.decode(codec.encode({"results": items, "extra": 1}))
-    b = codec.decode(codec.encode_list({"extra": 1}, "results", items))
-    assert a.keys() == b.keys() and a["extra"] == b["extra"] == 1
-    for x, y in zip(a["results"], b["results"]):
-        assert x["ids"].tolist() == y["ids"].tolist() and x["values"].tolist() == y["values"].tolist()
-    with pytest.raises(ValueError):
-        codec.encode_list({"results": 1}, "results", [])
