@@ -9,6 +9,7 @@ Examples::
     skillmemo-memd                                   # loopback, default data dir
     skillmemo-memd --data /tmp/mem --listen tcp/127.0.0.1:7448
     skillmemo-memd --config fleet/memd.json5         # TLS, auth and ACL from a Zenoh config
+    skillmemo-memd --large-lane-mb 64                # hold at most 64 MB of large requests
     skillmemo-memd --shard b --data /srv/mem-b --mode peer --listen tcp/0.0.0.0:7448 --connect tcp/router:7447
 
 With ``--shard NAME`` memd serves one shard of sharded banks: only the keys under
@@ -70,6 +71,10 @@ class MemdConfig(Config):
                                    flag="--clock-tolerance")
     request_id_window: int = opt(limits.REQUEST_ID_WINDOW, "insert request ids remembered per bank, so that inserts are exactly once "
                                  "(the retry of an older id is a new insert)", min=1, flag="--request-id-window")
+    large_lane_mb: int = opt(limits.LARGE_LANE_BYTES >> 20, "MB of request payloads the large-request lane may hold, queued and in "
+                             "service; a large request (over 1 MB, or a retrieval over the small lane's bounds) beyond it is "
+                             "refused with 'busy' before it is decoded, so memd's RSS stays under the bound RELIABILITY.md gives "
+                             "(one request is always admitted into an empty lane)", min=1, max=1 << 20, flag="--large-lane-mb")
     shard: str = opt(None, "serve one shard of sharded banks under this name (keys skillmemo/v1/_shard/NAME/**, "
                      "ids in its own id space); none: the one memd of its banks", kind="name")
     log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
@@ -124,7 +129,8 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
         memory.close()
         return 2
     service = MemoryService(memory, session, workers=cfg.workers, clock_tolerance_s=cfg.clock_tolerance_s,
-                            serve=cfg.serve, shard=cfg.shard, max_reply_bytes=cfg.zenoh.max_message_bytes())
+                            serve=cfg.serve, shard=cfg.shard, max_reply_bytes=cfg.zenoh.max_message_bytes(),
+                            large_lane_bytes=cfg.large_lane_mb << 20)
     service.start()
     banks = memory.stats()["banks"]
     log.info(

@@ -19,7 +19,11 @@ Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
 * two lanes: ``workers`` threads serve small requests; ``large_workers`` threads (default 1)
   serve large ones (a payload above ``LARGE_PAYLOAD_BYTES``, or a retrieval needing more than
   ``LARGE_CELLS`` similarities or ``LARGE_RESULTS`` results), one request at a time each, so a
-  small request never queues behind a large one, and large ones cannot take all the memory;
+  small request never queues behind a large one, and large ones cannot take all the memory:
+  the large lane holds at most ``large_lane_bytes`` of payloads (queued and in service; one
+  request is always admitted into an empty lane), and a large request beyond that is answered
+  ``busy`` on arrival, before it is decoded (counted in ``server.rejected``, the lane's bytes in
+  ``server.large_lane_bytes``);
 * a small worker merges the retrievals already waiting into one batch (one search per
   (bank, top_n, delta) group) up to ``MERGE_CELLS`` similarities and ``MAX_MERGED`` requests;
 * the search itself runs in chunks of ``SEARCH_CHUNK_WORK`` multiply-adds with the bank's lock
@@ -142,11 +146,34 @@ class _RejectionLog:
             return self._unlogged.pop(code, 0)
 
 
+class ByteBudget:
+    """The large lane's byte cap: ``admit(n)`` takes ``n`` bytes if they fit under ``cap`` (or if
+    nothing is held: one request of any size is always admitted), ``release(n)`` gives them back."""
+
+    def __init__(self, cap: int):
+        if not (type(cap) is int and cap > 0):
+            raise ValueError(f"large_lane_bytes={cap!r} must be a positive int")
+        self.cap = cap
+        self.held = 0
+        self._lock = threading.Lock()
+
+    def admit(self, n: int) -> bool:
+        with self._lock:
+            if self.held and self.held + n > self.cap:
+                return False
+            self.held += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.held -= n
+
+
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
                  clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid", shard: str | None = None,
-                 max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES):
+                 max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES, large_lane_bytes: int = limits.LARGE_LANE_BYTES):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         if large_workers < 1:
@@ -158,6 +185,7 @@ class MemoryService:
         if not (type(max_reply_bytes) is int and 0 < max_reply_bytes <= limits.MAX_PAYLOAD_BYTES):
             raise ValueError(f"max_reply_bytes={max_reply_bytes!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
         self.max_reply_bytes = max_reply_bytes
+        self.lane = ByteBudget(large_lane_bytes)  # payload bytes in the large lane, queued or in service
         self.serve = serve
         self.shard = None if shard is None else keys.check_name(shard, "shard")
         self.clock_tolerance_s = float(clock_tolerance_s)
@@ -165,7 +193,7 @@ class MemoryService:
         self.session = session
         self.server_id = server_id or uuid.uuid4().hex[:12]
         self._queue: queue.SimpleQueue = queue.SimpleQueue()  # small lane; C-level: the cheapest hand-over
-        self._large: queue.SimpleQueue = queue.SimpleQueue()  # large lane
+        self._large: queue.SimpleQueue = queue.SimpleQueue()  # large lane: (payload bytes, work) or None
         self._threads = [threading.Thread(target=self._work, name=f"memd-worker-{i}", daemon=True) for i in range(workers)]
         self._large_threads = [threading.Thread(target=self._work_large, name=f"memd-large-{i}", daemon=True)
                                for i in range(large_workers)]
@@ -204,7 +232,7 @@ class MemoryService:
         p = query.payload
         n = 0 if p is None else len(p)
         if n > limits.LARGE_PAYLOAD_BYTES:
-            self._large.put((t0, query))
+            self._to_large(n, (t0, query), query)
             return
         gap, self._last_arrival = t0 - self._last_arrival, t0
         if self.serve != "workers" and (self.serve == "inline" or (
@@ -215,7 +243,7 @@ class MemoryService:
                 if it is None:
                     return
                 if it.large:
-                    self._large.put(it)
+                    self._to_large(n, it, query)
                     return
                 self._run([it])
                 self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
@@ -268,7 +296,8 @@ class MemoryService:
             while True:
                 it = self._prepare(*item)
                 if it is not None and it.large:
-                    self._large.put(it)
+                    p = it.query.payload
+                    self._to_large(0 if p is None else len(p), it, it.query)
                 elif it is not None:
                     batch.append(it)
                     cells += it.cells
@@ -294,15 +323,32 @@ class MemoryService:
                 self._queue.put(None)  # not ours to swallow: one sentinel per worker
                 return
 
+    def _to_large(self, nbytes: int, work, query: zenoh.Query) -> None:
+        """Queue ``work`` (an _Item, or (t0, query) not decoded yet) on the large lane, or answer
+        ``busy`` when its ``nbytes`` of payload would take the lane past ``large_lane_bytes``."""
+        if self.lane.admit(nbytes):
+            self._large.put((nbytes, work))
+            return
+        with query:
+            self._reply_error(query, str(query.key_expr), reject(
+                ErrorCode.BUSY, f"large-request lane full: {self.lane.held} bytes held, this request's {nbytes} would pass "
+                f"the cap of {self.lane.cap} bytes (memd --large-lane-mb); nothing done, retry later"))
+
     def _work_large(self) -> None:
         while True:
-            item = self._large.get()
-            if item is None:
+            entry = self._large.get()
+            if entry is None:
                 return
-            it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
-            if it is not None:
-                self._run([it])
-                self._count(large=1)
+            nbytes, item = entry
+            try:
+                it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
+                del item
+                if it is not None:
+                    self._run([it])
+                    self._count(large=1)
+                del it  # the query and its payload go before the lane's bytes are given back
+            finally:
+                self.lane.release(nbytes)
 
     def _prepare(self, t0: float, query: zenoh.Query, lane_large: bool = False) -> _Item | None:
         """Decode a query and read its envelope; None when it has been answered already (a bad
@@ -486,6 +532,7 @@ class MemoryService:
             st["server"] = {"id": self.server_id, "shard": self.shard, "handled": self.handled, "batched_retrievals": self.batched,
                             "large": self.large, "inline": self.inline, "serve": self.serve,
                             "cpu_s": self.cpu_s, "cpu_requests": self.cpu_requests, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
+                            "large_lane_bytes": self.lane.held, "large_lane_cap": self.lane.cap,
                             "expired": rejected.get(ErrorCode.EXPIRED.value, 0), "rejected": rejected}
         return json.dumps(st)
 

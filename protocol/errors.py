@@ -30,6 +30,9 @@ class ErrorCode(str, enum.Enum):
     STORAGE_FULL = "storage_full"  # the disk is full: nothing was written; retry once there is room
     REQUEST_ID_REUSED = "request_id_reused"  # an insert's request id came back with different content
     EXPIRED = "expired"  # the request's deadline passed while it waited in memd's queue: not done
+    # memd's large-request lane holds its byte cap already (memd --large-lane-mb): refused before
+    # any work, nothing changed; retry later (client side: MemoryBusy)
+    BUSY = "busy"
     INTERNAL = "internal"  # a bug on the server; the message says what
 
 
@@ -61,7 +64,14 @@ class MemoryRejected(SkillMemoError):
             code = ErrorCode(payload.get("code", ErrorCode.INTERNAL.value))
         except ValueError:
             code = ErrorCode.INTERNAL
+        if code is ErrorCode.BUSY and cls is MemoryRejected:
+            return MemoryBusy(code, str(payload.get("message", "")))
         return cls(code, str(payload.get("message", "")))
+
+
+class MemoryBusy(MemoryRejected):
+    """memd refused the request for now (``busy``: its large-request lane is full); nothing was
+    changed and the same request may be sent again later (an insert with the same request id)."""
 
 
 def reject(code: ErrorCode, message: str) -> MemoryRejected:

@@ -40,10 +40,15 @@ REQUEST_ID_WINDOW = 100_000
 #   ones never queue behind them;
 # * concurrent small retrievals are merged into one batch only up to MERGE_CELLS similarities
 #   (and at most MAX_MERGED requests).
+# * the large lane holds at most LARGE_LANE_BYTES of request payloads (queued and in service,
+#   memd --large-lane-mb); a large request beyond it is refused with ``busy`` before it is
+#   decoded (one request is always admitted into an empty lane, whatever its size), so a flood
+#   of large requests cannot grow memd's memory without bound (RELIABILITY.md gives the figure).
 SEARCH_CHUNK_WORK = 1 << 24
 SEARCH_CHUNK_RESULTS = 2048
 LARGE_CELLS = 1 << 18
 LARGE_RESULTS = 4096
 LARGE_PAYLOAD_BYTES = 1 << 20
+LARGE_LANE_BYTES = 128 << 20
 MERGE_CELLS = 1 << 20
 MAX_MERGED = 64

@@ -1,0 +1,73 @@
+"""The large-request lane's byte cap: admitted up to the cap, refused ``busy`` beyond it (the client
+raises MemoryBusy, a MemoryRejected), nothing changed by a refused request, the lane's bytes back to
+0 once the flood is over.  The RSS bound itself is measured by bench/chaos/flood.py."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from skillmemo.memory_server.process import MemdProcess
+from skillmemo.memory_server.service import ByteBudget
+from skillmemo.protocol import codec
+from skillmemo.protocol.errors import ErrorCode, MemoryBusy, MemoryRejected
+from skillmemo.protocol.schema import BankSchema, Provenance
+
+
+def test_budget_admits_up_to_its_cap_and_one_request_into_an_empty_lane():
+    b = ByteBudget(100)
+    assert b.admit(60) and b.admit(40) and not b.admit(1)
+    b.release(60)
+    assert b.admit(60) and b.held == 100
+    b.release(100)
+    assert b.held == 0 and b.admit(500) and not b.admit(1)  # one oversized request alone is served
+    b.release(500)
+    assert b.held == 0
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="large_lane_bytes"):
+            ByteBudget(bad)
+
+
+def test_busy_travels_as_a_typed_error():
+    err = codec.decode_error(codec.encode({"code": "busy", "message": "large-request lane full"}))
+    assert isinstance(err, MemoryBusy) and isinstance(err, MemoryRejected) and err.code is ErrorCode.BUSY
+    assert type(MemoryRejected.from_wire({"code": "expired", "message": ""})) is MemoryRejected
+
+
+@pytest.mark.slow
+def test_a_flood_of_large_inserts_is_served_or_refused_busy_and_busy_ones_store_nothing(tmp_path):
+    d, n_rows = 1024, 600  # (600, 1024) float32 keys: a 2.4 MB payload each, over the 1 MB large threshold
+    with MemdProcess(tmp_path / "m", extra_args=("--large-lane-mb", "4")).start() as memd:
+        c = memd.client(timeout=120)
+        c.create_bank(BankSchema("w", d, 2, 2, "fs", capacity=100_000))
+        rng = np.random.default_rng(0)
+        outcomes, ids = [], []
+        lock = threading.Lock()
+
+        def one(i, cl):
+            k = rng.normal(size=(n_rows, d)).astype(np.float32)
+            v = np.full((n_rows, 2, 2), 0.5, np.float32)
+            try:
+                got = cl.insert("w", k, v, Provenance(f"r{i}"), "fs", request_id=f"flood-{i}", timeout=120)
+                out = "ok"
+            except MemoryBusy:
+                got, out = [], "busy"
+            with lock:
+                outcomes.append(out)
+                ids.extend(got)
+
+        clients = [memd.client(timeout=120) for _ in range(4)]
+        threads = [threading.Thread(target=one, args=(i, clients[i % 4])) for i in range(24)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(300)
+        assert len(outcomes) == 24 and set(outcomes) <= {"ok", "busy"}  # never unavailable, never another error
+        assert outcomes.count("ok") >= 1
+        st = c.server_stats()
+        assert st["banks"]["w"]["entries"] == len(ids) == n_rows * outcomes.count("ok")  # a busy one stored nothing
+        srv = st["server"]
+        assert srv["large_lane_bytes"] == 0 and srv["large_lane_cap"] == 4 << 20
+        assert srv["rejected"].get("busy", 0) == outcomes.count("busy")
+        [r] = c.retrieve("w", rng.normal(size=d), 1, "fs")  # still serving
+        assert len(r.ids) == 1
