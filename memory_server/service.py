@@ -27,7 +27,13 @@ Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
 * a small worker merges the retrievals already waiting into one batch (one search per
   (bank, top_n, delta) group) up to ``MERGE_CELLS`` similarities and ``MAX_MERGED`` requests;
 * the search itself runs in chunks of ``SEARCH_CHUNK_WORK`` multiply-adds with the bank's lock
-  released between chunks (:meth:`LocalMemory.retrieve_many`).
+  released between chunks (:meth:`LocalMemory.retrieve_many`);
+* the large lane serves a large retrieval one search step at a time, and between steps it waits
+  (at most ``YIELD_MAX_S``) while small work is running or queued: a small retrieval that arrives
+  behind a 1024-query one is answered first.  Without that, the large worker took the bank's
+  lock back the moment it released it (a Python lock is not fair), and a small retrieval waiting
+  for that lock waited 0.1-1.8 s behind it at load 11 (``bench/chaos/hol.py``).  A large
+  retrieval served in k steps records k latency samples in its bank's stats.
 
 Stale work: a request carries ``deadline_ms`` (the time its client waits) and ``sent_at``; one
 still queued after that (on memd's clock since it arrived, or since it was sent, allowing
@@ -99,6 +105,8 @@ INLINE_GAP_S = 0.0002
 _KEY_CACHE = 4096  # key expressions whose (bank, op) split is remembered
 _MSGPACK = zenoh.Encoding("application/msgpack")
 _NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a payload
+YIELD_MAX_S = 0.05  # the longest a large retrieval waits for small work between two search steps
+YIELD_POLL_S = 0.0002  # how often it looks again meanwhile
 
 
 SERVE_MODES = ("hybrid", "workers", "inline")  # see MemoryService
@@ -210,6 +218,7 @@ class MemoryService:
         self._last_arrival = 0.0  # perf_counter() of the last query (hybrid's backlog hint)
         self._parsed: dict[str, tuple[str, str, str]] = {}  # key expression -> (bank, op, reply key), valid ones only
         self._busy = 0  # small-lane workers in the middle of a batch (changed under _count_lock; read as a hint)
+        self._inline = 0  # small retrievals being answered on Zenoh's threads (same)
         self.rejected: Counter = Counter()  # by error code (expired included)
         self._rejections = _RejectionLog(log_interval_s)
 
@@ -245,7 +254,13 @@ class MemoryService:
                 if it.large:
                     self._to_large(n, it, query)
                     return
-                self._run([it])
+                with self._count_lock:
+                    self._inline += 1
+                try:
+                    self._run([it])
+                finally:
+                    with self._count_lock:
+                        self._inline -= 1
                 self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
                 self._last_arrival = time.perf_counter()  # a query waiting meanwhile arrives "now": a backlog
                 return
@@ -344,11 +359,53 @@ class MemoryService:
                 it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
                 del item
                 if it is not None:
-                    self._run([it])
+                    if it.op == "retrieve":
+                        if not self._expired(it):
+                            self._retrieve_stepwise(it)
+                        self._count(handled=1)
+                    else:
+                        self._run([it])
                     self._count(large=1)
                 del it  # the query and its payload go before the lane's bytes are given back
             finally:
                 self.lane.release(nbytes)
+
+    def _small_work(self) -> bool:
+        """Whether a small request is being answered or waits (a hint, read without the lock)."""
+        return self._inline > 0 or self._busy > 0 or not self._queue.empty()
+
+    def _retrieve_stepwise(self, it: _Item) -> None:
+        """Answer one large retrieval a search step at a time, letting small work go first in between
+        (at most YIELD_MAX_S per step); dropped as ``expired`` if its deadline passes meanwhile."""
+        with it.query:
+            m = it.msg
+            q = m.q if m.q.ndim == 2 else m.q[None]  # (Q, d)
+            try:
+                b = self.memory.bank(it.bank)
+                step = max(1, min(limits.SEARCH_CHUNK_WORK // max(b.n * b.schema.key_dim, 1),
+                                  limits.SEARCH_CHUNK_RESULTS // max(m.top_n, 1)))
+                results = []
+                for a in range(0, q.shape[0], step):
+                    if a:
+                        t_end = time.perf_counter() + YIELD_MAX_S
+                        while self._small_work() and time.perf_counter() < t_end:
+                            time.sleep(YIELD_POLL_S)
+                        late = time.perf_counter() - it.expires if it.expires is not None else 0.0
+                        if late > 0:
+                            raise reject(ErrorCode.EXPIRED, f"deadline passed {late * 1e3:.1f} ms into the search "
+                                         f"({a} of {q.shape[0]} queries done): not done")
+                    req = RetrievalRequest(it.bank, q[a : a + step] if m.q.ndim == 2 else m.q, m.top_n, m.feature_space,
+                                           m.delta, received=it.t0, ungated=bool(m.ungated))
+                    [ans] = self.memory.retrieve_many([req])
+                    if isinstance(ans, MemoryRejected):
+                        raise ans
+                    results += ans
+                body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in results]))
+                self._check_reply(body, "retrieve fewer queries per request")
+            except Exception as exc:  # MemoryRejected, or a bug: both answered as data
+                self._reply_error(it.query, it.key, exc)
+                return
+            it.query.reply(it.key, body, encoding=_MSGPACK)
 
     def _prepare(self, t0: float, query: zenoh.Query, lane_large: bool = False) -> _Item | None:
         """Decode a query and read its envelope; None when it has been answered already (a bad

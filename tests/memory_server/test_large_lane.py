@@ -71,3 +71,29 @@ def test_a_flood_of_large_inserts_is_served_or_refused_busy_and_busy_ones_store_
         assert srv["rejected"].get("busy", 0) == outcomes.count("busy")
         [r] = c.retrieve("w", rng.normal(size=d), 1, "fs")  # still serving
         assert len(r.ids) == 1
+
+
+@pytest.mark.slow
+def test_a_small_retrieval_behind_a_large_one_is_answered_first(tmp_path):
+    """Ordering, not time: a 1024-query retrieval served in 32 search steps by the large lane, and a
+    small one sent while it is in service; the small one must come back before the large one does
+    (the large lane lets small work go first between its steps)."""
+    d, m = 32, 16_384  # 1024 x 16,384 x 32 multiply-adds: 32 steps of SEARCH_CHUNK_WORK
+    with MemdProcess(tmp_path / "m").start() as memd:
+        c = memd.client(timeout=120)
+        c.create_bank(BankSchema("b", d, 2, 2, "fs", capacity=m))
+        rng = np.random.default_rng(0)
+        c.insert("b", rng.normal(size=(m, d)), np.full((m, 2, 2), 0.5), Provenance("seed"), "fs")
+        big_c, small_c = memd.client(timeout=120), memd.client(timeout=120)
+        big_q = rng.normal(size=(1024, d)).astype(np.float32)
+        for trial in range(5):
+            order = []
+            big = threading.Thread(target=lambda: (big_c.retrieve("b", big_q, 4, "fs", timeout=120), order.append("big")))
+            big.start()
+            while "big" not in order and small_c.server_stats()["server"]["large_lane_bytes"] == 0:
+                pass  # until the large one is in the large lane
+            [r] = small_c.retrieve("b", rng.normal(size=d), 4, "fs", timeout=120)
+            order.append("small")
+            big.join(120)
+            assert len(r.ids) == 4
+            assert order == ["small", "big"], (trial, order)
