@@ -153,14 +153,17 @@ class Store:
             if not self.db_path.exists():
                 _create_db(self.db_path)
             _check_header(self.db_path)
+            # PRAGMA quick_check reads the whole file (13-17 s of a 56-73 s open at 1e6 entries, load
+            # 20): it runs on its own read-only connection while load() reads the banks (sqlite
+            # releases the GIL), and load() waits for it: a store that fails it is still refused
+            # before anything is served, and the open costs about max(check, load), not their sum
+            self._check = _QuickCheck(self.db_path)
             self._conn = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None)
             try:
                 self._conn.execute("PRAGMA journal_mode=WAL")
                 self._conn.execute("PRAGMA synchronous=FULL")
-                problems = [r[0] for r in self._conn.execute("PRAGMA quick_check(5)").fetchall()]
-                if problems != ["ok"]:
-                    raise StoreCorrupt(f"database {self.db_path} is corrupt: {'; '.join(str(x).replace(chr(10), ' ') for x in problems)}; restore it from a backup "
-                                       "or move it away to start empty")
+                if not self._check.problems_so_far_ok():
+                    self._check.raise_if_corrupt()
                 self._conn.executescript(_SCHEMA_SQL)
                 if max_pages is not None:
                     self._conn.execute(f"PRAGMA max_page_count={max_pages}")
@@ -198,11 +201,19 @@ class Store:
         Raises :class:`StoreCorrupt` (and releases the directory) if the database does not read
         back as SkillMemo banks."""
         try:
-            return self._load(half_life_s)
+            banks = self._load(half_life_s)
+            self._check.raise_if_corrupt()  # waits for the quick_check running since __init__
+            return banks
+        except StoreCorrupt:
+            self._conn.close()
+            _release_lock(self._lock_fd)
+            self._closed = True
+            raise
         except (sqlite3.DatabaseError, ValueError, KeyError, TypeError, MemoryRejected) as exc:
             self._conn.close()
             _release_lock(self._lock_fd)
             self._closed = True
+            self._check.raise_if_corrupt()  # its message, when it found the damage too
             raise StoreCorrupt(f"database {self.db_path} does not load: {type(exc).__name__}: {exc}; "
                                "restore it from a backup or move it away to start empty") from None
 
@@ -591,6 +602,41 @@ def _create_db(path: Path) -> None:
     finally:
         os.close(fd)
     replace_durably(tmp, path)
+
+
+class _QuickCheck:
+    """``PRAGMA quick_check(5)`` of a database file on its own read-only connection and thread."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.problems: list[str] | None = None  # ["ok"] when clean
+        self._error: sqlite3.Error | None = None
+        self._thread = threading.Thread(target=self._run, name="skillmemo-store-quick-check", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
+            try:
+                self.problems = [str(r[0]) for r in conn.execute("PRAGMA quick_check(5)").fetchall()]
+            finally:
+                conn.close()
+        except sqlite3.Error as exc:  # not a database at all, or unreadable: reported by raise_if_corrupt
+            self._error = exc
+
+    def problems_so_far_ok(self) -> bool:
+        """False once the check has finished and found damage (it may still be running)."""
+        return self._thread.is_alive() or (self._error is None and self.problems == ["ok"])
+
+    def raise_if_corrupt(self) -> None:
+        """Wait for the check; raise StoreCorrupt naming the file if it failed."""
+        self._thread.join()
+        if self._error is not None:
+            raise StoreCorrupt(f"database {self.path} does not open: {self._error}; restore it from a backup "
+                               "or move it away to start empty")
+        if self.problems != ["ok"]:
+            raise StoreCorrupt(f"database {self.path} is corrupt: {'; '.join(p.replace(chr(10), ' ') for p in self.problems)}; "
+                               "restore it from a backup or move it away to start empty")
 
 
 def _check_header(path: Path) -> None:

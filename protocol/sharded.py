@@ -27,8 +27,11 @@ policy runtime and ``open_memory("zenoh-shards:tcp/127.0.0.1:7447#a,b,c")`` use 
   (the owner of its top-1 entry, or the first that answered), so the shards' counters sum to
   the fleet's.  Bias: a report is lost when its shard is down, or when the client dies within
   one interval; uses are then undercounted, never overcounted (pruning errs towards keeping).
-* **Inserts** go to exactly one shard per entry, chosen by the entry's robot id with rendezvous
-  hashing (:func:`owner_of_robot`: stable, and adding a shard moves only the robots it wins).
+* **Inserts** go to exactly one shard per entry, chosen per entry with rendezvous hashing on a
+  digest of its provenance and key (:func:`owners_of_entries`: stable, the same for a retry, and
+  adding a shard moves only the entries it wins).  Routing by robot id put each robot's entries
+  on one shard: 30 robots spread 30,000 entries 7,000 / 11,000 / 12,000 over 3 shards; per entry
+  the spread is that of a fair 3-sided die (``bench/chaos/routing.py``).
   A batch spanning several shards is split, one exactly-once insert per shard (the request id
   itself when the batch goes to one shard, else a digest of (request id, shard)), each acked
   after that shard's commit; a retry with the same ``request_id`` gets the original ids.
@@ -97,10 +100,38 @@ def tag_of_id(entry_id: int) -> int:
     return int(entry_id) >> ID_SHIFT
 
 
-def owner_of_robot(robot_id: str, shards: Sequence[str]) -> str:
-    """The shard a robot's inserts go to: rendezvous hashing (the highest digest of (shard, robot)),
-    independent of the order of ``shards``; adding a shard moves only the robots it wins."""
-    return max(shards, key=lambda s: hashlib.blake2b(f"{s}\0{robot_id}".encode(), digest_size=8).digest())
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser, elementwise on uint64: a well-spread 64-bit score."""
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return x ^ (x >> np.uint64(31))
+
+
+def owners_of_entries(keys, provenance: Sequence[Provenance], shards: Sequence[str]) -> list[str]:
+    """The shard each entry goes to: rendezvous hashing per entry, the highest score of (shard,
+    entry) where the entry is a digest of its provenance (robot, task, episode, created) and its
+    key's float32 bytes.  ``keys`` (B, d), ``provenance`` B records.  Independent of the order of
+    ``shards``, the same for the same entry (a retry routes as the first try), and adding a shard
+    moves only the entries it wins."""
+    k = np.asarray(keys, np.float32).reshape(len(provenance), -1)  # (B, d)
+    if k.shape[1] % 2:
+        k = np.concatenate([k, np.zeros((k.shape[0], 1), np.float32)], axis=1)  # (B, d + 1): whole 64-bit words
+    words = np.ascontiguousarray(k).view(np.uint64)  # (B, ceil(d / 2))
+    seen: dict[int, int] = {}  # id(record) -> digest of its fields: one per record object (a batch often repeats one)
+    for p in provenance:
+        if id(p) not in seen:
+            seen[id(p)] = int.from_bytes(hashlib.blake2b(f"{p.robot_id}\0{p.task}\0{p.episode}\0{p.created!r}".encode(),
+                                                         digest_size=8).digest(), "big")
+    h = np.fromiter((seen[id(p)] for p in provenance), np.uint64, len(provenance))  # (B,)
+    odd = _mix64(np.arange(1, words.shape[1] + 1, dtype=np.uint64)) | np.uint64(1)  # (W,) fixed odd multipliers
+    with np.errstate(over="ignore"):
+        key_h = (words * odd[None, :]).sum(axis=1, dtype=np.uint64)  # (B,) a multilinear hash of the key's words
+    h = _mix64(h ^ _mix64(key_h))
+    names = sorted(shards)
+    salts = np.array([int.from_bytes(hashlib.blake2b(s.encode(), digest_size=8).digest(), "big") for s in names], np.uint64)
+    scores = _mix64(h[:, None] ^ salts[None, :])  # (B, S)
+    return [names[j] for j in np.argmax(scores, axis=1)]
 
 
 def check_shards(shards) -> tuple[str, ...]:
@@ -188,8 +219,8 @@ class ShardedMemory(Memory):
         """The configured shard whose id space holds ``entry_id`` (None: none of them)."""
         return self._by_tag.get(tag_of_id(entry_id))
 
-    def owner_of_robot(self, robot_id: str) -> str:
-        return owner_of_robot(robot_id, self.shards)
+    def owners_of_entries(self, keys, provenance: Sequence[Provenance]) -> list[str]:
+        return owners_of_entries(keys, provenance, self.shards)
 
     def _t(self, timeout) -> float:
         t = check_timeout(timeout)
@@ -471,18 +502,23 @@ class ShardedMemory(Memory):
 
     def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
                timeout: float | None = None) -> list[int]:
-        """Each entry to the shard of its robot (:meth:`owner_of_robot`), acked after that shard's commit."""
+        """Each entry to its shard (:func:`owners_of_entries`), acked after that shard's commit."""
         t = self._t(timeout)
         deadline = time.monotonic() + t
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         _keys.check_name(bank)
-        if isinstance(provenance, Provenance):
-            groups = {self.owner_of_robot(provenance.robot_id): None}  # all rows to one shard
-        elif isinstance(provenance, (list, tuple)) and provenance and all(isinstance(p, Provenance) for p in provenance):
+        single = isinstance(provenance, Provenance)
+        if single or (isinstance(provenance, (list, tuple)) and provenance and all(isinstance(p, Provenance) for p in provenance)):
             k_arr, v_arr = np.asarray(keys), np.asarray(values)
-            rows = len(provenance)
-            owners = [self.owner_of_robot(p.robot_id) for p in provenance]
-            if len(set(owners)) == 1 or k_arr.ndim != 2 or v_arr.ndim != 3 or k_arr.shape[0] != rows or v_arr.shape[0] != rows:
+            rows = (k_arr.shape[0] if k_arr.ndim == 2 else 1) if single else len(provenance)
+            provs = [provenance] * rows if single else list(provenance)
+            shaped = (k_arr.ndim == 2 and v_arr.ndim == 3 and k_arr.shape[0] == rows and v_arr.shape[0] == rows
+                      and k_arr.dtype.kind in "fiu")
+            if shaped or (rows == 1 and k_arr.ndim == 1 and k_arr.dtype.kind in "fiu"):
+                owners = self.owners_of_entries(k_arr.reshape(rows, -1), provs)
+            else:  # a shape its memd refuses with the bank's own message: any one shard will do
+                owners = self.owners_of_entries(np.zeros((1, 1)), provs[:1])
+            if len(set(owners)) == 1 or not shaped:
                 groups = {owners[0]: None}  # one shard, or a shape its memd refuses with the bank's own message
             else:
                 groups = {}
@@ -507,7 +543,7 @@ class ShardedMemory(Memory):
                 continue
             sub = hashlib.blake2b(f"{rid}\0{shard}".encode(), digest_size=16).hexdigest()
             msg = wire.InsertRequest(v=wire.SCHEMA_VERSION, keys=_arr(k_arr[rows_of], "keys"), values=_arr(v_arr[rows_of], "values"),
-                                     prov=[_prov(provenance[i]) for i in rows_of], feature_space=_plain(feature_space), request_id=sub)
+                                     prov=[_prov(provs[i]) for i in rows_of], feature_space=_plain(feature_space), request_id=sub)
             r = self._call(shard, key, msg, remaining, reply_type=wire.InsertReply)
             out.update(zip(rows_of, wire.ndarray(r.ids, "ids").tolist()))
         return whole if whole is not None else [out[i] for i in range(len(out))]

@@ -20,7 +20,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailab
 from skillmemo.protocol.factory import open_memory
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
 from skillmemo.protocol.session import ZenohArgs
-from skillmemo.protocol.sharded import ShardedMemory, ShardedResult, id_space, owner_of_robot, tag_of_id
+from skillmemo.protocol.sharded import ShardedMemory, ShardedResult, id_space, owners_of_entries, tag_of_id
 
 D, N, L = 16, 4, 5
 SCHEMA = BankSchema("skills", key_dim=D, n_experts=N, segment_len=L, feature_space="fs-1", capacity=1000, delta=0.55)
@@ -121,7 +121,8 @@ def test_three_shards_answer_as_one_memd(fleet):
         owner = sharded.owner_of_id(i_s)
         base, end = id_space(owner)
         assert base <= i_s < end
-        assert owner == owner_of_robot(plain.entry("skills", i1).provenance.robot_id, SHARDS)
+        i = int(plain.entry("skills", i1).provenance.episode[2:])  # entry i of _entries (episode f"ep{i}")
+        assert owner == owners_of_entries(k[i : i + 1], [prov[i]], SHARDS)[0]  # routed per entry
     assert len(set(idmap.values())) == len(idmap)
 
     reliable = 0
@@ -196,9 +197,9 @@ def test_a_shard_down_gives_partial_replies_within_the_deadline_and_recovers(fle
         assert not (set(r.ids.tolist()) & c_ids)
         kept = [i for i in full.ids.tolist() if i not in c_ids]  # the full top-10 without c's, then a's and b's next best
         assert r.ids.tolist()[: len(kept)] == kept and len(r.ids) == 10
-    robot_c = next(p for p in prov if owner_of_robot(p.robot_id, SHARDS) == "c")
+    on_c = next(i for i, o in enumerate(owners_of_entries(k, prov, SHARDS)) if o == "c")
     with pytest.raises(MemoryUnavailable, match="shard 'c'"):
-        sharded.insert("skills", k[0], v[0], robot_c, "fs-1", timeout=0.3)
+        sharded.insert("skills", k[on_c], v[on_c], prov[on_c], "fs-1", timeout=0.3)
     assert sharded.stats("skills")["missing"] == ["c"]
     assert sharded.shards_alive(timeout=0.5)["c"] == []
 
@@ -299,8 +300,9 @@ def test_unknown_and_foreign_shards_and_garbage(fleet, tmp_path):
 def test_usage_reports_are_checked(fleet):
     procs, sharded, plain = fleet
     k, v, prov, _ = _entries(seed=4)
-    ids = sharded.insert("skills", k[:3], v[:3], prov[0], "fs-1")
-    s = sharded.owner_of_id(ids[0])
+    inserted = sharded.insert("skills", k[:9], v[:9], prov[0], "fs-1")  # routed per entry: spread over the shards
+    s = max(SHARDS, key=lambda x: sum(sharded.owner_of_id(i) == x for i in inserted))
+    ids = [i for i in inserted if sharded.owner_of_id(i) == s]  # entries of one shard (9 over 3 shards: at least 3)
     key = keys.shard_bank_key(s, "skills", "usage")
     client = sharded._client
     for bad, what in ((dict(retrievals=1, reliable=2), "reliable=2"), (dict(retrievals=1, similarity_sum=3.0), "similarity_sum"),

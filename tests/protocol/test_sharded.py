@@ -1,11 +1,14 @@
-"""Shard addressing without a network: keys, id spaces, robot routing, the wire fields."""
+"""Shard addressing without a network: keys, id spaces, entry routing, the wire fields."""
+
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from skillmemo.protocol import keys, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
-from skillmemo.protocol.sharded import ID_SHIFT, check_shards, id_space, owner_of_robot, shard_tag, tag_of_id
+from skillmemo.protocol.schema import Provenance
+from skillmemo.protocol.sharded import ID_SHIFT, check_shards, id_space, owners_of_entries, shard_tag, tag_of_id
 
 
 def test_shard_keys_parse_back():
@@ -39,14 +42,19 @@ def test_id_spaces_are_disjoint_stable_and_int64():
     assert shard_tag("a") == 1 + int.from_bytes(__import__("hashlib").blake2b(b"a", digest_size=8).digest(), "big") % 32767
 
 
-def test_robot_routing_is_rendezvous():
-    robots = [f"robot-{i}" for i in range(300)]
-    three = {r: owner_of_robot(r, ["a", "b", "c"]) for r in robots}
-    assert three == {r: owner_of_robot(r, ["c", "a", "b"]) for r in robots}  # order does not matter
-    assert set(three.values()) == {"a", "b", "c"}
-    four = {r: owner_of_robot(r, ["a", "b", "c", "d"]) for r in robots}
-    moved = [r for r in robots if four[r] != three[r]]
-    assert moved and all(four[r] == "d" for r in moved)  # a new shard takes robots, nobody else moves
+def test_entry_routing_is_rendezvous_and_even_with_few_robots():
+    rng = np.random.default_rng(0)
+    k = rng.normal(size=(30_000, 16)).astype(np.float32)  # (B, d)
+    prov = [Provenance(f"robot-{i % 30}") for i in range(30_000)]  # 30 robots, no episodes: the uneven case
+    three = owners_of_entries(k, prov, ["a", "b", "c"])
+    assert three == owners_of_entries(k, prov, ["c", "a", "b"])  # order does not matter
+    assert three == owners_of_entries(k.astype(np.float64), [Provenance(p.robot_id) for p in prov], ["a", "b", "c"])  # same entry, same shard
+    counts = Counter(three)
+    # a fair 3-sided die over 30,000 entries: each count 10,000 +- 82 (one sd); 6 sd is 490
+    assert set(counts) == {"a", "b", "c"} and all(abs(n - 10_000) < 490 for n in counts.values()), counts
+    four = owners_of_entries(k, prov, ["a", "b", "c", "d"])
+    moved = [i for i in range(len(k)) if four[i] != three[i]]
+    assert moved and all(four[i] == "d" for i in moved)  # a new shard takes entries, nobody else moves
 
 
 @pytest.mark.parametrize("shards,why", [([], "non-empty"), (["a", "a"], "twice"), (["a", "b/c"], "must match"),
