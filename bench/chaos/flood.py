@@ -1,6 +1,6 @@
 """Large-request flood: memd's RSS stays under its bound, small retrievals keep their deadline.
 
-A flood process sends ``--large`` large requests at once, over 4 Zenoh sessions: half of them
+A flood process sends ``--large`` large requests at once, over ``--sessions`` Zenoh sessions (4): half of them
 32 MB retrievals (1024 queries of d=8192), half 60 MB inserts (1800 entries of d=8192 into a
 full bank, so each also prunes).  A probe process meanwhile runs small retrievals (one query,
 d=256, 1000 entries) in a closed loop with a 50 ms deadline, before, during and after the flood.
@@ -8,8 +8,10 @@ memd's RSS (``/proc/<pid>/status`` VmRSS) is sampled every 10 ms.  memd's large 
 most ``--large-lane-mb`` of payloads; what it cannot hold is refused ``busy`` (the client raises
 ``MemoryBusy``), and the flood process counts those.  Bars:
 
-* peak RSS <= baseline + 2 x cap + 3 x 64 MB (the bound RELIABILITY.md documents: the payloads
-  the lane holds, the copies the request in service makes, and zenoh's receive buffers);
+* peak RSS <= baseline + cap + 3 x 64 MB + sessions x 64 MB (the bound RELIABILITY.md documents:
+  the payloads the lane holds; the copies the one request in service makes of its payload, at
+  most 64 MB; and the message Zenoh reassembles in full on each sending session's link before
+  memd sees it and can refuse it);
 * 0 small retrievals past their deadline (on a quiet machine; ``--burners N`` adds N CPU-bound
   processes to find the load at which that stops holding: the report says which load it ran at).
 
@@ -43,7 +45,13 @@ RETRIEVE_Q = 1024  # 1024 x 8192 float32 = 32 MB
 INSERT_ROWS = 1800  # 1800 x (8192 + 16) float32 = 59 MB
 WIDE_CAPACITY = 2048
 DEADLINE_S = 0.05
-ZENOH_SLACK_MB = 3 * 64  # see the bound in RELIABILITY.md
+IN_SERVICE_MB = 3 * 64  # copies of the request in service (decoded payload, the bank's rows, SQLite's): RELIABILITY.md
+PER_SESSION_MB = 64  # one message in reassembly per sending session's link (MAX_PAYLOAD_BYTES)
+
+
+def bound_mb(baseline: float, cap_mb: int, sessions: int) -> float:
+    """The documented RSS bound of memd under a flood of large requests from ``sessions`` sessions."""
+    return baseline + cap_mb + IN_SERVICE_MB + sessions * PER_SESSION_MB
 
 
 def _rss_mb(pid: int) -> float:
@@ -62,7 +70,10 @@ def probe_main(args) -> int:
     mem = MemoryClient(args.endpoint, mode="peer", timeout=DEADLINE_S)
     calls = []  # (wall time at start, latency ms, outcome)
     stop = Path(args.stop_file)
+    ready = stop.with_suffix(".ready")
     while not stop.exists():
+        if calls and not ready.exists():
+            ready.touch()  # the first call is done: the run may start its "before" phase
         q = rng.normal(size=SMALL_D)
         t_wall, t0 = time.time(), time.perf_counter()
         try:
@@ -89,7 +100,7 @@ def flood_main(args) -> int:
     q = rng.normal(size=(RETRIEVE_Q, WIDE_D)).astype(np.float32)  # (1024, 8192): 32 MB
     k = rng.normal(size=(INSERT_ROWS, WIDE_D)).astype(np.float32)  # (1800, 8192): 59 MB
     v = rng.dirichlet(np.ones(WIDE_N), size=(INSERT_ROWS, WIDE_L)).astype(np.float32)  # (1800, L, N)
-    clients = [MemoryClient(args.endpoint, mode="peer", timeout=120.0) for _ in range(4)]
+    clients = [MemoryClient(args.endpoint, mode="peer", timeout=120.0) for _ in range(args.sessions)]
     counts = {"ok": 0, "busy": 0, "unavailable": 0, "rejected": 0, "samples": []}
     lock = threading.Lock()
 
@@ -128,6 +139,7 @@ class FloodResult:
     large: int
     cap_mb: int
     burners: int
+    sessions: int = 4
     load_before: float = 0.0
     load_after: float = 0.0
     baseline_mb: float = 0.0
@@ -155,12 +167,13 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
-def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 0, settle_s: float = 4.0) -> FloodResult:
+def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 0, settle_s: float = 4.0,
+              sessions: int = 4) -> FloodResult:
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol.schema import BankSchema, Provenance
 
     workdir.mkdir(parents=True, exist_ok=True)
-    res = FloodResult(large, cap_mb, burners)
+    res = FloodResult(large, cap_mb, burners, sessions)
     rng = np.random.default_rng(0)
     burn = []
     with MemdProcess(workdir / "data", extra_args=("--large-lane-mb", str(cap_mb))).start() as memd:
@@ -176,18 +189,25 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
                      rng.dirichlet(np.ones(WIDE_N), size=(WIDE_CAPACITY // 2, WIDE_L)), Provenance("seed"), "fs")
         time.sleep(1.0)
         res.baseline_mb = round(_rss_mb(memd.proc.pid), 1)
-        res.bound_mb = round(res.baseline_mb + 2 * cap_mb + ZENOH_SLACK_MB, 1)
+        res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb, sessions), 1)
         stop = workdir / "probe.stop"
         stop.unlink(missing_ok=True)
+        stop.with_suffix(".ready").unlink(missing_ok=True)
         me = [sys.executable, str(Path(__file__).resolve())]
         probe = subprocess.Popen(me + ["probe", "--endpoint", memd.endpoint, "--stop-file", str(stop)], stdout=subprocess.PIPE)
         try:
             for _ in range(burners):
                 burn.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
+            t_ready = time.monotonic() + 120
+            while not stop.with_suffix(".ready").exists():  # the probe has started and made a call
+                if probe.poll() is not None or time.monotonic() > t_ready:
+                    raise RuntimeError("the probe process did not start")
+                time.sleep(0.05)
             time.sleep(settle_s)
             res.load_before = round(_load(), 2)
             t_flood = time.time()
-            flood = subprocess.Popen(me + ["flood", "--endpoint", memd.endpoint, "--large", str(large)], stdout=subprocess.PIPE)
+            flood = subprocess.Popen(me + ["flood", "--endpoint", memd.endpoint, "--large", str(large), "--sessions", str(sessions)],
+                                     stdout=subprocess.PIPE)
             peak = 0.0
             while flood.poll() is None:
                 peak = max(peak, _rss_mb(memd.proc.pid))
@@ -223,10 +243,11 @@ def report_section(r: FloodResult, command: str) -> str:
         "",
         "| large-request flood | value |",
         "|---|---|",
-        f"| large requests (32 MB retrievals, 60 MB inserts) / flood wall time | {r.large} / {r.flood_s} s |",
+        f"| large requests (32 MB retrievals, 60 MB inserts) over {r.sessions} sessions / flood wall time | {r.large} / {r.flood_s} s |",
         f"| served / refused `busy` / unavailable or other error | {r.flood.get('ok')} / {r.flood.get('busy')} / "
         f"{r.flood.get('unavailable', 0) + r.flood.get('rejected', 0)} |",
-        f"| memd RSS baseline / peak / bound (baseline + 2 x {r.cap_mb} MB cap + {ZENOH_SLACK_MB} MB) | "
+        f"| memd RSS baseline / peak / bound (baseline + {r.cap_mb} MB cap + {IN_SERVICE_MB} MB + {r.sessions} sessions x "
+        f"{PER_SESSION_MB} MB) | "
         f"{r.baseline_mb:.0f} / **{r.peak_mb:.0f}** / {r.bound_mb:.0f} MB |",
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
           f"**{s[ph]['past_deadline']}** / {s[ph]['p99_ms']} ms / {s[ph]['worst_ms']} ms |" for ph in ("before", "during", "after")),
@@ -245,9 +266,11 @@ def main(argv=None) -> int:
     fl = sub.add_parser("flood", help="(internal) the flood")
     fl.add_argument("--endpoint", required=True)
     fl.add_argument("--large", type=int, required=True)
+    fl.add_argument("--sessions", type=int, required=True)
     p.add_argument("--large", type=int, default=40, help="large requests in the flood")
     p.add_argument("--cap-mb", type=int, default=128, help="memd --large-lane-mb")
     p.add_argument("--burners", type=int, default=0, help="extra CPU-bound processes during the run")
+    p.add_argument("--sessions", type=int, default=4, help="Zenoh sessions the flood is sent over")
     p.add_argument("--workdir", default=None)
     p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
     p.add_argument("--no-report", action="store_true")
@@ -257,7 +280,7 @@ def main(argv=None) -> int:
     if args.cmd == "flood":
         return flood_main(args)
     with tempfile.TemporaryDirectory(prefix="skillmemo-flood-") as tmp:
-        res = run_flood(Path(args.workdir or tmp), args.large, args.cap_mb, args.burners)
+        res = run_flood(Path(args.workdir or tmp), args.large, args.cap_mb, args.burners, sessions=args.sessions)
     ok = res.ok() and (args.burners > 0 or res.small["during"]["past_deadline"] == 0)
     return finish(res, report_section, "flood.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END, ok)
 

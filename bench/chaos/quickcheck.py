@@ -15,6 +15,7 @@ import argparse
 import os
 import sqlite3
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,11 +106,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--entries", type=int, default=1_000_000)
     p.add_argument("--opens", type=int, default=3)
-    p.add_argument("--workdir", required=True, help="where the store is built (and reused)")
+    p.add_argument("--workdir", default=None, help="where the store is built (and reused when it is there); default a temp dir")
     p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
     p.add_argument("--no-report", action="store_true")
     args = p.parse_args(argv)
-    res = run_quickcheck(Path(args.workdir), args.entries, args.opens)
+    with tempfile.TemporaryDirectory(prefix="skillmemo-quickcheck-") as tmp:
+        res = run_quickcheck(Path(args.workdir or tmp), args.entries, args.opens)
     return finish(res, report_section, "quickcheck.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END, res.ok())
 
 
