@@ -8,10 +8,12 @@ memd's RSS (``/proc/<pid>/status`` VmRSS) is sampled every 10 ms.  memd's large 
 most ``--large-lane-mb`` of payloads; what it cannot hold is refused ``busy`` (the client raises
 ``MemoryBusy``), and the flood process counts those.  Bars:
 
-* peak RSS <= baseline + cap + 3 x 64 MB + sessions x 64 MB (the bound RELIABILITY.md documents:
-  the payloads the lane holds; the copies the one request in service makes of its payload, at
-  most 64 MB; and the message Zenoh reassembles in full on each sending session's link before
-  memd sees it and can refuse it);
+* peak RSS <= baseline + cap + 8 x 64 MB (the bound RELIABILITY.md documents: the payloads the
+  lane holds, queued or in service, count against the cap; beyond it, the copies the one request
+  in service makes (decoded payload, the bank's normalised rows, SQLite's row bytes, its reply:
+  up to 4 x its payload of at most 64 MB), the messages Zenoh holds before memd's callback can
+  refuse them (one in reassembly, one waiting for the callback), and what the allocator keeps of
+  freed blocks below glibc's 32 MB mmap threshold);
 * 0 small retrievals past their deadline (on a quiet machine; ``--burners N`` adds N CPU-bound
   processes to find the load at which that stops holding: the report says which load it ran at).
 
@@ -45,13 +47,12 @@ RETRIEVE_Q = 1024  # 1024 x 8192 float32 = 32 MB
 INSERT_ROWS = 1800  # 1800 x (8192 + 16) float32 = 59 MB
 WIDE_CAPACITY = 2048
 DEADLINE_S = 0.05
-IN_SERVICE_MB = 3 * 64  # copies of the request in service (decoded payload, the bank's rows, SQLite's): RELIABILITY.md
-PER_SESSION_MB = 64  # one message in reassembly per sending session's link (MAX_PAYLOAD_BYTES)
+SLACK_MB = 8 * 64  # beyond the cap: 8 x MAX_PAYLOAD_BYTES (see the docstring and RELIABILITY.md)
 
 
-def bound_mb(baseline: float, cap_mb: int, sessions: int) -> float:
-    """The documented RSS bound of memd under a flood of large requests from ``sessions`` sessions."""
-    return baseline + cap_mb + IN_SERVICE_MB + sessions * PER_SESSION_MB
+def bound_mb(baseline: float, cap_mb: int) -> float:
+    """The documented RSS bound of memd under a flood of large requests."""
+    return baseline + cap_mb + SLACK_MB
 
 
 def _rss_mb(pid: int) -> float:
@@ -91,7 +92,7 @@ def probe_main(args) -> int:
 
 
 def flood_main(args) -> int:
-    """``--large`` large requests at once over 4 sessions: counts of outcomes as JSON on stdout."""
+    """``--large`` large requests at once over ``--sessions`` sessions: counts of outcomes as JSON on stdout."""
     from skillmemo.protocol.client import MemoryClient
     from skillmemo.protocol.errors import MemoryBusy, MemoryRejected, MemoryUnavailable
     from skillmemo.protocol.schema import Provenance
@@ -189,7 +190,7 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
                      rng.dirichlet(np.ones(WIDE_N), size=(WIDE_CAPACITY // 2, WIDE_L)), Provenance("seed"), "fs")
         time.sleep(1.0)
         res.baseline_mb = round(_rss_mb(memd.proc.pid), 1)
-        res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb, sessions), 1)
+        res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb), 1)
         stop = workdir / "probe.stop"
         stop.unlink(missing_ok=True)
         stop.with_suffix(".ready").unlink(missing_ok=True)
@@ -246,8 +247,7 @@ def report_section(r: FloodResult, command: str) -> str:
         f"| large requests (32 MB retrievals, 60 MB inserts) over {r.sessions} sessions / flood wall time | {r.large} / {r.flood_s} s |",
         f"| served / refused `busy` / unavailable or other error | {r.flood.get('ok')} / {r.flood.get('busy')} / "
         f"{r.flood.get('unavailable', 0) + r.flood.get('rejected', 0)} |",
-        f"| memd RSS baseline / peak / bound (baseline + {r.cap_mb} MB cap + {IN_SERVICE_MB} MB + {r.sessions} sessions x "
-        f"{PER_SESSION_MB} MB) | "
+        f"| memd RSS baseline / peak / bound (baseline + {r.cap_mb} MB cap + {SLACK_MB} MB) | "
         f"{r.baseline_mb:.0f} / **{r.peak_mb:.0f}** / {r.bound_mb:.0f} MB |",
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
           f"**{s[ph]['past_deadline']}** / {s[ph]['p99_ms']} ms / {s[ph]['worst_ms']} ms |" for ph in ("before", "during", "after")),
