@@ -150,10 +150,40 @@ class FloodResult:
     flood: dict = field(default_factory=dict)  # outcomes of the large requests
     small: dict = field(default_factory=dict)  # phase -> {calls, past_deadline, worst_ms, p99_ms}
     server: dict = field(default_factory=dict)
+    to_bytes_ms: tuple = (0.0, 0.0)  # ZBytes.to_bytes of 60 MB: wall, longest GIL gap seen by another thread
 
     def ok(self) -> bool:
         return (self.peak_mb <= self.bound_mb and self.flood.get("unavailable", 1) == 0 and self.flood.get("rejected", 1) == 0
                 and self.flood.get("ok", 0) > 0)
+
+
+def gil_hold_ms(nbytes: int = 60 << 20) -> tuple[float, float]:
+    """(wall ms of ZBytes.to_bytes on ``nbytes``, the longest gap a ticker thread saw meanwhile):
+    how long memd's reading of one large payload keeps every other Python thread out."""
+    import zenoh
+
+    z = zenoh.ZBytes(bytes(nbytes))
+    gaps, stop = [], threading.Event()
+
+    def tick():
+        last = time.perf_counter()
+        while not stop.is_set():
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+            time.sleep(0.0002)
+
+    t = threading.Thread(target=tick)
+    t.start()
+    time.sleep(0.05)
+    n0 = len(gaps)
+    t0 = time.perf_counter()
+    z.to_bytes()
+    wall = time.perf_counter() - t0
+    time.sleep(0.02)
+    stop.set()
+    t.join()
+    return round(wall * 1e3, 1), round(max(gaps[n0:]) * 1e3, 1)
 
 
 def _phase(calls, a: float, b: float) -> dict:
@@ -188,6 +218,7 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
         for _ in range(2):  # full from the start: every flood insert prunes as much as it adds
             c.insert("wide", rng.normal(size=(WIDE_CAPACITY // 2, WIDE_D)).astype(np.float32),
                      rng.dirichlet(np.ones(WIDE_N), size=(WIDE_CAPACITY // 2, WIDE_L)), Provenance("seed"), "fs")
+        res.to_bytes_ms = gil_hold_ms()
         time.sleep(1.0)
         res.baseline_mb = round(_rss_mb(memd.proc.pid), 1)
         res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb), 1)
@@ -252,6 +283,8 @@ def report_section(r: FloodResult, command: str) -> str:
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
           f"**{s[ph]['past_deadline']}** / {s[ph]['p99_ms']} ms / {s[ph]['worst_ms']} ms |" for ph in ("before", "during", "after")),
         f"| memd: large-lane requests served / rejected by code | {r.server.get('large')} / {r.server.get('rejected')} |",
+        f"| zenoh-python `ZBytes.to_bytes` of a 60 MB payload: wall / longest gap another thread saw (it holds the GIL) | "
+        f"{r.to_bytes_ms[0]} / {r.to_bytes_ms[1]} ms |",
         REPORT_END,
     ]
     return "\n".join(lines) + "\n"
