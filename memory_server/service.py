@@ -30,10 +30,11 @@ Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
   released between chunks (:meth:`LocalMemory.retrieve_many`);
 * the large lane serves a large retrieval one search step at a time, and between steps it waits
   (at most ``YIELD_MAX_S``) while small work is running or queued: a small retrieval that arrives
-  behind a 1024-query one is answered first.  Without that, the large worker took the bank's
-  lock back the moment it released it (a Python lock is not fair), and a small retrieval waiting
-  for that lock waited 0.1-1.8 s behind it at load 11 (``bench/chaos/hol.py``).  A large
-  retrieval served in k steps records k latency samples in its bank's stats.
+  behind a 1024-query one is answered first.  Before, when one search took the whole retrieval,
+  the small one got the bank's lock and the GIL only when the scheduler happened to hand them
+  over (a Python lock is not fair): p90 108-163 ms, worst 225 ms and 1.8 s at load 11; stepping,
+  p90 26-30 ms, worst 31-243 ms at load 12 (``bench/chaos/hol.py``).  A large retrieval served
+  in k steps records k latency samples in its bank's stats.
 
 Stale work: a request carries ``deadline_ms`` (the time its client waits) and ``sent_at``; one
 still queued after that (on memd's clock since it arrived, or since it was sent, allowing
