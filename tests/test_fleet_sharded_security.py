@@ -198,11 +198,9 @@ def test_nobody_impersonates_a_shard(fleet, who):
         assert res.ids.tolist() == [ids[i % 20]]
     assert poisoned == 0
     assert all(op.entry("skills", i).provenance.robot_id == "robot-1" for i in ids)
-    if who == "robot-2":
-        assert seen == []  # a robot receives no query at all: no insert payload, no retrieval
-    else:  # shard b's user still gets the queries routed to shard b (its own, legitimately) and no other shard's
-        assert all(s.startswith("skillmemo/v1/_shard/b/") or s.startswith("skillmemo/v1/_shard/*/") for s in seen), seen
-        assert not any(s.startswith(("skillmemo/v1/_shard/a/", "skillmemo/v1/_shard/c/")) for s in seen), seen
+    # none of these declarations is on the declarer's own shard's keys: the router dropped them
+    # all, so it received no query (no insert payload, no retrieval)
+    assert seen == []
     assert r1.shards_alive(timeout=2.0) == real  # the forged tokens are not seen
     for t in tokens:
         t.undeclare()
