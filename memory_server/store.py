@@ -153,10 +153,11 @@ class Store:
             if not self.db_path.exists():
                 _create_db(self.db_path)
             _check_header(self.db_path)
-            # PRAGMA quick_check reads the whole file (13-17 s of a 56-73 s open at 1e6 entries, load
-            # 20): it runs on its own read-only connection while load() reads the banks (sqlite
-            # releases the GIL), and load() waits for it: a store that fails it is still refused
-            # before anything is served, and the open costs about max(check, load), not their sum
+            # PRAGMA quick_check reads the whole file (13-23 s of a 56-116 s open at 1e6 entries,
+            # load 18-31): it runs on its own read-only connection while load() reads the banks
+            # (sqlite releases the GIL), and load() waits for it, so a store that fails it is still
+            # refused before anything is served; with a free core the open costs about the longer
+            # of the two, not their sum (on a saturated machine it saves nothing: RELIABILITY.md)
             self._check = _QuickCheck(self.db_path)
             self._conn = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None)
             try:
