@@ -9,6 +9,13 @@ from pathlib import Path
 from typing import Callable
 
 
+def add_report_args(p, default_report: Path, workdir_help: str = "where the drill's files go (default a temp dir)") -> None:
+    """The flags every drill shares: ``--workdir``, ``--report`` (RELIABILITY.md), ``--no-report``."""
+    p.add_argument("--workdir", default=None, help=workdir_help)
+    p.add_argument("--report", default=str(default_report), help="the file whose section the drill rewrites")
+    p.add_argument("--no-report", action="store_true", help="print the result only")
+
+
 def write_report(path: Path, section: str, begin: str, end: str) -> None:
     """Replace the text between the ``begin`` and ``end`` markers of ``path`` with ``section``
     (which carries the markers itself); the markers are appended when the file has none."""

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import add_report_args, finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_BEGIN = "<!-- deadlines:begin -->"
@@ -207,9 +207,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--probes", type=int, default=300)
     p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--workdir", default=None)
-    p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
-    p.add_argument("--no-report", action="store_true")
+    add_report_args(p, ROOT / "RELIABILITY.md")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="skillmemo-deadlines-") as tmp:
         res = run(Path(args.workdir or tmp), args.probes, args.seconds)

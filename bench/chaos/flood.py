@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import add_report_args, finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_BEGIN = "<!-- flood:begin -->"
@@ -304,9 +304,7 @@ def main(argv=None) -> int:
     p.add_argument("--cap-mb", type=int, default=128, help="memd --large-lane-mb")
     p.add_argument("--burners", type=int, default=0, help="extra CPU-bound processes during the run")
     p.add_argument("--sessions", type=int, default=4, help="Zenoh sessions the flood is sent over")
-    p.add_argument("--workdir", default=None)
-    p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
-    p.add_argument("--no-report", action="store_true")
+    add_report_args(p, ROOT / "RELIABILITY.md")
     args = p.parse_args(argv)
     if args.cmd == "probe":
         return probe_main(args)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import add_report_args, finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_BEGIN = "<!-- hol:begin -->"
@@ -151,9 +151,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--entries", type=int, default=20_000)
     p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--workdir", default=None)
-    p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
-    p.add_argument("--no-report", action="store_true")
+    add_report_args(p, ROOT / "RELIABILITY.md")
     args = p.parse_args(argv)
     runs = []
     for same in (False, True):

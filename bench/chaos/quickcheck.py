@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from _report import finish  # a sibling module: bench/chaos is on sys.path when a drill runs
+from _report import add_report_args, finish  # a sibling module: bench/chaos is on sys.path when a drill runs
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_BEGIN = "<!-- quickcheck:begin -->"
@@ -106,9 +106,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--entries", type=int, default=1_000_000)
     p.add_argument("--opens", type=int, default=3)
-    p.add_argument("--workdir", default=None, help="where the store is built (and reused when it is there); default a temp dir")
-    p.add_argument("--report", default=str(ROOT / "RELIABILITY.md"))
-    p.add_argument("--no-report", action="store_true")
+    add_report_args(p, ROOT / "RELIABILITY.md", "where the store is built (and reused when it is there); default a temp dir")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="skillmemo-quickcheck-") as tmp:
         res = run_quickcheck(Path(args.workdir or tmp), args.entries, args.opens)
