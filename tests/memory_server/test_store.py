@@ -197,3 +197,31 @@ def test_bad_max_pages_setting_is_refused(tmp_path, monkeypatch):
         LocalMemory(tmp_path)
     monkeypatch.delenv(MAX_PAGES_ENV)
     LocalMemory(tmp_path).close()  # and the directory was released
+
+
+def test_a_damaged_index_page_is_refused_by_quick_check_before_serving(tmp_path):
+    """quick_check runs alongside the load (its own connection): a store whose primary-key index
+    page is noise is still refused, with the check's message, and nothing is served."""
+    import sqlite3
+
+    from skillmemo.memory_server.store import DB_NAME, StoreCorrupt
+
+    data = tmp_path / "d"
+    rng = np.random.default_rng(0)
+    with LocalMemory(data) as mem:
+        mem.create_bank(BankSchema("a", 64, N, L, "fs", capacity=5000))
+        mem.insert("a", rng.normal(size=(2000, 64)), gates(rng, 2000), Provenance("r"), "fs")
+    db = data / DB_NAME
+    con = sqlite3.connect(db)
+    try:
+        pages = [p for (p,) in con.execute("SELECT pageno FROM dbstat WHERE name LIKE 'sqlite_autoindex_entries%'")]
+    except sqlite3.OperationalError:
+        pytest.skip("this sqlite has no dbstat table")
+    finally:
+        con.close()
+    page, size = pages[-1], 4096
+    b = bytearray(db.read_bytes())
+    b[(page - 1) * size : page * size] = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
+    db.write_bytes(bytes(b))
+    with pytest.raises(StoreCorrupt, match=f"database {db} is corrupt"):
+        LocalMemory(data)
