@@ -383,6 +383,7 @@ class MemoryService:
             q = m.q if m.q.ndim == 2 else m.q[None]  # (Q, d)
             try:
                 b = self.memory.bank(it.bank)
+                b.validate_queries(m.q, m.top_n, m.feature_space, m.delta)  # the whole request, as one: limits, shape, space
                 step = max(1, min(limits.SEARCH_CHUNK_WORK // max(b.n * b.schema.key_dim, 1),
                                   limits.SEARCH_CHUNK_RESULTS // max(m.top_n, 1)))
                 results = []
