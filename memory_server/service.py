@@ -19,11 +19,22 @@ Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
 * two lanes: ``workers`` threads serve small requests; ``large_workers`` threads (default 1)
   serve large ones (a payload above ``LARGE_PAYLOAD_BYTES``, or a retrieval needing more than
   ``LARGE_CELLS`` similarities or ``LARGE_RESULTS`` results), one request at a time each, so a
-  small request never queues behind a large one, and large ones cannot take all the memory;
+  small request never queues behind a large one, and large ones cannot take all the memory:
+  the large lane holds at most ``large_lane_bytes`` of payloads (queued and in service; one
+  request is always admitted into an empty lane), and a large request beyond that is answered
+  ``busy`` on arrival, before it is decoded (counted in ``server.rejected``, the lane's bytes in
+  ``server.large_lane_bytes``);
 * a small worker merges the retrievals already waiting into one batch (one search per
   (bank, top_n, delta) group) up to ``MERGE_CELLS`` similarities and ``MAX_MERGED`` requests;
 * the search itself runs in chunks of ``SEARCH_CHUNK_WORK`` multiply-adds with the bank's lock
-  released between chunks (:meth:`LocalMemory.retrieve_many`).
+  released between chunks (:meth:`LocalMemory.retrieve_many`);
+* the large lane serves a large retrieval one search step at a time, and between steps it waits
+  (at most ``YIELD_MAX_S``) while small work is running or queued: a small retrieval that arrives
+  behind a 1024-query one is answered first.  Before, when one search took the whole retrieval,
+  the small one got the bank's lock and the GIL only when the scheduler happened to hand them
+  over (a Python lock is not fair): p90 108-163 ms, worst 225 ms and 1.8 s at load 11; stepping,
+  p90 26-30 ms, worst 31-243 ms at load 12 (``bench/chaos/hol.py``).  A large retrieval served
+  in k steps records k latency samples in its bank's stats.
 
 Stale work: a request carries ``deadline_ms`` (the time its client waits) and ``sent_at``; one
 still queued after that (on memd's clock since it arrived, or since it was sent, allowing
@@ -93,6 +104,8 @@ INLINE_GAP_S = 0.0002
 _KEY_CACHE = 4096  # key expressions whose (bank, op) split is remembered
 _MSGPACK = zenoh.Encoding("application/msgpack")
 _NO_PAYLOAD_OPS = ("stats", "banks")  # readable by a generic tool without a payload
+YIELD_MAX_S = 0.05  # the longest a large retrieval waits for small work between two search steps
+YIELD_POLL_S = 0.0002  # how often it looks again meanwhile
 
 
 SERVE_MODES = ("hybrid", "workers", "inline")  # see MemoryService
@@ -134,11 +147,34 @@ class _RejectionLog:
             return self._unlogged.pop(code, 0)
 
 
+class ByteBudget:
+    """The large lane's byte cap: ``admit(n)`` takes ``n`` bytes if they fit under ``cap`` (or if
+    nothing is held: one request of any size is always admitted), ``release(n)`` gives them back."""
+
+    def __init__(self, cap: int):
+        if not (type(cap) is int and cap > 0):
+            raise ValueError(f"large_lane_bytes={cap!r} must be a positive int")
+        self.cap = cap
+        self.held = 0
+        self._lock = threading.Lock()
+
+    def admit(self, n: int) -> bool:
+        with self._lock:
+            if self.held and self.held + n > self.cap:
+                return False
+            self.held += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.held -= n
+
+
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
                  clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid", shard: str | None = None,
-                 max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES):
+                 max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES, large_lane_bytes: int = limits.LARGE_LANE_BYTES):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")
         if large_workers < 1:
@@ -150,6 +186,7 @@ class MemoryService:
         if not (type(max_reply_bytes) is int and 0 < max_reply_bytes <= limits.MAX_PAYLOAD_BYTES):
             raise ValueError(f"max_reply_bytes={max_reply_bytes!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
         self.max_reply_bytes = max_reply_bytes
+        self.lane = ByteBudget(large_lane_bytes)  # payload bytes in the large lane, queued or in service
         self.serve = serve
         self.shard = None if shard is None else keys.check_name(shard, "shard")
         self.clock_tolerance_s = float(clock_tolerance_s)
@@ -157,7 +194,7 @@ class MemoryService:
         self.session = session
         self.server_id = server_id or uuid.uuid4().hex[:12]
         self._queue: queue.SimpleQueue = queue.SimpleQueue()  # small lane; C-level: the cheapest hand-over
-        self._large: queue.SimpleQueue = queue.SimpleQueue()  # large lane
+        self._large: queue.SimpleQueue = queue.SimpleQueue()  # large lane: (payload bytes, work) or None
         self._threads = [threading.Thread(target=self._work, name=f"memd-worker-{i}", daemon=True) for i in range(workers)]
         self._large_threads = [threading.Thread(target=self._work_large, name=f"memd-large-{i}", daemon=True)
                                for i in range(large_workers)]
@@ -174,6 +211,7 @@ class MemoryService:
         self._last_arrival = 0.0  # perf_counter() of the last query (hybrid's backlog hint)
         self._parsed: dict[str, tuple[str, str, str]] = {}  # key expression -> (bank, op, reply key), valid ones only
         self._busy = 0  # small-lane workers in the middle of a batch (changed under _count_lock; read as a hint)
+        self._inline = 0  # small retrievals being answered on Zenoh's threads (same)
         self.rejected: Counter = Counter()  # by error code (expired included)
         self._rejections = _RejectionLog(log_interval_s)
 
@@ -196,7 +234,7 @@ class MemoryService:
         p = query.payload
         n = 0 if p is None else len(p)
         if n > limits.LARGE_PAYLOAD_BYTES:
-            self._large.put((t0, query))
+            self._to_large(n, (t0, query), query)
             return
         gap, self._last_arrival = t0 - self._last_arrival, t0
         if self.serve != "workers" and (self.serve == "inline" or (
@@ -207,9 +245,15 @@ class MemoryService:
                 if it is None:
                     return
                 if it.large:
-                    self._large.put(it)
+                    self._to_large(n, it, query)
                     return
-                self._run([it])
+                with self._count_lock:
+                    self._inline += 1
+                try:
+                    self._run([it])
+                finally:
+                    with self._count_lock:
+                        self._inline -= 1
                 self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
                 self._last_arrival = time.perf_counter()  # a query waiting meanwhile arrives "now": a backlog
                 return
@@ -260,7 +304,8 @@ class MemoryService:
             while True:
                 it = self._prepare(*item)
                 if it is not None and it.large:
-                    self._large.put(it)
+                    p = it.query.payload
+                    self._to_large(0 if p is None else len(p), it, it.query)
                 elif it is not None:
                     batch.append(it)
                     cells += it.cells
@@ -288,15 +333,75 @@ class MemoryService:
                 self._queue.put(None)  # not ours to swallow: one sentinel per worker
                 return
 
+    def _to_large(self, nbytes: int, work, query: zenoh.Query) -> None:
+        """Queue ``work`` (an _Item, or (t0, query) not decoded yet) on the large lane, or answer
+        ``busy`` when its ``nbytes`` of payload would take the lane past ``large_lane_bytes``."""
+        if self.lane.admit(nbytes):
+            self._large.put((nbytes, work))
+            return
+        with query:
+            self._reply_error(query, str(query.key_expr), reject(
+                ErrorCode.BUSY, f"large-request lane full: {self.lane.held} bytes held, this request's {nbytes} would pass "
+                f"the cap of {self.lane.cap} bytes (memd --large-lane-mb); nothing done, retry later"))
+
     def _work_large(self) -> None:
         while True:
-            item = self._large.get()
-            if item is None:
+            entry = self._large.get()
+            if entry is None:
                 return
-            it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
-            if it is not None:
-                self._run([it])
-                self._count(large=1)
+            nbytes, item = entry
+            try:
+                it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
+                del item
+                if it is not None:
+                    if it.op == "retrieve":
+                        if not self._expired(it):
+                            self._retrieve_stepwise(it)
+                        self._count(handled=1)
+                    else:
+                        self._run([it])
+                    self._count(large=1)
+                del it  # the query and its payload go before the lane's bytes are given back
+            finally:
+                self.lane.release(nbytes)
+
+    def _small_work(self) -> bool:
+        """Whether a small request is being answered or waits (a hint, read without the lock)."""
+        return self._inline > 0 or self._busy > 0 or not self._queue.empty()
+
+    def _retrieve_stepwise(self, it: _Item) -> None:
+        """Answer one large retrieval a search step at a time, letting small work go first in between
+        (at most YIELD_MAX_S per step); dropped as ``expired`` if its deadline passes meanwhile."""
+        with it.query:
+            m = it.msg
+            q = m.q if m.q.ndim == 2 else m.q[None]  # (Q, d)
+            try:
+                b = self.memory.bank(it.bank)
+                b.validate_queries(m.q, m.top_n, m.feature_space, m.delta)  # the whole request, as one: limits, shape, space
+                step = max(1, min(limits.SEARCH_CHUNK_WORK // max(b.n * b.schema.key_dim, 1),
+                                  limits.SEARCH_CHUNK_RESULTS // max(m.top_n, 1)))
+                results = []
+                for a in range(0, q.shape[0], step):
+                    if a:
+                        t_end = time.perf_counter() + YIELD_MAX_S
+                        while self._small_work() and time.perf_counter() < t_end:
+                            time.sleep(YIELD_POLL_S)
+                        late = time.perf_counter() - it.expires if it.expires is not None else 0.0
+                        if late > 0:
+                            raise reject(ErrorCode.EXPIRED, f"deadline passed {late * 1e3:.1f} ms into the search "
+                                         f"({a} of {q.shape[0]} queries done): not done")
+                    req = RetrievalRequest(it.bank, q[a : a + step] if m.q.ndim == 2 else m.q, m.top_n, m.feature_space,
+                                           m.delta, received=it.t0, ungated=bool(m.ungated))
+                    [ans] = self.memory.retrieve_many([req])
+                    if isinstance(ans, MemoryRejected):
+                        raise ans
+                    results += ans
+                body = wire.encode(wire.RetrieveReply(results=[wire.result_wire(r) for r in results]))
+                self._check_reply(body, "retrieve fewer queries per request")
+            except Exception as exc:  # MemoryRejected, or a bug: both answered as data
+                self._reply_error(it.query, it.key, exc)
+                return
+            it.query.reply(it.key, body, encoding=_MSGPACK)
 
     def _prepare(self, t0: float, query: zenoh.Query, lane_large: bool = False) -> _Item | None:
         """Decode a query and read its envelope; None when it has been answered already (a bad
@@ -479,6 +584,7 @@ class MemoryService:
             st["server"] = {"id": self.server_id, "shard": self.shard, "handled": self.handled, "batched_retrievals": self.batched,
                             "large": self.large, "inline": self.inline, "serve": self.serve,
                             "cpu_s": self.cpu_s, "cpu_requests": self.cpu_requests, "queued": self._queue.qsize(), "queued_large": self._large.qsize(),
+                            "large_lane_bytes": self.lane.held, "large_lane_cap": self.lane.cap,
                             "expired": rejected.get(ErrorCode.EXPIRED.value, 0), "rejected": rejected}
         return json.dumps(st)
 

@@ -42,7 +42,7 @@ import msgspec
 import numpy as np
 
 from . import limits
-from .errors import ErrorCode, MemoryRejected, reject
+from .errors import ErrorCode, MemoryBusy, MemoryRejected, reject
 from .schema import (
     MAX_TIMESTAMP,
     SCHEMA_VERSION,
@@ -409,6 +409,8 @@ def error(w: ErrorReply) -> MemoryRejected:
         code = ErrorCode(w.code)
     except ValueError:  # a code this side does not know (a newer server)
         return MemoryRejected(ErrorCode.INTERNAL, f"[{w.code}] {w.message}")
+    if code is ErrorCode.BUSY:  # nothing was done: the caller may send it again later
+        return MemoryBusy(code, w.message)
     return MemoryRejected(code, w.message)
 
 
