@@ -54,7 +54,7 @@ except ImportError:  # pragma: no cover - mcap then reads no zstd chunk at all (
 from skillmemo.protocol import limits, wire
 from skillmemo.protocol.errors import MemoryRejected, reject
 from skillmemo.protocol.interface import Memory
-from skillmemo.protocol.schema import BankSchema, EntryInfo
+from skillmemo.protocol.schema import BankSchema, EntryInfo, Provenance
 
 FORMAT = "skillmemo.bank"
 VERSION = 1

@@ -390,8 +390,8 @@ class MemoryService:
                         if late > 0:
                             raise reject(ErrorCode.EXPIRED, f"deadline passed {late * 1e3:.1f} ms into the search "
                                          f"({a} of {q.shape[0]} queries done): not done")
-                    req = RetrievalRequest(it.bank, q[a : a + step] if m.q.ndim == 2 else m.q, m.top_n, m.feature_space,
-                                           m.delta, received=it.t0, ungated=bool(m.ungated))
+                    req = ServedRetrieval(it.bank, q[a : a + step] if m.q.ndim == 2 else m.q, m.top_n, m.feature_space,
+                                          m.delta, received=it.t0, ungated=bool(m.ungated))
                     [ans] = self.memory.retrieve_many([req])
                     if isinstance(ans, MemoryRejected):
                         raise ans

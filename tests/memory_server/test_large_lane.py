@@ -9,7 +9,7 @@ import pytest
 
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.memory_server.service import ByteBudget
-from skillmemo.protocol import codec
+from skillmemo.protocol import wire
 from skillmemo.protocol.errors import ErrorCode, MemoryBusy, MemoryRejected
 from skillmemo.protocol.schema import BankSchema, Provenance
 
@@ -29,9 +29,10 @@ def test_budget_admits_up_to_its_cap_and_one_request_into_an_empty_lane():
 
 
 def test_busy_travels_as_a_typed_error():
-    err = codec.decode_error(codec.encode({"code": "busy", "message": "large-request lane full"}))
+    err = wire.decode_error(wire.encode_error(MemoryRejected(ErrorCode.BUSY, "large-request lane full")))
     assert isinstance(err, MemoryBusy) and isinstance(err, MemoryRejected) and err.code is ErrorCode.BUSY
-    assert type(MemoryRejected.from_wire({"code": "expired", "message": ""})) is MemoryRejected
+    other = wire.decode_error(wire.encode_error(MemoryRejected(ErrorCode.EXPIRED, "")))
+    assert type(other) is MemoryRejected and other.code is ErrorCode.EXPIRED
 
 
 @pytest.mark.slow
