@@ -206,8 +206,28 @@ class TabletopEnv:
         self._task = parse_task(config.task)
         self.render_count = 0  # how many camera images were rendered (tests check it stays 0 by default)
 
-        self.client = p.connect(p.DIRECT)
-        c = self.client
+        self.client = c = p.connect(p.DIRECT)
+        self._build_world()
+        self.world_builds = 1  # how many times the world was built (tests read it)
+        self._seed_rng = np.random.default_rng()
+        self.layout: Layout | None = None
+        self.seed: int | None = None
+        self._view = p.computeViewMatrix(CAMERA_EYE, CAMERA_TARGET, [0, 0, 1], physicsClientId=c)
+        self._proj = p.computeProjectionMatrixFOV(55, config.camera_width / config.camera_height, 0.05, 4.0, physicsClientId=c)
+        self._steps = 0
+        self._hold = 0
+        self._closed = False
+
+    def _build_world(self) -> None:
+        """Create the world from nothing: physics settings, table, robot, every object and receptacle.
+
+        :meth:`reset` calls it after ``resetSimulation`` so an episode never inherits engine state from
+        the episodes before it. ``restoreState`` of a saved pristine state is not enough: it does not
+        clear the contact manifolds left by the last step (measured: 12 contact points survive it), so
+        the solver's warm start, and mid-episode physics, depended on the worker's history.
+        Cost: reset went from 4-6 ms to 61-71 ms (load 10, 2 cores), about a tenth of a 120-step episode.
+        """
+        p, c, config = self._pb, self.client, self.config
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / config.physics_hz, physicsClientId=c)
         p.setPhysicsEngineParameter(
@@ -237,15 +257,6 @@ class TabletopEnv:
         self.receptacles = {r: create_receptacle(c, r, self._park_rec[r]) for r in RECEPTACLES}
         self._rec_collidable = [self.receptacles[r] for r in RECEPTACLES if RECEPTACLE_SPECS[r].kind != "spot"]
         self._home = self._solve_home()
-        self._state0 = p.saveState(physicsClientId=c)
-        self._seed_rng = np.random.default_rng()
-        self.layout: Layout | None = None
-        self.seed: int | None = None
-        self._view = p.computeViewMatrix(CAMERA_EYE, CAMERA_TARGET, [0, 0, 1], physicsClientId=c)
-        self._proj = p.computeProjectionMatrixFOV(55, config.camera_width / config.camera_height, 0.05, 4.0, physicsClientId=c)
-        self._steps = 0
-        self._hold = 0
-        self._closed = False
 
     # ----------------------------------------------------------------- task
     @property
@@ -306,7 +317,10 @@ class TabletopEnv:
             seed = int(self._seed_rng.integers(0, 2**31 - 1))
         self.seed = int(seed)
         rng = np.random.default_rng(self.seed)
-        p.restoreState(self._state0, physicsClientId=c)
+        # A fresh world every episode: history-independent, bit for bit (see _build_world).
+        p.resetSimulation(physicsClientId=c)
+        self._build_world()
+        self.world_builds += 1
         task = self._task
         if layout is None:
             layout = sample_layout(rng, task.obj, task.receptacle, cfg.n_distractor_objects, cfg.n_distractor_receptacles)

@@ -345,3 +345,50 @@ def test_random_actions_keep_the_simulation_sane(env):
                 assert np.linalg.norm(lin) < 5.0 and np.all(np.abs(pos) < 3.0), (name, pos, lin)
             if r.done:
                 break
+
+
+def _expert_actions(env, task, seed, noise):
+    """A noisy scripted-expert episode of ``task`` on ``seed``, run to max_steps: its actions (T, 5)."""
+    from skillmemo.sim_bridge.expert import scripted_expert
+
+    env.set_task(task)
+    obs = env.reset(seed)
+    expert = scripted_expert(env, noise=noise, seed=seed)
+    expert.reset(env.task, env.task_tokens)
+    actions = []
+    for _ in range(env.max_steps):
+        a = expert.act(obs)
+        actions.append(a)
+        obs = env.step(a).obs
+    return np.stack(actions)
+
+
+def test_reset_is_independent_of_the_episodes_run_before():
+    """The same seed after other episodes replays the same trajectory, bit for bit.
+
+    Bitwise equality is the right bar here, not a tolerance: both rollouts are the same binary in the
+    same process doing the same floating-point operations in the same order, so any difference is state
+    carried over from earlier episodes. Before reset rebuilt the world, restoreState left the last
+    step's contact manifolds in place, and this replay diverged from step 75 by up to 0.07 (the held
+    object's pose) after the grasping episodes below.
+    """
+    task, seed = "chip_bucket->plate", 1
+    fresh = TabletopEnv()
+    used = TabletopEnv()
+    try:
+        actions = _expert_actions(fresh, task, seed, noise=0.5)
+        fresh_env_for_replay = TabletopEnv()
+        try:
+            fresh_env_for_replay.set_task(task)
+            ref = _rollout(fresh_env_for_replay, seed, actions)
+        finally:
+            fresh_env_for_replay.close()
+        # other episodes first: grasps, drops and pushes of other objects, then the same seed
+        for i, other in enumerate(("strawberry->bowl", "butter->pot", "lemon->plate", "chip_bucket->bowl")):
+            _expert_actions(used, other, 100 + i, noise=0.5)
+        used.set_task(task)
+        got = _rollout(used, seed, actions)
+        np.testing.assert_array_equal(got, ref)
+    finally:
+        fresh.close()
+        used.close()
