@@ -252,24 +252,29 @@ class RetrievalSampler:
     draws, per sample, a pool of kk other episodes (kk uniform from ``pool_sizes``, as a memory
     holding kk demos of the task would) and conditions on the R nearest of their steps; with
     probability ``drop`` a sample gets no retrieval (all zeros), so the policy also acts with an
-    empty memory.
+    empty memory.  ``neighbours="random"`` is the control that says whether retrieval matters: each
+    pool episode gives a uniformly random step of its own instead of its nearest (with that step's
+    true similarity), so the denoiser sees chunks of the same task that match nothing.
     """
 
     def __init__(self, policy: EGTSPolicy, dataset, r: int, pool_sizes: Sequence[int] = (1, 3, 10), drop: float = 0.2,
-                 dims: Sequence[int] | None = None):
+                 dims: Sequence[int] | None = None, neighbours: str = "nearest"):
         if r < 1:
             raise ValueError(f"RetrievalSampler r={r} must be >= 1")
         if not 0.0 <= drop <= 1.0:
             raise ValueError(f"RetrievalSampler drop={drop} must be in [0, 1]")
         if not pool_sizes or min(pool_sizes) < 1:
             raise ValueError(f"RetrievalSampler pool_sizes={tuple(pool_sizes)} must be non-empty and >= 1")
-        self.r, self.pool_sizes, self.drop = r, tuple(int(p) for p in pool_sizes), drop
+        if neighbours not in ("nearest", "random"):
+            raise ValueError(f"RetrievalSampler neighbours={neighbours!r} must be 'nearest' or 'random'")
+        self.r, self.pool_sizes, self.drop, self.neighbours = r, tuple(int(p) for p in pool_sizes), drop, neighbours
         ds = dataset
         last = ds.obs[ds.obs_idx[:, -1]]  # (n, D_obs) the current observation of each sample
         with torch.no_grad():
             keys = obs_keys(policy, last[:, None], dims or None)  # (n, d)
             self.values = policy.action_norm.normalize(torch.from_numpy(ds.action[ds.act_idx])).numpy()  # (n, H, D_act)
         metric = "l2" if dims else "cosine"
+        self.keys, self.metric = keys, metric
         ep_tok = ds.tokens  # (E, K)
         groups: dict[tuple, list[int]] = {}
         for e, t in enumerate(map(tuple, ep_tok.tolist())):
@@ -278,8 +283,12 @@ class RetrievalSampler:
         n = len(ds)
         self.nn_idx = np.full((n, e_max), -1, np.int64)  # nearest sample in the j-th episode of the group
         self.nn_sim = np.full((n, e_max), -np.inf, np.float32)
+        self.group_rows: list[list[np.ndarray]] = []
+        self.group_of = np.zeros(n, np.int64)
         for g in groups.values():
             rows = [np.flatnonzero(ds.ep_idx == e) for e in g]
+            self.group_of[np.concatenate(rows)] = len(self.group_rows)
+            self.group_rows.append(rows)
             for j, (e, r_j) in enumerate(zip(g, rows)):
                 s = similarity(keys[np.concatenate(rows)], keys[r_j], metric)  # (n_g, T_j)
                 best = s.argmax(1)
@@ -301,6 +310,13 @@ class RetrievalSampler:
                 continue
             kk = min(int(rng.choice(self.pool_sizes)), len(cand))
             pool = rng.choice(cand, size=kk, replace=False)
+            if self.neighbours == "random":  # one random step of each pool episode, ranked by its true similarity
+                rows = self.group_rows[self.group_of[s]]
+                picks = np.array([rng.choice(rows[j]) for j in pool])  # (kk,)
+                sims = similarity(self.keys[s: s + 1], self.keys[picks], self.metric)[0]  # (kk,)
+                o = np.argsort(-sims)[: self.r]
+                out_idx[i, : len(o)], out_sim[i, : len(o)] = picks[o], sims[o]
+                continue
             order = pool[np.argsort(-self.nn_sim[s, pool])][: self.r]
             out_idx[i, : len(order)] = self.nn_idx[s, order]
             out_sim[i, : len(order)] = self.nn_sim[s, order]

@@ -113,6 +113,9 @@ class TrainConfig(Config):
                                  min=1, min_len=1)
     retrieval_dims: tuple = opt((), "with ModelConfig.retrieval_cond > 0: observation dims of the retrieval key (a 'goal' key, "
                                 "similarity exp(-L2)); empty = the whole normalised observation, cosine", of="int", min=0)
+    retrieval_neighbours: str = opt("nearest", "with ModelConfig.retrieval_cond > 0: 'nearest' (the retrieved chunks) or 'random' "
+                                    "(a random step of each pool episode: the control that says whether retrieval matters)",
+                                    choices=("nearest", "random"))
     log_every: int = opt(50, "steps between loss records in the history", min=1)
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)

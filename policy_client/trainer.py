@@ -159,7 +159,7 @@ class Trainer:
             from .action_memory import RetrievalSampler
 
             self.retrieval = RetrievalSampler(policy, dataset, policy.cfg.retrieval_cond, cfg.retrieval_pools, cfg.retrieval_drop,
-                                              cfg.retrieval_dims or None)
+                                              cfg.retrieval_dims or None, cfg.retrieval_neighbours)
         with torch.random.fork_rng():  # seeded apart: the policy's init and batches stay those of the default run
             torch.manual_seed(cfg.seed + 7_777)
             if self.route_info == "variational":

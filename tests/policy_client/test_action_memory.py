@@ -94,6 +94,30 @@ def test_retrieval_sampler_uses_other_episodes_of_the_same_task_only():
         RetrievalSampler(pol, ds, 2, drop=2)
 
 
+def test_retrieval_sampler_random_neighbours_control():
+    """neighbours="random": a random step of another episode of the same task, with its true similarity."""
+    from skillmemo.policy_client.action_memory import similarity
+
+    pol, ds, _ = _policy(2)
+    near = RetrievalSampler(pol, ds, 1, pool_sizes=(2,), drop=0.0)
+    rnd = RetrievalSampler(pol, ds, 1, pool_sizes=(2,), drop=0.0, neighbours="random")
+    idx = np.arange(len(ds))
+    a, b = near.batch(idx, np.random.default_rng(0)), rnd.batch(idx, np.random.default_rng(0))  # (n, 1, H, D_act + 1)
+    got = b[:, 0, 0, 4].numpy()  # (n,) the similarity channel
+    for s in range(0, len(ds), 3):  # each pick is a step of another episode of the same task, with its true similarity
+        cand = np.flatnonzero((ds.ep_idx != ds.ep_idx[s]) & (ds.tokens[ds.ep_idx] == ds.tokens[ds.ep_idx[s]]).all(1))
+        sims = similarity(rnd.keys[s: s + 1], rnd.keys[cand], rnd.metric)[0]  # (c,)
+        hit = cand[np.abs(sims - got[s]) < 1e-5]
+        assert len(hit) and any(np.array_equal(rnd.values[h], b[s, 0, :, :4].numpy()) for h in hit)
+    # the nearest of the pool beats a random step of it on average
+    assert a[:, 0, 0, 4].mean() > b[:, 0, 0, 4].mean()
+    with pytest.raises(ValueError, match="neighbours='far'"):
+        RetrievalSampler(pol, ds, 1, neighbours="far")
+    assert TrainConfig(retrieval_neighbours="random").retrieval_neighbours == "random"
+    with pytest.raises(ValueError, match="TrainConfig.retrieval_neighbours='far'"):
+        TrainConfig(retrieval_neighbours="far")
+
+
 def test_retrieval_conditioned_training_learns_to_use_what_memory_returns():
     """A REGENT-style model trained with neighbours from other episodes: at test time, the chunk
     follows what the memory returns (no gradient step), and an empty memory still gives a chunk."""
