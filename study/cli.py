@@ -6,6 +6,10 @@ Examples::
     skillmemo-study --preset paper --out runs/paper         # hours; resumable, finished steps are skipped
     skillmemo-study --preset paper --out runs/paper --results results/experiments/paper --report-only
     skillmemo-study --out runs/x --train-steps 40 --seeds 0,1 --model '{"latent_dim": 64}'
+    skillmemo-study memory-check --ckpt p.pt --demos demos --out runs/memcheck   # does memory help MY policy?
+
+Subcommand ``memory-check`` (``study/memory_check.py``): pre-checks P0-P3, then memory on against off,
+paired on the same seeds, on any env, with a verdict page; ``skillmemo-study memory-check --help``.
 
 Every :class:`~skillmemo.study.experiment.ExperimentConfig` field is a flag; the preset gives the
 values of the flags not given.
@@ -50,6 +54,11 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["memory-check"]:
+        from .memory_check import main as memory_check
+
+        return memory_check(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return run(args)
