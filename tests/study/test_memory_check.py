@@ -122,7 +122,7 @@ def test_memory_check_on_the_tabletop(tmp_path):
     cfg = MemoryCheckConfig(ckpt=str(ck), demos=str(tmp_path / "demos"), out=str(tmp_path / "mc"), env_args={"max_steps": 25},
                             **SMALL_CHECK)
     rep = run_check(cfg)
-    check_page(tmp_path / "mc", rep, ["put lemon on plate", "put butter in bowl"])
+    check_page(tmp_path / "mc", rep, ["lemon->plate", "butter->bowl"])  # the report names tabletop tasks by their short form
 
 
 def test_verdict_comes_from_the_interval():
