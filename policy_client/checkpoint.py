@@ -24,6 +24,8 @@ so a corrupted or edited file is refused rather than silently producing keys in 
 from __future__ import annotations
 
 import os
+import pickle
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -75,19 +77,39 @@ def save_checkpoint(
     return fs
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
 def load_checkpoint(path: str | os.PathLike) -> tuple[EGTSPolicy, CheckpointMeta]:
     """Rebuild the policy in eval mode; raises ValueError if the file is not a valid checkpoint."""
-    blob = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    try:
+        with warnings.catch_warnings():  # a foreign pickle's protocol warning would precede the one-line error
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            blob = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, EOFError, RuntimeError) as e:  # not a torch file, a foreign zip, a cut-off copy
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (torch.load: {type(e).__name__}); "
+                         "skillmemo-policy train writes one") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"{path}: not a {FORMAT} checkpoint")
     if blob.get("version") != VERSION:
         raise ValueError(f"{path}: checkpoint version {blob.get('version')!r}, this code reads {VERSION}")
+    missing = [k for k, t in (("model_config", dict), ("state_dict", dict), ("feature_space", str)) if not isinstance(blob.get(k), t)]
+    if missing:
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (no {', '.join(missing)})")
     mc = dict(blob["model_config"])
     # files written before ModelConfig.prediction existed were all epsilon-prediction models
     mc.setdefault("prediction", "epsilon")
-    cfg = ModelConfig.from_dict(mc)
+    try:
+        cfg = ModelConfig.from_dict(mc)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (model_config: {_first_line(e)})") from None
     policy = EGTSPolicy(cfg)
-    policy.load_state_dict(blob["state_dict"], strict=True)
+    try:
+        policy.load_state_dict(blob["state_dict"], strict=True)
+    except RuntimeError as e:  # missing, unexpected or mis-shaped weights
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (state_dict: {_first_line(e)})") from None
     policy.eval()
     fs = policy.feature_space()
     if fs != blob["feature_space"]:

@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import pickle
 import signal
 import sys
 import time
@@ -275,11 +274,7 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
     seeds = seeds_for("test", args.episodes, offset=args.seed_offset)
     log_path = Path(args.log)
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        policy, _ = load_checkpoint(args.ckpt)
-    except (pickle.UnpicklingError, EOFError, KeyError, RuntimeError) as e:  # torch.load of a file that is not one
-        raise ValueError(f"--ckpt {args.ckpt}: not a SkillMemo checkpoint (torch.load: {type(e).__name__}); "
-                         "skillmemo-policy train writes one") from None
+    policy, _ = load_checkpoint(args.ckpt)  # ValueError for a file that is not a checkpoint
     # retrievals pass their own --deadline-s; the writes and the bank lookups take this default
     mem = RetriedWrites(MemoryClient(zenoh_args=zargs, timeout=writes.write_timeout_s), writes)
     robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)

@@ -56,3 +56,50 @@ def test_files_without_prediction_field_load_as_epsilon(tmp_path):
     torch.save(blob, tmp_path / "old.pt")
     old, _ = load_checkpoint(tmp_path / "old.pt")
     assert old.cfg.prediction == "epsilon" and old.schedule.prediction == "epsilon"
+
+
+def _not_checkpoints(tmp_path):
+    """Files a user may pass as --ckpt by mistake, each a different failure inside torch.load."""
+    import pickle
+    import zipfile
+
+    pol = build_policy(ModelConfig(**CFG), seed=0).eval()
+    save_checkpoint(tmp_path / "good.pt", pol)
+    good = (tmp_path / "good.pt").read_bytes()
+    files = {
+        "garbage": np.random.default_rng(0).bytes(1000),  # not a zip, not a pickle
+        "empty": b"",
+        "truncated": good[: len(good) // 2],  # a checkpoint cut off mid-copy
+        "pickle": pickle.dumps({"a": {1, 2}}, protocol=4),  # a pickle the weights-only loader refuses
+    }
+    for name, data in files.items():
+        (tmp_path / f"{name}.pt").write_bytes(data)
+    with zipfile.ZipFile(tmp_path / "zip.pt", "w") as z:  # a zip that is not a torch archive
+        z.writestr("a.txt", "hello")
+    torch.save([1, 2, 3], tmp_path / "list.pt")  # a torch file of something else
+    torch.save({"format": "skillmemo.policy", "version": 1}, tmp_path / "hollow.pt")  # the header only
+    blob = torch.load(tmp_path / "good.pt", weights_only=True)
+    blob["model_config"] = {"no_such_field": 1}
+    torch.save(blob, tmp_path / "badcfg.pt")
+    blob = torch.load(tmp_path / "good.pt", weights_only=True)
+    blob["state_dict"] = {"w": torch.zeros(2)}
+    torch.save(blob, tmp_path / "badweights.pt")
+    return ["garbage", "empty", "truncated", "pickle", "zip", "list", "hollow", "badcfg", "badweights"]
+
+
+def test_files_that_are_not_checkpoints_raise_value_error(tmp_path):
+    for name in _not_checkpoints(tmp_path):
+        with pytest.raises(ValueError, match="not a skillmemo.policy checkpoint") as e:
+            load_checkpoint(tmp_path / f"{name}.pt")
+        assert str(tmp_path / f"{name}.pt") in str(e.value), name
+    with pytest.raises(FileNotFoundError):  # a missing file stays a missing file
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_policy_info_on_a_file_that_is_not_a_checkpoint_is_one_line_exit_2(tmp_path, capsys):
+    from skillmemo.policy_client.cli import main
+
+    for name in _not_checkpoints(tmp_path):
+        assert main(["info", "--ckpt", str(tmp_path / f"{name}.pt")]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "not a skillmemo.policy checkpoint" in err, (name, err)

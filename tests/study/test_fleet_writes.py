@@ -101,7 +101,7 @@ def test_robot_bad_checkpoint_and_log_are_one_line(tmp_path, capsys):
     base = ["--bank", "b", "--robot-id", "r", "--connect", "tcp/127.0.0.1:9"]
     assert main(["--ckpt", str(f), "--log", str(tmp_path / "l.jsonl"), *base]) == 2
     err = capsys.readouterr().err.strip()
-    assert "not a SkillMemo checkpoint" in err and len(err.splitlines()) == 1
+    assert "not a skillmemo.policy checkpoint" in err and len(err.splitlines()) == 1
     assert main(["--ckpt", str(tmp_path / "missing.pt"), "--log", str(tmp_path / "l.jsonl"), *base]) == 2
     assert "missing.pt: No such file or directory" in capsys.readouterr().err
 
