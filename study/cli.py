@@ -10,10 +10,12 @@ Examples::
 Every :class:`~skillmemo.study.experiment.ExperimentConfig` field is a flag; the preset gives the
 values of the flags not given.
 
-Ctrl-C stops it within seconds: the steps already finished stay in OUT (each writes its result
-file when it is done), and the same command resumes from there.
+Ctrl-C (or SIGTERM, as ``kill PID`` or a job scheduler sends it) stops it within seconds, worker
+processes, fleet robots and the memd it started included: the steps already finished stay in OUT
+(each writes its result file when it is done), and the same command resumes from there.
 
-Exit status: 0 on success, 2 on bad usage or a bad configuration value, 130 when interrupted.
+Exit status: 0 on success, 2 on bad usage or a bad configuration value, 130 when interrupted,
+143 when terminated.
 """
 
 from __future__ import annotations
@@ -53,10 +55,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_received: list[int] = []  # the signal that stopped the run, for the exit status
+
+
 def _interrupt(signum, frame) -> None:
-    """Ctrl-C: stop the worker processes now (they ignore it, so that none prints a traceback, and a
-    process pool would otherwise finish its running jobs first), then unwind, which stops memd."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up
+    """Ctrl-C or SIGTERM: stop the worker processes now (they ignore SIGINT, so that none prints a
+    traceback, and a process pool would otherwise finish its running jobs first), then unwind,
+    which stops the fleet robots and memd."""
+    for s in STOP_SIGNALS:  # a second signal must not break the clean-up
+        signal.signal(s, signal.SIG_IGN)
+    _received.append(signum)
     for child in multiprocessing.active_children():
         child.terminate()
     raise KeyboardInterrupt
@@ -67,9 +76,11 @@ def main(argv: list[str] | None = None) -> int:
 
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     args = build_parser().parse_args(argv)
-    before = signal.getsignal(signal.SIGINT)
-    if before is signal.default_int_handler:  # (not when started with SIGINT ignored)
-        signal.signal(signal.SIGINT, _interrupt)
+    before = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    ours = [s for s, h in before.items() if h in (signal.default_int_handler, signal.SIG_DFL)]  # (not when started ignoring one)
+    for s in ours:
+        signal.signal(s, _interrupt)
+    _received.clear()
     try:
         return run(args)
     except ValueError as e:
@@ -81,12 +92,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         results = args.results or os.path.join(args.out, "results")
-        print(f"\nskillmemo-study: interrupted; the finished steps are kept in {args.out} (results in {results}); "
+        signum = _received[0] if _received else signal.SIGINT
+        what = "terminated" if signum == signal.SIGTERM else "interrupted"
+        print(f"\nskillmemo-study: {what}; the finished steps are kept in {args.out} (results in {results}); "
               "run the same command again to resume from them", file=sys.stderr)
-        return 130
+        return 128 + signum
     finally:
-        if before is signal.default_int_handler:
-            signal.signal(signal.SIGINT, before)
+        for s in ours:
+            signal.signal(s, before[s])
 
 
 if __name__ == "__main__":

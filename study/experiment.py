@@ -688,9 +688,21 @@ def fleet_processes(memd, ckpt: Path, seed_episodes: list, *, fusion, capacity: 
                "--episodes", str(episodes), "--seed-offset", str(i * episodes),
                "--fusion-json", json.dumps(rf.to_dict()), "--log", str(logs[i]), "--mode", "peer", "--connect", memd.endpoint]
         procs.append(subprocess.Popen(cmd))
-    for p in procs:
-        if p.wait() != 0:
-            raise RuntimeError(f"fleet robot exited with {p.returncode}")
+    try:
+        for p in procs:
+            if p.wait() != 0:
+                raise RuntimeError(f"fleet robot exited with {p.returncode}")
+    finally:  # interrupted, terminated or one robot failed: no robot outlives the run
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                log.warning("fleet robot %s ignored SIGTERM for 30 s; killing it", p.pid)
+                p.kill()
+                p.wait()
     stop.set()
     mon.join()
     st = mem.stats(bank)
