@@ -141,7 +141,13 @@ def jsonable(v: Any, strict: bool = False) -> Any:
 
 
 class EpisodeWriter:
-    """Write episodes to one MCAP file: ``with EpisodeWriter(path) as w: w.write(ep)``."""
+    """Write episodes to one MCAP file: ``with EpisodeWriter(path) as w: w.write(ep)``.
+
+    The file is written as ``PATH.partial`` and renamed to ``PATH`` by :meth:`close`, so a file
+    under its final name is always complete: an interrupted writer (an exception in the ``with``
+    block, Ctrl-C, a killed process) leaves no cut-off MCAP for a reader of the folder to trip on.
+    Leaving the ``with`` block by an exception discards the partial file.
+    """
 
     def __init__(self, path: "str | _os.PathLike", compression: str = "zstd"):
         from mcap.writer import CompressionType, Writer
@@ -151,7 +157,8 @@ class EpisodeWriter:
             raise ValueError(f"compression={compression!r} is not one of {sorted(comp)}")
         self.path = _Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
+        self._tmp = self.path.with_name(self.path.name + ".partial")
+        self._f = open(self._tmp, "wb")
         self._w = Writer(self._f, compression=comp[compression])
         self._w.start(profile=MCAP_PROFILE, library=f"skillmemo/{RECORDING_FORMAT}.v{RECORDING_VERSION}")
         hs = self._w.register_schema("skillmemo.EpisodeHeader", "jsonschema", _json.dumps(EPISODE_HEADER_SCHEMA).encode())
@@ -195,18 +202,30 @@ class EpisodeWriter:
         self.count += 1
 
     def close(self) -> None:
+        """Finish the file and move it to its final name."""
         if not self._closed:
             self._closed = True
             try:
                 self._w.finish()
             finally:
                 self._f.close()
+            _os.replace(self._tmp, self.path)
+
+    def discard(self) -> None:
+        """Drop what was written: nothing appears under the final name."""
+        if not self._closed:
+            self._closed = True
+            self._f.close()
+        self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> "EpisodeWriter":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
 
 
 def write_episodes(path: "str | _os.PathLike", episodes) -> int:

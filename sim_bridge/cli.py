@@ -255,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        kept = {"collect": f"{getattr(args, 'out', '')} holds the tasks finished so far and a cut-off file of the one "
-                           "under way; run the same command again (it records every task anew)",
+        kept = {"collect": f"{getattr(args, 'out', '')} holds the tasks finished so far (the one under way "
+                           "is not kept); run the same command again (it records every task anew)",
                 "eval": "nothing was written (eval.json is written at the end); run the same command again"}.get(
                     args.cmd, "nothing was written")
         print(f"\nskillmemo-sim {args.cmd}: interrupted; {kept}", file=sys.stderr)

@@ -113,3 +113,36 @@ def test_misspelt_sim_flag_names_the_nearest(capsys):
         main(["eval", "--polcy", "expert", "--split", "comp1", "--out", "x"])
     assert e.value.code == 2
     assert "unknown option --polcy; did you mean --policy?" in capsys.readouterr().err
+
+
+def test_sigint_during_collect_leaves_no_cut_off_file(tmp_path):
+    """Ctrl-C while the second task is being recorded: the first task's file is kept whole, the
+    second's is not left under its final name, so the folder reads; the same command redoes it."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import time
+    from pathlib import Path
+
+    exe = shutil.which("skillmemo-sim") or str(Path(sys.executable).with_name("skillmemo-sim"))
+    out, err = tmp_path / "demos", tmp_path / "err.txt"
+    cmd = [exe, "collect", "--tasks", "strawberry->bowl,lemon->plate", "--episodes", "3", "--out", str(out)]
+    with open(err, "wb") as ef:
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=ef, start_new_session=True)
+        try:
+            t_end = time.monotonic() + 300  # a guard against a hang, not a timing bound
+            while b"lemon->plate kept 1/" not in err.read_bytes():  # the second file has a demo and is not done
+                assert p.poll() is None and time.monotonic() < t_end, err.read_text(errors="replace")[-2000:]
+                time.sleep(0.05)
+            os.killpg(p.pid, signal.SIGINT)
+            rc = p.wait(timeout=300)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+    text = err.read_text(errors="replace")
+    assert rc == 130 and "Traceback" not in text, text[-3000:]
+    assert sorted(f.name for f in out.glob("*.mcap")) == ["strawberry-bowl.mcap"]
+    assert len(read_episodes(out)) == 3  # the folder reads: no cut-off file under a final name
+    assert main(["collect", "--tasks", "strawberry->bowl,lemon->plate", "--episodes", "3", "--out", str(out), "--quiet"]) == 0
+    assert len(read_episodes(out)) == 6 and not list(out.glob("*.partial"))

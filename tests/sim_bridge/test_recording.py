@@ -164,3 +164,19 @@ def test_parallel_collection_gives_the_same_files(tmp_path):
         assert a.episode_id == b.episode_id
         np.testing.assert_array_equal(a.obs, b.obs)
         np.testing.assert_array_equal(a.action, b.action)
+
+
+def test_a_file_appears_under_its_name_only_when_complete(tmp_path):
+    """The writer works under NAME.partial and renames on close: an interrupted writer leaves
+    no cut-off file that ``read_episodes`` of the folder would trip on; a re-run replaces it."""
+    write_episodes(tmp_path / "a.mcap", [_ep(10, 1)])
+    with pytest.raises(KeyboardInterrupt):
+        with EpisodeWriter(tmp_path / "b.mcap") as w:
+            w.write(_ep(10, 2))
+            assert not (tmp_path / "b.mcap").exists()  # nothing under the final name while writing
+            raise KeyboardInterrupt
+    assert not (tmp_path / "b.mcap").exists() and not (tmp_path / "b.mcap.partial").exists()
+    assert [e.episode_id for e in read_episodes(tmp_path)] == ["ep1"]
+    write_episodes(tmp_path / "b.mcap", [_ep(10, 2), _ep(10, 3)])  # the re-run
+    assert [e.episode_id for e in read_episodes(tmp_path)] == ["ep1", "ep2", "ep3"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.mcap", "b.mcap"]
