@@ -16,6 +16,11 @@ Timeline of ``act()`` (``queue`` is a ``collections.deque`` of planned actions):
     predict_action_chunk(o): history += o; plan a chunk now and return its Ta actions (Ta, D_act);
                    the queue act() executes and the telemetry of its chunk are left as they are.
 
+    observe(o):    history += o, episode record += o; no planning.  A planner that plans ahead
+                   in a thread (robot_bridge.planner.AsyncPlanner) calls it on every step, then
+                   predict_action_chunk() with no observation plans from that history, and the
+                   lifelong insert sees every step, as with act().
+
 Planning one chunk::
 
     h = encode(last To observations, task tokens)          (1, d)     the query
@@ -56,6 +61,7 @@ import concurrent.futures as cf
 import hashlib
 import logging
 import os
+import threading
 import time
 import uuid
 
@@ -114,6 +120,7 @@ class SkillMemoPolicy:
         self._pool: cf.ThreadPoolExecutor | None = None
         self._inflight: cf.Future | None = None
         self._last_log: dict[str, float] = {}
+        self._hist_lock = threading.Lock()  # observe() (control thread) vs _plan_chunk (a planner's thread)
         self.counters: collections.Counter = collections.Counter()
         self.latencies_s: collections.deque = collections.deque(maxlen=100_000)  # round trips answered in time
         self.episode_index = -1
@@ -153,7 +160,7 @@ class SkillMemoPolicy:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One control step: (obs_dim,) -> (action_dim,), planning a new chunk every Ta steps."""
-        self._episode_obs.append(self._observe(obs))
+        self.observe(obs)
         if not self._queue:
             self._chunk_index += 1
             c = self._plan_chunk()
@@ -165,22 +172,48 @@ class SkillMemoPolicy:
             self._step_in_chunk += 1
         return self._queue.popleft()
 
-    def predict_action_chunk(self, obs: np.ndarray) -> np.ndarray:
-        """Add ``obs`` (obs_dim,) to the observation history and plan a fresh chunk from it now:
-        returns its actions (Ta, D_act).
+    def observe(self, obs: np.ndarray) -> None:
+        """Record one control step's observation (obs_dim,) without planning: it joins the
+        observation history the next chunk is planned from and the episode record that
+        :meth:`end_episode` inserts.  :meth:`act` calls it; a planner that plans ahead calls it
+        every step and then :meth:`predict_action_chunk` with no observation.  Thread-safe
+        against a chunk being planned in another thread."""
+        self._episode_obs.append(self._observe(obs))
+
+    def predict_action_chunk(self, obs: np.ndarray | None = None) -> np.ndarray:
+        """Plan a fresh chunk now and return its actions (Ta, D_act): from the observation
+        history with ``obs`` (obs_dim,) added to it, or, with ``obs=None``, from the history as
+        :meth:`observe` and :meth:`act` left it.
 
         The memory is queried and fused exactly as for :meth:`act` (counters, ``latencies_s``,
         ``last_timing_ms`` and the entries reported by :meth:`end_episode` include it), but the
         actions :meth:`act` still has queued, and :meth:`telemetry` of the chunk it executes, are
-        left as they are; lifelong inserts use the observations of :meth:`act` only.
+        left as they are; an ``obs`` given here joins the history only, not the episode record
+        that lifelong inserts use (:meth:`observe` records it there).
 
         Example (the time of one chunk)::
 
             pol.reset(task, tokens)
             t = time.perf_counter(); chunk = pol.predict_action_chunk(obs); ms = (time.perf_counter() - t) * 1e3
         """
-        self._observe(obs)
+        if obs is not None:
+            self._observe(obs)
+        elif not self._obs_hist:
+            raise ValueError("predict_action_chunk() with no observation: observe() one first in this episode")
         return self._plan_chunk().actions.copy()
+
+    @property
+    def observation_history(self) -> np.ndarray:
+        """(To, obs_dim) the observations the next chunk is planned from (a copy)."""
+        with self._hist_lock:
+            return np.stack(self._obs_hist) if self._obs_hist else np.zeros((0, self.policy.cfg.obs_dim), np.float32)
+
+    @property
+    def episode_observations(self) -> np.ndarray:
+        """(T, obs_dim) this episode's recorded observations, one per step (what a lifelong insert stores)."""
+        if not self._episode_obs:
+            return np.zeros((0, self.policy.cfg.obs_dim), np.float32)
+        return np.stack(self._episode_obs)
 
     def telemetry(self) -> dict:
         j = min(self._step_in_chunk, self.horizon - 1)
@@ -243,12 +276,13 @@ class SkillMemoPolicy:
         o = np.asarray(obs, dtype=np.float32).reshape(-1)
         if o.shape[0] != self.policy.cfg.obs_dim:
             raise ValueError(f"obs has {o.shape[0]} dims, the policy expects {self.policy.cfg.obs_dim}")
-        if not self._obs_hist:
-            for _ in range(self.policy.cfg.obs_steps):
-                self._obs_hist.append(o)  # pad the start with the first observation
-            self._gen.manual_seed(self._episode_seed(o))
-        else:
-            self._obs_hist.append(o)
+        with self._hist_lock:
+            if not self._obs_hist:
+                for _ in range(self.policy.cfg.obs_steps):
+                    self._obs_hist.append(o)  # pad the start with the first observation
+                self._gen.manual_seed(self._episode_seed(o))
+            else:
+                self._obs_hist.append(o)
         return o
 
     def _check_bank(self) -> None:
@@ -364,7 +398,8 @@ class SkillMemoPolicy:
         """Plan one chunk from the observation history (see the module docstring)."""
         pol = self.policy
         t0 = time.perf_counter()
-        obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
+        with self._hist_lock:
+            obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
         h = pol.encode(obs, self._tok_t)  # (1, d)
         pending = self._submit(h[0].numpy().copy())
         t1 = time.perf_counter()

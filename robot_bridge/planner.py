@@ -19,11 +19,13 @@ A late chunk is not trimmed: the tabletop's actions are deltas, so dropping "exp
 lose motion instead of time.  ``hold_action`` keeps the gripper command (dimension
 ``keep_dims``) and zeroes the deltas.
 
-Caveats: the policy's observation history sees the planning observations only (one per chunk),
-not every step's; and ``SkillMemoPolicy`` records the observations for lifelong inserts in
-``act()`` only, so an episode planned through this wrapper inserts nothing on success (its
-outcome feedback still goes out).  Telemetry per step: ``late_steps``, ``chunk_age_ms`` (when a
-chunk's first action is applied), ``plan_ms``, ``memory_status`` (from the policy's counters).
+A policy with ``observe(obs)`` (``SkillMemoPolicy`` has it) is handed every step's observation
+in ``act()``, and then plans with ``predict_action_chunk()`` from the history so built: its
+observation history holds the last steps, not one observation per chunk, and its episode
+record (what a lifelong insert stores on success) every step.  A policy without ``observe``
+gets the planning observation in ``predict_action_chunk(obs)``, one per chunk.  Telemetry per
+step: ``late_steps``, ``chunk_age_ms`` (when a chunk's first action is applied), ``plan_ms``,
+``memory_status`` (from the policy's counters).
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ class AsyncPlanner:
         if not callable(getattr(policy, "predict_action_chunk", None)):
             raise TypeError(f"AsyncPlanner needs a policy with predict_action_chunk(obs); {type(policy).__name__} has none")
         self.policy = policy
+        observe = getattr(policy, "observe", None)
+        self._observe = observe if callable(observe) else None  # every step's observation, when the policy takes it
         self.lead = lead
         self.hold_action = hold_action or hold_deltas()
         self.owns_policy = owns_policy
@@ -88,7 +92,9 @@ class AsyncPlanner:
         """In the planner thread: (actions (Ta, D), time of the observation, seconds taken, memory status)."""
         t_obs = time.monotonic()
         before = dict(getattr(self.policy, "counters", {}) or {})
-        acts = np.asarray(self.policy.predict_action_chunk(obs), dtype=np.float32)  # (Ta, D_act)
+        # an observing policy plans from the history act() gave it, else from this observation
+        chunk = self.policy.predict_action_chunk() if self._observe is not None else self.policy.predict_action_chunk(obs)
+        acts = np.asarray(chunk, dtype=np.float32)  # (Ta, D_act)
         after = dict(getattr(self.policy, "counters", {}) or {})
         status = next((k for k, v in after.items() if v != before.get(k, 0)), "")
         return acts, t_obs, time.monotonic() - t_obs, status
@@ -118,6 +124,8 @@ class AsyncPlanner:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
+        if self._observe is not None:
+            self._observe(obs)
         now = time.monotonic()
         if self._t_act is not None:
             self._periods.append(now - self._t_act)

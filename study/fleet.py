@@ -29,6 +29,11 @@ log line carries the episode's retried and undelivered writes, and the robot's l
 them: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; writes: 27 delivered (1 after a
 retry), 0 undelivered``.
 
+``--async-planning`` plans the next chunk in a thread while the current one executes
+(:class:`~skillmemo.robot_bridge.planner.AsyncPlanner`; every step's observation still reaches
+the policy's history and its lifelong insert); it is off by default, as the study's tabletop
+figures were measured with planning inside ``act()``.
+
 Ctrl-C stops it within the current episode: the finished episodes stay in ``--log`` and the
 line printed says how to run the rest (exit status 130).
 
@@ -190,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="argument for the env factory, JSON-parsed (repeatable)")
     ap.add_argument("--fusion-json", default=None, metavar="JSON",
                     help="a whole FusionConfig as a JSON object (FusionConfig.to_dict()); the flags below go on top")
+    ap.add_argument("--async-planning", action=argparse.BooleanOptionalAction, default=False,
+                    help="plan the next chunk in a thread while the current one executes (robot_bridge AsyncPlanner; "
+                         "a late chunk holds the arm, counted as late_steps in the log). Default off: the study's "
+                         "tabletop figures were measured with synchronous planning inside act(); a real-time env "
+                         "such as ur5e wants it on")
     add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; --bank and --robot-id are required)")
     add_config_flags(ap, RobotWrites, "end-of-episode writes (RobotWrites)")
     add_zenoh_args(ap, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
@@ -267,6 +277,7 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
     from skillmemo.protocol.client import MemoryClient
     from skillmemo.protocol.contracts import parse_factory_args
     from skillmemo.protocol.rollout import run_episode
+    from skillmemo.robot_bridge.planner import AsyncPlanner
     from skillmemo.sim_bridge.policy_api import load_env
     from skillmemo.sim_bridge.tasks import seeds_for
 
@@ -278,6 +289,8 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
     # retrievals pass their own --deadline-s; the writes and the bank lookups take this default
     mem = RetriedWrites(MemoryClient(zenoh_args=zargs, timeout=writes.write_timeout_s), writes)
     robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
+    # what the loop drives: the policy itself, or the planner that plans its chunks ahead (and owns it)
+    ctl = AsyncPlanner(robot, owns_policy=True) if args.async_planning else robot
     env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
     done = successes = 0
     try:
@@ -288,7 +301,8 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
                 n_lat = len(robot.latencies_s)
                 before = dict(robot.counters)
                 retried, undelivered = sum(mem.retried.values()), sum(mem.undelivered.values())
-                r = run_episode(env, robot, seeds[i], policy_name=fusion.robot_id, episode_id=f"{fusion.robot_id}-{i}")
+                late = ctl.counters["late"] if args.async_planning else None
+                r = run_episode(env, ctl, seeds[i], policy_name=fusion.robot_id, episode_id=f"{fusion.robot_id}-{i}")
                 lat = np.asarray(list(robot.latencies_s)[n_lat:], dtype=np.float64) * 1e3
                 end = r.end or {}
                 group = "" if split is None else ("seen" if split.is_seen(task) else "unseen")
@@ -301,6 +315,8 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
                     latency_ms_p99=float(np.percentile(lat, 99)) if lat.size else None,
                     writes_retried=sum(mem.retried.values()) - retried,
                     writes_undelivered=sum(mem.undelivered.values()) - undelivered,
+                    planning="async" if args.async_planning else "sync",
+                    late_steps=ctl.counters["late"] - late if args.async_planning else None,
                 )
                 f.write(json.dumps(rec.to_json()) + "\n")
                 f.flush()
@@ -314,7 +330,7 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
               f"--seed-offset {args.seed_offset + done} --episodes {rest}", file=sys.stderr)
         return 130
     finally:
-        robot.close()
+        ctl.close()
         env.close()
     print(f"{fusion.robot_id}: {done} episodes ({successes} successful) in {log_path}; {mem.summary()}", file=sys.stderr)
     return 0

@@ -117,6 +117,8 @@ class FleetEpisode(Record):
     latency_ms_p99: float | None
     writes_retried: int = 0  # end-of-episode writes delivered only after a retry (same request id)
     writes_undelivered: int = 0  # end-of-episode writes not answered after every retry
+    planning: str = "sync"  # "sync": planned inside act(); "async": ahead by robot_bridge's AsyncPlanner
+    late_steps: int | None = None  # async: steps held because the next chunk was not ready (None: sync)
 
 
 @dataclass

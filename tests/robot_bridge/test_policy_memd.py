@@ -99,3 +99,35 @@ def test_planner_plans_ahead_and_counts_late_chunks():
     nxt = p.act(np.zeros(3, np.float32))
     assert nxt[0] == 2 and p.counters["chunks"] == 2 and p.report()["chunk_age_ms_p50"] > 0
     p.close()
+
+
+@pytest.mark.timeout(600)
+def test_through_the_planner_every_step_is_observed_and_inserted(memd):
+    """AsyncPlanner hands the policy every step's observation (SkillMemoPolicy.observe), not one
+    per chunk: the observation history holds the last To steps and the episode record all T, so
+    a successful episode inserts its T // L segments."""
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**MODEL)).eval()
+    client = memd.client(timeout=5.0)
+    _ready(client)
+    build_memory(pol, _episodes(), client, MemoryBuildConfig(bank="obs", segment_len=8, robot_id="demo"))
+    before = client.stats("obs")["entries"]
+    fusion = FusionConfig(bank="obs", delta=-1.0, top_n=2, deadline_s=5.0, log_every_s=0.0,
+                          insert_on_success=True, report_feedback=True)
+    robot = SkillMemoPolicy(pol, client, fusion, owns_memory=True)
+    planner = AsyncPlanner(robot)
+    T, To = 24, pol.cfg.obs_steps
+    obs = [np.full(70, k, np.float32) for k in range(T)]  # (70,) each, distinct per step
+    try:
+        planner.reset("put strawberry in bowl", np.array([0, 0]))
+        for o in obs:
+            planner.act(o)
+        assert planner.wait_plan(60.0)
+        np.testing.assert_array_equal(robot.episode_observations, np.stack(obs))  # (T, 70): every step
+        np.testing.assert_array_equal(robot.observation_history, np.stack(obs[-To:]))  # (To, 70): the last To
+        end = planner.end_episode(True)
+        after = client.stats("obs")["entries"]
+    finally:
+        planner.close()
+    assert len(end["inserted"]) == T // 8 and after - before == T // 8
+    assert end["feedback"] is not None  # the entries used were reported too
