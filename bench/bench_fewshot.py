@@ -46,6 +46,7 @@ from skillmemo.policy_client.trainer import build_policy  # noqa: E402
 from skillmemo.protocol import wire  # noqa: E402
 from skillmemo.protocol.schema import RetrievalResult  # noqa: E402
 from skillmemo.study import fewshot, fewshot_study  # noqa: E402
+from skillmemo.study.common import chunk_windows, fewshot_data, k_demos  # noqa: E402
 
 
 def models(work: Path) -> tuple[object, object, bool]:
@@ -70,11 +71,11 @@ def banks(base, own, work: Path, real: bool, entries: int, rng) -> tuple[object,
 
     cfg = own.cfg
     if real and (work / "demos-train" / "collect.json").exists() and (work / "demos-unseen" / "collect.json").exists():
-        train_eps, pool = fewshot_study._data(work, fewshot.HELD)
-        eps = fewshot_study._k_demos(pool, 3) + train_eps
+        train_eps, pool = fewshot_data(work, fewshot.HELD)
+        eps = k_demos(pool, 3) + train_eps
         mem = ActionMemory.from_episodes(own, eps, key="goal", dims=fewshot.goal_dims())
         gate, _ = fewshot_study.gate_memory(base, eps, delta=-1.0)  # every retrieval reliable: fusion always runs
-        obs, tok = fewshot._chunk_windows(own, fewshot_study._k_demos(pool, fewshot.POOL))  # (Q, To, D_obs), (Q, K)
+        obs, tok = chunk_windows(own, k_demos(pool, fewshot.POOL))  # (Q, To, D_obs), (Q, K)
         return gate, mem, obs, tok
     d = len(fewshot.goal_dims())
     mem = ActionMemory("goal", rng.normal(0, 1, (entries, d)).astype(np.float32),  # (M, d)

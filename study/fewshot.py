@@ -44,13 +44,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .common import chunk_windows, write_json
 
 log = logging.getLogger("skillmemo.fewshot")
 
@@ -194,13 +195,6 @@ def _memory(policy, key: str, bank: str, k: int, pool: dict, train_eps: list):
     return ActionMemory.from_episodes(policy, eps, key=key, dims=goal_dims() if key == "goal" else None) if eps else None
 
 
-def _write(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
 def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: list, out: Path, seed: int) -> dict:
     from skillmemo.policy_client.action_memory import Mechanism
     from skillmemo.policy_client.diagnostics import bootstrap_mean
@@ -222,7 +216,7 @@ def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: li
                             "diff_vs_base_policy": bootstrap_mean(e - base_ref, seed=seed), "entries": len(mem) if mem else 0,
                             "per_task_diff": {t: float((e - ref)[i * TEST:(i + 1) * TEST].mean()) for i, t in enumerate(HELD)}}
     rep["seconds"] = time.perf_counter() - t0
-    _write(path, rep)
+    write_json(path, rep)
     return rep
 
 
@@ -250,22 +244,8 @@ def finetune(base_ckpt: Path, pool: dict, test_eps: list, out: Path, seed: int, 
         e = chunk_errors(res.policy, test_eps, Mechanism(), None, seed)
         rep["k"][str(k)] = {"error": bootstrap_mean(e, seed=seed), "diff_vs_no_memory": bootstrap_mean(e - ref, seed=seed),
                             "train_seconds": res.seconds}
-    _write(path, rep)
+    write_json(path, rep)
     return rep
-
-
-def _chunk_windows(policy, episodes) -> tuple[np.ndarray, np.ndarray]:
-    """Observation windows (C, To, D_obs) and tokens (C, K) at the chunk starts t = 0, Ta, ... of ``episodes``."""
-    from skillmemo.policy_client.dataset import window_indices
-
-    cfg = policy.cfg
-    obs, tok = [], []
-    for e in episodes:
-        starts = np.arange(0, len(e), cfg.action_steps)
-        o_idx, _ = window_indices(len(e), starts, cfg.obs_steps, 1)
-        obs.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
-        tok.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
-    return np.concatenate(obs), np.concatenate(tok)
 
 
 def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps: list, out: Path, episodes: int, k: int,
@@ -297,14 +277,14 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
     for m in sorted({model, base_name}):  # the same model without memory, and the base policy (of the same size)
         ref_path = out / "closed_loop" / f"policy-{m}-{episodes}{sfx}.json"
         if not ref_path.exists():
-            _write(ref_path, run(policies[m], None, Mechanism()))
+            write_json(ref_path, run(policies[m], None, Mechanism()))
         refs[m] = json.loads(ref_path.read_text())
     ref, base = refs[model], refs[base_name]
     mem = _memory(policies[model], key, bank, k, pool, train_eps)
     offline_sim = []  # top-1 similarity on the offline test demos' chunk starts (demo states), for the shift
     if mem is not None:
         st: dict = {}
-        obs, tok = _chunk_windows(policies[model], test_eps)
+        obs, tok = chunk_windows(policies[model], test_eps)
         Mechanism(**fields).chunk(policies[model], mem, obs, tok, None, st)
         offline_sim = st.get("similarity", np.array([])).tolist()
     sims.clear()
@@ -320,7 +300,7 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
            "top1_similarity": {"closed_loop": float(np.nanmean(sims)) if sims and not np.isnan(sims).all() else None,
                                "demo_states": float(np.mean(offline_sim)) if offline_sim else None},
            "outcomes": arm, "seconds": time.perf_counter() - t0}
-    _write(path, rep)
+    write_json(path, rep)
     return rep
 
 
@@ -340,7 +320,7 @@ def closed_loop_seen(policies: dict, out: Path, episodes: int, seed: int) -> dic
                    episodes=episodes, seeds="val", progress=False)
     res = {"tasks": {t.task: [t.successes, t.episodes] for t in rep.tasks}}
     res["success"] = sum(v[0] for v in res["tasks"].values()) / sum(v[1] for v in res["tasks"].values())
-    _write(path, res)
+    write_json(path, res)
     return res
 
 
@@ -458,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         from skillmemo.policy_client.action_memory import Mechanism
         from skillmemo.policy_client.diagnostics import bootstrap_mean
 
-        _write(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, args.seed)),
+        write_json(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, args.seed)),
                               "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, args.seed))}
                           for m, p in policies.items()})
     passed = []

@@ -41,6 +41,7 @@ from pathlib import Path
 from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from . import fewshot
+from .common import write_json
 
 log = logging.getLogger("skillmemo.fewshot_objective")
 
@@ -153,7 +154,7 @@ def run_block(cfg: ObjectiveStudyConfig, work: Path, out: Path, arm: str, seed: 
     res = {"arm": arm, "seed": seed, "block": block, "seed_offset": off, "episodes_per_pair": cfg.block,
            "outcomes": {t.task: {str(s): bool(v) for s, v in t.outcomes().items()} for t in rep.tasks},
            "wall_seconds": time.perf_counter() - t0}
-    fewshot._write(path, res)
+    write_json(path, res)
     n = sum(len(v) for v in res["outcomes"].values())
     log.info("%s: %d/%d in %.0fs", path.stem, sum(sum(v.values()) for v in res["outcomes"].values()), n, res["wall_seconds"])
     return res
@@ -256,7 +257,7 @@ def summarise(out: Path) -> dict:
         verdict = {"bar": "+10 points or more with the pooled paired interval above zero", "holds": holds,
                    "diff": core["diff"], "ci": core["ci"], "n": core["n"]}
     s = {"rates": rates, "comparisons": comps, "verdict": verdict}
-    fewshot._write(out / "summary.json", s)
+    write_json(out / "summary.json", s)
     (out / "summary.md").write_text(to_markdown(s))
     plot(s, out / "objective.png")
     return s

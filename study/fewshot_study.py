@@ -57,6 +57,7 @@ from skillmemo.protocol import defaults
 from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from . import fewshot
+from .common import chunk_windows, fewshot_data, fleet_summary, k_demos, write_json
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -115,18 +116,6 @@ class ScaleMismatch(ValueError):
 
 
 # ---------------------------------------------------------------------------- data, models
-def _data(work: Path, pairs: tuple) -> tuple[list, dict]:
-    """The training demos and, per pair, its memory pool (seed order)."""
-    from skillmemo.policy_client.dataset import load_episodes
-
-    pool, _ = fewshot.split_held(work / "demos-unseen")
-    return load_episodes(str(work / "demos-train")), {p: pool[p] for p in pairs}
-
-
-def _k_demos(pool: dict, k: int) -> list:
-    return [e for p in pool for e in pool[p][:k]]
-
-
 def mix_copies(k_demos: list, train_eps: list) -> int:
     """How many times to replicate the k demos so that they make up about half of the windows
     (EpisodeDataset has one window per step, sampled uniformly): round(train windows / k windows)."""
@@ -159,8 +148,8 @@ def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: 
         m = json.loads(meta.read_text())
         return ckpt, m["train_seconds"], m
     policy, m = load_checkpoint(work / "ckpt" / f"{BASE}.pt")
-    train_eps, pool = _data(work, pairs)
-    new = _k_demos(pool, k)
+    train_eps, pool = fewshot_data(work, pairs)
+    new = k_demos(pool, k)
     info: dict = {"k_demos": len(new)}
     if mix:
         r = mix_copies(new, train_eps)
@@ -175,7 +164,7 @@ def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: 
     res = Trainer(policy.train(), ds, tc).train()
     save_checkpoint(ckpt, res.policy, tc, m.task_names, extra={"finetune_of": BASE, "k": k, "seconds": res.seconds, "mix": mix})
     info = {"train_seconds": res.seconds, "k": k, "steps": steps, "lr": FT_LR, "pairs": list(pairs), "mix": mix, **info}
-    fewshot._write(meta, info)
+    write_json(meta, info)
     return ckpt, res.seconds, info
 
 
@@ -209,8 +198,8 @@ def arm_policy(work: str, method: str, k: int, pairs: list, seed: int = 0, lam: 
     model, bank, key, fields = fewshot.MECHANISMS[MECHANISM]
     if method == "none-own":
         return FewShotPolicy(load_checkpoint(w / "ckpt" / f"{model}.pt")[0], None, Mechanism(**fields), seed=seed)
-    train_eps, pool = _data(w, tuple(pairs))
-    eps = _k_demos(pool, k) + train_eps
+    train_eps, pool = fewshot_data(w, tuple(pairs))
+    eps = k_demos(pool, k) + train_eps
     if method == "mechanism":
         from skillmemo.policy_client.action_memory import ActionMemory
 
@@ -286,7 +275,7 @@ def run_arm(cfg: FewShotStudyConfig, work: Path, out: Path, method: str, k: int)
            "per_pair": {t.task: [t.successes, t.episodes] for t in rep.tasks},
            "memory": {t.task: t.memory for t in rep.tasks}, "wall_seconds": time.perf_counter() - t0, **extra}
     res["success"] = res["successes"] / res["n"]
-    fewshot._write(path, res)
+    write_json(path, res)
     log.info("arm %s: %d/%d in %.0fs", path.stem, res["successes"], res["n"], res["wall_seconds"])
     return res
 
@@ -302,7 +291,7 @@ def insert_seconds(work: Path, pairs: tuple, ks: tuple, delta: float) -> dict:
     from skillmemo.policy_client.memory import build_memory
 
     torch.set_num_threads(1)
-    train_eps, pool = _data(work, pairs)
+    train_eps, pool = fewshot_data(work, pairs)
     base = load_checkpoint(work / "ckpt" / f"{BASE}.pt")[0]
     own = load_checkpoint(work / "ckpt" / f"{fewshot.MECHANISMS[MECHANISM][0]}.pt")[0]
     out = {}
@@ -332,15 +321,15 @@ def retrieval_share(work: Path, pairs: tuple, ks: tuple) -> dict:
 
     torch.set_num_threads(1)
     _, test = fewshot.split_held(work / "demos-unseen")
-    train_eps, pool = _data(work, pairs)
+    train_eps, pool = fewshot_data(work, pairs)
     own = load_checkpoint(work / "ckpt" / f"{fewshot.MECHANISMS[MECHANISM][0]}.pt")[0]
     test_eps = [e for p in pairs for e in test[p]]
     if not test_eps:
         return {}
-    obs, tok = fewshot._chunk_windows(own, test_eps)  # (C, To, D_obs), (C, K)
+    obs, tok = chunk_windows(own, test_eps)  # (C, To, D_obs), (C, K)
     out = {}
     for k in sorted(x for x in ks if x > 0):
-        kd = _k_demos(pool, k)
+        kd = k_demos(pool, k)
         mem = ActionMemory.from_episodes(own, kd + train_eps, key="goal", dims=fewshot.goal_dims())
         idx, _ = mem.retrieve(mem.query_keys(own, obs, tok), own.cfg.retrieval_cond)  # (C, R)
         own_pair = (mem.episode[idx] < len(kd)) & (mem.tokens[idx] == tok[:, None, :]).all(-1)  # (C, R) the k demos come first
@@ -423,10 +412,9 @@ def arm_at(arms: dict, method: str, k: int) -> dict | None:
 def fleet_summary(fleet: dict) -> dict:
     """Success over time (windows in finishing order), entries by origin and prunes by reason."""
     from .layout import FleetRun
-    from .report import _fleet_summary
 
     run = FleetRun.from_json({k: v for k, v in fleet.items() if k in FleetRun.__dataclass_fields__})
-    s = _fleet_summary(run)
+    s = fleet_summary(run)
     origin_over_time = []
     for w in s["windows"]:
         end = run.episodes[w["episodes"][1] - 1].t_end - run.t0
@@ -492,7 +480,7 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
          "finetune_mix": {str(r["k"]): r["finetune_mix"] for (m, _), r in arms.items() if m == "finetune-mix"},
          "memory": {f"{m}" + ("" if k is None else f"-k{k}"): r["memory"] for (m, k), r in arms.items()},
          "per_pair": {f"{m}" + ("" if k is None else f"-k{k}"): r["per_pair"] for (m, k), r in arms.items()}}
-    fewshot._write(out / "summary.json", s)
+    write_json(out / "summary.json", s)
     png = plot(s, out / "success_vs_k.png") if rows and none is not None else None
     (out / "summary.md").write_text(to_markdown(s, png))
     return s
@@ -649,10 +637,10 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
             stage("train", lambda: fewshot.train(m, work / "demos-train", work, 2000, cfg.seed, cfg.force_steps))
         ins = out / "insert_seconds.json"
         if not ins.exists() and {"gate", "mechanism"} & set(cfg.methods):
-            fewshot._write(ins, stage("insert_seconds", lambda: insert_seconds(work, cfg.pairs, cfg.ks, cfg.delta)))
+            write_json(ins, stage("insert_seconds", lambda: insert_seconds(work, cfg.pairs, cfg.ks, cfg.delta)))
         share = out / "retrieval_share.json"
         if not share.exists() and "mechanism" in cfg.methods:
-            fewshot._write(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
+            write_json(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
         todo = [("none", cfg.ks[0])] + [(m, k) for m in cfg.methods if m != "none" for k in cfg.ks
                                          if not (m in K_FREE and k != cfg.ks[0]) and not (m in FINETUNE and k == 0)]
         for i, (m, k) in enumerate(todo):
@@ -669,7 +657,7 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
         for x in inv:
             for k2, v in x["stage_seconds"].items():
                 tot[k2] = tot.get(k2, 0.0) + v
-        fewshot._write(out / "timing.json", {"invocations": inv, "stage_seconds": tot,
+        write_json(out / "timing.json", {"invocations": inv, "stage_seconds": tot,
                                              "wall_seconds": sum(x["wall_seconds"] for x in inv)})
     return summarise(cfg, out)
 

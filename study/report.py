@@ -12,13 +12,13 @@ says the data does not resolve it.
 from __future__ import annotations
 
 import json
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from skillmemo.sim_bridge.evaluate import EvalReport
 
-from .layout import METHODS, FleetRun, ResultLayout
+from .common import fleet_summary, status_sum
+from .layout import METHODS, ResultLayout
 from .stats import paired_difference, wilson_interval
 
 GROUPS = ("seen", "unseen", "all")
@@ -99,7 +99,7 @@ def summarise(res: "Path | ResultLayout", cfg) -> dict:
         if reps:
             abl[str(n)] = {**{g: pooled(reps, g) for g in GROUPS}, "chunk_p50_ms": lat.chunk_p50_ms if lat else None}
     out["ablation_experts"] = abl
-    out["fleet"] = _fleet_summary(lay.load_fleet())
+    out["fleet"] = fleet_summary(lay.load_fleet())
     run = lay.load_run()
     out["wall_seconds"] = run.wall_seconds if run else None
     out["claims"] = _claims(out)
@@ -178,58 +178,12 @@ def _memory_use(lay: ResultLayout, split: str, seeds) -> dict:
             used = sum(m["used_fraction"] * m["chunks"] for m in mems)
             sim_w = sum(m["mean_similarity"] * m["chunks"] for m in mems if m.get("mean_similarity") is not None)
             ms = [m["chunk_ms_p50"] for m in mems if m.get("chunk_ms_p50") is not None]
-            status = _status_sum(mems)
+            status = status_sum(mems)
             if chunks:
                 out[f"{method}/{g}"] = {"chunks": chunks, "status": status, "used_fraction": used / chunks,
                                         "mean_similarity": sim_w / chunks if method == "skillmemo" else None,
                                         "chunk_ms_p50": float(sorted(ms)[len(ms) // 2]) if ms else None}
     return out
-
-
-def _status_sum(records) -> dict[str, int]:
-    """Sum the per-record ``status`` count dicts (memory-use dicts or fleet episodes)."""
-    total: Counter = Counter()
-    for r in records:
-        total.update(r["status"] if isinstance(r, dict) else r.status)
-    return dict(total)
-
-
-def _fleet_summary(f: FleetRun | None) -> dict | None:
-    if not f:
-        return None
-    eps = f.episodes
-    n = len(eps)
-    half = n // 2
-    first = [e.success for e in eps[:half]]
-    second = [e.success for e in eps[half:]]
-    lat = [e.latency_ms_p50 for e in eps if e.latency_ms_p50 is not None]
-    status = _status_sum(eps)
-
-    def rate(xs):
-        s, m = sum(xs), len(xs)
-        lo, hi = wilson_interval(s, m) if m else (0, 0)
-        return {"successes": s, "episodes": m, "rate": s / m if m else None, "ci": [lo, hi]}
-
-    windows = []
-    t0 = f.t0  # absolute start of the monitor's sample clock (None in older results)
-    k = max(1, -(-n // 4))
-    for i in range(0, n, k):
-        w = eps[i:i + k]
-        st = _status_sum(w)
-        answered = st.get("ok", 0) + st.get("unreliable", 0)
-        smp = [x for x in f.samples if x["t"] <= w[-1].t_end - t0] if t0 is not None else []
-        last = smp[-1] if smp else None
-        wl = sorted(e.latency_ms_p50 for e in w if e.latency_ms_p50 is not None)
-        windows.append({"episodes": [i, i + len(w)], "success": rate([e.success for e in w]),
-                        "inserted": sum(e.inserted for e in w), "entries": last["entries"] if last else None,
-                        "prunes": last["prunes"] if last else None,
-                        "reliable_fraction": st.get("ok", 0) / answered if answered else None,
-                        "late": st.get("late", 0), "chunks": sum(st.values()),
-                        "robot_latency_ms_p50": wl[len(wl) // 2] if wl else None})
-    return {"episodes": n, "robots": f.robots, "capacity": f.capacity, "final_entries": f.final["entries"], "windows": windows,
-            "prunes": f.final["prunes"], "inserted": sum(e.inserted for e in eps),
-            "reliable_fraction": f.final["reliable_fraction"], "first_half": rate(first), "second_half": rate(second),
-            "status_counts": status, "robot_latency_ms_p50_median": float(sorted(lat)[len(lat) // 2]) if lat else None}
 
 
 def _claims(s: dict) -> list[str]:

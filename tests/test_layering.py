@@ -1,5 +1,5 @@
 """The import graph: protocol at the bottom; memory_server, policy_client and sim_bridge on it;
-the study on top; and no part reaches into another part's private names."""
+robot_bridge on protocol only; the study on top; and no part reaches into another part's private names."""
 
 import ast
 from pathlib import Path
@@ -13,7 +13,8 @@ ALLOWED = {
     "memory_server": {"protocol"},
     "policy_client": {"protocol"},
     "sim_bridge": {"protocol"},
-    "study": {"protocol", "memory_server", "policy_client", "sim_bridge"},
+    "robot_bridge": {"protocol"},
+    "study": {"protocol", "memory_server", "policy_client", "sim_bridge", "robot_bridge"},
 }
 
 
@@ -41,3 +42,82 @@ def test_no_private_names_across_parts(part):
     bad = [f"{f.relative_to(ROOT)}:{ln} imports {mod}:{n}" for f, ln, dep, mod, names in imports(part)
            for n in names if dep != part and (n.startswith("_") or any(s.startswith("_") for s in mod.split(".")[2:]))]
     assert not bad, "\n".join(bad)
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _module_of(f: Path) -> str:
+    """The dotted skillmemo module a source file is (``skillmemo.protocol.client``)."""
+    rel = f.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(["skillmemo", *parts])
+
+
+def private_uses(part):
+    """(file, line, what) of every use of another skillmemo module's private name in a part:
+    ``from .m import _x`` / ``from skillmemo.p.m import _x`` (relative imports too, so modules of
+    one part are covered), and ``x._name`` where ``x`` is a name imported from another module
+    (``from . import client; client._arr``, ``import skillmemo.protocol.wire as w; w._encoder``)."""
+    for f in sorted((ROOT / part).rglob("*.py")):
+        here = _module_of(f)
+        package = here if f.name == "__init__.py" else here.rsplit(".", 1)[0]
+        tree = ast.parse(f.read_text(), str(f))
+        imported: dict[str, str] = {}  # local name -> the module it came from (or is)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - (node.level - 1)]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                if not mod.startswith("skillmemo"):
+                    continue
+                for a in node.names:
+                    if _private(a.name) and mod != here:
+                        yield f, node.lineno, f"imports {mod}:{a.name}"
+                    imported[a.asname or a.name] = f"{mod}.{a.name}"
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.startswith("skillmemo."):
+                        imported[a.asname or a.name.split(".")[0]] = a.name
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and _private(node.attr) and isinstance(node.value, ast.Name) \
+                    and node.value.id in imported and imported[node.value.id] != here:
+                yield f, node.lineno, f"uses {node.value.id}.{node.attr} ({imported[node.value.id]})"
+
+
+# Cross-module private uses that are allowed (none: issue 20's point 4 made the studies' shared
+# helpers public in study/common.py).
+KNOWN: dict[str, set[str]] = {}
+
+
+@pytest.mark.parametrize("part", sorted(ALLOWED) + ["bench"])
+def test_no_private_attributes_across_modules(part):
+    bad = []
+    for f, ln, what in private_uses(part):
+        rel = str(f.relative_to(ROOT))
+        name = what.split()[1]
+        if name not in KNOWN.get(rel, ()):
+            bad.append(f"{rel}:{ln} {what}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_private_use_check_catches_what_it_should(tmp_path):
+    """The checker itself, on a made-up part: each form is found, public names and a module's
+    own private names are not."""
+    pkg = tmp_path / "fake"
+    pkg.mkdir()
+    (pkg / "a.py").write_text("_x = 1\ndef _f(): pass\nprint(_x, _f)\n")
+    (pkg / "b.py").write_text("from . import a\nfrom .a import _f\nimport skillmemo.fake.a as aa\n"
+                              "a._x\naa._f()\na.__name__\na.public\n")
+    globals()["ROOT"], old = tmp_path, ROOT
+    try:
+        found = sorted(what for _, _, what in private_uses("fake"))
+    finally:
+        globals()["ROOT"] = old
+    assert found == ["imports skillmemo.fake.a:_f", "uses a._x (skillmemo.fake.a)", "uses aa._f (skillmemo.fake.a)"]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from skillmemo.study import fewshot_objective as O
+from skillmemo.study.common import write_json
 from skillmemo.study.stats import paired_difference
 
 
@@ -34,7 +35,7 @@ def test_a_block_is_claimed_by_one_process_and_a_dead_claim_is_taken_over(tmp_pa
 
 
 def _write_block(out, arm, seed, block, outcomes):
-    O.fewshot._write(O.block_path(out, arm, seed, block),
+    write_json(O.block_path(out, arm, seed, block),
                      {"arm": arm, "seed": seed, "block": block, "seed_offset": 1000 + 25 * block, "episodes_per_pair": 25,
                       "outcomes": outcomes, "wall_seconds": 1.0})
 
