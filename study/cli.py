@@ -1,18 +1,17 @@
-"""``skillmemo-study``: the one-command study, SkillMemo against Diffusion Policy.
+"""``skillmemo-study``: every study of the project, one subcommand each; with none, the main study.
 
 Examples::
 
-    skillmemo-study --out runs/smoke                        # preset smoke: about 2 minutes on 2 cores
+    skillmemo-study --out runs/smoke                        # the main study, preset smoke: about 2 minutes on 2 cores
     skillmemo-study --preset paper --out runs/paper         # hours; resumable, finished steps are skipped
     skillmemo-study --preset paper --out runs/paper --results results/experiments/paper --report-only
     skillmemo-study --out runs/x --train-steps 40 --seeds 0,1 --model '{"latent_dim": 64}'
     skillmemo-study memory-check --ckpt p.pt --demos demos --out runs/memcheck   # does memory help MY policy?
+    skillmemo-study fewshot --help                          # each study's flags
 
-Subcommand ``memory-check`` (``study/memory_check.py``): pre-checks P0-P3, then memory on against off,
-paired on the same seeds, on any env, with a verdict page; ``skillmemo-study memory-check --help``.
-
-Every :class:`~skillmemo.study.experiment.ExperimentConfig` field is a flag; the preset gives the
-values of the flags not given.
+With no subcommand it runs the main study (``study/experiment.py``): every
+:class:`~skillmemo.study.experiment.ExperimentConfig` field is a flag; the preset gives the
+values of the flags not given.  Each subcommand's flags are its config dataclass's fields.
 
 Exit status: 0 on success, 2 on bad usage or a bad configuration value.
 """
@@ -20,23 +19,55 @@ Exit status: 0 on success, 2 on bad usage or a bad configuration value.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import os
 import sys
 
+# subcommand -> (module under skillmemo.study with build_parser() and main(argv), one line on what it studies)
+STUDIES: dict[str, tuple[str, str]] = {
+    "memory-check": ("memory_check", "does memory help MY policy? pre-checks P0-P3, memory on/off paired on any env, a verdict page"),
+    "fewshot": ("fewshot", "few-shot composition from demos in-process: memory mechanisms on held-out pairs, offline then closed loop"),
+    "fewshot-study": ("fewshot_study", "the few-shot lifelong study: k demos of unseen pairs in memory vs fine-tuning, test seeds, a fleet run"),
+    "prechecks": ("prechecks", "small models, offline pre-checks P0-P3 per training variant and memory layout, no rollouts"),
+    "objective": ("fewshot_objective", "retrieval-conditioned training (regent-goal-m, memory off) against base-m over training seeds"),
+}
+
+
+def studies_help() -> str:
+    """One line per subcommand, for ``skillmemo-study --help``."""
+    w = max(map(len, STUDIES))
+    return ("studies (skillmemo-study STUDY --help for each one's flags):\n"
+            f"  {'(none)':<{w}}  the main study: SkillMemo against Diffusion Policy, demos to report (study/experiment.py)\n"
+            + "\n".join(f"  {name:<{w}}  {line}" for name, (_, line) in STUDIES.items()))
+
 
 def build_parser() -> argparse.ArgumentParser:
+    """The main study's parser (no subcommand)."""
     from skillmemo.protocol.config import add_config_flags
 
     from .experiment import PRESETS, ExperimentConfig
 
-    p = argparse.ArgumentParser(prog="skillmemo-study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="skillmemo-study", usage="skillmemo-study [STUDY] [flags]   (no STUDY: the main study)",
+                                description=f"{__doc__}\n{studies_help()}", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
     p.add_argument("--out", required=True, help="working directory (demos, checkpoints, memd data, results)")
     p.add_argument("--results", default=None, help="where result files go (default OUT/results)")
     p.add_argument("--report-only", action="store_true", help="only rewrite report.md, summary.json and the PNGs from the result files")
     add_config_flags(p, ExperimentConfig, "the study (ExperimentConfig; defaults shown are smoke's, a preset gives its own)")
     return p
+
+
+def study_module(name: str):
+    """The module of subcommand ``name`` (``skillmemo.study.fewshot`` for ``fewshot``)."""
+    return importlib.import_module(f"skillmemo.study.{STUDIES[name][0]}")
+
+
+def parse_args(argv: list[str]) -> tuple[str | None, argparse.Namespace]:
+    """(subcommand or None for the main study, its parsed flags): what ``main`` would run."""
+    if argv[:1] and argv[0] in STUDIES:
+        return argv[0], study_module(argv[0]).build_parser().parse_args(argv[1:])
+    return None, build_parser().parse_args(argv)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,10 +86,11 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["memory-check"]:
-        from .memory_check import main as memory_check
-
-        return memory_check(argv[1:])
+    if argv[:1] and argv[0] in STUDIES:
+        return study_module(argv[0]).main(argv[1:])
+    if argv[:1] and not argv[0].startswith("-"):
+        print(f"skillmemo-study: error: unknown study {argv[0]!r}\n{studies_help()}", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
     try:
         return run(args)

@@ -1,6 +1,9 @@
 """Few-shot composition from demonstrations, in-process: memory mechanisms on unseen pairs, no retraining.
 
-    python -m skillmemo.study.fewshot --work runs/fewshot --out results/fewshot
+    skillmemo-study fewshot --work runs/fewshot --out results/fewshot
+    skillmemo-study fewshot --work runs/fewshot --out results/fewshot --mechanisms replay-task,regent --no-finetune
+
+Every :class:`FewShotConfig` field is a flag (``skillmemo-study fewshot --help``).
 
 One command, resumable (a result JSON that exists is kept, a checkpoint that exists is reused):
 
@@ -47,9 +50,12 @@ import logging
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from .common import chunk_windows, write_json
 
@@ -186,6 +192,31 @@ def chunk_errors(policy, episodes, mech, memory, seed: int = 0, batch: int = 256
         m = valid[s: s + batch]
         err[s: s + batch] = (d * m).sum(1) / m.sum(1)
     return np.array([err[ep == i].mean() for i in range(len(episodes))])
+
+
+@dataclass
+class FewShotConfig(Config):
+    """The few-shot composition study's choices; every field is a flag of ``skillmemo-study fewshot``."""
+
+    mechanisms: tuple = opt(tuple(MECHANISMS), "mechanisms to run offline (of MECHANISMS)", of="str", min_len=1)
+    steps: int = opt(2000, "optimiser steps per model", min=1)
+    val_episodes: int = opt(20, "closed-loop episodes per held-out pair", min=1)
+    closed_loop: tuple = opt(("auto",), "closed-loop mechanisms: 'auto' (those passing offline at k=3), 'none', or a list",
+                             of="str", min_len=1)
+    closed_loop_k: int = opt(3, "demos per pair in memory in closed loop", choices=KS)
+    val_offset: int = opt(0, "offset into the val seed range (a replication on fresh seeds)", min=0)
+    finetune: bool = opt(True, "run the fine-tuning baseline (--no-finetune skips it)")
+    seed: int = opt(0, "training seed and sampling-noise seed", min=0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        bad = [n for n in self.mechanisms if n not in MECHANISMS]
+        if bad:
+            raise config_error(self, "mechanisms", f"names {bad[0]!r}, not one of {tuple(MECHANISMS)}")
+        if self.closed_loop not in (("auto",), ("none",)):
+            bad = [n for n in self.closed_loop if n not in MECHANISMS]
+            if bad:
+                raise config_error(self, "closed_loop", f"names {bad[0]!r}: give 'auto', 'none' or some of {tuple(MECHANISMS)}")
 
 
 def _memory(policy, key: str, bank: str, k: int, pool: dict, train_eps: list):
@@ -399,20 +430,21 @@ def summarise(out: Path) -> str:
     return text
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study fewshot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (default runs/fewshot)")
     ap.add_argument("--out", default="results/fewshot", help="the JSON results (default results/fewshot)")
-    ap.add_argument("--mechanisms", default=",".join(MECHANISMS), help=f"comma list of {', '.join(MECHANISMS)}")
-    ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
-    ap.add_argument("--val-episodes", type=int, default=20, help="closed-loop episodes per held-out pair (default 20)")
-    ap.add_argument("--closed-loop", default="auto", help="'auto' (mechanisms passing offline at k=3), 'none', or a comma list")
-    ap.add_argument("--closed-loop-k", type=int, default=3, choices=KS, help="demos per pair in memory in closed loop (default 3)")
-    ap.add_argument("--val-offset", type=int, default=0, help="offset into the val seed range (a replication on fresh seeds)")
-    ap.add_argument("--no-finetune", action="store_true", help="skip the fine-tuning baseline")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    add_config_flags(ap, FewShotConfig, "the study (FewShotConfig)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(FewShotConfig, args)
+    except ValueError as e:
+        print(f"skillmemo-study fewshot: error: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
@@ -420,17 +452,13 @@ def main(argv: list[str] | None = None) -> int:
     from skillmemo.policy_client.dataset import load_episodes
 
     torch.set_num_threads(1)
-    names = args.mechanisms.split(",")
-    bad = [n for n in names if n not in MECHANISMS]
-    if bad:
-        print(f"fewshot: error: unknown mechanism {bad[0]!r}; known: {', '.join(MECHANISMS)}", file=sys.stderr)
-        return 2
+    names = list(cfg.mechanisms)
     work, out = Path(args.work), Path(args.out)
     demos, held, seen = collect(work)
     pool, test = split_held(held)
     test_eps = [e for n in HELD for e in test[n]]
     train_eps = load_episodes(str(demos))
-    ckpts = {m: train(m, demos, work, args.steps, args.seed)
+    ckpts = {m: train(m, demos, work, cfg.steps, cfg.seed)
              for m in sorted({MECHANISMS[n][0] for n in names} | {"base"} | {"base-m" for n in names if n.startswith("m-")})}
     policies = {m: load_checkpoint(p)[0] for m, p in ckpts.items()}
     ref_path = out / "reference.json"
@@ -438,25 +466,25 @@ def main(argv: list[str] | None = None) -> int:
         from skillmemo.policy_client.action_memory import Mechanism
         from skillmemo.policy_client.diagnostics import bootstrap_mean
 
-        write_json(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, args.seed)),
-                              "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, args.seed))}
+        write_json(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, cfg.seed)),
+                              "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, cfg.seed))}
                           for m, p in policies.items()})
     passed = []
     for n in names:
         t0 = time.perf_counter()
-        r = offline(n, policies, pool, test_eps, train_eps, out, args.seed)
+        r = offline(n, policies, pool, test_eps, train_eps, out, cfg.seed)
         log.info("offline %s: %.0fs; k=3 %s", n, time.perf_counter() - t0, _ci(r["k"]["3"]["diff_vs_no_memory"]))
         if r["k"]["3"]["diff_vs_no_memory"]["hi"] < 0:
             passed.append(n)
         summarise(out)
-    if not args.no_finetune:
-        finetune(ckpts["base"], pool, test_eps, out, args.seed)
-    cl = passed if args.closed_loop == "auto" else ([] if args.closed_loop == "none" else args.closed_loop.split(","))
+    if cfg.finetune:
+        finetune(ckpts["base"], pool, test_eps, out, cfg.seed)
+    cl = passed if cfg.closed_loop == ("auto",) else ([] if cfg.closed_loop == ("none",) else list(cfg.closed_loop))
     if cl:
-        closed_loop_seen(policies, out, args.val_episodes, args.seed)
+        closed_loop_seen(policies, out, cfg.val_episodes, cfg.seed)
     for n in cl:
         t0 = time.perf_counter()
-        r = closed_loop(n, policies, pool, train_eps, test_eps, out, args.val_episodes, args.closed_loop_k, args.seed, args.val_offset)
+        r = closed_loop(n, policies, pool, train_eps, test_eps, out, cfg.val_episodes, cfg.closed_loop_k, cfg.seed, cfg.val_offset)
         log.info("closed loop %s: %.0fs; %+.3f %s", n, time.perf_counter() - t0, r["paired"]["diff"], r["paired"]["ci"])
         summarise(out)
     print(summarise(out))

@@ -1,8 +1,8 @@
 """Is retrieval-conditioned training a better objective? ``regent-goal-m`` with memory OFF against ``base-m``.
 
-    python -m skillmemo.study.fewshot_objective --stage train --work runs/objective      # checkpoints
-    python -m skillmemo.study.fewshot_objective --stage eval --work runs/objective --out results/objective
-    python -m skillmemo.study.fewshot_objective --stage report --out results/objective
+    skillmemo-study objective --stage train --work runs/objective      # checkpoints
+    skillmemo-study objective --stage eval --work runs/objective --out results/objective
+    skillmemo-study objective --stage report --out results/objective
 
 Resumable: a checkpoint or a block result that exists is kept.  ``train`` and ``eval`` may run at
 the same time (eval waits for the checkpoint it needs, in the priority order below).
@@ -60,7 +60,7 @@ FACTORY = "skillmemo.study.fewshot_objective:arm_policy"
 
 @dataclass
 class ObjectiveStudyConfig(Config):
-    """The run's scale; every field is a flag of ``python -m skillmemo.study.fewshot_objective``."""
+    """The run's scale; every field is a flag of ``skillmemo-study objective``."""
 
     arms: tuple = opt(CORE + CONTROLS, "arms, in priority order after the core (module docstring)", of="str", min_len=1)
     seeds: tuple = opt((0, 1, 2), "training seeds", of="int", min=0, min_len=1)
@@ -309,19 +309,23 @@ def plot(s: dict, path: Path) -> Path | None:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot_objective", description=__doc__,
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study objective", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--stage", choices=("train", "eval", "report"), required=True)
     ap.add_argument("--work", default="runs/objective", help="demos and checkpoints (default runs/objective)")
     ap.add_argument("--out", default="results/objective", help="block results and the summary (default results/objective)")
     add_config_flags(ap, ObjectiveStudyConfig)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = config_from_args(ObjectiveStudyConfig, args)
     except ValueError as e:
-        print(f"fewshot_objective: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study objective: error: {e}", file=sys.stderr)
         return 2
     work, out = Path(args.work), Path(args.out)
     if args.stage == "train":

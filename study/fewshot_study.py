@@ -1,6 +1,7 @@
 """The few-shot lifelong study at reduced scale: k demos of unseen pairs in memory, no retraining, test seeds.
 
-    python -m skillmemo.study.fewshot_study --work runs/fewshot --out results/fewshot_study
+    skillmemo-study fewshot-study --work runs/fewshot --out results/fewshot_study
+    skillmemo-study fewshot-study --out results/fewshot_study --summary-only
 
 One command, resumable (a result JSON that exists is kept; demos and checkpoints under ``--work``
 are those of ``study/fewshot.py`` and are collected or trained only when missing):
@@ -72,7 +73,7 @@ FACTORY = "skillmemo.study.fewshot_study:arm_policy"
 
 @dataclass
 class FewShotStudyConfig(Config):
-    """The study's scale; every field is a flag of ``python -m skillmemo.study.fewshot_study``."""
+    """The study's scale; every field is a flag of ``skillmemo-study fewshot-study``."""
 
     pairs: tuple = opt(fewshot.HELD, "held-out pairs to run (of study.fewshot.HELD)", of="str", min_len=1)
     ks: tuple = opt(fewshot.KS, "demos of each pair in memory (or fine-tuned on)", of="int", min=0, min_len=1)
@@ -662,25 +663,29 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
     return summarise(cfg, out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot_study", description=__doc__,
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study fewshot-study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (study/fewshot.py's; default runs/fewshot)")
     ap.add_argument("--out", default="results/fewshot_study", help="the result files (default results/fewshot_study)")
     ap.add_argument("--summary-only", action="store_true", help="rewrite summary.md/json and the plot from the result files")
     add_config_flags(ap, FewShotStudyConfig, "the study (FewShotStudyConfig)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(FewShotStudyConfig, args)
     except ValueError as e:
-        print(f"fewshot_study: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study fewshot-study: error: {e}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     try:
         s = summarise(cfg, out) if args.summary_only else run(cfg, Path(args.work), out)
     except ScaleMismatch as e:
-        print(f"fewshot_study: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study fewshot-study: error: {e}", file=sys.stderr)
         return 2
     print((out / "summary.md").read_text())
     return 0 if s["rates"] else 1

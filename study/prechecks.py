@@ -1,6 +1,9 @@
 """Pre-check study: small models, offline P0-P3 (``policy_client.diagnostics``), no rollouts.
 
-    python -m skillmemo.study.prechecks --work runs/prechecks --out results/prechecks
+    skillmemo-study prechecks --work runs/prechecks --out results/prechecks
+    skillmemo-study prechecks --work runs/prechecks --out results/prechecks --variants base,dp --layouts paper
+
+Every :class:`PrecheckStudyConfig` field is a flag (``skillmemo-study prechecks --help``).
 
 One command, resumable: it collects the smoke-scale demos when missing (comp1's training tasks
 and, on other train seeds, comp1's unseen pairs), trains each variant once (a checkpoint that
@@ -38,9 +41,12 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 log = logging.getLogger("skillmemo.prechecks")
 
@@ -73,6 +79,24 @@ LAYOUTS: dict[str, tuple[dict, dict]] = {
     "aligned": ({"key": "start", "value": "chunk", "stride": 4}, {"align": "index"}),
 }
 UNSEEN = "strawberry->plate,lemon->bowl"  # comp1's unseen pairs (sim_bridge.tasks.SPLITS)
+
+
+@dataclass
+class PrecheckStudyConfig(Config):
+    """The pre-check study's choices; every field is a flag of ``skillmemo-study prechecks``."""
+
+    variants: tuple = opt(tuple(VARIANTS), "model variants to train and check (of VARIANTS)", of="str", min_len=1)
+    layouts: tuple = opt(tuple(LAYOUTS), "memory layouts of the P2/P3 banks (of LAYOUTS)", of="str", min_len=1)
+    steps: int = opt(2000, "optimiser steps per model", min=1)
+    episodes: int = opt(20, "demos per task when collecting", min=1)
+    seed: int = opt(0, "training seed", min=0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, known in (("variants", VARIANTS), ("layouts", LAYOUTS)):
+            bad = [n for n in getattr(self, name) if n not in known]
+            if bad:
+                raise config_error(self, name, f"names {bad[0]!r}, not one of {tuple(known)}")
 
 
 def collect(work: Path, episodes: int, obs: str = "task") -> tuple[Path, Path]:
@@ -204,35 +228,36 @@ def summarise(out: Path) -> dict:
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.prechecks", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study prechecks", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/prechecks", help="demos and checkpoints (default runs/prechecks)")
     ap.add_argument("--out", default="results/prechecks", help="the small JSON results (default results/prechecks)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
-    ap.add_argument("--layouts", default=",".join(LAYOUTS), help=f"comma list of {', '.join(LAYOUTS)}")
-    ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
-    ap.add_argument("--episodes", type=int, default=20, help="demos per task when collecting (default 20)")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    add_config_flags(ap, PrecheckStudyConfig, "the study (PrecheckStudyConfig)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(PrecheckStudyConfig, args)
+    except ValueError as e:
+        print(f"skillmemo-study prechecks: error: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
     torch.set_num_threads(1)
-    names, layouts = args.variants.split(","), args.layouts.split(",")
-    for bad in [n for n in names if n not in VARIANTS] + [lay for lay in layouts if lay not in LAYOUTS]:
-        print(f"prechecks: error: unknown variant or layout {bad!r}", file=sys.stderr)
-        return 2
+    names, layouts = list(cfg.variants), list(cfg.layouts)
     work, out = Path(args.work), Path(args.out)
     for name in names:
-        demos, unseen = collect(work, args.episodes, VARIANTS[name][2])
-        ckpt = train(name, demos, work, args.steps, args.seed)
+        demos, unseen = collect(work, cfg.episodes, VARIANTS[name][2])
+        ckpt = train(name, demos, work, cfg.steps, cfg.seed)
         for lay in layouts:
             t0 = time.perf_counter()
-            check(name, lay, ckpt, demos, unseen, out, args.seed)
+            check(name, lay, ckpt, demos, unseen, out, cfg.seed)
             log.info("precheck %s / %s: %.0fs", name, lay, time.perf_counter() - t0)
         summarise(out)
-    gradient_probe(collect(work, args.episodes)[0], work, out, args.seed)
+    gradient_probe(collect(work, cfg.episodes)[0], work, out, cfg.seed)
     print((out / "summary.md").read_text())
     return 0
 

@@ -59,9 +59,9 @@ def test_cli_lines_parse():
                 p.parse_args(shlex.split(line)[1:])
                 seen += 1
             elif line.startswith("skillmemo-study "):
-                from skillmemo.study.cli import build_parser as study_parser
+                from skillmemo.study.cli import parse_args as study_args
 
-                study_parser().parse_args(shlex.split(line)[1:])
+                study_args(shlex.split(line)[1:])  # the main study or any subcommand
                 seen += 1
             elif line.startswith("skillmemo-robot "):
                 from skillmemo.study.fleet import build_parser as fleet_parser
