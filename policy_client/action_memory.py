@@ -24,8 +24,8 @@ demo step, which the wire format of ``protocol`` does not carry yet.  Three mech
    denoiser sees the R retrieved value chunks and their similarities as extra input channels
    (:func:`retrieved_tensor`), trained on neighbours from OTHER episodes of the same task
    (:class:`RetrievalSampler`, used by the trainer).  Optionally the sampled chunk is then
-   interpolated toward the nearest neighbour's chunk by ``w = exp(-lam * (1 - sim))``
-   (:func:`interpolate_nearest`).
+   interpolated toward the nearest neighbour's chunk by ``w = exp(-sharpness * (1 - sim))``
+   (:func:`interpolate_nearest`; ``sharpness`` is not the fusion's lambda).
 
 Example::
 
@@ -234,12 +234,13 @@ def _ddim(policy: EGTSPolicy, x: torch.Tensor, plan: ChunkPlan, w: torch.Tensor,
     return x  # (b, H, D_act) normalised
 
 
-def interpolate_nearest(chunk: torch.Tensor, nearest: torch.Tensor, sim: torch.Tensor, lam: float) -> torch.Tensor:
-    """REGENT's interpolation: ``w * nearest + (1 - w) * chunk`` with ``w = exp(-lam * (1 - sim))``
-    per row (0 where there is no neighbour, sim = -inf).  chunk, nearest (B, H, D_act); sim (B,)."""
-    if lam < 0:
-        raise ValueError(f"lam={lam} must be >= 0")
-    w = torch.where(torch.isfinite(sim), torch.exp(-lam * (1.0 - sim.clamp(max=1.0))), torch.zeros_like(sim))  # (B,)
+def interpolate_nearest(chunk: torch.Tensor, nearest: torch.Tensor, sim: torch.Tensor, sharpness: float) -> torch.Tensor:
+    """REGENT's interpolation: ``w * nearest + (1 - w) * chunk`` with ``w = exp(-sharpness * (1 - sim))``
+    per row (0 where there is no neighbour, sim = -inf): sharpness 0 replays the neighbour, a large
+    one keeps the chunk unless the neighbour is a near match.  chunk, nearest (B, H, D_act); sim (B,)."""
+    if sharpness < 0:
+        raise ValueError(f"interpolate_nearest sharpness={sharpness} must be >= 0")
+    w = torch.where(torch.isfinite(sim), torch.exp(-sharpness * (1.0 - sim.clamp(max=1.0))), torch.zeros_like(sim))  # (B,)
     return w[:, None, None] * nearest + (1.0 - w[:, None, None]) * chunk
 
 
@@ -329,15 +330,15 @@ class Mechanism:
 
     ``prior_strength`` > 0: SDEdit from the mean of the top ``top_n`` values; ``task_filter``:
     retrieve only entries of the query's task; ``conditioned``: feed the top ``policy.cfg.retrieval_cond``
-    neighbours to a retrieval-conditioned denoiser; ``interp_lam`` >= 0: interpolate the chunk toward
-    the nearest neighbour's by ``exp(-lam * (1 - sim))`` (None = off).
+    neighbours to a retrieval-conditioned denoiser; ``interp_sharpness`` >= 0: interpolate the chunk
+    toward the nearest neighbour's by ``exp(-interp_sharpness * (1 - sim))`` (None = off).
     """
 
     prior_strength: float = 0.0
     top_n: int = 4
     task_filter: bool = False
     conditioned: bool = False
-    interp_lam: float | None = None
+    interp_sharpness: float | None = None
 
     @torch.no_grad()
     def chunk(self, policy: EGTSPolicy, memory: ActionMemory | None, obs: np.ndarray, tokens: np.ndarray,
@@ -364,11 +365,11 @@ class Mechanism:
         if self.conditioned and policy.cfg.retrieval_cond == 0:
             raise ValueError("Mechanism.conditioned needs a policy with ModelConfig.retrieval_cond > 0")
         x = sample_with_prior(policy, plan, prior, self.prior_strength, generator, retrieved, has)  # (B, H, D_act)
-        if self.interp_lam is not None and idx is not None:
+        if self.interp_sharpness is not None and idx is not None:
             ok = idx[:, 0] >= 0
             nearest = torch.from_numpy(memory.values[np.maximum(idx[:, 0], 0)])  # (B, H, D_act)
             s = torch.from_numpy(np.where(ok, sim[:, 0], -np.inf).astype(np.float32))
-            x = interpolate_nearest(x, nearest, s, self.interp_lam)
+            x = interpolate_nearest(x, nearest, s, self.interp_sharpness)
         return x
 
 

@@ -28,12 +28,12 @@ Mechanisms (``policy_client.action_memory.Mechanism``)::
                          top-4 mean prior noised to DDIM step round(0.6 S) and denoised (the known baseline)
     sdedit-task-s0.3/0.6 the same prior, retrieval restricted to the query's task (provenance tokens)
     sdedit-task-obs-s0.6 task filter and the fixed observation key instead of the latent
-    replay-task          base's chunk replaced by the nearest task-filtered neighbour's (lam = 0)
+    replay-task          base's chunk replaced by the nearest task-filtered neighbour's (interp_sharpness 0)
     regent               regent model, task-filtered obs-key retrieval of 2 neighbours as denoiser input
     regent-interp        + REGENT's interpolation toward the nearest neighbour, w = exp(-20 (1 - sim))
     *-goal               the same with the "goal" key (TCP height, gripper opening, the 8 task-relative goal
                          features; exp(-L2)): it matches the phase of the task, not the scene; regent-goal is
-                         trained with that key (TrainConfig.retrieval_dims); its interpolation uses lam = 3
+                         trained with that key (TrainConfig.retrieval_dims); its interpolation uses interp_sharpness 3
     regent-goal-mixed    control: regent-goal with the mixed bank and NO task filter (is it the pair's demos
                          that help, or any demo in the same task-relative state?)
     recovery             base trained on demos with recovery (expert noise 0.3, DART-like; no memory: compare
@@ -94,20 +94,20 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
     "sdedit-task-s0.3": ("base", "task", "latent", {"prior_strength": 0.3, "task_filter": True}),
     "sdedit-task-s0.6": ("base", "task", "latent", {"prior_strength": 0.6, "task_filter": True}),
     "sdedit-task-obs-s0.6": ("base", "task", "obs", {"prior_strength": 0.6, "task_filter": True}),
-    "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_sharpness": 0.0, "top_n": 1}),
     "regent": ("regent", "task", "obs", {"task_filter": True, "conditioned": True}),
-    "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_lam": 20.0}),
+    "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_sharpness": 20.0}),
     "sdedit-task-goal-s0.3": ("base", "task", "goal", {"prior_strength": 0.3, "task_filter": True}),
     "sdedit-task-goal-s0.6": ("base", "task", "goal", {"prior_strength": 0.6, "task_filter": True}),
-    "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_sharpness": 0.0, "top_n": 1}),
     "regent-goal": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True}),
-    "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_sharpness": 3.0}),
     "regent-goal-mixed": ("regent-goal", "mixed", "goal", {"conditioned": True}),
     "recovery": ("base-noisy", "task", "obs", {}),
     "recovery-regent-goal": ("regent-goal-noisy", "task", "goal", {"task_filter": True, "conditioned": True}),
     "m-sdedit-mixed-s0.6": ("base-m", "mixed", "latent", {"prior_strength": 0.6}),
     "m-regent-goal": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True}),
-    "m-regent-goal-interp": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "m-regent-goal-interp": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True, "interp_sharpness": 3.0}),
     "m-regent-goal-mixed": ("regent-goal-m", "mixed", "goal", {"conditioned": True}),
 }
 

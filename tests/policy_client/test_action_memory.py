@@ -143,15 +143,15 @@ def test_retrieval_conditioned_training_learns_to_use_what_memory_returns():
 
 def test_interpolation_and_mechanism_and_closed_loop_wrapper():
     chunk, nearest = torch.zeros(2, 16, 4), torch.ones(2, 16, 4)
-    out = interpolate_nearest(chunk, nearest, torch.tensor([1.0, -float("inf")]), lam=5.0)
+    out = interpolate_nearest(chunk, nearest, torch.tensor([1.0, -float("inf")]), sharpness=5.0)
     assert torch.allclose(out[0], nearest[0]) and torch.allclose(out[1], chunk[1])
     assert torch.allclose(interpolate_nearest(chunk, nearest, torch.tensor([0.2, 0.9]), 0.0), nearest)
-    with pytest.raises(ValueError, match="lam=-1"):
+    with pytest.raises(ValueError, match="sharpness=-1"):
         interpolate_nearest(chunk, nearest, torch.tensor([1.0, 1.0]), -1)
     pol, ds, eps = _policy()
     mem = ActionMemory.from_episodes(pol, eps, key="obs")
     b = ds.batch(np.arange(5))
-    replay = Mechanism(task_filter=True, interp_lam=0.0, top_n=1).chunk(pol, mem, b["obs"], b["tokens"])
+    replay = Mechanism(task_filter=True, interp_sharpness=0.0, top_n=1).chunk(pol, mem, b["obs"], b["tokens"])
     idx, _ = mem.retrieve(mem.query_keys(pol, b["obs"], b["tokens"]), 1, b["tokens"])
     assert torch.allclose(replay, torch.from_numpy(mem.values[idx[:, 0]]))
     with pytest.raises(ValueError, match="retrieval_cond > 0"):

@@ -27,7 +27,7 @@ def test_chunk_errors_are_paired_and_memory_changes_them():
     b = fewshot.chunk_errors(pol, eps, Mechanism(), None, seed=1)
     assert a.shape == (len(eps),) and np.array_equal(a, b)
     mem = ActionMemory.from_episodes(pol, eps, key="obs")
-    replay = fewshot.chunk_errors(pol, eps, Mechanism(task_filter=True, interp_lam=0.0, top_n=1), mem, seed=1)
+    replay = fewshot.chunk_errors(pol, eps, Mechanism(task_filter=True, interp_sharpness=0.0, top_n=1), mem, seed=1)
     assert replay.mean() < 1e-5 < a.mean()  # the demo itself is in memory: replaying it is exact
 
 
