@@ -41,5 +41,5 @@ def test_summary_and_bad_mechanism(tmp_path, capsys):
     assert "| regent | regent | 0.500 [0.400, 0.600] | -0.010 [-0.020, +0.000]" in text
     assert (tmp_path / "summary.md").read_text() == text
     assert fewshot.main(["--mechanisms", "nope", "--work", str(tmp_path / "w"), "--out", str(tmp_path)]) == 2
-    assert "unknown mechanism 'nope'" in capsys.readouterr().err
+    assert "FewShotConfig.mechanisms=('nope',) names 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
