@@ -58,7 +58,8 @@ from skillmemo.protocol import defaults
 from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from . import fewshot
-from .common import chunk_windows, fewshot_data, fleet_summary, k_demos, write_json
+from . import common
+from .common import chunk_windows, fewshot_data, k_demos, write_json
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -415,7 +416,7 @@ def fleet_summary(fleet: dict) -> dict:
     from .layout import FleetRun
 
     run = FleetRun.from_json({k: v for k, v in fleet.items() if k in FleetRun.__dataclass_fields__})
-    s = fleet_summary(run)
+    s = common.fleet_summary(run)  # the main study's summary of a fleet run, then this study's extras
     origin_over_time = []
     for w in s["windows"]:
         end = run.episodes[w["episodes"][1] - 1].t_end - run.t0

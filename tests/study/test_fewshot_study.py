@@ -12,6 +12,7 @@ pytest.importorskip("torch")
 pytest.importorskip("pybullet")
 
 from skillmemo.study import fewshot_study as fs  # noqa: E402
+from skillmemo.study.common import fewshot_data  # noqa: E402
 from skillmemo.study.fleet import build_parser, tasks_from_args  # noqa: E402
 
 PAIR = "strawberry->plate"
@@ -46,7 +47,7 @@ def test_tiny_study_writes_every_result_and_resumes(tmp_path, capsys):
     mix = json.loads((out / "arms" / "finetune-mix-k1.json").read_text())
     assert mix["finetune_seconds"] > 0 and mix["finetune_steps"] == 3
     # rehearsal: the one pair demo replicated to about half of the windows, beside the 16 training demos
-    train_eps, pool = fs._data(work, (PAIR,))
+    train_eps, pool = fewshot_data(work, (PAIR,))
     assert mix["finetune_mix"]["copies"] == fs.mix_copies(pool[PAIR][:1], train_eps) > 1
     assert mix["finetune_mix"]["train_demos"] == len(train_eps) == 16 and mix["finetune_mix"]["k_demos"] == 1
     assert 0.3 < mix["finetune_mix"]["k_window_share"] < 0.7
