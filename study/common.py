@@ -1,10 +1,14 @@
 """What the studies share: atomic JSON result files, chunk-start windows of episodes, the few-shot
 studies' data, and the fleet run's summary.  Public, so no study reaches into another's private names.
 
-    >>> from pathlib import Path; import tempfile
-    >>> from skillmemo.study.common import write_json
-    >>> p = Path(tempfile.mkdtemp()) / "r" / "x.json"; write_json(p, {"a": 1}); p.read_text()
-    '{\n "a": 1\n}'
+    >>> import json, tempfile
+    >>> from pathlib import Path
+    >>> from skillmemo.study.common import k_demos, write_json
+    >>> p = Path(tempfile.mkdtemp()) / "r" / "x.json"
+    >>> write_json(p, {"a": 1}); json.loads(p.read_text())
+    {'a': 1}
+    >>> k_demos({"lemon->bowl": ["e0", "e1", "e2"], "butter->bowl": ["f0"]}, 2)
+    ['e0', 'e1', 'f0']
 """
 
 from __future__ import annotations
