@@ -1,6 +1,9 @@
 """Few-shot composition from demonstrations, in-process: memory mechanisms on unseen pairs, no retraining.
 
-    python -m skillmemo.study.fewshot --work runs/fewshot --out results/fewshot
+    skillmemo-study fewshot --work runs/fewshot --out results/fewshot
+    skillmemo-study fewshot --work runs/fewshot --out results/fewshot --mechanisms replay-task,regent --no-finetune
+
+Every :class:`FewShotConfig` field is a flag (``skillmemo-study fewshot --help``).
 
 One command, resumable (a result JSON that exists is kept, a checkpoint that exists is reused):
 
@@ -25,12 +28,12 @@ Mechanisms (``policy_client.action_memory.Mechanism``)::
                          top-4 mean prior noised to DDIM step round(0.6 S) and denoised (the known baseline)
     sdedit-task-s0.3/0.6 the same prior, retrieval restricted to the query's task (provenance tokens)
     sdedit-task-obs-s0.6 task filter and the fixed observation key instead of the latent
-    replay-task          base's chunk replaced by the nearest task-filtered neighbour's (lam = 0)
+    replay-task          base's chunk replaced by the nearest task-filtered neighbour's (interp_sharpness 0)
     regent               regent model, task-filtered obs-key retrieval of 2 neighbours as denoiser input
     regent-interp        + REGENT's interpolation toward the nearest neighbour, w = exp(-20 (1 - sim))
     *-goal               the same with the "goal" key (TCP height, gripper opening, the 8 task-relative goal
                          features; exp(-L2)): it matches the phase of the task, not the scene; regent-goal is
-                         trained with that key (TrainConfig.retrieval_dims); its interpolation uses lam = 3
+                         trained with that key (TrainConfig.retrieval_dims); its interpolation uses interp_sharpness 3
     regent-goal-mixed    control: regent-goal with the mixed bank and NO task filter (is it the pair's demos
                          that help, or any demo in the same task-relative state?)
     recovery             base trained on demos with recovery (expert noise 0.3, DART-like; no memory: compare
@@ -44,13 +47,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+
+from .common import chunk_windows, write_json
 
 log = logging.getLogger("skillmemo.fewshot")
 
@@ -87,20 +94,20 @@ MECHANISMS: dict[str, tuple[str, str, str, dict]] = {
     "sdedit-task-s0.3": ("base", "task", "latent", {"prior_strength": 0.3, "task_filter": True}),
     "sdedit-task-s0.6": ("base", "task", "latent", {"prior_strength": 0.6, "task_filter": True}),
     "sdedit-task-obs-s0.6": ("base", "task", "obs", {"prior_strength": 0.6, "task_filter": True}),
-    "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "replay-task": ("base", "task", "obs", {"task_filter": True, "interp_sharpness": 0.0, "top_n": 1}),
     "regent": ("regent", "task", "obs", {"task_filter": True, "conditioned": True}),
-    "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_lam": 20.0}),
+    "regent-interp": ("regent", "task", "obs", {"task_filter": True, "conditioned": True, "interp_sharpness": 20.0}),
     "sdedit-task-goal-s0.3": ("base", "task", "goal", {"prior_strength": 0.3, "task_filter": True}),
     "sdedit-task-goal-s0.6": ("base", "task", "goal", {"prior_strength": 0.6, "task_filter": True}),
-    "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_lam": 0.0, "top_n": 1}),
+    "replay-task-goal": ("base", "task", "goal", {"task_filter": True, "interp_sharpness": 0.0, "top_n": 1}),
     "regent-goal": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True}),
-    "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "regent-goal-interp": ("regent-goal", "task", "goal", {"task_filter": True, "conditioned": True, "interp_sharpness": 3.0}),
     "regent-goal-mixed": ("regent-goal", "mixed", "goal", {"conditioned": True}),
     "recovery": ("base-noisy", "task", "obs", {}),
     "recovery-regent-goal": ("regent-goal-noisy", "task", "goal", {"task_filter": True, "conditioned": True}),
     "m-sdedit-mixed-s0.6": ("base-m", "mixed", "latent", {"prior_strength": 0.6}),
     "m-regent-goal": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True}),
-    "m-regent-goal-interp": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True, "interp_lam": 3.0}),
+    "m-regent-goal-interp": ("regent-goal-m", "task", "goal", {"task_filter": True, "conditioned": True, "interp_sharpness": 3.0}),
     "m-regent-goal-mixed": ("regent-goal-m", "mixed", "goal", {"conditioned": True}),
 }
 
@@ -187,18 +194,36 @@ def chunk_errors(policy, episodes, mech, memory, seed: int = 0, batch: int = 256
     return np.array([err[ep == i].mean() for i in range(len(episodes))])
 
 
+@dataclass
+class FewShotConfig(Config):
+    """The few-shot composition study's choices; every field is a flag of ``skillmemo-study fewshot``."""
+
+    mechanisms: tuple = opt(tuple(MECHANISMS), "mechanisms to run offline (of MECHANISMS)", of="str", min_len=1)
+    steps: int = opt(2000, "optimiser steps per model", min=1)
+    val_episodes: int = opt(20, "closed-loop episodes per held-out pair", min=1)
+    closed_loop: tuple = opt(("auto",), "closed-loop mechanisms: 'auto' (those passing offline at k=3), 'none', or a list",
+                             of="str", min_len=1)
+    closed_loop_k: int = opt(3, "demos per pair in memory in closed loop", choices=KS)
+    val_offset: int = opt(0, "offset into the val seed range (a replication on fresh seeds)", min=0)
+    finetune: bool = opt(True, "run the fine-tuning baseline (--no-finetune skips it)")
+    seed: int = opt(0, "training seed and sampling-noise seed", min=0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        bad = [n for n in self.mechanisms if n not in MECHANISMS]
+        if bad:
+            raise config_error(self, "mechanisms", f"names {bad[0]!r}, not one of {tuple(MECHANISMS)}")
+        if self.closed_loop not in (("auto",), ("none",)):
+            bad = [n for n in self.closed_loop if n not in MECHANISMS]
+            if bad:
+                raise config_error(self, "closed_loop", f"names {bad[0]!r}: give 'auto', 'none' or some of {tuple(MECHANISMS)}")
+
+
 def _memory(policy, key: str, bank: str, k: int, pool: dict, train_eps: list):
     from skillmemo.policy_client.action_memory import ActionMemory
 
     eps = [e for name in HELD for e in pool[name][:k]] + (train_eps if bank == "mixed" else [])
     return ActionMemory.from_episodes(policy, eps, key=key, dims=goal_dims() if key == "goal" else None) if eps else None
-
-
-def _write(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: list, out: Path, seed: int) -> dict:
@@ -222,7 +247,7 @@ def offline(name: str, policies: dict, pool: dict, test_eps: list, train_eps: li
                             "diff_vs_base_policy": bootstrap_mean(e - base_ref, seed=seed), "entries": len(mem) if mem else 0,
                             "per_task_diff": {t: float((e - ref)[i * TEST:(i + 1) * TEST].mean()) for i, t in enumerate(HELD)}}
     rep["seconds"] = time.perf_counter() - t0
-    _write(path, rep)
+    write_json(path, rep)
     return rep
 
 
@@ -250,22 +275,8 @@ def finetune(base_ckpt: Path, pool: dict, test_eps: list, out: Path, seed: int, 
         e = chunk_errors(res.policy, test_eps, Mechanism(), None, seed)
         rep["k"][str(k)] = {"error": bootstrap_mean(e, seed=seed), "diff_vs_no_memory": bootstrap_mean(e - ref, seed=seed),
                             "train_seconds": res.seconds}
-    _write(path, rep)
+    write_json(path, rep)
     return rep
-
-
-def _chunk_windows(policy, episodes) -> tuple[np.ndarray, np.ndarray]:
-    """Observation windows (C, To, D_obs) and tokens (C, K) at the chunk starts t = 0, Ta, ... of ``episodes``."""
-    from skillmemo.policy_client.dataset import window_indices
-
-    cfg = policy.cfg
-    obs, tok = [], []
-    for e in episodes:
-        starts = np.arange(0, len(e), cfg.action_steps)
-        o_idx, _ = window_indices(len(e), starts, cfg.obs_steps, 1)
-        obs.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
-        tok.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
-    return np.concatenate(obs), np.concatenate(tok)
 
 
 def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps: list, out: Path, episodes: int, k: int,
@@ -297,14 +308,14 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
     for m in sorted({model, base_name}):  # the same model without memory, and the base policy (of the same size)
         ref_path = out / "closed_loop" / f"policy-{m}-{episodes}{sfx}.json"
         if not ref_path.exists():
-            _write(ref_path, run(policies[m], None, Mechanism()))
+            write_json(ref_path, run(policies[m], None, Mechanism()))
         refs[m] = json.loads(ref_path.read_text())
     ref, base = refs[model], refs[base_name]
     mem = _memory(policies[model], key, bank, k, pool, train_eps)
     offline_sim = []  # top-1 similarity on the offline test demos' chunk starts (demo states), for the shift
     if mem is not None:
         st: dict = {}
-        obs, tok = _chunk_windows(policies[model], test_eps)
+        obs, tok = chunk_windows(policies[model], test_eps)
         Mechanism(**fields).chunk(policies[model], mem, obs, tok, None, st)
         offline_sim = st.get("similarity", np.array([])).tolist()
     sims.clear()
@@ -320,7 +331,7 @@ def closed_loop(name: str, policies: dict, pool: dict, train_eps: list, test_eps
            "top1_similarity": {"closed_loop": float(np.nanmean(sims)) if sims and not np.isnan(sims).all() else None,
                                "demo_states": float(np.mean(offline_sim)) if offline_sim else None},
            "outcomes": arm, "seconds": time.perf_counter() - t0}
-    _write(path, rep)
+    write_json(path, rep)
     return rep
 
 
@@ -340,7 +351,7 @@ def closed_loop_seen(policies: dict, out: Path, episodes: int, seed: int) -> dic
                    episodes=episodes, seeds="val", progress=False)
     res = {"tasks": {t.task: [t.successes, t.episodes] for t in rep.tasks}}
     res["success"] = sum(v[0] for v in res["tasks"].values()) / sum(v[1] for v in res["tasks"].values())
-    _write(path, res)
+    write_json(path, res)
     return res
 
 
@@ -419,20 +430,21 @@ def summarise(out: Path) -> str:
     return text
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study fewshot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (default runs/fewshot)")
     ap.add_argument("--out", default="results/fewshot", help="the JSON results (default results/fewshot)")
-    ap.add_argument("--mechanisms", default=",".join(MECHANISMS), help=f"comma list of {', '.join(MECHANISMS)}")
-    ap.add_argument("--steps", type=int, default=2000, help="optimiser steps per model (default 2000)")
-    ap.add_argument("--val-episodes", type=int, default=20, help="closed-loop episodes per held-out pair (default 20)")
-    ap.add_argument("--closed-loop", default="auto", help="'auto' (mechanisms passing offline at k=3), 'none', or a comma list")
-    ap.add_argument("--closed-loop-k", type=int, default=3, choices=KS, help="demos per pair in memory in closed loop (default 3)")
-    ap.add_argument("--val-offset", type=int, default=0, help="offset into the val seed range (a replication on fresh seeds)")
-    ap.add_argument("--no-finetune", action="store_true", help="skip the fine-tuning baseline")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    add_config_flags(ap, FewShotConfig, "the study (FewShotConfig)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(FewShotConfig, args)
+    except ValueError as e:
+        print(f"skillmemo-study fewshot: error: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
@@ -440,17 +452,13 @@ def main(argv: list[str] | None = None) -> int:
     from skillmemo.policy_client.dataset import load_episodes
 
     torch.set_num_threads(1)
-    names = args.mechanisms.split(",")
-    bad = [n for n in names if n not in MECHANISMS]
-    if bad:
-        print(f"fewshot: error: unknown mechanism {bad[0]!r}; known: {', '.join(MECHANISMS)}", file=sys.stderr)
-        return 2
+    names = list(cfg.mechanisms)
     work, out = Path(args.work), Path(args.out)
     demos, held, seen = collect(work)
     pool, test = split_held(held)
     test_eps = [e for n in HELD for e in test[n]]
     train_eps = load_episodes(str(demos))
-    ckpts = {m: train(m, demos, work, args.steps, args.seed)
+    ckpts = {m: train(m, demos, work, cfg.steps, cfg.seed)
              for m in sorted({MECHANISMS[n][0] for n in names} | {"base"} | {"base-m" for n in names if n.startswith("m-")})}
     policies = {m: load_checkpoint(p)[0] for m, p in ckpts.items()}
     ref_path = out / "reference.json"
@@ -458,25 +466,25 @@ def main(argv: list[str] | None = None) -> int:
         from skillmemo.policy_client.action_memory import Mechanism
         from skillmemo.policy_client.diagnostics import bootstrap_mean
 
-        _write(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, args.seed)),
-                              "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, args.seed))}
+        write_json(ref_path, {m: {"seen_pairs": bootstrap_mean(chunk_errors(p, load_episodes(str(seen)), Mechanism(), None, cfg.seed)),
+                              "held_out_pairs": bootstrap_mean(chunk_errors(p, test_eps, Mechanism(), None, cfg.seed))}
                           for m, p in policies.items()})
     passed = []
     for n in names:
         t0 = time.perf_counter()
-        r = offline(n, policies, pool, test_eps, train_eps, out, args.seed)
+        r = offline(n, policies, pool, test_eps, train_eps, out, cfg.seed)
         log.info("offline %s: %.0fs; k=3 %s", n, time.perf_counter() - t0, _ci(r["k"]["3"]["diff_vs_no_memory"]))
         if r["k"]["3"]["diff_vs_no_memory"]["hi"] < 0:
             passed.append(n)
         summarise(out)
-    if not args.no_finetune:
-        finetune(ckpts["base"], pool, test_eps, out, args.seed)
-    cl = passed if args.closed_loop == "auto" else ([] if args.closed_loop == "none" else args.closed_loop.split(","))
+    if cfg.finetune:
+        finetune(ckpts["base"], pool, test_eps, out, cfg.seed)
+    cl = passed if cfg.closed_loop == ("auto",) else ([] if cfg.closed_loop == ("none",) else list(cfg.closed_loop))
     if cl:
-        closed_loop_seen(policies, out, args.val_episodes, args.seed)
+        closed_loop_seen(policies, out, cfg.val_episodes, cfg.seed)
     for n in cl:
         t0 = time.perf_counter()
-        r = closed_loop(n, policies, pool, train_eps, test_eps, out, args.val_episodes, args.closed_loop_k, args.seed, args.val_offset)
+        r = closed_loop(n, policies, pool, train_eps, test_eps, out, cfg.val_episodes, cfg.closed_loop_k, cfg.seed, cfg.val_offset)
         log.info("closed loop %s: %.0fs; %+.3f %s", n, time.perf_counter() - t0, r["paired"]["diff"], r["paired"]["ci"])
         summarise(out)
     print(summarise(out))

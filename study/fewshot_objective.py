@@ -1,8 +1,8 @@
 """Is retrieval-conditioned training a better objective? ``regent-goal-m`` with memory OFF against ``base-m``.
 
-    python -m skillmemo.study.fewshot_objective --stage train --work runs/objective      # checkpoints
-    python -m skillmemo.study.fewshot_objective --stage eval --work runs/objective --out results/objective
-    python -m skillmemo.study.fewshot_objective --stage report --out results/objective
+    skillmemo-study objective --stage train --work runs/objective      # checkpoints
+    skillmemo-study objective --stage eval --work runs/objective --out results/objective
+    skillmemo-study objective --stage report --out results/objective
 
 Resumable: a checkpoint or a block result that exists is kept.  ``train`` and ``eval`` may run at
 the same time (eval waits for the checkpoint it needs, in the priority order below).
@@ -41,6 +41,7 @@ from pathlib import Path
 from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from . import fewshot
+from .common import write_json
 
 log = logging.getLogger("skillmemo.fewshot_objective")
 
@@ -59,7 +60,7 @@ FACTORY = "skillmemo.study.fewshot_objective:arm_policy"
 
 @dataclass
 class ObjectiveStudyConfig(Config):
-    """The run's scale; every field is a flag of ``python -m skillmemo.study.fewshot_objective``."""
+    """The run's scale; every field is a flag of ``skillmemo-study objective``."""
 
     arms: tuple = opt(CORE + CONTROLS, "arms, in priority order after the core (module docstring)", of="str", min_len=1)
     seeds: tuple = opt((0, 1, 2), "training seeds", of="int", min=0, min_len=1)
@@ -153,7 +154,7 @@ def run_block(cfg: ObjectiveStudyConfig, work: Path, out: Path, arm: str, seed: 
     res = {"arm": arm, "seed": seed, "block": block, "seed_offset": off, "episodes_per_pair": cfg.block,
            "outcomes": {t.task: {str(s): bool(v) for s, v in t.outcomes().items()} for t in rep.tasks},
            "wall_seconds": time.perf_counter() - t0}
-    fewshot._write(path, res)
+    write_json(path, res)
     n = sum(len(v) for v in res["outcomes"].values())
     log.info("%s: %d/%d in %.0fs", path.stem, sum(sum(v.values()) for v in res["outcomes"].values()), n, res["wall_seconds"])
     return res
@@ -256,7 +257,7 @@ def summarise(out: Path) -> dict:
         verdict = {"bar": "+10 points or more with the pooled paired interval above zero", "holds": holds,
                    "diff": core["diff"], "ci": core["ci"], "n": core["n"]}
     s = {"rates": rates, "comparisons": comps, "verdict": verdict}
-    fewshot._write(out / "summary.json", s)
+    write_json(out / "summary.json", s)
     (out / "summary.md").write_text(to_markdown(s))
     plot(s, out / "objective.png")
     return s
@@ -308,19 +309,23 @@ def plot(s: dict, path: Path) -> Path | None:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot_objective", description=__doc__,
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study objective", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--stage", choices=("train", "eval", "report"), required=True)
     ap.add_argument("--work", default="runs/objective", help="demos and checkpoints (default runs/objective)")
     ap.add_argument("--out", default="results/objective", help="block results and the summary (default results/objective)")
     add_config_flags(ap, ObjectiveStudyConfig)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = config_from_args(ObjectiveStudyConfig, args)
     except ValueError as e:
-        print(f"fewshot_objective: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study objective: error: {e}", file=sys.stderr)
         return 2
     work, out = Path(args.work), Path(args.out)
     if args.stage == "train":

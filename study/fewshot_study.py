@@ -1,6 +1,7 @@
 """The few-shot lifelong study at reduced scale: k demos of unseen pairs in memory, no retraining, test seeds.
 
-    python -m skillmemo.study.fewshot_study --work runs/fewshot --out results/fewshot_study
+    skillmemo-study fewshot-study --work runs/fewshot --out results/fewshot_study
+    skillmemo-study fewshot-study --out results/fewshot_study --summary-only
 
 One command, resumable (a result JSON that exists is kept; demos and checkpoints under ``--work``
 are those of ``study/fewshot.py`` and are collected or trained only when missing):
@@ -57,6 +58,8 @@ from skillmemo.protocol import defaults
 from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
 
 from . import fewshot
+from . import common
+from .common import chunk_windows, fewshot_data, k_demos, write_json
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -71,7 +74,7 @@ FACTORY = "skillmemo.study.fewshot_study:arm_policy"
 
 @dataclass
 class FewShotStudyConfig(Config):
-    """The study's scale; every field is a flag of ``python -m skillmemo.study.fewshot_study``."""
+    """The study's scale; every field is a flag of ``skillmemo-study fewshot-study``."""
 
     pairs: tuple = opt(fewshot.HELD, "held-out pairs to run (of study.fewshot.HELD)", of="str", min_len=1)
     ks: tuple = opt(fewshot.KS, "demos of each pair in memory (or fine-tuned on)", of="int", min=0, min_len=1)
@@ -115,18 +118,6 @@ class ScaleMismatch(ValueError):
 
 
 # ---------------------------------------------------------------------------- data, models
-def _data(work: Path, pairs: tuple) -> tuple[list, dict]:
-    """The training demos and, per pair, its memory pool (seed order)."""
-    from skillmemo.policy_client.dataset import load_episodes
-
-    pool, _ = fewshot.split_held(work / "demos-unseen")
-    return load_episodes(str(work / "demos-train")), {p: pool[p] for p in pairs}
-
-
-def _k_demos(pool: dict, k: int) -> list:
-    return [e for p in pool for e in pool[p][:k]]
-
-
 def mix_copies(k_demos: list, train_eps: list) -> int:
     """How many times to replicate the k demos so that they make up about half of the windows
     (EpisodeDataset has one window per step, sampled uniformly): round(train windows / k windows)."""
@@ -159,8 +150,8 @@ def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: 
         m = json.loads(meta.read_text())
         return ckpt, m["train_seconds"], m
     policy, m = load_checkpoint(work / "ckpt" / f"{BASE}.pt")
-    train_eps, pool = _data(work, pairs)
-    new = _k_demos(pool, k)
+    train_eps, pool = fewshot_data(work, pairs)
+    new = k_demos(pool, k)
     info: dict = {"k_demos": len(new)}
     if mix:
         r = mix_copies(new, train_eps)
@@ -175,7 +166,7 @@ def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: 
     res = Trainer(policy.train(), ds, tc).train()
     save_checkpoint(ckpt, res.policy, tc, m.task_names, extra={"finetune_of": BASE, "k": k, "seconds": res.seconds, "mix": mix})
     info = {"train_seconds": res.seconds, "k": k, "steps": steps, "lr": FT_LR, "pairs": list(pairs), "mix": mix, **info}
-    fewshot._write(meta, info)
+    write_json(meta, info)
     return ckpt, res.seconds, info
 
 
@@ -209,8 +200,8 @@ def arm_policy(work: str, method: str, k: int, pairs: list, seed: int = 0, lam: 
     model, bank, key, fields = fewshot.MECHANISMS[MECHANISM]
     if method == "none-own":
         return FewShotPolicy(load_checkpoint(w / "ckpt" / f"{model}.pt")[0], None, Mechanism(**fields), seed=seed)
-    train_eps, pool = _data(w, tuple(pairs))
-    eps = _k_demos(pool, k) + train_eps
+    train_eps, pool = fewshot_data(w, tuple(pairs))
+    eps = k_demos(pool, k) + train_eps
     if method == "mechanism":
         from skillmemo.policy_client.action_memory import ActionMemory
 
@@ -286,7 +277,7 @@ def run_arm(cfg: FewShotStudyConfig, work: Path, out: Path, method: str, k: int)
            "per_pair": {t.task: [t.successes, t.episodes] for t in rep.tasks},
            "memory": {t.task: t.memory for t in rep.tasks}, "wall_seconds": time.perf_counter() - t0, **extra}
     res["success"] = res["successes"] / res["n"]
-    fewshot._write(path, res)
+    write_json(path, res)
     log.info("arm %s: %d/%d in %.0fs", path.stem, res["successes"], res["n"], res["wall_seconds"])
     return res
 
@@ -302,7 +293,7 @@ def insert_seconds(work: Path, pairs: tuple, ks: tuple, delta: float) -> dict:
     from skillmemo.policy_client.memory import build_memory
 
     torch.set_num_threads(1)
-    train_eps, pool = _data(work, pairs)
+    train_eps, pool = fewshot_data(work, pairs)
     base = load_checkpoint(work / "ckpt" / f"{BASE}.pt")[0]
     own = load_checkpoint(work / "ckpt" / f"{fewshot.MECHANISMS[MECHANISM][0]}.pt")[0]
     out = {}
@@ -332,15 +323,15 @@ def retrieval_share(work: Path, pairs: tuple, ks: tuple) -> dict:
 
     torch.set_num_threads(1)
     _, test = fewshot.split_held(work / "demos-unseen")
-    train_eps, pool = _data(work, pairs)
+    train_eps, pool = fewshot_data(work, pairs)
     own = load_checkpoint(work / "ckpt" / f"{fewshot.MECHANISMS[MECHANISM][0]}.pt")[0]
     test_eps = [e for p in pairs for e in test[p]]
     if not test_eps:
         return {}
-    obs, tok = fewshot._chunk_windows(own, test_eps)  # (C, To, D_obs), (C, K)
+    obs, tok = chunk_windows(own, test_eps)  # (C, To, D_obs), (C, K)
     out = {}
     for k in sorted(x for x in ks if x > 0):
-        kd = _k_demos(pool, k)
+        kd = k_demos(pool, k)
         mem = ActionMemory.from_episodes(own, kd + train_eps, key="goal", dims=fewshot.goal_dims())
         idx, _ = mem.retrieve(mem.query_keys(own, obs, tok), own.cfg.retrieval_cond)  # (C, R)
         own_pair = (mem.episode[idx] < len(kd)) & (mem.tokens[idx] == tok[:, None, :]).all(-1)  # (C, R) the k demos come first
@@ -423,10 +414,9 @@ def arm_at(arms: dict, method: str, k: int) -> dict | None:
 def fleet_summary(fleet: dict) -> dict:
     """Success over time (windows in finishing order), entries by origin and prunes by reason."""
     from .layout import FleetRun
-    from .report import _fleet_summary
 
     run = FleetRun.from_json({k: v for k, v in fleet.items() if k in FleetRun.__dataclass_fields__})
-    s = _fleet_summary(run)
+    s = common.fleet_summary(run)  # the main study's summary of a fleet run, then this study's extras
     origin_over_time = []
     for w in s["windows"]:
         end = run.episodes[w["episodes"][1] - 1].t_end - run.t0
@@ -492,7 +482,7 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
          "finetune_mix": {str(r["k"]): r["finetune_mix"] for (m, _), r in arms.items() if m == "finetune-mix"},
          "memory": {f"{m}" + ("" if k is None else f"-k{k}"): r["memory"] for (m, k), r in arms.items()},
          "per_pair": {f"{m}" + ("" if k is None else f"-k{k}"): r["per_pair"] for (m, k), r in arms.items()}}
-    fewshot._write(out / "summary.json", s)
+    write_json(out / "summary.json", s)
     png = plot(s, out / "success_vs_k.png") if rows and none is not None else None
     (out / "summary.md").write_text(to_markdown(s, png))
     return s
@@ -649,10 +639,10 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
             stage("train", lambda: fewshot.train(m, work / "demos-train", work, 2000, cfg.seed, cfg.force_steps))
         ins = out / "insert_seconds.json"
         if not ins.exists() and {"gate", "mechanism"} & set(cfg.methods):
-            fewshot._write(ins, stage("insert_seconds", lambda: insert_seconds(work, cfg.pairs, cfg.ks, cfg.delta)))
+            write_json(ins, stage("insert_seconds", lambda: insert_seconds(work, cfg.pairs, cfg.ks, cfg.delta)))
         share = out / "retrieval_share.json"
         if not share.exists() and "mechanism" in cfg.methods:
-            fewshot._write(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
+            write_json(share, stage("retrieval_share", lambda: retrieval_share(work, cfg.pairs, cfg.ks)))
         todo = [("none", cfg.ks[0])] + [(m, k) for m in cfg.methods if m != "none" for k in cfg.ks
                                          if not (m in K_FREE and k != cfg.ks[0]) and not (m in FINETUNE and k == 0)]
         for i, (m, k) in enumerate(todo):
@@ -669,30 +659,34 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
         for x in inv:
             for k2, v in x["stage_seconds"].items():
                 tot[k2] = tot.get(k2, 0.0) + v
-        fewshot._write(out / "timing.json", {"invocations": inv, "stage_seconds": tot,
+        write_json(out / "timing.json", {"invocations": inv, "stage_seconds": tot,
                                              "wall_seconds": sum(x["wall_seconds"] for x in inv)})
     return summarise(cfg, out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skillmemo.study.fewshot_study", description=__doc__,
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="skillmemo-study fewshot-study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (study/fewshot.py's; default runs/fewshot)")
     ap.add_argument("--out", default="results/fewshot_study", help="the result files (default results/fewshot_study)")
     ap.add_argument("--summary-only", action="store_true", help="rewrite summary.md/json and the plot from the result files")
     add_config_flags(ap, FewShotStudyConfig, "the study (FewShotStudyConfig)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(FewShotStudyConfig, args)
     except ValueError as e:
-        print(f"fewshot_study: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study fewshot-study: error: {e}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     try:
         s = summarise(cfg, out) if args.summary_only else run(cfg, Path(args.work), out)
     except ScaleMismatch as e:
-        print(f"fewshot_study: error: {e}", file=sys.stderr)
+        print(f"skillmemo-study fewshot-study: error: {e}", file=sys.stderr)
         return 2
     print((out / "summary.md").read_text())
     return 0 if s["rates"] else 1

@@ -91,12 +91,9 @@ def private_uses(part):
                 yield f, node.lineno, f"uses {node.value.id}.{node.attr} ({imported[node.value.id]})"
 
 
-# Found by the check and left to issue 20's point 4 (the studies' shared helpers become public in
-# one module), which another branch does; delete each line as it goes.
-KNOWN = {
-    "study/fewshot_study.py": {"skillmemo.study.report:_fleet_summary", "fewshot._write", "fewshot._chunk_windows"},
-    "bench/bench_fewshot.py": {"fewshot_study._data", "fewshot_study._k_demos", "fewshot._chunk_windows"},
-}
+# Cross-module private uses that are allowed (none: issue 20's point 4 made the studies' shared
+# helpers public in study/common.py).
+KNOWN: dict[str, set[str]] = {}
 
 
 @pytest.mark.parametrize("part", sorted(ALLOWED) + ["bench"])

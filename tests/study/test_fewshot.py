@@ -27,7 +27,7 @@ def test_chunk_errors_are_paired_and_memory_changes_them():
     b = fewshot.chunk_errors(pol, eps, Mechanism(), None, seed=1)
     assert a.shape == (len(eps),) and np.array_equal(a, b)
     mem = ActionMemory.from_episodes(pol, eps, key="obs")
-    replay = fewshot.chunk_errors(pol, eps, Mechanism(task_filter=True, interp_lam=0.0, top_n=1), mem, seed=1)
+    replay = fewshot.chunk_errors(pol, eps, Mechanism(task_filter=True, interp_sharpness=0.0, top_n=1), mem, seed=1)
     assert replay.mean() < 1e-5 < a.mean()  # the demo itself is in memory: replaying it is exact
 
 
@@ -41,5 +41,5 @@ def test_summary_and_bad_mechanism(tmp_path, capsys):
     assert "| regent | regent | 0.500 [0.400, 0.600] | -0.010 [-0.020, +0.000]" in text
     assert (tmp_path / "summary.md").read_text() == text
     assert fewshot.main(["--mechanisms", "nope", "--work", str(tmp_path / "w"), "--out", str(tmp_path)]) == 2
-    assert "unknown mechanism 'nope'" in capsys.readouterr().err
+    assert "FewShotConfig.mechanisms=('nope',) names 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
