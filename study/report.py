@@ -18,7 +18,7 @@ from typing import Any
 from skillmemo.sim_bridge.evaluate import LOW_FUSED_SHARE, EvalReport, fused_note, fused_share
 
 from .common import fleet_summary, status_sum
-from .layout import METHODS, ResultLayout
+from .layout import METHODS, FleetRun, ResultLayout
 from .stats import paired_difference, wilson_interval
 
 GROUPS = ("seen", "unseen", "all")
