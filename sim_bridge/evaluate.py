@@ -16,6 +16,7 @@ reliability from the policy's telemetry).
 from __future__ import annotations
 
 import json
+import weakref
 import math
 import sys
 import time
@@ -295,6 +296,15 @@ def _kept_worker_run(job):
     return run_episode(_WORKER["env"], _WORKER["policy"], seed, policy_name=policy_name)
 
 
+_KEPT: "weakref.WeakSet[EvalWorkers]" = weakref.WeakSet()  # open kept pools, for terminate_kept_workers
+
+
+def terminate_kept_workers() -> None:
+    """Terminate every open :class:`EvalWorkers` of this process (Ctrl-C / SIGTERM handlers)."""
+    for w in list(_KEPT):
+        w.terminate()
+
+
 class EvalWorkers:
     """``n`` spawned evaluation processes kept across :func:`evaluate` calls (``workers=EvalWorkers(2)``).
 
@@ -316,13 +326,33 @@ class EvalWorkers:
             raise ValueError(f"EvalWorkers(n={n}): kept workers are for n >= 2 (n = 1 runs in this process)")
         self.n = n
         self.calls = 0
-        self.pool = mp.get_context("spawn").Pool(n, initializer=_kept_worker_init)
+        import signal
+        import threading
+
+        # the workers start with SIGINT ignored (a disposition exec keeps), so a Ctrl-C sent to the
+        # whole process group while they are still importing prints no traceback; Ctrl-C is the
+        # parent's, which terminates them
+        main = threading.current_thread() is threading.main_thread()
+        before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            self.pool = mp.get_context("spawn").Pool(n, initializer=_kept_worker_init)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, before)
+        _KEPT.add(self)
 
     def close(self) -> None:
         if self.pool is not None:
             self.pool.close()  # workers close their policy and env on the way out
             self.pool.join()
             self.pool = None
+
+    def terminate(self) -> None:
+        """Stop the workers now, running jobs included (an interrupted run). A pool whose workers
+        were terminated one by one would start new ones in their place."""
+        if self.pool is not None:
+            pool, self.pool = self.pool, None
+            pool.terminate()
 
     def __enter__(self) -> "EvalWorkers":
         return self

@@ -101,6 +101,9 @@ def _interrupt(signum, frame) -> None:
     for s in STOP_SIGNALS:  # a second signal must not break the clean-up
         signal.signal(s, signal.SIG_IGN)
     _received.append(signum)
+    from skillmemo.sim_bridge.evaluate import terminate_kept_workers
+
+    terminate_kept_workers()  # as a pool: terminating its workers one by one, it would start new ones
     for child in multiprocessing.active_children():
         child.terminate()
     raise KeyboardInterrupt
