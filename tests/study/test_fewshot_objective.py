@@ -41,6 +41,7 @@ def _write_block(out, arm, seed, block, outcomes):
 
 
 def test_summary_pairs_on_training_seed_pair_and_test_seed(tmp_path):
+    pytest.importorskip("matplotlib")  # the summary draws its plot (the viz extra; the core-only CI venv has none)
     rng = np.random.default_rng(0)
     pairs = ("strawberry->plate", "lemon->bowl")
     truth = {"base-m": [], "regent-goal-m": []}
