@@ -28,6 +28,7 @@ from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.episodes import EpisodeWriter
 from skillmemo.protocol.rollout import run_episode
 
+from .workers import spawn_pool
 from .policy_api import DEFAULT_DEMONSTRATOR, DEMONSTRATOR_GROUP, EnvSpec, factory_name, load_demonstrator, load_factory, task_file_stem
 from .tasks import TRAIN_SEEDS, Task, check_seeds, parse_task
 
@@ -182,13 +183,8 @@ def collect_demos(
         finally:
             bar.close()
     else:
-        import multiprocessing as mp
-
-        import signal
-
         # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
-        with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=signal.signal,
-                                          initargs=(signal.SIGINT, signal.SIG_IGN)) as pool:
+        with spawn_pool(min(workers, len(jobs))) as pool:
             done = list(tqdm(pool.imap(_collect_task, jobs), total=len(jobs), desc="collect", unit="task", disable=not progress))
     for task, (path, kept, attempts, steps) in zip(task_list, done):
         name = task.short if isinstance(task, Task) else task

@@ -33,6 +33,7 @@ from skillmemo.protocol.rollout import run_episode
 
 from .policy_api import EnvSpec, Policy, load_policy, select_task
 from .tasks import SEED_RANGES, Task, get_split, parse_task
+from .workers import spawn_pool
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -200,11 +201,8 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(policy_spec: PolicySpec, env_spec: EnvSpec) -> None:
-    import signal
-
     from threadpoolctl import threadpool_limits
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: its pool terminates the workers
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
     _WORKER["env"] = env_spec.build()
     _WORKER["policy"] = policy_spec.build()
@@ -264,9 +262,6 @@ def _worker_run(job):
 
 
 def _kept_worker_init() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it terminates the kept workers
     from threadpoolctl import threadpool_limits
 
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
@@ -320,25 +315,11 @@ class EvalWorkers:
     """
 
     def __init__(self, n: int):
-        import multiprocessing as mp
-
         if n < 2:
             raise ValueError(f"EvalWorkers(n={n}): kept workers are for n >= 2 (n = 1 runs in this process)")
         self.n = n
         self.calls = 0
-        import signal
-        import threading
-
-        # the workers start with SIGINT ignored (a disposition exec keeps), so a Ctrl-C sent to the
-        # whole process group while they are still importing prints no traceback; Ctrl-C is the
-        # parent's, which terminates them
-        main = threading.current_thread() is threading.main_thread()
-        before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-        try:
-            self.pool = mp.get_context("spawn").Pool(n, initializer=_kept_worker_init)
-        finally:
-            if main:
-                signal.signal(signal.SIGINT, before)
+        self.pool = spawn_pool(n, _kept_worker_init)  # workers that leave Ctrl-C to this process
         _KEPT.add(self)
 
     def close(self) -> None:
@@ -466,8 +447,6 @@ def evaluate(
                             viz.end_episode(r.success)
                         yield task, i, seed, r
         else:
-            import multiprocessing as mp
-
             jobs = [(t, i, s) for t in task_list for i, s in enumerate(seed_list)]
             names = [(t.short if isinstance(t, Task) else t, s, policy_name) for t, _i, s in jobs]
             if kept is not None:
@@ -475,7 +454,7 @@ def evaluate(
                 run_in, args = kept.pool, [(kept.calls, policy, env_spec, *a) for a in names]
                 fn = _kept_worker_run
             else:
-                pool = run_in = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(policy, env_spec))
+                pool = run_in = spawn_pool(workers, _worker_init, (policy, env_spec))
                 fn, args = _worker_run, names
 
             def results():
