@@ -141,6 +141,24 @@ class ActionMemory:
                for s in range(0, len(obs), batch)]  # (b, d) each
         return _unit(np.concatenate(out)) if out else np.zeros((0, policy.cfg.latent_dim), np.float32)
 
+    def extend(self, other: "ActionMemory") -> "ActionMemory":
+        """This memory with ``other``'s entries appended (same key space); ``other``'s episode indices
+        are shifted past this memory's, so an entry still names the episode it came from.
+
+        Example (a lifelong memory that grows by the robot's own successful episodes)::
+
+            mem = mem.extend(ActionMemory.from_episodes(policy, [episode], key=mem.key, dims=mem.dims))
+        """
+        if other.key != self.key or other.dims != self.dims or other.keys.shape[1:] != self.keys.shape[1:] \
+                or other.values.shape[1:] != self.values.shape[1:]:
+            raise ValueError(f"ActionMemory.extend: key space {other.key!r} dims {other.dims} keys {other.keys.shape[1:]} "
+                             f"values {other.values.shape[1:]} does not match {self.key!r} dims {self.dims} "
+                             f"keys {self.keys.shape[1:]} values {self.values.shape[1:]}")
+        shift = int(self.episode.max()) + 1 if len(self) else 0
+        return ActionMemory(self.key, np.concatenate([self.keys, other.keys]), np.concatenate([self.values, other.values]),
+                            np.concatenate([self.tokens, other.tokens]), np.concatenate([self.episode, other.episode + shift]),
+                            self.dims)
+
     def query_keys(self, policy: EGTSPolicy, obs_window: np.ndarray, tokens: np.ndarray) -> np.ndarray:
         """Keys (B, d) of query windows (B, To, D_obs) with tokens (B, K), in this memory's key space."""
         return self._keys(policy, self.key, np.asarray(obs_window, np.float32), np.asarray(tokens, np.int64), dims=self.dims)
@@ -344,7 +362,8 @@ class Mechanism:
     def chunk(self, policy: EGTSPolicy, memory: ActionMemory | None, obs: np.ndarray, tokens: np.ndarray,
               generator: torch.Generator | None = None, stats: dict | None = None) -> torch.Tensor:
         """Normalised action chunks (B, H, D_act) for observation windows (B, To, D_obs), tokens (B, K).
-        ``stats``, if given, receives ``"similarity"`` (B,): the top-1 similarity (NaN without memory)."""
+        ``stats``, if given, receives ``"similarity"`` (B,): the top-1 similarity (NaN without memory),
+        and ``"index"`` (B,): the top-1 entry (-1 for none; absent without memory)."""
         plan = policy.plan(torch.from_numpy(np.asarray(obs, np.float32)), torch.from_numpy(np.asarray(tokens, np.int64)))
         prior = retrieved = has = None
         idx = sim = None
@@ -353,6 +372,7 @@ class Mechanism:
             idx, sim = memory.retrieve(memory.query_keys(policy, obs, tokens), n, tokens if self.task_filter else None)
             if stats is not None:
                 stats["similarity"] = np.where(np.isfinite(sim[:, 0]), sim[:, 0], np.nan)
+                stats["index"] = idx[:, 0].copy()
             if self.prior_strength > 0:
                 ok = idx[:, : self.top_n] >= 0  # (B, n)
                 vals = memory.values[np.maximum(idx[:, : self.top_n], 0)] * ok[..., None, None]  # (B, n, H, D_act)
@@ -384,6 +404,7 @@ class FewShotPolicy:
         self.policy, self.memory, self.mech, self.seed = policy.eval(), memory, mechanism, seed
         self.ta = action_steps or policy.cfg.action_steps
         self.similarities = []
+        self.top1 = []  # the top-1 entry of every chunk planned since construction (-1: none or no memory)
         self.reset("", np.zeros(len(policy.cfg.task_vocab), np.int64))
 
     def reset(self, task: str, task_tokens: np.ndarray) -> None:
@@ -419,6 +440,7 @@ class FewShotPolicy:
             self._chunk += 1
             self._last_sim = float(st.get("similarity", [np.nan])[0])
             self.similarities.append(self._last_sim)
+            self.top1.append(int(st.get("index", [-1])[0]))
             a = self.policy.action_norm.unnormalize(x)[0, : self.ta].numpy()  # (Ta, D_act)
             self._queue = list(a)
         return self._queue.pop(0)

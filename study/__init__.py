@@ -7,6 +7,7 @@
 * :mod:`.fewshot_study`     ``skillmemo-study fewshot-study``: k demos of unseen pairs in memory vs fine-tuning, test seeds
 * :mod:`.prechecks`         ``skillmemo-study prechecks``: small models, offline pre-checks P0-P3 per variant and layout
 * :mod:`.fewshot_objective` ``skillmemo-study objective``: retrieval-conditioned training against base-m, memory off
+* :mod:`.selffill`          ``skillmemo-study selffill``: a self-filling memory against frozen memory and none, in sequence
 * :mod:`.common`            what the studies share: atomic JSON writes, chunk windows, few-shot data, fleet summary
 * :mod:`.layout`            where the main study keeps everything, and the typed records it writes and reads back
 * :mod:`.report`            ``report.md``, ``summary.json`` and plots from the result files

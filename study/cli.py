@@ -37,6 +37,7 @@ STUDIES: dict[str, tuple[str, str]] = {
     "fewshot": ("fewshot", "few-shot composition from demos in-process: memory mechanisms on held-out pairs, offline then closed loop"),
     "fewshot-study": ("fewshot_study", "the few-shot lifelong study: k demos of unseen pairs in memory vs fine-tuning, test seeds, a fleet run"),
     "prechecks": ("prechecks", "small models, offline pre-checks P0-P3 per training variant and memory layout, no rollouts"),
+    "selffill": ("selffill", "a memory that fills itself with the robot's own successes, against frozen memory and none, in sequence"),
     "objective": ("fewshot_objective", "retrieval-conditioned training (regent-goal-m, memory off) against base-m over training seeds"),
 }
 

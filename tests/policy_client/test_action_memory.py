@@ -182,3 +182,19 @@ def test_goal_key_uses_the_given_dims_and_l2_similarity():
     assert ((rs.nn_sim[ok] > 0) & (rs.nn_sim[ok] <= 1)).all()
     res = Trainer(pol.train(), ds, TrainConfig(steps=3, batch_size=8, progress=False, retrieval_dims=dims)).train()
     assert res.policy.cfg.retrieval_cond == 2
+
+
+def test_extend_appends_entries_and_keeps_their_episodes_apart():
+    pol, _, eps = _policy()
+    a = ActionMemory.from_episodes(pol, eps[:2], key="obs")
+    b = ActionMemory.from_episodes(pol, eps[2:], key="obs")
+    ab = a.extend(b)
+    whole = ActionMemory.from_episodes(pol, eps, key="obs")
+    assert len(ab) == len(a) + len(b) == len(whole)
+    for f in ("keys", "values", "tokens", "episode"):
+        assert np.array_equal(getattr(ab, f), getattr(whole, f)), f  # the same as building from all episodes at once
+    q = ab.query_keys(pol, np.asarray(eps[2].obs, np.float32)[[3]][:, None].repeat(2, 1), eps[2].task_tokens[None])
+    idx, _ = ab.retrieve(q, 1)
+    assert idx[0, 0] >= len(a)  # a state of the appended episode finds the appended entries
+    with pytest.raises(ValueError, match="does not match"):
+        a.extend(ActionMemory.from_episodes(pol, eps, key="latent"))
