@@ -23,6 +23,7 @@ share of chunks whose top-1 neighbour is one of the robot's own entries.  The su
 arms over all episodes and over the last third (where the filled memory is fullest), and plots the
 success, the similarity and the own share in windows of episodes.
 
+The arms run in lockstep, ``--block`` episodes each in turn, so a run cut short leaves them at the same n.
 Resumable: each arm's result file (``OUT/arms/<arm>.json``) is rewritten every ``--block`` episodes;
 the self-filling arm's added entries are kept in ``WORK/selffill/<name>-added.npz`` (not results).
 """
@@ -95,8 +96,9 @@ def _added_path(cfg: SelfFillConfig) -> Path:
     return Path(cfg.work) / f"{Path(cfg.out).name}-added.npz"
 
 
-def run_arm(cfg: SelfFillConfig, arm: str) -> dict:
-    """Run (or resume) one arm; returns its result (also written to ``OUT/arms/<arm>.json``)."""
+def run_arm(cfg: SelfFillConfig, arm: str, until: int | None = None) -> dict:
+    """Run (or resume) one arm up to episode ``until`` (default: all); returns its result (also
+    written to ``OUT/arms/<arm>.json``)."""
     import torch
     from tqdm import tqdm
 
@@ -109,7 +111,8 @@ def run_arm(cfg: SelfFillConfig, arm: str) -> dict:
     sched = schedule(cfg)
     res = json.loads(path.read_text()) if path.exists() else {"arm": arm, "episodes": []}
     done = len(res["episodes"])
-    if done >= len(sched):
+    stop = len(sched) if until is None else min(until, len(sched))
+    if done >= stop:
         return res
     torch.set_num_threads(1)
     policy = load_checkpoint(cfg.ckpt)[0]
@@ -134,7 +137,7 @@ def run_arm(cfg: SelfFillConfig, arm: str) -> dict:
     envs = {p: TabletopEnv(task=p, **({"max_steps": cfg.max_steps} if cfg.max_steps else {})) for p in cfg.pairs}
     t0 = time.perf_counter() - res.get("wall_seconds", 0.0)
     try:
-        bar = tqdm(range(done, len(sched)), desc=arm, unit="ep", initial=done, total=len(sched))
+        bar = tqdm(range(done, stop), desc=arm, unit="ep", initial=done, total=len(sched))
         for i in bar:
             pair, seed = sched[i]
             n0 = len(fp.similarities)
@@ -150,7 +153,7 @@ def run_arm(cfg: SelfFillConfig, arm: str) -> dict:
                 fp.memory = fp.memory.extend(new)
                 added = new if added is None else added.extend(new)
                 src = np.concatenate([src, np.full(len(new), i, np.int64)])
-            if (i + 1) % cfg.block == 0 or i + 1 == len(sched):
+            if (i + 1) % cfg.block == 0 or i + 1 == stop:
                 if added is not None:
                     _save_added(_added_path(cfg), added, src)
                 res["wall_seconds"] = time.perf_counter() - t0
@@ -286,8 +289,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skillmemo-study selffill: error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    for a in cfg.arms:
-        run_arm(cfg, a)
+    total = len(schedule(cfg))
+    for hi in range(cfg.block, total + cfg.block, cfg.block):  # the arms in lockstep, block by block: a run cut
+        for a in cfg.arms:                                    # short leaves every arm at the same n
+            run_arm(cfg, a, until=hi)
+        summarise(cfg)
     print(to_markdown(summarise(cfg)))
     log.info("done in %.0fs", time.perf_counter() - t0)
     return 0

@@ -46,7 +46,8 @@ def _cfg(d, **kw):
 
 def test_arms_run_the_same_episodes_and_resume_to_the_same_result(trained):
     cfg = _cfg(trained)
-    res = {a: S.run_arm(cfg, a) for a in S.ARMS}
+    assert len(S.run_arm(cfg, "off", until=1)["episodes"]) == 1  # the lockstep's step: up to episode 1 only
+    res = {a: S.run_arm(cfg, a) for a in S.ARMS}  # "off" resumes from there
     sched = S.schedule(cfg)
     assert [p for p, _ in sched] == list(PAIRS) * 2 and sched[0][1] == sched[1][1] != sched[2][1]
     for a, r in res.items():
