@@ -801,6 +801,18 @@ class Bank:
         ids = np.sort(self._ids[: self.n])
         return ids[offset : offset + limit].tolist()
 
+    def search_cells(self, n_queries: int) -> int:
+        """About how many similarities a retrieval of ``n_queries`` queries computes on this bank's
+        index now (memd's large-lane rule): every row for the exact scan; for an IVF, the centroids
+        plus the ``nprobe`` lists a query probes, whose expected size is the lists' size-weighted
+        mean (``imbalance`` x n / nlist).  Read without the lock: a hint, not a promise."""
+        ix, n = self.index, max(self.n, 1)
+        if getattr(ix, "kind", "exact") == "ivf":
+            nlist = max(int(ix.nlist), 1)
+            per_query = nlist + min(int(ix.nprobe), nlist) * ix.imbalance() * n / nlist
+            return int(n_queries * min(per_query, n + nlist))
+        return int(n_queries * n)
+
     def stats(self) -> dict:
         """Counters, entries, prunes, robots and latency percentiles of this bank. Lock held."""
         c = self.counters

@@ -18,7 +18,9 @@ Bounded work and fairness (the limits are in :mod:`skillmemo.protocol.limits`):
 
 * two lanes: ``workers`` threads serve small requests; ``large_workers`` threads (default 1)
   serve large ones (a payload above ``LARGE_PAYLOAD_BYTES``, or a retrieval needing more than
-  ``LARGE_CELLS`` similarities or ``LARGE_RESULTS`` results), one request at a time each, so a
+  ``LARGE_CELLS`` similarities, counted as its bank's index scans them (``Bank.search_cells``:
+  every row for the exact scan, the centroids and probed lists for an IVF, so a one-query
+  retrieval of a 10^6-entry IVF bank is small), or ``LARGE_RESULTS`` results), one request at a time each, so a
   small request never queues behind a large one, and large ones cannot take all the memory:
   the large lane holds at most ``large_lane_bytes`` of payloads (queued and in service; one
   request is always admitted into an empty lane), and a large request beyond that is answered
@@ -456,10 +458,9 @@ class MemoryService:
                 q = msg.q = wire.ndarray(msg.q, "q")  # (d,) or (Q, d), a view of the payload
                 n_q = q.shape[0] if q.ndim == 2 else 1
                 try:
-                    entries = self.memory.bank(bank).n
+                    it.cells = self.memory.bank(bank).search_cells(n_q)  # what its index scans, not n_q x entries
                 except MemoryRejected:
-                    entries = 0  # refused with the memory's own message when it runs
-                it.cells = n_q * max(entries, 1)
+                    it.cells = n_q  # refused with the memory's own message when it runs
                 results = n_q * max(msg.top_n, 1)
                 it.large = it.cells > limits.LARGE_CELLS or results > limits.LARGE_RESULTS
             it.large = it.large or lane_large

@@ -98,3 +98,36 @@ def test_a_small_retrieval_behind_a_large_one_is_answered_first(tmp_path):
             big.join(120)
             assert len(r.ids) == 4
             assert order == ["small", "big"], (trial, order)
+
+
+@pytest.mark.slow
+def test_a_retrieval_is_large_by_what_its_index_scans_not_by_the_banks_size(tmp_path):
+    """Two banks of 20,000 entries and a retrieval of 14 queries: 280,000 query x entry pairs, more
+    than LARGE_CELLS.  The exact bank scans them all, so the retrieval goes to the large lane; the
+    IVF bank scans the centroids and a few lists per query and it stays in the small lane (memd's
+    ``server.large`` counts what the large lane served).  Both answer the same nearest entries."""
+    from skillmemo.protocol import limits
+
+    d, m, nq = 8, 20_000, 14
+    assert nq * m > limits.LARGE_CELLS
+    rng = np.random.default_rng(0)
+    keys = rng.normal(size=(m, d)).astype(np.float32)
+    with MemdProcess(tmp_path / "m").start() as memd:
+        c = memd.client(timeout=300)
+        ids = {}
+        for kind in ("exact", "ivf"):
+            c.create_bank(BankSchema(kind, d, 2, 2, "fs", capacity=m, index=kind))
+            ids[kind] = c.insert(kind, keys, np.full((m, 2, 2), 0.5), Provenance("seed"), "fs")
+        while True:  # the IVF is built in the background: wait for it (no time bound; the test's timeout)
+            ix = c.stats("ivf")["index"]
+            if ix["kind"] == "ivf" and not ix["rebuilding"]:
+                break
+        rows = rng.choice(m, nq, replace=False)
+        q = keys[rows] + 0.001
+        served = c.server_stats()["server"]["large"]
+        got_ivf = c.retrieve("ivf", q, 4, "fs")
+        assert c.server_stats()["server"]["large"] == served  # the small lane
+        got_exact = c.retrieve("exact", q, 4, "fs")
+        assert c.server_stats()["server"]["large"] == served + 1  # the large lane
+        for r_ivf, r_ex, row in zip(got_ivf, got_exact, rows):
+            assert r_ex.ids[0] == ids["exact"][row] and r_ivf.ids[0] == ids["ivf"][row]  # each finds its own key
