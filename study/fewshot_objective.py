@@ -42,6 +42,7 @@ from skillmemo.protocol.config import Config, add_config_flags, config_error, co
 
 from . import fewshot
 from .common import write_json
+from .stats import paired_text
 
 log = logging.getLogger("skillmemo.fewshot_objective")
 
@@ -263,12 +264,6 @@ def summarise(out: Path) -> dict:
     return s
 
 
-def _d(d: dict) -> str:
-    if not d or d.get("diff") is None:
-        return "-"
-    return f"{100 * d['diff']:+.1f} [{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], p {d['p_mcnemar']:.3f}, n {d['n']}"
-
-
 def to_markdown(s: dict) -> str:
     lines = ["| arm (memory off) | n | success | per training seed |", "|---|---|---|---|"]
     for a, r in s["rates"].items():
@@ -276,7 +271,7 @@ def to_markdown(s: dict) -> str:
         lines.append(f"| {a} | {r['n']} | {100 * r['success']:.1f}% | {ps} |")
     lines += ["", "| paired, A - B (points) | pooled [95%] | per training seed |", "|---|---|---|"]
     for name, c in s["comparisons"].items():
-        lines.append(f"| {name} | {_d(c['pooled'])} | " + "; ".join(f"s{k}: {_d(v)}" for k, v in c["per_seed"].items()) + " |")
+        lines.append(f"| {name} | {paired_text(c['pooled'])} | " + "; ".join(f"s{k}: {paired_text(v)}" for k, v in c["per_seed"].items()) + " |")
     v = s["verdict"]
     if v:
         lines += ["", f"Bar ({v['bar']}): {'HOLDS' if v['holds'] else 'does not hold'} "

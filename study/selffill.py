@@ -44,6 +44,7 @@ from skillmemo.protocol.config import Config, add_config_flags, config_error, co
 
 from . import fewshot
 from .common import write_json
+from .stats import paired_text
 
 log = logging.getLogger("skillmemo.selffill")
 
@@ -219,12 +220,6 @@ def _window(eps: dict, order: dict, lo: int, hi: int) -> dict:
             "top1_similarity": float(np.mean(sims)) if sims else None, "own_top1_share": float(np.mean(own)) if own else None}
 
 
-def _d(d: dict) -> str:
-    if not d or d.get("diff") is None:
-        return "-"
-    return f"{100 * d['diff']:+.1f} [{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], p {d['p_mcnemar']:.3f}, n {d['n']}"
-
-
 def to_markdown(s: dict) -> str:
     c = s["config"]
     lines = [f"# Self-filling memory: {', '.join(c['pairs'])}, {s['episodes_per_arm']} sequential episodes per arm, "
@@ -236,7 +231,7 @@ def to_markdown(s: dict) -> str:
                      f"{f(r['top1_similarity'])} | {f(r['own_top1_share'])} |")
     lines += ["", "| paired, A - B (points) | all episodes | last third |", "|---|---|---|"]
     for k, v in s["comparisons"].items():
-        lines.append(f"| {k} | {_d(v['all'])} | {_d(v['last_third'])} |")
+        lines.append(f"| {k} | {paired_text(v['all'])} | {paired_text(v['last_third'])} |")
     lines += ["", f"Windows of {s['window_episodes']} episodes (success, top-1 similarity, own share):", ""]
     for a, ws in s["windows"].items():
         lines.append(f"- {a}: " + "; ".join(

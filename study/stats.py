@@ -12,7 +12,7 @@ from typing import Any
 
 from skillmemo.sim_bridge.evaluate import wilson_interval
 
-__all__ = ["paired_difference", "wilson_interval"]
+__all__ = ["paired_difference", "paired_text", "wilson_interval"]
 
 
 def paired_difference(pairs: "list[tuple[bool, bool]]", z: float = 1.959963984540054) -> dict[str, Any]:
@@ -43,3 +43,15 @@ def paired_difference(pairs: "list[tuple[bool, bool]]", z: float = 1.95996398454
     p = 1.0 if m == 0 else min(1.0, 2 * sum(math.comb(m, i) for i in range(k + 1)) / 2**m)
     return {"n": n, "diff": diff, "ci": [max(-1.0, diff - dl), min(1.0, diff + du)], "a_only": b, "b_only": c,
             "p_mcnemar": p}
+
+
+def paired_text(d: dict | None) -> str:
+    """One :func:`paired_difference` as table text, in points: ``+8.0 [+0.5, +15.3], p 0.048, n 200``
+    (``-`` for none).
+
+    >>> paired_text(paired_difference([(True, False)] * 3 + [(True, True)] * 7))
+    '+30.0 [-3.8, +60.3], p 0.250, n 10'
+    """
+    if not d or d.get("diff") is None:
+        return "-"
+    return f"{100 * d['diff']:+.1f} [{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], p {d['p_mcnemar']:.3f}, n {d['n']}"
