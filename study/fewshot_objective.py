@@ -205,7 +205,10 @@ def claim(path: Path) -> bool:
                 continue
         os.write(fd, str(os.getpid()).encode())
         os.close(fd)
-        return not path.exists()
+        if path.exists():  # another process finished it before this one looked: leave no claim behind
+            c.unlink(missing_ok=True)
+            return False
+        return True
     return False
 
 

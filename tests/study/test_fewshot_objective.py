@@ -32,6 +32,9 @@ def test_a_block_is_claimed_by_one_process_and_a_dead_claim_is_taken_over(tmp_pa
     p.with_suffix(".claim").write_text(dead.strip())
     assert O.claim(p)  # its process is gone
     assert p.with_suffix(".claim").read_text() == str(os.getpid())
+    p.with_suffix(".claim").unlink()
+    p.write_text("{}")  # the block is done: nobody claims it, and no claim file is left behind
+    assert not O.claim(p) and not p.with_suffix(".claim").exists()
 
 
 def _write_block(out, arm, seed, block, outcomes):
