@@ -21,6 +21,8 @@ Arms (each trained once per training seed, one thread)::
                            also "base-m with the same extra input channels zeroed": the same architecture, never fed
     base-m-2x              control: base-m trained 6000 steps (does the objective only speed learning up?)
     regent-goal-m-random   control: a random step of each pool episode instead of its nearest (does retrieval matter?)
+    regent-goal-m-2x       control: regent-goal-m trained 6000 steps, against base-m-2x (does the objective still help
+                           once base-m is trained long enough?)
 
 Episodes run in blocks of ``--block`` per pair.  The order is the core comparison (base-m and
 regent-goal-m, all training seeds) block by block up to ``--blocks``, then the controls in the
@@ -47,7 +49,7 @@ from .stats import paired_text
 log = logging.getLogger("skillmemo.fewshot_objective")
 
 CORE = ("base-m", "regent-goal-m")
-CONTROLS = ("regent-goal-m-drop1", "base-m-2x", "regent-goal-m-random")
+CONTROLS = ("regent-goal-m-drop1", "base-m-2x", "regent-goal-m-random", "regent-goal-m-2x")
 # arm: (fewshot.MODELS entry it starts from, TrainConfig fields on top)
 ARMS: dict[str, tuple[str, dict]] = {
     "base-m": ("base-m", {}),
@@ -55,6 +57,7 @@ ARMS: dict[str, tuple[str, dict]] = {
     "regent-goal-m-drop1": ("regent-goal-m", {"retrieval_drop": 1.0}),
     "base-m-2x": ("base-m", {"steps": 6000}),
     "regent-goal-m-random": ("regent-goal-m", {"retrieval_neighbours": "random"}),
+    "regent-goal-m-2x": ("regent-goal-m", {"steps": 6000}),
 }
 FACTORY = "skillmemo.study.fewshot_objective:arm_policy"
 
@@ -254,6 +257,8 @@ def summarise(out: Path) -> dict:
         for a in ("regent-goal-m-drop1", "regent-goal-m-random", "base-m-2x"):
             if a in arms:
                 comps[f"regent-goal-m - {a}"] = compare(arms["regent-goal-m"], arms[a])
+    if "regent-goal-m-2x" in arms and "base-m-2x" in arms:  # the objective at the longer budget
+        comps["regent-goal-m-2x - base-m-2x"] = compare(arms["regent-goal-m-2x"], arms["base-m-2x"])
     core = comps.get("regent-goal-m - base-m", {}).get("pooled")
     verdict = None
     if core and core["n"]:
