@@ -21,6 +21,9 @@ P3 offline memory benefit
     chunk starts and the same initial noise in both arms, so only the fused gate differs.  Memory
     passes P3 only if the interval lies below zero.  Also reported for the held-out seen demos.
 
+The banks are in-process, so ``MemoryBuildConfig.bank`` is not used: the report's ``banks`` names
+the two (``BANK_KEEP``, ``BANK_ALL``) with what each holds, and every P2/P3 section its ``bank``.
+
 Example::
 
     from skillmemo.policy_client.diagnostics import precheck
@@ -49,7 +52,11 @@ from .fusion import fuse, memory_prior
 from .memory import build_memory
 from .model import EGTSPolicy
 
-__all__ = ["bootstrap_mean", "open_loop_error", "routing_with_intervals", "precheck"]
+__all__ = ["bootstrap_mean", "open_loop_error", "routing_with_intervals", "precheck", "BANK_KEEP", "BANK_ALL"]
+
+# the in-process banks of :func:`precheck` (the report's ``banks`` says what each held)
+BANK_KEEP = "precheck-keep"  # the training demos not held out: P2 and P3 on the held-out demos
+BANK_ALL = "precheck-all"  # every training demo: P3 on the unseen-pair demos
 
 
 def bootstrap_mean(values: np.ndarray, n_boot: int = 1000, seed: int = 0) -> dict:
@@ -177,7 +184,7 @@ def _memory_arms(policy, episodes, mem, bank, fusion: dict, seed: int, n_boot: i
     on = open_loop_error(policy, episodes, seed, mem, bank, **fusion)
     diff = on["per_episode"] - off["per_episode"]  # (E,) paired per episode
     d = bootstrap_mean(diff, n_boot, seed)
-    return {"without": bootstrap_mean(off["per_episode"], n_boot, seed), "with": bootstrap_mean(on["per_episode"], n_boot, seed),
+    return {"bank": bank, "without": bootstrap_mean(off["per_episode"], n_boot, seed), "with": bootstrap_mean(on["per_episode"], n_boot, seed),
             "diff": d, "passes": bool(d["hi"] < 0), "reliable_fraction": on["reliable_fraction"],
             "weight_l1": on["weight_l1"], "chunks": on["chunks"]}
 
@@ -197,21 +204,25 @@ def precheck(policy: EGTSPolicy, demos: "str | Sequence[Episode]", unseen_demos:
     unseen = load_episodes(unseen_demos) if unseen_demos is not None else []
     build = build or MemoryBuildConfig(segment_len=policy.cfg.horizon)
     fusion = {"top_n": top_n, "lam": lam, "delta": delta, "align": align, "align_offset": align_offset}
+    # the banks are in-process and named by what they hold; ``build.bank`` names none of them
+    b_keep = MemoryBuildConfig(**{**build.to_dict(), "bank": BANK_KEEP})
+    b_all = MemoryBuildConfig(**{**build.to_dict(), "bank": BANK_ALL})
+    banks = {BANK_KEEP: f"the {len(keep)} training demos not held out (P2, P3 held)"}
+    if unseen:
+        banks[BANK_ALL] = f"all {len(train)} training demos (P3 unseen)"
     rep: dict = {"n_train": len(train), "n_held": len(held), "n_unseen": len(unseen), "seed": seed, "n_boot": n_boot,
-                 "build": build.to_dict(), "fusion": fusion}
+                 "build": {k: v for k, v in build.to_dict().items() if k != "bank"}, "banks": banks, "fusion": fusion}
     rep["P0"] = {"held": bootstrap_mean(open_loop_error(policy, held, seed)["per_episode"], n_boot, seed)}
     rep["P1"] = {"held": routing_with_intervals(policy, held, n_boot, seed)}
     if unseen:
         rep["P1"]["unseen"] = routing_with_intervals(policy, unseen, n_boot, seed)
         rep["P0"]["unseen"] = bootstrap_mean(open_loop_error(policy, unseen, seed)["per_episode"], n_boot, seed)
-    b_keep = MemoryBuildConfig(**{**build.to_dict(), "bank": "precheck-keep"})
-    b_all = MemoryBuildConfig(**{**build.to_dict(), "bank": "precheck-all"})
     with open_memory("local") as mem:
         rk = build_memory(policy, keep, mem, b_keep)
         sens = gate_sensitivity(policy, held, n=n_sensitivity, seed=seed, memory=mem, bank=b_keep.bank, top_n=top_n, lam=lam,
                                 delta=delta, per_sample=True, align=align, align_offset=align_offset)
         per = sens.pop("per_sample")
-        rep["P2"] = {"bank_segments": rk.n_segments, "weight_l1_swap": sens["weight_l1_swap"],
+        rep["P2"] = {"bank": b_keep.bank, "bank_segments": rk.n_segments, "weight_l1_swap": sens["weight_l1_swap"],
                      "weight_l1_memory": sens["memory"]["weight_l1_memory"], "d_expert_mean": sens["d_expert_mean"],
                      **{k: _cluster_ci(per[k], per["episode"], n_boot, seed) for k in ("d_noise", "d_swap", "d_memory")}}
         rep["P2"]["swap_over_noise"] = rep["P2"]["d_swap"]["mean"] / max(rep["P2"]["d_noise"]["mean"], 1e-12)

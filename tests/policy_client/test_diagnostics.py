@@ -12,7 +12,7 @@ from policy_synth import TINY_MODEL, make_episodes  # noqa: E402
 
 from skillmemo.policy_client.cli import main  # noqa: E402
 from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig, TrainConfig  # noqa: E402
-from skillmemo.policy_client.diagnostics import bootstrap_mean, open_loop_error, precheck  # noqa: E402
+from skillmemo.policy_client.diagnostics import BANK_ALL, BANK_KEEP, bootstrap_mean, open_loop_error, precheck  # noqa: E402
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.trainer import train_policy  # noqa: E402
 from skillmemo.protocol.episodes import write_episodes  # noqa: E402
@@ -73,6 +73,10 @@ def test_precheck_reports_every_figure_with_an_interval():
     assert u["diff"]["mean"] == pytest.approx(u["with"]["mean"] - u["without"]["mean"])
     assert u["passes"] == (u["diff"]["hi"] < 0) and u["reliable_fraction"] == 1.0
     assert rep["P3"]["bank_segments_all"] == 10 * 5  # every training demo, 5 segments of 8 each
+    # the report names the in-process banks it used, not MemoryBuildConfig's default "skills"
+    assert "bank" not in rep["build"] and set(rep["banks"]) == {BANK_KEEP, BANK_ALL}
+    assert rep["P2"]["bank"] == rep["P3"]["held"]["bank"] == BANK_KEEP and u["bank"] == BANK_ALL
+    assert rep["banks"][BANK_KEEP].startswith(f"the {rep['n_train'] - rep['n_held']} training demos")
     # lambda = 1: fusion is the identity, so memory changes nothing, exactly
     same = precheck(res.policy, eps, unseen, lam=1.0, n_boot=50, n_sensitivity=16)
     assert same["P3"]["unseen"]["diff"]["mean"] == pytest.approx(0.0, abs=1e-7) and not same["P3"]["unseen"]["passes"]
@@ -90,13 +94,20 @@ def test_cli_precheck_writes_json(tmp_path, capsys):
     out = tmp_path / "sub" / "p.json"
     assert main(["precheck", "--ckpt", str(tmp_path / "p.pt"), "--demos", str(tmp_path / "d.mcap"), "--unseen-demos",
                  str(tmp_path / "u.mcap"), "--out", str(out), "--n-boot", "50", "--samples", "16",
-                 "--key", "start", "--value", "chunk", "--stride", "2", "--align", "index"]) == 0
+                 "--key", "start", "--value", "chunk", "--stride", "2", "--align", "index", "--bank", "fleet"]) == 0
     line = json.loads(capsys.readouterr().out)
     rep = json.loads(out.read_text())
     assert line["out"] == str(out) and rep["build"]["key"] == "start" and rep["fusion"]["align"] == "index"
+    assert "fleet" not in out.read_text() and rep["P3"]["unseen"]["bank"] == BANK_ALL  # --bank names no bank it used
     assert rep["model_config"]["horizon"] == 8 and "unseen" in rep["P3"] and line["P3_passes"] == rep["P3"]["unseen"]["passes"]
     assert main(["precheck", "--ckpt", str(tmp_path / "p.pt"), "--demos", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "--demos" in capsys.readouterr().err
     assert main(["precheck", "--ckpt", str(tmp_path / "p.pt"), "--demos", str(tmp_path / "d.mcap"), "--out", str(out),
                  "--value", "chunk", "--segment-len", "16"]) == 2
     assert "segment_len=16" in capsys.readouterr().err
+    # without unseen demos only the held-out bank exists, and the report says so
+    assert main(["precheck", "--ckpt", str(tmp_path / "p.pt"), "--demos", str(tmp_path / "d.mcap"), "--out", str(out),
+                 "--n-boot", "20", "--samples", "8"]) == 0
+    capsys.readouterr()
+    rep = json.loads(out.read_text())
+    assert set(rep["banks"]) == {BANK_KEEP} and "unseen" not in rep["P3"] and rep["P3"]["held"]["bank"] == BANK_KEEP
