@@ -201,6 +201,13 @@ class EpisodeWriter:
         self._next_ns = last + 1_000_000  # the next episode starts 1 ms after this one ended
         self.count += 1
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """An MCAP metadata record ``name`` (string to string) in this file; :func:`read_metadata`
+        reads it back.  Written with the file, so it is under the final name only if the file is."""
+        if self._closed:
+            raise ValueError(f"EpisodeWriter({self.path}) is closed")
+        self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
     def close(self) -> None:
         """Finish the file and move it to its final name."""
         if not self._closed:
@@ -303,6 +310,21 @@ def _iter_file(path: _Path):
         except (KeyError, ValueError, TypeError) as e:
             raise EpisodeFormatError(f"{path}: episode {idx} ({h.get('episode_id')!r}) is malformed: {e}") from e
         yield ep
+
+
+def read_metadata(path: "str | _os.PathLike") -> dict[str, dict[str, str]]:
+    """The metadata records of one MCAP episode file by name (``"skillmemo"``: its format and
+    version, and whatever :meth:`EpisodeWriter.add_metadata` added); :class:`EpisodeFormatError`
+    if the file is not a readable MCAP file."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except OSError:
+        raise
+    except Exception as e:  # mcap raises several types for garbage and truncation
+        raise EpisodeFormatError(f"{path}: not a readable MCAP episode file ({type(e).__name__}: {e})") from e
 
 
 def iter_episodes(path: "str | _os.PathLike"):

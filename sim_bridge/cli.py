@@ -28,6 +28,10 @@ Any other environment comes in through one door, for both commands::
 with the ``--demonstrator-arg`` pairs.  For another environment ``--tasks`` are the names its
 ``set_task`` accepts (default: its own task), ``--split``, ``--env`` and ``--rrd`` are the
 tabletop's, and seeds are the same train/val/test ranges.
+
+Ctrl-C or SIGTERM stops a command with one line and status 130 / 143.  ``collect`` then keeps
+the tasks it finished and removes its cut-off ``.partial`` files; the same command again reuses
+every task whose file that request finished and records the rest (``--overwrite``: all anew).
 """
 
 from __future__ import annotations
@@ -94,10 +98,12 @@ def cmd_collect(args) -> int:
                           env_overrides=overrides, env_factory=factory, env_args=env_args,
                           demonstrator=args.demonstrator,
                           demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
-                          progress=not args.quiet, workers=args.workers)
+                          progress=not args.quiet, workers=args.workers, overwrite=args.overwrite)
     for t, path in stats.files.items():
-        print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}")
-    print(f"{sum(stats.kept.values())} demos, {stats.steps} control steps, {stats.wall_time:.1f} s")
+        again = " (finished before, kept)" if t in stats.reused else ""
+        print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}{again}")
+    reused = f" ({len(stats.reused)} of {len(stats.files)} tasks finished before)" if stats.reused else ""
+    print(f"{sum(stats.kept.values())} demos{reused}, {stats.steps} control steps, {stats.wall_time:.1f} s")
     return 0
 
 
@@ -197,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'expert' (default) or 'package.module:factory', called as factory(env, **demonstrator args)")
     c.add_argument("--demonstrator-arg", action="append", metavar="KEY=VALUE", help="argument for the demonstrator factory (repeatable)")
     c.add_argument("--workers", type=int, default=1, help="tasks collected at once in separate processes")
+    c.add_argument("--overwrite", action="store_true",
+                   help="record every task anew; by default a task whose file a run of the same request finished is "
+                        "kept, and a file of another request (episodes, seed offset, noise, env ...) is refused")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=cmd_collect)
 
@@ -233,11 +242,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from skillmemo.protocol.config import os_error_text
+
+    from .workers import StopSignals
     from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 
     args = build_parser().parse_args(argv)
+    stop = StopSignals()  # SIGTERM stops it as Ctrl-C does: clean-up, one line, 143
     try:
-        return int(args.fn(args) or 0)
+        with stop:
+            return int(args.fn(args) or 0)
     except ValueError as e:
         print(f"skillmemo-sim {args.cmd}: error: {e}", file=sys.stderr)
         return 2
@@ -255,12 +268,12 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        kept = {"collect": f"{getattr(args, 'out', '')} holds the tasks finished so far (the one under way "
-                           "is not kept); run the same command again (it records every task anew)",
+        kept = {"collect": f"{getattr(args, 'out', '')} holds the tasks finished so far (the ones under way "
+                           "are not kept); run the same command again: it keeps them and records the rest",
                 "eval": "nothing was written (eval.json is written at the end); run the same command again"}.get(
                     args.cmd, "nothing was written")
-        print(f"\nskillmemo-sim {args.cmd}: interrupted; {kept}", file=sys.stderr)
-        return 130
+        print(f"\nskillmemo-sim {args.cmd}: {stop.what}; {kept}", file=sys.stderr)
+        return stop.status
 
 
 if __name__ == "__main__":

@@ -14,6 +14,18 @@ demo is fixed by its task and seed.  Each file loads back with
 
 Files are ``<object>-<receptacle>.mcap`` for the tabletop and ``<task name>.mcap`` (made
 file-name safe) for another environment.
+
+Resuming: a task's file is written as ``NAME.partial`` and renamed when the task is done
+(:class:`~skillmemo.protocol.episodes.EpisodeWriter`), and it carries a ``skillmemo.collect``
+metadata record: the request that made it (task, episodes per task, seed offset, noise, attempt
+budget, environment and demonstrator with their arguments, recording version) and what it
+kept.  A task whose final file exists with the same request is finished: a rerun reuses it
+and records only the rest.  A file made by another request (say another ``--episodes`` or
+``--noise``), or with no such record, is refused by name before anything is collected, unless
+``overwrite`` records every task anew.  Code is not part of the request: after changing the
+expert or the environment, collect anew.  An interrupted run (Ctrl-C, SIGTERM, an error)
+removes the ``.partial`` files of its tasks, the workers' too (a worker stopped by its pool
+cannot), and a run removes a ``.partial`` left by a killed one.
 """
 
 from __future__ import annotations
@@ -25,12 +37,15 @@ from pathlib import Path
 from typing import Any, Callable
 
 from skillmemo.protocol.contracts import FactorySpec
-from skillmemo.protocol.episodes import EpisodeWriter
+from skillmemo.protocol.episodes import RECORDING_VERSION, EpisodeFormatError, EpisodeWriter, jsonable, read_metadata
 from skillmemo.protocol.rollout import run_episode
 
 from .workers import spawn_pool
 from .policy_api import DEFAULT_DEMONSTRATOR, DEMONSTRATOR_GROUP, EnvSpec, factory_name, load_demonstrator, load_factory, task_file_stem
 from .tasks import TRAIN_SEEDS, Task, check_seeds, parse_task
+
+
+COLLECT_RECORD = "skillmemo.collect"  # the metadata record of a collected task's file (module docstring)
 
 
 @dataclass
@@ -40,9 +55,11 @@ class CollectStats:
     attempts: dict[str, int] = field(default_factory=dict)
     steps: int = 0
     wall_time: float = 0.0
+    reused: list[str] = field(default_factory=list)  # tasks whose finished file was kept, not recorded again
 
     def to_json(self) -> dict:
-        return {"files": self.files, "kept": self.kept, "attempts": self.attempts, "steps": self.steps, "wall_time": self.wall_time}
+        return {"files": self.files, "kept": self.kept, "attempts": self.attempts, "steps": self.steps, "wall_time": self.wall_time,
+                "reused": self.reused}
 
 
 def task_filename(task: "Task | str") -> str:
@@ -62,6 +79,46 @@ class _Job:
     demonstrator: "str | FactorySpec | Callable[..., Any] | None"  # None: the scripted expert
     demonstrator_args: dict
     max_attempts: int
+
+
+def _factory_id(factory, default: str) -> dict:
+    return {"name": factory_name(factory, default), "kwargs": factory.kwargs if isinstance(factory, FactorySpec) else {}}
+
+
+def _request(job: _Job) -> dict:
+    """What fixes a task's file (the module docstring), as JSON data."""
+    task = job.task
+    req = {"task": task.short if isinstance(task, Task) else str(task), "episodes": job.episodes_per_task,
+           "seed_offset": job.seed_offset, "noise": job.noise, "max_attempts": job.max_attempts,
+           "env": _factory_id(job.env.factory, "tabletop"), "env_settings": job.env.settings,
+           "demonstrator": _factory_id(job.demonstrator, "expert"), "demonstrator_args": job.demonstrator_args,
+           "recording_version": RECORDING_VERSION}
+    return json.loads(json.dumps(jsonable(req, strict=True), sort_keys=True))  # tuples as lists, as read back
+
+
+def _finished(job: _Job) -> "tuple[str, int, int, int] | None":
+    """(path, kept, attempts, steps) of the task's final file if it was recorded for this very
+    request; None if there is none.  ValueError naming the file and what differs otherwise."""
+    path = job.out / task_filename(job.task)
+    if not path.exists():
+        return None
+    redo = "remove it, collect into another folder, or record it anew with overwrite (skillmemo-sim collect --overwrite)"
+    try:
+        record = read_metadata(path).get(COLLECT_RECORD)
+    except EpisodeFormatError as e:
+        raise ValueError(f"{e}; {redo}") from e
+    if record is None:
+        raise ValueError(f"{path} exists but was not recorded by this collect (no {COLLECT_RECORD} record); {redo}")
+    want = _request(job)
+    try:
+        got = json.loads(record["request"])
+        counts = int(record["kept"]), int(record["attempts"]), int(record["steps"])
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{path}: its {COLLECT_RECORD} record is malformed ({e}); {redo}") from e
+    if got != want:
+        diff = ", ".join(f"{k} {got.get(k)!r} (asked {want.get(k)!r})" for k in sorted(set(got) | set(want)) if got.get(k) != want.get(k))
+        raise ValueError(f"{path} holds another collection: {diff}; {redo}")
+    return (str(path), *counts)
 
 
 def _build_demonstrator(job: _Job, env):
@@ -105,6 +162,8 @@ def _collect_task(job: _Job, bar=None) -> tuple[str, int, int, int]:
                         bar.update(1)
                 if bar is not None:
                     bar.set_postfix_str(f"{name} kept {kept}/{attempts}")
+            w.add_metadata(COLLECT_RECORD, {"request": json.dumps(_request(job), sort_keys=True), "kept": str(kept),
+                                            "attempts": str(attempts), "steps": str(steps)})
     finally:
         env.close()
     return str(path), kept, attempts, steps
@@ -125,6 +184,7 @@ def collect_demos(
     max_attempts_factor: float = 1.5,
     progress: bool = True,
     workers: int = 1,
+    overwrite: bool = False,
 ) -> CollectStats:
     """Collect demos for each task into ``out_dir`` (one MCAP file per task, see the module docstring).
 
@@ -136,6 +196,10 @@ def collect_demos(
 
     ``workers > 1`` collects that many tasks at once in separate processes (the factories must
     then be specs or module-level callables); the files are the same as a serial run's.
+
+    A task whose finished file was recorded for the same request is kept, not collected again
+    (``CollectStats.reused``); a file of another request raises ValueError before anything is
+    collected, unless ``overwrite`` (record every task anew).  See the module docstring.
 
     Example (tabletop; about 10 s)::
 
@@ -176,18 +240,34 @@ def collect_demos(
     t0 = time.perf_counter()
     jobs = [_Job(t, episodes_per_task, out, seed_offset, noise, env_spec, demonstrator, dict(demonstrator_args or {}),
                  max_attempts) for t in task_list]
-    if workers == 1:
-        bar = tqdm(total=len(task_list) * episodes_per_task, desc="collect", unit="demo", disable=not progress)
-        try:
-            done = [_collect_task(job, bar=bar) for job in jobs]
-        finally:
-            bar.close()
-    else:
-        # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
-        with spawn_pool(min(workers, len(jobs))) as pool:
-            done = list(tqdm(pool.imap(_collect_task, jobs), total=len(jobs), desc="collect", unit="task", disable=not progress))
-    for task, (path, kept, attempts, steps) in zip(task_list, done):
+    finished = {} if overwrite else {i: f for i, job in enumerate(jobs) if (f := _finished(job)) is not None}  # all checked first
+    todo = [job for i, job in enumerate(jobs) if i not in finished]
+    partials = [out / (task_filename(job.task) + ".partial") for job in jobs]
+    for p in partials:  # left by a killed run: nothing finishes them
+        p.unlink(missing_ok=True)
+    try:
+        if not todo:
+            recorded = []
+        elif workers == 1:
+            bar = tqdm(total=len(todo) * episodes_per_task, desc="collect", unit="demo", disable=not progress)
+            try:
+                recorded = [_collect_task(job, bar=bar) for job in todo]
+            finally:
+                bar.close()
+        else:
+            # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
+            with spawn_pool(min(workers, len(todo))) as pool:
+                recorded = list(tqdm(pool.imap(_collect_task, todo), total=len(todo), desc="collect", unit="task",
+                                     disable=not progress))
+    finally:  # a finished task's file has its final name; after Ctrl-C, SIGTERM or an error the pool is down
+        for p in partials:  # and its workers' files are cut off
+            p.unlink(missing_ok=True)
+    it = iter(recorded)
+    done = [finished[i] if i in finished else next(it) for i in range(len(jobs))]
+    for i, (task, (path, kept, attempts, steps)) in enumerate(zip(task_list, done)):
         name = task.short if isinstance(task, Task) else task
+        if i in finished:
+            stats.reused.append(name)
         stats.files[name] = path
         stats.kept[name] = kept
         stats.attempts[name] = attempts

@@ -1,4 +1,5 @@
-"""Worker pools of collection and evaluation: spawned processes that leave Ctrl-C to their parent.
+"""Worker pools of collection and evaluation: spawned processes that leave Ctrl-C to their parent;
+and :class:`StopSignals`, which makes SIGTERM stop a command as Ctrl-C does.
 
 A Ctrl-C at a terminal reaches the whole process group. A worker that handled it would print a
 traceback of its own, and one still importing torch would print one from the spawn bootstrap. So
@@ -10,6 +11,8 @@ Example (runs as is)::
 
     with spawn_pool(2) as pool:
         assert pool.map(abs, [-1, -2]) == [1, 2]
+    with StopSignals() as stop:
+        pass  # a long command: Ctrl-C or SIGTERM raise KeyboardInterrupt here, stop.status is then 130 / 143
 """
 
 from __future__ import annotations
@@ -35,3 +38,51 @@ def spawn_pool(n: int, initializer: Callable[..., Any] | None = None, initargs: 
     finally:
         if main:
             signal.signal(signal.SIGINT, before)
+
+
+class StopSignals:
+    """``with StopSignals(on_stop) as stop:`` SIGINT (Ctrl-C) and SIGTERM (``kill PID``, a job
+    scheduler, a parent stopping its children) raise :class:`KeyboardInterrupt` in the main
+    thread, so that ``finally`` blocks run and the command can say what it kept.  The first
+    signal also sets both to ignored (a second must not break that clean-up), records itself in
+    ``stop.signum`` (``stop.status`` is 128 + it, ``stop.what`` "interrupted" or "terminated")
+    and calls ``on_stop()`` before raising.  Only signals at their default disposition are taken
+    (one the process was started ignoring stays ignored), only in the main thread; the previous
+    handlers come back on exit."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, on_stop: Callable[[], Any] | None = None):
+        self.on_stop = on_stop
+        self.signum: int | None = None
+        self._before: dict = {}
+
+    @property
+    def status(self) -> int:
+        """The exit status of a command stopped by the signal: 130 for SIGINT, 143 for SIGTERM."""
+        return 128 + (self.signum or signal.SIGINT)
+
+    @property
+    def what(self) -> str:
+        return "terminated" if self.signum == signal.SIGTERM else "interrupted"
+
+    def _handle(self, signum, frame) -> None:
+        for s in self.SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        self.signum = signum
+        if self.on_stop is not None:
+            self.on_stop()
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                h = signal.getsignal(s)
+                if h in (signal.default_int_handler, signal.SIG_DFL):
+                    self._before[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._before.items():
+            signal.signal(s, h)
+        self._before.clear()

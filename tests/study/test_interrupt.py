@@ -8,70 +8,14 @@ Ctrl-C does.  Guarded by generous timeouts only: no timing bound.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
-GUARD_S = 300  # anything slower than this is a hang, not a slow machine
-
-
-def script(name: str) -> str:
-    return shutil.which(name) or str(Path(sys.executable).with_name(name))
-
-
-class Running:
-    """A console script in its own process group, its stderr collected as it comes."""
-
-    def __init__(self, cmd: list[str]):
-        self.p = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                  start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        self.err = b""
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        while chunk := os.read(self.p.stderr.fileno(), 65536):
-            self.err += chunk
-
-    def wait_for(self, text: str) -> None:
-        t_end = time.monotonic() + GUARD_S
-        while text.encode() not in self.err:
-            if self.p.poll() is not None or time.monotonic() > t_end:
-                self.kill()
-                pytest.fail(f"{text!r} never appeared (exit {self.p.returncode}):\n{self.err.decode(errors='replace')[-3000:]}")
-            time.sleep(0.1)
-
-    def ctrl_c(self) -> tuple[int, str]:
-        os.killpg(self.p.pid, signal.SIGINT)
-        try:
-            rc = self.p.wait(timeout=GUARD_S)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            pytest.fail("did not exit after Ctrl-C")
-        self._t.join(timeout=30)
-        return rc, self.err.decode(errors="replace")
-
-    def group_gone(self) -> bool:
-        t_end = time.monotonic() + 60
-        while time.monotonic() < t_end:
-            try:
-                os.killpg(self.p.pid, 0)
-            except ProcessLookupError:
-                return True
-            time.sleep(0.2)
-        return False
-
-    def kill(self) -> None:
-        try:
-            os.killpg(self.p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+from running import GUARD_S, Running, script
 
 
 def test_ctrl_c_in_the_study_keeps_the_finished_steps_and_says_how_to_resume(tmp_path):
