@@ -28,7 +28,6 @@ import importlib
 import logging
 import multiprocessing
 import os
-import signal
 import sys
 
 # subcommand -> (module under skillmemo.study with build_parser() and main(argv), one line on what it studies)
@@ -90,27 +89,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-_received: list[int] = []  # the signal that stopped the run, for the exit status
-
-
-def _interrupt(signum, frame) -> None:
+def _stop_workers() -> None:
     """Ctrl-C or SIGTERM: stop the worker processes now (they ignore SIGINT, so that none prints a
-    traceback, and a process pool would otherwise finish its running jobs first), then unwind,
-    which stops the fleet robots and memd."""
-    for s in STOP_SIGNALS:  # a second signal must not break the clean-up
-        signal.signal(s, signal.SIG_IGN)
-    _received.append(signum)
+    traceback, and a process pool would otherwise finish its running jobs first); the unwinding
+    that follows stops the fleet robots and memd."""
     from skillmemo.sim_bridge.evaluate import terminate_kept_workers
 
     terminate_kept_workers()  # as a pool: terminating its workers one by one, it would start new ones
     for child in multiprocessing.active_children():
         child.terminate()
-    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     from skillmemo.protocol.config import os_error_text
+    from skillmemo.sim_bridge.workers import StopSignals
 
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -120,13 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skillmemo-study: error: unknown study {argv[0]!r}\n{studies_help()}", file=sys.stderr)
         return 2
     args = build_parser().parse_args(argv)
-    before = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-    ours = [s for s, h in before.items() if h in (signal.default_int_handler, signal.SIG_DFL)]  # (not when started ignoring one)
-    for s in ours:
-        signal.signal(s, _interrupt)
-    _received.clear()
+    stop = StopSignals(on_stop=_stop_workers)
     try:
-        return run(args)
+        with stop:
+            return run(args)
     except ValueError as e:
         print(f"skillmemo-study: error: {e}", file=sys.stderr)
         return 2
@@ -136,14 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         results = args.results or os.path.join(args.out, "results")
-        signum = _received[0] if _received else signal.SIGINT
-        what = "terminated" if signum == signal.SIGTERM else "interrupted"
-        print(f"\nskillmemo-study: {what}; the finished steps are kept in {args.out} (results in {results}); "
+        print(f"\nskillmemo-study: {stop.what}; the finished steps are kept in {args.out} (results in {results}); "
               "run the same command again to resume from them", file=sys.stderr)
-        return 128 + signum
-    finally:
-        for s in ours:
-            signal.signal(s, before[s])
+        return stop.status
 
 
 if __name__ == "__main__":

@@ -27,15 +27,19 @@ no answer is sent again up to ``--write-retries`` times with the same request id
 counts once (``Memory.insert`` and ``Memory.feedback`` are exactly once per request id).  Each
 log line carries the episode's retried and undelivered writes, and the robot's last line sums
 them: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; writes: 27 delivered (1 after a
-retry), 0 undelivered``.
+retry), 0 undelivered`` (with its retrievals, see below).
 
 ``--async-planning`` plans the next chunk in a thread while the current one executes
 (:class:`~skillmemo.robot_bridge.planner.AsyncPlanner`; every step's observation still reaches
 the policy's history and its lifelong insert); it is off by default, as the study's tabletop
 figures were measured with planning inside ``act()``.
 
-Ctrl-C stops it within the current episode: the finished episodes stay in ``--log`` and the
-line printed says how to run the rest (exit status 130).
+The last line is the robot's summary: episodes and successes, its retrievals by status and its
+writes, ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; retrievals: 230 ok, 4 timeout;
+writes: 27 delivered (1 after a retry), 0 undelivered``.  Ctrl-C or SIGTERM (``kill PID``, or
+the study stopping its fleet) stops it within the current episode: it prints the same summary
+of the finished episodes, which stay in ``--log``, and a line saying how to run the rest (exit
+status 130 for Ctrl-C, 143 for SIGTERM).
 
 Where the checkpoint and the bank come from: ``skillmemo-policy train`` writes an EGTS
 checkpoint and ``skillmemo-policy build-memory --ckpt egts.pt --demos DEMOS --bank fleet``
@@ -49,7 +53,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import time
 import uuid
@@ -241,7 +244,18 @@ def tasks_from_args(args: argparse.Namespace) -> tuple[list, "object | None"]:
     return tasks, split
 
 
+def robot_summary(robot_id: str, episodes: int, successes: int, log_path: Path, retrievals: Counter,
+                  mem: RetriedWrites) -> str:
+    """The robot's summary line: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl;
+    retrievals: 230 ok, 4 timeout; writes: 27 delivered (1 after a retry), 0 undelivered``
+    (``retrievals`` counts the chunks' memory statuses, :attr:`SkillMemoPolicy.counters`)."""
+    got = ", ".join(f"{n} {status}" for status, n in sorted(retrievals.items(), key=lambda kv: (-kv[1], kv[0])) if n) or "none"
+    return f"{robot_id}: {episodes} episodes ({successes} successful) in {log_path}; retrievals: {got}; {mem.summary()}"
+
+
 def main(argv=None) -> int:
+    from skillmemo.sim_bridge.workers import StopSignals
+
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -252,11 +266,13 @@ def main(argv=None) -> int:
         zargs = zenoh_args_from(args)
     except (ValueError, json.JSONDecodeError) as e:
         ap.error(str(e))
+    stop = StopSignals()  # Ctrl-C and SIGTERM stop it alike: the summary, then 130 / 143
     try:
-        return run(args, fusion, writes, tasks, split, zargs)
+        with stop:
+            return run(args, fusion, writes, tasks, split, zargs, stop)
     except KeyboardInterrupt:  # during start-up (imports, checkpoint): nothing was run
-        print(f"{ap.prog}: interrupted before the first episode; nothing written", file=sys.stderr)
-        return 130
+        print(f"{ap.prog}: {stop.what} before the first episode; nothing written", file=sys.stderr)
+        return stop.status
     except MemoryRejected as e:  # the bank does not fit this checkpoint, or does not exist
         print(f"{ap.prog}: refused: {e} (--bank names the bank; skillmemo-mem banks lists them)", file=sys.stderr)
         return 1
@@ -268,7 +284,9 @@ def main(argv=None) -> int:
         return 2
 
 
-def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
+def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
+    """The robot's episodes; ``stop`` (a :class:`~skillmemo.sim_bridge.workers.StopSignals`) says
+    which signal stopped it."""
     import torch
     from tqdm import tqdm
 
@@ -322,17 +340,17 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs) -> int:
                 f.flush()
                 done += 1
                 successes += bool(r.success)
-    except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up below
+    except KeyboardInterrupt:  # (StopSignals ignores a second signal, so the clean-up below runs)
         rest = args.episodes - done
-        print(f"\n{fusion.robot_id}: interrupted in episode {done + 1} of {args.episodes}; {done} finished episodes "
+        print(f"\n{robot_summary(fusion.robot_id, done, successes, log_path, robot.counters, mem)}", file=sys.stderr)
+        print(f"{fusion.robot_id}: {stop.what} in episode {done + 1} of {args.episodes}; {done} finished episodes "
               f"kept in {log_path}; {mem.summary()}; run the other {rest} with the same flags and "
               f"--seed-offset {args.seed_offset + done} --episodes {rest}", file=sys.stderr)
-        return 130
+        return stop.status
     finally:
         ctl.close()
         env.close()
-    print(f"{fusion.robot_id}: {done} episodes ({successes} successful) in {log_path}; {mem.summary()}", file=sys.stderr)
+    print(robot_summary(fusion.robot_id, done, successes, log_path, robot.counters, mem), file=sys.stderr)
     return 0
 
 

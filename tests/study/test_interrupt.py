@@ -7,10 +7,12 @@ Ctrl-C does.  Guarded by generous timeouts only: no timing bound.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -129,3 +131,59 @@ def test_sigterm_to_the_study_stops_its_memd_and_says_what_was_kept(tmp_path):
     assert rc == 143, err[-3000:]
     assert "Traceback" not in err, err[-5000:]
     assert f"skillmemo-study: terminated; the finished steps are kept in {out}" in err
+
+
+def _robot(memd, tmp_path, *flags):
+    """A real skillmemo-robot on an untrained checkpoint and a fresh bank, short episodes."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("pybullet")
+    from skillmemo.policy_client.checkpoint import save_checkpoint
+    from skillmemo.policy_client.config import MemoryBuildConfig, ModelConfig
+    from skillmemo.policy_client.memory import bank_schema
+    from skillmemo.policy_client.model import EGTSPolicy
+
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig()).eval()
+    ckpt = tmp_path / "p.pt"
+    save_checkpoint(ckpt, pol)
+    memd.client(timeout=20).create_bank(bank_schema(pol, MemoryBuildConfig(bank="fleet")), exist_ok=True)
+    return [script("skillmemo-robot"), "--robot-id", "r1", "--ckpt", ckpt, "--bank", "fleet", "--env-arg", "max_steps=16",
+            "--mode", "peer", "--connect", memd.endpoint, "--deadline-s", "2", *flags]
+
+
+def _summary_of(log: Path) -> str:
+    """The summary line the robot must print for the episodes in its log."""
+    eps = [json.loads(line) for line in log.read_text().splitlines()]
+    status = Counter()
+    for e in eps:
+        status.update(e["status"])
+    got = ", ".join(f"{n} {s}" for s, n in sorted(status.items(), key=lambda kv: (-kv[1], kv[0]))) or "none"
+    return f"r1: {len(eps)} episodes ({sum(e['success'] for e in eps)} successful) in {log}; retrievals: {got}; writes: "
+
+
+def test_sigterm_to_a_fleet_robot_prints_the_summary_of_a_normal_end(memd, tmp_path):
+    """SIGTERM to the robot alone (as the study stops its fleet): the summary line a normal end
+    prints (episodes, successes, retrievals by status, writes) for the episodes in its log, the
+    resume line, status 143.  A normal end of the same robot prints the same line."""
+    end_log = tmp_path / "end.jsonl"
+    done = subprocess.run(_robot(memd, tmp_path, "--episodes", "1", "--log", end_log), capture_output=True, text=True,
+                          timeout=GUARD_S)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stderr.strip().splitlines()[-1].startswith(_summary_of(end_log)), done.stderr[-3000:]
+
+    log = tmp_path / "r.jsonl"
+    run = Running(_robot(memd, tmp_path, "--episodes", "50", "--seed-offset", "3", "--log", log))
+    try:
+        run.wait_until(lambda: log.exists() and log.read_text().count("\n") >= 2, "two finished episodes")
+        rc, err = run.stop(signal.SIGTERM, group=False)
+    finally:
+        run.kill()
+    assert rc == 143, err[-3000:]
+    assert "Traceback" not in err, err[-5000:]
+    n = log.read_text().count("\n")  # the episodes it finished, read after it stopped
+    want = _summary_of(log)
+    assert sum(sum(json.loads(ln)["status"].values()) for ln in log.read_text().splitlines()) > 0  # retrievals were counted
+    lines = err.strip().splitlines()
+    assert lines[-2].startswith(want) and lines[-2].endswith(" undelivered"), err[-3000:]
+    assert lines[-1].startswith(f"r1: terminated in episode {n + 1} of 50; {n} finished episodes kept in {log}"), lines[-1]
+    assert f"--seed-offset {3 + n} --episodes {50 - n}" in lines[-1]
