@@ -35,7 +35,7 @@ the policy's history and its lifelong insert); it is off by default, as the stud
 figures were measured with planning inside ``act()``.
 
 The last line is the robot's summary: episodes and successes, its retrievals by status and its
-writes, ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; retrievals: 230 ok, 4 timeout;
+writes, ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; retrievals: 230 ok, 4 late;
 writes: 27 delivered (1 after a retry), 0 undelivered``.  Ctrl-C or SIGTERM (``kill PID``, or
 the study stopping its fleet) stops it within the current episode: it prints the same summary
 of the finished episodes, which stay in ``--log``, and a line saying how to run the rest (exit
@@ -247,7 +247,7 @@ def tasks_from_args(args: argparse.Namespace) -> tuple[list, "object | None"]:
 def robot_summary(robot_id: str, episodes: int, successes: int, log_path: Path, retrievals: Counter,
                   mem: RetriedWrites) -> str:
     """The robot's summary line: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl;
-    retrievals: 230 ok, 4 timeout; writes: 27 delivered (1 after a retry), 0 undelivered``
+    retrievals: 230 ok, 4 late; writes: 27 delivered (1 after a retry), 0 undelivered``
     (``retrievals`` counts the chunks' memory statuses, :attr:`SkillMemoPolicy.counters`)."""
     got = ", ".join(f"{n} {status}" for status, n in sorted(retrievals.items(), key=lambda kv: (-kv[1], kv[0])) if n) or "none"
     return f"{robot_id}: {episodes} episodes ({successes} successful) in {log_path}; retrievals: {got}; {mem.summary()}"
