@@ -1,4 +1,5 @@
-"""Shared fixtures: a real skillmemo-memd subprocess on loopback, always stopped afterwards."""
+"""Shared fixtures: a real skillmemo-memd subprocess on loopback, always stopped afterwards; and
+``--only-extras-aware``, the core-only pass of ``.ci/run`` (see ``core_selection.py``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from skillmemo.memory_server.process import MemdProcess
 
 sys.path.insert(0, str(Path(__file__).parent))  # float_tol.py: tolerances the arithmetic justifies
 
+from core_selection import extras_aware  # noqa: E402
+
 
 @pytest.fixture
 def memd(tmp_path):
@@ -21,3 +24,19 @@ def memd(tmp_path):
         yield proc
     finally:
         proc.close()
+
+
+def pytest_addoption(parser):
+    parser.addoption("--only-extras-aware", action="store_true",
+                     help="run only the test modules that can behave differently without the extras (tests/core_selection.py)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if not config.getoption("--only-extras-aware"):
+        return
+    keep, drop = [], []
+    for item in items:
+        (keep if extras_aware(Path(str(item.fspath))) else drop).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep

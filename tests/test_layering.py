@@ -2,6 +2,8 @@
 robot_bridge on protocol only; the study on top; and no part reaches into another part's private names."""
 
 import ast
+import re
+import sys
 from pathlib import Path
 
 import pytest
@@ -121,3 +123,49 @@ def test_the_private_use_check_catches_what_it_should(tmp_path):
     finally:
         globals()["ROOT"] = old
     assert found == ["imports skillmemo.fake.a:_f", "uses a._x (skillmemo.fake.a)", "uses aa._f (skillmemo.fake.a)"]
+
+
+def _dist_name(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _guarded(tree: ast.AST) -> set[int]:
+    """Line numbers of imports inside a ``try`` that handles ImportError (an optional import)."""
+    lines = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Try) and any(h.type is not None and re.search(r"\b(ImportError|ModuleNotFoundError)\b",
+                                                                               ast.unparse(h.type)) for h in node.handlers):
+            lines |= {n.lineno for stmt in node.body for n in ast.walk(stmt) if isinstance(n, (ast.Import, ast.ImportFrom))}
+    return lines
+
+
+@pytest.mark.parametrize("part", ["protocol", "memory_server"])
+def test_the_core_imports_only_its_declared_dependencies(part):
+    """protocol and memory_server (what ``EXTRAS=core`` installs) import only the standard library
+    and the project's own dependencies (no extra), but for optional imports guarded by
+    ``except ImportError``: so the core-only venv runs their code as the full one does, and the
+    core-only pass of .ci/run need not run their tests again (tests/core_selection.py)."""
+    import importlib.metadata as md
+
+    core = {_dist_name(re.match(r"[A-Za-z0-9._-]+", r).group(0)) for r in md.requires("skillmemo") or [] if "extra ==" not in r}
+    provided = md.packages_distributions()  # import name -> distributions
+    bad = []
+    for f in sorted((ROOT / part).rglob("*.py")):
+        tree = ast.parse(f.read_text(), str(f))
+        optional = _guarded(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                top = name.split(".")[0]
+                if top in sys.stdlib_module_names or top in ("__future__", "skillmemo") or node.lineno in optional:
+                    continue
+                dists = {_dist_name(d) for d in provided.get(top, [])}
+                if not dists & core:
+                    bad.append(f"{f.relative_to(ROOT)}:{node.lineno} imports {top} (distribution {sorted(dists) or '?'}), "
+                               f"not a core dependency {sorted(core)}")
+    assert not bad, "\n".join(bad)
