@@ -117,11 +117,13 @@ def test_router_toy_learns_to_route_by_the_slots(kind):
     assert on.sum() > 1.0, (kind, on)  # of the 2 bits the two slots hold
 
 
-@pytest.mark.timeout(1200)  # 188 s on one core beside a CPU hog: a deadline for a loaded machine
+@pytest.mark.timeout(1200)  # 188 s at 400 steps on one core beside a CPU hog: a deadline for a loaded machine
 def test_trainer_route_info_makes_routing_carry_the_task():
     eps = make_episodes(3, pairs=((0, 0), (0, 1), (1, 0), (1, 1)))  # every pair: the task is 2 bits
     model = {**TINY_MODEL, "horizon": 8, "action_steps": 4}
-    base = dict(steps=400, batch_size=32, progress=False, log_every=100)
+    # 250 steps: I(top1; task) off / on = 0.06 / 1.50 bits (at 400: 0.23 / 1.50, at 200: 0.04 / 1.16),
+    # so both bounds below hold with a margin of >= 0.5 bit
+    base = dict(steps=250, batch_size=32, progress=False, log_every=100)
     off, _ = train_policy(eps, model, TrainConfig(**base))
     on, _ = train_policy(eps, model, TrainConfig(**base, route_info="variational", route_info_weight=1.0,
                                                  route_info_start=50, route_info_ramp=50))
