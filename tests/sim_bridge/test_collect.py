@@ -52,6 +52,9 @@ def test_a_rerun_keeps_finished_tasks_and_refuses_another_request(tmp_path):
     write_episodes(out / "lemon-plate.mcap", read_episodes(out / "strawberry-bowl.mcap"))
     with pytest.raises(ValueError, match="was not recorded by this collect"):
         collect_demos(TASKS, 2, out, noise=0.05, progress=False)
+    (out / "lemon-plate.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(64))  # nor a damaged one
+    with pytest.raises(ValueError, match="not a readable MCAP episode file.*--overwrite"):
+        collect_demos(TASKS, 2, out, noise=0.05, progress=False)
 
     # only the missing task is recorded; a .partial left by a killed run is removed
     (out / "lemon-plate.mcap").unlink()
