@@ -122,8 +122,9 @@ def test_retrieval_conditioned_training_learns_to_use_what_memory_returns():
     """A REGENT-style model trained with neighbours from other episodes: at test time, the chunk
     follows what the memory returns (no gradient step), and an empty memory still gives a chunk."""
     eps = make_episodes(4, PAIRS)
+    # 120 steps: the chunk moves by 0.19 under mirrored memory (at 180: 0.18, at 300: 0.15), against the bound 0.05
     res, ds = train_policy(eps, {**TINY_MODEL, "retrieval_cond": 1},
-                           TrainConfig(steps=300, batch_size=32, lr=3e-3, progress=False, retrieval_drop=0.1,
+                           TrainConfig(steps=120, batch_size=32, lr=3e-3, progress=False, retrieval_drop=0.1,
                                        retrieval_pools=(1, 2)))
     pol = res.policy
     assert pol.cfg.retrieval_cond == 1 and pol.denoiser.inp.in_features == 4 + 5
