@@ -77,7 +77,7 @@ from typing import Sequence
 import numpy as np
 
 from skillmemo.protocol import defaults, limits
-from skillmemo.protocol.config import is_int, is_number
+from skillmemo.protocol.config import is_number
 from skillmemo.protocol.errors import ErrorCode, reject
 from skillmemo.protocol.schema import (
     BankSchema,
@@ -93,7 +93,6 @@ from .index import STALE_KEEP, ExactIndex, IndexFileError, IVFIndex, RestoringIn
 
 log = logging.getLogger("skillmemo.bank")
 
-GATE_SUM_TOL = 1e-3  # each value row must be a distribution over experts, up to this
 LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
 PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
@@ -446,92 +445,15 @@ class Bank:
         return self._job is None
 
     # ------------------------------------------------------------------ validation
-    def _check_space(self, feature_space: str) -> None:
-        if not isinstance(feature_space, str):
-            raise reject(ErrorCode.BAD_REQUEST, f"feature_space={feature_space!r} must be a string (a feature-space id)")
-        if feature_space != self.schema.feature_space:
-            raise reject(
-                ErrorCode.FEATURE_SPACE_MISMATCH,
-                f"bank {self.schema.name!r} holds keys of feature space {self.schema.feature_space!r}, "
-                f"request is in {feature_space!r}",
-            )
-
     def validate_insert(self, keys, values, provenance, feature_space: str):
-        """Check an insert against the schema; returns (keys (B,d), values (B,L,N), [Provenance]). No lock needed."""
-        sc = self.schema
-        self._check_space(feature_space)
-        k = _as_float_array(keys, "keys")
-        v = _as_float_array(values, "values")
-        if k.ndim == 1:
-            k = k[None]
-        if v.ndim == 2:
-            v = v[None]
-        if k.ndim != 2 or k.shape[1] != sc.key_dim:
-            raise reject(ErrorCode.DIM_MISMATCH, f"keys of shape {tuple(np.shape(keys))} do not fit bank {sc.name!r}: need (B, {sc.key_dim})")
-        B = k.shape[0]
-        if v.shape != (B, sc.segment_len, sc.n_experts):
-            raise reject(
-                ErrorCode.DIM_MISMATCH,
-                f"values of shape {tuple(np.shape(values))} do not fit bank {sc.name!r}: need ({B}, {sc.segment_len}, {sc.n_experts})",
-            )
-        if B == 0:
-            raise reject(ErrorCode.BAD_REQUEST, "insert of zero entries")
-        if B > limits.MAX_INSERT_BATCH:
-            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds {limits.MAX_INSERT_BATCH}")
-        if B > sc.capacity:
-            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds bank capacity {sc.capacity}")
-        if not np.isfinite(k).all():
-            raise reject(ErrorCode.NOT_FINITE, "keys contain NaN or Inf")
-        if not np.isfinite(v).all():
-            raise reject(ErrorCode.NOT_FINITE, "values contain NaN or Inf")
-        norms = np.linalg.norm(k, axis=1)
-        if (norms <= 1e-12).any() or not np.isfinite(norms).all():
-            raise reject(ErrorCode.BAD_REQUEST, f"key {int(np.argmin(norms))} has zero (or overflowing) norm; cosine similarity is undefined")
-        if (v < 0).any() or np.abs(v.sum(axis=2) - 1.0).max() > GATE_SUM_TOL:
-            raise reject(ErrorCode.BAD_REQUEST, "values must be gate distributions: non-negative, each step summing to 1 over experts")
-        if isinstance(provenance, Provenance):
-            provs = [provenance] * B
-        else:
-            provs = list(provenance)
-            if len(provs) != B:
-                raise reject(ErrorCode.BAD_REQUEST, f"{len(provs)} provenance records for {B} entries")
-            if not all(isinstance(p, Provenance) for p in provs):
-                raise reject(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
-        return k, v, provs
+        """Check an insert against the schema (:meth:`BankSchema.check_insert`); returns (keys
+        (B,d), values (B,L,N), [Provenance]). No lock needed."""
+        return self.schema.check_insert(keys, values, provenance, feature_space)
 
     def validate_queries(self, queries, top_n, feature_space: str, delta):
-        """Check a retrieval; returns (unit queries (Q, d), top_n, delta). No lock needed.
-
-        One pass gives the squared norms; finiteness is checked on them (a NaN or Inf in a query
-        makes its norm non-finite), so a good query costs one reduction and one division."""
-        self._check_space(feature_space)
-        q = queries if type(queries) is np.ndarray and queries.dtype == np.float32 else _as_float_array(queries, "queries")
-        if q.ndim == 1:
-            q = q[None]
-        if q.ndim != 2 or q.shape[1] != self.schema.key_dim:
-            raise reject(
-                ErrorCode.DIM_MISMATCH,
-                f"queries of shape {tuple(np.shape(queries))} do not fit bank {self.schema.name!r}: need (Q, {self.schema.key_dim})",
-            )
-        if q.shape[0] == 0:
-            raise reject(ErrorCode.BAD_REQUEST, "retrieve with zero queries")
-        if q.shape[0] > limits.MAX_QUERY_BATCH:
-            raise reject(ErrorCode.TOO_LARGE, f"{q.shape[0]} queries exceed the batch limit {limits.MAX_QUERY_BATCH}")
-        ss = np.einsum("ij,ij->i", q, q)  # (Q,) squared norms, row by row (the same for a row alone or in a batch)
-        if not np.isfinite(ss).all():
-            if not np.isfinite(q).all():
-                raise reject(ErrorCode.NOT_FINITE, "queries contain NaN or Inf")
-            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
-        if (ss <= 1e-24).any():
-            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
-        if not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
-            raise reject(ErrorCode.BAD_REQUEST if not is_int(top_n) or top_n < 1 else ErrorCode.TOO_LARGE,
-                         f"top_n={top_n!r} must be an integer in [1, {limits.MAX_TOP_N}]")
-        if delta is None:
-            delta = self.schema.delta
-        elif not is_number(delta) or not -1 <= delta <= 1:
-            raise reject(ErrorCode.BAD_REQUEST, f"delta={delta!r} must be a finite number in [-1, 1]")
-        return q / np.sqrt(ss)[:, None], int(top_n), float(delta)  # (Q, d) float32
+        """Check a retrieval (:meth:`BankSchema.check_queries`); returns (unit queries (Q, d),
+        top_n, delta). No lock needed."""
+        return self.schema.check_queries(queries, top_n, feature_space, delta)
 
     # ------------------------------------------------------------------ mutations
     def plan_insert(self, k: np.ndarray, v: np.ndarray, provs: list[Provenance], now: float,
@@ -873,14 +795,3 @@ class _Rebuild:
             self.error = exc  # the bank logs it and keeps the old index
         finally:
             self.done.set()
-
-
-def _as_float_array(x, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(x)
-    except (ValueError, TypeError) as exc:
-        raise reject(ErrorCode.BAD_REQUEST, f"{what} is not an array: {exc}") from None
-    if arr.dtype.kind not in "fiu" or arr.dtype.kind == "b":
-        raise reject(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
-    return arr.astype(np.float32, copy=False)
-

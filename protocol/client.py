@@ -17,10 +17,15 @@ in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the ne
   caller passes its own), so the client's own re-send after a lost reply, and a caller's retry
   with the same id, are answered with the original ids.
 * A refusal raises :class:`MemoryRejected` with the server's code and message.
-* A request larger than the session carries is refused before it is sent, with
-  ``payload_too_large`` naming its size and the limit (:attr:`MemoryClient.max_message_bytes`:
-  64 MB on zenoh's ordinary transport; about 40 KB on the low-latency one, which does not
-  fragment and whose link an oversized message would break; see :mod:`.session`).
+* No message is larger than :attr:`MemoryClient.max_message_bytes` (8 MB on zenoh's ordinary
+  transport, ``limits.MAX_PAYLOAD_BYTES``; about 40 KB on the low-latency one, which does not
+  fragment and whose link an oversized message would break; see :mod:`.session`).  An insert or
+  a retrieval of several queries that does not fit is split into consecutive requests by the
+  transport (:meth:`~.transport.Transport.insert_requests`, :meth:`~.transport.Transport.retrieve_requests`):
+  a split insert is several exactly-once commits under ids derived from its request id, and
+  returns every row's id in order; a split retrieval joins its results in query order.  One entry
+  or one query that alone does not fit is refused with ``payload_too_large`` naming its size and
+  the limit.
 * The session reconnects on its own: Zenoh retries the connect endpoints in the background
   (``connect/exit_on_failure`` is off), so a client opened before memd, or across a memd
   restart, starts working as soon as the server is back.
@@ -71,6 +76,7 @@ class MemoryClient(OverTransport, Memory):
         self.transport = Transport(connect, mode=mode, zenoh_args=zenoh_args, timeout=timeout, session=session,
                                    max_message_bytes=max_message_bytes)
         self._keys: dict[str, str] = {}  # bank -> its retrieve key expression, built once
+        self._schemas: dict[str, BankSchema] = {}  # bank -> its schema, fetched when a batch must be split
 
     @property
     def max_message_bytes(self) -> int:
@@ -100,18 +106,44 @@ class MemoryClient(OverTransport, Memory):
     def list_banks(self, *, timeout: float | None = None) -> list[BankSchema]:
         return [wire.schema(s) for s in self._call(_keys.admin_key("banks"), wire.empty(), wire.BanksReply, timeout).banks]
 
+    def _schema_of(self, bank: str, deadline: float):
+        """``schema_of`` for the transport's splitting: the bank's schema (its stats' ``schema``,
+        fetched once per bank within ``deadline``; memd refuses an unknown bank with its own message)."""
+        def get() -> BankSchema:
+            if bank not in self._schemas:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise MemoryUnavailable(f"no skillmemo-memd answered {bank!r}'s schema in time (needed to split the batch)")
+                schema = BankSchema.from_wire(self._call(_keys.bank_key(bank, "stats"), wire.empty(), wire.Stats, remaining)["schema"])
+                if len(self._schemas) < 1024:
+                    self._schemas[bank] = schema
+                return schema
+            return self._schemas[bank]
+        return get
+
     def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
                timeout: float | None = None) -> list[int]:
-        self.transport.timeout_of(timeout)
+        """As :meth:`Memory.insert`; a batch larger than one message goes as several exactly-once
+        inserts, one after the other (see :mod:`.transport`): a failure part-way says how many are
+        committed, and a retry of the whole call with the same ``request_id`` completes it."""
+        t = self.transport.timeout_of(timeout)
+        deadline = time.monotonic() + t
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
         key = _keys.bank_key(bank, "insert")
-        msg = wire.insert_request(keys, values, provenance, feature_space, rid)
-        return wire.ndarray(self._call(key, msg, wire.InsertReply, timeout).ids, "ids").tolist()
+        msgs = self.transport.insert_requests(keys, values, provenance, feature_space, rid, self._schema_of(bank, deadline))
+        return self.transport.insert_pieces(key, msgs, t, deadline)
 
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
         t = self.transport.timeout_of(timeout)
         key = (self._keys.get(bank) if type(bank) is str else None) or self._retrieve_key(bank)
-        r = self.transport.call(key, wire.retrieve_request(queries, top_n, feature_space, delta), wire.RetrieveReply, t)
+        msgs = self.transport.retrieve_requests(queries, top_n, feature_space, delta, None,
+                                                self._schema_of(bank, time.monotonic() + t))
+        if len(msgs) > 1:  # a batch split to fit: all in flight at once, joined in order
+            [res] = self._retrieve_all([[(key, m) for m in msgs]], t, time.monotonic() + t)
+            if isinstance(res, MemoryRejected):
+                raise res
+            return res
+        r = self.transport.call(key, msgs[0], wire.RetrieveReply, t)
         return [wire.result(x) for x in r.results]
 
     def _retrieve_key(self, bank) -> str:
@@ -123,45 +155,58 @@ class MemoryClient(OverTransport, Memory):
     def retrieve_many(self, requests, *, timeout: float | None = None) -> list[list[RetrievalResult] | MemoryRejected]:
         """Send every request at once (memd answers a backlog with one search per group), then
         collect the replies; ``timeout`` bounds the whole batch.  A refusal of one request is
-        returned in its slot; no answer by the deadline raises MemoryUnavailable."""
+        returned in its slot; no answer by the deadline raises MemoryUnavailable.  A request too
+        large for one message goes as several (see :meth:`retrieve`), joined in its slot."""
         tr = self.transport
         t = tr.timeout_of(timeout)
         if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
         deadline = time.monotonic() + t
-        out: list = [None] * len(requests)
-        todo: dict[int, tuple[str, wire.RetrieveRequest]] = {}
-        for i, r in enumerate(requests):
+        parts: list = []  # per request: [(key, message), ...] for its pieces, or the refusal it gets
+        for r in requests:
             try:
                 key = _keys.bank_key(r.bank, "retrieve")
-                msg = wire.retrieve_request(r.queries, r.top_n, r.feature_space, r.delta)
-                tr.encode(msg)  # refused in its slot if it does not encode
-                todo[i] = (key, msg)
+                msgs = tr.retrieve_requests(r.queries, r.top_n, r.feature_space, r.delta, None, self._schema_of(r.bank, deadline))
+                for m in msgs:
+                    tr.encode(m)  # refused in its slot if it does not encode
+                parts.append([(key, m) for m in msgs])
             except MemoryRejected as exc:
-                out[i] = exc
-        tr.ready(t, deadline)
+                parts.append(exc)
+        return self._retrieve_all(parts, t, deadline)
+
+    def _retrieve_all(self, parts: list, t: float, deadline: float) -> list[list[RetrievalResult] | MemoryRejected]:
+        """Send every piece of every request at once and collect: per request its results (its
+        pieces' joined in order) or the first refusal of one of its pieces."""
+        tr = self.transport
+        out: list = [p if isinstance(p, MemoryRejected) else [None] * len(p) for p in parts]
+        todo = {(i, j): km for i, p in enumerate(parts) if not isinstance(p, MemoryRejected) for j, km in enumerate(p)}
+        if todo:
+            tr.ready(t, deadline)
         while todo:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(requests)} retrievals within {t * 1e3:.0f} ms")
-            handles = {i: tr.send(key, tr.encode(msg, deadline - time.monotonic()), deadline, t)
-                       for i, (key, msg) in todo.items()}  # all in flight
-            for i, replies in handles.items():
+                raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(parts)} retrievals within {t * 1e3:.0f} ms")
+            handles = {ij: tr.send(key, tr.encode(msg, deadline - time.monotonic()), deadline, t)
+                       for ij, (key, msg) in todo.items()}  # all in flight
+            for (i, j), replies in handles.items():
+                key = todo[(i, j)][0]
                 if replies is None:
-                    raise MemoryUnavailable(f"no skillmemo-memd answered {todo[i][0]} within {t * 1e3:.0f} ms "
+                    raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms "
                                             "(the request could not be sent in time)")
                 try:
-                    answered, value = tr.answer(todo[i][0], replies, t, wire.RetrieveReply)
+                    answered, value = tr.answer(key, replies, t, wire.RetrieveReply)
                 except MemoryRejected as exc:
-                    out[i], answered = exc, True
+                    if not isinstance(out[i], MemoryRejected):
+                        out[i] = exc
+                    answered = True
                 else:
-                    if answered:
-                        out[i] = [wire.result(x) for x in value.results]
+                    if answered and not isinstance(out[i], MemoryRejected):
+                        out[i][j] = [wire.result(x) for x in value.results]
                 if answered:
-                    del todo[i]
+                    del todo[(i, j)]
             if todo:  # no route yet for some: as in Transport.call, retry until the deadline
                 time.sleep(min(RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
-        return out
+        return [o if isinstance(o, MemoryRejected) else [x for piece in o for x in piece] for o in out]
 
     def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)

@@ -2,7 +2,15 @@
 and the bounds memd keeps on the work one request may cause (the README's Durability section
 states them in one place)."""
 
-MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # one request on the wire
+# One message on the wire, request or reply.  memd reads a request with zenoh-python's
+# ZBytes.to_bytes() (a copy into a fresh bytes object, with the GIL held: eclipse-zenoh 1.10 has
+# no buffer protocol), decodes it and encodes its reply, each with the GIL held for time that
+# grows with the size: at 64 MB each step held every other thread out for 110-140 ms, at 8 MB for
+# 13-18 ms, at 4 MB for about 4 ms (bench/bench_message_size.py, BENCHMARKS.md), so no single
+# message may be large enough for that to pass a small retrieval's budget.  The clients split a
+# batch that does not fit into consecutive requests (protocol/transport.py); memd refuses a
+# larger request (``too_large``) and a reply it cannot shrink (``payload_too_large``).
+MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
 # On zenoh's low-latency transport (``--low-latency``), which does not fragment, one message must
 # fit one batch: with the default 64 KB batch, a message above about 49,150 bytes (payload, key
 # expression and headers) was not delivered and broke the link (zenoh 1.10, loopback, shared

@@ -122,6 +122,20 @@ def _tag(value: Any, name: str) -> str:
     return value
 
 
+GATE_SUM_TOL = 1e-3  # each value row must be a distribution over experts, up to this
+
+
+def as_float_array(x, what: str) -> np.ndarray:
+    """An array argument as float32 (no copy when it is already); refuses what is not numeric."""
+    try:
+        arr = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} is not an array: {exc}") from None
+    if arr.dtype.kind not in "fiu" or arr.dtype.kind == "b":
+        raise reject(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
+    return arr.astype(np.float32, copy=False)
+
+
 @dataclass(frozen=True)
 class BankSchema:
     """The fixed shape of a bank. Everything inserted or queried must fit it."""
@@ -156,6 +170,95 @@ class BankSchema:
         object.__setattr__(self, "delta", float(d))
         if not isinstance(self.index, str) or self.index not in INDEX_KINDS:
             raise reject(ErrorCode.BAD_REQUEST, f"schema.index={self.index!r} must be one of {list(INDEX_KINDS)}")
+
+    # ------------------------------------------------------------------ what fits the bank
+    # The bank's checks (memory_server/bank.py calls these), here so that a client that must
+    # split a batch over several messages (protocol/transport.py) refuses it whole, with the
+    # bank's own error, before it sends any piece.
+    def check_space(self, feature_space: str) -> None:
+        if not isinstance(feature_space, str):
+            raise reject(ErrorCode.BAD_REQUEST, f"feature_space={feature_space!r} must be a string (a feature-space id)")
+        if feature_space != self.feature_space:
+            raise reject(
+                ErrorCode.FEATURE_SPACE_MISMATCH,
+                f"bank {self.name!r} holds keys of feature space {self.feature_space!r}, request is in {feature_space!r}",
+            )
+
+    def check_insert(self, keys, values, provenance, feature_space: str):
+        """Check an insert against this schema; returns (keys (B,d), values (B,L,N), [Provenance])."""
+        self.check_space(feature_space)
+        k = as_float_array(keys, "keys")
+        v = as_float_array(values, "values")
+        if k.ndim == 1:
+            k = k[None]
+        if v.ndim == 2:
+            v = v[None]
+        if k.ndim != 2 or k.shape[1] != self.key_dim:
+            raise reject(ErrorCode.DIM_MISMATCH, f"keys of shape {tuple(np.shape(keys))} do not fit bank {self.name!r}: need (B, {self.key_dim})")
+        B = k.shape[0]
+        if v.shape != (B, self.segment_len, self.n_experts):
+            raise reject(
+                ErrorCode.DIM_MISMATCH,
+                f"values of shape {tuple(np.shape(values))} do not fit bank {self.name!r}: need ({B}, {self.segment_len}, {self.n_experts})",
+            )
+        if B == 0:
+            raise reject(ErrorCode.BAD_REQUEST, "insert of zero entries")
+        if B > limits.MAX_INSERT_BATCH:
+            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds {limits.MAX_INSERT_BATCH}")
+        if B > self.capacity:
+            raise reject(ErrorCode.TOO_LARGE, f"insert batch of {B} exceeds bank capacity {self.capacity}")
+        if not np.isfinite(k).all():
+            raise reject(ErrorCode.NOT_FINITE, "keys contain NaN or Inf")
+        if not np.isfinite(v).all():
+            raise reject(ErrorCode.NOT_FINITE, "values contain NaN or Inf")
+        norms = np.linalg.norm(k, axis=1)
+        if (norms <= 1e-12).any() or not np.isfinite(norms).all():
+            raise reject(ErrorCode.BAD_REQUEST, f"key {int(np.argmin(norms))} has zero (or overflowing) norm; cosine similarity is undefined")
+        if (v < 0).any() or np.abs(v.sum(axis=2) - 1.0).max() > GATE_SUM_TOL:
+            raise reject(ErrorCode.BAD_REQUEST, "values must be gate distributions: non-negative, each step summing to 1 over experts")
+        if isinstance(provenance, Provenance):
+            provs = [provenance] * B
+        else:
+            provs = list(provenance)
+            if len(provs) != B:
+                raise reject(ErrorCode.BAD_REQUEST, f"{len(provs)} provenance records for {B} entries")
+            if not all(isinstance(p, Provenance) for p in provs):
+                raise reject(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
+        return k, v, provs
+
+    def check_queries(self, queries, top_n, feature_space: str, delta):
+        """Check a retrieval against this schema; returns (unit queries (Q, d), top_n, delta).
+
+        One pass gives the squared norms; finiteness is checked on them (a NaN or Inf in a query
+        makes its norm non-finite), so a good query costs one reduction and one division."""
+        self.check_space(feature_space)
+        q = queries if type(queries) is np.ndarray and queries.dtype == np.float32 else as_float_array(queries, "queries")
+        if q.ndim == 1:
+            q = q[None]
+        if q.ndim != 2 or q.shape[1] != self.key_dim:
+            raise reject(
+                ErrorCode.DIM_MISMATCH,
+                f"queries of shape {tuple(np.shape(queries))} do not fit bank {self.name!r}: need (Q, {self.key_dim})",
+            )
+        if q.shape[0] == 0:
+            raise reject(ErrorCode.BAD_REQUEST, "retrieve with zero queries")
+        if q.shape[0] > limits.MAX_QUERY_BATCH:
+            raise reject(ErrorCode.TOO_LARGE, f"{q.shape[0]} queries exceed the batch limit {limits.MAX_QUERY_BATCH}")
+        ss = np.einsum("ij,ij->i", q, q)  # (Q,) squared norms, row by row (the same for a row alone or in a batch)
+        if not np.isfinite(ss).all():
+            if not np.isfinite(q).all():
+                raise reject(ErrorCode.NOT_FINITE, "queries contain NaN or Inf")
+            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
+        if (ss <= 1e-24).any():
+            raise reject(ErrorCode.BAD_REQUEST, "a query has zero (or overflowing) norm; cosine similarity is undefined")
+        if not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
+            raise reject(ErrorCode.BAD_REQUEST if not is_int(top_n) or top_n < 1 else ErrorCode.TOO_LARGE,
+                         f"top_n={top_n!r} must be an integer in [1, {limits.MAX_TOP_N}]")
+        if delta is None:
+            delta = self.delta
+        elif not is_number(delta) or not -1 <= delta <= 1:
+            raise reject(ErrorCode.BAD_REQUEST, f"delta={delta!r} must be a finite number in [-1, 1]")
+        return q / np.sqrt(ss)[:, None], int(top_n), float(delta)  # (Q, d) float32
 
     def to_wire(self) -> dict:
         """The plain map of the store's schema column, stats and exports (JSON); the network's

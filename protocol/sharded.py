@@ -34,7 +34,12 @@ policy runtime and ``open_memory("zenoh-shards:tcp/127.0.0.1:7447#a,b,c")`` use 
   the spread is that of a fair 3-sided die (``bench/chaos/routing.py``).
   A batch spanning several shards is split, one exactly-once insert per shard (the request id
   itself when the batch goes to one shard, else a digest of (request id, shard)), each acked
-  after that shard's commit; a retry with the same ``request_id`` gets the original ids.
+  after that shard's commit; a retry with the same ``request_id`` gets the original ids.  A
+  shard's part too large for one message goes as several, as :class:`~.client.MemoryClient`
+  sends it (:meth:`~.transport.Transport.insert_requests`).
+* **Message size**: no request or reply is larger than the transport's ``max_message_bytes``;
+  a retrieval of several queries that would not fit is split into consecutive fan-out queries
+  (:meth:`~.transport.Transport.retrieve_requests`), each merged, joined in query order.
 * **Entry ids** never collide across shards: shard ``s`` allocates ids in its own id space
   ``[tag(s) << 48, (tag(s) + 1) << 48)`` (:func:`id_space`; the tag is a stable 15-bit hash of the
   name, checked distinct for the configured set), so ``feedback``, ``delete`` and ``entry`` route
@@ -51,6 +56,7 @@ Example (three shards behind the router on the default endpoint)::
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import threading
@@ -206,6 +212,7 @@ class ShardedMemory(OverTransport, Memory):
         self._by_tag = {shard_tag(s): s for s in self.shards}
         self.transport = Transport(connect, mode=mode, zenoh_args=zenoh_args, timeout=timeout, session=session,
                                    name="skillmemo-memd shard")
+        self._schemas: dict[str, BankSchema] = {}  # bank -> its schema, fetched when a batch must be split
         self.report_interval_s = float(report_interval_s)
         self._lock = threading.Lock()
         self._reports: dict[tuple[str, str], list] = {}  # (shard, bank) -> [used, failed, retrievals, reliable, sim_sum]
@@ -235,6 +242,21 @@ class ShardedMemory(OverTransport, Memory):
             raise MemoryRejected(exc.code, f"shard {shard!r}: {exc.message}") from None
         except MemoryUnavailable as exc:
             raise MemoryUnavailable(f"shard {shard!r}: {exc}") from None
+
+    def _schema_of(self, bank: str, deadline: float):
+        """``schema_of`` for the transport's splitting: the bank's schema, as the shards report it
+        in their stats (fetched once per bank within ``deadline``)."""
+        def get() -> BankSchema:
+            if bank not in self._schemas:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise MemoryUnavailable(f"no shard answered {bank!r}'s schema in time (needed to split the batch)")
+                schema = BankSchema.from_wire(self.stats(bank, timeout=remaining)["schema"])
+                if len(self._schemas) < 1024:
+                    self._schemas[bank] = schema
+                return schema
+            return self._schemas[bank]
+        return get
 
     def _each(self, op: str, msg_of, reply_type: type, t: float, bank: str | None = None) -> dict[str, object]:
         """The same request to every shard in parallel (``msg_of()`` builds one message each);
@@ -326,19 +348,26 @@ class ShardedMemory(OverTransport, Memory):
         t = self._t(timeout)
         if not isinstance(requests, (list, tuple)) or not all(isinstance(r, RetrievalRequest) for r in requests):
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "retrieve_many needs a list of RetrievalRequest")
+        deadline = time.monotonic() + t
         out: list = [None] * len(requests)
-        keys, msgs, idx = [], [], []
+        keys, msgs, idx = [], [], []  # one fan-out query per piece; idx: the request each belongs to
         for i, r in enumerate(requests):
             try:
                 key = _keys.shard_fanout_key(r.bank, "retrieve")
-                msg = wire.retrieve_request(r.queries, r.top_n, r.feature_space, r.delta, ungated=True)
+                pieces = self.transport.retrieve_requests(r.queries, r.top_n, r.feature_space, r.delta, True,
+                                                          self._schema_of(r.bank, deadline))
             except MemoryRejected as exc:
                 out[i] = exc
                 continue
-            keys.append(key)
-            msgs.append(msg)
-            idx.append(i)
-        for i, f in zip(idx, self._fanout(keys, msgs, t, wire.RetrieveReply)):
+            out[i] = []
+            for m in pieces:
+                keys.append(key)
+                msgs.append(m)
+                idx.append(i)
+        remaining = max(deadline - time.monotonic(), 1e-3)
+        for n, (i, f) in enumerate(zip(idx, self._fanout(keys, msgs, remaining, wire.RetrieveReply) if msgs else [])):
+            if isinstance(out[i], MemoryRejected):
+                continue  # an earlier piece of this request was refused
             if f.rejected is not None:
                 out[i] = f.rejected
                 continue
@@ -347,9 +376,9 @@ class ShardedMemory(OverTransport, Memory):
                     out[i] = MemoryRejected(ErrorCode.INTERNAL, "no shard gave a usable answer: "
                                             + "; ".join(f"{s}: {w}" for s, w in sorted(f.bad.items())))
                     continue
-                raise MemoryUnavailable(f"no shard of {list(self.shards)} answered {keys[idx.index(i)]} within {t * 1e3:.0f} ms")
+                raise MemoryUnavailable(f"no shard of {list(self.shards)} answered {keys[n]} within {t * 1e3:.0f} ms")
             try:
-                out[i] = self._merge(requests[i], f)
+                out[i] += self._merge(requests[i], f)
             except MemoryRejected as exc:
                 out[i] = exc
         return out
@@ -491,15 +520,16 @@ class ShardedMemory(OverTransport, Memory):
             if remaining <= 0:
                 raise MemoryUnavailable(f"shard {shard!r}: no answer to the insert within {t * 1e3:.0f} ms "
                                         f"(retry with request_id={rid!r}: stored parts are not stored twice)")
+            call = functools.partial(self._call, shard)  # (key, msg, reply_type, remaining): refusals name the shard
+            schema_of = self._schema_of(bank, deadline)
             if rows_of is None:
-                msg = wire.insert_request(keys, values, provenance, feature_space, rid)
-                r = self._call(shard, key, msg, wire.InsertReply, remaining)
-                whole = wire.ndarray(r.ids, "ids").tolist()
+                msgs = self.transport.insert_requests(keys, values, provenance, feature_space, rid, schema_of)
+                whole = self.transport.insert_pieces(key, msgs, t, deadline, call)
                 continue
             sub = hashlib.blake2b(f"{rid}\0{shard}".encode(), digest_size=16).hexdigest()
-            msg = wire.insert_request(k_arr[rows_of], v_arr[rows_of], [provs[i] for i in rows_of], feature_space, sub)
-            r = self._call(shard, key, msg, wire.InsertReply, remaining)
-            out.update(zip(rows_of, wire.ndarray(r.ids, "ids").tolist()))
+            msgs = self.transport.insert_requests(k_arr[rows_of], v_arr[rows_of], [provs[i] for i in rows_of], feature_space,
+                                                  sub, schema_of)
+            out.update(zip(rows_of, self.transport.insert_pieces(key, msgs, t, deadline, call, retry_id=rid)))
         return whole if whole is not None else [out[i] for i in range(len(out))]
 
     def _by_owner(self, ids) -> dict[str, list[int]]:

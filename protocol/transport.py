@@ -31,6 +31,30 @@ doing stale work, if it is still queued when the caller has given up.
 congestion control at declaration, while every call here has its own remaining time, and
 bench/bench_memory.py measured no gain from it on the retrieval path (BENCHMARKS.md).
 
+What does not fit one message is split here, for both clients (:meth:`Transport.insert_requests`,
+:meth:`Transport.retrieve_requests`): no message is larger than ``max_message_bytes``
+(``limits.MAX_PAYLOAD_BYTES``, 8 MB, on the ordinary transport), so that no single message makes
+memd hold the GIL long enough to pass a small retrieval's budget (see limits.py).
+
+* An insert whose request does not fit goes as consecutive requests of consecutive rows, each an
+  exactly-once insert of its own with a request id derived from the caller's
+  (:func:`piece_request_id`: the caller's own, then ``<id>.1``, ``<id>.2``, ...); the ids come
+  back in row order.  The whole batch is first checked against the bank's schema, as the bank
+  checks it (:meth:`~.schema.BankSchema.check_insert`), so a batch the bank would refuse is
+  refused whole and nothing is sent.  A split insert is several commits: a crash, a lost reply or
+  ``busy`` in the middle leaves a prefix of the pieces committed, and a retry of the whole call
+  with the same request id (the error names it) stores exactly the pieces that were not.  The
+  pieces depend only on the content and ``max_message_bytes``, so the retry must come from a
+  client with the same limit (another split is refused ``request_id_reused``, nothing stored twice).
+* A retrieval of several queries whose request, or whose reply (at most ``top_n`` ids,
+  similarities and values per query, sized from the bank's schema), would not fit goes as
+  consecutive requests of consecutive queries, all in flight at once, after the whole batch was
+  checked as the bank checks it (:meth:`~.schema.BankSchema.check_queries`); the results are
+  joined in query order.
+* One entry or one query that alone does not fit is not split: the entry's insert is refused
+  ``payload_too_large`` naming its size and the limit, and memd refuses a query whose reply
+  does not fit the same way.
+
 The session reconnects on its own: Zenoh retries the connect endpoints in the background
 (``connect/exit_on_failure`` is off), so a client opened before memd, or across a memd restart,
 starts working as soon as the server is back; a session that cannot open at all (client mode
@@ -40,19 +64,23 @@ meanwhile.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
-from typing import Sequence
+from typing import Callable, Sequence
 
 import msgspec
+import numpy as np
 import zenoh
 
 from . import limits, wire
-from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
+from .errors import ErrorCode, MemoryBusy, MemoryRejected, MemoryUnavailable
 from .interface import check_timeout
+from .config import is_int
+from .schema import BankSchema, Provenance
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
 log = logging.getLogger("skillmemo.transport")
@@ -62,6 +90,12 @@ TIMER_LEAD_S = 0.001
 BLOCK_FROM_S = 0.5
 SENDER_THREADS = 2
 RETRY_PAUSE_S = 0.002  # between re-sends of a query nobody answered (no route yet)
+# Sizing a retrieval's reply before it is sent (wire.RetrieveReply, measured): per query about
+# 110 bytes of field names and array headers beside its top_n x (8 B id + 4 B similarity + the
+# L x N float32 values), and a few bytes of envelope; with room to spare.
+RESULT_OVERHEAD_BYTES = 160
+REPLY_OVERHEAD_BYTES = 64
+REQUEST_OVERHEAD_BYTES = 512  # a retrieval's fields beside its queries (names, feature space, deadline)
 _DROP = zenoh.CongestionControl.DROP
 _BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -247,6 +281,104 @@ class Transport:
             time.sleep(min(RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
         raise MemoryUnavailable(f"no {self.name} answered {key} within {t * 1e3:.0f} ms")
 
+    # ------------------------------------------------------------------ batches that do not fit one message
+    def size_of(self, msg: wire.Request) -> int:
+        """The bytes ``msg`` takes on the wire as :meth:`call` sends it (with its deadline fields)."""
+        d, s = msg.deadline_ms, msg.sent_at
+        msg.deadline_ms, msg.sent_at = 1.0, 1.0  # floats are always 9 bytes: the size does not depend on them
+        try:
+            return len(wire.encode(msg))
+        except (TypeError, msgspec.EncodeError, OverflowError) as exc:
+            raise MemoryRejected(ErrorCode.BAD_REQUEST, f"request does not encode: {exc}") from None
+        finally:
+            msg.deadline_ms, msg.sent_at = d, s
+
+    def insert_requests(self, keys, values, provenance, feature_space, request_id: str,
+                        schema_of: Callable[[], BankSchema]) -> list[wire.InsertRequest]:
+        """An insert as requests that each fit ``max_message_bytes``: the one request when it
+        fits (``schema_of`` is not called); else, after the whole batch passed the bank's checks
+        (``schema_of()`` gives the bank's schema), consecutive row ranges, piece ``i`` under
+        :func:`piece_request_id` ``(request_id, i)``.  An entry that alone does not fit is
+        refused ``payload_too_large`` (``too_large`` above ``limits.MAX_PAYLOAD_BYTES``)."""
+        whole = wire.insert_request(keys, values, provenance, feature_space, request_id)
+        n = self.size_of(whole)
+        if n <= self.max_message_bytes:
+            return [whole]
+        k, v, provs = schema_of().check_insert(keys, values, provenance, feature_space)  # (B, d), (B, L, N)
+        single = isinstance(provenance, Provenance)
+        rows = k.shape[0]
+        pieces = max(2, -(-n // self.max_message_bytes))
+        while True:
+            cuts = np.linspace(0, rows, min(pieces, rows) + 1).round().astype(int)  # (pieces + 1,) even row ranges
+            msgs = [wire.insert_request(k[a:b], v[a:b], provenance if single else provs[a:b], feature_space,
+                                        piece_request_id(request_id, i))
+                    for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:]))]
+            sizes = [self.size_of(m) for m in msgs]
+            worst = max(sizes)
+            if worst <= self.max_message_bytes:
+                return msgs
+            if pieces >= rows:  # one entry alone does not fit: refused, naming its size and the limit
+                big = msgs[sizes.index(worst)]
+                big.deadline_ms, big.sent_at = 1.0, 1.0
+                self.encode(big)
+            pieces = min(rows, max(pieces + 1, -(-pieces * worst // self.max_message_bytes)))
+
+    def retrieve_requests(self, queries, top_n, feature_space, delta, ungated: bool | None,
+                          schema_of: Callable[[], BankSchema]) -> list[wire.RetrieveRequest]:
+        """A retrieval as requests that each fit ``max_message_bytes``, and whose replies fit it
+        too: the one request for a single query, or when the request and the largest reply it
+        can get fit; else, after the whole batch passed the bank's checks, consecutive query
+        ranges (answered in that order).  ``schema_of()`` gives the bank's schema, and is called
+        only for several queries whose reply could be too large for a bank of any shape."""
+        q = wire.f32_array(queries, "queries")  # (Q, d) or (d,)
+        whole = wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(q), top_n=wire.plain(top_n),
+                                     feature_space=wire.plain(feature_space), delta=wire.plain(delta), ungated=ungated)
+        if q.ndim != 2 or q.shape[0] < 2 or not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
+            return [whole]  # nothing to split (memd refuses what is wrong, with the bank's message)
+        limit = self.max_message_bytes
+        n_q = q.shape[0]
+        per_query_req = 4 * q.shape[1]
+        fits_req = REQUEST_OVERHEAD_BYTES + n_q * per_query_req <= limit
+        worst_values = 4 * limits.MAX_SEGMENT_LEN * limits.MAX_EXPERTS
+        if fits_req and reply_bytes(n_q, top_n, worst_values) <= limit:
+            return [whole]
+        schema = schema_of()
+        per_query_reply = reply_bytes(1, top_n, 4 * schema.segment_len * schema.n_experts) - REPLY_OVERHEAD_BYTES
+        if fits_req and REPLY_OVERHEAD_BYTES + n_q * per_query_reply <= limit:
+            return [whole]
+        schema.check_queries(q, top_n, feature_space, delta)  # refused whole, with the bank's message
+        per_piece = max(1, min((limit - REQUEST_OVERHEAD_BYTES) // per_query_req, (limit - REPLY_OVERHEAD_BYTES) // per_query_reply))
+        cuts = np.linspace(0, n_q, -(-n_q // per_piece) + 1).round().astype(int)  # even query ranges
+        return [wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(q[a:b]), top_n=int(top_n), feature_space=feature_space,
+                                     delta=wire.plain(delta), ungated=ungated) for a, b in zip(cuts[:-1], cuts[1:])]
+
+    def insert_pieces(self, key: str, msgs: list[wire.InsertRequest], t: float, deadline: float, call=None,
+                      retry_id: str | None = None) -> list[int]:
+        """Send the pieces of one insert (:meth:`insert_requests`) one after the other, each after
+        the previous one's commit, within ``deadline`` (monotonic; ``t`` the whole call's timeout);
+        the ids of every row, in order.  ``call(key, msg, reply_type, remaining)`` defaults to
+        :meth:`call`.  A failure after the first piece says how many are committed and the request
+        id whose retry completes the insert (``retry_id``, by default the first piece's)."""
+        call = self.call if call is None else call
+        retry_id = msgs[0].request_id if retry_id is None else retry_id
+        ids: list[int] = []
+        for i, m in enumerate(msgs):
+            remaining = deadline - time.monotonic()
+            try:
+                if remaining <= 0:
+                    raise MemoryUnavailable(f"no {self.name} answered the insert within {t * 1e3:.0f} ms")
+                r = call(key, m, wire.InsertReply, remaining)
+            except (MemoryUnavailable, MemoryBusy) as exc:
+                if len(msgs) == 1:
+                    raise
+                why = (f"piece {i + 1} of {len(msgs)} of a split insert not done, {i} committed: retry the whole insert "
+                       f"with request_id={retry_id!r} to complete it (committed pieces are not stored twice)")
+                if isinstance(exc, MemoryBusy):
+                    raise MemoryBusy(exc.code, f"{exc.message} ({why})") from None
+                raise MemoryUnavailable(f"{exc} ({why})") from None
+            ids += wire.ndarray(r.ids, "ids").tolist()
+        return ids
+
     def fire(self, key: str, msg: wire.Request, timeout: float) -> None:
         """Send and forget (a sharded client's usage report): the answer is not waited for."""
         if self.session is None:
@@ -272,6 +404,29 @@ class Transport:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def reply_bytes(n_queries: int, top_n: int, value_bytes: int) -> int:
+    """The largest retrieval reply of ``n_queries`` queries of ``top_n`` results whose values take
+    ``value_bytes`` each (4 x L x N)."""
+    return REPLY_OVERHEAD_BYTES + n_queries * (RESULT_OVERHEAD_BYTES + top_n * (12 + value_bytes))
+
+
+def piece_request_id(request_id: str, i: int) -> str:
+    """The request id of piece ``i`` of an insert split over several messages: the caller's own
+    for piece 0 (so an insert that fits one message goes exactly as before), ``<request_id>.<i>``
+    after it, or ``<digest of request_id>.<i>`` when that would pass ``limits.MAX_REQUEST_ID_LEN``.
+    The same for the same call, so a retry with the same id sends the same pieces under the same ids.
+
+    >>> piece_request_id("ep-7", 0), piece_request_id("ep-7", 2)
+    ('ep-7', 'ep-7.2')
+    """
+    if i == 0:
+        return request_id
+    suffix = f".{i}"
+    if len(request_id) + len(suffix) <= limits.MAX_REQUEST_ID_LEN:
+        return request_id + suffix
+    return hashlib.blake2b(request_id.encode(), digest_size=16).hexdigest() + suffix
 
 
 class OverTransport:

@@ -523,9 +523,9 @@ def result(w: ResultWire) -> RetrievalResult:
 # What both clients send, built once.  Arguments travel as given where the server validates them
 # (top_n, feature_space, delta, ids: a wrong type is refused by the typed decoder, naming the
 # field); arrays go out as float32, what the bank stores.
-def f32(x, what: str) -> Ext:
-    """An array argument as a float32 ARRAY_EXT; refuses what cannot be a numeric array, with the
-    bank's own message."""
+def f32_array(x, what: str) -> np.ndarray:
+    """An array argument as a C-contiguous float32 ndarray (no copy when it is one already);
+    refuses what cannot be a numeric array, with the bank's own message."""
     if not (type(x) is np.ndarray and x.dtype == np.float32 and x.flags.c_contiguous):
         try:
             arr = np.asarray(x)
@@ -534,7 +534,12 @@ def f32(x, what: str) -> Ext:
         if arr.dtype.kind not in "fiu":
             raise MemoryRejected(ErrorCode.BAD_REQUEST, f"{what} must be numeric, got dtype {arr.dtype}")
         x = np.ascontiguousarray(arr, dtype=np.float32)
-    return array(x)
+    return x
+
+
+def f32(x, what: str) -> Ext:
+    """An array argument as a float32 ARRAY_EXT (:func:`f32_array`)."""
+    return array(f32_array(x, what))
 
 
 def plain(x):
