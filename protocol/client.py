@@ -79,15 +79,6 @@ class MemoryClient(OverTransport, Memory):
         self._schemas: dict[str, BankSchema] = {}  # bank -> its schema, fetched when a batch must be split
 
     @property
-    def max_message_bytes(self) -> int:
-        """The largest request this client sends (settable)."""
-        return self.transport.max_message_bytes
-
-    @max_message_bytes.setter
-    def max_message_bytes(self, value: int) -> None:
-        self.transport.max_message_bytes = value
-
-    @property
     def zenoh_args(self) -> ZenohArgs | None:
         """How the session was opened (None for a borrowed one)."""
         return self.transport.zenoh_args

@@ -488,7 +488,9 @@ class ShardedMemory(OverTransport, Memory):
 
     def insert(self, bank, keys, values, provenance, feature_space, *, request_id: str | None = None,
                timeout: float | None = None) -> list[int]:
-        """Each entry to its shard (:func:`owners_of_entries`), acked after that shard's commit."""
+        """Each entry to its shard (:func:`owners_of_entries`), acked after that shard's commit.
+        A batch for several shards is first checked whole against the bank's schema (fetched
+        once per bank), so a bad row is refused before any shard stores anything."""
         t = self._t(timeout)
         deadline = time.monotonic() + t
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)
@@ -512,6 +514,9 @@ class ShardedMemory(OverTransport, Memory):
                     groups.setdefault(o, []).append(i)
         else:
             raise MemoryRejected(ErrorCode.BAD_REQUEST, "provenance must be Provenance records")
+        schema_of = self._schema_of(bank, deadline)
+        if len(groups) > 1:  # several commits: the whole batch is checked first, so one bad row stores nothing anywhere
+            schema_of().check_insert(k_arr, v_arr, provs, feature_space)
         out: dict[int, int] = {}
         whole: list[int] | None = None
         for shard, rows_of in groups.items():
@@ -521,7 +526,6 @@ class ShardedMemory(OverTransport, Memory):
                 raise MemoryUnavailable(f"shard {shard!r}: no answer to the insert within {t * 1e3:.0f} ms "
                                         f"(retry with request_id={rid!r}: stored parts are not stored twice)")
             call = functools.partial(self._call, shard)  # (key, msg, reply_type, remaining): refusals name the shard
-            schema_of = self._schema_of(bank, deadline)
             if rows_of is None:
                 msgs = self.transport.insert_requests(keys, values, provenance, feature_space, rid, schema_of)
                 whole = self.transport.insert_pieces(key, msgs, t, deadline, call)

@@ -122,9 +122,8 @@ class Transport:
         ``session``.  ``name`` is what errors call the other side."""
         if not (isinstance(timeout, (int, float)) and timeout > 0):
             raise ValueError(f"timeout={timeout!r} must be a positive number of seconds")
-        if max_message_bytes is not None and not (
-                type(max_message_bytes) is int and 0 < max_message_bytes <= limits.MAX_PAYLOAD_BYTES):
-            raise ValueError(f"max_message_bytes={max_message_bytes!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
+        if max_message_bytes is not None:
+            check_message_bytes(max_message_bytes)
         self.timeout = float(timeout)
         self.name = name
         self.own_session = session is None
@@ -406,6 +405,13 @@ class Transport:
         self.close()
 
 
+def check_message_bytes(n) -> int:
+    """A message size limit: an int in 1..``limits.MAX_PAYLOAD_BYTES`` (ValueError otherwise)."""
+    if not (type(n) is int and 0 < n <= limits.MAX_PAYLOAD_BYTES):
+        raise ValueError(f"max_message_bytes={n!r} must be an int in 1..{limits.MAX_PAYLOAD_BYTES}")
+    return n
+
+
 def reply_bytes(n_queries: int, top_n: int, value_bytes: int) -> int:
     """The largest retrieval reply of ``n_queries`` queries of ``top_n`` results whose values take
     ``value_bytes`` each (4 x L x N)."""
@@ -449,6 +455,16 @@ class OverTransport:
         if not (isinstance(value, (int, float)) and value > 0):
             raise ValueError(f"timeout={value!r} must be a positive number of seconds")
         self.transport.timeout = float(value)
+
+    @property
+    def max_message_bytes(self) -> int:
+        """The largest message this client sends, and the reply size its retrievals are split
+        for (settable, in 1..``limits.MAX_PAYLOAD_BYTES``)."""
+        return self.transport.max_message_bytes
+
+    @max_message_bytes.setter
+    def max_message_bytes(self, value: int) -> None:
+        self.transport.max_message_bytes = check_message_bytes(value)
 
 
 def _ignore_reply(reply) -> None:

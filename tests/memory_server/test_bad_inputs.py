@@ -133,11 +133,15 @@ def test_oversized_request_refused_by_server(memd, bank):
     assert bank.retrieve("b", np.ones(D), 2, "fs", delta=-1)[0].reliable
 
 
-def test_oversized_request_refused_by_client_before_sending(bank):
+def test_a_batch_over_the_message_limit_is_checked_whole_before_it_is_split(bank):
+    """Larger than one message, so the client would split it; but it breaks the bank's batch
+    limit, so it is refused as the bank refuses it and no piece is sent."""
+    before = snapshot(bank)
     n = limits.MAX_PAYLOAD_BYTES // (D * 4) + 10
     with pytest.raises(MemoryRejected) as ei:
         bank.insert("b", np.ones((n, D)), np.full((n, L, N), 0.2), Provenance(), "fs")
-    assert ei.value.code is ErrorCode.TOO_LARGE
+    assert ei.value.code is ErrorCode.TOO_LARGE and f"insert batch of {n} exceeds" in ei.value.message
+    assert snapshot(bank) == before
 
 
 def test_unknown_op_and_foreign_key(memd, bank):

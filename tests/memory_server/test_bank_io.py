@@ -54,12 +54,13 @@ def test_truncated_export_refused(tmp_path):
 
 
 def test_large_entries_export_and_import_through_memd(memd, tmp_path):
-    """A bank whose 1000 entries are 4x the 64 MB message limit (256 KB each): export pages and
-    import batches are sized in bytes, so both go through a real memd."""
+    """A bank of entries of 256 KB each, whose 1000-entry page would be 32x the message limit:
+    export pages and import batches are sized in bytes, so both go through a real memd (and an
+    insert of 40 of them, over the limit, is split by the client)."""
     from skillmemo.memory_server.bank_io import PAGE, entry_bytes, page_size
     from skillmemo.protocol import limits
 
-    d, N, L, n = 8, 64, 1024, 280  # 280 x 256 KB = 73 MB: over the limit even as one page
+    d, N, L, n = 8, 64, 1024, 80  # 80 x 256 KB = 20 MB: over the limit even as one page
     schema = BankSchema("big", d, N, L, "fs", capacity=1000)
     assert PAGE * entry_bytes(schema) > 3.9 * limits.MAX_PAYLOAD_BYTES and n * 4 * L * N > limits.MAX_PAYLOAD_BYTES
     assert page_size(schema) * entry_bytes(schema) <= limits.MAX_PAYLOAD_BYTES // 2
@@ -77,7 +78,7 @@ def test_large_entries_export_and_import_through_memd(memd, tmp_path):
     src = {e.provenance.episode: e.id for e in c.entries("big", limit=n)}
     dst = {e.provenance.episode: e.id for e in c.entries("big2", limit=n)}
     assert src.keys() == dst.keys()
-    for ep in ("e0", "e139", f"e{n - 1}"):
+    for ep in ("e0", "e39", f"e{n - 1}"):
         a, b = c.entry("big", src[ep]), c.entry("big2", dst[ep])
         assert a.provenance == b.provenance
         np.testing.assert_array_equal(a.key, b.key)

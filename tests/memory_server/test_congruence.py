@@ -459,7 +459,60 @@ def scenario_refusals(mem):
     return [codes, mem.stats(bank="s-bad", timeout=T)["entries"]]  # nothing changed
 
 
-SCENARIOS = [scenario_insert_and_retrieve, scenario_usage_feedback_delete, scenario_refusals]
+SPLIT_LIMIT = 2048  # bytes per message for the remote clients of scenario_split: about 8 entries or 3 replies of top-4
+
+
+def scenario_split(mem):
+    """Batches larger than one message (the remote clients held to SPLIT_LIMIT bytes): a split
+    insert lands every entry with its ids in row order, its retry with the same request id stores
+    nothing, a split retrieval (and retrieve_many) answers what the whole one does in-process, and
+    a batch with one bad row at its end is refused whole, before any piece is stored."""
+    if mem.remote:
+        mem.max_message_bytes = SPLIT_LIMIT
+    k, v, q = _data(4)
+    ids = _Ids()
+    mem.create_bank(schema=BankSchema("s-split", SD, SN, SL, "fs", capacity=500, delta=0.5), timeout=T)
+    provs = [Provenance(ROBOTS[i % len(ROBOTS)], "t", f"ep{i}", 1e9 + i) for i in range(40)]
+    codes = []
+    bad = v.copy()
+    bad[-1, 0, 0] = np.nan  # the last row: in the last piece of a split
+    for call in (
+        lambda: mem.insert(bank="s-split", keys=k, values=bad, provenance=provs, feature_space="fs", request_id="split-0"),
+        lambda: mem.insert(bank="s-split", keys=k, values=v, provenance=provs[:-1], feature_space="fs"),
+        lambda: mem.retrieve(bank="s-split", queries=np.concatenate([q, np.full((1, SD), np.inf)]), top_n=4, feature_space="fs"),
+    ):
+        with pytest.raises(MemoryRejected) as ei:
+            call()
+        codes.append(ei.value.code)
+    out = [codes, mem.stats(bank="s-split", timeout=T)["entries"]]
+    first = mem.insert(bank="s-split", keys=k, values=v, provenance=provs, feature_space="fs", request_id="split-1", timeout=T)
+    out.append(ids.add(first))
+    again = mem.insert(bank="s-split", keys=k, values=v, provenance=provs, feature_space="fs", request_id="split-1", timeout=T)
+    out.append((ids.add(again), again == first))
+    # a single provenance for every row, and a split key batch of one shard's worth
+    out.append(ids.add(mem.insert(bank="s-split", keys=k[:20] + 1.0, values=v[:20], provenance=Provenance("robot-9", "t", "e", 3e9),
+                                  feature_space="fs", request_id="split-2", timeout=T)))
+    st = mem.stats(bank="s-split", timeout=T)
+    out.append((st["entries"], st["inserts"]))
+    for delta in (None, -1.0):
+        out.append(_results(ids, mem.retrieve(bank="s-split", queries=q, top_n=4, feature_space="fs", delta=delta, timeout=T)))
+    many = mem.retrieve_many(requests=[
+        RetrievalRequest("s-split", q, 4, "fs", delta=-1.0),
+        RetrievalRequest("s-split", q[:2], 4, "fs"),
+        RetrievalRequest("nope", q, 4, "fs"),
+        RetrievalRequest("s-split", np.concatenate([q, np.full((1, SD), np.nan)]), 4, "fs"),
+    ], timeout=T)
+    out.append([a.code if isinstance(a, MemoryRejected) else _results(ids, a) for a in many])
+    # each query counted once, the refused batches not at all (a sharded client reports them in the background)
+    want, flush, deadline = 3 * len(q) + 2, getattr(mem, "flush_usage", None), time.monotonic() + 20
+    while flush is not None and mem.stats(bank="s-split", timeout=T)["retrievals"] < want and time.monotonic() < deadline:
+        flush()
+        time.sleep(0.02)
+    out.append(mem.stats(bank="s-split", timeout=T)["retrievals"])
+    return out
+
+
+SCENARIOS = [scenario_insert_and_retrieve, scenario_usage_feedback_delete, scenario_refusals, scenario_split]
 IMPLEMENTATIONS = ["memd", "sharded-1", "sharded-3"]
 
 

@@ -88,30 +88,41 @@ def test_low_latency_flag_and_bad_value():
 
 
 # ---------------------------------------------------------------------- requests
-def test_oversized_insert_is_refused_before_sending_and_the_link_survives(bank):
+def test_an_insert_over_the_limit_is_split_and_the_link_survives(bank):
+    """An insert several times the low-latency limit goes as several requests that each fit
+    (protocol/transport.py): every entry lands, ids in row order, and the link keeps working."""
     c, name = bank
     assert c.max_message_bytes == LIMIT
     before = c.stats(name)["entries"]
     n = 600  # ~600 x (64 B key + 80 B value + provenance): several times the limit
     rng = np.random.default_rng(1)
+    k = rng.normal(size=(n, D)).astype(np.float32)
+    msgs = c.transport.insert_requests(k, values(n), Provenance("r"), "fs", "ll-1", lambda: BankSchema(name, D, N, L, "fs", capacity=5000))
+    assert len(msgs) > 1 and all(c.transport.size_of(m) <= LIMIT for m in msgs)
+    ids = c.insert(name, k, values(n), Provenance("r"), "fs", request_id="ll-1")
+    assert len(ids) == n == len(set(ids)) and c.stats(name)["entries"] == before + n
+    got = {e.id: e.key for e in _all(c, name) if e.id in set(ids)}
+    np.testing.assert_array_equal(np.stack([got[i] for i in ids]), k)  # ids in row order
+    [r] = c.retrieve(name, np.ones(D), 4, "fs", delta=-1, timeout=5.0)  # answered (a dead link answers nothing)
+    assert r.reliable and len(r.ids) == 4
+
+
+def test_one_entry_larger_than_the_limit_is_refused_before_sending(ll_memd):
+    """An entry that alone does not fit cannot be split: refused at once, naming size and limit."""
+    c = ll_client(ll_memd)
+    big_l, big_n = 64, 200  # one value is 64 x 200 float32 = 51 KB, above the 40 KB limit
+    c.create_bank(BankSchema("wide", D, big_n, big_l, "fs", capacity=100), exist_ok=True)
     t = time.monotonic()
     with pytest.raises(MemoryRejected) as ei:
-        c.insert(name, rng.normal(size=(n, D)), values(n), Provenance("r"), "fs")
+        c.insert("wide", np.ones((3, D)), np.full((3, big_l, big_n), 1.0 / big_n, np.float32), Provenance("r"), "fs")
     # refused at once, not after the 5 s timeout: 2.5 s leaves any load room and still tells them apart
     assert time.monotonic() - t < 2.5
     err = ei.value
     assert err.code is ErrorCode.PAYLOAD_TOO_LARGE
     size = int(err.message.split("request of ")[1].split(" bytes")[0])
     assert size > LIMIT and str(LIMIT) in err.message  # names the size and the limit
-    # the link still works: the next small retrieval and insert are answered, nothing was stored
-    [r] = c.retrieve(name, np.ones(D), 4, "fs", delta=-1, timeout=5.0)  # answered (a dead link answers nothing)
-    assert r.reliable and len(r.ids) == 4
-    assert c.stats(name)["entries"] == before
-    assert len(c.insert(name, rng.normal(size=(10, D)), values(10), Provenance("r"), "fs")) == 10
-    # just under the limit goes through
-    m = 150
-    ids = c.insert(name, rng.normal(size=(m, D)), values(m), Provenance("r"), "fs")
-    assert len(ids) == m and c.stats(name)["entries"] == before + 10 + m
+    assert c.stats("wide")["entries"] == 0
+    c.close()
 
 
 def test_without_the_guard_zenoh_drops_the_oversized_message(tmp_path):
@@ -139,11 +150,28 @@ def test_ordinary_client_of_a_low_latency_memd_is_not_limited(ll_memd, bank):
 
 
 # ---------------------------------------------------------------------- replies
-def test_reply_too_large_is_refused_by_memd_and_the_link_survives(bank):
+def test_a_retrieval_whose_reply_would_not_fit_is_split(bank):
+    """The client splits a batch whose reply would pass the limit and joins the results in order."""
     c, name = bank
     q = np.random.default_rng(3).normal(size=(200, D))  # request 13 KB; reply ~200 x 8 x (L x N) floats = 130 KB
+    before = c.stats(name)["retrievals"]
+    whole = c.retrieve(name, q, 8, "fs", delta=-1)
+    parts = [r for a in range(0, 200, 20) for r in c.retrieve(name, q[a:a + 20], 8, "fs", delta=-1)]  # batches that fit
+    assert len(whole) == 200 and all(r.reliable for r in whole)
+    for a, b in zip(whole, parts):
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.values, b.values)
+    assert c.stats(name)["retrievals"] == before + 400
+
+
+def test_reply_too_large_is_refused_by_memd_and_the_link_survives(bank):
+    """The same retrieval sent as one request anyway (bypassing the client's split): memd
+    refuses the reply it cannot send, and the link keeps working."""
+    c, name = bank
+    q = np.random.default_rng(3).normal(size=(200, D))
+    msg = wire.retrieve_request(q, 8, "fs", -1.0)
     with pytest.raises(MemoryRejected) as ei:
-        c.retrieve(name, q, 8, "fs", delta=-1)
+        c.transport.call(f"skillmemo/v1/{name}/retrieve", msg, wire.RetrieveReply, 5.0)
     assert ei.value.code is ErrorCode.PAYLOAD_TOO_LARGE
     assert str(LIMIT) in ei.value.message and "fewer queries" in ei.value.message
     before = c.stats(name)["retrievals"]
