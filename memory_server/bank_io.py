@@ -23,7 +23,7 @@ so two imports of one file racing each other do not store a page twice either (e
 inserts, within the bank's request-id window).
 
 Pages are sized in bytes, not entries: one page of entries (export) or one insert (import) must
-fit in one message, ``limits.MAX_PAYLOAD_BYTES`` (64 MB) by default, and an entry of a bank with
+fit in one message, ``limits.MAX_PAYLOAD_BYTES`` (8 MB) by default, and an entry of a bank with
 d=256, L=1024, N=256 alone is 1 MB.  :func:`page_size` takes the entry size from the bank's
 schema and keeps each page under half the limit; ``max_message_bytes`` lowers it per call.
 """

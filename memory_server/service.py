@@ -45,11 +45,14 @@ Rejections are counted by code (``server.rejected``) and logged at most once per
 ``log_interval_s`` seconds, with the count of the ones not logged in between.
 
 Reply sizes: no reply is larger than ``max_reply_bytes`` (memd sets it to its session's
-:func:`~skillmemo.protocol.session.message_limit`: 64 MB on zenoh's ordinary transport, about
-40 KB on the low-latency one, which does not fragment and whose link an oversized message
-breaks).  An ``entries`` page is cut short to fit (a shorter page is still a page: the next
-one starts after it); a reply that cannot shrink (a retrieval of too many queries, one
-entry's arrays) is refused with ``payload_too_large`` naming its size and the limit.
+:func:`~skillmemo.protocol.session.message_limit`: ``limits.MAX_PAYLOAD_BYTES``, 8 MB, on
+zenoh's ordinary transport, about 40 KB on the low-latency one, which does not fragment and
+whose link an oversized message breaks).  An ``entries`` page is cut short to fit (a shorter
+page is still a page: the next one starts after it); a reply that cannot shrink (a retrieval of
+too many queries sent as one request, bypassing the clients' split; one query's top-N of very
+large entries; one entry's arrays) is refused with ``payload_too_large`` naming its size and the
+limit.  A request above ``limits.MAX_PAYLOAD_BYTES`` is refused ``too_large`` before it is
+decoded.
 
 Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
 
