@@ -64,11 +64,12 @@ _SentAt = Annotated[float, msgspec.Meta(ge=0, le=MAX_TIMESTAMP)]
 
 
 class _Array(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
-    """The body of an ARRAY_EXT extension: ``[dtype, shape, raw]``."""
+    """The body of an ARRAY_EXT extension: ``[dtype, shape, raw]``.  ``raw`` is decoded as a
+    view of the extension's bytes, not a copy: a copy of an 8 MB array held the GIL for 11 ms."""
 
     dtype: str
     shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=MAX_NDIM)]
-    raw: bytes
+    raw: memoryview
 
 
 # ---------------------------------------------------------------------------- requests

@@ -2,18 +2,20 @@
 
 A flood process sends ``--large`` large requests at once, over ``--sessions`` Zenoh sessions (4): half of them
 32 MB retrievals (1024 queries of d=8192), half 60 MB inserts (1800 entries of d=8192 into a
-full bank, so each also prunes).  A probe process meanwhile runs small retrievals (one query,
+full bank, so each also prunes).  No message is above 8 MB (``limits.MAX_PAYLOAD_BYTES``): the
+client sends each as consecutive requests that fit (a 60 MB insert as 8), so ``busy`` may refuse
+a call part-way (its first pieces committed; the flood does not retry).  A probe process meanwhile runs small retrievals (one query,
 d=256, 1000 entries) in a closed loop with a 50 ms deadline, before, during and after the flood.
 memd's RSS (``/proc/<pid>/status`` VmRSS) is sampled every 10 ms.  memd's large lane holds at
 most ``--large-lane-mb`` of payloads; what it cannot hold is refused ``busy`` (the client raises
 ``MemoryBusy``), and the flood process counts those.  Bars:
 
-* peak RSS <= baseline + cap + 8 x 64 MB (the bound RELIABILITY.md documents: the payloads the
+* peak RSS <= baseline + cap + 512 MB (the bound RELIABILITY.md documents: the payloads the
   lane holds, queued or in service, count against the cap; beyond it, the copies the one request
   in service makes (decoded payload, the bank's normalised rows, SQLite's row bytes, its reply:
-  up to 4 x its payload of at most 64 MB), the messages Zenoh holds before memd's callback can
-  refuse them (one in reassembly, one waiting for the callback), and what the allocator keeps of
-  freed blocks below glibc's 32 MB mmap threshold);
+  up to 4 x its payload of at most ``limits.MAX_PAYLOAD_BYTES``, 8 MB), the messages Zenoh holds
+  before memd's callback can refuse them, and what the allocator keeps of freed blocks; the
+  512 MB were 8 x the 64 MB message limit of before, and are kept as the documented figure);
 * 0 small retrievals past their deadline (on a quiet machine; ``--burners N`` adds N CPU-bound
   processes to find the load at which that stops holding: the report says which load it ran at).
 
@@ -47,7 +49,7 @@ RETRIEVE_Q = 1024  # 1024 x 8192 float32 = 32 MB
 INSERT_ROWS = 1800  # 1800 x (8192 + 16) float32 = 59 MB
 WIDE_CAPACITY = 2048
 DEADLINE_S = 0.05
-SLACK_MB = 8 * 64  # beyond the cap: 8 x MAX_PAYLOAD_BYTES (see the docstring and RELIABILITY.md)
+SLACK_MB = 512  # beyond the cap (see the docstring and RELIABILITY.md)
 
 
 def bound_mb(baseline: float, cap_mb: int) -> float:
