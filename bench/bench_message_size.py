@@ -2,7 +2,7 @@
 
 memd reads each request with zenoh-python's ``ZBytes.to_bytes()`` (eclipse-zenoh 1.10 has no
 buffer protocol: it copies into a fresh ``bytes``, holding the GIL), decodes it with msgspec
-(``wire.decode_request``) and encodes its reply (``wire.encode``).  For each size this measures,
+(``wire.decode_request``, then ``wire.ndarray`` on each array) and encodes its reply (``wire.encode``).  For each size this measures,
 on insert requests of d=8192 rows (the flood's), the wall time of each step and the longest gap a
 ticker thread saw meanwhile: how long one message of that size keeps every other Python thread
 (a small retrieval's) out.  ``protocol/limits.py``'s ``MAX_PAYLOAD_BYTES`` is chosen from it
@@ -70,7 +70,7 @@ def timed(fn):
 def one_size(mb: float, rng) -> dict:
     import zenoh
 
-    from skillmemo.protocol import wire
+    from skillmemo.protocol import limits, wire
     from skillmemo.protocol.schema import Provenance
 
     rows = max(1, int(mb * 2**20 // ((D + L * N) * 4)))
@@ -80,7 +80,12 @@ def one_size(mb: float, rng) -> dict:
     payload, enc_ms, enc_gap = timed(lambda: wire.encode(msg))
     z = zenoh.ZBytes(payload)
     data, tb_ms, tb_gap = timed(z.to_bytes)
-    _, dec_ms, dec_gap = timed(lambda: wire.decode_request("insert", data))
+    limit = limits.MAX_PAYLOAD_BYTES
+    limits.MAX_PAYLOAD_BYTES = max(limit, len(data))  # what a larger limit would cost: decode it anyway
+    try:
+        _, dec_ms, dec_gap = timed(lambda: wire.ndarray(wire.decode_request("insert", data).keys, "keys"))
+    finally:
+        limits.MAX_PAYLOAD_BYTES = limit
     return {"mb": round(len(payload) / 2**20, 2), "rows": rows, "encode_ms": enc_ms, "encode_gap_ms": enc_gap,
             "to_bytes_ms": tb_ms, "to_bytes_gap_ms": tb_gap, "decode_ms": dec_ms, "decode_gap_ms": dec_gap}
 
