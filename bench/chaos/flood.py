@@ -152,7 +152,8 @@ class FloodResult:
     flood: dict = field(default_factory=dict)  # outcomes of the large requests
     small: dict = field(default_factory=dict)  # phase -> {calls, past_deadline, worst_ms, p99_ms}
     server: dict = field(default_factory=dict)
-    to_bytes_ms: tuple = (0.0, 0.0)  # ZBytes.to_bytes of 60 MB: wall, longest GIL gap seen by another thread
+    to_bytes_ms: tuple = (0.0, 0.0)  # ZBytes.to_bytes of the largest message (MAX_PAYLOAD_BYTES): wall, longest GIL gap
+    to_bytes_60mb_ms: tuple = (0.0, 0.0)  # the same of 60 MB, an insert of the flood's as one message (before the limit)
 
     def ok(self) -> bool:
         return (self.peak_mb <= self.bound_mb and self.flood.get("unavailable", 1) == 0 and self.flood.get("rejected", 1) == 0
@@ -203,6 +204,7 @@ def _load() -> float:
 def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 0, settle_s: float = 4.0,
               sessions: int = 4) -> FloodResult:
     from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.protocol import limits
     from skillmemo.protocol.schema import BankSchema, Provenance
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -220,7 +222,8 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
         for _ in range(2):  # full from the start: every flood insert prunes as much as it adds
             c.insert("wide", rng.normal(size=(WIDE_CAPACITY // 2, WIDE_D)).astype(np.float32),
                      rng.dirichlet(np.ones(WIDE_N), size=(WIDE_CAPACITY // 2, WIDE_L)), Provenance("seed"), "fs")
-        res.to_bytes_ms = gil_hold_ms()
+        res.to_bytes_ms = gil_hold_ms(limits.MAX_PAYLOAD_BYTES)
+        res.to_bytes_60mb_ms = gil_hold_ms(60 << 20)
         time.sleep(1.0)
         res.baseline_mb = round(_rss_mb(memd.proc.pid), 1)
         res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb), 1)
@@ -269,6 +272,8 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
 
 
 def report_section(r: FloodResult, command: str) -> str:
+    from skillmemo.protocol import limits
+
     s = r.small
     lines = [
         REPORT_BEGIN,
@@ -285,8 +290,9 @@ def report_section(r: FloodResult, command: str) -> str:
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
           f"**{s[ph]['past_deadline']}** / {s[ph]['p99_ms']} ms / {s[ph]['worst_ms']} ms |" for ph in ("before", "during", "after")),
         f"| memd: large-lane requests served / rejected by code | {r.server.get('large')} / {r.server.get('rejected')} |",
-        f"| zenoh-python `ZBytes.to_bytes` of a 60 MB payload: wall / longest gap another thread saw (it holds the GIL) | "
-        f"{r.to_bytes_ms[0]} / {r.to_bytes_ms[1]} ms |",
+        f"| zenoh-python `ZBytes.to_bytes` (it holds the GIL) of one message at the {limits.MAX_PAYLOAD_BYTES / 2**20:.0f} MB limit, and of 60 MB "
+        f"(a flood insert as one message, before the limit): wall / longest gap another thread saw | "
+        f"{r.to_bytes_ms[0]} / {r.to_bytes_ms[1]} ms; {r.to_bytes_60mb_ms[0]} / {r.to_bytes_60mb_ms[1]} ms |",
         REPORT_END,
     ]
     return "\n".join(lines) + "\n"
