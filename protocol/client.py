@@ -127,10 +127,10 @@ class MemoryClient(OverTransport, Memory):
     def retrieve(self, bank, queries, top_n, feature_space, delta=None, *, timeout: float | None = None) -> list[RetrievalResult]:
         t = self.transport.timeout_of(timeout)
         key = (self._keys.get(bank) if type(bank) is str else None) or self._retrieve_key(bank)
-        msgs = self.transport.retrieve_requests(queries, top_n, feature_space, delta, None,
-                                                self._schema_of(bank, time.monotonic() + t))
+        deadline = time.monotonic() + t
+        msgs = self.transport.retrieve_requests(queries, top_n, feature_space, delta, None, self._schema_of(bank, deadline))
         if len(msgs) > 1:  # a batch split to fit: all in flight at once, joined in order
-            [res] = self._retrieve_all([[(key, m) for m in msgs]], t, time.monotonic() + t)
+            [res] = self._retrieve_all([[(key, m) for m in msgs]], t, deadline)
             if isinstance(res, MemoryRejected):
                 raise res
             return res

@@ -77,9 +77,9 @@ import numpy as np
 import zenoh
 
 from . import limits, wire
+from .config import is_int
 from .errors import ErrorCode, MemoryBusy, MemoryRejected, MemoryUnavailable
 from .interface import check_timeout
-from .config import is_int
 from .schema import BankSchema, Provenance
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
