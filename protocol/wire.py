@@ -59,13 +59,31 @@ MAX_NDIM = 8
 ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<i8", "<i4", "<u8", "|u1", "|b1", "<f2"})
 Ext = msgspec.msgpack.Ext
 
+
+class ArrayExt:
+    """An array field as decoded: the msgpack extension's code and a view of its bytes in the
+    payload (``memoryview``), not a copy.  msgspec's own :class:`Ext` copies its data, and a copy
+    of an 8 MB array held the GIL for 11-18 ms; every decoder here turns extensions into this
+    (``ext_hook``), and :func:`ndarray` reads it, or an :class:`Ext` (a message built to be sent
+    carries Ext objects in these fields: they encode as the same extension)."""
+
+    __slots__ = ("code", "data")
+
+    def __init__(self, code: int, data: memoryview):
+        self.code = code
+        self.data = data
+
+
+def _ext_view(code: int, data: memoryview) -> ArrayExt:
+    return ArrayExt(code, data)
+
 _DeadlineMs = Annotated[float, msgspec.Meta(gt=0, le=limits.MAX_DEADLINE_MS)]
 _SentAt = Annotated[float, msgspec.Meta(ge=0, le=MAX_TIMESTAMP)]
 
 
 class _Array(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
     """The body of an ARRAY_EXT extension: ``[dtype, shape, raw]``.  ``raw`` is decoded as a
-    view of the extension's bytes, not a copy: a copy of an 8 MB array held the GIL for 11 ms."""
+    view of the extension's bytes (as the extension is a view of the payload's), not a copy."""
 
     dtype: str
     shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=MAX_NDIM)]
@@ -84,7 +102,7 @@ class Request(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
 
 
 class RetrieveRequest(Request, kw_only=True):
-    q: Ext  # (d,) or (Q, d) float32
+    q: ArrayExt  # (d,) or (Q, d) float32
     top_n: int
     feature_space: str
     delta: Optional[float] = None
@@ -119,8 +137,8 @@ class ProvenanceWire(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class InsertRequest(Request, kw_only=True):
-    keys: Ext  # (B, d)
-    values: Ext  # (B, L, N)
+    keys: ArrayExt  # (B, d)
+    values: ArrayExt  # (B, L, N)
     prov: Union[ProvenanceWire, list[ProvenanceWire]]
     feature_space: str
     request_id: Optional[str] = None
@@ -189,17 +207,17 @@ REQUESTS: dict[str, type[Request]] = {
     "prune": PruneRequest, "entries": EntriesRequest, "entry": EntryRequest, "create": CreateRequest,
     "banks": EmptyRequest, "stats": EmptyRequest, "stats*": EmptyRequest,
 }
-_DECODERS = {op: msgspec.msgpack.Decoder(t) for op, t in REQUESTS.items()}
+_DECODERS = {op: msgspec.msgpack.Decoder(t, ext_hook=_ext_view) for op, t in REQUESTS.items()}
 
 
 # ---------------------------------------------------------------------------- replies
 class ResultWire(msgspec.Struct, forbid_unknown_fields=True):
-    ids: Ext  # (n,) int64
-    sims: Ext  # (n,) float32
+    ids: ArrayExt  # (n,) int64
+    sims: ArrayExt  # (n,) float32
     mean: float
     reliable: bool
     delta: float
-    values: Optional[Ext] = None  # (n, L, N) float32, only when reliable
+    values: Optional[ArrayExt] = None  # (n, L, N) float32, only when reliable
 
 
 class Reply(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -213,7 +231,7 @@ class RetrieveReply(Reply, kw_only=True):
 
 
 class InsertReply(Reply, kw_only=True):
-    ids: Ext  # (B,) int64
+    ids: ArrayExt  # (B,) int64
 
 
 class SchemaReply(Reply, kw_only=True):
@@ -250,8 +268,8 @@ class EntryWire(msgspec.Struct, forbid_unknown_fields=True):
     last_used: float
     successes: int
     outcome_failures: int
-    key: Optional[Ext] = None  # (d,) float32
-    value: Optional[Ext] = None  # (L, N) float32
+    key: Optional[ArrayExt] = None  # (d,) float32
+    value: Optional[ArrayExt] = None  # (L, N) float32
 
 
 class EntryRecord(EntryWire, kw_only=True):
@@ -261,7 +279,7 @@ class EntryRecord(EntryWire, kw_only=True):
     v: int = SCHEMA_VERSION
 
 
-_RECORD_DECODER = msgspec.msgpack.Decoder(EntryRecord)
+_RECORD_DECODER = msgspec.msgpack.Decoder(EntryRecord, ext_hook=_ext_view)
 
 
 class EntriesReply(Reply, kw_only=True):
@@ -285,8 +303,9 @@ class Stats(msgspec.Struct):
     generic Zenoh tool reads it too (``z_get -s 'skillmemo/v1/_admin/stats'``)."""
 
 
-_REPLY_DECODERS = {t: msgspec.msgpack.Decoder(t) for t in (RetrieveReply, InsertReply, SchemaReply, BanksReply, FoundReply,
-                                                           DeletedReply, PruneReply, EntriesReply, EntryReply)}
+_REPLY_DECODERS = {t: msgspec.msgpack.Decoder(t, ext_hook=_ext_view)
+                   for t in (RetrieveReply, InsertReply, SchemaReply, BanksReply, FoundReply, DeletedReply, PruneReply,
+                             EntriesReply, EntryReply)}
 _JSON_DECODER = msgspec.json.Decoder(dict[str, Any])
 _ERROR_DECODER = msgspec.msgpack.Decoder(ErrorReply)
 _ARRAY_DECODER = msgspec.msgpack.Decoder(_Array)
@@ -295,6 +314,8 @@ _ARRAY_DECODER = msgspec.msgpack.Decoder(_Array)
 def _enc_hook(obj):
     if isinstance(obj, np.generic):  # a numpy scalar (np.str_, np.float32, ...) as its Python value
         return obj.item()
+    if isinstance(obj, ArrayExt):  # a decoded array sent on again: the same extension
+        return Ext(obj.code, bytes(obj.data))
     raise TypeError(f"Encoding objects of type {type(obj).__name__} is unsupported")
 
 
@@ -312,7 +333,7 @@ def array(a: np.ndarray) -> Ext:
     return Ext(ARRAY_EXT, _encoder.encode((dt.str, a.shape, a.data if a.ndim else a.tobytes())))
 
 
-def ndarray(ext: Ext, field: str) -> np.ndarray:
+def ndarray(ext: ArrayExt | Ext, field: str) -> np.ndarray:
     """An ARRAY_EXT extension back as a read-only ndarray viewing the payload (no copy).
     Refuses another extension code, a dtype not in ALLOWED_DTYPES, or a size that does not match."""
     if ext.code != ARRAY_EXT:
@@ -335,6 +356,12 @@ def ndarray(ext: Ext, field: str) -> np.ndarray:
 def encode(msg: msgspec.Struct) -> bytes:
     """One typed message as bytes (a msgpack map with its ``v``)."""
     return _encoder.encode(msg)
+
+
+def decode_as(kind: type, data):
+    """``data`` decoded as the Struct ``kind`` (any message or part of one, such as a
+    :class:`ResultWire`), its arrays as :class:`ArrayExt` views, as every decoder here reads them."""
+    return msgspec.msgpack.decode(data, type=kind, ext_hook=_ext_view)
 
 
 def _check_size(data) -> None:

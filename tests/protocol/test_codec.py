@@ -1,7 +1,6 @@
 import math
 
 import msgpack
-import msgspec
 import numpy as np
 import pytest
 
@@ -75,17 +74,17 @@ _CONVERTERS = {BankSchema: (wire.schema_wire, wire.schema), Provenance: (wire.pr
 def test_records_round_trip_through_their_one_converter(rec):
     to, back = _CONVERTERS[type(rec)]
     w = to(rec)
-    assert back(msgspec.msgpack.decode(wire.encode(w), type=type(w))) == rec
+    assert back(wire.decode_as(type(w), wire.encode(w))) == rec
 
 
 def test_result_and_entry_round_trip():
     res = RetrievalResult(np.arange(2), np.ones(2, np.float32), 1.0, True, 0.5, np.ones((2, 4, 3), np.float32) / 3)
-    back = wire.result(msgspec.msgpack.decode(wire.encode(wire.result_wire(res)), type=wire.ResultWire))
+    back = wire.result(wire.decode_as(wire.ResultWire, wire.encode(wire.result_wire(res))))
     np.testing.assert_array_equal(back.values, res.values)
     assert back.reliable and back.mean_similarity == 1.0 and back.ids.dtype == np.int64
     p = Provenance("r", "t", "e", 12.5)
     e = EntryInfo(3, p, 1, 2, 3.0, 4, 5, np.ones(8, np.float32), None)
-    eb = wire.entry(msgspec.msgpack.decode(wire.encode(wire.entry_wire(e)), type=wire.EntryWire))
+    eb = wire.entry(wire.decode_as(wire.EntryWire, wire.encode(wire.entry_wire(e))))
     assert eb.provenance == p and eb.value is None and eb.key.tolist() == [1.0] * 8 and (eb.uses, eb.outcome_failures) == (1, 5)
     # a bank export's record: exports written before (codec.encode of the entry's map) read the same
     old = codec.encode(e.to_wire())
