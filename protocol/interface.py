@@ -89,7 +89,12 @@ class Memory(abc.ABC):
         per call): the same id again, with the same content, is answered with the original ids
         and stores nothing, so a caller that retries after ``MemoryUnavailable`` passes the id
         of its first attempt.  The same id with different content is refused
-        (``request_id_reused``).  The last ``limits.REQUEST_ID_WINDOW`` ids of a bank are kept."""
+        (``request_id_reused``).  The last ``limits.REQUEST_ID_WINDOW`` ids of a bank are kept.
+
+        A remote memory sends a batch larger than one message (``limits.MAX_PAYLOAD_BYTES``) as
+        several consecutive exactly-once inserts under ids derived from ``request_id``
+        (:mod:`~skillmemo.protocol.transport`), after checking the whole batch: a failure part-way
+        leaves a prefix committed, and the retry with the same ``request_id`` completes it once."""
 
     def retrieve(
         self,
