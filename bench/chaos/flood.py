@@ -2,18 +2,20 @@
 
 A flood process sends ``--large`` large requests at once, over ``--sessions`` Zenoh sessions (4): half of them
 32 MB retrievals (1024 queries of d=8192), half 60 MB inserts (1800 entries of d=8192 into a
-full bank, so each also prunes).  A probe process meanwhile runs small retrievals (one query,
+full bank, so each also prunes).  No message is above 8 MB (``limits.MAX_PAYLOAD_BYTES``): the
+client sends each as consecutive requests that fit (a 60 MB insert as 8), so ``busy`` may refuse
+a call part-way (its first pieces committed; the flood does not retry).  A probe process meanwhile runs small retrievals (one query,
 d=256, 1000 entries) in a closed loop with a 50 ms deadline, before, during and after the flood.
 memd's RSS (``/proc/<pid>/status`` VmRSS) is sampled every 10 ms.  memd's large lane holds at
 most ``--large-lane-mb`` of payloads; what it cannot hold is refused ``busy`` (the client raises
 ``MemoryBusy``), and the flood process counts those.  Bars:
 
-* peak RSS <= baseline + cap + 8 x 64 MB (the bound RELIABILITY.md documents: the payloads the
+* peak RSS <= baseline + cap + 512 MB (the bound RELIABILITY.md documents: the payloads the
   lane holds, queued or in service, count against the cap; beyond it, the copies the one request
   in service makes (decoded payload, the bank's normalised rows, SQLite's row bytes, its reply:
-  up to 4 x its payload of at most 64 MB), the messages Zenoh holds before memd's callback can
-  refuse them (one in reassembly, one waiting for the callback), and what the allocator keeps of
-  freed blocks below glibc's 32 MB mmap threshold);
+  up to 4 x its payload of at most ``limits.MAX_PAYLOAD_BYTES``, 8 MB), the messages Zenoh holds
+  before memd's callback can refuse them, and what the allocator keeps of freed blocks; the
+  512 MB were 8 x the 64 MB message limit of before, and are kept as the documented figure);
 * 0 small retrievals past their deadline (on a quiet machine; ``--burners N`` adds N CPU-bound
   processes to find the load at which that stops holding: the report says which load it ran at).
 
@@ -47,7 +49,7 @@ RETRIEVE_Q = 1024  # 1024 x 8192 float32 = 32 MB
 INSERT_ROWS = 1800  # 1800 x (8192 + 16) float32 = 59 MB
 WIDE_CAPACITY = 2048
 DEADLINE_S = 0.05
-SLACK_MB = 8 * 64  # beyond the cap: 8 x MAX_PAYLOAD_BYTES (see the docstring and RELIABILITY.md)
+SLACK_MB = 512  # beyond the cap (see the docstring and RELIABILITY.md)
 
 
 def bound_mb(baseline: float, cap_mb: int) -> float:
@@ -150,7 +152,8 @@ class FloodResult:
     flood: dict = field(default_factory=dict)  # outcomes of the large requests
     small: dict = field(default_factory=dict)  # phase -> {calls, past_deadline, worst_ms, p99_ms}
     server: dict = field(default_factory=dict)
-    to_bytes_ms: tuple = (0.0, 0.0)  # ZBytes.to_bytes of 60 MB: wall, longest GIL gap seen by another thread
+    to_bytes_ms: tuple = (0.0, 0.0)  # ZBytes.to_bytes of the largest message (MAX_PAYLOAD_BYTES): wall, longest GIL gap
+    to_bytes_60mb_ms: tuple = (0.0, 0.0)  # the same of 60 MB, an insert of the flood's as one message (before the limit)
 
     def ok(self) -> bool:
         return (self.peak_mb <= self.bound_mb and self.flood.get("unavailable", 1) == 0 and self.flood.get("rejected", 1) == 0
@@ -201,6 +204,7 @@ def _load() -> float:
 def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 0, settle_s: float = 4.0,
               sessions: int = 4) -> FloodResult:
     from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.protocol import limits
     from skillmemo.protocol.schema import BankSchema, Provenance
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -218,7 +222,8 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
         for _ in range(2):  # full from the start: every flood insert prunes as much as it adds
             c.insert("wide", rng.normal(size=(WIDE_CAPACITY // 2, WIDE_D)).astype(np.float32),
                      rng.dirichlet(np.ones(WIDE_N), size=(WIDE_CAPACITY // 2, WIDE_L)), Provenance("seed"), "fs")
-        res.to_bytes_ms = gil_hold_ms()
+        res.to_bytes_ms = gil_hold_ms(limits.MAX_PAYLOAD_BYTES)
+        res.to_bytes_60mb_ms = gil_hold_ms(60 << 20)
         time.sleep(1.0)
         res.baseline_mb = round(_rss_mb(memd.proc.pid), 1)
         res.bound_mb = round(bound_mb(res.baseline_mb, cap_mb), 1)
@@ -267,6 +272,8 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
 
 
 def report_section(r: FloodResult, command: str) -> str:
+    from skillmemo.protocol import limits
+
     s = r.small
     lines = [
         REPORT_BEGIN,
@@ -283,8 +290,9 @@ def report_section(r: FloodResult, command: str) -> str:
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
           f"**{s[ph]['past_deadline']}** / {s[ph]['p99_ms']} ms / {s[ph]['worst_ms']} ms |" for ph in ("before", "during", "after")),
         f"| memd: large-lane requests served / rejected by code | {r.server.get('large')} / {r.server.get('rejected')} |",
-        f"| zenoh-python `ZBytes.to_bytes` of a 60 MB payload: wall / longest gap another thread saw (it holds the GIL) | "
-        f"{r.to_bytes_ms[0]} / {r.to_bytes_ms[1]} ms |",
+        f"| zenoh-python `ZBytes.to_bytes` (it holds the GIL) of one message at the {limits.MAX_PAYLOAD_BYTES / 2**20:.0f} MB limit, and of 60 MB "
+        f"(a flood insert as one message, before the limit): wall / longest gap another thread saw | "
+        f"{r.to_bytes_ms[0]} / {r.to_bytes_ms[1]} ms; {r.to_bytes_60mb_ms[0]} / {r.to_bytes_60mb_ms[1]} ms |",
         REPORT_END,
     ]
     return "\n".join(lines) + "\n"
