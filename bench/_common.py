@@ -81,6 +81,21 @@ def hnsw_index(keys, threads: int = 1, m_links: int = 16, ef_construction: int =
     return h, time.perf_counter() - t
 
 
+def p50_interleaved(fns, qs, n: int) -> list[float]:
+    """Single-query p50 in us of each of ``fns`` (callables taking one query (1, d)) over the same
+    ``n`` queries from the rows of ``qs``, run query by query in turn (the order reversed every
+    other query), so that load drift and cache state hit all of them alike."""
+    ts = [[] for _ in fns]
+    order = list(range(len(fns)))
+    for i in range(n):
+        q = qs[i % len(qs)][None]
+        for j in (order if i % 2 == 0 else order[::-1]):
+            t = time.perf_counter()
+            fns[j](q)
+            ts[j].append(time.perf_counter() - t)
+    return [float(np.median(t) * 1e6) for t in ts]
+
+
 def recall_at(ref_ids, got_ids) -> float:
     """Mean overlap of the rows of got_ids with ref_ids (Q, k), over k."""
     k = ref_ids.shape[1]

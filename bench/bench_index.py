@@ -59,9 +59,10 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import at_recall, faiss_ivf, hnsw_index, recall_at, save, verdict
+from _common import at_recall, faiss_ivf, hnsw_index, p50_interleaved, recall_at, save, verdict
 
 from skillmemo.memory_server.bank import IVF_MIN_ENTRIES, Bank
+from skillmemo.memory_server.index import ExactIndex
 from skillmemo.protocol.schema import BankSchema, Provenance
 
 D, N, L, TOP = 256, 5, 16, 8
@@ -259,12 +260,12 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
             run: dict = {"assign_top": top, "ivf_build_s": time.perf_counter() - t, "ivf_info": ivf.index.info()}
             ids = ivf._ids[: ivf.n]
             ours, theirs = [], []
-            for p in nprobes:  # alternately, so load drift hits both curves alike
+            for p in nprobes:
                 ivf.index.nprobe = p
                 fi.nprobe = p
-                bank_us, _ = p50_us(lambda q: ivf.retrieve(q, TOP, 0.0, 1.0), qs, n_q)
-                search_us, _ = p50_us(lambda q: ivf.index.search(q, TOP, ids), qs, n_q)
-                f_us, _ = p50_us(lambda q: fi.search(q, TOP), qs, n_q)
+                bank_us, search_us, f_us = p50_interleaved(  # query by query in turn
+                    [lambda q: ivf.retrieve(q, TOP, 0.0, 1.0), lambda q: ivf.index.search(q, TOP, ids),
+                     lambda q: fi.search(q, TOP)], qs, n_q)
                 got = ivf._ids[ivf.index.search(qs, TOP, ids)[0]]  # (256, 8)
                 ours.append({"nprobe": p, "bank_p50_us": bank_us, "search_p50_us": search_us,
                              "recall_at_8": recall_at(ref_ids, got)})
@@ -415,21 +416,52 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
     return 0
 
 
-def grow(m: int, batch: int, n_q: int, rng) -> dict:
+def grow(m: int, batch: int, n_q: int, rng, checkpoints: int = 4) -> dict:
     """A bank grown by inserts (``auto`` index, validate + plan_insert of ``batch`` entries at a
-    time, lock held per insert, as memd does) against one bulk-built from the same keys, side
-    by side: p50 and recall@8 of ``Bank.retrieve`` along the growth (the grown bank), at its
-    end, and once the rebuild in flight (if any) is swapped in."""
+    time, lock held per insert, as memd does) against banks bulk-built from the same keys,
+    side by side: at ``checkpoints`` sizes along the growth (m/4, m/2, 3m/4, m by default; the
+    bulk-built banks are made before the growth starts, so measuring them does not pause it),
+    then once the rebuild in flight (if any) is swapped in.  Each side by side is single-query
+    ``Bank.retrieve`` p50, the two banks query by query in turn, and recall@8 against exact
+    over the keys so far.  The trace in between is the grown bank alone; every insert's time
+    (a swap of a finished build happens inside one) is kept for the stall figure."""
     centres = rng.standard_normal((max(16, m // 100), D), dtype=np.float32)
     keys, vals = clustered(rng, m, centres), gates(rng, m)
     qs = clustered(rng, 256, keys[rng.integers(0, m, 256)])
     qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # (256, d) unit
-    ex = make_bank("exact", keys, vals, m)
-    ref = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) entry ids; grown ids are 1.. in order too
-    del ex
+    marks = sorted({min(m, max(batch, int(round(m * (i + 1) / checkpoints / batch)) * batch)) for i in range(checkpoints)})
+    refs, bulks, bulk_build = {}, {}, {}
+    for n in marks:
+        ex = ExactIndex(D, n)
+        ex.add(keys[:n], (1.0 / np.linalg.norm(keys[:n], axis=1)).astype(np.float32))
+        ids = np.arange(1, n + 1)
+        refs[n] = ids[ex.search(qs, TOP, ids)[0]]  # (256, 8) entry ids; grown ids are 1.. in order too
+        del ex
+        t = time.perf_counter()
+        bulks[n] = make_bank("auto", keys[:n], vals[:n], m)
+        bulk_build[n] = time.perf_counter() - t
+        print(f"  bulk-built bank of {n}: {bulk_build[n]:.1f} s, index {bulks[n].stats()['index'].get('nlist')} lists",
+              flush=True)
     g = Bank(BankSchema("grown", D, N, L, "fs", capacity=m, delta=0.0, index="auto"))
     p = Provenance("bench")
-    trace, ins = [], []
+
+    def side_by_side(tag: str, n: int) -> dict:
+        bulk = bulks[n]
+        gs, bs = p50_interleaved([lambda q: g.retrieve(q, TOP, 0.0, 1.0), lambda q: bulk.retrieve(q, TOP, 0.0, 1.0)],
+                                 qs, n_q)
+        gi, bi = g.stats()["index"], bulk.stats()["index"]
+        r = {"n": n, "grown_p50_us": gs, "bulk_p50_us": bs,
+             "grown_recall": recall_at(refs[n], g._ids[g.index.search(qs, TOP, g._ids[: g.n])[0]]),
+             "bulk_recall": recall_at(refs[n], bulk._ids[bulk.index.search(qs, TOP, bulk._ids[: bulk.n])[0]]),
+             "grown_index": gi, "bulk_index": bi, "load": open("/proc/loadavg").read().split()[:3]}
+        r["ratio"] = r["grown_p50_us"] / r["bulk_p50_us"]
+        print(f"  {tag}: grown p50 {gs:.0f} us recall {r['grown_recall']:.3f} ({gi['kind']} trained_on "
+              f"{gi.get('trained_on')} nlist {gi.get('nlist')} rebuilding {gi['rebuilding']}) | bulk {bs:.0f} "
+              f"us recall {r['bulk_recall']:.3f} (trained_on {bi.get('trained_on')} nlist {bi.get('nlist')}) | "
+              f"ratio {r['ratio']:.2f}x [<= 1.25x: {verdict(r['ratio'], 1.25)}] load {r['load'][0]}", flush=True)
+        return r
+
+    trace, ins, sides = [], [], []
     t0 = time.perf_counter()
     for a in range(0, m, batch):
         b = min(m, a + batch)
@@ -438,43 +470,32 @@ def grow(m: int, batch: int, n_q: int, rng) -> dict:
         with g.lock:
             g.plan_insert(k, v, provs, time.time())
         ins.append(time.perf_counter() - t)
-        if (b // batch) % 6 == 0 or b == m:
-            us, _ = p50_us(lambda q: g.retrieve(q, TOP, 0.0, 1.0), qs, 60)
+        if b in bulks:
+            sides.append(side_by_side(f"grown to {b:>7}", b))
+        elif (b // batch) % 6 == 0:
+            us = p50_interleaved([lambda q: g.retrieve(q, TOP, 0.0, 1.0)], qs, 60)[0]
             info = g.stats()["index"]
             trace.append({"n": b, "t_s": time.perf_counter() - t0, "p50_us": us, "kind": info["kind"],
                           "trained_on": info.get("trained_on"), "nlist": info.get("nlist"), "rebuilding": info["rebuilding"]})
             print(f"  grown to {b:>7}: p50 {us:6.0f} us  index {info['kind']} trained_on {info.get('trained_on')} nlist "
                   f"{info.get('nlist')} rebuilding {info['rebuilding']}  ({trace[-1]['t_s']:.0f} s)", flush=True)
-    out: dict = {"M": m, "batch": batch, "grow_s": time.perf_counter() - t0, "trace": trace,
-                 "insert_ms": {"p50": float(np.median(ins) * 1e3), "max": float(np.max(ins) * 1e3)}}
-    t = time.perf_counter()
-    bulk = make_bank("auto", keys, vals, m)
-    out["bulk_build_s"] = time.perf_counter() - t
-
-    def side_by_side(tag: str) -> dict:
-        gs, bs = [], []
-        for _ in range(3):  # alternately, so load drift hits both alike
-            gs.append(p50_us(lambda q: g.retrieve(q, TOP, 0.0, 1.0), qs, n_q)[0])
-            bs.append(p50_us(lambda q: bulk.retrieve(q, TOP, 0.0, 1.0), qs, n_q)[0])
-        gi, bi = g.stats()["index"], bulk.stats()["index"]
-        r = {"grown_p50_us": float(np.median(gs)), "bulk_p50_us": float(np.median(bs)),
-             "grown_recall": recall_at(ref, g._ids[g.index.search(qs, TOP, g._ids[: g.n])[0]]),
-             "bulk_recall": recall_at(ref, bulk._ids[bulk.index.search(qs, TOP, bulk._ids[: bulk.n])[0]]),
-             "grown_index": gi, "bulk_index": bi, "load": open("/proc/loadavg").read().split()[:3]}
-        r["ratio"] = r["grown_p50_us"] / r["bulk_p50_us"]
-        print(f"  {tag}: grown p50 {r['grown_p50_us']:.0f} us recall {r['grown_recall']:.3f} ({gi['kind']} trained_on "
-              f"{gi.get('trained_on')} nlist {gi.get('nlist')} rebuilding {gi['rebuilding']}) | bulk {r['bulk_p50_us']:.0f} "
-              f"us recall {r['bulk_recall']:.3f} (trained_on {bi.get('trained_on')} nlist {bi.get('nlist')}) | "
-              f"ratio {r['ratio']:.2f}x [<= 1.25x: {verdict(r['ratio'], 1.25)}]", flush=True)
-        return r
-
-    out["at_end"] = side_by_side("at the end of the growth")
+    ins_ms = np.asarray(ins) * 1e3
+    out: dict = {"M": m, "batch": batch, "grow_s": time.perf_counter() - t0, "trace": trace, "checkpoints": sides,
+                 "bulk_build_s": {str(n): v for n, v in bulk_build.items()},
+                 "insert_ms": {"p50": float(np.median(ins_ms)), "p99": float(np.percentile(ins_ms, 99)),
+                               "max": float(ins_ms.max())},
+                 "rebuilds": g.stats()["index"]["rebuilds"]}
+    out["at_end"] = sides[-1]
     t = time.perf_counter()
     g.wait_index()
     with g.lock:
-        g.maintain_index(background=False)  # a retrain the sizes now ask for (no write came after the swap)
+        g.maintain_index(background=False)  # a retrain the sizes now ask for (none came after the last swap)
     out["settle_s"] = time.perf_counter() - t
-    out["settled"] = side_by_side(f"settled (+{out['settle_s']:.1f} s)")
+    out["settled"] = side_by_side(f"settled (+{out['settle_s']:.1f} s)", m)
+    worst = max(sides, key=lambda r: r["ratio"])
+    print(f"  worst checkpoint: {worst['ratio']:.2f}x at {worst['n']} [<= 1.25x: {verdict(worst['ratio'], 1.25)}]; "
+          f"insert of {batch} p50 {out['insert_ms']['p50']:.0f} ms, p99 {out['insert_ms']['p99']:.0f} ms, max "
+          f"{out['insert_ms']['max']:.0f} ms; {out['rebuilds']} rebuilds", flush=True)
     return out
 
 

@@ -69,6 +69,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import deque
 from itertools import repeat
 from dataclasses import dataclass, field
@@ -410,7 +411,9 @@ class Bank:
     def _rebuild_in_background(self, job: "_Rebuild") -> None:
         job.run()
         with self.lock:  # unless a writer's _maintain swapped it in first
-            self._finish_rebuild(job)
+            mine = self._finish_rebuild(job)
+            if mine:  # the bank may have outgrown this build while it ran: the next one starts now
+                self._maintain(background=True)
             hook = self.on_index_rebuilt
         if job.swapped and hook is not None:
             hook(self)
@@ -426,11 +429,7 @@ class Bank:
             log.error("bank %s: index rebuild failed, the old index keeps serving: %s", self.schema.name, job.error)
             return False
         new = job.result
-        for op in job.journal:
-            if op[0] == "add":
-                new.add(op[1], op[2])
-            else:
-                new.remove(op[1], op[2], op[3])
+        job.replay(len(job.journal))  # what the build's thread has not caught up with (a few writes)
         assert new.n == self.n, (new.n, self.n)
         self.index = new
         job.swapped = True
@@ -439,10 +438,13 @@ class Bank:
         return True
 
     def wait_index(self, timeout: float | None = None) -> bool:
-        """Wait (WITHOUT the lock) for a background rebuild in flight; True when none is left."""
-        job = self._job
-        if job is not None and job.thread is not None:
-            job.thread.join(timeout)
+        """Wait (WITHOUT the lock) for the background rebuilds in flight, including one that a
+        finished build starts because the bank outgrew it meanwhile; True when none is left."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while (job := self._job) is not None and job.thread is not None:
+            job.thread.join(None if end is None else max(0.0, end - time.monotonic()))
+            if job.thread.is_alive() or self._job is job:  # timed out, or done and waiting for a writer
+                break
         return self._job is None
 
     # ------------------------------------------------------------------ validation
@@ -855,10 +857,13 @@ class _Rebuild:
     ``journal`` collects the index changes made after the snapshot (the bank appends to it
     under its lock); the bank replays them on ``result`` before swapping it in."""
 
+    CATCH_UP_ROUNDS = 4  # replays of the journal outside the lock before the build says it is done
+
     def __init__(self, source, seed: int):
         self.source = source  # () -> (keys (n, d), inv (n,)) in slot order
         self.seed = seed
         self.journal: list[tuple] = []
+        self.replayed = 0  # journal entries already applied to ``result``
         self.result: IVFIndex | None = None
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
@@ -869,10 +874,28 @@ class _Rebuild:
         try:
             keys, inv = self.source()
             self.result = IVFIndex.build(keys, inv, seed=self.seed)
+            del keys, inv
+            for _ in range(self.CATCH_UP_ROUNDS):  # the writes made during the build, without the lock
+                if not self.replay(len(self.journal)):
+                    break
         except (MemoryError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.error = exc  # the bank logs it and keeps the old index
         finally:
             self.done.set()
+
+    def replay(self, upto: int) -> int:
+        """Apply journal entries ``replayed .. upto`` to the new index, in order; returns how many.
+        The build's thread calls it without the bank's lock (the new index is its own until the
+        swap, and the bank only appends to the journal), the swap with it for the rest."""
+        new, done = self.result, 0
+        for op in self.journal[self.replayed : upto]:
+            if op[0] == "add":
+                new.add(op[1], op[2])
+            else:
+                new.remove(op[1], op[2], op[3])
+            done += 1
+        self.replayed += done
+        return done
 
 
 def _as_float_array(x, what: str) -> np.ndarray:

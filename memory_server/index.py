@@ -54,6 +54,11 @@ LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely r
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
 TRAIN_PER_LIST = 32  # k-means sample: this many keys per list (at most the bank)
 KMEANS_ITERS = 8
+SPLIT_FACTOR = 2.0  # a list is split in two (2-means on its rows) once its live rows exceed this many times
+#                    both the mean list size a build would give the bank now and its own size at its build
+SPLIT_MIN = 64  # ... and this many rows (smaller lists cost less to scan than a split saves)
+REFINE_ITERS = 1  # flat Lloyd iterations over all nlist centroids after the two-level training (sample x nlist
+#                  products each): children trained only on their top centroid's keys split natural clusters
 ASSIGN_TOP = 0  # bulk assignment: 0 = exact (every key against every list, blocked products); T > 0 = each
 #                key against the children of its T best top centroids only (cheaper, misplaces keys)
 
@@ -225,27 +230,40 @@ def _assign(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     return out
 
 
-def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = KMEANS_ITERS) -> np.ndarray:
-    """Lloyd's k-means on unit rows x (S, d) with cosine assignment; empty clusters are reseeded
-    from random points.  Returns unit centroids (k, d), k <= S."""
+def cluster_sums(x: np.ndarray, a: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cluster sums and counts of rows x (S, d) labelled a (S,) in [0, k): one sort and one
+    ``add.reduceat`` (S * d additions; a one-hot product would cost S * k * d).
+    Returns sums (k, d) float32, counts (k,) int64."""
+    counts = np.bincount(a, minlength=k)  # (k,)
+    sums = np.zeros((k, x.shape[1]), np.float32)  # (k, d)
+    nz = np.nonzero(counts)[0]
+    if nz.size:
+        order = np.argsort(a, kind="stable")  # (S,) rows grouped by cluster
+        starts = np.concatenate(([0], np.cumsum(counts[nz])[:-1]))  # (nz,) first row of each non-empty cluster
+        sums[nz] = np.add.reduceat(x[order], starts, axis=0)
+    return sums, counts
+
+
+def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = KMEANS_ITERS,
+                     init: np.ndarray | None = None) -> np.ndarray:
+    """Lloyd's k-means on unit rows x (S, d) with cosine assignment, from random rows of x or
+    from ``init`` (k, d) unit centroids; empty clusters are reseeded from random points.
+    Returns unit centroids (k, d), k <= S."""
     S = x.shape[0]
-    k = min(k, S)
-    c = x[rng.choice(S, k, replace=False)].copy()  # (k, d)
+    if init is not None:
+        c = np.array(init, np.float32)  # (k, d)
+        k = c.shape[0]
+    else:
+        k = min(k, S)
+        c = x[rng.choice(S, k, replace=False)].copy()  # (k, d)
     for _ in range(iters):
         a = _assign(x, c)  # (S,)
-        counts = np.bincount(a, minlength=k)  # (k,)
-        sums = np.zeros_like(c)  # (k, d)
-        step = _q_chunk(k)
-        for s0 in range(0, S, step):  # sums as one-hot (k, chunk) @ (chunk, d) products
-            aa = a[s0 : s0 + step]
-            oh = np.zeros((k, aa.size), np.float32)
-            oh[aa, np.arange(aa.size)] = 1.0
-            sums += oh @ x[s0 : s0 + step]
+        sums, counts = cluster_sums(x, a, k)  # (k, d), (k,)
         nz = np.nonzero(counts)[0]
         c[nz] = _unit(sums[nz])
         empty = np.nonzero(counts == 0)[0]
         if empty.size:
-            c[empty] = x[rng.choice(S, empty.size, replace=False)]
+            c[empty] = x[rng.choice(S, min(empty.size, S), replace=empty.size > S)]
     return c.astype(np.float32)
 
 
@@ -259,6 +277,23 @@ class _Quantizer:
 
     def __init__(self, top: np.ndarray, centroids: np.ndarray, bounds: np.ndarray):
         self.top, self.centroids, self.bounds = top, centroids, bounds  # bounds (K1 + 1,)
+        self._buf = centroids  # (cap, d): ``centroids`` is its first nlist rows (room for splits)
+
+    def append(self, c: np.ndarray) -> int:
+        """A new list's centroid c (d,) (a split); it joins the last top centroid's range, so
+        ``bounds`` stays a partition (``ASSIGN_TOP`` T > 0 may then miss it: approximate, as
+        that mode is).  Returns the new list's number.  Amortised O(d): the rows are kept in a
+        buffer with spare room."""
+        nl = self.centroids.shape[0]
+        if self._buf.shape[0] <= nl:  # full (at first it is the trained array itself)
+            buf = np.empty((max(16, 2 * nl), self.centroids.shape[1]), np.float32)
+            buf[:nl] = self.centroids
+            self._buf = buf
+        self._buf[nl] = c
+        self.centroids = self._buf[: nl + 1]  # a view: contiguous rows
+        self.bounds = self.bounds.copy()
+        self.bounds[-1] = nl + 1
+        return nl
 
     def probes(self, qq: np.ndarray, P: int) -> np.ndarray:
         """The ``P`` best lists of each unit query qq (Qc, d), scored against every list: (Qc, P)
@@ -287,7 +322,10 @@ class _Quantizer:
                 kg = max(1, int(round(nlist * xs.shape[0] / S)))
                 subs.append(spherical_kmeans(xs, kg, rng))
             bounds.append(bounds[-1] + subs[-1].shape[0])
-        return cls(top, np.concatenate(subs).astype(np.float32), np.asarray(bounds, np.int64))
+        cen = np.concatenate(subs).astype(np.float32)  # (nlist, d)
+        if REFINE_ITERS > 0 and cen.shape[0] > k1:  # flat Lloyd over all lists: fixes the two-level split's borders
+            cen = spherical_kmeans(sample, cen.shape[0], rng, iters=REFINE_ITERS, init=cen)
+        return cls(top, cen, np.asarray(bounds, np.int64))
 
     def assign_bulk(self, x: np.ndarray, top: int | None = None) -> np.ndarray:
         """Nearest list of unit rows x (n, d).  ``top`` (default ``ASSIGN_TOP``) 0: exact, one
@@ -359,6 +397,8 @@ class IVFIndex:
         self._slot: list[np.ndarray] = []  # per list (cap_j,) bank slot, -1 = tombstone
         self._size = np.zeros(self.nlist, np.int64)  # (nlist,) rows used (live + tombstones)
         self._dead = np.zeros(self.nlist, np.int64)  # (nlist,) tombstones per list
+        self._born = np.zeros(self.nlist, np.int64)  # (nlist,) live rows at the build (or its split)
+        self.splits = 0  # lists split since the build
         self._where_list = np.zeros(0, np.int32)  # (cap,) list of each slot
         self._where_pos = np.zeros(0, np.int64)  # (cap,) row of each slot in its list
 
@@ -417,6 +457,7 @@ class IVFIndex:
             self._slot.append(bslot[o : o + c])
         self._size = counts.astype(np.int64)
         self._dead = np.zeros(self.nlist, np.int64)
+        self._born = self._size.copy()
         self._where_list = lists.astype(np.int32)
         self._where_pos = rank
         self.n, self.dead = M, 0
@@ -440,8 +481,10 @@ class IVFIndex:
             wl, wp = np.zeros(new, np.int32), np.zeros(new, np.int64)
             wl[:old], wp[:old] = self._where_list, self._where_pos
             self._where_list, self._where_pos = wl, wp
-        for j in np.unique(lists).tolist():
-            rows = np.nonzero(lists == j)[0]  # (r,) of this batch
+        order = np.argsort(lists, kind="stable")  # (B,) batch rows grouped by list
+        touched, first = np.unique(lists[order], return_index=True)
+        for j, a, e in zip(touched.tolist(), first.tolist(), first[1:].tolist() + [b]):
+            rows = order[a:e]  # (r,) of this batch, ascending
             self._make_room(j, len(rows))
             s = self._size[j]
             e = s + len(rows)
@@ -451,6 +494,59 @@ class IVFIndex:
             self._where_list[slots[rows]] = j
             self._where_pos[slots[rows]] = np.arange(s, e)
             self._size[j] = e
+        n_now = max(self.n, top)
+        limit = max(SPLIT_MIN, SPLIT_FACTOR * n_now / nlist_for(n_now))  # rows
+        for j in touched.tolist():
+            if self._size[j] - self._dead[j] > max(limit, SPLIT_FACTOR * self._born[j]):
+                self._split(j)
+
+    def _split(self, j: int) -> None:
+        """Split list j in two by a 2-means of its live rows (unit keys): list j keeps one half
+        under one new centroid, a new list gets the other.  New arrays for both (rows below a
+        list's size are never rewritten: :meth:`snapshot`); tombstones are dropped.  A bank
+        grown by inserts far beyond its build keeps lists of about the size a build would give,
+        between retrains.  No split if 2-means puts less than 1/8 of the rows on one side
+        (duplicate keys, say): the list then waits for twice its size."""
+        size = int(self._size[j])
+        live = np.nonzero(self._slot[j][:size] >= 0)[0]  # (r,)
+        v, i, sl = self._vec[j][live], self._inv[j][live], self._slot[j][live]  # (r, d), (r,), (r,)
+        x = v * i[:, None]  # (r, d) unit
+        rng = np.random.default_rng((int(sl[0]), size, self.nlist))
+        c = x[rng.choice(len(live), 2, replace=False)]  # (2, d) 2-means from two of its rows
+        for _ in range(4):
+            side = x @ (c[1] - c[0]) > 0  # (r,) True: nearer c[1] (unit centroids), the new list
+            if side.all() or not side.any():
+                break
+            c = _unit(np.stack([x[~side].sum(axis=0), x[side].sum(axis=0)]))
+        nb = int(side.sum())
+        if min(nb, len(live) - nb) * 8 < len(live):
+            self._born[j] = len(live)
+            return
+        self.q.centroids[j] = c[0]
+        new = self.q.append(c[1])
+        self.nlist += 1
+        self._size = np.append(self._size, 0)
+        self._dead = np.append(self._dead, 0)
+        self._born = np.append(self._born, 0)
+        for lj, keep in ((j, ~side), (new, side)):
+            r = int(keep.sum())
+            cap = r + r // 2 + 4
+            vv = np.empty((cap, self.d), np.float32)
+            vv[:r] = v[keep]
+            ii = np.zeros(cap, np.float32)
+            ii[:r] = i[keep]
+            ss = np.full(cap, -1, np.int64)
+            ss[:r] = sl[keep]
+            if lj == new:
+                self._vec.append(vv), self._inv.append(ii), self._slot.append(ss)
+            else:
+                self._vec[lj], self._inv[lj], self._slot[lj] = vv, ii, ss
+            self._where_list[ss[:r]] = lj
+            self._where_pos[ss[:r]] = np.arange(r)
+            self._size[lj] = self._born[lj] = r
+        self.dead -= int(self._dead[j])
+        self._dead[j] = 0
+        self.splits += 1
 
     def _make_room(self, j: int, extra: int) -> None:
         """Ensure list j has ``extra`` free rows: compact it if it carries many tombstones, grow
@@ -524,7 +620,7 @@ class IVFIndex:
             s = self._slot[j][: self._size[j]]
             live = np.nonzero(s >= 0)[0]  # (live_j,) rows
             parts.append((self._vec[j], live, ids[s[live]]))
-        q = self.q
+        q = _Quantizer(self.q.top, self.q.centroids.copy(), self.q.bounds.copy())  # a split rewrites rows in place
         meta = {"d": self.d, "nlist": self.nlist, "nprobe": self.nprobe, "trained_on": int(self.trained_on),
                 "built_imbalance": float(self.built_imbalance)}
 
@@ -559,7 +655,7 @@ class IVFIndex:
         P = min(self.nprobe, self.nlist)
         if Q == 1 and P < self.nlist:  # one query (the common case): the fewest numpy calls
             s = self.q.centroids @ q[0]  # (nlist,)
-            probes = [int(np.argmax(s))] if P == 1 else np.nonzero(s >= kth_largest(s, P))[0][:P].tolist()
+            probes = [int(s.argmax())] if P == 1 else np.nonzero(s >= kth_largest(s, P))[0][:P].tolist()
             one = self._probe_one(q[0], probes, k, ids)
             if one is not None:
                 return one[0][None], one[1][None]
@@ -614,8 +710,11 @@ class IVFIndex:
             c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
             return sl[c], s[c]
         c = np.nonzero(s >= kth_largest(s, k))[0]  # (>= k,) k, more on a tie at the cut
-        which = np.searchsorted(starts, c, side="right") - 1  # (>= k,) position in ``used``
-        sl = np.array([self._slot[used[w]][p - starts[w]] for w, p in zip(which.tolist(), c.tolist())], np.int64)
+        if len(used) == 1:  # one list (nprobe 1): its rows are the candidates
+            sl = self._slot[used[0]][c]
+        else:
+            which = np.searchsorted(starts, c, side="right") - 1  # (>= k,) position in ``used``
+            sl = np.array([self._slot[used[w]][p - starts[w]] for w, p in zip(which.tolist(), c.tolist())], np.int64)
         sc = s[c]
         o = np.lexsort((ids[sl], -sc))[:k]  # similarity descending, then entry id
         return sl[o], sc[o]
@@ -669,7 +768,7 @@ class IVFIndex:
         blocks = {id(v.base if v.base is not None else v): (v.base if v.base is not None else v) for v in self._vec}
         nbytes = sum(b.nbytes for b in blocks.values())  # the build's block plus lists grown since
         return {"kind": self.kind, "entries": self.n, "nlist": self.nlist, "nprobe": self.nprobe, "tombstones": int(self.dead), "trained_on": int(self.trained_on),
-                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin,
+                "imbalance": round(self.imbalance(), 3), "key_bytes": int(nbytes), "origin": self.origin, "splits": self.splits,
                 **({"loaded": dict(self.loaded)} if self.loaded is not None else {})}
 
 
@@ -759,6 +858,7 @@ class RestoringIndex:
             idx._inv.append(self.binv[o : o + c])
             idx._slot.append(self.bslot[o : o + c])
         idx._size = self.counts.astype(np.int64).copy()
+        idx._born = idx._size.copy()
         idx._dead = np.bincount(self.list_of[~self.found], minlength=idx.nlist).astype(np.int64)  # removed since the save
         idx.dead = int(idx._dead.sum())
         idx._where_list, idx._where_pos = self.where_list, self.where_pos

@@ -17,6 +17,8 @@ from skillmemo.memory_server.local import LocalMemory
 from skillmemo.protocol.errors import MemoryRejected
 from skillmemo.protocol.schema import BankSchema, Provenance
 
+from float_tol import assert_same_ranking, cosine_tol  # noqa: E402
+
 D, N, L = 16, 3, 4
 
 
@@ -412,3 +414,75 @@ def test_deletes_and_inserts_during_background_growth_keep_the_index_consistent(
             np.testing.assert_array_equal(b.info(i, True).key, k)  # raw keys, byte for byte
         res = b.retrieve(unit(np.stack(list(sent.values()))), 1, -1.0, time.time())
     assert [r.ids[0] for r in res] == list(sent)  # every key finds itself
+
+
+def _check_layout(ivf):
+    """Every slot sits where the index says, once, and the live rows are the slots 0..n-1."""
+    live = []
+    for j in range(ivf.nlist):
+        s = ivf._slot[j][: ivf._size[j]]
+        assert int((s < 0).sum()) == ivf._dead[j]
+        live.append(s[s >= 0])
+        rows = np.nonzero(s >= 0)[0]
+        assert (ivf._where_list[s[rows]] == j).all() and (ivf._where_pos[s[rows]] == rows).all()
+    assert np.array_equal(np.sort(np.concatenate(live)), np.arange(ivf.n))
+    assert ivf.q.centroids.shape == (ivf.nlist, ivf.d) and ivf.q.bounds[-1] == ivf.nlist
+
+
+def test_lists_split_as_an_ivf_grows_far_beyond_its_build():
+    """Built on 300 keys and grown to 12,000 by inserts (with removals): lists split by 2-means
+    instead of growing 40-fold, the layout stays consistent, keys come back byte for byte, a
+    full probe is still exact and recall at the default nprobe holds."""
+    rng = np.random.default_rng(11)
+    keys = clustered(rng, 12_000, c=60) * rng.uniform(0.5, 3, size=(12_000, 1)).astype(np.float32)
+    inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)
+    ivf = IVFIndex.build(keys[:300], inv[:300], seed=0)
+    nl0 = ivf.nlist
+    for a in range(300, 8000, 250):  # growth alone: every list within the split limit afterwards
+        ivf.add(keys[a : a + 250], inv[a : a + 250])
+        limit = max(index_mod.SPLIT_MIN, index_mod.SPLIT_FACTOR * ivf.n / index_mod.nlist_for(ivf.n))
+        live = ivf._size - ivf._dead
+        assert (live <= np.maximum(limit, index_mod.SPLIT_FACTOR * ivf._born)).all()
+    assert ivf.splits > 0 and ivf.nlist == nl0 + ivf.splits
+    _check_layout(ivf)
+    order = np.arange(ivf.n)  # slot -> row of ``keys``
+    for a in range(8000, 12_000, 500):  # then removals (rows moved) between inserts
+        gone = rng.choice(ivf.n, 150, replace=False)
+        src, dst = compaction_moves(ivf.n, gone)
+        ivf.remove(gone, src, dst)
+        order[dst] = order[src]
+        order = order[: ivf.n]
+        ivf.add(keys[a : a + 500], inv[a : a + 500])
+        order = np.concatenate([order, np.arange(a, a + 500)])
+    _check_layout(ivf)
+    np.testing.assert_array_equal(ivf.keys(np.arange(ivf.n)), keys[order])  # raw, byte for byte
+    ids = order + 1
+    q = unit(keys[rng.integers(0, 12_000, 200)] + 0.3 * rng.normal(size=(200, D)).astype(np.float32))
+    ex = ExactIndex(D)
+    ex.add(keys[order], inv[order])
+    ref = ids[ex.search(q, 8, ids)[0]]
+    got = ids[ivf.search(q, 8, ids)[0]]
+    # 200 queries: measured 0.99; 0.95 leaves several standard errors (about 0.007 here)
+    assert np.mean([len(set(x) & set(y)) / 8 for x, y in zip(ref.tolist(), got.tolist())]) >= 0.95
+    ivf.nprobe = ivf.nlist  # every list: exact by construction, splits or not
+    full, exact = ivf.search(q, 8, ids), ex.search(q, 8, ids)
+    for i in range(len(q)):  # the same answer up to float32 rounding (near ties may swap)
+        assert_same_ranking(ids[full[0][i]], full[1][i], ids[exact[0][i]], exact[1][i], cosine_tol(D))
+
+
+def test_duplicate_keys_do_not_split_forever():
+    """A list of identical keys cannot be split (2-means puts all on one side): it is left
+    alone until it doubles again, and everything stays findable."""
+    rng = np.random.default_rng(12)
+    base = clustered(rng, 400)
+    inv = (1.0 / np.linalg.norm(base, axis=1)).astype(np.float32)
+    ivf = IVFIndex.build(base, inv, seed=0)
+    dup = np.repeat(base[:1], 2000, axis=0)
+    ivf.add(dup, np.repeat(inv[:1], 2000))
+    _check_layout(ivf)
+    j = int(ivf._where_list[400])
+    assert (ivf._where_list[400:2400] == j).all()  # one list holds them all
+    assert ivf._born[j] >= 1000  # the failed split recorded its size: no retry on every insert
+    ids = np.arange(1, 2401)
+    slots, _ = ivf.search(unit(base[:1]), 8, ids)
+    assert set(ids[slots[0]].tolist()) <= {1} | set(range(401, 2401))

@@ -245,3 +245,36 @@ def test_kill_9_after_inserts_loses_nothing_acked_and_answers_correctly(tmp_path
             np.testing.assert_array_equal(mem.entry("b", i).key, k)
     finally:
         memd.close()
+
+
+def test_an_index_grown_by_splits_saves_and_restores_the_same(tmp_path):
+    """Lists split since the build (new centroids appended, the last top range widened) are
+    saved and restored like built ones: the same lists, centroids and answers; and a capture
+    taken before further splits still writes the index as it was when captured."""
+    rng = np.random.default_rng(9)
+    keys = clustered(rng, 6000) * rng.uniform(0.5, 3, size=(6000, 1)).astype(np.float32)
+    inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)
+    ids = np.arange(1, 6001) * 3
+    idx = IVFIndex.build(keys[:200], inv[:200], seed=0)
+    idx.add(keys[200:4000], inv[200:4000])
+    assert idx.splits > 0
+    grab = idx.capture(ids[:4000])  # with the lock, cheap; its rows are read below
+    cent, nlist = idx.q.centroids.copy(), idx.nlist
+    idx.add(keys[4000:], inv[4000:])  # more splits before the saver reads the capture
+    assert idx.nlist > nlist
+    path = tmp_path / "b.npz"
+    write_index_file(path, *grab())
+    arrays, meta = read_index_file(path, {})
+    assert meta["nlist"] == nlist and meta["entries"] == 4000
+    np.testing.assert_array_equal(arrays["centroids"], cent)
+    back = IVFIndex.restore(arrays, meta, keys[:4000], inv[:4000], ids[:4000])
+    assert back.loaded == {"kept": 4000, "added": 0, "changed": 0, "dropped": 0} and back.nlist == nlist
+    saved_list = np.repeat(np.arange(nlist), arrays["counts"])  # (4000,) list of each saved id
+    np.testing.assert_array_equal(back._where_list[arrays["ids"] // 3 - 1], saved_list)  # each key in its saved list
+    q = clustered(rng, 64)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    both = IVFIndex.restore(arrays, meta, keys, inv, ids)  # 2,000 entries newer than the file
+    assert both.loaded["added"] == 2000
+    both.nprobe = idx.nprobe = 10_000  # every list: both exact
+    sa, sb = both.search(q, 8, ids), idx.search(q, 8, ids)
+    assert_same((ids[sa[0]], sa[1], ids[sa[0][0]], sa[1][0]), (ids[sb[0]], sb[1], ids[sb[0][0]], sb[1][0]))
