@@ -21,7 +21,7 @@ What it does (everything cached under ``runs/bench-encoder-keys/``, which is not
 5. per M, in-process through ``Bank.retrieve`` with the lock held (1 BLAS thread): single-query
    p50 of exact and IVF and recall@8 of IVF against exact; then the recall / latency curve over
    ``--nprobes`` of ours and of faiss-cpu ``IndexIVFFlat`` with the same nlist (search call
-   only), alternately per nprobe, and the latency of each at recall@8 0.95 and 0.99, when
+   only), query by query in turn, and the latency of each at recall@8 0.95 and 0.99, when
    ``import faiss`` works (never a dependency).
 
 The real keys alone (M = the real count) are measured too.  Writes
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from _common import at_recall, faiss_ivf, recall_at, save, verdict
+from _common import at_recall, faiss_ivf, p50_interleaved, recall_at, save, verdict
 
 from skillmemo.memory_server.bank import Bank
 from skillmemo.protocol.schema import BankSchema
@@ -136,19 +136,13 @@ def make_bank(kind: str, keys: np.ndarray, values: np.ndarray) -> Bank:
 
 
 def p50_us(fn, qs: np.ndarray, n: int) -> float:
-    ts = []
-    for i in range(n):
-        q = qs[i % len(qs)][None]  # (1, d)
-        t = time.perf_counter()
-        fn(q)
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e6)
+    return p50_interleaved([fn], qs, n)[0]
 
 
 def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, nprobes: list[int], rng) -> dict:
     """Exact and IVF banks over ``keys``; the IVF's default nprobe, then the recall / latency
     curve over ``nprobes`` of ours (``Bank.retrieve`` and ``IVFIndex.search``) and of faiss
-    IndexIVFFlat at the same nlist, alternately per nprobe."""
+    IndexIVFFlat at the same nlist, query by query in turn."""
     m = len(keys)
     t = time.perf_counter()
     ivf = make_bank("ivf", keys, values)
@@ -168,15 +162,17 @@ def one_size(keys: np.ndarray, values: np.ndarray, qs: np.ndarray, n_q: int, npr
     else:
         out["faiss"] = {"build_s": fb}
     ours, theirs = [], []
-    for p in nprobes:  # alternately, so load drift hits both curves alike
+    for p in nprobes:  # ours and faiss query by query in turn, so load drift hits both curves alike
         ivf.index.nprobe = p
-        ours.append({"nprobe": p, "bank_p50_us": p50_us(lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), qs, n_q),
-                     "search_p50_us": p50_us(lambda q: ivf.index.search(q, TOP, ids), qs, n_q),
-                     "recall_at_8": recall_at(ref, ivf._ids[ivf.index.search(qs, TOP, ids)[0]])})
+        fns = [lambda q: ivf.retrieve(q, TOP, -1.0, 1.0), lambda q: ivf.index.search(q, TOP, ids)]
         if fi is not None:
             fi.nprobe = p
-            theirs.append({"nprobe": p, "search_p50_us": p50_us(lambda q: fi.search(q, TOP), qs, n_q),
-                           "recall_at_8": recall_at(ref, fi.search(qs, TOP)[1] + 1)})
+            fns.append(lambda q: fi.search(q, TOP))
+        us = p50_interleaved(fns, qs, n_q)
+        ours.append({"nprobe": p, "bank_p50_us": us[0], "search_p50_us": us[1],
+                     "recall_at_8": recall_at(ref, ivf._ids[ivf.index.search(qs, TOP, ids)[0]])})
+        if fi is not None:
+            theirs.append({"nprobe": p, "search_p50_us": us[2], "recall_at_8": recall_at(ref, fi.search(qs, TOP)[1] + 1)})
         print(f"    nprobe {p:>3}: ours bank {ours[-1]['bank_p50_us']:6.0f} us search {ours[-1]['search_p50_us']:6.0f} us "
               f"recall {ours[-1]['recall_at_8']:.3f}" + (f" | faiss {theirs[-1]['search_p50_us']:6.0f} us recall "
                                                          f"{theirs[-1]['recall_at_8']:.3f}" if theirs else ""), flush=True)

@@ -5,7 +5,9 @@
     python bench/bench_index.py --max-m 100000 --startup-m 200000
     python bench/bench_index.py --pareto      # recall / latency curves vs faiss IVF and hnswlib at 1e5 and 1e6
     python bench/bench_index.py --pareto --sizes 1000000 --assign-top 0 --nprobes 1,2,4,8,16
-    python bench/bench_index.py --grow 300000  # a bank grown by inserts of 5,000 against a bulk-built one
+    python bench/bench_index.py --grow 300000  # a bank grown by inserts of 5,000 against bulk-built ones
+    python bench/bench_index.py --pareto --sizes 100000,1000000 --nprobes 1,2,4,8,16 --assign-top 0 \
+        --hnsw-max 1000000 --hnsw-threads 2 --efs 16,32,64,128 --rss --faiss-alt   # the issue-20 table
 
 d = 256, N = 5, L = 16, top-8, 1 BLAS thread (threadpoolctl), synthetic clustered keys
 (M / 100 Gaussian centres, noise 0.5 per dimension; queries are keys plus the same noise).
@@ -33,15 +35,18 @@ keys, 1 OpenMP thread; ``--faiss-alt`` adds faiss at 2 sqrt(M) lists) over ``--n
 built once per ``--assign-top`` value (``index.ASSIGN_TOP``: 0 = exact assignment, T = under the
 T best top centroids only), measured alternately per nprobe: single-query p50 of
 ``Bank.retrieve`` (server compute) and of ``IVFIndex.search`` alone (the like of faiss's search
-call), and recall@8 against exact; and hnswlib (M 16, ef_construction 100, 1 thread) over
-``--efs`` up to ``--hnsw-max`` entries.  Then the latency of each at recall@8 0.95 and 0.99
+call), and recall@8 against exact, the three query by query in turn; and hnswlib (M 16,
+ef_construction 100, built on ``--hnsw-threads``, searched on 1) over ``--efs`` up to
+``--hnsw-max`` entries; with ``--rss``, the RSS of a fresh process holding a bulk-built bank of
+each size against the raw key + value bytes.  Then the latency of each at recall@8 0.95 and 0.99
 (linear in recall between the two measured points around the target; ``next`` is the measured
 point at or above it) and the ratio ours / faiss against the goals (1.25x, 1.5x).  Writes
 bench/results/index-pareto.json and, when matplotlib imports, index-pareto.png.
 
 ``--grow M`` (only this): a bank grown by inserts of ``--batch`` entries (``auto`` index,
-validate + plan_insert with the lock held) traced along the growth, then against a bank
-bulk-built from the same keys, side by side, at the end and once no rebuild is left in flight.
+validate + plan_insert with the lock held) traced along the growth and, side by side (query by
+query in turn), against banks bulk-built beforehand from the same keys at M/4, M/2, 3M/4 and M,
+and once no rebuild is left in flight; every insert's time, those that swapped a build in apart.
 Writes bench/results/index-grow.json.
 """
 
@@ -212,7 +217,7 @@ def crossover(rng, n_q: int) -> list[dict]:
 
 
 def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int], hnsw_max: int, rng,
-           faiss_alt: bool = False) -> dict:
+           faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1) -> dict:
     """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``; 0 = exact assignment),
     faiss IndexIVFFlat over ``nprobes`` (ours and faiss alternately per nprobe) and hnswlib over
     ``efs`` (when m <= hnsw_max) on one bank of m synthetic clustered keys."""
@@ -229,6 +234,7 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
     qs /= np.linalg.norm(qs, axis=1, keepdims=True)  # (256, d) unit queries
     out: dict = {"M": m, "n_queries": n_q, "nprobes": nprobes, "keys_s": time.perf_counter() - t,
                  "load_start": open("/proc/loadavg").read().split()[:3]}
+    out["rss"] = rss_child(m) if rss else None
     ex = make_bank("exact", keys, vals, m)
     ref_ids = ex._ids[ex.index.search(qs, TOP, ex._ids[:m])[0]]  # (256, 8) exact entry ids
     del ex
@@ -238,7 +244,7 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
     out["hnsw"] = None
     if m <= hnsw_max:
         try:
-            hi, hb = hnsw_index(keys)
+            hi, hb = hnsw_index(keys, threads=hnsw_threads)
         except ImportError:
             print("  hnswlib not installed: no HNSW curve", flush=True)
         else:
@@ -248,7 +254,8 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
                 us, _ = p50_us(lambda q: hi.knn_query(q, TOP), qs, n_q)
                 pts.append({"ef": ef, "search_p50_us": us, "recall_at_8": recall_at(ref_ids, hi.knn_query(qs, TOP)[0] + 1)})
                 print(f"  hnswlib ef {ef:>4}: {us:7.0f} us  recall {pts[-1]['recall_at_8']:.3f}", flush=True)
-            out["hnsw"] = {"build_s": hb, "M": 16, "ef_construction": 100, "points": pts, "version": "hnswlib"}
+            out["hnsw"] = {"build_s": hb, "build_threads": hnsw_threads, "M": 16, "ef_construction": 100, "points": pts,
+                           "version": "hnswlib"}
             del hi
     default_top = index_mod.ASSIGN_TOP
     out["default_assign_top"], out["runs"] = default_top, []
@@ -317,6 +324,51 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
     return out
 
 
+RSS_CHILD = textwrap.dedent(
+    """
+    import gc, json, sys
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+    sys.path.insert(0, sys.argv[3])
+    from bench_index import D, clustered, gates, make_bank
+
+    def status(key):
+        return int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
+
+    m = int(sys.argv[1])
+    rng = np.random.default_rng(int(sys.argv[2]))
+    base = status("VmRSS:")
+    centres = rng.standard_normal((max(16, m // 100), D), dtype=np.float32)
+    keys, vals = clustered(rng, m, centres), gates(rng, m)
+    raw = keys.nbytes + vals.nbytes
+    with threadpool_limits(1):
+        bank = make_bank("ivf", keys, vals, m)
+    del keys, vals, centres
+    gc.collect()
+    print(json.dumps({"M": m, "raw_key_value_bytes": raw, "base_rss": base, "rss": status("VmRSS:"),
+                      "peak_rss": status("VmHWM:"), "index": bank.index.info()["kind"]}))
+    """
+)
+
+
+def rss_child(m: int) -> dict:
+    """RSS of a fresh process holding one bank of m entries built in bulk (``Bank.load_arrays``,
+    IVF), after the caller's key and value arrays are freed, against the raw key + value bytes.
+    The peak includes those input arrays (held during the build), so it is at least 2x by
+    construction here; the start-up figure (``bench_index.py`` without ``--pareto``) loads in
+    chunks instead."""
+    r = json.loads(subprocess.run([sys.executable, "-c", RSS_CHILD, str(m), "7", str(Path(__file__).parent)],
+                                  capture_output=True, text=True, check=True).stdout)
+    r["rss_ratio"] = r["rss"] / r["raw_key_value_bytes"]
+    r["rss_ratio_net"] = (r["rss"] - r["base_rss"]) / r["raw_key_value_bytes"]
+    r["peak_ratio"] = r["peak_rss"] / r["raw_key_value_bytes"]
+    print(f"  RSS with a bulk-built bank of {m}: {r['rss'] / 2**30:.2f} GiB = {r['rss_ratio']:.2f}x raw key+value "
+          f"({r['raw_key_value_bytes'] / 2**30:.2f} GiB; {r['rss_ratio_net']:.2f}x without the interpreter's "
+          f"{r['base_rss'] / 2**20:.0f} MiB), peak {r['peak_ratio']:.2f}x [<= 1.5x: {verdict(r['rss_ratio'], 1.5)}]",
+          flush=True)
+    return r
+
+
 def pareto_plot(results: list[dict], path: Path) -> Path | None:
     """Recall@8 against p50 (log) of the curves, one panel per M, nprobe / ef labelled; None
     without matplotlib."""
@@ -366,7 +418,7 @@ def pareto_plot(results: list[dict], path: Path) -> Path | None:
 
 
 def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int],
-                hnsw_max: int, out_name: str, faiss_alt: bool = False) -> int:
+                hnsw_max: int, out_name: str, faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1) -> int:
     from _common import RESULTS
 
     rng = np.random.default_rng(0)
@@ -376,7 +428,7 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
     results = []
     with threadpool_limits(1):
         for m in sizes:
-            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng, faiss_alt))
+            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng, faiss_alt, rss, hnsw_threads))
     lines = []
 
     def fmt(x):
@@ -388,7 +440,9 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
     for r in results:
         h = r["hnsw"]
         lines.append(f"M={r['M']}: faiss train + add {r['faiss_build_s']:.1f} s, nlist {r['faiss_nlist']}"
-                     + (f"; hnswlib build {h['build_s']:.1f} s" if h else "; hnswlib not run")
+                     + (f"; hnswlib build {h['build_s']:.1f} s on {h['build_threads']} thread(s)" if h else "; hnswlib not run")
+                     + (f"; RSS {r['rss']['rss_ratio']:.2f}x raw [<= 1.5x: {verdict(r['rss']['rss_ratio'], 1.5)}]"
+                        if r.get("rss") else "")
                      + f"; load {' '.join(r['load_start'])} -> {' '.join(r['load_end'])}")
         for run in r["runs"]:
             how = "exact assignment" if run["assign_top"] == 0 else f"ASSIGN_TOP {run['assign_top']}"
@@ -461,15 +515,18 @@ def grow(m: int, batch: int, n_q: int, rng, checkpoints: int = 4) -> dict:
               f"ratio {r['ratio']:.2f}x [<= 1.25x: {verdict(r['ratio'], 1.25)}] load {r['load'][0]}", flush=True)
         return r
 
-    trace, ins, sides = [], [], []
+    trace, ins, sides, swap_ins, plain_ins = [], [], [], [], []
     t0 = time.perf_counter()
     for a in range(0, m, batch):
         b = min(m, a + batch)
         t = time.perf_counter()
         k, v, provs = g.validate_insert(keys[a:b], vals[a:b], p, "fs")
         with g.lock:
+            before = g._rebuilds
             g.plan_insert(k, v, provs, time.time())
+            swapped = g._rebuilds != before  # this write swapped a finished build in
         ins.append(time.perf_counter() - t)
+        (swap_ins if swapped else plain_ins).append(ins[-1])
         if b in bulks:
             sides.append(side_by_side(f"grown to {b:>7}", b))
         elif (b // batch) % 6 == 0:
@@ -484,7 +541,9 @@ def grow(m: int, batch: int, n_q: int, rng, checkpoints: int = 4) -> dict:
                  "bulk_build_s": {str(n): v for n, v in bulk_build.items()},
                  "insert_ms": {"p50": float(np.median(ins_ms)), "p99": float(np.percentile(ins_ms, 99)),
                                "max": float(ins_ms.max())},
-                 "rebuilds": g.stats()["index"]["rebuilds"]}
+                 "insert_swap_ms": [float(x * 1e3) for x in swap_ins],
+                 "insert_plain_max_ms": float(max(plain_ins, default=0.0) * 1e3),
+                 "rebuilds": g.stats()["index"]["rebuilds"], "splits": g.stats()["index"].get("splits")}
     out["at_end"] = sides[-1]
     t = time.perf_counter()
     g.wait_index()
@@ -495,7 +554,9 @@ def grow(m: int, batch: int, n_q: int, rng, checkpoints: int = 4) -> dict:
     worst = max(sides, key=lambda r: r["ratio"])
     print(f"  worst checkpoint: {worst['ratio']:.2f}x at {worst['n']} [<= 1.25x: {verdict(worst['ratio'], 1.25)}]; "
           f"insert of {batch} p50 {out['insert_ms']['p50']:.0f} ms, p99 {out['insert_ms']['p99']:.0f} ms, max "
-          f"{out['insert_ms']['max']:.0f} ms; {out['rebuilds']} rebuilds", flush=True)
+          f"{out['insert_ms']['max']:.0f} ms (the {len(swap_ins)} that swapped a build in: "
+          f"{', '.join(f'{x:.0f}' for x in out['insert_swap_ms'])} ms; the others at most "
+          f"{out['insert_plain_max_ms']:.0f} ms); {out['rebuilds']} rebuilds, {out['splits']} splits", flush=True)
     return out
 
 
@@ -579,6 +640,10 @@ def main(argv=None) -> int:
     ap.add_argument("--hnsw-max", type=int, default=200_000, help="--pareto: largest M with an hnswlib curve (its "
                     "single-thread build at 1e6 takes longer than the whole sweep)")
     ap.add_argument("--faiss-alt", action="store_true", help="--pareto: faiss at 2 * sqrt(M) lists too")
+    ap.add_argument("--rss", action="store_true", help="--pareto: RSS of a fresh process holding a bulk-built bank "
+                    "of each size, against the raw key + value bytes")
+    ap.add_argument("--hnsw-threads", type=int, default=1, help="--pareto: threads of the hnswlib build (its searches "
+                    "run on 1)")
     ap.add_argument("--grow", type=int, default=None, metavar="M", help="only the growth figure: a bank grown by "
                     "inserts to M entries against one bulk-built from the same keys")
     ap.add_argument("--batch", type=int, default=5000, help="--grow: entries per insert")
@@ -611,7 +676,7 @@ def main(argv=None) -> int:
         sizes = ints(args.sizes, "--sizes", 1000) if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
         return main_pareto(sizes, 100 if args.quick else 300, sorted(set(ints(args.nprobes, "--nprobes", 1))),
                            ints(args.assign_top, "--assign-top", 0), sorted(set(ints(args.efs, "--efs", 1))),
-                           args.hnsw_max, args.out or "index-pareto", args.faiss_alt)
+                           args.hnsw_max, args.out or "index-pareto", args.faiss_alt, args.rss, args.hnsw_threads)
     args.out = args.out or "index"
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)
