@@ -13,8 +13,8 @@ per block and a partial sort), ``ivf`` probes an inverted file, ``auto`` is exac
 ``IVF_MIN_ENTRIES`` entries and IVF from there on (the crossover measured in BENCHMARKS.md).
 An IVF index is rebuilt (retrained) in a background thread when the bank has grown or shrunk
 ``REBUILD_FACTOR``-fold since its build, when its lists are unbalanced or when tombstones pile
-up; the old index answers, and takes every insert and removal, until the new one is swapped in
-with those changes replayed.  Rows are dense: a removal moves the last rows into the holes,
+up; the old index answers, and takes every insert and removal (splitting lists that outgrow
+it), until the new one is swapped in with those changes replayed.  Rows are dense: a removal moves the last rows into the holes,
 and tells the index the same moves.
 
 Thread safety: the bank has one lock, ``bank.lock``, and almost every method expects its caller
@@ -99,6 +99,9 @@ LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
 PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
 IVF_MIN_ENTRIES = 5_000  # "auto" banks switch to IVF at this many entries (crossover in BENCHMARKS.md)
+SYNC_SWITCH_MAX = 20_000  # an "auto" bank switching from exact to IVF at no more than this many entries builds it in
+#                          the write that crosses (tens of ms): a background build starved by back-to-back inserts
+#                          left a fast-growing bank on the exact scan up to 60,000 entries (BENCHMARKS.md)
 REBUILD_FACTOR = 2.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
 REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
 REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
@@ -380,6 +383,8 @@ class Bank:
                 self.index = ex
                 self.index_epoch += 1
             return
+        if idx.kind == "exact" and n <= SYNC_SWITCH_MAX:
+            background = False
         if idx.kind == "ivf":
             grown = n > REBUILD_FACTOR * max(idx.trained_on, 16)
             shrunk = n >= 64 and n * REBUILD_FACTOR < idx.trained_on

@@ -371,7 +371,8 @@ class IVFIndex:
 
     * search: score the query against every centroid, probe the ``nprobe`` best lists with one
       product per (list, queries probing it), take the top-k over the candidates;
-    * add: append to the nearest list (reallocating that list alone when it is full);
+    * add: append to the nearest list (reallocating that list alone when it is full); a list
+      grown past ``SPLIT_FACTOR`` times the mean a build would give now is split (:meth:`_split`);
     * remove: a tombstone (slot -1) that search skips; a list is compacted (copied without its
       tombstones) on its next append once they exceed ``COMPACT_DEAD`` of it, and a rebuild
       drops them all;

@@ -164,6 +164,7 @@ def test_bank_keys_come_back_as_inserted_and_schema_index_field():
 
 def test_auto_switches_to_ivf_in_the_background_and_back(monkeypatch):
     monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 400)
+    monkeypatch.setattr(bank_mod, "SYNC_SWITCH_MAX", 0)  # the background switch (larger banks)
     rng = np.random.default_rng(7)
     mem = LocalMemory()
     mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=5000, delta=-1))
@@ -357,6 +358,7 @@ def test_growth_retrains_at_the_rebuild_factor_and_recall_holds(monkeypatch):
 
 def test_a_finished_build_is_swapped_in_by_the_next_write_while_writers_hold_the_lock(monkeypatch):
     monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 500)
+    monkeypatch.setattr(bank_mod, "SYNC_SWITCH_MAX", 0)  # the switch in the background, as for a large bank
     rng = np.random.default_rng(4)
     b = Bank(BankSchema("s", D, N, L, "fs", capacity=50_000, delta=-1, index="auto"))
     insert(b, rng, clustered(rng, 600))  # crosses 500: a background build starts
@@ -486,3 +488,23 @@ def test_duplicate_keys_do_not_split_forever():
     ids = np.arange(1, 2401)
     slots, _ = ivf.search(unit(base[:1]), 8, ids)
     assert set(ids[slots[0]].tolist()) <= {1} | set(range(401, 2401))
+
+
+def test_a_small_auto_bank_switches_to_ivf_in_the_write_that_crosses(monkeypatch):
+    """At most ``SYNC_SWITCH_MAX`` entries the switch is built in the crossing write (a few tens
+    of ms), so back-to-back inserts cannot leave a growing bank on the exact scan meanwhile;
+    later retrains stay in the background."""
+    monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 400)
+    rng = np.random.default_rng(13)
+    b = Bank(BankSchema("w", D, N, L, "fs", capacity=50_000, delta=-1, index="auto"))
+    keys = clustered(rng, 1200)
+    ids = insert(b, rng, keys[:300])
+    assert b.index.kind == "exact"
+    ids += insert(b, rng, keys[300:500])  # crosses 400
+    assert b.index.kind == "ivf" and b._job is None and b.index.trained_on == 500
+    ids += insert(b, rng, keys[500:1200])  # past 2x the build: a retrain, in the background
+    assert b._job is not None or b.stats()["index"]["rebuilds"] >= 2
+    assert b.wait_index(60)
+    with b.lock:
+        res = b.retrieve(unit(keys), 1, -1.0, time.time())
+    assert [int(r.ids[0]) for r in res] == ids
