@@ -862,7 +862,9 @@ class _Rebuild:
     ``journal`` collects the index changes made after the snapshot (the bank appends to it
     under its lock); the bank replays them on ``result`` before swapping it in."""
 
-    CATCH_UP_ROUNDS = 4  # replays of the journal outside the lock before the build says it is done
+    CATCH_UP_ROUNDS = 16  # at most this many replays of the journal outside the lock before the build says it is
+    #                       done; it stops earlier once at most CATCH_UP_LEFT writes are left for the swap to replay
+    CATCH_UP_LEFT = 2
 
     def __init__(self, source, seed: int):
         self.source = source  # () -> (keys (n, d), inv (n,)) in slot order
@@ -881,7 +883,8 @@ class _Rebuild:
             self.result = IVFIndex.build(keys, inv, seed=self.seed)
             del keys, inv
             for _ in range(self.CATCH_UP_ROUNDS):  # the writes made during the build, without the lock
-                if not self.replay(len(self.journal)):
+                self.replay(len(self.journal))
+                if len(self.journal) - self.replayed <= self.CATCH_UP_LEFT:
                     break
         except (MemoryError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.error = exc  # the bank logs it and keeps the old index

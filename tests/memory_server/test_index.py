@@ -209,6 +209,7 @@ def test_changes_made_during_a_rebuild_are_replayed_on_the_new_index():
     for i in ids[:70]:
         del sent[i]
     job.run()
+    assert len(job.journal) == 2 and job.replayed == 2  # an insert and a delete, caught up by the build's thread, not under the lock
     old = b.index
     with b.lock:
         b._finish_rebuild(job)
