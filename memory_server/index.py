@@ -49,6 +49,7 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
+ARGMAX_PROBES = 8  # a single query picks up to this many lists by repeated argmax, more by a selection
 NPROBE = 16  # lists probed per query (encoder keys need it: recall@8 0.99 at 1e5-1e6 in BENCHMARKS.md)
 LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
 COMPACT_DEAD = 0.25  # a list whose tombstones exceed this fraction is compacted on its next append
@@ -656,7 +657,14 @@ class IVFIndex:
         P = min(self.nprobe, self.nlist)
         if Q == 1 and P < self.nlist:  # one query (the common case): the fewest numpy calls
             s = self.q.centroids @ q[0]  # (nlist,)
-            probes = [int(s.argmax())] if P == 1 else np.nonzero(s >= kth_largest(s, P))[0][:P].tolist()
+            if P <= ARGMAX_PROBES:  # a few argmax passes beat a selection's dozen numpy calls
+                probes = []
+                for _ in range(P):
+                    j = int(s.argmax())
+                    probes.append(j)
+                    s[j] = -np.inf
+            else:
+                probes = np.nonzero(s >= kth_largest(s, P))[0][:P].tolist()
             one = self._probe_one(q[0], probes, k, ids)
             if one is not None:
                 return one[0][None], one[1][None]
@@ -681,17 +689,17 @@ class IVFIndex:
 
     def _probe_one(self, q0: np.ndarray, lists, k: int, ids: np.ndarray):
         """Top-k of one unit query (d,) over ``lists`` (P,); None if they hold fewer than k live.
-        One product per list written straight into one candidate buffer, scaled in place; only
-        the k winners are mapped back to their slots (no per-candidate slot copy) unless the
-        lists carry tombstones."""
+        One product per list written straight into one candidate buffer, scaled in place, each
+        candidate's slot beside it (one list: its own slot array, no copy); then one threshold,
+        and a lexsort of the few at or above it."""
         lists = lists if isinstance(lists, list) else lists.tolist()
         sizes = self._size[lists].tolist()
         C = sum(sizes)
         if C < k:
             return None
         s = np.empty(C, np.float32)  # (C,) similarities, list after list
-        sl = np.empty(C, np.int64) if self.dead else None  # tombstones: every candidate's slot, to drop the dead
-        used, starts = [], []
+        one = len(lists) == 1
+        sl = None if one else np.empty(C, np.int64)  # (C,) the slot of each candidate (one list: its own array)
         o = 0
         for j, nj in zip(lists, sizes):
             if nj:
@@ -700,10 +708,10 @@ class IVFIndex:
                 np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
                 if sl is not None:
                     sl[o:e] = self._slot[j][:nj]
-                used.append(j)
-                starts.append(o)
                 o = e
-        if sl is not None:
+        if one:
+            sl = self._slot[lists[0]][:C]
+        if self.dead:  # tombstones (slot -1) out
             live = sl >= 0
             if int(live.sum()) < k:
                 return None
@@ -711,12 +719,7 @@ class IVFIndex:
             c = topk_rows(s[None], ids[sl], k)[0]  # (k,)
             return sl[c], s[c]
         c = np.nonzero(s >= kth_largest(s, k))[0]  # (>= k,) k, more on a tie at the cut
-        if len(used) == 1:  # one list (nprobe 1): its rows are the candidates
-            sl = self._slot[used[0]][c]
-        else:
-            which = np.searchsorted(starts, c, side="right") - 1  # (>= k,) position in ``used``
-            sl = np.array([self._slot[used[w]][p - starts[w]] for w, p in zip(which.tolist(), c.tolist())], np.int64)
-        sc = s[c]
+        sl, sc = sl[c], s[c]
         o = np.lexsort((ids[sl], -sc))[:k]  # similarity descending, then entry id
         return sl[o], sc[o]
 

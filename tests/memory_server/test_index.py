@@ -289,15 +289,17 @@ def test_kth_largest_is_what_partition_gives():
                 assert kth_largest(x, k) == np.partition(x, n - k)[n - k], (n, k, rounded)
 
 
+@pytest.mark.parametrize("nprobe", [1, 3, 12])  # one list; a few by argmax; more by a selection
 @pytest.mark.parametrize("tombstones", [False, True])
-def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones):
+def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones, nprobe):
     rng = np.random.default_rng(1)
     m = 3000
     keys = clustered(rng, m, c=40) * rng.uniform(0.5, 3, size=(m, 1)).astype(np.float32)
     inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)
     ids = rng.permutation(10 * m)[:m] + 1
-    ivf = IVFIndex.build(keys, inv, seed=0, nprobe=3)
+    ivf = IVFIndex.build(keys, inv, seed=0, nprobe=nprobe)
     assert ivf.nprobe < ivf.nlist  # the single-query fast path, not the full scan
+    assert (nprobe <= index_mod.ARGMAX_PROBES) == (nprobe < 12)
     if tombstones:
         gone = rng.choice(m, 300, replace=False)
         src, dst = compaction_moves(m, gone)
@@ -315,6 +317,8 @@ def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(
         # and they are the exact top-8 over the probed lists
         lists = ivf.q.probes(q[i : i + 1], ivf.nprobe)[0]
         live = np.nonzero(np.isin(ivf._where_list[: ivf.n], lists))[0]  # slots in those lists
+        if len(live) < 8:  # fewer than k there: the search falls back to every list
+            live = np.arange(ivf.n)
         s = unit(ivf.keys(live)).astype(np.float64) @ q[i].astype(np.float64)
         best = live[np.lexsort((ids[live], -np.round(s, 5)))[:8]]
         assert set(ids[best].tolist()) == set(ids[one[0][0]].tolist())
