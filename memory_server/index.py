@@ -49,6 +49,8 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
+GATHER_ROWS = 96  # a single query whose probed lists hold at most this many rows each on average copies them
+#                  into one block for one product (per-call overhead dominates small lists)
 ARGMAX_PROBES = 8  # a single query picks up to this many lists by repeated argmax, more by a selection
 NPROBE = 16  # lists probed per query (encoder keys need it: recall@8 0.99 at 1e5-1e6 in BENCHMARKS.md)
 LIST_SLACK = 0.125  # spare room per inverted list at build, so appends rarely reallocate
@@ -697,20 +699,26 @@ class IVFIndex:
         C = sum(sizes)
         if C < k:
             return None
-        s = np.empty(C, np.float32)  # (C,) similarities, list after list
         one = len(lists) == 1
-        sl = None if one else np.empty(C, np.int64)  # (C,) the slot of each candidate (one list: its own array)
-        o = 0
-        for j, nj in zip(lists, sizes):
-            if nj:
-                e = o + nj
-                np.dot(self._vec[j][:nj], q0, out=s[o:e])
-                np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
-                if sl is not None:
-                    sl[o:e] = self._slot[j][:nj]
-                o = e
-        if one:
-            sl = self._slot[lists[0]][:C]
+        if not one and C <= GATHER_ROWS * len(lists):  # small lists: three copies and one product beat 3 calls a list
+            v = np.concatenate([self._vec[j][:nj] for j, nj in zip(lists, sizes)])  # (C, d)
+            s = v @ q0  # (C,)
+            s *= np.concatenate([self._inv[j][:nj] for j, nj in zip(lists, sizes)])
+            sl = np.concatenate([self._slot[j][:nj] for j, nj in zip(lists, sizes)])  # (C,)
+        else:
+            s = np.empty(C, np.float32)  # (C,) similarities, list after list
+            sl = None if one else np.empty(C, np.int64)  # (C,) the slot of each candidate (one list: its own array)
+            o = 0
+            for j, nj in zip(lists, sizes):
+                if nj:
+                    e = o + nj
+                    np.dot(self._vec[j][:nj], q0, out=s[o:e])
+                    np.multiply(s[o:e], self._inv[j][:nj], out=s[o:e])
+                    if sl is not None:
+                        sl[o:e] = self._slot[j][:nj]
+                    o = e
+            if one:
+                sl = self._slot[lists[0]][:C]
         if self.dead:  # tombstones (slot -1) out
             live = sl >= 0
             if int(live.sum()) < k:

@@ -289,9 +289,11 @@ def test_kth_largest_is_what_partition_gives():
                 assert kth_largest(x, k) == np.partition(x, n - k)[n - k], (n, k, rounded)
 
 
+@pytest.mark.parametrize("gather", [True, False])  # small lists copied into one block, or one product per list
 @pytest.mark.parametrize("nprobe", [1, 3, 12])  # one list; a few by argmax; more by a selection
 @pytest.mark.parametrize("tombstones", [False, True])
-def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones, nprobe):
+def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones, nprobe, gather, monkeypatch):
+    monkeypatch.setattr(index_mod, "GATHER_ROWS", 10_000 if gather else 0)
     rng = np.random.default_rng(1)
     m = 3000
     keys = clustered(rng, m, c=40) * rng.uniform(0.5, 3, size=(m, 1)).astype(np.float32)
