@@ -450,7 +450,8 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
                          + f": ivf build {run['ivf_build_s']:.1f} s ({run['ivf_build_s'] / r['faiss_build_s']:.2f}x "
                          f"faiss's), nlist {run['ivf_info']['nlist']}")
             for t, row in run["at_recall"].items():
-                lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}; hnswlib {fmt(row['hnsw'])}; "
+                lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}; hnswlib "
+                             f"{fmt(row['hnsw']) if r['hnsw'] else 'not run'}; "
                              f"ours search {fmt(row['ours_search'])}; ours bank {fmt(row['ours_bank'])}")
                 if r.get("faiss4"):
                     lines.append(f"      faiss at nlist {r['faiss4']['nlist']}: {fmt(row['faiss4'])}")
