@@ -49,7 +49,7 @@ from typing import Callable
 import numpy as np
 
 BLOCK_ELEMS = 1 << 20  # float32 values in one similarity block: 4 MB
-GATHER_ROWS = 96  # a single query whose probed lists hold at most this many rows each on average copies them
+GATHER_ROWS = 64  # a single query whose probed lists hold at most this many rows each on average copies them
 #                  into one block for one product (per-call overhead dominates small lists)
 ARGMAX_PROBES = 8  # a single query picks up to this many lists by repeated argmax, more by a selection
 NPROBE = 16  # lists probed per query (encoder keys need it: recall@8 0.99 at 1e5-1e6 in BENCHMARKS.md)
