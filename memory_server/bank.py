@@ -13,8 +13,8 @@ per block and a partial sort), ``ivf`` probes an inverted file, ``auto`` is exac
 ``IVF_MIN_ENTRIES`` entries and IVF from there on (the crossover measured in BENCHMARKS.md).
 An IVF index is rebuilt (retrained) in a background thread when the bank has grown or shrunk
 ``REBUILD_FACTOR``-fold since its build, when its lists are unbalanced or when tombstones pile
-up; the old index answers, and takes every insert and removal, until the new one is swapped in
-with those changes replayed.  Rows are dense: a removal moves the last rows into the holes,
+up; the old index answers, and takes every insert and removal (splitting lists that outgrow
+it), until the new one is swapped in with those changes replayed.  Rows are dense: a removal moves the last rows into the holes,
 and tells the index the same moves.
 
 Thread safety: the bank has one lock, ``bank.lock``, and almost every method expects its caller
@@ -69,6 +69,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import deque
 from itertools import repeat
 from dataclasses import dataclass, field
@@ -97,6 +98,9 @@ LATENCY_WINDOW = 4096  # recent retrieval latencies kept for p50 / p99
 PRUNE_REASONS = ("age", "unused", "failure", "keep")
 PRUNE_BATCH = 0.01  # a full bank taking an insert removes this fraction of its capacity at once
 IVF_MIN_ENTRIES = 5_000  # "auto" banks switch to IVF at this many entries (crossover in BENCHMARKS.md)
+SYNC_SWITCH_MAX = 20_000  # an "auto" bank switching from exact to IVF at no more than this many entries builds it in
+#                          the write that crosses (tens of ms): a background build starved by back-to-back inserts
+#                          left a fast-growing bank on the exact scan up to 60,000 entries (BENCHMARKS.md)
 REBUILD_FACTOR = 2.0  # an IVF is retrained once the bank grew (or shrank) this much since its build
 REBUILD_DEAD = 0.3  # ... or once tombstones exceed this fraction of the live entries
 REBUILD_IMBALANCE = 3.0  # ... or once its list imbalance exceeds max(this, 2x the built one)
@@ -378,6 +382,8 @@ class Bank:
                 self.index = ex
                 self.index_epoch += 1
             return
+        if idx.kind == "exact" and n <= SYNC_SWITCH_MAX:
+            background = False
         if idx.kind == "ivf":
             grown = n > REBUILD_FACTOR * max(idx.trained_on, 16)
             shrunk = n >= 64 and n * REBUILD_FACTOR < idx.trained_on
@@ -409,7 +415,9 @@ class Bank:
     def _rebuild_in_background(self, job: "_Rebuild") -> None:
         job.run()
         with self.lock:  # unless a writer's _maintain swapped it in first
-            self._finish_rebuild(job)
+            mine = self._finish_rebuild(job)
+            if mine:  # the bank may have outgrown this build while it ran: the next one starts now
+                self._maintain(background=True)
             hook = self.on_index_rebuilt
         if job.swapped and hook is not None:
             hook(self)
@@ -425,11 +433,7 @@ class Bank:
             log.error("bank %s: index rebuild failed, the old index keeps serving: %s", self.schema.name, job.error)
             return False
         new = job.result
-        for op in job.journal:
-            if op[0] == "add":
-                new.add(op[1], op[2])
-            else:
-                new.remove(op[1], op[2], op[3])
+        job.replay(len(job.journal))  # what the build's thread has not caught up with (a few writes)
         assert new.n == self.n, (new.n, self.n)
         self.index = new
         job.swapped = True
@@ -438,10 +442,13 @@ class Bank:
         return True
 
     def wait_index(self, timeout: float | None = None) -> bool:
-        """Wait (WITHOUT the lock) for a background rebuild in flight; True when none is left."""
-        job = self._job
-        if job is not None and job.thread is not None:
-            job.thread.join(timeout)
+        """Wait (WITHOUT the lock) for the background rebuilds in flight, including one that a
+        finished build starts because the bank outgrew it meanwhile; True when none is left."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while (job := self._job) is not None and job.thread is not None:
+            job.thread.join(None if end is None else max(0.0, end - time.monotonic()))
+            if job.thread.is_alive() or self._job is job:  # timed out, or done and waiting for a writer
+                break
         return self._job is None
 
     # ------------------------------------------------------------------ validation
@@ -789,10 +796,15 @@ class _Rebuild:
     ``journal`` collects the index changes made after the snapshot (the bank appends to it
     under its lock); the bank replays them on ``result`` before swapping it in."""
 
+    CATCH_UP_ROUNDS = 16  # at most this many replays of the journal outside the lock before the build says it is
+    #                       done; it stops earlier once at most CATCH_UP_LEFT writes are left for the swap to replay
+    CATCH_UP_LEFT = 2
+
     def __init__(self, source, seed: int):
         self.source = source  # () -> (keys (n, d), inv (n,)) in slot order
         self.seed = seed
         self.journal: list[tuple] = []
+        self.replayed = 0  # journal entries already applied to ``result``
         self.result: IVFIndex | None = None
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
@@ -803,7 +815,26 @@ class _Rebuild:
         try:
             keys, inv = self.source()
             self.result = IVFIndex.build(keys, inv, seed=self.seed)
+            del keys, inv
+            for _ in range(self.CATCH_UP_ROUNDS):  # the writes made during the build, without the lock
+                self.replay(len(self.journal))
+                if len(self.journal) - self.replayed <= self.CATCH_UP_LEFT:
+                    break
         except (MemoryError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.error = exc  # the bank logs it and keeps the old index
         finally:
             self.done.set()
+
+    def replay(self, upto: int) -> int:
+        """Apply journal entries ``replayed .. upto`` to the new index, in order; returns how many.
+        The build's thread calls it without the bank's lock (the new index is its own until the
+        swap, and the bank only appends to the journal), the swap with it for the rest."""
+        new, done = self.result, 0
+        for op in self.journal[self.replayed : upto]:
+            if op[0] == "add":
+                new.add(op[1], op[2])
+            else:
+                new.remove(op[1], op[2], op[3])
+            done += 1
+        self.replayed += done
+        return done

@@ -17,6 +17,8 @@ from skillmemo.memory_server.local import LocalMemory
 from skillmemo.protocol.errors import MemoryRejected
 from skillmemo.protocol.schema import BankSchema, Provenance
 
+from float_tol import assert_same_ranking, cosine_tol  # noqa: E402
+
 D, N, L = 16, 3, 4
 
 
@@ -162,6 +164,7 @@ def test_bank_keys_come_back_as_inserted_and_schema_index_field():
 
 def test_auto_switches_to_ivf_in_the_background_and_back(monkeypatch):
     monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 400)
+    monkeypatch.setattr(bank_mod, "SYNC_SWITCH_MAX", 0)  # the background switch (larger banks)
     rng = np.random.default_rng(7)
     mem = LocalMemory()
     mem.create_bank(BankSchema("b", D, N, L, "fs", capacity=5000, delta=-1))
@@ -206,6 +209,7 @@ def test_changes_made_during_a_rebuild_are_replayed_on_the_new_index():
     for i in ids[:70]:
         del sent[i]
     job.run()
+    assert len(job.journal) == 2 and job.replayed == 2  # an insert and a delete, caught up by the build's thread, not under the lock
     old = b.index
     with b.lock:
         b._finish_rebuild(job)
@@ -285,15 +289,19 @@ def test_kth_largest_is_what_partition_gives():
                 assert kth_largest(x, k) == np.partition(x, n - k)[n - k], (n, k, rounded)
 
 
+@pytest.mark.parametrize("gather", [True, False])  # small lists copied into one block, or one product per list
+@pytest.mark.parametrize("nprobe", [1, 3, 12])  # one list; a few by argmax; more by a selection
 @pytest.mark.parametrize("tombstones", [False, True])
-def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones):
+def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(tombstones, nprobe, gather, monkeypatch):
+    monkeypatch.setattr(index_mod, "GATHER_ROWS", 10_000 if gather else 0)
     rng = np.random.default_rng(1)
     m = 3000
     keys = clustered(rng, m, c=40) * rng.uniform(0.5, 3, size=(m, 1)).astype(np.float32)
     inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)
     ids = rng.permutation(10 * m)[:m] + 1
-    ivf = IVFIndex.build(keys, inv, seed=0, nprobe=3)
+    ivf = IVFIndex.build(keys, inv, seed=0, nprobe=nprobe)
     assert ivf.nprobe < ivf.nlist  # the single-query fast path, not the full scan
+    assert (nprobe <= index_mod.ARGMAX_PROBES) == (nprobe < 12)
     if tombstones:
         gone = rng.choice(m, 300, replace=False)
         src, dst = compaction_moves(m, gone)
@@ -311,6 +319,8 @@ def test_single_query_probe_equals_the_batch_path_and_exact_over_the_same_lists(
         # and they are the exact top-8 over the probed lists
         lists = ivf.q.probes(q[i : i + 1], ivf.nprobe)[0]
         live = np.nonzero(np.isin(ivf._where_list[: ivf.n], lists))[0]  # slots in those lists
+        if len(live) < 8:  # fewer than k there: the search falls back to every list
+            live = np.arange(ivf.n)
         s = unit(ivf.keys(live)).astype(np.float64) @ q[i].astype(np.float64)
         best = live[np.lexsort((ids[live], -np.round(s, 5)))[:8]]
         assert set(ids[best].tolist()) == set(ids[one[0][0]].tolist())
@@ -355,6 +365,7 @@ def test_growth_retrains_at_the_rebuild_factor_and_recall_holds(monkeypatch):
 
 def test_a_finished_build_is_swapped_in_by_the_next_write_while_writers_hold_the_lock(monkeypatch):
     monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 500)
+    monkeypatch.setattr(bank_mod, "SYNC_SWITCH_MAX", 0)  # the switch in the background, as for a large bank
     rng = np.random.default_rng(4)
     b = Bank(BankSchema("s", D, N, L, "fs", capacity=50_000, delta=-1, index="auto"))
     insert(b, rng, clustered(rng, 600))  # crosses 500: a background build starts
@@ -412,3 +423,95 @@ def test_deletes_and_inserts_during_background_growth_keep_the_index_consistent(
             np.testing.assert_array_equal(b.info(i, True).key, k)  # raw keys, byte for byte
         res = b.retrieve(unit(np.stack(list(sent.values()))), 1, -1.0, time.time())
     assert [r.ids[0] for r in res] == list(sent)  # every key finds itself
+
+
+def _check_layout(ivf):
+    """Every slot sits where the index says, once, and the live rows are the slots 0..n-1."""
+    live = []
+    for j in range(ivf.nlist):
+        s = ivf._slot[j][: ivf._size[j]]
+        assert int((s < 0).sum()) == ivf._dead[j]
+        live.append(s[s >= 0])
+        rows = np.nonzero(s >= 0)[0]
+        assert (ivf._where_list[s[rows]] == j).all() and (ivf._where_pos[s[rows]] == rows).all()
+    assert np.array_equal(np.sort(np.concatenate(live)), np.arange(ivf.n))
+    assert ivf.q.centroids.shape == (ivf.nlist, ivf.d) and ivf.q.bounds[-1] == ivf.nlist
+
+
+def test_lists_split_as_an_ivf_grows_far_beyond_its_build():
+    """Built on 300 keys and grown to 12,000 by inserts (with removals): lists split by 2-means
+    instead of growing 40-fold, the layout stays consistent, keys come back byte for byte, a
+    full probe is still exact and recall at the default nprobe holds."""
+    rng = np.random.default_rng(11)
+    keys = clustered(rng, 12_000, c=60) * rng.uniform(0.5, 3, size=(12_000, 1)).astype(np.float32)
+    inv = (1.0 / np.linalg.norm(keys, axis=1)).astype(np.float32)
+    ivf = IVFIndex.build(keys[:300], inv[:300], seed=0)
+    nl0 = ivf.nlist
+    for a in range(300, 8000, 250):  # growth alone: every list within the split limit afterwards
+        ivf.add(keys[a : a + 250], inv[a : a + 250])
+        limit = max(index_mod.SPLIT_MIN, index_mod.SPLIT_FACTOR * ivf.n / index_mod.nlist_for(ivf.n))
+        live = ivf._size - ivf._dead
+        assert (live <= np.maximum(limit, index_mod.SPLIT_FACTOR * ivf._born)).all()
+    assert ivf.splits > 0 and ivf.nlist == nl0 + ivf.splits
+    _check_layout(ivf)
+    order = np.arange(ivf.n)  # slot -> row of ``keys``
+    for a in range(8000, 12_000, 500):  # then removals (rows moved) between inserts
+        gone = rng.choice(ivf.n, 150, replace=False)
+        src, dst = compaction_moves(ivf.n, gone)
+        ivf.remove(gone, src, dst)
+        order[dst] = order[src]
+        order = order[: ivf.n]
+        ivf.add(keys[a : a + 500], inv[a : a + 500])
+        order = np.concatenate([order, np.arange(a, a + 500)])
+    _check_layout(ivf)
+    np.testing.assert_array_equal(ivf.keys(np.arange(ivf.n)), keys[order])  # raw, byte for byte
+    ids = order + 1
+    q = unit(keys[rng.integers(0, 12_000, 200)] + 0.3 * rng.normal(size=(200, D)).astype(np.float32))
+    ex = ExactIndex(D)
+    ex.add(keys[order], inv[order])
+    ref = ids[ex.search(q, 8, ids)[0]]
+    got = ids[ivf.search(q, 8, ids)[0]]
+    # 200 queries: measured 0.99; 0.95 leaves several standard errors (about 0.007 here)
+    assert np.mean([len(set(x) & set(y)) / 8 for x, y in zip(ref.tolist(), got.tolist())]) >= 0.95
+    ivf.nprobe = ivf.nlist  # every list: exact by construction, splits or not
+    full, exact = ivf.search(q, 8, ids), ex.search(q, 8, ids)
+    for i in range(len(q)):  # the same answer up to float32 rounding (near ties may swap)
+        assert_same_ranking(ids[full[0][i]], full[1][i], ids[exact[0][i]], exact[1][i], cosine_tol(D))
+
+
+def test_duplicate_keys_do_not_split_forever():
+    """A list of identical keys cannot be split (2-means puts all on one side): it is left
+    alone until it doubles again, and everything stays findable."""
+    rng = np.random.default_rng(12)
+    base = clustered(rng, 400)
+    inv = (1.0 / np.linalg.norm(base, axis=1)).astype(np.float32)
+    ivf = IVFIndex.build(base, inv, seed=0)
+    dup = np.repeat(base[:1], 2000, axis=0)
+    ivf.add(dup, np.repeat(inv[:1], 2000))
+    _check_layout(ivf)
+    j = int(ivf._where_list[400])
+    assert (ivf._where_list[400:2400] == j).all()  # one list holds them all
+    assert ivf._born[j] >= 1000  # the failed split recorded its size: no retry on every insert
+    ids = np.arange(1, 2401)
+    slots, _ = ivf.search(unit(base[:1]), 8, ids)
+    assert set(ids[slots[0]].tolist()) <= {1} | set(range(401, 2401))
+
+
+def test_a_small_auto_bank_switches_to_ivf_in_the_write_that_crosses(monkeypatch):
+    """At most ``SYNC_SWITCH_MAX`` entries the switch is built in the crossing write (a few tens
+    of ms), so back-to-back inserts cannot leave a growing bank on the exact scan meanwhile;
+    later retrains stay in the background."""
+    monkeypatch.setattr(bank_mod, "IVF_MIN_ENTRIES", 400)
+    rng = np.random.default_rng(13)
+    b = Bank(BankSchema("w", D, N, L, "fs", capacity=50_000, delta=-1, index="auto"))
+    keys = clustered(rng, 1200)
+    ids = insert(b, rng, keys[:300])
+    assert b.index.kind == "exact"
+    ids += insert(b, rng, keys[300:500])  # crosses 400
+    assert b.index.kind == "ivf" and b._job is None and b.index.trained_on == 500
+    ids += insert(b, rng, keys[500:1200])  # past 2x the build: a retrain, in the background
+    assert b._job is not None or b.stats()["index"]["rebuilds"] >= 2
+    assert b.wait_index(60)
+    with b.lock:
+        res = b.retrieve(unit(keys), 1, -1.0, time.time())
+    assert [int(r.ids[0]) for r in res] == ids
