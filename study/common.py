@@ -14,14 +14,38 @@ studies' data, and the fleet run's summary.  Public, so no study reaches into an
 from __future__ import annotations
 
 import json
+import logging
 import os
+import sys
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+from skillmemo.protocol.config import config_from_args
+
 from .layout import FleetRun
 from .stats import wilson_interval
+
+
+def parse_study(parser, config_cls, argv):
+    """A study's ``main`` prologue: parse ``argv`` with its ``parser`` into ``(args, cfg)`` of its one
+    config dataclass, and log at INFO.  A bad value prints ``PROG: error: ...`` (naming the field and
+    the value) to stderr and gives ``cfg = None``, for the study to exit 2 having written nothing.
+
+    Example (in a study's ``main``)::
+
+        args, cfg = parse_study(build_parser(), SelfFillConfig, argv)
+        if cfg is None:
+            return 2
+    """
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return args, config_from_args(config_cls, args)
+    except ValueError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return args, None
 
 
 def write_json(path: Path, obj: dict) -> None:

@@ -55,9 +55,9 @@ from pathlib import Path
 
 import numpy as np
 
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
-from .common import chunk_windows, write_json
+from .common import chunk_windows, parse_study, write_json
 
 log = logging.getLogger("skillmemo.fewshot")
 
@@ -439,13 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = config_from_args(FewShotConfig, args)
-    except ValueError as e:
-        print(f"skillmemo-study fewshot: error: {e}", file=sys.stderr)
+    args, cfg = parse_study(build_parser(), FewShotConfig, argv)
+    if cfg is None:
         return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
     from skillmemo.policy_client.checkpoint import load_checkpoint

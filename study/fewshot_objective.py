@@ -40,10 +40,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import write_json
+from .common import parse_study, write_json
 from .stats import paired_text
 
 log = logging.getLogger("skillmemo.fewshot_objective")
@@ -323,12 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = config_from_args(ObjectiveStudyConfig, args)
-    except ValueError as e:
-        print(f"skillmemo-study objective: error: {e}", file=sys.stderr)
+    args, cfg = parse_study(build_parser(), ObjectiveStudyConfig, argv)
+    if cfg is None:
         return 2
     work, out = Path(args.work), Path(args.out)
     if args.stage == "train":

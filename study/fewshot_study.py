@@ -55,11 +55,11 @@ from pathlib import Path
 import numpy as np
 
 from skillmemo.protocol import defaults
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
 from . import common
-from .common import chunk_windows, fewshot_data, k_demos, write_json
+from .common import chunk_windows, fewshot_data, k_demos, parse_study, write_json
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -675,13 +675,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = config_from_args(FewShotStudyConfig, args)
-    except ValueError as e:
-        print(f"skillmemo-study fewshot-study: error: {e}", file=sys.stderr)
+    args, cfg = parse_study(build_parser(), FewShotStudyConfig, argv)
+    if cfg is None:
         return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     try:
         s = summarise(cfg, out) if args.summary_only else run(cfg, Path(args.work), out)

@@ -36,7 +36,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from skillmemo.protocol import defaults
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
+
+from .common import parse_study
 
 log = logging.getLogger("skillmemo.memory_check")
 
@@ -400,10 +402,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """``skillmemo-study memory-check ...``; exit 0 with the page written, 2 on a bad configuration."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args, cfg = parse_study(build_parser(), MemoryCheckConfig, argv)
+    if cfg is None:
+        return 2
     try:
-        cfg = config_from_args(MemoryCheckConfig, args)
         rep = run_check(cfg)
     except ValueError as e:
         print(f"skillmemo-study memory-check: error: {e}", file=sys.stderr)

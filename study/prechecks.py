@@ -46,7 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
+
+from .common import parse_study
 
 log = logging.getLogger("skillmemo.prechecks")
 
@@ -237,13 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = config_from_args(PrecheckStudyConfig, args)
-    except ValueError as e:
-        print(f"skillmemo-study prechecks: error: {e}", file=sys.stderr)
+    args, cfg = parse_study(build_parser(), PrecheckStudyConfig, argv)
+    if cfg is None:
         return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
     torch.set_num_threads(1)

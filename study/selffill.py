@@ -40,10 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from skillmemo.protocol.config import Config, add_config_flags, config_error, config_from_args, opt
+from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import write_json
+from .common import parse_study, write_json
 from .stats import paired_text
 
 log = logging.getLogger("skillmemo.selffill")
@@ -276,12 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = config_from_args(SelfFillConfig, args)
-    except ValueError as e:
-        print(f"skillmemo-study selffill: error: {e}", file=sys.stderr)
+    args, cfg = parse_study(build_parser(), SelfFillConfig, argv)
+    if cfg is None:
         return 2
     t0 = time.perf_counter()
     total = len(schedule(cfg))
