@@ -48,6 +48,18 @@ def parse_study(parser, config_cls, argv):
         return args, None
 
 
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, write (110 dpi, the parent folder made if missing) and close a matplotlib figure: the
+    one ending of every study's plot."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_json(path: Path, obj: dict) -> None:
     """Write ``obj`` as JSON to ``path`` atomically (a temp file, then a rename): a reader or a resumed
     run never sees half a result file."""

@@ -43,7 +43,7 @@ from pathlib import Path
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import parse_study, write_json
+from .common import parse_study, save_figure, write_json
 from .stats import paired_text
 
 log = logging.getLogger("skillmemo.fewshot_objective")
@@ -305,11 +305,7 @@ def plot(s: dict, path: Path) -> Path | None:
     ax.set_yticks(range(len(comps)), [f"{k} (n={d['n']})" for k, d in comps])
     ax.set_xlabel("paired success difference, points (95% Newcombe)")
     ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def build_parser() -> argparse.ArgumentParser:

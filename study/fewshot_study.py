@@ -59,7 +59,7 @@ from skillmemo.protocol.config import Config, add_config_flags, config_error, op
 
 from . import fewshot
 from . import common
-from .common import chunk_windows, fewshot_data, k_demos, parse_study, write_json
+from .common import chunk_windows, fewshot_data, k_demos, parse_study, save_figure, write_json
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -516,10 +516,7 @@ def plot(s: dict, path: Path) -> Path | None:
     ax.set_title("few-shot study, one training seed (95% Wilson intervals)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def to_markdown(s: dict, png: Path | None) -> str:

@@ -38,7 +38,7 @@ from pathlib import Path
 from skillmemo.protocol import defaults
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
-from .common import parse_study
+from .common import parse_study, save_figure
 
 log = logging.getLogger("skillmemo.memory_check")
 
@@ -387,10 +387,7 @@ def plot(rep: dict, path: Path) -> Path | None:
     ax2.set_yticks([])
     ax2.set_xlabel("on - off, points (paired 95%)")
     ax2.set_title(rep["verdict"], fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def build_parser() -> argparse.ArgumentParser:

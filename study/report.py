@@ -17,7 +17,7 @@ from typing import Any
 
 from skillmemo.sim_bridge.evaluate import LOW_FUSED_SHARE, EvalReport, fused_note, fused_share
 
-from .common import fleet_summary, status_sum
+from .common import fleet_summary, save_figure, status_sum
 from .layout import METHODS, FleetRun, ResultLayout
 from .stats import paired_difference, wilson_interval
 
@@ -220,15 +220,6 @@ def _claims(s: dict) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- plots
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
     import matplotlib
 
@@ -262,7 +253,7 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
             ax.set_ylabel("success rate (%)")
         axes[0][0].legend(loc="upper left", fontsize=8, ncol=len(s["splits"][splits[0]]))
         fig.suptitle("Success rate, pooled over training seeds, 95% Wilson intervals", fontsize=10)
-        made.append(_save(fig, lay.figure("success_rates")))
+        made.append(save_figure(fig, lay.figure("success_rates")))
     # paired differences: a forest plot, one row per split / group / comparison
     # (a split with seen/unseen groups shows those; one without, e.g. single, shows "all")
     rows = []
@@ -279,7 +270,7 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
         ax.axvline(0, c="k", lw=0.8)
         ax.set_yticks(y, [r[0] for r in rows], fontsize=7)
         ax.set_xlabel("success-rate difference A - B (points), paired 95% interval")
-        made.append(_save(fig, lay.figure("paired_differences")))
+        made.append(save_figure(fig, lay.figure("paired_differences")))
     # gate trace
     tr = lay.load_gate_trace()
     if tr:
@@ -301,7 +292,7 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
             ax.set_title(f"{m}: {tr['task']} ({'success' if tr[m]['success'] else 'failure'}); {mem_note}", fontsize=9)
         axes[-1, 0].set_xlabel("control step")
         axes[0, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # beside the plot, not over it
-        made.append(_save(fig, lay.figure("gate_weights")))
+        made.append(save_figure(fig, lay.figure("gate_weights")))
     # expert ablation
     abl = s.get("ablation_experts") or {}
     if abl:
@@ -316,7 +307,7 @@ def plots(res: "Path | ResultLayout", s: dict) -> list[Path]:
         ax2 = ax.twinx()
         ax2.plot([int(n) for n in ns], [abl[n]["chunk_p50_ms"] or 0 for n in ns], "s--", color="#dd8452")
         ax2.set_ylabel("chunk inference p50 (ms)", color="#dd8452")
-        made.append(_save(fig, lay.figure("ablation_experts")))
+        made.append(save_figure(fig, lay.figure("ablation_experts")))
     # fleet: one time axis (s since the fleet started) for every panel
     f = lay.load_fleet()
     if f and f.samples:
@@ -378,7 +369,7 @@ def _fleet_plot(f: FleetRun, path: Path) -> Path:
         ax.set_xlim(0, t_max * 1.02)
     for ax in axes[1]:
         ax.set_xlabel("s since the fleet started")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------- markdown

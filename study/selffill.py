@@ -43,7 +43,7 @@ import numpy as np
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import parse_study, write_json
+from .common import parse_study, save_figure, write_json
 from .stats import paired_text
 
 log = logging.getLogger("skillmemo.selffill")
@@ -261,11 +261,7 @@ def plot(s: dict, path: Path) -> Path | None:
         ax.set_title(t, fontsize=9)
         ax.set_xlabel(f"episode (window of {s['window_episodes']})")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def build_parser() -> argparse.ArgumentParser:
