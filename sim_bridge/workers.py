@@ -30,14 +30,29 @@ def _ignore_sigint_then(initializer: Callable[..., Any] | None, *initargs: Any) 
 
 
 def spawn_pool(n: int, initializer: Callable[..., Any] | None = None, initargs: tuple = ()):
-    """A ``spawn`` :class:`multiprocessing.pool.Pool` of ``n`` workers that ignore SIGINT."""
-    main = threading.current_thread() is threading.main_thread()
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    """A ``spawn`` :class:`multiprocessing.pool.Pool` of ``n`` workers that ignore SIGINT.
+
+    The workers start with SIGINT ignored (``SIG_IGN`` survives ``exec``) so a Ctrl-C while they
+    start prints no traceback.  A Ctrl-C the caller gets in that window is not lost: SIGINT is
+    blocked meanwhile, and Linux never discards a blocked signal as ignored, so it stays pending
+    and is raised (``KeyboardInterrupt``) when it is unblocked, with the new pool terminated."""
+    ctx = mp.get_context("spawn")
+    if threading.current_thread() is not threading.main_thread():
+        return ctx.Pool(n, initializer=_ignore_sigint_then, initargs=(initializer, *initargs))
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    pool = None
     try:
-        return mp.get_context("spawn").Pool(n, initializer=_ignore_sigint_then, initargs=(initializer, *initargs))
+        pool = ctx.Pool(n, initializer=_ignore_sigint_then, initargs=(initializer, *initargs))
     finally:
-        if main:
-            signal.signal(signal.SIGINT, before)
+        signal.signal(signal.SIGINT, before)
+        try:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C is raised here
+        except KeyboardInterrupt:
+            if pool is not None:
+                pool.terminate()
+            raise
+    return pool
 
 
 class StopSignals:
