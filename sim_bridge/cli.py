@@ -99,11 +99,17 @@ def cmd_collect(args) -> int:
                           demonstrator=args.demonstrator,
                           demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
                           progress=not args.quiet, workers=args.workers, overwrite=args.overwrite)
-    for t, path in stats.files.items():
+    for t in stats.kept:
         again = " (finished before, kept)" if t in stats.reused else ""
-        print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts -> {path}{again}")
-    reused = f" ({len(stats.reused)} of {len(stats.files)} tasks finished before)" if stats.reused else ""
+        where = f"-> {stats.files[t]}" if t in stats.files else "-> no file written"
+        print(f"{t:22s} kept {stats.kept[t]:4d} of {stats.attempts[t]:4d} attempts {where}{again}")
+    reused = f" ({len(stats.reused)} of {len(stats.kept)} tasks finished before)" if stats.reused else ""
     print(f"{sum(stats.kept.values())} demos{reused}, {stats.steps} control steps, {stats.wall_time:.1f} s")
+    if stats.empty:
+        print(f"skillmemo-sim collect: error: no attempt succeeded for {len(stats.empty)} of {len(stats.kept)} tasks "
+              f"({', '.join(stats.empty)}), so they have no file (a rerun tries them again); check that the "
+              "demonstrator succeeds in that env (the scripted expert: a lower --noise)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -7,7 +7,9 @@ environment, ``demonstrator(env, **demonstrator_args)`` the policy that demonstr
 Seeds come from ``TRAIN_SEEDS``: the i-th attempt of every task uses ``seed_offset + i``.  Only
 successful episodes are kept (the expert succeeds on all but a handful of layouts); attempts
 continue on the next seeds until ``episodes_per_task`` demos exist or
-``max_attempts_factor * episodes_per_task`` attempts were spent.  A demonstrator with a
+``max_attempts_factor * episodes_per_task`` attempts were spent.  A task where no attempt
+succeeded gets no file (a file with no episode would fail every reader of the folder) and is
+listed in ``CollectStats.empty``; a rerun tries it again.  A demonstrator with a
 ``seed(seq)`` method is reseeded before every attempt with ``[seed, *task_tokens]``, so each
 demo is fixed by its task and seed.  Each file loads back with
 :func:`skillmemo.protocol.episodes.read_episodes`, as does the whole output directory.
@@ -50,16 +52,17 @@ COLLECT_RECORD = "skillmemo.collect"  # the metadata record of a collected task'
 
 @dataclass
 class CollectStats:
-    files: dict[str, str] = field(default_factory=dict)  # task short -> file path
+    files: dict[str, str] = field(default_factory=dict)  # task short -> file path (not for a task in `empty`)
     kept: dict[str, int] = field(default_factory=dict)
     attempts: dict[str, int] = field(default_factory=dict)
     steps: int = 0
     wall_time: float = 0.0
     reused: list[str] = field(default_factory=list)  # tasks whose finished file was kept, not recorded again
+    empty: list[str] = field(default_factory=list)  # tasks where no attempt succeeded: no file written
 
     def to_json(self) -> dict:
         return {"files": self.files, "kept": self.kept, "attempts": self.attempts, "steps": self.steps, "wall_time": self.wall_time,
-                "reused": self.reused}
+                "reused": self.reused, "empty": self.empty}
 
 
 def task_filename(task: "Task | str") -> str:
@@ -133,8 +136,13 @@ def _build_demonstrator(job: _Job, env):
     return d(env, **job.demonstrator_args)
 
 
-def _collect_task(job: _Job, bar=None) -> tuple[str, int, int, int]:
-    """Collect one task's file; returns (path, kept, attempts, control steps)."""
+class _NoDemos(Exception):
+    """No attempt succeeded: the task's partial file is discarded (a file with no episode is not one a reader takes)."""
+
+
+def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
+    """Collect one task's file; returns (path, kept, attempts, control steps), path None if no
+    attempt succeeded (then no file is written)."""
     task = job.task
     name = task.short if isinstance(task, Task) else str(task)
     env = job.env.build(task)
@@ -162,8 +170,12 @@ def _collect_task(job: _Job, bar=None) -> tuple[str, int, int, int]:
                         bar.update(1)
                 if bar is not None:
                     bar.set_postfix_str(f"{name} kept {kept}/{attempts}")
+            if kept == 0:
+                raise _NoDemos
             w.add_metadata(COLLECT_RECORD, {"request": json.dumps(_request(job), sort_keys=True), "kept": str(kept),
                                             "attempts": str(attempts), "steps": str(steps)})
+    except _NoDemos:
+        return None, kept, attempts, steps
     finally:
         env.close()
     return str(path), kept, attempts, steps
@@ -199,7 +211,8 @@ def collect_demos(
 
     A task whose finished file was recorded for the same request is kept, not collected again
     (``CollectStats.reused``); a file of another request raises ValueError before anything is
-    collected, unless ``overwrite`` (record every task anew).  See the module docstring.
+    collected, unless ``overwrite`` (record every task anew).  A task where no attempt succeeded
+    gets no file and is named in ``CollectStats.empty``.  See the module docstring.
 
     Example (tabletop; about 10 s)::
 
@@ -268,7 +281,10 @@ def collect_demos(
         name = task.short if isinstance(task, Task) else task
         if i in finished:
             stats.reused.append(name)
-        stats.files[name] = path
+        if path is None:
+            stats.empty.append(name)
+        else:
+            stats.files[name] = path
         stats.kept[name] = kept
         stats.attempts[name] = attempts
         stats.steps += steps

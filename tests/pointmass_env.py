@@ -158,6 +158,22 @@ def make_demonstrator(env, noise: float = 0.0) -> Reacher:
     return Reacher(noise=noise)
 
 
+class PickyReacher(Reacher):
+    """Reaches for target ``only`` and holds still on every other task (so never succeeds there)."""
+
+    def __init__(self, only: int = 0):
+        super().__init__()
+        self.only = only
+
+    def act(self, obs) -> np.ndarray:
+        return super().act(obs) if self.k == self.only else np.zeros(2, np.float32)
+
+
+def make_picky_demonstrator(env, only: int = 0) -> PickyReacher:
+    """Demonstrator that succeeds on ``target ONLY`` alone: a task no attempt succeeds on, for tests."""
+    return PickyReacher(only)
+
+
 def make_oracle(**kwargs) -> Reacher:
     """Policy factory for ``skillmemo-sim eval --policy pointmass_env:make_oracle``."""
     return Reacher(**kwargs)

@@ -188,6 +188,29 @@ def test_env_contract_options_and_clear_errors(tmp_path):
     assert [t.task for t in rep.tasks] == ["target 0"]
 
 
+def test_a_task_no_attempt_succeeds_on_gets_no_file_and_a_nonzero_exit(tmp_path, capsys):
+    """Before, collect wrote that task an MCAP with no episode, exited 0, and every reader of the
+    folder (train, read_episodes) then failed on the empty file."""
+    from skillmemo.sim_bridge.cli import main
+
+    out = tmp_path / "demos"
+    rc = main(["collect", *ENV, "--tasks", "target 0,target 1", "--episodes", "2", "--demonstrator",
+               "pointmass_env:make_picky_demonstrator", "--out", str(out), "--quiet"])
+    cap = capsys.readouterr()
+    assert rc == 1, cap.err
+    assert "no attempt succeeded for 1 of 2 tasks (target 1), so they have no file" in cap.err
+    assert "target 1" in cap.out and "no file written" in cap.out
+    assert len(list(out.glob("*.mcap"))) == 1 and not list(out.glob("*.partial"))
+    eps = read_episodes(out)  # the folder reads: the task that has demos, and nothing else
+    assert [e.task for e in eps] == ["target 0", "target 0"]
+    rec = json.loads((out / "collect.json").read_text())
+    assert rec["empty"] == ["target 1"] and rec["kept"] == {"target 0": 2, "target 1": 0} and rec["attempts"]["target 1"] >= 3
+    # a rerun keeps the finished task and tries the empty one again (same outcome, same exit)
+    assert main(["collect", *ENV, "--tasks", "target 0,target 1", "--episodes", "2", "--demonstrator",
+                 "pointmass_env:make_picky_demonstrator", "--out", str(out), "--quiet"]) == 1
+    assert "(finished before, kept)" in capsys.readouterr().out
+
+
 def test_cli_env_flag_errors(tmp_path, capsys):
     from skillmemo.sim_bridge.cli import main
 
