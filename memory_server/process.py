@@ -25,7 +25,41 @@ from skillmemo.protocol.errors import MemoryUnavailable
 from skillmemo.protocol.transport import Transport
 
 
+_PORTS_FROM = 10000  # free_port's lowest port: above the well-known and most registered services
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for the local ports of outgoing connections and of ``bind(port 0)``."""
+    try:
+        lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
 def free_port() -> int:
+    """A loopback TCP port that is free now, picked at random outside the kernel's ephemeral range.
+
+    A port from ``bind(port 0)`` is an ephemeral one, which the kernel also hands to outgoing
+    connections: between this call and the server's own bind, any client connecting anywhere
+    (a Zenoh session of another test, a second suite) could take it, and the server then fails
+    with "Address already in use" (seen under load).  Outside that range only another process
+    picking the same port can take it.  Falls back to ``bind(port 0)`` if the range leaves none.
+    """
+    import random
+
+    lo, hi = _ephemeral_range()
+    pool = [r for r in (range(_PORTS_FROM, min(lo, 65536)), range(max(hi + 1, _PORTS_FROM), 65536)) if len(r)]
+    rng = random.SystemRandom()
+    for _ in range(200 if pool else 0):
+        r = rng.choices(pool, weights=[len(r) for r in pool])[0]
+        port = rng.choice(r)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -42,6 +76,7 @@ class MemdProcess:
         self.data_dir = Path(data_dir)
         self.env = dict(env or {})
         self.port = port or free_port()
+        self._pick_port = port is None  # a first start that finds the port taken retries on another
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.extra_args = tuple(extra_args)
         self.log_path = Path(log_path) if log_path else self.data_dir.with_name(self.data_dir.name + ".log")
@@ -53,6 +88,24 @@ class MemdProcess:
                 "--listen", self.endpoint, *(("--shard", self.shard) if self.shard else ()), *self.extra_args]
 
     def start(self, wait: float = 20.0) -> "MemdProcess":
+        """Start memd and wait until it answers (``RuntimeError`` with its log if it exits or is
+        not ready within ``wait`` s).  A port picked by :func:`free_port` that another process
+        took meanwhile is replaced by a new one, on the first start only: a restart keeps its
+        endpoint, which clients already hold."""
+        for _ in range(4 if self._pick_port else 0):
+            seen = self.log_path.stat().st_size if self.log_path.exists() else 0
+            try:
+                return self._start(wait)
+            except RuntimeError:
+                if b"Address already in use" not in self.log_path.read_bytes()[seen:]:
+                    raise
+                self.stop()  # it has exited: reap it and close its log
+            self.port = free_port()
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        return self._start(wait)
+
+    def _start(self, wait: float) -> "MemdProcess":
+        self._pick_port = False
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT,
                                      env={**os.environ, **self.env} if self.env else None)

@@ -254,12 +254,13 @@ class MemoryService:
                     return
                 with self._count_lock:
                     self._inline += 1
+                    self.inline += 1  # counted before the reply, as every counter: a stats read after it sees it
                 try:
                     self._run([it])
                 finally:
                     with self._count_lock:
                         self._inline -= 1
-                self._count(inline=1, cpu_s=time.thread_time() - c0, cpu_requests=1)
+                self._count(cpu_s=time.thread_time() - c0, cpu_requests=1)
                 self._last_arrival = time.perf_counter()  # a query waiting meanwhile arrives "now": a backlog
                 return
         self._queue.put((t0, query))
@@ -359,13 +360,13 @@ class MemoryService:
                 it = item if isinstance(item, _Item) else self._prepare(*item, lane_large=True)
                 del item
                 if it is not None:
+                    # counted before the reply, as every counter: a stats read after it sees it
+                    self._count(large=1, handled=1 if it.op == "retrieve" else 0)
                     if it.op == "retrieve":
                         if not self._expired(it):
                             self._retrieve_stepwise(it)
-                        self._count(handled=1)
                     else:
                         self._run([it])
-                    self._count(large=1)
                 del it  # the query and its payload go before the lane's bytes are given back
             finally:
                 self.lane.release(nbytes)
@@ -488,13 +489,14 @@ class MemoryService:
     def _run(self, batch: list[_Item]) -> None:
         live = [it for it in batch if not self._expired(it)]
         retrieves = [it for it in live if it.op == "retrieve"]
+        # counted before the replies: a client's stats read after its reply sees its request counted
+        self._count(handled=len(batch), batched=len(retrieves) if len(retrieves) > 1 else 0)
         if retrieves:  # first: a write in the batch may wait for its commit
             self._retrieve_batch(retrieves)
         for it in live:
             if it.op != "retrieve":
                 with it.query:
                     self._handle(it)
-        self._count(handled=len(batch), batched=len(retrieves) if len(retrieves) > 1 else 0)
 
     def _retrieve_batch(self, items: list[_Item]) -> None:
         """Answer retrieve queries (one or several) through :meth:`LocalMemory.retrieve_many`,

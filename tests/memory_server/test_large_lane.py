@@ -3,6 +3,7 @@ raises MemoryBusy, a MemoryRejected), nothing changed by a refused request, the 
 0 once the flood is over.  The RSS bound itself is measured by bench/chaos/flood.py."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -67,6 +68,14 @@ def test_a_flood_of_large_inserts_is_served_or_refused_busy_and_busy_ones_store_
         assert outcomes.count("ok") >= 1
         st = c.server_stats()
         assert st["banks"]["w"]["entries"] == len(ids) == n_rows * outcomes.count("ok")  # a busy one stored nothing
+        # the lane gives a request's bytes back after its reply is sent and its payload dropped, so
+        # the last reply can reach us first (seen under load): wait for the lane to drain; a leak
+        # never drains (the deadline guards against hanging, it measures nothing).  The counters
+        # are another matter: memd counts a request before its reply, so they are exact here.
+        deadline = time.monotonic() + 120
+        while st["server"]["large_lane_bytes"] != 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+            st = c.server_stats()
         srv = st["server"]
         assert srv["large_lane_bytes"] == 0 and srv["large_lane_cap"] == 4 << 20
         assert srv["rejected"].get("busy", 0) == outcomes.count("busy")
@@ -88,6 +97,8 @@ def test_a_small_retrieval_behind_a_large_one_is_answered_first(tmp_path):
         big_c, small_c = memd.client(timeout=120), memd.client(timeout=120)
         big_q = rng.normal(size=(1024, d)).astype(np.float32)
         for trial in range(5):
+            while small_c.server_stats()["server"]["large_lane_bytes"] != 0:
+                time.sleep(0.01)  # the last trial's bytes are given back after its reply: a clean start
             order = []
             big = threading.Thread(target=lambda: (big_c.retrieve("b", big_q, 4, "fs", timeout=120), order.append("big")))
             big.start()
