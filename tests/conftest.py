@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -24,6 +25,16 @@ def memd(tmp_path):
         yield proc
     finally:
         proc.close()
+
+
+def pytest_configure(config):
+    # A background job of a non-interactive shell (`cmd &` in a script, a nohup'd CI step) starts
+    # with SIGINT ignored, and an ignored signal stays ignored across fork and exec: the tests that
+    # send Ctrl-C to a real skillmemo process would see it ignored (3 such failures in a stressed
+    # run launched that way).  A handler, unlike SIG_IGN, is reset to the default at exec, so with
+    # Python's own handler here every child starts with a normal Ctrl-C.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_addoption(parser):
