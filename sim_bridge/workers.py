@@ -3,9 +3,10 @@ and :class:`StopSignals`, which makes SIGTERM stop a command as Ctrl-C does.
 
 A Ctrl-C at a terminal reaches the whole process group. A worker that handled it would print a
 traceback of its own, and one still importing torch would print one from the spawn bootstrap. So
-the workers start with SIGINT ignored: the parent ignores it while it spawns them (an ignored
-signal stays ignored across exec) and each worker ignores it again in its initializer (for a
-pool spawned from another thread). The parent handles Ctrl-C and terminates its pool.
+the workers start with SIGINT blocked: the parent's spawning thread blocks it while it spawns them
+(the signal mask survives fork and exec) and each worker ignores it in its initializer. The parent
+handles Ctrl-C and terminates its pool; one that comes while the pool is spawned is held and
+handled once the pool exists.
 
 Example (runs as is)::
 
@@ -18,6 +19,7 @@ Example (runs as is)::
 from __future__ import annotations
 
 import multiprocessing as mp
+from multiprocessing import resource_tracker
 import signal
 import threading
 from typing import Any, Callable
@@ -32,23 +34,37 @@ def _ignore_sigint_then(initializer: Callable[..., Any] | None, *initargs: Any) 
 def spawn_pool(n: int, initializer: Callable[..., Any] | None = None, initargs: tuple = ()):
     """A ``spawn`` :class:`multiprocessing.pool.Pool` of ``n`` workers that ignore SIGINT.
 
-    The workers start with SIGINT ignored (``SIG_IGN`` survives ``exec``) so a Ctrl-C while they
-    start prints no traceback.  A Ctrl-C the caller gets in that window is not lost: SIGINT is
-    blocked meanwhile, and Linux never discards a blocked signal as ignored, so it stays pending
-    and is raised (``KeyboardInterrupt``) when it is unblocked, with the new pool terminated."""
+    The workers start with SIGINT blocked, so a Ctrl-C while they start prints no traceback, and
+    ignore it from their initializer on.  A Ctrl-C the caller gets while they are spawned is held
+    and handled after, by the caller's own handler (``KeyboardInterrupt`` by default), with the
+    new pool terminated.  Held, not ignored: the process has other threads, which do not block
+    SIGINT, so the kernel hands it to one of them, and Python then runs the main thread's handler
+    *of that moment*; with SIG_IGN installed meanwhile it dropped the Ctrl-C ("Signal 2 ignored
+    due to race condition") and a study under load ran to its end."""
     ctx = mp.get_context("spawn")
     if threading.current_thread() is not threading.main_thread():
         return ctx.Pool(n, initializer=_ignore_sigint_then, initargs=(initializer, *initargs))
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the resource tracker first: starting it (the first spawn of a process) unblocks the caller's
+    # SIGINT on its way out (CPython's resource_tracker.ensure_running), and the workers must
+    # inherit it blocked
+    resource_tracker.ensure_running()
+    held: list[int] = []
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # inherited by the workers
+    try:
+        before = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    except BaseException:  # a Ctrl-C already under way is handled by the caller's handler here
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        raise
     pool = None
     try:
         pool = ctx.Pool(n, initializer=_ignore_sigint_then, initargs=(initializer, *initargs))
     finally:
-        signal.signal(signal.SIGINT, before)
+        signal.signal(signal.SIGINT, before)  # a Ctrl-C whose handler is due runs the holding one
         try:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C is raised here
-        except KeyboardInterrupt:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # one pending for the process runs `before`
+            if held:
+                signal.raise_signal(signal.SIGINT)  # the held one, to the caller's handler now
+        except BaseException:
             if pool is not None:
                 pool.terminate()
             raise
