@@ -49,11 +49,10 @@ def free_port() -> int:
     import random
 
     lo, hi = _ephemeral_range()
-    pool = [r for r in (range(_PORTS_FROM, min(lo, 65536)), range(max(hi + 1, _PORTS_FROM), 65536)) if len(r)]
+    ports = [p for p in range(_PORTS_FROM, 65536) if not lo <= p <= hi]
     rng = random.SystemRandom()
-    for _ in range(200 if pool else 0):
-        r = rng.choices(pool, weights=[len(r) for r in pool])[0]
-        port = rng.choice(r)
+    for _ in range(200 if ports else 0):
+        port = rng.choice(ports)
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
                 s.bind(("127.0.0.1", port))
