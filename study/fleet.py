@@ -248,7 +248,8 @@ def robot_summary(robot_id: str, episodes: int, successes: int, log_path: Path, 
                   mem: RetriedWrites) -> str:
     """The robot's summary line: ``robot-1: 20 episodes (7 successful) in robot-1.jsonl;
     retrievals: 230 ok, 4 late; writes: 27 delivered (1 after a retry), 0 undelivered``
-    (``retrievals`` counts the chunks' memory statuses, :attr:`SkillMemoPolicy.counters`)."""
+    (``retrievals`` counts the chunks' memory statuses summed over the episodes in the log, so
+    the line and the log agree; an unfinished episode's retrievals are said apart)."""
     got = ", ".join(f"{n} {status}" for status, n in sorted(retrievals.items(), key=lambda kv: (-kv[1], kv[0])) if n) or "none"
     return f"{robot_id}: {episodes} episodes ({successes} successful) in {log_path}; retrievals: {got}; {mem.summary()}"
 
@@ -311,6 +312,7 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
     ctl = AsyncPlanner(robot, owns_policy=True) if args.async_planning else robot
     env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
     done = successes = 0
+    logged = Counter()  # the retrieval statuses of the episodes written to the log
     try:
         with open(log_path, "a") as f:
             for i in tqdm(range(args.episodes), desc=fusion.robot_id, unit="ep"):
@@ -338,19 +340,22 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
                 )
                 f.write(json.dumps(rec.to_json()) + "\n")
                 f.flush()
+                logged.update(rec.status)
                 done += 1
                 successes += bool(r.success)
     except KeyboardInterrupt:  # (StopSignals ignores a second signal, so the clean-up below runs)
         rest = args.episodes - done
-        print(f"\n{robot_summary(fusion.robot_id, done, successes, log_path, robot.counters, mem)}", file=sys.stderr)
+        unlogged = sum(robot.counters.values()) - sum(logged.values())  # the unfinished episode's chunks
+        print(f"\n{robot_summary(fusion.robot_id, done, successes, log_path, logged, mem)}", file=sys.stderr)
         print(f"{fusion.robot_id}: {stop.what} in episode {done + 1} of {args.episodes}; {done} finished episodes "
-              f"kept in {log_path}; {mem.summary()}; run the other {rest} with the same flags and "
+              f"kept in {log_path} (the unfinished one's {unlogged} retrieval{'s' * (unlogged != 1)} not); "
+              f"{mem.summary()}; run the other {rest} with the same flags and "
               f"--seed-offset {args.seed_offset + done} --episodes {rest}", file=sys.stderr)
         return stop.status
     finally:
         ctl.close()
         env.close()
-    print(robot_summary(fusion.robot_id, done, successes, log_path, robot.counters, mem), file=sys.stderr)
+    print(robot_summary(fusion.robot_id, done, successes, log_path, logged, mem), file=sys.stderr)
     return 0
 
 

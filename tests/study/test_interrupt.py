@@ -187,3 +187,26 @@ def test_sigterm_to_a_fleet_robot_prints_the_summary_of_a_normal_end(memd, tmp_p
     assert lines[-2].startswith(want) and lines[-2].endswith(" undelivered"), err[-3000:]
     assert lines[-1].startswith(f"r1: terminated in episode {n + 1} of 50; {n} finished episodes kept in {log}"), lines[-1]
     assert f"--seed-offset {3 + n} --episodes {50 - n}" in lines[-1]
+
+
+def test_a_robot_stopped_mid_episode_summarises_its_log_and_names_the_unfinished_retrievals(memd, tmp_path, monkeypatch):
+    """SIGTERM inside an episode whose first chunk was planned (the env pauses there): the summary
+    line counts the retrievals of the logged episodes only, so it agrees with the log, and the
+    resume line says how many the unfinished episode had.  (Once a 1-in-10 flake: the summary
+    counted the policy's running total, the unfinished episode's chunk included.)"""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(Path(__file__).parent), os.environ.get("PYTHONPATH")])))
+    log, marker = tmp_path / "r.jsonl", tmp_path / "paused"
+    run = Running(_robot(memd, tmp_path, "--episodes", "5", "--log", log, "--env-factory", "paused_env:make",
+                         "--env-arg", "pause_episode=2", "--env-arg", f"marker={json.dumps(str(marker))}"))
+    try:
+        run.wait_until(marker.exists, "the third episode's first step")
+        rc, err = run.stop(signal.SIGTERM, group=False)
+    finally:
+        run.kill()
+    assert rc == 143, err[-3000:]
+    assert "Traceback" not in err, err[-5000:]
+    assert log.read_text().count("\n") == 2  # the two episodes before the pause
+    lines = err.strip().splitlines()
+    assert lines[-2].startswith(_summary_of(log)), err[-3000:]
+    assert lines[-1].startswith(f"r1: terminated in episode 3 of 5; 2 finished episodes kept in {log} "
+                                f"(the unfinished one's 1 retrieval not); "), lines[-1]
