@@ -66,7 +66,7 @@ class MemdConfig(Config):
                      "under a backlog), workers (always handed to the workers), inline (always on Zenoh's thread)",
                      choices=("hybrid", "workers", "inline"))
     blas_threads: int = opt(1, "BLAS threads for search (1 keeps tail latency low under concurrent load)", min=1)
-    clock_tolerance_s: float = opt(1.0, "how far robots' clocks may disagree with memd's, seconds: a request older than its "
+    clock_tolerance_s: float = opt(defaults.CLOCK_TOLERANCE_S, "how far robots' clocks may disagree with memd's, seconds: a request older than its "
                                    "deadline by more than this when memd reads it is dropped as expired", min=0.0,
                                    flag="--clock-tolerance")
     request_id_window: int = opt(limits.REQUEST_ID_WINDOW, "insert request ids remembered per bank, so that inserts are exactly once "

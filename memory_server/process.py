@@ -86,7 +86,7 @@ class MemdProcess:
         return [sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(self.data_dir),
                 "--listen", self.endpoint, *(("--shard", self.shard) if self.shard else ()), *self.extra_args]
 
-    def start(self, wait: float = 20.0) -> "MemdProcess":
+    def start(self, wait: float = 60.0) -> "MemdProcess":
         """Start memd and wait until it answers (``RuntimeError`` with its log if it exits or is
         not ready within ``wait`` s).  A port picked by :func:`free_port` that another process
         took meanwhile is replaced by a new one, on the first start only: a restart keeps its

@@ -99,7 +99,7 @@ log = logging.getLogger("skillmemo.memd")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
-CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at)
+CLOCK_TOLERANCE_S = defaults.CLOCK_TOLERANCE_S  # how far memd's and a client's clocks may disagree
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon
 # serve="hybrid": a retrieval arriving sooner than this after the previous one arrived, or after
 # the last inline answer was sent, means a backlog is forming (Zenoh holds further queries while

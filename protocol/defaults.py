@@ -14,3 +14,4 @@ FLUSH_INTERVAL_S = 1.0  # how often usage counters are written; a crash loses at
 CAPACITY = 1000  # M_max of a new bank
 DELTA = 0.5  # a new bank's reliability threshold on the mean top-N cosine similarity
 MEMD_WORKERS = 4  # worker threads of memd answering queries
+CLOCK_TOLERANCE_S = 1.0  # how far memd's and a client's clocks may disagree (see schema's sent_at), seconds

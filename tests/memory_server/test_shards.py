@@ -341,7 +341,7 @@ def test_a_store_belongs_to_its_shard(tmp_path):
         a.close()
     wrong = MemdProcess(tmp_path / "shard-a", shard="b")
     with pytest.raises(RuntimeError, match="exited with 2"):
-        wrong.start(wait=10)
+        wrong.start(wait=120)  # it exits (status 2) long before: a guard, not a bound
     assert "outside this shard's id space" in wrong.read_log()
     wrong.close()
     unsharded_into_shard = MemdProcess(tmp_path / "shard-a")  # an unsharded memd may read it (ids stay unique)
