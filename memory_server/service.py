@@ -99,7 +99,6 @@ log = logging.getLogger("skillmemo.memd")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 REJECT_LOG_INTERVAL_S = 10.0  # at most one log line per rejection code this often
-CLOCK_TOLERANCE_S = defaults.CLOCK_TOLERANCE_S  # how far memd's and a client's clocks may disagree
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval in memd: small requests get a turn soon
 # serve="hybrid": a retrieval arriving sooner than this after the previous one arrived, or after
 # the last inline answer was sent, means a backlog is forming (Zenoh holds further queries while
@@ -178,7 +177,7 @@ class ByteBudget:
 class MemoryService:
     def __init__(self, memory: LocalMemory, session: zenoh.Session, workers: int = defaults.MEMD_WORKERS, server_id: str | None = None,
                  large_workers: int = 1, log_interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock_tolerance_s: float = CLOCK_TOLERANCE_S, serve: str = "hybrid", shard: str | None = None,
+                 clock_tolerance_s: float = defaults.CLOCK_TOLERANCE_S, serve: str = "hybrid", shard: str | None = None,
                  max_reply_bytes: int = limits.MAX_PAYLOAD_BYTES, large_lane_bytes: int = limits.LARGE_LANE_BYTES):
         if workers < 1:
             raise ValueError(f"workers={workers} must be >= 1")

@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 
 from skillmemo.memory_server.process import MemdProcess
-from skillmemo.memory_server.service import CLOCK_TOLERANCE_S
-from skillmemo.protocol import codec, keys, wire
+from skillmemo.protocol import codec, defaults, keys, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
 
@@ -52,7 +51,7 @@ def test_calls_end_at_their_deadline_while_memd_is_frozen(memd):
         # memd drops a request older than its deadline plus the clock tolerance when it reads it;
         # one sent within that tolerance before the thaw would still be done (at load, 2 of the
         # inserts were): wait it out, so that the whole backlog is stale when memd reads it
-        time.sleep(CLOCK_TOLERANCE_S + 0.5)
+        time.sleep(defaults.CLOCK_TOLERANCE_S + 0.5)
     finally:
         memd.thaw()
     times = np.asarray(times)
