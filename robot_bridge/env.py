@@ -20,11 +20,21 @@ Timeline of one episode at ``control_hz`` (10 Hz), with the servo loop at the ar
                   arm (info["safety"]: protective_stop, emergency_stop, fault, command_timeout,
                   limit_check, exception: ...) | perception older than staleness_s (info["stale"]) | max_steps
 
-A protective or emergency stop therefore ends the episode with ``info["safety"]``, never with an
-exception in the loop.  A NaN/Inf action changes nothing (the target holds; ``info["rejected"]``).
-``close()`` stops the loop and the arm and disconnects; SIGTERM raises ``SystemExit`` in the main
-thread while an env is open (so ``finally: env.close()`` runs, as for Ctrl-C), and an ``atexit``
-hook closes envs left open.
+A protective or emergency stop, a stopped program, a silent controller or a servo loop that
+ended without saying why therefore ends the episode with ``info["safety"]``, never with an
+exception in the loop; ``info["end"]`` says why each episode ended ("success", "safety",
+"stale", "max_steps") and ``info["servo"]`` carries the loop's figures (rate, jitter p99,
+overruns, commands sent, refused, clipped).  A reset that cannot start an episode raises
+:class:`~.faults.EnvFault` naming why (a stop still set, the control script not running, the TCP
+outside the limits, no perception frame).  A NaN/Inf action changes nothing (the target holds;
+``info["rejected"]``).
+
+``close()`` stops the loop and the arm and disconnects, with signals held off until it is done
+(:mod:`.signals`).  While an env is open in the main thread, SIGINT and SIGTERM go to the
+process's one :class:`~.signals.StopOnce` (``skillmemo-robot``'s, or one the first env installs:
+SIGTERM then raises ``SystemExit(143)`` once, so ``finally: env.close()`` runs as for Ctrl-C);
+an ``atexit`` hook closes envs left open.  Unknown ``UR5eEnvConfig`` fields and ``arm_args``
+keys are a ValueError naming the known ones.
 
 Example (the pybullet UR5e, with its scene published on a loopback Zenoh session)::
 
@@ -35,11 +45,10 @@ Example (the pybullet UR5e, with its scene published on a loopback Zenoh session
 from __future__ import annotations
 
 import atexit
+import inspect
 import logging
-import signal
 import threading
 import time
-import weakref
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
@@ -57,6 +66,8 @@ from .observation import (
     PerceptionSubscriber,
     TabletopObservation,
 )
+from . import signals as _signals
+from .faults import ArmFault, EnvFault
 from .safety import SafetyLimits
 from .servo import ServoLoop
 
@@ -119,7 +130,7 @@ class UR5eEnvConfig(Config):
 
 
 _ARM_ALIASES = {"pybullet": "skillmemo.sim_bridge.arm:PybulletArm", "ur-rtde": "skillmemo.robot_bridge.ur_rtde:URRtdeArm"}
-_OPEN: "weakref.WeakSet[UR5eEnv]" = weakref.WeakSet()
+_OPEN: "set[UR5eEnv]" = set()  # strong references: an env dropped without close() is still closed at exit
 
 
 def _close_open_envs() -> None:
@@ -130,8 +141,10 @@ def _close_open_envs() -> None:
 atexit.register(_close_open_envs)
 
 
-def _sigterm(signum, frame):
-    raise SystemExit(128 + signum)
+def _config(config, overrides: dict) -> "UR5eEnvConfig":
+    if config is None:
+        return UR5eEnvConfig.from_dict(overrides) if set(overrides) - _FIELDS else UR5eEnvConfig(**overrides)
+    return UR5eEnvConfig.from_dict({**config.to_dict(), **overrides}) if overrides else config
 
 
 class UR5eEnv:
@@ -144,19 +157,21 @@ class UR5eEnv:
         """``backend``: an arm instance to use instead of building ``config.arm``; ``session``: an open
         zenoh session for perception (not closed here); otherwise one is opened from
         ``connect``/``listen``."""
-        if config is None:
-            config = UR5eEnvConfig(**overrides)
-        elif overrides:
-            config = UR5eEnvConfig(**{**config.to_dict(), **overrides})
-        self.config = cfg = config
+        self.config = cfg = _config(config, overrides)
         self.control_hz = float(cfg.control_hz)
         self.max_steps = int(cfg.max_steps)
         self._closed = False
         self._publisher = None
         self._session = None
         self._own_session = session is None
-        self._prev_sigterm = None
-        self.arm = backend if backend is not None else self._build_arm()
+        self._stop = _signals.acquire_for_env()  # SIGINT/SIGTERM: the process's one handler (module docstring)
+        self.arm = None
+        try:
+            self.arm = backend if backend is not None else self._build_arm()
+        except BaseException:
+            _signals.release_for_env()
+            self._closed = True
+            raise
         try:
             self.obs_builder = TabletopObservation(cfg.objects, cfg.receptacles, cfg.yaw_objects, cfg.in_receptacles,
                                                    max_opening=self.arm.max_gripper_opening)
@@ -187,12 +202,23 @@ class UR5eEnv:
         self.seed: int | None = None
         self.last_info: dict = {}
         _OPEN.add(self)
-        if threading.current_thread() is threading.main_thread():
-            self._prev_sigterm = signal.signal(signal.SIGTERM, _sigterm)
 
     def _build_arm(self) -> Arm:
         spec = _ARM_ALIASES.get(self.config.arm, self.config.arm)
-        arm = load_factory(spec, what="arm", group=ARM_GROUP)(**self.config.arm_args)
+        factory = load_factory(spec, what="arm", group=ARM_GROUP)
+        try:
+            inspect.signature(factory).bind(**self.config.arm_args)
+        except TypeError as e:
+            try:
+                known = [n for n, p in inspect.signature(factory).parameters.items()
+                         if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n not in ("interfaces", "gripper_driver")]
+            except (TypeError, ValueError):
+                known = []
+            raise ValueError(f"UR5eEnvConfig.arm_args={self.config.arm_args!r}: {e} for arm {self.config.arm!r}"
+                             + (f"; it takes {known}" if known else "")) from None
+        except ValueError:  # a callable without an inspectable signature: let the call say
+            pass
+        arm = factory(**self.config.arm_args)
         if not isinstance(arm, Arm):
             raise TypeError(f"arm {spec!r}: factory returned {type(arm).__name__}, which lacks the protocol.arm.Arm methods")
         return arm
@@ -226,19 +252,26 @@ class UR5eEnv:
         elif options:
             raise ValueError(f"UR5eEnv.reset options {sorted(options)}: a real arm's scene is laid out by hand")
         self.seed = None if seed is None else int(seed)
-        st = self.arm.state()
+        try:
+            st = self.arm.state()
+        except ArmFault as f:
+            raise EnvFault(f.reason, f"UR5eEnv.reset: {f.detail or f.reason}") from None
         if st.safety.stopped:
-            raise RuntimeError(f"UR5eEnv.reset: the controller reports {st.safety.reason} (bits {st.safety.bits:#x}); "
-                               "clear it on the pendant first")
+            raise EnvFault(st.safety.reason, f"UR5eEnv.reset: the controller reports {st.safety.reason} "
+                           f"(bits {st.safety.bits:#x}); clear it on the pendant first")
         self._check_inside(st.tcp_pose)
-        self.servo.start()
+        try:
+            self.servo.start()
+        except ArmFault as f:
+            raise EnvFault(f.reason, f"UR5eEnv.reset: {f.detail or f.reason}") from None
         if not hasattr(self.arm, "reset"):
             self._move_to_start()
         frame = self.perception.wait_newer(t_reset, cfg.perception_wait_s)
         if frame is None:
             self.servo.close()
-            raise RuntimeError(f"UR5eEnv.reset: no perception frame on {self.perception.key} within {cfg.perception_wait_s} s "
-                               f"(received {self.perception.received} in all); is the perception publisher running and connected?")
+            raise EnvFault("perception", f"UR5eEnv.reset: no perception frame on {self.perception.key} within "
+                           f"{cfg.perception_wait_s} s (received {self.perception.received} in all); is the perception "
+                           "publisher running and connected? (the pybullet arm publishes its own with sim_perception=true)")
         st = self.servo.latest_state()
         self._target = st.tcp_pose[:3].copy()
         self._yaw = yaw_tilt(st.tcp_pose[3:])[0]
@@ -254,9 +287,9 @@ class UR5eEnv:
         lim, tol = self.limits, 1e-3
         yaw, tilt = yaw_tilt(pose[3:])
         if (pose[:3] < lim.lo - tol).any() or (pose[:3] > lim.hi + tol).any() or tilt > lim.max_tilt or abs(yaw) > lim.yaw_limit:
-            raise RuntimeError(f"UR5eEnv.reset: the TCP {np.round(pose, 4).tolist()} (tilt {tilt:.3f} rad) is outside the "
-                               f"safety limits (box {lim.lo.tolist()}..{lim.hi.tolist()}, max_tilt {lim.max_tilt}); "
-                               "jog it into the workspace first")
+            raise EnvFault("workspace", f"UR5eEnv.reset: the TCP {np.round(pose, 4).tolist()} (tilt {tilt:.3f} rad) is "
+                           f"outside the safety limits (box {lim.lo.tolist()}..{lim.hi.tolist()}, max_tilt {lim.max_tilt}); "
+                           "jog it into the workspace first")
 
     def _move_to_start(self) -> None:
         cfg = self.config
@@ -267,12 +300,14 @@ class UR5eEnv:
             self.servo.set_target(goal, self.arm.max_gripper_opening)
             st = self.servo.latest_state()
             if self.servo.fault:
-                raise RuntimeError(f"UR5eEnv.reset: moving to start_pose stopped: {self.servo.fault}")
+                f = self.servo.fault
+                raise EnvFault(f.split(":", 1)[0], f"UR5eEnv.reset: moving to start_pose stopped: {f}")
             if st is not None and np.linalg.norm(st.tcp_pose[:3] - goal[:3]) < cfg.start_tol_m:
                 return
             if time.monotonic() > t_end:
                 self.servo.close()
-                raise RuntimeError(f"UR5eEnv.reset: TCP not within {cfg.start_tol_m} m of start_pose after {cfg.start_timeout_s} s")
+                raise EnvFault("start_pose", f"UR5eEnv.reset: TCP not within {cfg.start_tol_m} m of start_pose after "
+                               f"{cfg.start_timeout_s} s")
             time.sleep(0.02)
 
     def step(self, action: np.ndarray) -> StepResult:
@@ -318,6 +353,8 @@ class UR5eEnv:
         self._hold = self._hold + 1 if success else 0
         if self.servo.fault:
             info["safety"] = self.servo.fault
+        elif not self.servo.running:  # the loop thread ended without a fault: never expected, but never ignored
+            info["safety"] = "servo_loop_ended: the servo thread is not running"
         if age > cfg.staleness_s:
             info["stale"] = float(age)
             self.servo.close()  # stale poses: stop the arm
@@ -325,6 +362,8 @@ class UR5eEnv:
                     or self._steps >= self.max_steps)
         if done:
             self.servo.close()
+            info["end"] = ("safety" if info["safety"] else "stale" if info["stale"] is not None
+                           else "success" if self._hold >= cfg.success_hold_steps else "max_steps")
             info["servo"] = self.servo_report()
         info["filter"] = dict(self.servo.filter.counts)
         self.last_info = info
@@ -336,36 +375,47 @@ class UR5eEnv:
         p50, p99 = st.jitter_ms(self.servo.dt)
         return {"cycles": st.cycles, "rate_hz": st.rate_hz, "nominal_hz": 1.0 / self.servo.dt, "jitter_ms_p50": p50,
                 "jitter_ms_p99": p99, "overruns": st.overruns, "holds": st.holds, "outside_limits": st.outside_limits,
-                "sent": st.sent, "fault": self.servo.fault, "step_overruns": self.step_overruns,
-                "realtime": self.servo.rt_active}
+                "sent": st.sent, "refused": st.refused, "fault": self.servo.fault, "stop_taken": self.servo.stop_taken,
+                "step_overruns": self.step_overruns, "realtime": self.servo.rt_active}
 
     def close(self) -> None:
+        """Stop the servo loop and the arm, then disconnect; a signal meanwhile is held until the end."""
         if self._closed:
             return
+        stop = self._stop
+        if stop is not None:
+            stop.hold()
         self._closed = True
         try:
-            if getattr(self, "servo", None) is not None:
-                self.servo.close()
-        finally:
             try:
-                if getattr(self, "perception", None) is not None:
-                    self.perception.close()
-                if self._publisher is not None:
-                    self._publisher.close()
-                if self._own_session and self._session is not None:
-                    self._session.close()
+                if getattr(self, "servo", None) is not None:
+                    self.servo.close()
             finally:
-                self.arm.close()
-                if self._prev_sigterm is not None and threading.current_thread() is threading.main_thread():
-                    signal.signal(signal.SIGTERM, self._prev_sigterm)
-                    self._prev_sigterm = None
-                _OPEN.discard(self)
+                try:
+                    self.arm.close()  # first: the arm's stop does not wait on perception or Zenoh
+                finally:
+                    try:
+                        if getattr(self, "perception", None) is not None:
+                            self.perception.close()
+                        if self._publisher is not None:
+                            self._publisher.close()
+                        if self._own_session and self._session is not None:
+                            self._session.close()
+                    finally:
+                        _OPEN.discard(self)
+        finally:
+            if stop is not None:
+                _signals.release_for_env()
+                stop.release(deliver=True)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+_FIELDS = {f.name for f in fields(UR5eEnvConfig)}
 
 
 def make_env(**kwargs: Any) -> UR5eEnv:

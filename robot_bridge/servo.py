@@ -6,23 +6,30 @@ gripper opening; the loop thread runs at ``arm.control_hz`` (125 Hz for a UR5e, 
 pybullet arm, whose physics runs at 240 Hz)::
 
     every cycle k (deadline t0 + k*dt):
-        state = arm.state()                 cached for the env: latest_state()
-        state.safety.stopped?               -> arm.stop(), fault = "protective_stop" | "emergency_stop" | "fault"; loop ends
-        arm.kick_watchdog()                 the controller's watchdog, every cycle
+        state = arm.state()                 cached for the env: latest_state(); the arm checks its
+                                            controller here (ur-rtde: data fresh, program running,
+                                            robot and safety mode) and raises ArmFault when it cannot
+                                            take commands
+        state.safety.stopped?               -> fault = "protective_stop" | "emergency_stop" | "fault"; loop ends
+        arm.kick_watchdog()                 the controller's watchdog, every cycle (False: refused)
         age = now - time of the last set_target()
-        age > stop_after_s                  -> arm.stop(), fault = "command_timeout"; loop ends
+        age > stop_after_s                  -> fault = "command_timeout"; loop ends
         age > hold_after_s                  -> target = None (the filter brakes and holds), counted "holds"
         else  setpoint = lerp(previous target, new target, (now - t_set) / interp_s)
         cmd = SafetyFilter.step(setpoint, dt)
-        violations(cmd) non-empty           -> not sent; arm.stop(); fault = "limit_check" (never expected)
-        arm.servo(cmd, dt); gripper when changed
+        violations(cmd) non-empty           -> not sent; fault = "limit_check" (never expected)
+        arm.servo(cmd, dt)                  counted "sent" only when the arm took it (a False or an
+                                            ArmFault is counted "refused" and ends the loop)
+        gripper when changed                (ur-rtde: handed to the gripper's own thread, returns at once)
         sleep until t0 + (k+1)*dt           a wake-up later than one period is an overrun; the
                                             schedule then restarts from now (no burst of catch-up cycles)
+    finally: arm.stop()                     whatever ended the loop; ``stop_taken`` says whether the arm took it
 
-Any exception inside the loop ends it the same way: ``arm.stop()`` in ``finally``, the error in
-:attr:`ServoLoop.fault` (``"exception: ..."``), never raised into the env.  The env reads
-``fault`` every step and ends the episode with ``info["safety"]``.  :meth:`ServoLoop.close`
-stops the thread and the arm; it does not disconnect (the env's ``close`` does).
+An :class:`~.faults.ArmFault` ends the loop with ``fault = str(fault)`` (e.g. "program_stopped:
+the control script is not running ..."); any other exception with ``"exception: ..."``; never
+raised into the env.  The env reads ``fault`` and ``running`` every step and ends the episode
+with ``info["safety"]``.  :meth:`ServoLoop.close` stops the thread and the arm; it does not
+disconnect (the env's ``close`` does).
 
 :class:`ServoStats` holds what the bench reports: cycles, achieved rate, period jitter, overruns,
 and the commands found outside the limits (0 is the goal).
@@ -42,6 +49,7 @@ import numpy as np
 
 from skillmemo.protocol.arm import Arm, ArmState
 
+from .faults import ArmFault
 from .safety import SafetyFilter, SafetyLimits, violations
 
 log = logging.getLogger(__name__)
@@ -55,7 +63,8 @@ class ServoStats:
     overruns: int = 0  # wake-ups later than one full period past their deadline
     holds: int = 0  # cycles without a fresh target (command watchdog: hold)
     outside_limits: int = 0  # commands that failed violations() (refused, never sent)
-    sent: int = 0
+    sent: int = 0  # commands the arm took
+    refused: int = 0  # commands or watchdog kicks the arm did not take (each ends the loop)
     t_start: float = 0.0
     t_end: float = 0.0
     periods: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200_000))  # s, start-to-start
@@ -92,6 +101,8 @@ class ServoLoop:
         self.rt_active = False
         self.stats = ServoStats()
         self.fault = ""  # why the loop stopped the arm ("" while running)
+        self.t_fault: float | None = None  # time.monotonic() when the fault was noticed
+        self.stop_taken: bool | None = None  # whether the arm took the loop's last stop() (None: not yet, or it does not say)
         self._lock = threading.Lock()
         self._state: ArmState | None = None
         self._stop_evt = threading.Event()
@@ -110,6 +121,8 @@ class ServoLoop:
         self._gripper = st.gripper_opening
         self._gripper_sent = None
         self.fault = ""
+        self.t_fault = None
+        self.stop_taken = None
         self.rt_active = False
         self.stats = ServoStats()
         self._stop_evt.clear()
@@ -158,6 +171,7 @@ class ServoLoop:
 
     def _end(self, fault: str) -> None:
         if not self.fault:
+            self.t_fault = time.monotonic()
             self.fault = fault
             log.warning("servo loop stopped the arm: %s", fault)
 
@@ -192,7 +206,10 @@ class ServoLoop:
                 if state.safety.stopped:
                     self._end(state.safety.reason)
                     break
-                arm.kick_watchdog()
+                if arm.kick_watchdog() is False:
+                    st.refused += 1
+                    self._end("command_refused: kickWatchdog returned False")
+                    break
                 with self._lock:
                     age = t - self._t_set
                     target = self._setpoint(t) if age <= self.hold_after_s else None
@@ -209,7 +226,10 @@ class ServoLoop:
                     st.outside_limits += 1
                     self._end(f"limit_check: command {cmd.tolist()} breaks {bad}")
                     break
-                arm.servo(cmd, dt)
+                if arm.servo(cmd, dt) is False:
+                    st.refused += 1
+                    self._end("command_refused: servo returned False")
+                    break
                 st.sent += 1
                 if grip != self._gripper_sent:
                     arm.gripper(grip)
@@ -220,8 +240,15 @@ class ServoLoop:
                     st.overruns += 1
                     deadline = now  # restart the schedule: no burst of catch-up cycles
                 self._stop_evt.wait(max(0.0, deadline - now))
+        except ArmFault as f:  # the arm cannot take commands: a fault, reported as data
+            st.refused += f.refused
+            self._end(str(f))
         except Exception as e:  # noqa: BLE001 - any error in the loop must stop the arm, and is reported as data
             log.exception("servo loop failed")
             self._end(f"exception: {type(e).__name__}: {e}")
         finally:
-            arm.stop()
+            try:
+                self.stop_taken = arm.stop()
+            except Exception as e:  # noqa: BLE001 - a failed stop is reported; the controller's watchdog is the net
+                log.error("servo loop: arm.stop() failed: %s", e)
+                self.stop_taken = False

@@ -48,6 +48,15 @@ class FakeReceive:
     def getActualQ(self):
         return [0.0, -1.7, 1.9, -1.77, -1.57, 0.0]
 
+    def getTimestamp(self):  # the controller's clock: a new data package at every read
+        return time.monotonic()
+
+    def getRobotMode(self):
+        return 7  # RUNNING
+
+    def getSafetyMode(self):
+        return 1  # NORMAL
+
     def getActualTCPPose(self):
         return list(self.pose)
 
@@ -70,9 +79,14 @@ class FakeControl:
     def setWatchdog(self, hz):
         self._rec("setWatchdog")
         self.watchdog_hz = hz
+        return True
 
     def kickWatchdog(self):
         self._rec("kickWatchdog")
+        return True
+
+    def isProgramRunning(self):
+        return True
 
     def servoL(self, pose, speed, acc, t, lookahead, gain):
         self._rec("servoL")
@@ -84,6 +98,7 @@ class FakeControl:
 
     def servoStop(self, *a):
         self._rec("servoStop")
+        return True
 
     def stopScript(self):
         self._rec("stopScript")
@@ -201,8 +216,8 @@ def test_close_shuts_down_even_when_servo_stop_raises():
         raise RuntimeError("lost connection")
 
     c.servoStop = bad_stop
-    with pytest.raises(RuntimeError, match="lost connection"):
-        arm.close()
+    arm.close()  # reported, not raised: the rest of the shutdown runs
+    assert "lost connection" in arm.close_report["servoStop"] and arm.close_report["abandoned"] == []
     _assert_shut_down(c, r)
 
 

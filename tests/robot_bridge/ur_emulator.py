@@ -198,8 +198,10 @@ class _RTDEConn:
                 body = _recv_exact(self.sock, size - 3) if size > 3 else b""
                 if body is None:
                     break
-                if emu.silent:
-                    continue  # a hung controller reads and says nothing
+                if emu.silent:  # a hung controller reads and says nothing (what arrived is still recorded)
+                    if kind == ord("U"):
+                        self._handle(kind, body, record_only=True)
+                    continue
                 if emu.garbage:
                     with self.send_lock:
                         self.sock.sendall(b"\xff\xfe garbage \x00" * 4)
@@ -212,7 +214,7 @@ class _RTDEConn:
             with contextlib.suppress(OSError):
                 self.sock.close()
 
-    def _handle(self, kind: int, body: bytes) -> None:
+    def _handle(self, kind: int, body: bytes, record_only: bool = False) -> None:
         emu = self.emu
         if kind == ord("V"):
             (version,) = struct.unpack(">H", body[:2])
@@ -257,7 +259,7 @@ class _RTDEConn:
                 else:
                     flat[n] = vals[i]
                     i += 1
-            emu._on_inputs(rid, flat)
+            emu._on_inputs(rid, flat, record_only)
 
     def package(self, values: dict) -> bytes | None:
         if self.out_fmt is None:
@@ -304,6 +306,7 @@ class URControllerEmulator:
         self.taken: list[str] = []
         self.events: list[tuple[float, str]] = []
         self.kicks = 0
+        self.kick_times: list[float] = []
         self.unknown_outputs: set[str] = set()
         self.dashboard_log: list[str] = []
         self.gripper_pos = 0  # 0 open .. 255 closed
@@ -362,7 +365,8 @@ class URControllerEmulator:
             threading.Thread(target=serve, args=(sock,), daemon=True).start()
 
     def _event(self, what: str) -> None:
-        self.events.append((time.monotonic() - self._t0, what))
+        """(t, what, how many commands had been sent by then)."""
+        self.events.append((time.monotonic() - self._t0, what, len(self.sent)))
 
     # ------------------------------------------------------------------ faults a test injects
     def stop_program(self) -> None:
@@ -407,6 +411,17 @@ class URControllerEmulator:
         """The last ``n`` commands sent, kicks left out."""
         return [c for c in self.sent if c not in skip][-n:]
 
+    def sent_after(self, event: str) -> list[str]:
+        """The commands sent after the first event named ``event``."""
+        for _t, what, n in self.events:
+            if what == event:
+                return self.sent[n:]
+        raise KeyError(f"no event {event!r} in {self.events}")
+
+    def max_kick_gap(self) -> float:
+        k = self.kick_times
+        return max((b - a for a, b in zip(k, k[1:])), default=0.0)
+
     def wait_for(self, pred, timeout: float = 30.0) -> bool:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
@@ -416,8 +431,15 @@ class URControllerEmulator:
         return bool(pred())
 
     # ------------------------------------------------------------------ the control script
-    def _on_inputs(self, rid: int, vals: dict) -> None:
+    def _on_inputs(self, rid: int, vals: dict, record_only: bool = False) -> None:
         with self.lock:
+            if record_only:
+                cmd = int(vals.get("input_int_register_0", 0))
+                if rid == WATCHDOG_RECIPE and cmd == 0:
+                    self.sent.append("kickWatchdog")
+                elif cmd != 0:
+                    self.sent.append(COMMAND_NAMES.get(cmd, f"cmd{cmd}"))
+                return
             for n, v in vals.items():
                 if n.startswith("input_int_register_"):
                     self.in_int[int(n.rsplit("_", 1)[1]) % 48] = int(v)
@@ -429,6 +451,7 @@ class URControllerEmulator:
             cmd = self.in_int[0]
             if rid == WATCHDOG_RECIPE and cmd == 0:
                 self.kicks += 1
+                self.kick_times.append(time.monotonic() - self._t0)
                 self.sent.append("kickWatchdog")
             elif cmd != 0:
                 self.sent.append(COMMAND_NAMES.get(cmd, f"cmd{cmd}"))
@@ -655,7 +678,7 @@ class EmulatorProcess:
     ``emu.stop_program()``, ``emu.sent``.  Holds :func:`emulator_lock` while it runs."""
 
     _METHODS = {"stop_program", "protective_stop", "emergency_stop", "go_silent", "stall_gripper", "counts",
-                "last_commands"}
+                "last_commands", "sent_after", "max_kick_gap"}
 
     def __init__(self, **kwargs):
         import multiprocessing as mp
