@@ -14,7 +14,10 @@ velocity (v, w), for a target (position t_x, rotation R_t) or ``None`` (hold)::
     4. R_t: yaw clipped to +-yaw_limit, tilt from top-down to <= max_tilt    "clipped_orientation"
     5. translation: wanted velocity (t_x - p_x)/dt, capped at
        min(max_speed, sqrt(2 max_acc |t_x - p_x|)) (so it can brake before the target),
-       then changed by at most max_acc*dt from v                            "clipped_speed" / "clipped_acc"
+       slowed near the box so that braking fits: per axis, toward a face `room` away, at most
+       the v with v^2 = 2 (max_acc/sqrt 3)(room - v dt)                    "slowed_boundary"
+       then changed by at most max_acc*dt from v (the braking the boundary
+       forces first)                                                        "clipped_speed" / "clipped_acc"
     6. rotation: the same with max_rot_speed, max_rot_acc on the rotation vector log(R_t R_p^T)
     7. the new position re-clipped to the box; a new orientation outside the orientation limit
        shortened to the largest fraction of its rotation that stays inside (bisection from the
@@ -25,7 +28,9 @@ velocity (v, w), for a target (position t_x, rotation R_t) or ``None`` (hold)::
 Hard limits, which every command meets (the hypothesis test checks it against any policy
 output, NaN and 1e30 included): inside the box and above the floor, translation per cycle <=
 max_speed*dt, rotation per cycle <= max_rot_speed*dt, tilt <= max_tilt, |yaw| <= yaw_limit.
-The acceleration caps hold except on steps counted "acc_overridden".
+The translation acceleration cap holds on every step (the boundary braking of 5. leaves the box
+clip of 7. nothing to do once the arm is inside the box); "acc_overridden" counts the steps where
+a hard limit still won: a start outside the box, or the orientation limit of 7.
 
 ``speed_scale`` (``--speed-scale 0.25`` for a first run) multiplies the speed and acceleration
 caps.  Defaults: 0.25 m/s and 0.16 rad/s, as diffusion_policy's UR controller.
@@ -162,6 +167,13 @@ def _orientation_ok(rv, lim: SafetyLimits) -> bool:
     return tilt <= lim.max_tilt and abs(yaw) <= lim.yaw_limit
 
 
+def _brake_speed(room: np.ndarray, a: float, dt: float) -> np.ndarray:
+    """Per axis, the largest speed v toward a face ``room`` away that a deceleration ``a`` stops on
+    it, in cycles of ``dt``: the root of v^2 = 2 a (room - v dt)."""
+    ad = a * dt
+    return -ad + np.sqrt(ad * ad + 2.0 * a * room)
+
+
 def _clip_norm(v: np.ndarray, cap: float) -> tuple[np.ndarray, bool]:
     n = float(np.linalg.norm(v))
     if n > cap:
@@ -230,12 +242,22 @@ class SafetyFilter:
         err, lead_r = _clip_norm(err, lim.max_lead_rad)
         c["clipped_lead"] += bool(lead or lead_r)
 
-        # translation: brakeable speed toward the target, then the acceleration cap
+        # translation: brakeable speed toward the target; then slow near the box so that braking
+        # always fits (per axis, the speed toward a face from which a deceleration of acc/sqrt(3)
+        # per axis, at most acc in all, stops on it: v^2 <= 2 a (room - v dt)); then the
+        # acceleration cap, the braking that the boundary forces taken first out of its budget
         dist = float(np.linalg.norm(d))
         cap = min(lim.speed, math.sqrt(2.0 * lim.acc * dist))
         v_want, sp = _clip_norm(d / dt, cap)
-        dv, ac = _clip_norm(v_want - self.v, lim.acc * dt)
-        v_new, _ = _clip_norm(self.v + dv, lim.speed)
+        a_b = lim.acc / math.sqrt(3.0)
+        lo_v = -_brake_speed(np.maximum(p[:3] - lim.lo, 0.0), a_b, dt)
+        hi_v = _brake_speed(np.maximum(lim.hi - p[:3], 0.0), a_b, dt)
+        v_room = np.clip(v_want, lo_v, hi_v)
+        c["slowed_boundary"] += not np.array_equal(v_room, v_want)
+        forced = np.clip(self.v, lo_v, hi_v) - self.v  # |forced| <= acc*dt while the last command kept its room
+        dv, ac = _clip_norm(v_room - (self.v + forced), max(0.0, lim.acc * dt - float(np.linalg.norm(forced))))
+        v_new = np.clip(self.v + forced + dv, lo_v, hi_v)
+        v_new, _ = _clip_norm(v_new, lim.speed)
         c["clipped_speed"] += sp
         c["clipped_acc"] += ac
         # rotation: the same on the rotation vector

@@ -146,3 +146,51 @@ def test_rotation_conversions_hold_at_a_half_turn():
         m = quat_to_matrix(rotvec_to_quat(rv))
         np.testing.assert_allclose(quat_to_matrix(matrix_to_quat(m)), m, atol=1e-9)
         assert angle_between(rv, rv) < 1e-7
+
+
+def _acc_steps(f, lim, seq):
+    """Step ``f`` through ``seq``; (largest translation acceleration / cap, largest rotation
+    acceleration / cap) over the commands, from the commands alone."""
+    v_prev, w_prev = np.zeros(3), np.zeros(3)
+    worst_v = worst_w = 0.0
+    for t in seq:
+        prev = f.prev_pose.copy()
+        cmd = f.step(None if t is None else np.asarray(t, dtype=np.float64), DT)
+        _check(prev, cmd, lim)
+        v = (cmd[:3] - prev[:3]) / DT
+        worst_v = max(worst_v, float(np.linalg.norm(v - v_prev)) / (lim.acc * DT))
+        v_prev = v
+    return worst_v
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seq=targets, scale=st.sampled_from([1.0, 0.25]))
+def test_translation_acceleration_cap_holds_for_hostile_targets(seq, scale):
+    """Whatever the targets (NaN, 1e30, far outside the box, reversing every cycle), no command
+    changes the TCP velocity by more than max_acc*dt: the filter slows near the box so that
+    braking fits, and the box clip never has to stop it (issue 29: 4.2 against 1.5 m/s^2)."""
+    lim = SafetyLimits(speed_scale=scale)
+    f = SafetyFilter(lim, START)
+    # each target held for a while, so the arm reaches speed and meets the walls
+    held = [t for t in seq for _ in range(25)]
+    assert _acc_steps(f, lim, held) <= 1.0 + 1e-6
+    assert f.counts["acc_overridden"] == 0
+
+
+def test_braking_at_full_speed_into_every_wall():
+    """Full speed at each face of the box, then the target flips: within the cap all the way."""
+    lim = SafetyLimits()
+    f = SafetyFilter(lim, START)
+    lo, hi = np.asarray(lim.lo), np.asarray(lim.hi)
+    rv = START[3:]
+    seq = []
+    for axis in range(3):
+        for far, back in ((hi, lo), (lo, hi)):
+            g = START[:3].copy()
+            g[axis] = far[axis] + 5.0 * (far[axis] - START[axis])  # far outside: clipped onto the face
+            seq += [np.r_[g, rv]] * 400
+            b = START[:3].copy()
+            b[axis] = back[axis]
+            seq += [np.r_[b, rv]] * 3  # a sudden reversal at the wall
+    assert _acc_steps(f, lim, seq) <= 1.0 + 1e-6
+    assert f.counts["acc_overridden"] == 0 and f.counts["slowed_boundary"] > 0
