@@ -16,7 +16,10 @@ and never answers)::
         the check and these can still block them: SIGKILL is then the way out; the arm is not
         moving, as nothing has been sent); a control script that does not start within ur-rtde's
         5 s is ArmFault("script_not_started")
-    setWatchdog(watchdog_hz): the controller stops the program when kicks stop for 1/watchdog_hz
+    setWatchdog(watchdog_hz): the controller stops the program when kicks stop for 1/watchdog_hz;
+        while the arm is idle (from construction to the servo loop's first command, and after a
+        servoStop the controller took) an idle thread kicks it, so the program outlives a reset, a
+        slow Zenoh start or the gripper's activation; once the loop commands, only the loop kicks
 
 Every call that waits on the controller (servoL, kickWatchdog, servoStop, stopScript, setWatchdog,
 disconnect) runs on one worker thread under a deadline (ur-rtde's methods release the GIL, so
@@ -278,11 +281,15 @@ class URRtdeArm:
         self._caller = _Caller("ur-rtde-calls")
         self._last_ts = None
         self._t_fresh = time.monotonic()
+        self._idle = True  # no motion commanded since construction or since a servoStop the controller took
+        self.idle_kicks = 0
         try:
             if interfaces is not None:
                 self.rtde_c, self.rtde_r = interfaces
             else:
                 self._connect(connect_timeout_s, construct_timeout_s)
+            # the idle kicks run before the watchdog is set, so its first period is never missed
+            threading.Thread(target=self._idle_kicks, name="ur-rtde-idle-kicks", daemon=True).start()
             ok = self._caller.call(lambda: self.rtde_c.setWatchdog(self.watchdog_hz), self.stop_timeout_s, "setWatchdog")
             if ok is False:
                 raise ArmFault(*self._why_refused("setWatchdog"))
@@ -320,6 +327,24 @@ class URRtdeArm:
                                "run it: is the arm in remote control mode, powered on, brakes released, and no "
                                "other program holding it?)") from None
             raise RobotConnectionError(f"RTDEControlInterface({self.host}): {e}") from None
+
+    def _idle_kicks(self) -> None:
+        """Kick the watchdog while the arm is idle (see the module docstring); ends at close or a wedged call."""
+        c, period = self.rtde_c, 1.0 / (3.0 * self.watchdog_hz)
+        while not self.closed and not self._caller.wedged:
+            if not self._idle:
+                time.sleep(period)
+                continue
+            with self._cmd_lock:
+                if self.closed or not self._idle:
+                    continue
+                try:
+                    if self._caller.call(lambda: c.kickWatchdog(), self.call_timeout_s, "kickWatchdog"):
+                        self.idle_kicks += 1
+                except Exception as e:  # noqa: BLE001 - an idle arm whose kicks fail: the next command says why
+                    log.warning("URRtdeArm: idle watchdog kick failed: %s", e)
+                    return
+            time.sleep(period)
 
     # ------------------------------------------------------------------ liveness
     def _bits(self) -> int:
@@ -387,6 +412,7 @@ class URRtdeArm:
         with self._cmd_lock:
             if self.closed:
                 raise ArmFault("closed", f"{what} after close()")
+            self._idle = False  # the servo loop kicks from here on
             ok = self._caller.call(fn, self.call_timeout_s, what)
         if ok is False:
             raise ArmFault(*self._why_refused(what), refused=True)
@@ -414,7 +440,9 @@ class URRtdeArm:
             with self._cmd_lock:
                 if self.closed:  # close() sent its own servoStop and stopScript; nothing may follow them
                     return False
-                return bool(self._caller.call(lambda: c.servoStop(), self.stop_timeout_s, "servoStop"))
+                ok = bool(self._caller.call(lambda: c.servoStop(), self.stop_timeout_s, "servoStop"))
+                self._idle = ok  # stopped: the idle thread keeps the program alive until the next episode
+                return ok
         except Exception as e:  # noqa: BLE001 - a stop that failed is logged; the controller's watchdog is the net
             log.error("URRtdeArm.stop: servoStop failed: %s", e)
             return False

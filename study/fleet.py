@@ -39,7 +39,17 @@ writes, ``robot-1: 20 episodes (7 successful) in robot-1.jsonl; retrievals: 230 
 writes: 27 delivered (1 after a retry), 0 undelivered``.  Ctrl-C or SIGTERM (``kill PID``, or
 the study stopping its fleet) stops it within the current episode: it prints the same summary
 of the finished episodes, which stay in ``--log``, and a line saying how to run the rest (exit
-status 130 for Ctrl-C, 143 for SIGTERM).
+status 130 for Ctrl-C, 143 for SIGTERM).  Signals go to one handler
+(``robot_bridge.signals.StopOnce``): the first stops the run, the later ones are counted and
+never interrupt the shutdown, which stops the arm before anything else.
+
+Every fault of the robot ends the run the same way, the summary and then one line naming it,
+with its exit status: 2 bad usage or a bad value (an unknown ``--env-arg`` or ``arm_args`` key,
+a missing extra), 3 no server (the arm's controller unreachable; memd unreachable leaves the
+robot running without memory), 4 the arm faulted (a protective or emergency stop still set at
+reset, the control script not running or never starting, a silent controller).  Each log line
+records why its episode ended (``ended``: the reason, the safety fault, and the servo loop's
+rate, jitter p99, overruns, commands sent, refused and clipped).
 
 Where the checkpoint and the bank come from: ``skillmemo-policy train`` writes an EGTS
 checkpoint and ``skillmemo-policy build-memory --ckpt egts.pt --demos DEMOS --bank fleet``
@@ -67,6 +77,8 @@ from skillmemo.protocol.config import ArgumentParser, Config, config_from_args, 
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.session import zenoh_args_from
+from skillmemo.robot_bridge.faults import EXIT_ARM_FAULT, EXIT_NO_SERVER, EXIT_USAGE, ArmFault, EnvFault
+from skillmemo.robot_bridge.ur_rtde import RobotConnectionError
 
 from .layout import FleetEpisode
 
@@ -178,6 +190,25 @@ class RetriedWrites(Memory):
         self.memory.close()
 
 
+def _ended(env, success: bool) -> dict:
+    """Why an episode ended, from the env's last step info (UR5eEnv) or its success alone."""
+    info = getattr(env, "last_info", None) or {}
+
+    def num(x):
+        return None if x is None or (isinstance(x, float) and not np.isfinite(x)) else x
+
+    out = {"why": info.get("end") or ("success" if success else "done"), "safety": info.get("safety"),
+           "stale_s": num(info.get("stale"))}
+    servo = info.get("servo")
+    if servo:
+        out.update({k: num(servo.get(k)) for k in ("rate_hz", "jitter_ms_p99", "overruns", "sent", "refused",
+                                                    "holds", "outside_limits", "stop_taken", "step_overruns")})
+    filt = info.get("filter")
+    if filt:
+        out["filter"] = {k: int(v) for k, v in filt.items() if k != "steps" and v}
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     from skillmemo.protocol.config import add_config_flags
     from skillmemo.policy_client.config import FusionConfig
@@ -203,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "a late chunk holds the arm, counted as late_steps in the log). Default off: the study's "
                          "tabletop figures were measured with synchronous planning inside act(); a real-time env "
                          "such as ur5e wants it on")
-    add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; --bank and --robot-id are required)")
+    add_config_flags(ap, FusionConfig, "memory fusion (FusionConfig; a robot inserts its successes and reports outcomes)",
+                     default_text={k: f"{v} for a robot" for k, v in ROBOT_FUSION_DEFAULTS.items()})
     add_config_flags(ap, RobotWrites, "end-of-episode writes (RobotWrites)")
     add_zenoh_args(ap, default_mode="client", default_connect=[DEFAULT_ENDPOINT])
     return ap
@@ -255,7 +287,7 @@ def robot_summary(robot_id: str, episodes: int, successes: int, log_path: Path, 
 
 
 def main(argv=None) -> int:
-    from skillmemo.sim_bridge.workers import StopSignals
+    from skillmemo.robot_bridge.signals import StopOnce
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     ap = build_parser()
@@ -267,7 +299,7 @@ def main(argv=None) -> int:
         zargs = zenoh_args_from(args)
     except (ValueError, json.JSONDecodeError) as e:
         ap.error(str(e))
-    stop = StopSignals()  # Ctrl-C and SIGTERM stop it alike: the summary, then 130 / 143
+    stop = StopOnce()  # Ctrl-C and SIGTERM stop it alike: the summary, then 130 / 143
     try:
         with stop:
             return run(args, fusion, writes, tasks, split, zargs, stop)
@@ -310,10 +342,25 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
     robot = SkillMemoPolicy(policy, mem, fusion, owns_memory=True)
     # what the loop drives: the policy itself, or the planner that plans its chunks ahead (and owns it)
     ctl = AsyncPlanner(robot, owns_policy=True) if args.async_planning else robot
-    env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
     done = successes = 0
     logged = Counter()  # the retrieval statuses of the episodes written to the log
+    env = None
+    status = 0
+
+    def fault_line(what: str, err: BaseException, code: int) -> int:
+        rest = args.episodes - done
+        where = f"in episode {done + 1} of {args.episodes}" if env is not None else "before the first episode"
+        print(f"\n{robot_summary(fusion.robot_id, done, successes, log_path, logged, mem)}", file=sys.stderr)
+        print(f"{fusion.robot_id}: {what}: {err} ({where}; exit {code}); {done} finished episodes kept in {log_path}"
+              + (f"; run the other {rest} with --seed-offset {args.seed_offset + done} --episodes {rest}" if done else ""),
+              file=sys.stderr)
+        return code
+
     try:
+        try:
+            env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
+        except TypeError as e:  # a factory that does not take a key
+            raise ValueError(f"--env-arg: {e}") from None
         with open(log_path, "a") as f:
             for i in tqdm(range(args.episodes), desc=fusion.robot_id, unit="ep"):
                 task = tasks[i % len(tasks)]
@@ -337,13 +384,16 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
                     writes_undelivered=sum(mem.undelivered.values()) - undelivered,
                     planning="async" if args.async_planning else "sync",
                     late_steps=ctl.counters["late"] - late if args.async_planning else None,
+                    ended=_ended(env, bool(r.success)),
                 )
                 f.write(json.dumps(rec.to_json()) + "\n")
                 f.flush()
                 logged.update(rec.status)
                 done += 1
                 successes += bool(r.success)
-    except KeyboardInterrupt:  # (StopSignals ignores a second signal, so the clean-up below runs)
+        stop.hold()  # the episodes are done: from here a signal is recorded, never raised
+    except KeyboardInterrupt:  # the first signal (StopOnce raises once; the later ones never interrupt the clean-up)
+        stop.hold()
         rest = args.episodes - done
         unlogged = sum(robot.counters.values()) - sum(logged.values())  # the unfinished episode's chunks
         print(f"\n{robot_summary(fusion.robot_id, done, successes, log_path, logged, mem)}", file=sys.stderr)
@@ -351,12 +401,27 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
               f"kept in {log_path} (the unfinished one's {unlogged} retrieval{'s' * (unlogged != 1)} not); "
               f"{mem.summary()}; run the other {rest} with the same flags and "
               f"--seed-offset {args.seed_offset + done} --episodes {rest}", file=sys.stderr)
-        return stop.status
+        status = stop.status
+    except (ArmFault, EnvFault) as e:
+        stop.hold()
+        status = fault_line("arm fault", e, EXIT_ARM_FAULT)
+    except RobotConnectionError as e:
+        stop.hold()
+        status = fault_line("no connection to the arm", e, EXIT_NO_SERVER)
+    except (ValueError, ImportError) as e:  # an unknown env or arm key, a bad value, a missing extra
+        stop.hold()
+        status = fault_line("error", e, EXIT_USAGE)
     finally:
-        ctl.close()
-        env.close()
+        stop.hold()  # (once more for the paths above that did not get to it: release is never needed, the run ends)
+        try:
+            if env is not None:
+                env.close()  # the arm first
+        finally:
+            ctl.close()
+    if status:
+        return status
     print(robot_summary(fusion.robot_id, done, successes, log_path, logged, mem), file=sys.stderr)
-    return 0
+    return stop.status if stop.signum else 0
 
 
 if __name__ == "__main__":

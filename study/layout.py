@@ -119,6 +119,7 @@ class FleetEpisode(Record):
     writes_undelivered: int = 0  # end-of-episode writes not answered after every retry
     planning: str = "sync"  # "sync": planned inside act(); "async": ahead by robot_bridge's AsyncPlanner
     late_steps: int | None = None  # async: steps held because the next chunk was not ready (None: sync)
+    ended: dict | None = None  # why the episode ended: {"why", "safety", servo rate, jitter p99, overruns, sent, refused, filter counts}
 
 
 @dataclass

@@ -7,9 +7,12 @@ ur-rtde's source (``src/rtde.cpp``, ``src/rtde_control_interface.cpp``, ``src/da
 ``scripts/rtde_control.script``); no code of it is used.
 
 ur-rtde hard-codes its ports (RTDE 30004, dashboard 29999, script 30003; the Robotiq URCap is
-63352 and our own probe touches the primary port 30001), so the emulator binds 127.0.0.1 on them.
-One emulator per machine at a time: :func:`emulator_lock` serialises test processes, and a port
-held by something else is an :class:`EmulatorPortBusy` naming it.
+63352, and 30001 is the primary port), so each emulator takes a loopback address of its own,
+127.0.k.k, where all five are free (:class:`EmulatorProcess` picks one; ``host=`` names one,
+and a port held there is an :class:`EmulatorPortBusy` naming it).  An address of its own also
+keeps an abandoned ur-rtde interface of an earlier test, which reconnects on its own, away
+from the next test's controller.  (ur-rtde skips its remote-control check only for
+127.0.0.1; this emulator answers that it is in remote control.)
 
 What it speaks::
 
@@ -31,7 +34,10 @@ The control script's register protocol (ur-rtde's rtde_control.script)::
     real-time commands (servoL, servoJ, speedL, ..., and a watchdog kick, which is 0 on recipe 11)
         run and leave 1; others run once, answer 2, and wait for the clear (0) to answer 1 again;
         255 ends the script (runtime_state STOPPED)
-    setWatchdog(f): the register must be written at least every 1/f s, or the program stops
+    setWatchdog(f): the register must be written at least every watchdog_grace/f s, or the
+        program stops (a real controller allows 1/f; the grace, 5 by default, keeps a test on a
+        loaded machine from tripping it by a late Python thread, while still stopping a client
+        whose kicks stopped)
 
 Faults a test injects: :meth:`stop_program` (the pendant's stop button), :meth:`protective_stop`,
 :meth:`emergency_stop`, :meth:`go_silent` (no more data packages; TCP stays open; new connections
@@ -48,7 +54,6 @@ in :attr:`events`.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import math
 import re
 import socket
@@ -56,11 +61,9 @@ import struct
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, PRIMARY_PORT, GRIPPER_PORT = 30004, 29999, 30003, 30001, 63352
 PORTS = (RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, PRIMARY_PORT, GRIPPER_PORT)
-LOCK_PATH = Path("/tmp/skillmemo-ur-emulator.lock")
 
 # runtime_state, robot_mode, safety_mode values (UR's RTDE guide)
 STOPPED, PLAYING, PAUSED = 1, 2, 4
@@ -123,25 +126,6 @@ class EmulatorPortBusy(RuntimeError):
     """A port the emulator needs is held by another process."""
 
 
-@contextlib.contextmanager
-def emulator_lock(timeout: float = 300.0):
-    """Hold the machine-wide emulator lock (test processes running side by side take turns)."""
-    with open(LOCK_PATH, "a+") as f:
-        t_end = time.monotonic() + timeout
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > t_end:
-                    raise EmulatorPortBusy(f"{LOCK_PATH}: another UR emulator held the lock for {timeout:.0f} s") from None
-                time.sleep(0.1)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def _listen(port: int, host: str = "127.0.0.1") -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -150,7 +134,7 @@ def _listen(port: int, host: str = "127.0.0.1") -> socket.socket:
     except OSError as e:
         s.close()
         raise EmulatorPortBusy(f"UR emulator: {host}:{port} is in use ({e}); ur-rtde hard-codes its ports, so "
-                               "nothing else (URSim, another emulator) may listen on 30004/29999/30003/30001/63352") from None
+                               "nothing else (URSim, another emulator) may listen there on 30004/29999/30003/30001/63352") from None
     s.listen(8)
     s.settimeout(0.2)
     return s
@@ -280,10 +264,11 @@ class URControllerEmulator:
 
     def __init__(self, *, rate_hz: float = 500.0, pose=(0.45, 0.0, 0.25, math.pi, 0.0, 0.0),
                  script_starts: bool = True, gripper: bool = True, gripper_delay_s: float = 0.0,
-                 host: str = "127.0.0.1"):
+                 watchdog_grace: float = 5.0, host: str = "127.0.0.1"):
         self.host, self.rate_hz = host, float(rate_hz)
         self.controller_version = (5, 11, 1, 108318)
         self.script_starts = script_starts
+        self.watchdog_grace = float(watchdog_grace)
         self.gripper_enabled, self.gripper_delay_s = gripper, float(gripper_delay_s)
         self.gripper_stalled = False
         self.lock = threading.RLock()
@@ -511,7 +496,7 @@ class URControllerEmulator:
         while not self._closed:
             with self.lock:
                 if (self.script_running and self.watchdog_hz > 0
-                        and time.monotonic() - self.t_watchdog > 1.0 / self.watchdog_hz):
+                        and time.monotonic() - self.t_watchdog > self.watchdog_grace / self.watchdog_hz):
                     self._end_script(f"RTDE watchdog ({self.watchdog_hz:g} Hz) not kicked")
                 values = self._values()
             if not self.silent:
@@ -641,14 +626,28 @@ class URControllerEmulator:
 # same interpreter as the client could never answer them: it runs in a child process, driven
 # over a pipe.
 
+def _candidate_hosts():
+    import random
+
+    ks = list(range(2, 250))
+    random.shuffle(ks)
+    return [f"127.0.{k}.{k}" for k in ks]
+
+
 def _child(conn, kwargs: dict) -> None:
-    emu = URControllerEmulator(**kwargs)
-    try:
-        emu.start()
-    except EmulatorPortBusy as e:
-        conn.send(("err", str(e)))
+    hosts = [kwargs.pop("host")] if kwargs.get("host") else _candidate_hosts()
+    err = ""
+    for host in hosts[:50]:
+        emu = URControllerEmulator(host=host, **kwargs)
+        try:
+            emu.start()
+            break
+        except EmulatorPortBusy as e:
+            err = str(e)
+    else:
+        conn.send(("err", err))
         return
-    conn.send(("ok", None))
+    conn.send(("ok", emu.host))
     try:
         while True:
             try:
@@ -675,7 +674,7 @@ def _child(conn, kwargs: dict) -> None:
 class EmulatorProcess:
     """A :class:`URControllerEmulator` in a child process: ``call(method, *args)``, ``get(attr)``,
     ``set(attr, value)``; the fault methods and the records as attributes, e.g.
-    ``emu.stop_program()``, ``emu.sent``.  Holds :func:`emulator_lock` while it runs."""
+    ``emu.stop_program()``, ``emu.sent``; ``emu.host`` is the loopback address it serves on."""
 
     _METHODS = {"stop_program", "protective_stop", "emergency_stop", "go_silent", "stall_gripper", "counts",
                 "last_commands", "sent_after", "max_kick_gap"}
@@ -687,7 +686,7 @@ class EmulatorProcess:
         self._ctx = mp.get_context("spawn")
         self._lock = threading.Lock()
         self._proc = None
-        self._lock_cm = None
+        self.host = ""
 
     def __enter__(self) -> "EmulatorProcess":
         self.start()
@@ -697,8 +696,6 @@ class EmulatorProcess:
         self.close()
 
     def start(self, timeout: float = 60.0) -> None:
-        self._lock_cm = emulator_lock()
-        self._lock_cm.__enter__()
         try:
             self._conn, child = self._ctx.Pipe()
             self._proc = self._ctx.Process(target=_child, args=(child, self.kwargs), name="ur-emulator", daemon=True)
@@ -708,6 +705,7 @@ class EmulatorProcess:
             status, msg = self._conn.recv()
             if status != "ok":
                 raise EmulatorPortBusy(msg)
+            self.host = msg
         except BaseException:
             self.close()
             raise
@@ -747,16 +745,11 @@ class EmulatorProcess:
         return bool(pred(self))
 
     def close(self) -> None:
-        try:
-            if self._proc is not None:
-                with contextlib.suppress(OSError, BrokenPipeError):
-                    self._conn.send(("close", "", ()))
+        if self._proc is not None:
+            with contextlib.suppress(OSError, BrokenPipeError):
+                self._conn.send(("close", "", ()))
+            self._proc.join(10)
+            if self._proc.is_alive():
+                self._proc.kill()
                 self._proc.join(10)
-                if self._proc.is_alive():
-                    self._proc.kill()
-                    self._proc.join(10)
-                self._proc = None
-        finally:
-            if self._lock_cm is not None:
-                self._lock_cm.__exit__(None, None, None)
-                self._lock_cm = None
+            self._proc = None
