@@ -15,6 +15,7 @@ Reasons (``ArmFault.reason``)::
     safety_mode        a safety mode other than normal or reduced, not covered by the stop bits
     command_refused    the controller did not take a servo command or a watchdog kick (and the state says no more)
     script_not_started the controller took ur-rtde's control script and never ran it
+    remote_control     the pendant is not in remote control mode (ur-rtde refuses to start)
     call_timeout       an ur-rtde call did not return within its deadline (the interface is abandoned)
     gripper            the gripper did not answer within its deadline
     closed             a command after close()

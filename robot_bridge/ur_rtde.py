@@ -322,6 +322,9 @@ class URRtdeArm:
         try:
             self.rtde_c = rtde_control.RTDEControlInterface(self.host, self.control_hz)
         except RuntimeError as e:  # ur-rtde raises std::logic_error / runtime_error as RuntimeError
+            if "remote control" in str(e):
+                raise ArmFault("remote_control", f"{e} (pendant: Settings > System > Remote Control, then switch to "
+                               "Remote Control at the top right)") from None
             if "control script" in str(e):
                 raise ArmFault("script_not_started", f"{e} (the controller took ur-rtde's control script and did not "
                                "run it: is the arm in remote control mode, powered on, brakes released, and no "

@@ -312,6 +312,10 @@ def main(argv=None) -> int:
     except ValueError as e:  # the checkpoint
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
         return 2
+    except ImportError as e:  # torch (the policy extra) or another part not installed
+        print(f"{ap.prog}: error: {e} (skillmemo-robot runs the policy: pip install 'skillmemo[policy]', or "
+              "'skillmemo[robot]' for a real arm, which includes it)", file=sys.stderr)
+        return 2
     except OSError as e:  # the checkpoint is missing, the log path is a directory or not writable
         print(f"{ap.prog}: error: {os_error_text(e)}", file=sys.stderr)
         return 2

@@ -210,6 +210,13 @@ def test_control_script_that_never_starts_is_an_arm_fault():
     assert r["scripts"] >= 1 and "servoL" not in r["sent"]  # uploaded, and nothing was servoed
 
 
+@pytest.mark.parametrize("emu", [{"remote_control": False}], indirect=True)
+def test_pendant_not_in_remote_control_is_an_arm_fault(emu):
+    with pytest.raises(ArmFault, match="remote_control") as err:
+        URRtdeArm(emu.host, 125.0, gripper=False)
+    assert "Remote Control" in err.value.detail and emu.scripts == []
+
+
 def test_handshake_then_silence_is_a_connection_error(emu):
     emu.go_silent()
     with pytest.raises(RobotConnectionError, match="no RTDE answer"):

@@ -39,7 +39,7 @@ The control script's register protocol (ur-rtde's rtde_control.script)::
         loaded machine from tripping it by a late Python thread, while still stopping a client
         whose kicks stopped)
 
-Faults a test injects: :meth:`stop_program` (the pendant's stop button), :meth:`protective_stop`,
+Faults a test injects: ``remote_control=False`` (the pendant in local mode), :meth:`stop_program` (the pendant's stop button), :meth:`protective_stop`,
 :meth:`emergency_stop`, :meth:`go_silent` (no more data packages; TCP stays open; new connections
 are accepted and never answered), ``script_starts=False`` (the upload is taken and the script never
 runs), ``garbage=True`` (RTDE answers garbage), and the gripper's ``gripper_delay_s`` /
@@ -264,11 +264,12 @@ class URControllerEmulator:
 
     def __init__(self, *, rate_hz: float = 500.0, pose=(0.45, 0.0, 0.25, math.pi, 0.0, 0.0),
                  script_starts: bool = True, gripper: bool = True, gripper_delay_s: float = 0.0,
-                 watchdog_grace: float = 5.0, host: str = "127.0.0.1"):
+                 watchdog_grace: float = 5.0, remote_control: bool = True, host: str = "127.0.0.1"):
         self.host, self.rate_hz = host, float(rate_hz)
         self.controller_version = (5, 11, 1, 108318)
         self.script_starts = script_starts
         self.watchdog_grace = float(watchdog_grace)
+        self.remote_control = remote_control
         self.gripper_enabled, self.gripper_delay_s = gripper, float(gripper_delay_s)
         self.gripper_stalled = False
         self.lock = threading.RLock()
@@ -556,7 +557,7 @@ class URControllerEmulator:
                 elif low == "get serial number":
                     ans = "20185500001"
                 elif low == "is in remote control":
-                    ans = "true"
+                    ans = "true" if self.remote_control else "false"
                 elif low == "stop":
                     with self.lock:
                         self._end_script("dashboard stop")
@@ -753,3 +754,74 @@ class EmulatorProcess:
                 self._proc.kill()
                 self._proc.join(10)
             self._proc = None
+
+
+# ---------------------------------------------------------------------- on its own, for docs/robot_guide.md
+def publish_static_scene(listen: str, scene: str = "tabletop", hz: float = 30.0):
+    """A lab's perception for the emulated arm: one strawberry and one bowl, published at ``hz``
+    on ``skillmemo/v1/_perception/<scene>`` from a Zenoh session listening on ``listen``.
+    Returns a stop() callable."""
+    from skillmemo.protocol.arm import ObjectPose, PerceptionFrame, encode_frame, perception_key
+    from skillmemo.protocol.session import ZenohArgs
+
+    session = ZenohArgs(mode="peer", listen=[listen]).open()
+    pub = session.declare_publisher(perception_key(scene))
+    stop = threading.Event()
+
+    def run():
+        seq = 0
+        while not stop.wait(1.0 / hz):
+            pub.put(encode_frame(PerceptionFrame(
+                seq=seq, stamp=time.time(),
+                objects=[ObjectPose("strawberry", [0.5, 0.1, 0.021], [0.0, 0.0, 0.0, 1.0])],
+                receptacles=[ObjectPose("bowl", [0.6, -0.1, 0.0], [0.0, 0.0, 0.0, 1.0])])))
+            seq += 1
+
+    th = threading.Thread(target=run, name="emu-scene", daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join(5)
+        pub.undeclare()
+        session.close()
+
+    return close
+
+
+def main(argv=None) -> int:
+    import argparse
+    import signal
+
+    ap = argparse.ArgumentParser(prog="ur_emulator.py", description="A UR e-series controller emulator for ur-rtde 1.6.5 "
+                                 "(a test peer): RTDE 30004, dashboard 29999, script 30003, Robotiq 63352.")
+    ap.add_argument("--host", default="127.0.0.1", help="loopback address to serve on (default 127.0.0.1)")
+    ap.add_argument("--perception", default=None, metavar="ENDPOINT",
+                    help="also publish a static scene (a strawberry, a bowl) on a Zenoh session listening here, "
+                         "e.g. tcp/127.0.0.1:7461")
+    ap.add_argument("--no-gripper", action="store_true", help="no Robotiq socket on 63352")
+    args = ap.parse_args(argv)
+    emu = URControllerEmulator(host=args.host, gripper=not args.no_gripper)
+    try:
+        emu.start()
+    except EmulatorPortBusy as e:
+        print(f"ur_emulator.py: {e}", file=__import__("sys").stderr)
+        return 2
+    stop_scene = publish_static_scene(args.perception) if args.perception else None
+    done = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: done.set())
+    print(f"ur_emulator.py: a UR controller on {args.host} (RTDE 30004, dashboard 29999, script 30003"
+          f"{', gripper 63352' if not args.no_gripper else ''})"
+          + (f"; scene on {args.perception}" if args.perception else "") + "; Ctrl-C stops it", flush=True)
+    while not done.wait(0.5):
+        pass
+    if stop_scene is not None:
+        stop_scene()
+    emu.close()
+    print(f"ur_emulator.py: stopped; the arm was sent {dict(emu.counts())}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
