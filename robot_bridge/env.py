@@ -36,10 +36,11 @@ SIGTERM then raises ``SystemExit(143)`` once, so ``finally: env.close()`` runs a
 an ``atexit`` hook closes envs left open.  Unknown ``UR5eEnvConfig`` fields and ``arm_args``
 keys are a ValueError naming the known ones.
 
-Example (the pybullet UR5e, with its scene published on a loopback Zenoh session)::
+Example (the pybullet UR5e, with its scene published on a loopback Zenoh session; the checkpoint
+and bank of ``skillmemo-study --out runs/smoke``, memd started on its data: docs/robot_guide.md)::
 
-    skillmemo-robot --env-factory ur5e --env-arg 'arm_args={"servo_hz": 120}' --env-arg sim_perception=true \\
-        --ckpt egts.pt --bank fleet --robot-id ur5e-1 --episodes 5 --log ur5e.jsonl
+    skillmemo-robot --env-factory ur5e --env-arg sim_perception=true --async-planning \\
+        --ckpt runs/smoke/ckpt/comp1/egts-s0.pt --bank comp1-s0 --robot-id ur5e-1 --episodes 5 --log ur5e.jsonl
 """
 
 from __future__ import annotations

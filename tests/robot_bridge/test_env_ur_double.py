@@ -93,7 +93,7 @@ def test_reset_steps_and_protective_stop(perception):
         if prev is not None:
             assert violations(prev, np.asarray(pose), lim, 1 / 125.0) == []
         prev = np.asarray(pose)
-    assert c.calls[-3:] == ["servoStop", "stopScript", "disconnect"]
+    assert [x for x in c.calls if x != "kickWatchdog"][-3:] == ["servoStop", "stopScript", "disconnect"]
 
 
 def test_tcp_outside_the_workspace_is_refused_at_reset(perception):

@@ -129,8 +129,14 @@ def _wait_cycles(loop, n, timeout=30.0):
         time.sleep(0.01)
 
 
+def _moves(c):
+    """The calls to the controller other than watchdog kicks (an idle arm's kicks come between them)."""
+    return [x for x in c.calls if x != "kickWatchdog"]
+
+
 def _assert_shut_down(c, r):
-    assert c.calls[-3:] == ["servoStop", "stopScript", "disconnect"] and r.calls[-1] == "disconnect"
+    assert _moves(c)[-3:] == ["servoStop", "stopScript", "disconnect"] and r.calls[-1] == "disconnect"
+    assert c.calls[-1] == "disconnect"  # nothing, not even a kick, after close
 
 
 def test_servo_arguments_in_range_watchdog_kicked_and_commands_within_limits():
@@ -147,7 +153,7 @@ def test_servo_arguments_in_range_watchdog_kicked_and_commands_within_limits():
     finally:
         loop.close()
         arm.close()
-    assert c.watchdog_hz == 50.0 and c.calls[0] == "setWatchdog"
+    assert c.watchdog_hz == 50.0 and _moves(c)[0] == "setWatchdog"
     n = len(c.servo_args)
     assert n >= 80
     prev = np.asarray(START)
@@ -182,7 +188,7 @@ def test_safety_stop_read_from_the_controller_stops_the_loop(how):
         time.sleep(0.01)
     assert not loop.running
     assert loop.fault == ("emergency_stop" if how == "emergency" else "protective_stop")
-    assert c.calls[-1] == "servoStop"  # the loop's finally
+    assert _moves(c)[-1] == "servoStop"  # the loop's finally
     n = len(c.servo_args)
     loop.close()
     arm.close()
@@ -194,7 +200,7 @@ def test_exception_in_servo_stops_the_arm_and_is_reported():
     arm, c, r = _arm(fail_on_servo=5)
     loop = ServoLoop(arm, SafetyLimits(), hold_after_s=5.0, stop_after_s=10.0)
     _run(loop, 30.0)
-    assert loop.fault.startswith("exception: RuntimeError") and c.calls[-1] == "servoStop"
+    assert loop.fault.startswith("exception: RuntimeError") and _moves(c)[-1] == "servoStop"
     arm.close()
     _assert_shut_down(c, r)
 
@@ -203,7 +209,7 @@ def test_command_watchdog_holds_then_stops():
     arm, c, r = _arm()
     loop = ServoLoop(arm, SafetyLimits(), hold_after_s=0.05, stop_after_s=0.3)
     _run(loop, 30.0)  # nobody sets a target
-    assert loop.fault.startswith("command_timeout") and loop.stats.holds >= 1 and c.calls[-1] == "servoStop"
+    assert loop.fault.startswith("command_timeout") and loop.stats.holds >= 1 and _moves(c)[-1] == "servoStop"
     arm.close()
     _assert_shut_down(c, r)
 
