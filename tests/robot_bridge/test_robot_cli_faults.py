@@ -128,10 +128,12 @@ def test_script_that_never_starts_is_exit_4(memd, tmp_path, perception):
         argv = _argv(memd, tmp_path, emu.host, perception)
         p = subprocess.run([sys.executable, "-m", "skillmemo.study.fleet", *argv], capture_output=True, text=True,
                            timeout=240)
+        scripts, sent = len(emu.scripts), emu.sent
     finally:
         emu.close()
     assert p.returncode == EXIT_ARM_FAULT, p.stderr[-3000:]
     assert "Traceback" not in p.stderr and "script_not_started" in p.stderr and "0 episodes" in p.stderr
+    assert scripts >= 1 and "servoL" not in sent  # uploaded, never run, and nothing was servoed
 
 
 @pytest.mark.timeout(300)

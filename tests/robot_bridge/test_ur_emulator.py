@@ -146,36 +146,28 @@ def test_emergency_stop_mid_run_stops_the_loop(emu):
     assert emu.sent_after("emergency stop").count("servoL") <= 2
 
 
-# The two faults below leave ur-rtde threads behind (an abandoned interface still waiting on a
-# silent controller; the half-built interface of a script that never started), which spin for
-# seconds: they run in a child process, so that they end with it and load nobody else's test.
+# A silent controller leaves ur-rtde threads behind (an abandoned interface still waiting on
+# it), which spin for seconds: the test runs in a child process, so that they end with it and
+# load nobody else's test.  (A control script that never starts, which leaves a half-built
+# interface alike, is test_robot_cli_faults.py's test_script_that_never_starts_is_exit_4.)
 ISOLATED = textwrap.dedent("""
     import json, sys, time
     sys.path[:0] = [sys.argv[1]]
     from test_ur_emulator import Run
     from ur_emulator import EmulatorProcess
-    from skillmemo.robot_bridge.faults import ArmFault
-    from skillmemo.robot_bridge.ur_rtde import URRtdeArm
     out = {}
-    emu = EmulatorProcess(**json.loads(sys.argv[3]))
+    emu = EmulatorProcess(**json.loads(sys.argv[2]))
     emu.start()
     try:
-        if sys.argv[2] == "silent":
-            run = Run(emu)
-            t0 = run.inject("go_silent")
-            run.wait_stopped()
-            out["noticed_s"] = run.loop.t_fault - t0
-            out["fault"] = run.loop.fault
-            out["close_s"] = run.close()
-            out["report"] = run.arm.close_report
-            out["data_timeout_s"] = run.arm.data_timeout_s
-            out["after"] = emu.sent_after("silent")
-        else:
-            try:
-                URRtdeArm(emu.host, 125.0, gripper=False)
-            except ArmFault as f:
-                out["reason"], out["fault"] = f.reason, str(f)
-            out["scripts"], out["sent"] = len(emu.scripts), emu.sent
+        run = Run(emu)
+        t0 = run.inject("go_silent")
+        run.wait_stopped()
+        out["noticed_s"] = run.loop.t_fault - t0
+        out["fault"] = run.loop.fault
+        out["close_s"] = run.close()
+        out["report"] = run.arm.close_report
+        out["data_timeout_s"] = run.arm.data_timeout_s
+        out["after"] = emu.sent_after("silent")
     finally:
         emu.close()
     print("RESULT " + json.dumps(out), flush=True)
@@ -184,8 +176,8 @@ ISOLATED = textwrap.dedent("""
 """)
 
 
-def _isolated(case: str, **emu_kw) -> dict:
-    p = subprocess.run([sys.executable, "-c", ISOLATED, str(Path(__file__).parent), case, json.dumps(emu_kw)],
+def _isolated(**emu_kw) -> dict:
+    p = subprocess.run([sys.executable, "-c", ISOLATED, str(Path(__file__).parent), json.dumps(emu_kw)],
                        capture_output=True, text=True, timeout=300)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
     assert p.returncode == 0 and lines, p.stdout[-2000:] + p.stderr[-3000:]
@@ -193,7 +185,7 @@ def _isolated(case: str, **emu_kw) -> dict:
 
 
 def test_controller_that_goes_silent_is_noticed_and_close_has_a_deadline():
-    r = _isolated("silent")
+    r = _isolated()
     bound = 2 / 125.0 + r["data_timeout_s"]
     print(f"\nsilent controller: noticed after {r['noticed_s'] * 1e3:.1f} ms (bound {bound * 1e3:.0f} ms at no load), "
           f"close {r['close_s']:.2f} s, report {r['report']}")
@@ -202,12 +194,6 @@ def test_controller_that_goes_silent_is_noticed_and_close_has_a_deadline():
     after = r["after"]
     assert after[-2:] == ["servoStop", "stopScript"], after[-6:]  # sent, though nobody answers them
     _nothing_moved_after(after)
-
-
-def test_control_script_that_never_starts_is_an_arm_fault():
-    r = _isolated("never_starts", script_starts=False)
-    assert r["reason"] == "script_not_started", r
-    assert r["scripts"] >= 1 and "servoL" not in r["sent"]  # uploaded, and nothing was servoed
 
 
 @pytest.mark.parametrize("emu", [{"remote_control": False}], indirect=True)
