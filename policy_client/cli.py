@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 
 from skillmemo.protocol.config import add_config_flags, config_from_args
@@ -40,16 +41,28 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import fields
 
     from .checkpoint import save_checkpoint
+    from .placement import resolve_device
+    from .train_state import default_state_path
     from .trainer import train_policy
 
     # the ModelConfig fields given as flags; obs/action sizes and the task vocabulary not given come from the demos
     model_fields = {f.name: getattr(args, f.name) for f in fields(ModelConfig) if getattr(args, f.name, None) is not None}
     tc = config_from_args(TrainConfig, args)
-    res, ds = train_policy(args.demos, model_fields, tc)
+    state = args.state or default_state_path(args.out)
+    if args.restart and os.path.exists(state):
+        os.unlink(state)
+    dev = resolve_device(tc.device)  # a GPU this machine lacks is refused here, before the demos load
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"skillmemo-policy train: device {dev}" + (" (auto)" if tc.device == "auto" else "")
+              + (f", resuming from {state}" if os.path.exists(state) else ""), file=sys.stderr, flush=True)
+    res, ds = train_policy(args.demos, model_fields, tc, state_path=state)
+    if int(os.environ.get("RANK", "0")) != 0:  # torchrun: rank 0 writes the checkpoint and the summary
+        return 0
     fs = save_checkpoint(args.out, res.policy, tc, ds.task_names, extra={"history": res.history, "demos": str(args.demos)})
-    print(json.dumps({"checkpoint": str(args.out), "feature_space": fs, "episodes": len(ds.episodes), "samples": len(ds),
-                      "seconds": round(res.seconds, 2), "samples_per_s": round(res.samples_per_s, 1),
-                      "final": res.history[-1] if res.history else None}))
+    print(json.dumps({"checkpoint": str(args.out), "state": str(state), "feature_space": fs, "episodes": len(ds.episodes),
+                      "samples": len(ds), "step": res.step, "resumed_from": res.resumed_from, "device": res.device,
+                      "world_size": res.world_size, "seconds": round(res.seconds, 2),
+                      "samples_per_s": round(res.samples_per_s, 1), "final": res.history[-1] if res.history else None}))
     return 0
 
 
@@ -111,8 +124,6 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_precheck(args: argparse.Namespace) -> int:
-    import os
-
     from .checkpoint import load_checkpoint
     from .diagnostics import precheck
 
@@ -147,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an EGTS diffusion policy on demonstrations")
     t.add_argument("--demos", required=True, help="MCAP file or directory of recorded episodes")
     t.add_argument("--out", required=True, help="checkpoint path to write")
+    t.add_argument("--state", default=None, help="resumable training-state file (default: OUT's name with .state.pt); "
+                   "if it exists the run resumes from it, refused in one line when it is corrupt or from another config")
+    t.add_argument("--restart", action="store_true", help="delete the training state first and train from step 0")
     add_config_flags(t, ModelConfig, "model (ModelConfig)",
                      default_text={"obs_dim": "inferred from the demos", "action_dim": "inferred from the demos",
                                    "task_vocab": "inferred from the demos' tokens"})

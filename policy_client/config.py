@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from skillmemo.protocol import defaults, limits
-from skillmemo.protocol.config import Config, describe, opt, validate
+from skillmemo.protocol.config import Config, config_error, describe, opt, validate
 
 __all__ = ["ModelConfig", "TrainConfig", "MemoryBuildConfig", "FusionConfig", "describe", "validate"]
 
@@ -84,9 +84,14 @@ class TrainConfig(Config):
     batch_size: int = opt(64, "samples per step", min=1)
     lr: float = opt(1e-3, "peak AdamW learning rate", gt=0.0)
     weight_decay: float = opt(1e-6, "AdamW weight decay", min=0.0)
-    warmup_steps: int = opt(50, "linear warm-up steps before the cosine decay", min=0)
+    warmup_steps: int = opt(50, "linear warm-up steps before the lr schedule", min=0)
+    lr_schedule: str = opt("cosine", "after the warm-up: 'cosine' (to 0 at `steps`) or 'constant' (lr held: a run can be "
+                           "extended to more steps and resumed, and its EMA snapshots form a learning curve)",
+                           choices=("cosine", "constant"))
     grad_clip: float = opt(1.0, "gradient-norm clip (0 = off)", min=0.0)
-    ema_decay: float = opt(0.995, "maximum EMA decay; the decay warms up as min(this, (1+s)/(10+s)); 0 = no EMA", min=0.0, max=1.0)
+    ema_decay: float = opt(0.995, "maximum EMA decay (0 = no EMA)", min=0.0, max=1.0)
+    ema_power: float = opt(0.0, "EMA warm-up: 0 = min(ema_decay, (1+s)/(10+s)); > 0 = Diffusion Policy's "
+                           "min(ema_decay, 1 - (1+s)^-ema_power) (0.75 there, with ema_decay 0.9999)", min=0.0, max=2.0)
     lb_weight: float = opt(0.01, "weight of the Switch/Mixtral load-balancing loss", min=0.0)
     z_weight: float = opt(1e-3, "weight of the router z-loss (0 = off)", min=0.0)
     pid_weight: float = opt(0.01, "weight of the PID synergy loss L_PID (0 = off)", min=0.0)
@@ -119,6 +124,17 @@ class TrainConfig(Config):
     log_every: int = opt(50, "steps between loss records in the history", min=1)
     progress: bool = opt(True, "show a tqdm progress bar")
     num_threads: int = opt(0, "torch intra-op threads during training (0 = leave torch's setting)", min=0)
+    device: str = opt("auto", "where to train: 'auto' (the first GPU if there is one, else the CPU), 'cpu', 'cuda' or "
+                      "'cuda:N'")
+    precision: str = opt("fp32", "'fp32', or 'bf16' (autocast of the forward pass to bfloat16; CUDA only)",
+                         choices=("fp32", "bf16"))
+    compile: bool = opt(False, "torch.compile the encoder and denoiser (the first steps pay the compilation)")
+    checkpoint_every: int = opt(0, "steps between resumable training-state files (0 = none; see train_state.py)", min=0)
+
+    def __post_init__(self):
+        validate(self)
+        if not (self.device in ("auto", "cpu", "cuda") or (self.device.startswith("cuda:") and self.device[5:].isdigit())):
+            raise config_error(self, "device", "must be 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 
 

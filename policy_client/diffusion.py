@@ -31,16 +31,23 @@ def make_betas(n_steps: int, schedule: str = "squaredcos_cap_v2") -> torch.Tenso
     raise ValueError(f"unknown beta schedule {schedule!r}")
 
 
-class NoiseSchedule:
-    """Holds abar_k (float32) and implements ``add_noise`` and the DDIM step."""
+class NoiseSchedule(torch.nn.Module):
+    """Holds abar_k (float32) and implements ``add_noise`` and the DDIM step.
+
+    ``alphas_cumprod`` is a registered, non-persistent buffer: it follows the policy to its
+    device (``policy.to("cuda")``) and stays out of the state dict (it is derived from the config).
+    """
+
+    alphas_cumprod: torch.Tensor  # (K,)
 
     def __init__(self, n_steps: int, schedule: str = "squaredcos_cap_v2", clip_sample: bool = True, prediction: str = "epsilon"):
+        super().__init__()
         if prediction not in ("epsilon", "sample"):
             raise ValueError(f"prediction={prediction!r} must be 'epsilon' or 'sample'")
         self.n_steps = n_steps
         self.prediction = prediction
         betas = make_betas(n_steps, schedule)
-        self.alphas_cumprod = torch.cumprod(1.0 - betas, 0).float()  # (K,)
+        self.register_buffer("alphas_cumprod", torch.cumprod(1.0 - betas, 0).float(), persistent=False)  # (K,)
         self.clip_sample = clip_sample
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -63,7 +70,7 @@ class NoiseSchedule:
     def ddim_step(self, x: torch.Tensor, out: torch.Tensor, k: int, k_prev: int) -> torch.Tensor:
         """One DDIM step from x_k given the denoiser output (eps_hat or x0_hat)."""
         ab = self.alphas_cumprod[k]
-        ab_prev = self.alphas_cumprod[k_prev] if k_prev >= 0 else torch.tensor(1.0)
+        ab_prev = self.alphas_cumprod[k_prev] if k_prev >= 0 else ab.new_tensor(1.0)
         if self.prediction == "epsilon":
             eps = out
             x0 = (x - (1 - ab).sqrt() * eps) / ab.sqrt()

@@ -147,7 +147,7 @@ class SinusoidalEmbedding(nn.Module):
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=k.device) / max(half - 1, 1))
         a = k.float()[:, None] * freqs[None]  # (B, half)
         return torch.cat([a.sin(), a.cos()], dim=-1)  # (B, dim)
 
@@ -287,19 +287,28 @@ class EGTSPolicy(nn.Module):
         return ChunkPlan(h=h, cond=self.condition(obs, tokens, h), gate=self.moe.gate(h))
 
     # ----------------------------------------------------------------- training
+    def draw_noise(self, batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The diffusion noise (B, H, D_act) and timesteps (B,) of a training batch, drawn on the
+        generator's device (CPU by default: the same draws whatever device the model is on)."""
+        noise = torch.randn((batch, self.cfg.horizon, self.cfg.action_dim), generator=generator)
+        k = torch.randint(0, self.schedule.n_steps, (batch,), generator=generator)
+        return noise, k
+
     def loss(
         self, obs: torch.Tensor, action: torch.Tensor, tokens: torch.Tensor, generator: torch.Generator | None = None,
-        retrieved: torch.Tensor | None = None,
+        retrieved: torch.Tensor | None = None, noise: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, ChunkPlan]:
         """Denoising MSE (on eps or x0, per ``cfg.prediction``): obs (B, To, D_obs), action (B, H, D_act) raw;
-        ``retrieved`` (B, R, H, D_act + 1) only with ``cfg.retrieval_cond`` = R > 0."""
+        ``retrieved`` (B, R, H, D_act + 1) only with ``cfg.retrieval_cond`` = R > 0.  ``noise`` is
+        ``(eps (B, H, D_act), k (B,))`` from :meth:`draw_noise`; without it they are drawn here from
+        ``generator``.  Either way they are moved to the model's device."""
         p = self.plan(obs, tokens)
         w = self.moe.weights_for(p.gate)  # (B, H, N)
         x0 = self.action_norm.normalize(action)  # (B, H, D_act)
-        noise = torch.randn(x0.shape, generator=generator)
-        k = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), generator=generator)
-        out = self.denoiser(self.schedule.add_noise(x0, noise, k), k, p.cond, w, retrieved)  # (B, H, D_act)
-        return F.mse_loss(out, self.schedule.target(x0, noise)), p
+        eps, k = noise if noise is not None else self.draw_noise(x0.shape[0], generator)
+        eps, k = eps.to(x0.device), k.to(x0.device)  # (B, H, D_act), (B,)
+        out = self.denoiser(self.schedule.add_noise(x0, eps, k), k, p.cond, w, retrieved)  # (B, H, D_act)
+        return F.mse_loss(out, self.schedule.target(x0, eps)), p
 
     # ----------------------------------------------------------------- sampling
     @torch.no_grad()
@@ -320,10 +329,11 @@ class EGTSPolicy(nn.Module):
         """
         w = self.moe.weights_for(plan.gate) if weights is None else weights
         b = plan.h.shape[0]
-        x = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), generator=generator)  # (B, H, D_act)
+        dev = plan.h.device
+        x = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), generator=generator).to(dev)  # (B, H, D_act)
         ks = self.schedule.ddim_timesteps(ddim_steps or self.cfg.ddim_steps)
         for i, k in enumerate(ks):
             k_prev = ks[i + 1] if i + 1 < len(ks) else -1
-            out = self.denoiser(x, torch.full((b,), k, dtype=torch.long), plan.cond, w, retrieved)
+            out = self.denoiser(x, torch.full((b,), k, dtype=torch.long, device=dev), plan.cond, w, retrieved)
             x = self.schedule.ddim_step(x, out, k, k_prev)  # (B, H, D_act)
         return self.action_norm.unnormalize(x)
