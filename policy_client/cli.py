@@ -42,7 +42,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from .checkpoint import save_checkpoint
     from .placement import resolve_device
-    from .train_state import default_state_path
+    from .train_state import default_state_path, read_state
     from .trainer import train_policy
 
     # the ModelConfig fields given as flags; obs/action sizes and the task vocabulary not given come from the demos
@@ -52,6 +52,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.restart and os.path.exists(state):
         os.unlink(state)
     dev = resolve_device(tc.device)  # a GPU this machine lacks is refused here, before the demos load
+    if os.path.exists(state):
+        read_state(state)  # a corrupt or foreign file is refused before anything else is said or loaded
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"skillmemo-policy train: device {dev}" + (" (auto)" if tc.device == "auto" else "")
               + (f", resuming from {state}" if os.path.exists(state) else ""), file=sys.stderr, flush=True)

@@ -158,6 +158,7 @@ class TrainResult:
     raw: EGTSPolicy  # the optimised weights, on the CPU
     history: list[dict] = field(default_factory=list)
     seconds: float = 0.0  # training seconds of this run, earlier invocations of a resumed run included
+    cpu_seconds: float = 0.0  # the same in CPU time of this process (all its threads)
     samples_per_s: float = 0.0  # of this call
     step: int = 0  # optimiser steps done (TrainConfig.steps unless stopped early with ``until``)
     resumed_from: int = 0  # the step this call started from (0: a fresh run)
@@ -216,7 +217,7 @@ class Trainer:
                 torch.set_num_threads(previous)
 
     # ------------------------------------------------------------------ state
-    def _state(self, step, opt, ema, sched, rng, gen, history, seconds, world) -> dict:
+    def _state(self, step, opt, ema, sched, rng, gen, history, seconds, cpu_seconds, world) -> dict:
         def cpu(sd):
             return {k: v.detach().cpu() for k, v in sd.items()}
 
@@ -229,7 +230,7 @@ class Trainer:
             "syn_heads": cpu(self.syn_heads.state_dict()) if self.syn_heads is not None else None,
             "route_info": {"on_step": sched.on_step, "ema": sched._ema, "hist": list(sched._hist)},
             "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state(), "torch_global": torch.get_rng_state()},
-            "history": history, "seconds": seconds,
+            "history": history, "seconds": seconds, "cpu_seconds": cpu_seconds,
         }
 
     def _restore(self, blob, opt, ema, sched, rng, gen) -> None:
@@ -273,12 +274,13 @@ class Trainer:
                                   c.route_info_ramp)
         ema = EMA(policy, c.ema_decay, c.ema_power) if c.ema_decay > 0 and group.is_main else None
         history: list[dict] = []
-        start, before = 0, 0.0
+        start, before, before_cpu = 0, 0.0, 0.0
         if self.state_path is not None and self.state_path.exists():
             blob = read_state(self.state_path)
             check_resumable(self.state_path, blob, policy.cfg.to_dict(), c.to_dict(), data_fingerprint(ds))
             self._restore(blob, opt, ema, sched, rng, gen)
-            start, before, history = blob["step"], float(blob.get("seconds", 0.0)), list(blob.get("history", []))
+            start, history = blob["step"], list(blob.get("history", []))
+            before, before_cpu = float(blob.get("seconds", 0.0)), float(blob.get("cpu_seconds", 0.0))
             if group.is_main:
                 log.info("resuming %s at step %d of %d (written by %d process(es))", self.state_path, start, c.steps,
                          blob.get("world_size", 1))
@@ -288,7 +290,7 @@ class Trainer:
         autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=c.precision == "bf16")
         world = float(group.world)  # gate terms whose gradient reaches only this rank's rows are scaled by it
         policy.train()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         bar = tqdm(range(start, stop), desc="train", disable=not (c.progress and group.is_main), dynamic_ncols=True,
                    initial=start, total=c.steps)
         n = len(ds)
@@ -297,7 +299,8 @@ class Trainer:
         def save(step_done: int) -> None:
             if self.state_path is not None and group.is_main:
                 write_state(self.state_path, self._state(step_done, opt, ema, sched, rng, gen, history,
-                                                         before + time.perf_counter() - t0, group.world))
+                                                         before + time.perf_counter() - t0,
+                                                         before_cpu + time.process_time() - c0, group.world))
 
         for step in bar:
             if not (c.progress and group.is_main) and group.is_main and step > start and time.perf_counter() - beat >= HEARTBEAT_S:
@@ -381,7 +384,7 @@ class Trainer:
             if c.checkpoint_every and (step + 1) % c.checkpoint_every == 0 and step + 1 < stop:
                 save(step + 1)
         bar.close()
-        secs = time.perf_counter() - t0
+        secs, cpu = time.perf_counter() - t0, time.process_time() - c0
         if stop > start or (self.state_path is not None and not self.state_path.exists()):
             save(stop)
         group.barrier()
@@ -399,7 +402,7 @@ class Trainer:
             base[task_name] = toks
         final.trained_tasks = policy.trained_tasks = base
         return TrainResult(
-            policy=final, raw=policy, history=history, seconds=before + secs,
+            policy=final, raw=policy, history=history, seconds=before + secs, cpu_seconds=before_cpu + cpu,
             samples_per_s=(stop - start) * c.batch_size / max(secs, 1e-9), step=stop, resumed_from=start,
             device=str(device), world_size=group.world,
         )

@@ -32,6 +32,7 @@ import sys
 
 # subcommand -> (module under skillmemo.study with build_parser() and main(argv), one line on what it studies)
 STUDIES: dict[str, tuple[str, str]] = {
+    "curve": ("curve", "a learning curve: success on validation seeds against training steps and CPU-hours, resumable"),
     "memory-check": ("memory_check", "does memory help MY policy? pre-checks P0-P3, memory on/off paired on any env, a verdict page"),
     "fewshot": ("fewshot", "few-shot composition from demos in-process: memory mechanisms on held-out pairs, offline then closed loop"),
     "fewshot-study": ("fewshot_study", "the few-shot lifelong study: k demos of unseen pairs in memory vs fine-tuning, test seeds, a fleet run"),
