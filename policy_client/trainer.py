@@ -177,6 +177,7 @@ class Trainer:
     def __init__(self, policy: EGTSPolicy, dataset: EpisodeDataset, cfg: TrainConfig, state_path: str | os.PathLike | None = None):
         self.policy, self.dataset, self.cfg = policy, dataset, cfg
         self.state_path = Path(state_path) if state_path is not None else None
+        self._compiled = False
         self.n_tasks = max(dataset.n_tasks, 1)
         self.pairs = expert_pairs(policy.cfg.n_experts)
         self.route_info = cfg.route_info if policy.cfg.n_experts > 1 else "off"
@@ -284,9 +285,10 @@ class Trainer:
             if group.is_main:
                 log.info("resuming %s at step %d of %d (written by %d process(es))", self.state_path, start, c.steps,
                          blob.get("world_size", 1))
-        if c.compile:  # in place: parameter names (state dicts, checkpoints) stay those of the eager modules
+        if c.compile and not self._compiled:  # in place: parameter names (state dicts, checkpoints) stay the eager ones
             for m in (policy.encoder, policy.denoiser):
                 m.compile()
+            self._compiled = True  # once per Trainer: a later train() call (a resume, the next milestone) reuses it
         autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=c.precision == "bf16")
         world = float(group.world)  # gate terms whose gradient reaches only this rank's rows are scaled by it
         policy.train()

@@ -75,6 +75,10 @@ class ExperimentConfig(Config):
     batch_size: int = opt(32, "training batch size", min=1)
     n_experts: int = opt(5, "experts of the EGTS model", min=1)
     model: dict = opt({}, "ModelConfig overrides shared by every method (JSON object)")
+    train: dict = opt({}, "TrainConfig overrides shared by every method, the recipe (JSON object; e.g. "
+                      '{"lr_schedule": "constant", "ema_decay": 0.9999, "ema_power": 0.75})')
+    checkpoint_every: int = opt(500, "steps between a model's resumable training-state files: a run stopped mid-training "
+                                "resumes from the last one", min=1)
     eval_episodes: int = opt(3, "test episodes per task per training seed", min=1)
     val_episodes: int = opt(2, "validation episodes per task for the lambda/delta choice", min=1)
     sweep_lam: tuple = opt((defaults.LAM,), "lambda values swept on validation seeds", of="float", min=0.0, max=1.0, min_len=1)
@@ -95,6 +99,16 @@ class ExperimentConfig(Config):
         super().__post_init__()
         from skillmemo.sim_bridge.tasks import SPLITS  # imported here: the config module stays light
 
+        from skillmemo.policy_client.config import TrainConfig
+
+        own = sorted(set(self.train) & {"seed", "steps", "batch_size", "progress", "num_threads", "checkpoint_every"})
+        if own:
+            raise config_error(self, "train", f"sets {own[0]!r}, which the study sets itself (use its own flag, e.g. "
+                               "--train-steps, --batch-size, --seeds, --checkpoint-every)")
+        try:
+            TrainConfig(**self.train)
+        except (TypeError, ValueError) as e:
+            raise config_error(self, "train", f"is not a TrainConfig: {e}") from None
         for name in ("splits", "ablation_split", "fleet_split"):
             v = getattr(self, name)
             if any(s not in SPLITS for s in (v if isinstance(v, tuple) else (v,))):
@@ -128,7 +142,8 @@ def _model_cfg(cfg: ExperimentConfig, n_experts: int):
 def _train_cfg(cfg: ExperimentConfig, seed: int, gated: bool):
     from skillmemo.policy_client.config import TrainConfig
 
-    tc = TrainConfig(seed=seed, steps=cfg.train_steps, batch_size=cfg.batch_size, progress=False, num_threads=1)
+    tc = TrainConfig(**{**cfg.train, "seed": seed, "steps": cfg.train_steps, "batch_size": cfg.batch_size, "progress": False,
+                        "num_threads": 1, "checkpoint_every": cfg.checkpoint_every})
     if not gated:  # the DP baseline: no gate, so no gate losses; everything else identical
         tc = replace(tc, lb_weight=0.0, z_weight=0.0, pid_weight=0.0)
     return tc
@@ -147,12 +162,14 @@ def _train_job(job: dict) -> dict:
     mc = ModelConfig.from_dict(job["model"])
     tc = TrainConfig.from_dict(job["train"])
     t0 = time.perf_counter()
-    res, ds = train_policy(job["demos"], mc, tc)
+    state = Path(job["ckpt"]).with_suffix(".state.pt")  # resumed from when a run stopped mid-training
+    res, ds = train_policy(job["demos"], mc, tc, state_path=state)
     fs = save_checkpoint(job["ckpt"], res.policy, tc, task_names=getattr(ds, "task_names", None),
                          extra={"method": job["method"], "split": job["split"]})
     hist = getattr(res, "history", None)
     out = {"ckpt": job["ckpt"], "feature_space": fs, "seconds": time.perf_counter() - t0, "method": job["method"],
-           "split": job["split"], "seed": tc.seed, "n_experts": mc.n_experts, "history": hist}
+           "split": job["split"], "seed": tc.seed, "n_experts": mc.n_experts, "history": hist,
+           "train_seconds": res.seconds, "train_cpu_s": res.cpu_seconds, "resumed_from": res.resumed_from}
     write_json(Path(job["result"]), out)
     return out
 
