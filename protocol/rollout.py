@@ -92,7 +92,8 @@ def episode_from_rollout(obs, actions, *, control_hz: float, task: str, task_tok
 
 def run_episode(env, policy: Policy, seed: int | None = None, *, options: Mapping[str, Any] | None = None,
                 max_steps: int | None = None, policy_name: str = "", on_step: Callable[..., Any] | None = None,
-                episode_id: str | None = None, end_episode: bool = True) -> RolloutResult:
+                episode_id: str | None = None, end_episode: bool = True,
+                perturb: Callable[[np.ndarray], np.ndarray] | None = None) -> RolloutResult:
     """Reset ``env`` with ``seed`` (and ``options``, only if given), run ``policy`` until the
     environment says done or ``max_steps`` (default ``env.max_steps``) steps were taken.
 
@@ -104,6 +105,10 @@ def run_episode(env, policy: Policy, seed: int | None = None, *, options: Mappin
     ``obs_names`` / ``action_names`` (when the env has them), ``policy``, ``task_short``
     (``env.task_spec.short`` when the env has a task spec, else ``env.task``), ``wall_time``, and
     ``telemetry`` / ``end_episode`` when there are any.
+
+    ``perturb`` (DART-style demonstrations): the env executes ``perturb(action)`` while the
+    episode records the policy's own ``action`` as the label of the state, so a demonstrator's
+    clean corrections are recorded from the states that noisy execution visits.
     """
     limit = max_steps if max_steps is not None else getattr(env, "max_steps", None)
     if limit is not None and int(limit) < 1:
@@ -118,7 +123,7 @@ def run_episode(env, policy: Policy, seed: int | None = None, *, options: Mappin
     while limit is None or k < limit:
         a = np.asarray(policy.act(obs), dtype=np.float32).reshape(-1)  # (action_dim,)
         tel = policy_telemetry(policy)
-        res = env.step(a)
+        res = env.step(a if perturb is None else np.asarray(perturb(a), dtype=np.float32).reshape(a.shape))
         obs_l.append(obs)
         act_l.append(a)
         if tel:

@@ -94,7 +94,7 @@ def cmd_collect(args) -> int:
     tasks = _tasks(args, factory is None)
     if factory is None and tasks is None:
         tasks = resolve_tasks("single")
-    stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise,
+    stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise, dart=args.dart,
                           env_overrides=overrides, env_factory=factory, env_args=env_args,
                           demonstrator=args.demonstrator,
                           demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
@@ -202,7 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--episodes", type=int, default=50, help="successful demos per task")
     c.add_argument("--out", required=True, help="output directory; one <object>-<receptacle>.mcap per task")
     c.add_argument("--seed-offset", type=int, default=0, help="first train seed to use")
-    c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity)")
+    c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity; the "
+                   "recorded label is the noisy action)")
+    c.add_argument("--dart", type=float, default=0.0, help="DART demos: std of noise on the executed dx, dy, dz only; the "
+                   "recorded label is the demonstrator's clean action from the perturbed state (default 0: off)")
     c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
     _add_env_flags(c)
     c.add_argument("--demonstrator", default=None, metavar="SPEC",

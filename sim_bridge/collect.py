@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.episodes import RECORDING_VERSION, EpisodeFormatError, EpisodeWriter, jsonable, read_metadata
 from skillmemo.protocol.rollout import run_episode
@@ -82,6 +84,8 @@ class _Job:
     demonstrator: "str | FactorySpec | Callable[..., Any] | None"  # None: the scripted expert
     demonstrator_args: dict
     max_attempts: int
+    dart: float = 0.0  # std of the noise on the executed (not the recorded) action dims dart_dims
+    dart_dims: tuple = (0, 1, 2)
 
 
 def _factory_id(factory, default: str) -> dict:
@@ -96,6 +100,8 @@ def _request(job: _Job) -> dict:
            "env": _factory_id(job.env.factory, "tabletop"), "env_settings": job.env.settings,
            "demonstrator": _factory_id(job.demonstrator, "expert"), "demonstrator_args": job.demonstrator_args,
            "recording_version": RECORDING_VERSION}
+    if job.dart:  # only when on, so that the files recorded before DART existed keep their request
+        req["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
     return json.loads(json.dumps(jsonable(req, strict=True), sort_keys=True))  # tuples as lists, as read back
 
 
@@ -140,6 +146,20 @@ class _NoDemos(Exception):
     """No attempt succeeded: the task's partial file is discarded (a file with no episode is not one a reader takes)."""
 
 
+def _dart(job: _Job, seed: list[int]):
+    """The executed action of a DART demo: Gaussian noise of std ``job.dart`` on ``job.dart_dims``,
+    clipped to [-1, 1] (the normalised action range), from an rng fixed by the task and seed."""
+    rng = np.random.default_rng([*seed, 0xDA27])
+    dims = list(job.dart_dims)
+
+    def perturb(a: np.ndarray) -> np.ndarray:
+        out = np.array(a, dtype=np.float32, copy=True)
+        out[dims] = np.clip(out[dims] + rng.normal(0.0, job.dart, len(dims)), -1.0, 1.0)
+        return out
+
+    return perturb
+
+
 def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
     """Collect one task's file; returns (path, kept, attempts, control steps), path None if no
     attempt succeeded (then no file is written)."""
@@ -158,12 +178,15 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
                 attempts += 1
                 if callable(reseed):  # noise depends on (task, seed) only
                     reseed([seed, *(int(t) for t in env.task_tokens)])
-                r = run_episode(env, demo, seed, policy_name=policy_name)
+                r = run_episode(env, demo, seed, policy_name=policy_name,
+                                perturb=_dart(job, [seed, *(int(t) for t in env.task_tokens)]) if job.dart else None)
                 steps += r.steps
                 if r.success:
                     r.episode.episode_id = f"{name}/train{seed}"
                     if job.demonstrator is None:
                         r.episode.meta["expert_noise"] = job.noise
+                    if job.dart:
+                        r.episode.meta["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
                     w.write(r.episode)
                     kept += 1
                     if bar is not None:
@@ -197,6 +220,8 @@ def collect_demos(
     progress: bool = True,
     workers: int = 1,
     overwrite: bool = False,
+    dart: float = 0.0,
+    dart_dims: "tuple[int, ...]" = (0, 1, 2),
 ) -> CollectStats:
     """Collect demos for each task into ``out_dir`` (one MCAP file per task, see the module docstring).
 
@@ -205,6 +230,11 @@ def collect_demos(
     ``env_factory(**env_args)``; ``tasks`` are then names for its ``set_task`` (``None``: the
     env's own task).  ``demonstrator`` (``None``: the scripted expert with action noise
     ``noise``) is called as ``demonstrator(env, **demonstrator_args)``.
+
+    ``dart`` > 0 records DART-style demos (Laskey et al. 2017): the env executes the
+    demonstrator's action with Gaussian noise of that std on the action dims ``dart_dims`` (the
+    tabletop's dx, dy, dz by default), and the episode records the clean action, the demonstrator's
+    correction from the perturbed state, as the label (``noise`` instead perturbs the label itself).
 
     ``workers > 1`` collects that many tasks at once in separate processes (the factories must
     then be specs or module-level callables); the files are the same as a serial run's.
@@ -251,8 +281,10 @@ def collect_demos(
     out.mkdir(parents=True, exist_ok=True)
     stats = CollectStats()
     t0 = time.perf_counter()
+    if dart < 0 or not all(isinstance(d, int) and d >= 0 for d in dart_dims):
+        raise ValueError(f"dart={dart} must be >= 0 and dart_dims={dart_dims} action indices")
     jobs = [_Job(t, episodes_per_task, out, seed_offset, noise, env_spec, demonstrator, dict(demonstrator_args or {}),
-                 max_attempts) for t in task_list]
+                 max_attempts, float(dart), tuple(dart_dims)) for t in task_list]
     finished = {} if overwrite else {i: f for i, job in enumerate(jobs) if (f := _finished(job)) is not None}  # all checked first
     todo = [job for i, job in enumerate(jobs) if i not in finished]
     partials = [out / (task_filename(job.task) + ".partial") for job in jobs]

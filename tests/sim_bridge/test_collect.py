@@ -101,3 +101,27 @@ def test_an_interrupted_parallel_collect_leaves_no_partial_file_and_resumes(tmp_
     assert len(read_episodes(out)) == 4
     stats = json.loads((out / "collect.json").read_text())
     assert sorted(stats["reused"]) == sorted(t for t, f in zip(TASKS, ["strawberry-bowl.mcap", "lemon-plate.mcap"]) if f in kept)
+
+
+def test_dart_demos_record_the_clean_action_from_the_states_noisy_execution_visits(tmp_path):
+    """DART: the env executes the expert's action plus noise on dx, dy, dz; the label is the expert's
+    own action.  Replaying the recorded observations through a fresh expert gives the recorded labels
+    exactly, and the visited states differ from the noise-free demo of the same seed."""
+    import numpy as np
+
+    from skillmemo.protocol.episodes import read_episodes
+    from skillmemo.sim_bridge.expert import ScriptedExpert
+
+    clean = collect_demos(["lemon->bowl"], 1, tmp_path / "clean", progress=False)
+    dart = collect_demos(["lemon->bowl"], 1, tmp_path / "dart", progress=False, dart=0.2)
+    assert clean.kept == dart.kept == {"lemon->bowl": 1}
+    (c,), (d,) = read_episodes(tmp_path / "clean"), read_episodes(tmp_path / "dart")
+    assert d.meta["dart"] == {"std": 0.2, "dims": [0, 1, 2]} and "dart" not in c.meta
+    expert = ScriptedExpert()
+    expert.reset(d.task, d.task_tokens)
+    replay = np.stack([expert.act(o) for o in d.obs])  # (T, 5) the clean labels
+    np.testing.assert_array_equal(replay, d.action)
+    n = min(len(c.obs), len(d.obs))
+    assert np.abs(c.obs[:n, :3] - d.obs[:n, :3]).max() > 0.01  # the noise moved the arm elsewhere (m)
+    with pytest.raises(ValueError, match="holds another collection: dart None"):  # a file of the noise-free request is not reused for DART
+        collect_demos(["lemon->bowl"], 1, tmp_path / "clean", progress=False, dart=0.2)
