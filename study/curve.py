@@ -66,6 +66,8 @@ class CurveConfig(Config):
     val_episodes: int = opt(40, "validation episodes per eval task at each milestone", min=1)
     checkpoint_every: int = opt(1000, "steps between training-state files", min=1)
     workers: int = opt(2, "training runs at once, one process and one thread each", min=1)
+    report_only: bool = opt(False, "only rewrite curve.json, curve.md and curve.png from the points written so far "
+                            "(safe beside a running curve)")
 
     def __post_init__(self):
         super().__post_init__()
@@ -261,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     args, cfg = parse_study(build_parser(), CurveConfig, argv)
     if cfg is None:
         return 2
+    if cfg.report_only:
+        print(to_markdown(summarise(cfg)))
+        return 0
     collect(cfg)
     jobs = [{"cfg": cfg.to_dict(), "method": m, "seed": s} for s in cfg.seeds for m in cfg.methods]
     if cfg.workers > 1 and len(jobs) > 1:
