@@ -39,7 +39,7 @@ D, N, L, M = 8, 5, 8, 20_000
 _LARGE_CLIENT = textwrap.dedent("""
     import json, sys, time, numpy as np
     from pathlib import Path
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     c = MemoryClient(sys.argv[1], mode="peer", timeout=600)  # a large round trip took 53 s at load 30
     q = np.random.default_rng(int(sys.argv[3])).normal(size=(1024, 8)).astype(np.float32)  # (1024, d): 32 KB
     Path(sys.argv[4]).touch()  # connected: about to send

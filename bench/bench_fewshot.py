@@ -67,7 +67,7 @@ def models(work: Path) -> tuple[object, object, bool]:
 def banks(base, own, work: Path, real: bool, entries: int, rng) -> tuple[object, ActionMemory, np.ndarray, np.ndarray]:
     """(gate LocalMemory, action memory, query windows (Q, To, D_obs), tokens (Q, K))."""
     from skillmemo.protocol.schema import BankSchema, Provenance
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     cfg = own.cfg
     if real and (work / "demos-train" / "collect.json").exists() and (work / "demos-unseen" / "collect.json").exists():

@@ -48,17 +48,17 @@ import zenoh
 
 from skillmemo.protocol import keys as keys_mod
 from skillmemo.protocol import wire
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
-from skillmemo.protocol.session import ZenohArgs
+from skillmemo.client.session import ZenohArgs
 
 M, D, N, L, TOP = 1000, 256, 5, 16, 8
 
 ECHO_SERVER = textwrap.dedent(
     """
     import queue, sys, threading, zenoh
-    from skillmemo.protocol.session import ZenohArgs
+    from skillmemo.client.session import ZenohArgs
     ep, size, mode, ll = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4] == "1"
     reply = b"x" * size
     s = ZenohArgs(mode="router", listen=[ep], low_latency=ll).open()
@@ -85,7 +85,7 @@ ECHO_SERVER = textwrap.dedent(
 LOAD_CLIENT = textwrap.dedent(
     """
     import sys, time, json, numpy as np
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.errors import MemoryUnavailable
     ep, dur, d = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
     rng = np.random.default_rng(int(sys.argv[4]))

@@ -42,7 +42,7 @@ def load() -> str:
 
 def rig():
     from skillmemo.memory_server.process import free_port
-    from skillmemo.protocol.session import ZenohArgs
+    from skillmemo.client.session import ZenohArgs
     from skillmemo.robot_bridge.env import UR5eEnv
     from skillmemo.sim_bridge.arm import PybulletArm
 

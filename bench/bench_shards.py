@@ -31,7 +31,7 @@ from _common import save, summary_us, verdict
 
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol.schema import BankSchema, Provenance
-from skillmemo.protocol.sharded import ShardedMemory
+from skillmemo.client.sharded import ShardedMemory
 
 D, N, L, TOP = 256, 5, 16, 8
 SHARDS = ("a", "b", "c")

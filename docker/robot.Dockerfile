@@ -5,6 +5,7 @@ FROM python:3.11-slim
 WORKDIR /opt/skillmemo
 COPY pyproject.toml README.md ./
 COPY protocol protocol
+COPY client client
 COPY memory_server memory_server
 COPY policy_client policy_client
 COPY sim_bridge sim_bridge

@@ -269,7 +269,7 @@ class Bank:
 
     def claim_id_space(self, base: int, end: int) -> None:
         """Allocate ids in ``[base, end)`` only: the id space of one shard of a sharded bank, so
-        ids stay unique across shards (see protocol/sharded.py).  Lock held (or not yet shared).
+        ids stay unique across shards (see client/sharded.py).  Lock held (or not yet shared).
         A bank already holding an id outside it (written by another shard, or by an unsharded
         memd) is refused with ValueError naming the bank and the id: its ids would route elsewhere."""
         if not 1 <= base < end <= ID_END:

@@ -34,11 +34,11 @@ import numpy as np
 from tqdm import tqdm
 
 from skillmemo.protocol import defaults
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.config import ArgumentParser, os_error_text
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import MAX_TIMESTAMP, BankSchema, PruneCriteria
-from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
+from skillmemo.client.session import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_args_from
 
 _DUR = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$")
 _UNIT = {"": 1, "s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
@@ -351,9 +351,9 @@ def main(argv=None) -> int:
     session = None
     try:
         if args.shards is not None:
-            from skillmemo.protocol.sharded import ShardedMemory
+            from skillmemo.client.sharded import ShardedMemory
 
-            from skillmemo.protocol.sharded import check_shards
+            from skillmemo.client.sharded import check_shards
 
             try:
                 shards = check_shards(args.shards)

@@ -38,7 +38,7 @@ import platformdirs
 
 from skillmemo.protocol import defaults, limits
 from skillmemo.protocol.config import ArgumentParser, Config, add_config_flags, config_from_args, opt
-from skillmemo.protocol.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from, zenoh_error_text
+from skillmemo.client.session import DEFAULT_ENDPOINT, ZenohArgs, add_zenoh_args, zenoh_args_from, zenoh_error_text
 
 log = logging.getLogger("skillmemo.memd")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -117,7 +117,7 @@ def data_dir_error(data: str, exc: OSError) -> str:
 def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     from threadpoolctl import threadpool_limits
 
-    from skillmemo.protocol.sharded import id_space
+    from skillmemo.client.sharded import id_space
 
     from .local import LocalMemory
     from .service import MemoryService, bank_summary

@@ -72,7 +72,7 @@ class ServedRetrieval(RetrievalRequest):
     # time.perf_counter() when the request arrived, for the latency the bank records (the
     # service stamps its queue entries); None = when retrieve_many is called
     received: float | None = None
-    # one shard's answer to a sharded client (protocol/sharded.py): its top-N with values, no
+    # one shard's answer to a sharded client (client/sharded.py): its top-N with values, no
     # gate applied and no usage counted (the client merges, gates and reports back)
     ungated: bool = False
 
@@ -113,7 +113,7 @@ class LocalMemory(Memory):
     def __init__(self, data_dir: str | Path | None = None, half_life_s: float = defaults.HALF_LIFE_S, flush_interval_s: float = defaults.FLUSH_INTERVAL_S,
                  request_id_window: int = limits.REQUEST_ID_WINDOW, id_space: tuple[int, int] | None = None):
         """``request_id_window``: how many insert request ids per bank are remembered.
-        ``id_space``: ``(base, end)``, the ids of one shard (``protocol.sharded.id_space``): every
+        ``id_space``: ``(base, end)``, the ids of one shard (``client.sharded.id_space``): every
         bank allocates its ids there, and a stored bank holding others is refused (ValueError)."""
         if isinstance(request_id_window, bool) or not isinstance(request_id_window, int) or request_id_window < 1:
             raise ValueError(f"request_id_window={request_id_window!r} must be an integer >= 1")

@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 
 from skillmemo.protocol import keys, wire
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import MemoryUnavailable
-from skillmemo.protocol.transport import Transport
+from skillmemo.client.transport import Transport
 
 
 _PORTS_FROM = 10000  # free_port's lowest port: above the well-known and most registered services

@@ -47,7 +47,7 @@ Rejections are counted by code (``server.rejected``) and logged at most once per
 ``log_interval_s`` seconds, with the count of the ones not logged in between.
 
 Reply sizes: no reply is larger than ``max_reply_bytes`` (memd sets it to its session's
-:func:`~skillmemo.protocol.session.message_limit`: ``limits.MAX_PAYLOAD_BYTES``, 8 MB, on
+:func:`~skillmemo.client.session.message_limit`: ``limits.MAX_PAYLOAD_BYTES``, 8 MB, on
 zenoh's ordinary transport, about 40 KB on the low-latency one, which does not fragment and
 whose link an oversized message breaks).  An ``entries`` page is cut short to fit (a shorter
 page is still a page: the next one starts after it); a reply that cannot shrink (a retrieval of
@@ -65,7 +65,7 @@ A shard (``shard="a"``, ``skillmemo-memd --shard a``) serves ``skillmemo/v1/_sha
 (:mod:`skillmemo.protocol.keys`), answers each query on its own concrete key (so a fan-out query
 ``skillmemo/v1/_shard/*/<bank>/retrieve`` tells the client which shard answered), names itself
 in every error reply (``{"code", "message", "shard"}``), allocates entry ids in its own id space
-(:func:`skillmemo.protocol.sharded.id_space`, set on the LocalMemory by memd), and declares a
+(:func:`skillmemo.client.sharded.id_space`, set on the LocalMemory by memd), and declares a
 second liveliness token ``skillmemo/v1/_alive/shard/a/<server_id>``.  A retrieval marked
 ``ungated`` (a sharded client's) is answered with this shard's top-N, values included, and no
 usage counted; the client reports what made the merged top-N with a ``usage`` request

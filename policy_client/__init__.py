@@ -33,7 +33,7 @@ Minimal use::
     from skillmemo.policy_client.trainer import train_policy
     from skillmemo.policy_client.memory import build_memory
     from skillmemo.policy_client.runtime import SkillMemoPolicy
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     res, ds = train_policy("demos/", {"n_experts": 5}, TrainConfig())  # obs/action dims, task vocab from the demos
     mem = open_memory("zenoh:tcp/127.0.0.1:7447", timeout=0.05)   # or "local", "local:/dir", "zenoh:robot.json5"

@@ -31,7 +31,7 @@ import logging
 import sys
 
 from skillmemo.protocol.config import add_config_flags, config_from_args
-from skillmemo.protocol.session import add_zenoh_args
+from skillmemo.client.session import add_zenoh_args
 
 from .config import MemoryBuildConfig, ModelConfig, TrainConfig
 
@@ -54,7 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def memory_spec(args: argparse.Namespace) -> str:
-    """The :func:`~skillmemo.protocol.factory.open_memory` spec the flags name: ``--memory SPEC``,
+    """The :func:`~skillmemo.client.factory.open_memory` spec the flags name: ``--memory SPEC``,
     or its shorthands ``--data DIR`` (``local:DIR``), ``--connect EP`` (``zenoh:EP``, repeatable)
     and ``--config FILE`` (``zenoh:FILE``); none of them is ``local`` (RAM only)."""
     given = [f for f, v in (("--memory", args.memory), ("--data", args.data), ("--connect", args.connect),
@@ -77,7 +77,7 @@ def memory_spec(args: argparse.Namespace) -> str:
 
 
 def _memory(args: argparse.Namespace):
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     spec = memory_spec(args)
     mode = args.mode if spec.startswith("zenoh:") or spec.endswith(".json5") else None

@@ -195,7 +195,7 @@ def precheck(policy: EGTSPolicy, demos: "str | Sequence[Episode]", unseen_demos:
              n_sensitivity: int = 256, n_boot: int = 1000, seed: int = 0) -> dict:
     """P0-P3 (module docstring) as one JSON-ready dict.  ``delta`` -1 fuses every retrieval (the
     reliability gate is a runtime choice; the pre-check asks what fusion does when it happens)."""
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     t0 = time.perf_counter()
     policy.eval()

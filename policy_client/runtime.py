@@ -471,7 +471,7 @@ def load_policy(
     """Factory for ``skillmemo-sim eval --policy skillmemo.policy_client.runtime:load_policy``.
 
     ``ckpt``: checkpoint path.  ``memory``: any :class:`Memory`, or an
-    :func:`~skillmemo.protocol.factory.open_memory` spec (``"local:/dir"``,
+    :func:`~skillmemo.client.factory.open_memory` spec (``"local:/dir"``,
     ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``), which this policy then opens
     (with ``memory_timeout`` and ``mode``) and closes.  ``connect``: shorthand for
     ``memory="zenoh:<connect>"``.  Without either, memory is off.  ``fusion``: the whole
@@ -484,7 +484,7 @@ def load_policy(
         pol = load_policy("runs/egts.pt", memory="zenoh:tcp/127.0.0.1:7447", bank="skills", deadline_s=0.01)
         pol = load_policy("runs/egts.pt", memory="local:/srv/bank", fusion=FusionConfig(bank="skills", lam=0.25))
     """
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     from .checkpoint import load_checkpoint
 

@@ -3,9 +3,9 @@
 * ``LocalMemory`` (the memory server's ``local`` module, found by ``open_memory("local")``
   through the ``skillmemo.memory`` entry point) — the bank in this process (with or without a
   durable store);
-* :class:`skillmemo.protocol.client.MemoryClient` — a remote ``skillmemo-memd`` over Zenoh.
+* :class:`skillmemo.client.client.MemoryClient` — a remote ``skillmemo-memd`` over Zenoh.
 
-Open either with :func:`skillmemo.protocol.factory.open_memory` (``"local"``, ``"local:/dir"``,
+Open either with :func:`skillmemo.client.factory.open_memory` (``"local"``, ``"local:/dir"``,
 ``"zenoh:tcp/127.0.0.1:7447"``, ``"zenoh:/etc/robot.json5"``).
 
 Both take the same parameters under the same names (the memory server's ``test_congruence.py``
@@ -93,7 +93,7 @@ class Memory(abc.ABC):
 
         A remote memory sends a batch larger than one message (``limits.MAX_PAYLOAD_BYTES``) as
         several consecutive exactly-once inserts under ids derived from ``request_id``
-        (:mod:`~skillmemo.protocol.transport`), after checking the whole batch: a failure part-way
+        (:mod:`~skillmemo.client.transport`), after checking the whole batch: a failure part-way
         leaves a prefix committed, and the retry with the same ``request_id`` completes it once."""
 
     def retrieve(

@@ -8,7 +8,7 @@ states them in one place)."""
 # grows with the size: at 64 MB each step held every other thread out for 110-140 ms, at 8 MB for
 # 13-18 ms, at 4 MB for about 4 ms (bench/bench_message_size.py, BENCHMARKS.md), so no single
 # message may be large enough for that to pass a small retrieval's budget.  The clients split a
-# batch that does not fit into consecutive requests (protocol/transport.py); memd refuses a
+# batch that does not fit into consecutive requests (client/transport.py); memd refuses a
 # larger request (``too_large``) and a reply it cannot shrink (``payload_too_large``).
 MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
 # On zenoh's low-latency transport (``--low-latency``), which does not fragment, one message must

@@ -173,7 +173,7 @@ class BankSchema:
 
     # ------------------------------------------------------------------ what fits the bank
     # The bank's checks (memory_server/bank.py calls these), here so that a client that must
-    # split a batch over several messages (protocol/transport.py) refuses it whole, with the
+    # split a batch over several messages (client/transport.py) refuses it whole, with the
     # bank's own error, before it sends any piece.
     def check_space(self, feature_space: str) -> None:
         if not isinstance(feature_space, str):

@@ -106,7 +106,7 @@ class RetrieveRequest(Request, kw_only=True):
     top_n: int
     feature_space: str
     delta: Optional[float] = None
-    # True: a sharded client asks one shard for its own top-N to merge (protocol/sharded.py):
+    # True: a sharded client asks one shard for its own top-N to merge (client/sharded.py):
     # every result carries its values whatever its mean, and the shard counts no use or failure
     # (the client gates the merged set and reports what it used with a UsageRequest).
     # Absent or False: the one-memd retrieval, gated and counted by the server.

@@ -167,7 +167,7 @@ class UR5eEnv:
             self.servo = ServoLoop(self.arm, self.limits, hold_after_s=cfg.hold_after_s, stop_after_s=cfg.stop_after_s,
                                    interp_s=1.0 / self.control_hz, rt_priority=cfg.rt_priority)
             if session is None:
-                from skillmemo.protocol.session import ZenohArgs
+                from skillmemo.client.session import ZenohArgs
 
                 session = ZenohArgs(mode=cfg.zenoh_mode, connect=list(cfg.connect), listen=list(cfg.listen)).open()
             self._session = session

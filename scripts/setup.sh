@@ -51,5 +51,5 @@ step 3 "installing $WHAT"
 case ",$EXTRAS," in *,all,*|*,policy,*) with_heartbeat .venv/bin/python -m pip install "${PIP_QUIET[@]}" torch==2.13.0 ;; esac
 with_heartbeat .venv/bin/python -m pip install "${PIP_QUIET[@]}" -e "$SPEC"
 step 4 "checking the install"
-.venv/bin/python -c "import skillmemo.protocol, skillmemo.memory_server; print('      skillmemo installed with extras: ${EXTRAS}')"
+.venv/bin/python -c "import skillmemo.protocol, skillmemo.client, skillmemo.memory_server; print('      skillmemo installed with extras: ${EXTRAS}')"
 printf 'done in %dm%02ds\n' "$(((SECONDS - T0) / 60))" "$(((SECONDS - T0) % 60))"

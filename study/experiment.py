@@ -412,7 +412,7 @@ class Experiment:
         from skillmemo.policy_client.checkpoint import load_checkpoint
         from skillmemo.policy_client.config import MemoryBuildConfig
         from skillmemo.policy_client.memory import build_memory
-        from skillmemo.protocol.factory import open_memory
+        from skillmemo.client.factory import open_memory
 
         torch.set_num_threads(1)
         for split in splits:

@@ -217,7 +217,7 @@ def gate_memory(policy, episodes: list, delta: float):
     the segments, so nothing is pruned); returns (memory, its MemoryBuildConfig)."""
     from skillmemo.policy_client.config import MemoryBuildConfig
     from skillmemo.policy_client.memory import build_memory
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
 
     L = policy.cfg.horizon
     cap = max(1000, 2 * sum(len(e) // L for e in episodes))

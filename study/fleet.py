@@ -66,7 +66,7 @@ import numpy as np
 from skillmemo.protocol.config import ArgumentParser, Config, config_from_args, opt, os_error_text
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import Memory
-from skillmemo.protocol.session import zenoh_args_from
+from skillmemo.client.session import zenoh_args_from
 
 from .layout import FleetEpisode
 
@@ -181,7 +181,7 @@ class RetriedWrites(Memory):
 def build_parser() -> argparse.ArgumentParser:
     from skillmemo.protocol.config import add_config_flags
     from skillmemo.policy_client.config import FusionConfig
-    from skillmemo.protocol.session import DEFAULT_ENDPOINT, add_zenoh_args
+    from skillmemo.client.session import DEFAULT_ENDPOINT, add_zenoh_args
 
     ap = ArgumentParser(prog="skillmemo-robot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -293,7 +293,7 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
 
     from skillmemo.policy_client.checkpoint import load_checkpoint
     from skillmemo.policy_client.runtime import SkillMemoPolicy
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.contracts import parse_factory_args
     from skillmemo.protocol.rollout import run_episode
     from skillmemo.robot_bridge.planner import AsyncPlanner

@@ -5,7 +5,7 @@ A module can if it imports or skips on (``importorskip``) a module the venv lack
 needs an extra (policy_client, sim_bridge, robot_bridge, study), directly or through a test
 helper, or names such a part's console script or module (``skillmemo-sim``, ``-m
 skillmemo.study.fleet``).  The other modules import only the standard library, what the venv has
-and ``skillmemo.protocol`` / ``skillmemo.memory_server``, whose code has no branch on the extras
+and ``skillmemo.protocol`` / ``skillmemo.client`` / ``skillmemo.memory_server``, whose code has no branch on the extras
 and imports only the core's declared dependencies (``test_layering``): they run the same code on
 the same packages as in the full venv's pass, which ran them, so that pass deselects them.
 
@@ -23,7 +23,7 @@ from functools import lru_cache
 from pathlib import Path
 
 TESTS = Path(__file__).resolve().parent
-CORE_PARTS = {"protocol", "memory_server"}  # the parts the core venv has whole
+CORE_PARTS = {"protocol", "client", "memory_server"}  # the parts the core venv has whole
 # console scripts and modules of the parts that need an extra, as a test may start them
 EXTRAS_NAMED = re.compile(r"skillmemo[-.](sim|study|robot|policy|lerobot|policy_client|sim_bridge|robot_bridge)\b")
 

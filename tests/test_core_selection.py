@@ -16,7 +16,7 @@ CASES = {
     "a console script of such a part": ("import subprocess\nsubprocess.run(['skillmemo-study', '--help'])\n", True),
     "a module of such a part, run with -m": ("CMD = ['python', '-m', 'skillmemo.study.fleet']\n", True),
     "the core only": ("import json\nimport numpy as np\nfrom skillmemo.memory_server.process import MemdProcess\n"
-                      "from skillmemo.protocol.client import MemoryClient\n", False),
+                      "from skillmemo.client.client import MemoryClient\n", False),
     "a skip on what the core has": ("import pytest\nzenoh = pytest.importorskip('zenoh')\n", False),
     "a test helper of the core": ("from float_tol import cosine_tol\nimport policy_synth\n", False),
 }

@@ -16,10 +16,10 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from skillmemo.memory_server.process import MemdProcess, free_port  # noqa: E402
-from skillmemo.protocol.client import MemoryClient  # noqa: E402
+from skillmemo.client.client import MemoryClient  # noqa: E402
 from skillmemo.protocol.errors import MemoryUnavailable  # noqa: E402
 from skillmemo.protocol.schema import BankSchema, Provenance  # noqa: E402
-from skillmemo.protocol.session import ZenohArgs  # noqa: E402
+from skillmemo.client.session import ZenohArgs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 ZDIR = ROOT / "docker" / "zenoh"

@@ -1,5 +1,8 @@
-"""The import graph: protocol at the bottom; memory_server, policy_client and sim_bridge on it;
-robot_bridge on protocol only; the study on top; and no part reaches into another part's private names."""
+"""The import graph: protocol (the contracts) at the bottom; the client (MemoryClient, ShardedMemory,
+the transport, the Zenoh session flags, open_memory) on it; memory_server and policy_client on both;
+sim_bridge on protocol; robot_bridge on protocol and the client's session; the study on top; no
+part reaches into another part's private names; and no module-level import circle, between parts
+or between the modules of one part."""
 
 import ast
 import re
@@ -12,11 +15,12 @@ ROOT = Path(__file__).resolve().parent.parent
 # part -> the parts it may import (besides itself)
 ALLOWED = {
     "protocol": set(),
-    "memory_server": {"protocol"},
-    "policy_client": {"protocol"},
+    "client": {"protocol"},  # open_memory's local mode: the skillmemo.memory entry point, not an import
+    "memory_server": {"protocol", "client"},  # skillmemo-mem and MemdProcess are clients of memd
+    "policy_client": {"protocol", "client"},
     "sim_bridge": {"protocol"},
-    "robot_bridge": {"protocol"},
-    "study": {"protocol", "memory_server", "policy_client", "sim_bridge", "robot_bridge"},
+    "robot_bridge": {"protocol", "client"},  # the Zenoh session of its perception (client.session)
+    "study": {"protocol", "client", "memory_server", "policy_client", "sim_bridge", "robot_bridge"},
 }
 
 
@@ -51,7 +55,7 @@ def _private(name: str) -> bool:
 
 
 def _module_of(f: Path) -> str:
-    """The dotted skillmemo module a source file is (``skillmemo.protocol.client``)."""
+    """The dotted skillmemo module a source file is (``skillmemo.client.client``)."""
     rel = f.relative_to(ROOT).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
@@ -139,9 +143,9 @@ def _guarded(tree: ast.AST) -> set[int]:
     return lines
 
 
-@pytest.mark.parametrize("part", ["protocol", "memory_server"])
+@pytest.mark.parametrize("part", ["protocol", "client", "memory_server"])
 def test_the_core_imports_only_its_declared_dependencies(part):
-    """protocol and memory_server (what ``EXTRAS=core`` installs) import only the standard library
+    """protocol, the client and memory_server (what ``EXTRAS=core`` installs) import only the standard library
     and the project's own dependencies (no extra), but for optional imports guarded by
     ``except ImportError``: so the core-only venv runs their code as the full one does, and the
     core-only pass of .ci/run need not run their tests again (tests/core_selection.py)."""
@@ -169,3 +173,108 @@ def test_the_core_imports_only_its_declared_dependencies(part):
                     bad.append(f"{f.relative_to(ROOT)}:{node.lineno} imports {top} (distribution {sorted(dists) or '?'}), "
                                f"not a core dependency {sorted(core)}")
     assert not bad, "\n".join(bad)
+
+
+PARTS = sorted(ALLOWED)
+
+
+def _runs_at_import(tree: ast.Module):
+    """The import statements a module runs when it is imported: at module level (inside ``if``,
+    ``try`` and ``with`` too), not inside a function or class body, nor under ``if TYPE_CHECKING``."""
+    todo = list(tree.body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        elif isinstance(node, ast.If):
+            if "TYPE_CHECKING" not in ast.unparse(node.test):
+                todo += node.body
+            todo += node.orelse
+        elif isinstance(node, (ast.Try, getattr(ast, "TryStar", ast.Try))):
+            todo += node.body + node.orelse + node.finalbody + [s for h in node.handlers for s in h.body]
+        elif isinstance(node, ast.With):
+            todo += node.body
+
+
+def module_graph(parts=None) -> dict[str, set[str]]:
+    """skillmemo module -> the skillmemo modules it imports at import time (relative imports
+    resolved; ``from pkg import sub`` is an edge to the submodule ``pkg.sub``)."""
+    files = {_module_of(f): f for part in (parts or PARTS) for f in sorted((ROOT / part).rglob("*.py"))}
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for here, f in files.items():
+        package = here if f.name == "__init__.py" else here.rsplit(".", 1)[0]
+        for node in _runs_at_import(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            else:
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - (node.level - 1)]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                targets = [f"{mod}.{a.name}" if f"{mod}.{a.name}" in files else mod for a in node.names]
+            graph[here] |= {t for t in targets if t in files and t != here}
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out = []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_circle_between_modules():
+    """No module-level import circle anywhere in the parts, within a part or across parts
+    (an import inside a function runs later and is not one)."""
+    circles = import_circles(module_graph())
+    assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)
+
+
+def test_the_circle_check_catches_what_it_should(tmp_path):
+    """The checker itself, on a made-up part: a circle through relative, absolute and
+    ``from pkg import sub`` imports is found; imports inside functions and under TYPE_CHECKING are not edges."""
+    pkg = tmp_path / "fake"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from .b import f\n")
+    (pkg / "b.py").write_text("from skillmemo.fake.sub import c\ndef f():\n    from . import d\n")
+    (pkg / "sub" / "c.py").write_text("try:\n    from .. import a\nexcept ImportError:\n    pass\n")
+    (pkg / "d.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import b\n")
+    globals()["ROOT"], old = tmp_path, ROOT
+    try:
+        graph = module_graph(["fake"])
+    finally:
+        globals()["ROOT"] = old
+    assert graph["skillmemo.fake.d"] == set() and graph["skillmemo.fake.b"] == {"skillmemo.fake.sub.c"}
+    assert import_circles(graph) == [["skillmemo.fake.a", "skillmemo.fake.b", "skillmemo.fake.sub.c"]]

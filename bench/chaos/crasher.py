@@ -85,8 +85,8 @@ def value_hash(value: np.ndarray) -> str:
 
 # ---------------------------------------------------------------------------- client process
 def _open(args):
-    from skillmemo.protocol.client import MemoryClient
-    from skillmemo.protocol.sharded import ShardedMemory
+    from skillmemo.client.client import MemoryClient
+    from skillmemo.client.sharded import ShardedMemory
 
     endpoints = args.endpoint.split(",")
     if args.shards:  # client mode: one router at a time, the next on failure (a peer linked to several
@@ -295,7 +295,7 @@ def run_crasher(workdir: str | Path, cycles: int = 25, clients: int = 3, up_s: t
     one of them per cycle."""
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol.schema import BankSchema
-    from skillmemo.protocol.sharded import ShardedMemory
+    from skillmemo.client.sharded import ShardedMemory
 
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)

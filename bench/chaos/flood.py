@@ -66,7 +66,7 @@ def _rss_mb(pid: int) -> float:
 
 def probe_main(args) -> int:
     """Small retrievals with a 50 ms deadline until ``--stop-file`` exists: JSON on stdout."""
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
 
     rng = np.random.default_rng(1)
@@ -95,7 +95,7 @@ def probe_main(args) -> int:
 
 def flood_main(args) -> int:
     """``--large`` large requests at once over ``--sessions`` sessions: counts of outcomes as JSON on stdout."""
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.errors import MemoryBusy, MemoryRejected, MemoryUnavailable
     from skillmemo.protocol.schema import Provenance
 

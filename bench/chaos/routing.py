@@ -2,7 +2,7 @@
 
 Computed for 3, 10 and 30 robots (30,000 entries, robot ids without episodes: the uneven case
 the issue saw): the old routing (rendezvous on the robot id alone, reproduced here as the
-baseline) against the shipped one (:func:`skillmemo.protocol.sharded.owners_of_entries`:
+baseline) against the shipped one (:func:`skillmemo.client.sharded.owners_of_entries`:
 rendezvous per entry on its provenance and key).  Then the real thing: three shard processes,
 30 robots' entries inserted through ``ShardedMemory``, each shard's entry count read back.
 
@@ -59,7 +59,7 @@ class RoutingResult:
 def run_routing(workdir: Path, entries: int = 30_000) -> RoutingResult:
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol.schema import BankSchema, Provenance
-    from skillmemo.protocol.sharded import ShardedMemory, owners_of_entries
+    from skillmemo.client.sharded import ShardedMemory, owners_of_entries
 
     res = RoutingResult(entries)
     rng = np.random.default_rng(0)

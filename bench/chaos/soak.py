@@ -47,7 +47,7 @@ REPORT_END = "<!-- soak:end -->"
 
 def robot_main(args) -> int:
     """One robot: its counts as JSON on stdout."""
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.errors import MemoryRejected, MemoryUnavailable
     from skillmemo.protocol.schema import Provenance
 

@@ -98,8 +98,8 @@ def run(workdir: Path, rounds: int = 20) -> WildcardResult:
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol import codec, keys
     from skillmemo.protocol.schema import BankSchema, Provenance
-    from skillmemo.protocol.session import ZenohArgs
-    from skillmemo.protocol.sharded import ShardedMemory
+    from skillmemo.client.session import ZenohArgs
+    from skillmemo.client.sharded import ShardedMemory
 
     res = WildcardResult(rounds=rounds)
     t0 = time.monotonic()

@@ -8,7 +8,7 @@ import zenoh
 from skillmemo.protocol import codec, keys, limits, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
 from skillmemo.protocol.schema import SCHEMA_VERSION, BankSchema, Provenance
-from skillmemo.protocol.session import ZenohArgs
+from skillmemo.client.session import ZenohArgs
 
 D, N, L = 16, 5, 4
 

@@ -16,7 +16,7 @@ WORKER = textwrap.dedent(
     """
     import json, sys
     import numpy as np
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.schema import Provenance
     endpoint, robot, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     rng = np.random.default_rng(int(robot[-1]))

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from skillmemo.memory_server.local import LocalMemory
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
-from skillmemo.protocol.factory import open_memory
+from skillmemo.client.factory import open_memory
 from skillmemo.protocol.interface import Memory, RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
-from skillmemo.protocol.sharded import ShardedMemory
+from skillmemo.client.sharded import ShardedMemory
 
 D, N, L = 32, 5, 8
 T = 5.0  # every call passes timeout= (ignored in-process, the deadline remotely)

@@ -15,10 +15,10 @@ import pytest
 from skillmemo.memory_server.bank_io import export_bank, import_bank
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol import codec, limits, wire
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.schema import BankSchema, Provenance
-from skillmemo.protocol.session import ZenohArgs, add_zenoh_args, message_limit, zenoh_args_from
+from skillmemo.client.session import ZenohArgs, add_zenoh_args, message_limit, zenoh_args_from
 
 D, N, L = 16, 5, 4
 LIMIT = limits.LOW_LATENCY_MAX_PAYLOAD_BYTES
@@ -90,7 +90,7 @@ def test_low_latency_flag_and_bad_value():
 # ---------------------------------------------------------------------- requests
 def test_an_insert_over_the_limit_is_split_and_the_link_survives(bank):
     """An insert several times the low-latency limit goes as several requests that each fit
-    (protocol/transport.py): every entry lands, ids in row order, and the link keeps working."""
+    (client/transport.py): every entry lands, ids in row order, and the link keeps working."""
     c, name = bank
     assert c.max_message_bytes == LIMIT
     before = c.stats(name)["entries"]

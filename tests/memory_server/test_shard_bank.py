@@ -7,7 +7,7 @@ from skillmemo.memory_server.bank import Bank
 from skillmemo.memory_server.local import LocalMemory
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
 from skillmemo.protocol.schema import BankSchema, Provenance
-from skillmemo.protocol.sharded import id_space
+from skillmemo.client.sharded import id_space
 
 SCHEMA = BankSchema("b", key_dim=6, n_experts=3, segment_len=2, feature_space="fs", capacity=100, delta=0.5)
 

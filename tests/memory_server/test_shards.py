@@ -15,12 +15,12 @@ import zenoh
 
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol import codec, keys, wire
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
-from skillmemo.protocol.factory import open_memory
+from skillmemo.client.factory import open_memory
 from skillmemo.protocol.schema import BankSchema, PruneCriteria, Provenance
-from skillmemo.protocol.session import ZenohArgs
-from skillmemo.protocol.sharded import ShardedMemory, ShardedResult, id_space, owners_of_entries, tag_of_id
+from skillmemo.client.session import ZenohArgs
+from skillmemo.client.sharded import ShardedMemory, ShardedResult, id_space, owners_of_entries, tag_of_id
 
 D, N, L = 16, 4, 5
 SCHEMA = BankSchema("skills", key_dim=D, n_experts=N, segment_len=L, feature_space="fs-1", capacity=1000, delta=0.55)

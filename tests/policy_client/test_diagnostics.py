@@ -16,7 +16,7 @@ from skillmemo.policy_client.diagnostics import BANK_ALL, BANK_KEEP, bootstrap_m
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.trainer import train_policy  # noqa: E402
 from skillmemo.protocol.episodes import write_episodes  # noqa: E402
-from skillmemo.protocol.factory import open_memory  # noqa: E402
+from skillmemo.client.factory import open_memory  # noqa: E402
 
 torch.set_num_threads(1)
 

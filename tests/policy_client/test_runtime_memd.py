@@ -23,7 +23,7 @@ from skillmemo.policy_client.memory import build_memory  # noqa: E402
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.runtime import SkillMemoPolicy  # noqa: E402
 from skillmemo.memory_server.process import free_port  # noqa: E402
-from skillmemo.protocol.client import MemoryClient  # noqa: E402
+from skillmemo.client.client import MemoryClient  # noqa: E402
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable  # noqa: E402
 
 torch.set_num_threads(1)

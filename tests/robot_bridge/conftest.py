@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from skillmemo.memory_server.process import free_port
-from skillmemo.protocol.session import ZenohArgs
+from skillmemo.client.session import ZenohArgs
 
 sys.path.insert(0, str(Path(__file__).parent))  # test_gripper imports test_ur_rtde's test doubles
 

@@ -11,7 +11,7 @@ import pytest
 
 from skillmemo.memory_server.process import free_port
 from skillmemo.protocol.arm import BIT_PROTECTIVE_STOP, ObjectPose, PerceptionFrame, encode_frame, perception_key
-from skillmemo.protocol.session import ZenohArgs
+from skillmemo.client.session import ZenohArgs
 from skillmemo.robot_bridge.env import UR5eEnv
 from skillmemo.robot_bridge.safety import violations
 from skillmemo.robot_bridge.ur_rtde import URRtdeArm

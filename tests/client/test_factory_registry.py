@@ -3,7 +3,7 @@ clearly when an implementation is not registered or is not a Memory."""
 
 import pytest
 
-from skillmemo.protocol.factory import implementation
+from skillmemo.client.factory import implementation
 from skillmemo.protocol.interface import Memory
 
 

@@ -24,7 +24,7 @@ deep inside, and another distribution could register its own implementation unde
 
 Example::
 
-    from skillmemo.protocol.factory import open_memory
+    from skillmemo.client.factory import open_memory
     with open_memory("local") as mem:
         print(mem.list_banks())
 """
@@ -35,9 +35,9 @@ import os
 import re
 from pathlib import Path
 
-from .contracts import load_factory
-from .errors import MemoryRejected
-from .interface import Memory, check_timeout
+from skillmemo.protocol.contracts import load_factory
+from skillmemo.protocol.errors import MemoryRejected
+from skillmemo.protocol.interface import Memory, check_timeout
 
 ENTRY_POINT_GROUP = "skillmemo.memory"
 SPEC_FORMS = ("local", "local:/path/to/dir", "zenoh:tcp/HOST:PORT[,tcp/HOST:PORT...]", "zenoh:/path/config.json5",

@@ -8,7 +8,7 @@ import pytest
 from skillmemo.protocol import keys, wire
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected
 from skillmemo.protocol.schema import Provenance
-from skillmemo.protocol.sharded import ID_SHIFT, check_shards, id_space, owners_of_entries, shard_tag, tag_of_id
+from skillmemo.client.sharded import ID_SHIFT, check_shards, id_space, owners_of_entries, shard_tag, tag_of_id
 
 
 def test_shard_keys_parse_back():

@@ -32,7 +32,7 @@ in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the ne
 
 Example (with ``skillmemo-memd`` running on the default endpoint)::
 
-    from skillmemo.protocol.client import MemoryClient
+    from skillmemo.client.client import MemoryClient
     with MemoryClient(connect="tcp/127.0.0.1:7447", timeout=0.05) as mem:
         print(mem.list_banks())
 """
@@ -45,11 +45,11 @@ from typing import Sequence
 
 import zenoh
 
-from . import wire
-from . import keys as _keys  # (``keys`` is also the name of insert's parameter)
-from .errors import ErrorCode, MemoryRejected, MemoryUnavailable
-from .interface import Memory, RetrievalRequest
-from .schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, RetrievalResult, check_request_id
+from skillmemo.protocol import wire
+from skillmemo.protocol import keys as _keys  # (``keys`` is also the name of insert's parameter)
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.interface import Memory, RetrievalRequest
+from skillmemo.protocol.schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, RetrievalResult, check_request_id
 from .session import ZenohArgs
 from .transport import RETRY_PAUSE_S, OverTransport, Transport
 

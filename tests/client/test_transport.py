@@ -10,13 +10,13 @@ import pytest
 
 from skillmemo.memory_server.process import free_port
 from skillmemo.protocol import keys, limits, wire
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, Provenance, check_request_id
-from skillmemo.protocol.session import ZenohArgs
-from skillmemo.protocol.sharded import ShardedMemory
-from skillmemo.protocol.transport import Transport, piece_request_id
+from skillmemo.client.session import ZenohArgs
+from skillmemo.client.sharded import ShardedMemory
+from skillmemo.client.transport import Transport, piece_request_id
 
 
 @pytest.fixture

@@ -1,8 +1,8 @@
 """The one transport under both memory clients: encode, send with the right congestion control,
 wait with a deadline, decode.
 
-:class:`~skillmemo.protocol.client.MemoryClient` (one memd) and
-:class:`~skillmemo.protocol.sharded.ShardedMemory` (a bank over several memd shards) each hold
+:class:`~skillmemo.client.client.MemoryClient` (one memd) and
+:class:`~skillmemo.client.sharded.ShardedMemory` (a bank over several memd shards) each hold
 one :class:`Transport`; :class:`~skillmemo.memory_server.process.MemdProcess` probes a starting
 memd with one.  A call is a typed request of :mod:`~skillmemo.protocol.wire` and a reply type:
 
@@ -76,11 +76,11 @@ import msgspec
 import numpy as np
 import zenoh
 
-from . import limits, wire
-from .config import is_int
-from .errors import ErrorCode, MemoryBusy, MemoryRejected, MemoryUnavailable
-from .interface import check_timeout
-from .schema import BankSchema, Provenance
+from skillmemo.protocol import limits, wire
+from skillmemo.protocol.config import is_int
+from skillmemo.protocol.errors import ErrorCode, MemoryBusy, MemoryRejected, MemoryUnavailable
+from skillmemo.protocol.interface import check_timeout
+from skillmemo.protocol.schema import BankSchema, Provenance
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
 log = logging.getLogger("skillmemo.transport")

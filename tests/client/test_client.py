@@ -6,9 +6,9 @@ import pytest
 
 from skillmemo.memory_server.process import free_port
 from skillmemo.protocol import keys
-from skillmemo.protocol.client import MemoryClient
+from skillmemo.client.client import MemoryClient
 from skillmemo.protocol.errors import MemoryUnavailable
-from skillmemo.protocol.session import ZenohArgs
+from skillmemo.client.session import ZenohArgs
 
 
 def test_late_server_is_unavailable_not_an_internal_error():

@@ -12,7 +12,7 @@ set it together.  It does not fragment: a message bigger than one batch is not d
 breaks the link (measured with zenoh 1.10 and the default 64 KB batch: a request or reply above
 about 49,150 bytes got no answer, and no further query on that session got one either).  So a
 low-latency session carries at most :func:`message_limit` bytes per message
-(``limits.LOW_LATENCY_MAX_PAYLOAD_BYTES`` by default): :class:`~skillmemo.protocol.client.MemoryClient`
+(``limits.LOW_LATENCY_MAX_PAYLOAD_BYTES`` by default): :class:`~skillmemo.client.client.MemoryClient`
 refuses a larger request before sending it (``payload_too_large``, naming the size and the
 limit), and memd sizes its replies under it (shorter ``entries`` pages; ``payload_too_large``
 for a reply that cannot shrink, such as a retrieval of too many queries at once).
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import zenoh
 
-from . import limits
-from .errors import MemoryUnavailable
+from skillmemo.protocol import limits
+from skillmemo.protocol.errors import MemoryUnavailable
 
 MODES = ("peer", "router", "client")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"

@@ -49,7 +49,7 @@ policy runtime and ``open_memory("zenoh-shards:tcp/127.0.0.1:7447#a,b,c")`` use 
 
 Example (three shards behind the router on the default endpoint)::
 
-    from skillmemo.protocol.sharded import ShardedMemory
+    from skillmemo.client.sharded import ShardedMemory
     with ShardedMemory(["a", "b", "c"], connect="tcp/127.0.0.1:7447", timeout=0.05) as mem:
         print(mem.shards_alive())
 """
@@ -69,11 +69,11 @@ from typing import Sequence
 import numpy as np
 import zenoh
 
-from . import limits, wire
-from . import keys as _keys
-from .errors import ErrorCode, MemoryRejected, MemoryUnavailable, reject
-from .interface import Memory, RetrievalRequest
-from .schema import (
+from skillmemo.protocol import limits, wire
+from skillmemo.protocol import keys as _keys
+from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailable, reject
+from skillmemo.protocol.interface import Memory, RetrievalRequest
+from skillmemo.protocol.schema import (
     BankSchema,
     EntryInfo,
     PruneCriteria,
