@@ -9,7 +9,7 @@ What it does (everything cached under ``runs/bench-encoder-keys/``, which is not
 1. demos: ``skillmemo-sim collect`` of every all_pairs task (the key episodes, which are also
    the policy's training set: 20 pairs, ``--key-episodes`` each, train seeds) and held-out
    episodes of every pair (2 each, train seeds from 500: the queries);
-2. a small policy (study/prechecks.py's SMALL model at latent_dim 256, the default key size)
+2. a small policy (study/research/prechecks.py's SMALL model at latent_dim 256, the default key size)
    trained for ``--steps`` steps on one thread on the key episodes; a checkpoint already there
    is loaded instead;
 3. real keys: every key episode through the encoder, cut into segments of L = horizon steps with
@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "runs" / "bench-encoder-keys"
 TOP = 8
 MODEL = {"latent_dim": 256, "channels": 32, "n_blocks": 2, "encoder_hidden": 128, "expert_hidden": 64, "router_hidden": 64,
-         "moe_after_block": 0}  # study/prechecks.py SMALL, with the default key size
+         "moe_after_block": 0}  # study/research/prechecks.py SMALL, with the default key size
 
 
 def collect(out: Path, tasks: str, episodes: int, seed_offset: int) -> Path:

@@ -45,8 +45,10 @@ from skillmemo.policy_client.runtime import SkillMemoPolicy  # noqa: E402
 from skillmemo.policy_client.trainer import build_policy  # noqa: E402
 from skillmemo.protocol import wire  # noqa: E402
 from skillmemo.protocol.schema import RetrievalResult  # noqa: E402
-from skillmemo.study import fewshot, fewshot_study  # noqa: E402
-from skillmemo.study.common import chunk_windows, fewshot_data, k_demos  # noqa: E402
+from skillmemo.study.research import fewshot, fewshot_study  # noqa: E402
+from skillmemo.study.common import chunk_windows  # noqa: E402
+from skillmemo.study.memory_check import gate_memory  # noqa: E402
+from skillmemo.study.research.fewshot import fewshot_data, k_demos  # noqa: E402
 
 
 def models(work: Path) -> tuple[object, object, bool]:
@@ -74,7 +76,7 @@ def banks(base, own, work: Path, real: bool, entries: int, rng) -> tuple[object,
         train_eps, pool = fewshot_data(work, fewshot.HELD)
         eps = k_demos(pool, 3) + train_eps
         mem = ActionMemory.from_episodes(own, eps, key="goal", dims=fewshot.goal_dims())
-        gate, _ = fewshot_study.gate_memory(base, eps, delta=-1.0)  # every retrieval reliable: fusion always runs
+        gate, _ = gate_memory(base, eps, delta=-1.0)  # every retrieval reliable: fusion always runs
         obs, tok = chunk_windows(own, k_demos(pool, fewshot.POOL))  # (Q, To, D_obs), (Q, K)
         return gate, mem, obs, tok
     d = len(fewshot.goal_dims())

@@ -2,7 +2,7 @@
 
 This is a research harness, not the service: the values are the next H normalised actions of a
 demo step, which the wire format of ``protocol`` does not carry yet.  Three mechanisms use it
-(``study/fewshot.py`` compares them on unseen pairs)::
+(``study/research/fewshot.py`` compares them on unseen pairs)::
 
     entry m = (key k_m (d,), value a_m (H, D_act) normalised actions a_t .. a_{t+H-1},
                tokens (K,) of its demo's task, episode index)
@@ -344,7 +344,7 @@ class RetrievalSampler:
 
 @dataclass
 class Mechanism:
-    """How a policy uses an :class:`ActionMemory` for one chunk (``study/fewshot.py`` names them).
+    """How a policy uses an :class:`ActionMemory` for one chunk (``study/research/fewshot.py`` names them).
 
     ``prior_strength`` > 0: SDEdit from the mean of the top ``top_n`` values; ``task_filter``:
     retrieve only entries of the query's task; ``conditioned``: feed the top ``policy.cfg.retrieval_cond``

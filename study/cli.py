@@ -30,14 +30,15 @@ import multiprocessing
 import os
 import sys
 
-# subcommand -> (module under skillmemo.study with build_parser() and main(argv), one line on what it studies)
+# subcommand -> (module under skillmemo.study with build_parser() and main(argv), one line on what it studies);
+# the product study's own (memory-check), then the research studies (study/research/)
 STUDIES: dict[str, tuple[str, str]] = {
     "memory-check": ("memory_check", "does memory help MY policy? pre-checks P0-P3, memory on/off paired on any env, a verdict page"),
-    "fewshot": ("fewshot", "few-shot composition from demos in-process: memory mechanisms on held-out pairs, offline then closed loop"),
-    "fewshot-study": ("fewshot_study", "the few-shot lifelong study: k demos of unseen pairs in memory vs fine-tuning, test seeds, a fleet run"),
-    "prechecks": ("prechecks", "small models, offline pre-checks P0-P3 per training variant and memory layout, no rollouts"),
-    "selffill": ("selffill", "a memory that fills itself with the robot's own successes, against frozen memory and none, in sequence"),
-    "objective": ("fewshot_objective", "retrieval-conditioned training (regent-goal-m, memory off) against base-m over training seeds"),
+    "fewshot": ("research.fewshot", "few-shot composition from demos in-process: memory mechanisms on held-out pairs, offline then closed loop"),
+    "fewshot-study": ("research.fewshot_study", "the few-shot lifelong study: k demos of unseen pairs in memory vs fine-tuning, test seeds, a fleet run"),
+    "prechecks": ("research.prechecks", "small models, offline pre-checks P0-P3 per training variant and memory layout, no rollouts"),
+    "selffill": ("research.selffill", "a memory that fills itself with the robot's own successes, against frozen memory and none, in sequence"),
+    "objective": ("research.fewshot_objective", "retrieval-conditioned training (regent-goal-m, memory off) against base-m over training seeds"),
 }
 
 
@@ -66,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def study_module(name: str):
-    """The module of subcommand ``name`` (``skillmemo.study.fewshot`` for ``fewshot``)."""
+    """The module of subcommand ``name`` (``skillmemo.study.research.fewshot`` for ``fewshot``)."""
     return importlib.import_module(f"skillmemo.study.{STUDIES[name][0]}")
 
 

@@ -1,14 +1,13 @@
-"""What the studies share: atomic JSON result files, chunk-start windows of episodes, the few-shot
-studies' data, and the fleet run's summary.  Public, so no study reaches into another's private names.
+"""What the studies share (the product's and the research's): atomic JSON result files, chunk-start
+windows of episodes, and the fleet run's summary.  Public, so no study reaches into another's
+private names; it imports no study (the research studies' own data is in ``research/fewshot.py``).
 
     >>> import json, tempfile
     >>> from pathlib import Path
-    >>> from skillmemo.study.common import k_demos, write_json
+    >>> from skillmemo.study.common import write_json
     >>> p = Path(tempfile.mkdtemp()) / "r" / "x.json"
     >>> write_json(p, {"a": 1}); json.loads(p.read_text())
     {'a': 1}
-    >>> k_demos({"lemon->bowl": ["e0", "e1", "e2"], "butter->bowl": ["f0"]}, 2)
-    ['e0', 'e1', 'f0']
 """
 
 from __future__ import annotations
@@ -81,22 +80,6 @@ def chunk_windows(policy, episodes) -> tuple[np.ndarray, np.ndarray]:
         obs.append(np.asarray(e.obs, np.float32)[o_idx])  # (c, To, D_obs)
         tok.append(np.repeat(np.asarray(e.task_tokens, np.int64)[None], len(starts), 0))  # (c, K)
     return np.concatenate(obs), np.concatenate(tok)
-
-
-def fewshot_data(work: Path, pairs: tuple) -> tuple[list, dict]:
-    """The few-shot studies' training demos (``WORK/demos-train``) and, per pair of ``pairs``, its
-    memory pool (``study/fewshot.py``'s split of ``WORK/demos-unseen``, seed order)."""
-    from skillmemo.policy_client.dataset import load_episodes
-
-    from .fewshot import split_held
-
-    pool, _ = split_held(work / "demos-unseen")
-    return load_episodes(str(work / "demos-train")), {p: pool[p] for p in pairs}
-
-
-def k_demos(pool: dict, k: int) -> list:
-    """The first ``k`` demos of every pair of a memory pool (pair order, then seed order)."""
-    return [e for p in pool for e in pool[p][:k]]
 
 
 def status_sum(records) -> dict[str, int]:

@@ -110,6 +110,23 @@ class MemoryCheckConfig(Config):
 
 
 # ---------------------------------------------------------------------------- the arms
+def gate_memory(policy, episodes: list, delta: float):
+    """An in-process (RAM) LocalMemory with one bank, "fewshot", built from ``episodes`` by
+    policy_client's memory builder (segments of L = horizon, the study's layout; capacity twice
+    the segments, so nothing is pruned); returns (memory, its MemoryBuildConfig).  The research
+    studies (``research/fewshot_study.py``) use it too."""
+    from skillmemo.client.factory import open_memory
+    from skillmemo.policy_client.config import MemoryBuildConfig
+    from skillmemo.policy_client.memory import build_memory
+
+    L = policy.cfg.horizon
+    cap = max(1000, 2 * sum(len(e) // L for e in episodes))
+    mem = open_memory("local")
+    bc = MemoryBuildConfig(bank="fewshot", segment_len=L, capacity=cap, delta=delta)
+    build_memory(policy, episodes, mem, bc)
+    return mem, bc
+
+
 def check_policy(ckpt: str, demos: str, memory: bool, lam: float = defaults.LAM, delta: float = defaults.DELTA,
                  top_n: int = defaults.TOP_N, seed: int = 0):
     """One arm's policy, built in each evaluation worker (``PolicySpec`` factory): the checkpoint with
@@ -126,7 +143,6 @@ def check_policy(ckpt: str, demos: str, memory: bool, lam: float = defaults.LAM,
     from skillmemo.policy_client.dataset import load_episodes
     from skillmemo.policy_client.runtime import SkillMemoPolicy
 
-    from .fewshot_study import gate_memory
 
     torch.set_num_threads(1)
     policy = load_checkpoint(ckpt)[0]
@@ -147,7 +163,6 @@ def demo_state_retrieval(policy, episodes: list, delta: float, top_n: int) -> di
     from skillmemo.policy_client.analysis import split_episodes
     from skillmemo.policy_client.diagnostics import chunk_windows
 
-    from .fewshot_study import gate_memory
 
     keep, held = split_episodes(episodes, 0.2)
     mem, bc = gate_memory(policy, keep, delta)

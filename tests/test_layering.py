@@ -178,9 +178,10 @@ def test_the_core_imports_only_its_declared_dependencies(part):
 PARTS = sorted(ALLOWED)
 
 
-def _runs_at_import(tree: ast.Module):
-    """The import statements a module runs when it is imported: at module level (inside ``if``,
-    ``try`` and ``with`` too), not inside a function or class body, nor under ``if TYPE_CHECKING``."""
+def _import_nodes(tree: ast.Module, deferred: bool):
+    """The import statements of a module: those it runs when it is imported (at module level,
+    inside ``if``, ``try`` and ``with`` too) and, with ``deferred``, those inside functions and
+    classes as well; never those under ``if TYPE_CHECKING``."""
     todo = list(tree.body)
     while todo:
         node = todo.pop()
@@ -192,18 +193,21 @@ def _runs_at_import(tree: ast.Module):
             todo += node.orelse
         elif isinstance(node, (ast.Try, getattr(ast, "TryStar", ast.Try))):
             todo += node.body + node.orelse + node.finalbody + [s for h in node.handlers for s in h.body]
-        elif isinstance(node, ast.With):
+        elif isinstance(node, (ast.With, ast.For, ast.While)):
+            todo += node.body + getattr(node, "orelse", [])
+        elif deferred and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
             todo += node.body
 
 
-def module_graph(parts=None) -> dict[str, set[str]]:
-    """skillmemo module -> the skillmemo modules it imports at import time (relative imports
-    resolved; ``from pkg import sub`` is an edge to the submodule ``pkg.sub``)."""
+def module_graph(parts=None, *, deferred: bool = True) -> dict[str, set[str]]:
+    """skillmemo module -> the skillmemo modules it imports (relative imports resolved; ``from pkg
+    import sub`` is an edge to the submodule ``pkg.sub``); ``deferred=False``: only those it
+    imports at import time."""
     files = {_module_of(f): f for part in (parts or PARTS) for f in sorted((ROOT / part).rglob("*.py"))}
     graph: dict[str, set[str]] = {m: set() for m in files}
     for here, f in files.items():
         package = here if f.name == "__init__.py" else here.rsplit(".", 1)[0]
-        for node in _runs_at_import(ast.parse(f.read_text(), str(f))):
+        for node in _import_nodes(ast.parse(f.read_text(), str(f)), deferred):
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             else:
@@ -254,15 +258,18 @@ def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def test_no_import_circle_between_modules():
-    """No module-level import circle anywhere in the parts, within a part or across parts
-    (an import inside a function runs later and is not one)."""
+    """No import circle anywhere in the parts, within a part or across parts: none at module level
+    (which Python would fail on, or half-initialise a module), and none through an import deferred
+    into a function either, which only hides the circle from Python, not from a reader (study's
+    common -> fewshot -> prechecks -> common was one)."""
     circles = import_circles(module_graph())
     assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)
 
 
 def test_the_circle_check_catches_what_it_should(tmp_path):
     """The checker itself, on a made-up part: a circle through relative, absolute and
-    ``from pkg import sub`` imports is found; imports inside functions and under TYPE_CHECKING are not edges."""
+    ``from pkg import sub`` imports is found, one through an import inside a function too; imports
+    under TYPE_CHECKING are not edges."""
     pkg = tmp_path / "fake"
     (pkg / "sub").mkdir(parents=True)
     (pkg / "__init__.py").write_text("")
@@ -273,8 +280,17 @@ def test_the_circle_check_catches_what_it_should(tmp_path):
     (pkg / "d.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import b\n")
     globals()["ROOT"], old = tmp_path, ROOT
     try:
-        graph = module_graph(["fake"])
+        graph, at_import = module_graph(["fake"]), module_graph(["fake"], deferred=False)
     finally:
         globals()["ROOT"] = old
-    assert graph["skillmemo.fake.d"] == set() and graph["skillmemo.fake.b"] == {"skillmemo.fake.sub.c"}
-    assert import_circles(graph) == [["skillmemo.fake.a", "skillmemo.fake.b", "skillmemo.fake.sub.c"]]
+    assert graph["skillmemo.fake.d"] == set() and graph["skillmemo.fake.b"] == {"skillmemo.fake.sub.c", "skillmemo.fake.d"}
+    assert at_import["skillmemo.fake.b"] == {"skillmemo.fake.sub.c"}
+    assert import_circles(at_import) == [["skillmemo.fake.a", "skillmemo.fake.b", "skillmemo.fake.sub.c"]]
+    (pkg / "d.py").write_text("def g():\n    from .a import f\n")  # a circle only through deferred imports
+    (pkg / "sub" / "c.py").write_text("")
+    globals()["ROOT"] = tmp_path
+    try:
+        graph, at_import = module_graph(["fake"]), module_graph(["fake"], deferred=False)
+    finally:
+        globals()["ROOT"] = old
+    assert import_circles(at_import) == [] and import_circles(graph) == [["skillmemo.fake.a", "skillmemo.fake.b", "skillmemo.fake.d"]]

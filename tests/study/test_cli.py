@@ -81,8 +81,8 @@ def test_the_main_command_parses_as_before():
 
 
 def test_subcommand_defaults_are_the_former_flag_defaults():
-    from skillmemo.study.fewshot import KS, MECHANISMS, FewShotConfig
-    from skillmemo.study.prechecks import LAYOUTS, VARIANTS, PrecheckStudyConfig
+    from skillmemo.study.research.fewshot import KS, MECHANISMS, FewShotConfig
+    from skillmemo.study.research.prechecks import LAYOUTS, VARIANTS, PrecheckStudyConfig
 
     name, args = cli.parse_args(["fewshot"])
     assert name == "fewshot" and (args.work, args.out) == ("runs/fewshot", "results/fewshot")
@@ -101,14 +101,38 @@ def test_subcommand_defaults_are_the_former_flag_defaults():
 def test_readme_and_package_docstring_list_every_module():
     import skillmemo.study as pkg
 
-    modules = sorted(f.stem for f in STUDY.glob("*.py") if f.stem != "__init__")
+    modules = sorted(_relative(f) for f in STUDY.rglob("*.py") if f.stem != "__init__")  # research.fewshot, ...
     table = [ln for ln in (STUDY / "README.md").read_text().splitlines() if ln.startswith("| `")]
-    assert sorted(ln.split("`")[1] for ln in table) == [f"{m}.py" for m in modules]  # one row each, no more
+    assert sorted(ln.split("`")[1] for ln in table) == sorted(f"{m.replace('.', '/')}.py" for m in modules)  # one row each
     listed = [ln.split("`")[1] for ln in pkg.__doc__.splitlines() if ln.startswith("* :mod:`.")]
     assert sorted(listed) == [f".{m}" for m in modules]
 
 
+def _relative(f) -> str:
+    """A study module's dotted name under skillmemo.study (``research.fewshot``)."""
+    return ".".join(f.relative_to(STUDY).with_suffix("").parts)
+
+
+def test_the_product_study_imports_no_research_study():
+    """The research studies (study/research/) may use the product study; the product never uses them
+    (the subcommand table in cli.py names them as strings, imported only when one is run)."""
+    import ast
+
+    bad = []
+    for f in sorted(STUDY.glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                mod = ("." * node.level) + (node.module or "")
+                names = [a.name for a in node.names]
+                if mod in (".research", "skillmemo.study.research") or mod.startswith((".research.", "skillmemo.study.research.")) \
+                        or (mod in (".", "skillmemo.study") and "research" in names):
+                    bad.append(f"{f.name}:{node.lineno} imports {mod}")
+            elif isinstance(node, ast.Import):
+                bad += [f"{f.name}:{node.lineno} imports {a.name}" for a in node.names if a.name.startswith("skillmemo.study.research")]
+    assert not bad, "\n".join(bad)
+
+
 def test_every_study_module_is_a_subcommand():
     """A module with its own main(argv) is a study (or a separate entry point, fleet); each study is in STUDIES."""
-    with_main = sorted(f.stem for f in STUDY.glob("*.py") if "\ndef main(" in f.read_text())
+    with_main = sorted(_relative(f) for f in STUDY.rglob("*.py") if "\ndef main(" in f.read_text())
     assert sorted({m for m, _ in cli.STUDIES.values()} | {"cli", "fleet"}) == with_main

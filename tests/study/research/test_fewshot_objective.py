@@ -1,4 +1,4 @@
-"""study/fewshot_objective: the run order, block claims shared by several eval processes, and the
+"""study/research/fewshot_objective: the run order, block claims shared by several eval processes, and the
 paired summary over training seeds (from block files as the eval stage writes them)."""
 
 import json
@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from skillmemo.study import fewshot_objective as O
+from skillmemo.study.research import fewshot_objective as O
 from skillmemo.study.common import write_json
 from skillmemo.study.stats import paired_difference
 

@@ -1,4 +1,4 @@
-"""study/fewshot.py: the offline error is paired (same noise in every arm), the summary renders the
+"""study/research/fewshot.py: the offline error is paired (same noise in every arm), the summary renders the
 results written, and a bad mechanism name is refused before any work."""
 
 import json
@@ -17,7 +17,7 @@ from skillmemo.policy_client.action_memory import ActionMemory, Mechanism  # noq
 from skillmemo.policy_client.config import ModelConfig  # noqa: E402
 from skillmemo.policy_client.dataset import EpisodeDataset  # noqa: E402
 from skillmemo.policy_client.trainer import build_policy  # noqa: E402
-from skillmemo.study import fewshot  # noqa: E402
+from skillmemo.study.research import fewshot  # noqa: E402
 
 
 def test_chunk_errors_are_paired_and_memory_changes_them():

@@ -7,7 +7,7 @@
 Resumable: a checkpoint or a block result that exists is kept.  ``train`` and ``eval`` may run at
 the same time (eval waits for the checkpoint it needs, in the priority order below).
 
-Data and pairs are ``study/fewshot.py``'s: training demos of ``all_pairs`` minus the four held-out
+Data and pairs are ``study/research/fewshot.py``'s: training demos of ``all_pairs`` minus the four held-out
 pairs ``HELD`` (30 per pair), evaluated on the held-out pairs only, TEST seeds from
 ``--seed-offset`` (default 1000: seeds neither the few-shot study nor its checks used).  Every
 arm runs with memory off; ``regent-goal-m``'s retrieval channels are all zeros then, as they are in
@@ -43,8 +43,8 @@ from pathlib import Path
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import parse_study, save_figure, write_json
-from .stats import paired_text
+from ..common import parse_study, save_figure, write_json
+from ..stats import paired_text
 
 log = logging.getLogger("skillmemo.fewshot_objective")
 
@@ -59,7 +59,7 @@ ARMS: dict[str, tuple[str, dict]] = {
     "regent-goal-m-random": ("regent-goal-m", {"retrieval_neighbours": "random"}),
     "regent-goal-m-2x": ("regent-goal-m", {"steps": 6000}),
 }
-FACTORY = "skillmemo.study.fewshot_objective:arm_policy"
+FACTORY = "skillmemo.study.research.fewshot_objective:arm_policy"
 
 
 @dataclass
@@ -230,7 +230,7 @@ def load_outcomes(out: Path) -> dict:
 
 def compare(a: dict, b: dict) -> dict:
     """A - B paired over the keys both have, pooled and per training seed."""
-    from .stats import paired_difference
+    from ..stats import paired_difference
 
     keys = sorted(set(a) & set(b))
     pooled = paired_difference([(a[k], b[k]) for k in keys])

@@ -43,8 +43,8 @@ import numpy as np
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from .common import parse_study, save_figure, write_json
-from .stats import paired_text
+from ..common import parse_study, save_figure, write_json
+from ..stats import paired_text
 
 log = logging.getLogger("skillmemo.selffill")
 
@@ -179,7 +179,7 @@ def _save_added(path: Path, mem, source: np.ndarray) -> None:
 # ---------------------------------------------------------------------------- summary
 def summarise(cfg: SelfFillConfig) -> dict:
     """Paired comparisons (all episodes, last third), rates and windows, from the arm files on disk."""
-    from .stats import paired_difference, wilson_interval
+    from ..stats import paired_difference, wilson_interval
 
     arms = {}
     for a in ARMS:

@@ -4,9 +4,9 @@
     skillmemo-study fewshot-study --out results/fewshot_study --summary-only
 
 One command, resumable (a result JSON that exists is kept; demos and checkpoints under ``--work``
-are those of ``study/fewshot.py`` and are collected or trained only when missing):
+are those of ``study/research/fewshot.py`` and are collected or trained only when missing):
 
-1. Data: ``study/fewshot.py``'s training demos (``all_pairs`` minus the four held-out pairs
+1. Data: ``study/research/fewshot.py``'s training demos (``all_pairs`` minus the four held-out pairs
    ``HELD``, 30 per pair) and its memory pool (the first 10 demos of each held-out pair, train
    seeds from 500); the first k of each pair go into memory.
 2. Models (one training seed): ``base-m`` (the medium EGTS policy, N = 5 experts) and
@@ -19,7 +19,7 @@ are those of ``study/fewshot.py`` and are collected or trained only when missing
                   policy_client's memory builder from the training demos + the k demos of each pair;
                   lambda, delta and top-N as --lam/--delta/--top-n (the main study's choice, which is
                   also the policy default: 0.5, 0.5, 4)
-       mechanism  m-regent-goal-mixed (study/fewshot.py MECHANISMS): regent-goal-m conditioned on the
+       mechanism  m-regent-goal-mixed (study/research/fewshot.py MECHANISMS): regent-goal-m conditioned on the
                   2 nearest chunks by the goal key from a bank of the training demos + the k demos
        none-own   regent-goal-m with an empty memory (the mechanism's own model alone)
        finetune   base-m fine-tuned on the k demos of each pair (--finetune-steps, lr 3e-4), no memory;
@@ -58,8 +58,10 @@ from skillmemo.protocol import defaults
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
-from . import common
-from .common import chunk_windows, fewshot_data, k_demos, parse_study, save_figure, write_json
+from .. import common
+from ..common import chunk_windows, parse_study, save_figure, write_json
+from ..memory_check import gate_memory
+from .fewshot import fewshot_data, k_demos
 
 log = logging.getLogger("skillmemo.fewshot_study")
 
@@ -68,8 +70,8 @@ MECHANISM = "m-regent-goal-mixed"  # chosen on the validation seeds (module docs
 METHODS = ("none", "gate", "mechanism", "none-own", "finetune", "finetune-mix")
 K_FREE = ("none", "none-own")  # arms that do not depend on k: run once
 FINETUNE = ("finetune", "finetune-mix")  # fine-tuned base-m, no memory; k = 0 is ``none``
-FT_LR = 3e-4  # study/fewshot.py finetune's learning rate
-FACTORY = "skillmemo.study.fewshot_study:arm_policy"
+FT_LR = 3e-4  # study/research/fewshot.py finetune's learning rate
+FACTORY = "skillmemo.study.research.fewshot_study:arm_policy"
 
 
 @dataclass
@@ -128,7 +130,7 @@ def mix_copies(k_demos: list, train_eps: list) -> int:
 
 
 def finetune_ckpt(work: Path, pairs: tuple, k: int, steps: int, seed: int, mix: bool = False) -> tuple[Path, float, dict]:
-    """base-m fine-tuned on the k demos of each pair (the settings of study/fewshot.py finetune),
+    """base-m fine-tuned on the k demos of each pair (the settings of study/research/fewshot.py finetune),
     saved under ``work/ckpt``; returns the checkpoint, its training seconds and its meta (kept
     beside it).  ``mix``: rehearsal, the k demos replicated (:func:`mix_copies`) among the training
     demos, so each batch is about half new pairs and half training pairs; same steps, lr and seed.
@@ -209,22 +211,6 @@ def arm_policy(work: str, method: str, k: int, pairs: list, seed: int = 0, lam: 
         mem = ActionMemory.from_episodes(policy, eps, key=key, dims=fewshot.goal_dims())
         return FewShotPolicy(policy, mem, Mechanism(**fields), seed=seed)
     return _gate_policy(load_checkpoint(w / "ckpt" / f"{BASE}.pt")[0], eps, seed, lam, delta, top_n)
-
-
-def gate_memory(policy, episodes: list, delta: float):
-    """An in-process (RAM) LocalMemory with one bank, "fewshot", built from ``episodes`` by
-    policy_client's memory builder (segments of L = horizon, the study's layout; capacity twice
-    the segments, so nothing is pruned); returns (memory, its MemoryBuildConfig)."""
-    from skillmemo.policy_client.config import MemoryBuildConfig
-    from skillmemo.policy_client.memory import build_memory
-    from skillmemo.client.factory import open_memory
-
-    L = policy.cfg.horizon
-    cap = max(1000, 2 * sum(len(e) // L for e in episodes))
-    mem = open_memory("local")
-    bc = MemoryBuildConfig(bank="fewshot", segment_len=L, capacity=cap, delta=delta)
-    build_memory(policy, episodes, mem, bc)
-    return mem, bc
 
 
 def _gate_policy(policy, episodes: list, seed: int, lam: float, delta: float, top_n: int):
@@ -313,7 +299,7 @@ def insert_seconds(work: Path, pairs: tuple, ks: tuple, delta: float) -> dict:
 
 
 def retrieval_share(work: Path, pairs: tuple, ks: tuple) -> dict:
-    """Offline, on the held-out pairs' offline test demos (study/fewshot.py TEST, never in memory):
+    """Offline, on the held-out pairs' offline test demos (study/research/fewshot.py TEST, never in memory):
     how often the mechanism's R nearest entries come from the k demos of the query's own pair,
     against their share of the mixed bank.  Does the pair's handful of demos even get retrieved?"""
     import torch
@@ -349,8 +335,8 @@ def run_fleet(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
     from skillmemo.policy_client.config import FusionConfig
     from skillmemo.protocol.episodes import read_episodes
 
-    from .experiment import fleet_processes, seed_half_full
-    from .layout import write_json
+    from ..experiment import fleet_processes, seed_half_full
+    from ..layout import write_json
 
     path = out / "fleet" / "fleet.json"
     if path.exists():
@@ -413,7 +399,7 @@ def arm_at(arms: dict, method: str, k: int) -> dict | None:
 
 def fleet_summary(fleet: dict) -> dict:
     """Success over time (windows in finishing order), entries by origin and prunes by reason."""
-    from .layout import FleetRun
+    from ..layout import FleetRun
 
     run = FleetRun.from_json({k: v for k, v in fleet.items() if k in FleetRun.__dataclass_fields__})
     s = common.fleet_summary(run)  # the main study's summary of a fleet run, then this study's extras
@@ -435,7 +421,7 @@ def summarise(cfg: FewShotStudyConfig, out: Path) -> dict:
     """summary.json and summary.md (and the plot) from every result file present."""
     from skillmemo.sim_bridge.evaluate import wilson_interval
 
-    from .stats import paired_difference
+    from ..stats import paired_difference
 
     arms = load_arms(out)
     none = arms.get(("none", None))
@@ -664,7 +650,7 @@ def run(cfg: FewShotStudyConfig, work: Path, out: Path) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="skillmemo-study fewshot-study", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (study/fewshot.py's; default runs/fewshot)")
+    ap.add_argument("--work", default="runs/fewshot", help="demos and checkpoints (study/research/fewshot.py's; default runs/fewshot)")
     ap.add_argument("--out", default="results/fewshot_study", help="the result files (default results/fewshot_study)")
     ap.add_argument("--summary-only", action="store_true", help="rewrite summary.md/json and the plot from the result files")
     add_config_flags(ap, FewShotStudyConfig, "the study (FewShotStudyConfig)")

@@ -12,7 +12,7 @@ One command, resumable (a result JSON that exists is kept, a checkpoint that exi
    and composition is learnable at all (comp1/comp2 pair each object with one receptacle).  Demos
    of the held-out pairs on other train seeds (from 500): per pair the first 10 are the memory
    pool (k in {0, 1, 3, 10} of them go into memory), the next 10 are the offline test demos.
-2. Models (small, as in ``study/prechecks.py``; one thread; seed 0): ``base`` (the default
+2. Models (small, as in ``study/research/prechecks.py``; one thread; seed 0): ``base`` (the default
    objective) and ``regent`` (``retrieval_cond=2``: the denoiser sees 2 retrieved chunks of other
    demos of the same task while training).
 3. Offline: open-loop action error on the held-out test demos (chunk starts every Ta; same noise
@@ -57,7 +57,7 @@ import numpy as np
 
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
-from .common import chunk_windows, parse_study, write_json
+from ..common import chunk_windows, parse_study, write_json
 
 log = logging.getLogger("skillmemo.fewshot")
 
@@ -150,6 +150,24 @@ def split_held(held: Path) -> tuple[dict, dict]:
         mine = [e for e in eps if _short(e) == name]
         pool[name], test[name] = mine[:POOL], mine[POOL: POOL + TEST]
     return pool, test
+
+
+def fewshot_data(work: Path, pairs: tuple) -> tuple[list, dict]:
+    """The few-shot studies' training demos (``WORK/demos-train``) and, per pair of ``pairs``, its
+    memory pool (:func:`split_held` of ``WORK/demos-unseen``, seed order)."""
+    from skillmemo.policy_client.dataset import load_episodes
+
+    pool, _ = split_held(work / "demos-unseen")
+    return load_episodes(str(work / "demos-train")), {p: pool[p] for p in pairs}
+
+
+def k_demos(pool: dict, k: int) -> list:
+    """The first ``k`` demos of every pair of a memory pool (pair order, then seed order).
+
+    >>> k_demos({"lemon->bowl": ["e0", "e1", "e2"], "butter->bowl": ["f0"]}, 2)
+    ['e0', 'e1', 'f0']
+    """
+    return [e for p in pool for e in pool[p][:k]]
 
 
 def _short(e) -> str:

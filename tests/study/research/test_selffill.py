@@ -18,8 +18,8 @@ from skillmemo.policy_client.config import TrainConfig  # noqa: E402
 from skillmemo.policy_client.dataset import load_episodes  # noqa: E402
 from skillmemo.policy_client.trainer import train_policy  # noqa: E402
 from skillmemo.sim_bridge.collect import collect_demos  # noqa: E402
-from skillmemo.study import fewshot  # noqa: E402
-from skillmemo.study import selffill as S  # noqa: E402
+from skillmemo.study.research import fewshot  # noqa: E402
+from skillmemo.study.research import selffill as S  # noqa: E402
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.timeout(1500)  # generous: collection, training and rollouts on a loaded machine

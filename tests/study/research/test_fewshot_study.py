@@ -1,4 +1,4 @@
-"""study/fewshot_study.py at its smallest: one pair, one episode per arm, k in {0, 1}, a few training
+"""study/research/fewshot_study.py at its smallest: one pair, one episode per arm, k in {0, 1}, a few training
 steps, a two-robot fleet against a real memd; every result file, the summary, a resumed run that adds
 a method (fine-tuning with rehearsal) and redoes nothing else, a real scale change refused, and bad
 input refused before any work.  study/fleet.py's --tasks."""
@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("pybullet")
 
-from skillmemo.study import fewshot_study as fs  # noqa: E402
-from skillmemo.study.common import fewshot_data  # noqa: E402
+from skillmemo.study.research import fewshot_study as fs  # noqa: E402
+from skillmemo.study.research.fewshot import fewshot_data  # noqa: E402
 from skillmemo.study.fleet import build_parser, tasks_from_args  # noqa: E402
 
 PAIR = "strawberry->plate"

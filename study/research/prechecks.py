@@ -48,7 +48,7 @@ import numpy as np
 
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
-from .common import parse_study
+from ..common import parse_study
 
 log = logging.getLogger("skillmemo.prechecks")
 
