@@ -22,7 +22,10 @@ P3 offline memory benefit
     passes P3 only if the interval lies below zero.  Also reported for the held-out seen demos.
 
 The banks are in-process, so ``MemoryBuildConfig.bank`` is not used: the report's ``banks`` names
-the two (``BANK_KEEP``, ``BANK_ALL``) with what each holds, and every P2/P3 section its ``bank``.
+the two (``BANK_KEEP``, ``BANK_ALL``) with what each holds, and every P2/P3 section its ``bank``;
+``build`` is how they were built, without a bank name: ``build.kind`` says what kind of memory
+(``"gate"``: keys from the encoder's latents, values the L x N gate sequences of
+``memory.build_memory``), then the ``MemoryBuildConfig`` settings.
 
 Example::
 
@@ -57,6 +60,7 @@ __all__ = ["bootstrap_mean", "open_loop_error", "routing_with_intervals", "prech
 # the in-process banks of :func:`precheck` (the report's ``banks`` says what each held)
 BANK_KEEP = "precheck-keep"  # the training demos not held out: P2 and P3 on the held-out demos
 BANK_ALL = "precheck-all"  # every training demo: P3 on the unseen-pair demos
+BUILD_KIND = "gate"  # what the banks hold: gate memory (keys from latents, values L x N gate sequences), not a bank name
 
 
 def bootstrap_mean(values: np.ndarray, n_boot: int = 1000, seed: int = 0) -> dict:
@@ -211,7 +215,7 @@ def precheck(policy: EGTSPolicy, demos: "str | Sequence[Episode]", unseen_demos:
     if unseen:
         banks[BANK_ALL] = f"all {len(train)} training demos (P3 unseen)"
     rep: dict = {"n_train": len(train), "n_held": len(held), "n_unseen": len(unseen), "seed": seed, "n_boot": n_boot,
-                 "build": {k: v for k, v in build.to_dict().items() if k != "bank"}, "banks": banks, "fusion": fusion}
+                 "build": {"kind": BUILD_KIND, **{k: v for k, v in build.to_dict().items() if k != "bank"}}, "banks": banks, "fusion": fusion}
     rep["P0"] = {"held": bootstrap_mean(open_loop_error(policy, held, seed)["per_episode"], n_boot, seed)}
     rep["P1"] = {"held": routing_with_intervals(policy, held, n_boot, seed)}
     if unseen:

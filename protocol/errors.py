@@ -55,6 +55,11 @@ class MemoryRejected(SkillMemoError):
         self.message = message
         super().__init__(f"[{self.code.value}] {message}")
 
+    def __reduce__(self):
+        # pickled as (code, message), not as its one text: an error a worker process raises must
+        # unpickle in its parent (a multiprocessing pool whose result does not unpickle hangs)
+        return type(self), (self.code, self.message)
+
 
 class MemoryBusy(MemoryRejected):
     """memd refused the request for now (``busy``: its large-request lane is full); nothing was

@@ -29,7 +29,11 @@ with the ``--demonstrator-arg`` pairs.  For another environment ``--tasks`` are 
 ``set_task`` accepts (default: its own task), ``--split``, ``--env`` and ``--rrd`` are the
 tabletop's, and seeds are the same train/val/test ranges.
 
-Ctrl-C or SIGTERM stops a command with one line and status 130 / 143.  ``collect`` then keeps
+Exit status: 0 on success; 1 when the policy's memory refused a request, or no collection attempt
+of a task succeeded; 2 on bad usage or a bad value, a plug-in factory (policy, environment or
+demonstrator) that fails included, in this process or in a worker: one line naming the factory
+and its error (``policy 'pkg.mod:make' failed: TypeError: ...``), and the workers are stopped; 3
+when no memd answered.  Ctrl-C or SIGTERM stops a command with one line and status 130 / 143.  ``collect`` then keeps
 the tasks it finished and removes its cut-off ``.partial`` files; the same command again reuses
 every task whose file that request finished and records the rest (``--overwrite``: all anew).
 """

@@ -42,8 +42,8 @@ from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.episodes import RECORDING_VERSION, EpisodeFormatError, EpisodeWriter, jsonable, read_metadata
 from skillmemo.protocol.rollout import run_episode
 
-from .workers import spawn_pool
-from .policy_api import DEFAULT_DEMONSTRATOR, DEMONSTRATOR_GROUP, EnvSpec, factory_name, load_demonstrator, load_factory, task_file_stem
+from .workers import portable, spawn_pool
+from .policy_api import DEFAULT_DEMONSTRATOR, EnvSpec, check_call, demonstrator_factory, factory_name, load_demonstrator, task_file_stem
 from .tasks import TRAIN_SEEDS, Task, check_seeds, parse_task
 
 
@@ -124,16 +124,20 @@ def _finished(job: _Job) -> "tuple[str, int, int, int] | None":
     return (str(path), *counts)
 
 
+def _demonstrator_args(job: _Job) -> dict:
+    return {"noise": job.noise, **job.demonstrator_args} if job.demonstrator is None else dict(job.demonstrator_args)
+
+
 def _build_demonstrator(job: _Job, env):
-    d = job.demonstrator
-    if d is None:
-        return load_demonstrator(None, env, noise=job.noise, **job.demonstrator_args)
-    if isinstance(d, str):
-        return load_demonstrator(d, env, **job.demonstrator_args)
-    if isinstance(d, FactorySpec):
-        make = load_factory(d.spec, what="demonstrator", group=d.group or DEMONSTRATOR_GROUP)
-        return make(env, **{**d.kwargs, **job.demonstrator_args})
-    return d(env, **job.demonstrator_args)
+    return load_demonstrator(job.demonstrator, env, **_demonstrator_args(job))
+
+
+def _check_factories(job: _Job) -> None:
+    """Raise FactoryFailed now if the env or the demonstrator factory cannot take its arguments
+    (the parent's cheap check before its workers each build them)."""
+    job.env.check()
+    name, make, preset = demonstrator_factory(job.demonstrator)
+    check_call("demonstrator", name, make, None, **{**preset, **_demonstrator_args(job)})
 
 
 class _NoDemos(Exception):
@@ -179,6 +183,13 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
     finally:
         env.close()
     return str(path), kept, attempts, steps
+
+
+def _collect_in_worker(job: _Job) -> tuple[str | None, int, int, int]:
+    try:
+        return _collect_task(job)
+    except Exception as exc:
+        raise portable(exc) from None
 
 
 def collect_demos(
@@ -268,9 +279,10 @@ def collect_demos(
             finally:
                 bar.close()
         else:
+            _check_factories(todo[0])  # said once, here, rather than by every worker
             # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
             with spawn_pool(min(workers, len(todo))) as pool:
-                recorded = list(tqdm(pool.imap(_collect_task, todo), total=len(todo), desc="collect", unit="task",
+                recorded = list(tqdm(pool.imap(_collect_in_worker, todo), total=len(todo), desc="collect", unit="task",
                                      disable=not progress))
     finally:  # a finished task's file has its final name; after Ctrl-C, SIGTERM or an error the pool is down
         for p in partials:  # and its workers' files are cut off

@@ -31,9 +31,9 @@ from skillmemo.protocol.episodes import EpisodeWriter
 from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.rollout import run_episode
 
-from .policy_api import EnvSpec, Policy, load_policy, select_task
+from .policy_api import EnvSpec, Policy, check_call, load_policy, policy_factory, select_task
 from .tasks import SEED_RANGES, Task, get_split, parse_task
-from .workers import spawn_pool
+from .workers import portable, spawn_pool
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -196,22 +196,31 @@ class PolicySpec:
     def build(self) -> Policy:
         return load_policy(self.spec, **self.kwargs)
 
+    def check(self) -> None:
+        """Raise :class:`~.policy_api.FactoryFailed` now if the factory cannot take these arguments
+        (the parent's cheap check before its workers each build the policy)."""
+        check_call("policy", self.spec, policy_factory(self.spec), **self.kwargs)
+
 
 _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(policy_spec: PolicySpec, env_spec: EnvSpec) -> None:
+    from multiprocessing.util import Finalize
+
     from threadpoolctl import threadpool_limits
 
     _WORKER["limits"] = threadpool_limits(limits=1)  # one core per worker, BLAS included
-    _WORKER["env"] = env_spec.build()
-    _WORKER["policy"] = policy_spec.build()
+    Finalize(None, _worker_close, exitpriority=10)  # runs when the pool closes this worker
+    try:
+        _WORKER["env"] = env_spec.build()
+        _WORKER["policy"] = policy_spec.build()
+    except Exception as exc:  # raised by the first job: an initializer that raises is re-run by the pool forever
+        _WORKER["failed"] = portable(exc)
+        return
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
-    from multiprocessing.util import Finalize
-
-    Finalize(None, _worker_close, exitpriority=10)  # runs when the pool closes this worker
 
 
 def _worker_close() -> None:
@@ -256,9 +265,14 @@ def chunk_memory_stats(telemetries: "list[list[dict]]") -> dict[str, Any]:
 
 def _worker_run(job):
     task_name, seed, policy_name = job
+    if "failed" in _WORKER:  # the policy or env did not build in this worker: the parent ends the run
+        raise _WORKER["failed"]
     env, policy = _WORKER["env"], _WORKER["policy"]
-    select_task(env, task_name)
-    return run_episode(env, policy, seed, policy_name=policy_name)
+    try:
+        select_task(env, task_name)
+        return run_episode(env, policy, seed, policy_name=policy_name)
+    except Exception as exc:
+        raise portable(exc) from None
 
 
 def _kept_worker_init() -> None:
@@ -273,7 +287,13 @@ def _kept_worker_init() -> None:
 def _kept_worker_run(job):
     """An episode in a kept worker: the env is rebuilt only when its spec changes, the policy once
     per :func:`evaluate` call (``call``), as a fresh pool would."""
-    call, policy_spec, env_spec, task_name, seed, policy_name = job
+    try:
+        return _kept_episode(*job)
+    except Exception as exc:
+        raise portable(exc) from None
+
+
+def _kept_episode(call, policy_spec, env_spec, task_name, seed, policy_name):
     if _WORKER.get("env_spec") != env_spec:
         env = _WORKER.pop("env", None)
         if env is not None:
@@ -395,6 +415,9 @@ def evaluate(
     if workers > 1 and not isinstance(policy, PolicySpec):
         raise ValueError("workers > 1 needs the policy as a PolicySpec, so each worker can build its own")
     env_spec = EnvSpec(env_factory, dict(env_args or {}), dict(env_overrides or {}))
+    if workers > 1:  # said once, here, rather than by every worker
+        policy.check()
+        env_spec.check()
     sp = get_split(split) if split else None
     if env_spec.is_tabletop:
         task_list: list = [parse_task(t) for t in (tasks if tasks is not None else (sp.eval_tasks if sp else []))]

@@ -22,6 +22,15 @@ Factory arguments from the command line are ``key=value`` pairs, values parsed a
 possible (``lam=0.5`` is a float, ``ckpt=run/a.pt`` a string).  The policy is closed by
 ``skillmemo-sim eval`` at the end when it has ``close()``.
 
+A factory that fails (it raises, or returns something that is not a policy or an environment)
+raises :class:`FactoryFailed`, a ``ValueError`` that names the factory and its error in one line,
+in this process or in a worker of ``eval`` or ``collect`` (``skillmemo-sim`` then ends with it
+and exit status 2).  Errors that already say what went wrong in their own terms pass through as
+they are: ``ValueError`` (a bad argument value), ``OSError`` (a missing checkpoint) and the
+memory's errors (``MemoryRejected``, ``MemoryUnavailable``).  Before workers start,
+:func:`check_call` binds the arguments against the factory's signature, so a missing or
+unexpected argument is said once, by the parent.
+
 Tasks: for the tabletop, tasks, splits and seed ranges are those of :mod:`.tasks`.  For another
 environment, a task is any name its ``set_task(name)`` accepts (``--tasks a,b``), or, when it has
 no ``set_task``, only its own ``env.task``; splits do not apply.  Seed ranges are the same for
@@ -30,6 +39,7 @@ every environment: collection uses the train range, evaluation the test (or val)
 
 from __future__ import annotations
 
+import inspect
 import re
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -42,10 +52,11 @@ from skillmemo.protocol.contracts import (
     parse_factory_args,
     policy_telemetry,
 )
+from skillmemo.protocol.errors import SkillMemoError
 
 __all__ = [
     "Policy", "policy_telemetry", "parse_policy_args", "load_policy", "load_env", "load_demonstrator",
-    "EnvSpec", "DEFAULT_ENV", "DEFAULT_DEMONSTRATOR", "ENV_GROUP", "POLICY_GROUP", "DEMONSTRATOR_GROUP",
+    "EnvSpec", "FactoryFailed", "check_call", "DEFAULT_ENV", "DEFAULT_DEMONSTRATOR", "ENV_GROUP", "POLICY_GROUP", "DEMONSTRATOR_GROUP",
 ]
 
 POLICY_GROUP = "skillmemo.policies"
@@ -57,6 +68,59 @@ _ENV_ALIASES = {"tabletop": DEFAULT_ENV}
 _DEMO_ALIASES = {"expert": DEFAULT_DEMONSTRATOR}
 
 
+class FactoryFailed(ValueError):
+    """A plug-in factory (``what``: policy, environment or demonstrator; ``spec``: its name) failed
+    with ``error`` (``"TypeError: ..."``), or returned the wrong kind of object.  A ValueError, so
+    every command line reports it in one line with exit status 2; it pickles, so it reaches the
+    parent of a worker process."""
+
+    def __init__(self, what: str, spec: str, error: str):
+        super().__init__(what, spec, error)
+        self.what, self.spec, self.error = what, spec, error
+
+    def __str__(self) -> str:
+        return f"{self.what} {self.spec!r} failed: {self.error}"
+
+
+# errors a factory raises that already say what is wrong, in their own terms (see the module docstring)
+_PASS_THROUGH = (ValueError, OSError, SkillMemoError)
+
+
+def call_factory(what: str, spec: str, make: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``make(*args, **kwargs)``; any error but those of ``_PASS_THROUGH`` as :class:`FactoryFailed`."""
+    try:
+        return make(*args, **kwargs)
+    except _PASS_THROUGH:
+        raise
+    except Exception as exc:  # a plug-in's own code: any error it has is reported as data, in one line
+        raise FactoryFailed(what, spec, f"{type(exc).__name__}: {exc}") from exc
+
+
+def check_call(what: str, spec: str, make: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+    """Raise :class:`FactoryFailed` now if ``make(*args, **kwargs)`` could not bind its arguments
+    (a missing or an unexpected one), without calling it: what a parent checks before it starts
+    workers that would each build the factory.  A callable without a readable signature passes."""
+    try:
+        sig = inspect.signature(make)
+    except (TypeError, ValueError):
+        return
+    try:
+        sig.bind(*args, **kwargs)
+    except TypeError as exc:
+        raise FactoryFailed(what, spec, f"TypeError: {exc} (its arguments: {sig})") from None
+
+
+def policy_factory(spec: str) -> Callable[..., Any]:
+    """The callable ``load_policy(spec, ...)`` calls."""
+    if spec == "expert":
+        from .expert import ScriptedExpert
+
+        return ScriptedExpert
+    if ":" not in spec and not _has_entry_point(POLICY_GROUP, spec):
+        raise ValueError(f"policy {spec!r}: use 'expert' or 'package.module:factory'")
+    return load_factory(spec, what="policy", group=POLICY_GROUP)
+
+
 def parse_policy_args(pairs: list[str] | None) -> dict[str, Any]:
     """``["ckpt=run/model.pt", "lam=0.5"]`` -> ``{"ckpt": "run/model.pt", "lam": 0.5}``."""
     return parse_factory_args(pairs, what="policy argument")
@@ -64,15 +128,9 @@ def parse_policy_args(pairs: list[str] | None) -> dict[str, Any]:
 
 def load_policy(spec: str, **kwargs: Any) -> Policy:
     """``"expert"`` (the scripted expert) or ``"package.module:factory"`` called with ``kwargs``."""
-    if spec == "expert":
-        from .expert import ScriptedExpert
-
-        return ScriptedExpert(**kwargs)
-    if ":" not in spec and not _has_entry_point(POLICY_GROUP, spec):
-        raise ValueError(f"policy {spec!r}: use 'expert' or 'package.module:factory'")
-    policy = load_factory(spec, what="policy", group=POLICY_GROUP)(**kwargs)
+    policy = call_factory("policy", spec, policy_factory(spec), **kwargs)
     if not isinstance(policy, Policy):
-        raise TypeError(f"policy {spec!r}: factory returned {type(policy).__name__}, which lacks reset(task, task_tokens) / act(obs)")
+        raise FactoryFailed("policy", spec, f"it returned {type(policy).__name__}, which lacks reset(task, task_tokens) / act(obs)")
     return policy
 
 
@@ -85,22 +143,33 @@ def _has_entry_point(group: str, name: str) -> bool:
 def _check_env(env: Any, spec: str) -> ManipulationEnv:
     if not isinstance(env, ManipulationEnv):
         need = "obs_dim, action_dim, control_hz, max_steps, task, task_tokens, reset(), step(), close()"
-        raise TypeError(f"environment {spec!r}: factory returned {type(env).__name__}, which lacks some of {need}")
+        raise FactoryFailed("environment", spec, f"it returned {type(env).__name__}, which lacks some of {need}")
     return env
 
 
 def load_env(spec: str | None = None, **kwargs: Any) -> ManipulationEnv:
     """An environment from a spec (default the tabletop) called with ``kwargs``."""
     spec = _ENV_ALIASES.get(spec or "tabletop", spec)
-    return _check_env(load_factory(spec, what="environment", group=ENV_GROUP)(**kwargs), spec)
+    return _check_env(call_factory("environment", spec, load_factory(spec, what="environment", group=ENV_GROUP), **kwargs), spec)
 
 
-def load_demonstrator(spec: str | None, env: Any, **kwargs: Any) -> Policy:
-    """A demonstrator for ``env`` from a spec (default the scripted expert): ``factory(env, **kwargs)``."""
-    spec = _DEMO_ALIASES.get(spec or "expert", spec)
-    demo = load_factory(spec, what="demonstrator", group=DEMONSTRATOR_GROUP)(env, **kwargs)
+def demonstrator_factory(spec: "str | FactorySpec | Callable[..., Any] | None") -> tuple[str, Callable[..., Any], dict]:
+    """(name, the callable, its preset keyword arguments) of a demonstrator given as a spec
+    (``None``: the scripted expert), a :class:`FactorySpec` or a callable."""
+    if isinstance(spec, FactorySpec):
+        return spec.spec, load_factory(spec.spec, what="demonstrator", group=spec.group or DEMONSTRATOR_GROUP), dict(spec.kwargs)
+    if spec is None or isinstance(spec, str):
+        name = _DEMO_ALIASES.get(spec or "expert", spec)
+        return name, load_factory(name, what="demonstrator", group=DEMONSTRATOR_GROUP), {}
+    return factory_name(spec, "expert"), spec, {}
+
+
+def load_demonstrator(spec: "str | FactorySpec | Callable[..., Any] | None", env: Any, **kwargs: Any) -> Policy:
+    """A demonstrator for ``env`` (default the scripted expert): ``factory(env, **kwargs)``."""
+    name, make, preset = demonstrator_factory(spec)
+    demo = call_factory("demonstrator", name, make, env, **{**preset, **kwargs})
     if not isinstance(demo, Policy):
-        raise TypeError(f"demonstrator {spec!r}: factory returned {type(demo).__name__}, which lacks reset(task, task_tokens) / act(obs)")
+        raise FactoryFailed("demonstrator", name, f"it returned {type(demo).__name__}, which lacks reset(task, task_tokens) / act(obs)")
     return demo
 
 
@@ -161,20 +230,32 @@ class EnvSpec:
         """What the environment was configured with: the tabletop's overrides, or the factory's arguments."""
         return {**self.overrides, **self.kwargs}
 
-    def build(self, task: Any = None) -> ManipulationEnv:
-        """A new environment, switched to ``task`` when given."""
+    def make(self) -> tuple[Callable[..., Any], dict]:
+        """(the environment's factory, the keyword arguments it is called with, but ``task``)."""
         if self.factory is None:
             from .env import TabletopEnv
 
-            return TabletopEnv(**({"task": task.short if hasattr(task, "short") else task} if task is not None else {}),
-                               **self.settings)
+            return TabletopEnv, self.settings
         if isinstance(self.factory, str):
-            env = load_env(self.factory, **self.kwargs)
-        elif isinstance(self.factory, FactorySpec):
+            spec = _ENV_ALIASES.get(self.factory, self.factory)
+            return load_factory(spec, what="environment", group=ENV_GROUP), dict(self.kwargs)
+        if isinstance(self.factory, FactorySpec):
             make = load_factory(self.factory.spec, what="environment", group=self.factory.group or ENV_GROUP)
-            env = _check_env(make(**{**self.factory.kwargs, **self.kwargs}), self.name)
-        else:
-            env = _check_env(self.factory(**self.kwargs), self.name)
+            return make, {**self.factory.kwargs, **self.kwargs}
+        return self.factory, dict(self.kwargs)
+
+    def check(self) -> None:
+        """Raise :class:`FactoryFailed` now if the factory cannot take its arguments (before workers start)."""
+        make, kwargs = self.make()
+        check_call("environment", self.name, make, **kwargs)
+
+    def build(self, task: Any = None) -> ManipulationEnv:
+        """A new environment, switched to ``task`` when given."""
+        make, kwargs = self.make()
+        if self.factory is None:
+            kw = {"task": task.short if hasattr(task, "short") else task} if task is not None else {}
+            return call_factory("environment", self.name, make, **kw, **kwargs)
+        env = _check_env(call_factory("environment", self.name, make, **kwargs), self.name)
         if task is not None:
             select_task(env, task)
         return env

@@ -1,6 +1,14 @@
 """Worker pools of collection and evaluation: spawned processes that leave Ctrl-C to their parent;
 and :class:`StopSignals`, which makes SIGTERM stop a command as Ctrl-C does.
 
+A worker never lets an error escape its pool's initializer: a pool replaces a worker whose
+initializer raised with a new one, which raises again, forever (a policy factory raising
+TypeError in each worker of ``skillmemo-sim eval --workers 2`` re-created them 1,333 times in ten
+minutes).  What fails while a worker sets up is raised by its first job instead, and what a job
+raises travels to the parent as :func:`portable` makes it: an error that would not unpickle
+there (the parent's result thread would die, and the pool wait forever) comes as a RuntimeError
+with its text.
+
 A Ctrl-C at a terminal reaches the whole process group. A worker that handled it would print a
 traceback of its own, and one still importing torch would print one from the spawn bootstrap. So
 the workers start with SIGINT blocked: the parent's spawning thread blocks it while it spawns them
@@ -20,9 +28,20 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from multiprocessing import resource_tracker
+import pickle
 import signal
 import threading
 from typing import Any, Callable
+
+
+def portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling (the way a pool sends a job's error to its parent), else a
+    RuntimeError with its type and text."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # any error of the error's own pickling: it must not reach the pool's result thread
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
 def _ignore_sigint_then(initializer: Callable[..., Any] | None, *initargs: Any) -> None:

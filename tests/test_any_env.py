@@ -176,7 +176,7 @@ def test_env_contract_options_and_clear_errors(tmp_path):
         evaluate(P.make_oracle(), ["target 7"], env_factory=P.make_env, env_args=ea, progress=False)
     with pytest.raises(ValueError, match=r"cannot import module 'no_such_mod_xyz'"):
         evaluate(P.make_oracle(), ["target 0"], env_factory="no_such_mod_xyz:make", progress=False)
-    with pytest.raises(TypeError, match="lacks some of"):
+    with pytest.raises(ValueError, match="lacks some of"):  # FactoryFailed
         evaluate(P.make_oracle(), ["target 0"], env_factory="pointmass_env:make_oracle", progress=False)
     with pytest.raises(ValueError, match="noise=0.2 is the scripted expert's"):
         collect_demos(["target 0"], 1, tmp_path / "d", noise=0.2, env_factory=P.make_env, demonstrator=P.make_demonstrator)

@@ -75,6 +75,7 @@ def test_precheck_reports_every_figure_with_an_interval():
     assert rep["P3"]["bank_segments_all"] == 10 * 5  # every training demo, 5 segments of 8 each
     # the report names the in-process banks it used, not MemoryBuildConfig's default "skills"
     assert "bank" not in rep["build"] and set(rep["banks"]) == {BANK_KEEP, BANK_ALL}
+    assert rep["build"]["kind"] == "gate"  # the kind of memory built, apart from the banks' names
     assert rep["P2"]["bank"] == rep["P3"]["held"]["bank"] == BANK_KEEP and u["bank"] == BANK_ALL
     assert rep["banks"][BANK_KEEP].startswith(f"the {rep['n_train'] - rep['n_held']} training demos")
     # lambda = 1: fusion is the identity, so memory changes nothing, exactly

@@ -42,7 +42,7 @@ def test_load_policy_hook():
         load_policy("no_such_module_xyz:make")
     with pytest.raises(ValueError, match="no callable"):
         load_policy(f"{mod}:missing")
-    with pytest.raises(TypeError, match="lacks"):
+    with pytest.raises(ValueError, match="lacks"):  # FactoryFailed
         load_policy(f"{mod}:not_a_policy")
     assert parse_policy_args(["ckpt=a/b.pt", "lam=0.5", "flag=true"]) == {"ckpt": "a/b.pt", "lam": 0.5, "flag": True}
 
