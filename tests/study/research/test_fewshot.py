@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-sys.path.insert(0, str(Path(__file__).parents[1] / "policy_client"))
+sys.path.insert(0, str(Path(__file__).parents[2] / "policy_client"))
 
 from policy_synth import TINY_MODEL, make_episodes  # noqa: E402
 

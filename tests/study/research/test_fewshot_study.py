@@ -145,7 +145,7 @@ def test_bench_fewshot_reply_sizes_and_chunk_timing(tmp_path):
 
     import numpy as np
 
-    sys.path.insert(0, str(Path(__file__).parents[2] / "bench"))
+    sys.path.insert(0, str(Path(__file__).parents[3] / "bench"))
     import bench_fewshot as bf
 
     from skillmemo.protocol import wire
