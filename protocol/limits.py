@@ -1,5 +1,5 @@
 """Request size limits, enforced by the server before any work and by the client before sending,
-and the bounds memd keeps on the work one request may cause (the README's Durability section
+and the bounds memd keeps on the work one request may cause (docs/durability.md
 states them in one place)."""
 
 # One message on the wire, request or reply.  memd reads a request with zenoh-python's

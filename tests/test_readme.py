@@ -1,4 +1,5 @@
-"""The README's snippets are executed or checked, so they stay true."""
+"""The snippets of the README and of the guides in docs/ are executed or checked, so they stay
+true, and every relative link in them (and in the part READMEs) reaches a file and a heading."""
 
 import re
 import shlex
@@ -6,20 +7,29 @@ from pathlib import Path
 
 import pytest
 
-README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+ROOT = Path(__file__).resolve().parent.parent
+README = (ROOT / "README.md").read_text()
+# the README and the guides: (name, text)
+DOCS = [("README.md", README)] + [(f"docs/{f.name}", f.read_text()) for f in sorted((ROOT / "docs").glob("*.md"))]
 
 
 def blocks(lang):
-    return re.findall(rf"```{lang}\n(.*?)```", README, re.S)
+    """(doc, code) of every ```lang block of the README and the guides."""
+    return [(name, code) for name, text in DOCS for code in re.findall(rf"```{lang}\n(.*?)```", text, re.S)]
 
 
-@pytest.mark.parametrize("code", blocks("python"))
-def test_python_snippets_run(code):
-    exec(compile(code, "README.md", "exec"), {})
+def test_the_guides_have_their_snippets():
+    assert {name for name, _ in blocks("python")} >= {"docs/memory-daemon.md"}
+    assert [name for name, _ in blocks("json5")] == ["docs/fleet.md"]
+
+
+@pytest.mark.parametrize("doc,code", blocks("python"))
+def test_python_snippets_run(doc, code):
+    exec(compile(code, doc, "exec"), {})
 
 
 # the parts whose README snippets run as they are (the others need a checkpoint or demos)
-PART_READMES = ("protocol/README.md", "memory_server/README.md")
+PART_READMES = ("protocol/README.md", "client/README.md", "memory_server/README.md")
 
 
 @pytest.mark.parametrize("readme", PART_READMES)
@@ -33,8 +43,8 @@ def test_part_readme_snippets_run(readme):
 
 def test_fleet_config_is_the_shipped_and_tested_file():
     zenoh = pytest.importorskip("zenoh")
-    [conf] = blocks("json5")
-    root = Path(__file__).resolve().parent.parent
+    [(_, conf)] = blocks("json5")
+    root = ROOT
     assert conf == (root / "docker" / "zenoh" / "memd.json5").read_text()
     zenoh.Config.from_json5(conf)
 
@@ -45,7 +55,7 @@ def test_cli_lines_parse(tmp_path):
 
     p = build_parser()
     seen = 0
-    for block in blocks("bash"):
+    for _, block in blocks("bash"):
         for line in block.splitlines():
             line = line.split("#")[0].strip()
             if line.startswith(".venv/bin/"):
@@ -87,3 +97,36 @@ def test_fresh_machine_commands_point_at_real_files():
                   if ln.startswith("bash scripts/setup.sh && .venv/bin/python -m pytest")]
     ci = (root / ".ci" / "run").read_text().splitlines()
     assert "bash scripts/setup.sh" in ci and test_cmd in ci, (test_cmd, ci)
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation but '-' and '_' dropped, spaces to '-'."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def _anchors(text: str) -> set[str]:
+    text = re.sub(r"```.*?```", "", text, flags=re.S)  # a '# comment' in a code block is no heading
+    return {_anchor(m) for m in re.findall(r"^#{1,6} (.+)$", text, re.M)}
+
+
+LINKED = ["README.md", *(f"docs/{f.name}" for f in sorted((ROOT / "docs").glob("*.md"))),
+          *(str(f.relative_to(ROOT)) for f in sorted(ROOT.glob("*/README.md")))]
+
+
+@pytest.mark.parametrize("doc", LINKED)
+def test_relative_links_reach_a_file_and_heading(doc):
+    """Every relative link of the README, the guides and the part READMEs names a file or folder
+    that exists, and its #anchor a heading of that file (text moved between files keeps its links)."""
+    src = ROOT / doc
+    text = re.sub(r"```.*?```", "", src.read_text(), flags=re.S)
+    bad = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"^[a-z]+:", target):
+            continue
+        path, _, anchor = target.partition("#")
+        dest = (src.parent / path).resolve() if path else src
+        if not dest.exists():
+            bad.append(f"{target}: no such file")
+        elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest.read_text()):
+            bad.append(f"{target}: no heading #{anchor} in {dest.relative_to(ROOT)}")
+    assert not bad, f"{doc}: " + "; ".join(bad)
