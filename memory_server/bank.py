@@ -90,7 +90,8 @@ from skillmemo.protocol.schema import (
     gate_many,
 )
 
-from .index import STALE_KEEP, ExactIndex, IndexFileError, IVFIndex, RestoringIndex, compaction_moves, topk_rows
+from .index import ExactIndex, IVFIndex, RestoringIndex, compaction_moves, topk_rows
+from .index_file import STALE_KEEP, IndexFileError
 
 log = logging.getLogger("skillmemo.bank")
 
@@ -287,8 +288,8 @@ class Bank:
         """Before a load in chunks of ``count`` entries into this new bank: room for all of them,
         and the index that collects their keys. Takes the lock.
 
-        ``saved``: a callable giving a saved IVF ``(arrays, meta)`` (:func:`.index.read_index_file`;
-        it may raise :class:`.index.IndexFileError`), called only if the bank will need an IVF.
+        ``saved``: a callable giving a saved IVF ``(arrays, meta)`` (:func:`.index_file.read_index_file`;
+        it may raise :class:`.index_file.IndexFileError`), called only if the bank will need an IVF.
         Then each loaded key goes straight to its saved list (:class:`.index.RestoringIndex`)
         instead of an exact index that :meth:`finish_load` would lay out anew; a file that
         cannot be used is logged and the index built at :meth:`finish_load`."""
@@ -327,7 +328,7 @@ class Bank:
 
     def capture_index(self):
         """For saving the IVF (lock held; cheap): ``(gather, epoch)``, where ``gather()`` (no lock
-        needed) gives ``(arrays, meta)`` for :func:`.index.write_index_file`; None for an exact index."""
+        needed) gives ``(arrays, meta)`` for :func:`.index_file.write_index_file`; None for an exact index."""
         if self.index.kind != "ivf":
             return None
         grab = self.index.capture(self._ids[: self.n])

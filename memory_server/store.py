@@ -18,7 +18,7 @@
   retrieval; they are kept in RAM and written by the same writer at most every
   ``flush_interval_s`` (and on close).  A crash loses at most the last ``flush_interval_s`` of
   usage accounting; it never loses an acknowledged entry.
-* Saved IVF indexes: ``<data>/index/<bank>.npz`` (:func:`.index.write_index_file`: atomic,
+* Saved IVF indexes: ``<data>/index/<bank>.npz`` (:func:`.index_file.write_index_file`: atomic,
   checksummed) holds a bank's coarse quantizer, the entry ids of each inverted list in row order
   and a fingerprint of each key, never the keys (SQLite has them).  It is written by a saver
   thread after each background retrain, after a start-up that had to build or reconcile the
@@ -77,7 +77,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, reject
 from skillmemo.protocol.schema import BankSchema
 
 from .bank import Bank, WriteOp
-from .index import read_index_file, replace_durably, write_index_file
+from .index_file import read_index_file, replace_durably, write_index_file
 
 log = logging.getLogger("skillmemo.store")
 

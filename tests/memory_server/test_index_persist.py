@@ -7,14 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from skillmemo.memory_server.index import (
-    ExactIndex,
-    IndexFileError,
-    IVFIndex,
-    key_fingerprints,
-    read_index_file,
-    write_index_file,
-)
+from skillmemo.memory_server.index import ExactIndex, IVFIndex
+from skillmemo.memory_server.index_file import IndexFileError, key_fingerprints, read_index_file, write_index_file
 from skillmemo.memory_server.local import LocalMemory
 from skillmemo.memory_server.process import MemdProcess
 from skillmemo.protocol.schema import BankSchema, Provenance
