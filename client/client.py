@@ -12,7 +12,10 @@ in-process ``LocalMemory`` (``open_memory("local")``) runs unchanged over the ne
   with ``BLOCK``, from a sender thread waited for only until the deadline whenever the send
   could block.  Each request carries its remaining time (``deadline_ms``, with ``sent_at``), so
   memd drops it, rather than doing stale work, if it is still queued when the caller has given up.
-* Every request and reply is a typed message of :mod:`~skillmemo.protocol.wire`.
+* Every request and reply is a typed message of :mod:`~skillmemo.protocol.wire`.  A retrieval
+  goes in one pass (:meth:`~.transport.Transport.retrieve`): this client names the bank's key
+  and the deadline, the transport builds the request from the caller's arrays, sends it and
+  gives back the decoded results.
 * Inserts are exactly once: each carries a ``request_id`` (a fresh one per call unless the
   caller passes its own), so the client's own re-send after a lost reply, and a caller's retry
   with the same id, are answered with the original ids.
@@ -51,7 +54,7 @@ from skillmemo.protocol.errors import ErrorCode, MemoryRejected, MemoryUnavailab
 from skillmemo.protocol.interface import Memory, RetrievalRequest
 from skillmemo.protocol.schema import BankSchema, EntryInfo, PruneCriteria, PruneReport, RetrievalResult, check_request_id
 from .session import ZenohArgs
-from .transport import RETRY_PAUSE_S, OverTransport, Transport
+from .transport import OverTransport, Transport
 
 
 class MemoryClient(OverTransport, Memory):
@@ -128,14 +131,7 @@ class MemoryClient(OverTransport, Memory):
         t = self.transport.timeout_of(timeout)
         key = (self._keys.get(bank) if type(bank) is str else None) or self._retrieve_key(bank)
         deadline = time.monotonic() + t
-        msgs = self.transport.retrieve_requests(queries, top_n, feature_space, delta, None, self._schema_of(bank, deadline))
-        if len(msgs) > 1:  # a batch split to fit: all in flight at once, joined in order
-            [res] = self._retrieve_all([[(key, m) for m in msgs]], t, deadline)
-            if isinstance(res, MemoryRejected):
-                raise res
-            return res
-        r = self.transport.call(key, msgs[0], wire.RetrieveReply, t)
-        return [wire.result(x) for x in r.results]
+        return self.transport.retrieve(key, queries, top_n, feature_space, delta, self._schema_of(bank, deadline), t, deadline)
 
     def _retrieve_key(self, bank) -> str:
         key = _keys.bank_key(bank, "retrieve")  # refuses a bad name
@@ -163,41 +159,7 @@ class MemoryClient(OverTransport, Memory):
                 parts.append([(key, m) for m in msgs])
             except MemoryRejected as exc:
                 parts.append(exc)
-        return self._retrieve_all(parts, t, deadline)
-
-    def _retrieve_all(self, parts: list, t: float, deadline: float) -> list[list[RetrievalResult] | MemoryRejected]:
-        """Send every piece of every request at once and collect: per request its results (its
-        pieces' joined in order) or the first refusal of one of its pieces."""
-        tr = self.transport
-        out: list = [p if isinstance(p, MemoryRejected) else [None] * len(p) for p in parts]
-        todo = {(i, j): km for i, p in enumerate(parts) if not isinstance(p, MemoryRejected) for j, km in enumerate(p)}
-        if todo:
-            tr.ready(t, deadline)
-        while todo:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(parts)} retrievals within {t * 1e3:.0f} ms")
-            handles = {ij: tr.send(key, tr.encode(msg, deadline - time.monotonic()), deadline, t)
-                       for ij, (key, msg) in todo.items()}  # all in flight
-            for (i, j), replies in handles.items():
-                key = todo[(i, j)][0]
-                if replies is None:
-                    raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms "
-                                            "(the request could not be sent in time)")
-                try:
-                    answered, value = tr.answer(key, replies, t, wire.RetrieveReply)
-                except MemoryRejected as exc:
-                    if not isinstance(out[i], MemoryRejected):
-                        out[i] = exc
-                    answered = True
-                else:
-                    if answered and not isinstance(out[i], MemoryRejected):
-                        out[i][j] = [wire.result(x) for x in value.results]
-                if answered:
-                    del todo[(i, j)]
-            if todo:  # no route yet for some: as in Transport.call, retry until the deadline
-                time.sleep(min(RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
-        return [o if isinstance(o, MemoryRejected) else [x for piece in o for x in piece] for o in out]
+        return tr.retrieve_pieces(parts, t, deadline)
 
     def feedback(self, bank, ids, success, *, request_id: str | None = None, timeout: float | None = None) -> int:
         rid = uuid.uuid4().hex if request_id is None else check_request_id(request_id)

@@ -389,7 +389,7 @@ class ShardedMemory(OverTransport, Memory):
         per_shard: dict[str, list[RetrievalResult]] = {}
         for s in answered:
             try:
-                per_shard[s] = [wire.result(x) for x in f.ok[s].results]
+                per_shard[s] = wire.results(f.ok[s])
             except MemoryRejected as exc:
                 f.bad[s] = f"answer does not decode: {exc.message}"
         answered = [s for s in answered if s in per_shard]

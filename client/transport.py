@@ -80,7 +80,7 @@ from skillmemo.protocol import limits, wire
 from skillmemo.protocol.config import is_int
 from skillmemo.protocol.errors import ErrorCode, MemoryBusy, MemoryRejected, MemoryUnavailable
 from skillmemo.protocol.interface import check_timeout
-from skillmemo.protocol.schema import BankSchema, Provenance
+from skillmemo.protocol.schema import BankSchema, Provenance, RetrievalResult
 from .session import DEFAULT_ENDPOINT, ZenohArgs
 
 log = logging.getLogger("skillmemo.transport")
@@ -330,8 +330,7 @@ class Transport:
         ranges (answered in that order).  ``schema_of()`` gives the bank's schema, and is called
         only for several queries whose reply could be too large for a bank of any shape."""
         q = wire.f32_array(queries, "queries")  # (Q, d) or (d,)
-        whole = wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(q), top_n=wire.plain(top_n),
-                                     feature_space=wire.plain(feature_space), delta=wire.plain(delta), ungated=ungated)
+        whole = wire.retrieve_request(q, top_n, feature_space, delta, ungated)
         if q.ndim != 2 or q.shape[0] < 2 or not is_int(top_n) or not 1 <= top_n <= limits.MAX_TOP_N:
             return [whole]  # nothing to split (memd refuses what is wrong, with the bank's message)
         limit = self.max_message_bytes
@@ -348,8 +347,56 @@ class Transport:
         schema.check_queries(q, top_n, feature_space, delta)  # refused whole, with the bank's message
         per_piece = max(1, min((limit - REQUEST_OVERHEAD_BYTES) // per_query_req, (limit - REPLY_OVERHEAD_BYTES) // per_query_reply))
         cuts = np.linspace(0, n_q, -(-n_q // per_piece) + 1).round().astype(int)  # even query ranges
-        return [wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(q[a:b]), top_n=int(top_n), feature_space=feature_space,
-                                     delta=wire.plain(delta), ungated=ungated) for a, b in zip(cuts[:-1], cuts[1:])]
+        return [wire.retrieve_request(q[a:b], int(top_n), feature_space, delta, ungated) for a, b in zip(cuts[:-1], cuts[1:])]
+
+    # ------------------------------------------------------------------ a retrieval, arrays to results
+    def retrieve(self, key: str, queries, top_n, feature_space, delta, schema_of: Callable[[], BankSchema], t: float,
+                 deadline: float) -> list[RetrievalResult]:
+        """One retrieval in one pass, from the caller's arrays to its results: the request (or,
+        for a batch too large for one message, its pieces: :meth:`retrieve_requests`) built,
+        encoded, sent with the deadline and its reply decoded here; ``t`` seconds in all, ending
+        at ``deadline`` (monotonic).  A refusal raises MemoryRejected, no answer MemoryUnavailable."""
+        msgs = self.retrieve_requests(queries, top_n, feature_space, delta, None, schema_of)
+        if len(msgs) == 1:
+            return wire.results(self.call(key, msgs[0], wire.RetrieveReply, t))
+        [res] = self.retrieve_pieces([[(key, m) for m in msgs]], t, deadline)  # all in flight at once, joined in order
+        if isinstance(res, MemoryRejected):
+            raise res
+        return res
+
+    def retrieve_pieces(self, parts: list, t: float, deadline: float) -> list[list[RetrievalResult] | MemoryRejected]:
+        """Send every piece of every request at once and collect: per request its results (its
+        pieces' joined in order) or the first refusal of one of its pieces.  ``parts``: per
+        request ``[(key, RetrieveRequest), ...]``, or the refusal it already got."""
+        out: list = [p if isinstance(p, MemoryRejected) else [None] * len(p) for p in parts]
+        todo = {(i, j): km for i, p in enumerate(parts) if not isinstance(p, MemoryRejected) for j, km in enumerate(p)}
+        if todo:
+            self.ready(t, deadline)
+        while todo:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise MemoryUnavailable(f"no skillmemo-memd answered {len(todo)} of {len(parts)} retrievals within {t * 1e3:.0f} ms")
+            handles = {ij: self.send(key, self.encode(msg, deadline - time.monotonic()), deadline, t)
+                       for ij, (key, msg) in todo.items()}  # all in flight
+            for (i, j), replies in handles.items():
+                key = todo[(i, j)][0]
+                if replies is None:
+                    raise MemoryUnavailable(f"no skillmemo-memd answered {key} within {t * 1e3:.0f} ms "
+                                            "(the request could not be sent in time)")
+                try:
+                    answered, value = self.answer(key, replies, t, wire.RetrieveReply)
+                except MemoryRejected as exc:
+                    if not isinstance(out[i], MemoryRejected):
+                        out[i] = exc
+                    answered = True
+                else:
+                    if answered and not isinstance(out[i], MemoryRejected):
+                        out[i][j] = wire.results(value)
+                if answered:
+                    del todo[(i, j)]
+            if todo:  # no route yet for some: as in Transport.call, retry until the deadline
+                time.sleep(min(RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
+        return [o if isinstance(o, MemoryRejected) else [x for piece in o for x in piece] for o in out]
 
     def insert_pieces(self, key: str, msgs: list[wire.InsertRequest], t: float, deadline: float, call=None,
                       retry_id: str | None = None) -> list[int]:

@@ -547,6 +547,11 @@ def result(w: ResultWire) -> RetrievalResult:
                            None if w.values is None else ndarray(w.values, "values"))
 
 
+def results(reply: "RetrieveReply") -> list[RetrievalResult]:
+    """Every result of a decoded retrieve reply, in query order."""
+    return [result(w) for w in reply.results]
+
+
 # ---------------------------------------------------------------------------- building requests
 # What both clients send, built once.  Arguments travel as given where the server validates them
 # (top_n, feature_space, delta, ids: a wrong type is refused by the typed decoder, naming the
@@ -585,6 +590,8 @@ def id_list(ids):
 
 
 def retrieve_request(queries, top_n, feature_space, delta, ungated: bool | None = None) -> RetrieveRequest:
+    """A retrieval from the caller's arguments: ``queries`` (Q, d) or (d,) as float32 (no copy
+    when they are already), the rest as given, for the server to judge."""
     return RetrieveRequest(v=SCHEMA_VERSION, q=f32(queries, "queries"), top_n=plain(top_n), feature_space=plain(feature_space),
                            delta=plain(delta), ungated=ungated)
 
