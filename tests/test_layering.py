@@ -294,3 +294,19 @@ def test_the_circle_check_catches_what_it_should(tmp_path):
     finally:
         globals()["ROOT"] = old
     assert import_circles(at_import) == [] and import_circles(graph) == [["skillmemo.fake.a", "skillmemo.fake.b", "skillmemo.fake.d"]]
+
+
+def test_protocol_holds_contracts_not_clients():
+    """protocol is data and its validation and encoding: it opens no Zenoh session (the clients
+    and the session flags are the client part's) and defines no Memory implementation."""
+    bad = []
+    for f in sorted((ROOT / "protocol").rglob("*.py")):
+        tree = ast.parse(f.read_text(), str(f))
+        for node in ast.walk(tree):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else []
+            bad += [f"{f.relative_to(ROOT)}:{node.lineno} imports {n}" for n in names if n.split(".")[0] == "zenoh"]
+            if isinstance(node, ast.ClassDef) and node.name != "Memory" and any(
+                    isinstance(b, ast.Name) and b.id == "Memory" for b in node.bases):
+                bad.append(f"{f.relative_to(ROOT)}:{node.lineno} defines {node.name}, a Memory implementation")
+    assert not bad, "\n".join(bad)
