@@ -1,6 +1,7 @@
 """The snippets of the README and of the guides in docs/ are executed or checked, so they stay
 true, and every relative link in them (and in the part READMEs) reaches a file and a heading."""
 
+import importlib.util
 import re
 import shlex
 from pathlib import Path
@@ -56,11 +57,20 @@ def test_cli_lines_parse(tmp_path):
     p = build_parser()
     seen = 0
     for _, block in blocks("bash"):
-        for line in block.splitlines():
+        for line in block.replace("\\\n", " ").splitlines():  # continuation lines joined
             line = line.split("#")[0].strip()
             if line.startswith(".venv/bin/"):
                 line = line[len(".venv/bin/"):]
-            if line.startswith("skillmemo-sim "):
+            if line.startswith("torchrun ") and " -m skillmemo.policy_client " in line:
+                line = "skillmemo-policy " + line.split(" -m skillmemo.policy_client ", 1)[1]
+            if line.startswith("skillmemo-policy "):
+                if importlib.util.find_spec("torch") is None:  # the core-only install: the policy part is absent
+                    continue
+                from skillmemo.policy_client.cli import build_parser as policy_parser
+
+                policy_parser().parse_args(shlex.split(line)[1:])
+                seen += 1
+            elif line.startswith("skillmemo-sim "):
                 from skillmemo.sim_bridge.cli import build_parser as sim_parser
 
                 sim_parser().parse_args(shlex.split(line)[1:])
