@@ -66,6 +66,10 @@ class CurveConfig(Config):
     val_episodes: int = opt(40, "validation episodes per eval task at each milestone", min=1)
     checkpoint_every: int = opt(1000, "steps between training-state files", min=1)
     workers: int = opt(2, "training runs at once, one process and one thread each", min=1)
+    variants: dict = opt({}, "inference-time variants evaluated at every milestone on the same checkpoint and validation "
+                         'episodes (paired), name -> FusionConfig fields, e.g. {"ta4": {"action_steps": 4}, "ddim16": {"ddim_steps": 16}}')
+    eval_only: bool = opt(False, "train nothing: evaluate the variants of the milestones whose checkpoints exist (beside a "
+                          "running curve, or after it)")
     report_only: bool = opt(False, "only rewrite curve.json, curve.md and curve.png from the points written so far "
                             "(safe beside a running curve)")
 
@@ -82,6 +86,15 @@ class CurveConfig(Config):
             raise config_error(self, "methods", f"has {bad[0]!r}, not dp or egts")
         if list(self.milestones) != sorted(set(self.milestones)):
             raise config_error(self, "milestones", "must be strictly increasing")
+        from skillmemo.policy_client.config import FusionConfig
+
+        for name, fields_ in self.variants.items():
+            if not isinstance(fields_, dict) or "use_memory" in fields_:
+                raise config_error(self, "variants", f"{name!r} must map to FusionConfig fields other than use_memory")
+            try:
+                FusionConfig(**fields_)
+            except (TypeError, ValueError) as e:
+                raise config_error(self, "variants", f"{name!r} is not a FusionConfig: {e}") from None
         tc = TrainConfig(**{**self.train, "steps": max(self.milestones)})  # validates the recipe's fields
         if tc.lr_schedule != "constant":
             raise config_error(self, "train", "must set lr_schedule 'constant' (a cosine schedule ties each point to one length)")
@@ -106,8 +119,45 @@ def _model_cfg(cfg: CurveConfig, method: str) -> dict:
     return {**cfg.model, "n_experts": 1 if method == "dp" else cfg.n_experts}
 
 
-def point_path(cfg: CurveConfig, method: str, seed: int, step: int) -> Path:
-    return cfg.result_root / cfg.split / f"{method}-s{seed}" / f"step-{step}.json"
+def point_path(cfg: CurveConfig, method: str, seed: int, step: int, variant: str = "") -> Path:
+    """The result of one milestone (``variant``: an inference-time variant of it)."""
+    return cfg.result_root / cfg.split / f"{method}-s{seed}" / (f"step-{step}-{variant}.json" if variant else f"step-{step}.json")
+
+
+def evaluate_variants(cfg: CurveConfig, method: str, seed: int, step: int, ckpt: Path) -> None:
+    """Each of ``cfg.variants`` on milestone ``step``'s checkpoint, same validation episodes."""
+    from skillmemo.sim_bridge.evaluate import PolicySpec, evaluate
+    from skillmemo.sim_bridge.tasks import get_split
+
+    for name, fields_ in cfg.variants.items():
+        out = point_path(cfg, method, seed, step, name)
+        if out.exists():
+            continue
+        t0 = time.perf_counter()
+        rep = evaluate(PolicySpec(POLICY_FACTORY, {"ckpt": str(ckpt), **fields_}), list(get_split(cfg.split).eval_tasks),
+                       split=cfg.split, episodes=cfg.val_episodes, seeds="val", policy_name=f"{method} step {step} {name}",
+                       progress=False)
+        write_json(out, {"method": method, "seed": seed, "split": cfg.split, "step": step, "variant": name, "fields": fields_,
+                         "eval_wall_s": time.perf_counter() - t0, "eval": rep.to_json()})
+        log.info("%s s%d step %d %s: %s", method, seed, step, name,
+                 ", ".join(f"{g} {100 * v['rate']:.1f}%" for g, v in rep.group_summary().items()))
+
+
+def run_variants(job: dict) -> dict:
+    """``eval_only``: the variants of every milestone whose checkpoint exists."""
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = CurveConfig.from_dict(job["cfg"])
+    method, seed = job["method"], job["seed"]
+    work = Path(cfg.out) / cfg.split / f"{method}-s{seed}"
+    n = 0
+    for m in cfg.milestones:
+        ckpt = work / f"step-{m}.pt"
+        if ckpt.exists() and point_path(cfg, method, seed, m).exists():
+            evaluate_variants(cfg, method, seed, m, ckpt)
+            n += 1
+    return {"method": method, "seed": seed, "points": n}
 
 
 def run_curve(job: dict) -> dict:
@@ -128,7 +178,7 @@ def run_curve(job: dict) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     todo = [m for m in cfg.milestones if not point_path(cfg, method, seed, m).exists()]
     if not todo:
-        return {"method": method, "seed": seed, "points": 0}
+        return run_variants(job)
     tc = _train_cfg(cfg, method, seed)
     mc = _model_cfg(cfg, method)
     user = ModelConfig(**mc)
@@ -152,6 +202,7 @@ def run_curve(job: dict) -> dict:
         s = rep.group_summary()
         log.info("%s s%d step %d: %s (%.2f CPU-h of training)", method, seed, m,
                  ", ".join(f"{g} {100 * v['rate']:.1f}%" for g, v in s.items()), res.cpu_seconds / 3600)
+        evaluate_variants(cfg, method, seed, m, ckpt)
     return {"method": method, "seed": seed, "points": len(todo)}
 
 
@@ -182,6 +233,18 @@ def summarise(cfg: CurveConfig) -> dict[str, Any]:
                     if keys:
                         row["vs_previous"] = paired_difference([(b[k], a[k]) for k in keys])  # this point - the one before
                 rows.append(row)
+                for name in cfg.variants:  # each variant against the milestone's own evaluation, paired
+                    vp = point_path(cfg, method, seed, m, name)
+                    if not vp.exists():
+                        continue
+                    v = json.loads(vp.read_text())
+                    vs = v["eval"]["summary"]
+                    a, b = _episodes(v), _episodes(d)
+                    keys = sorted(set(a) & set(b))
+                    rows.append({**{k: row[k] for k in ("method", "seed", "step", "train_cpu_h", "mse")}, "variant": name,
+                                 **{f"{g}_rate": x["rate"] for g, x in vs.items()}, **{f"{g}_n": x["episodes"] for g, x in vs.items()},
+                                 "per_task": {t["task"]: t["successes"] / max(t["episodes"], 1) for t in v["eval"]["tasks"]},
+                                 "vs_base": paired_difference([(a[k], b[k]) for k in keys])})
                 prev = d
     out = {"split": cfg.split, "milestones": list(cfg.milestones), "train": cfg.train, "model": cfg.model,
            "val_episodes": cfg.val_episodes, "rows": rows}
@@ -196,13 +259,15 @@ def summarise(cfg: CurveConfig) -> dict[str, Any]:
 def to_markdown(s: dict) -> str:
     lines = [f"# Learning curve, {s['split']} (validation seeds, {s['val_episodes']} episodes per task)", "",
              f"Recipe: `{json.dumps(s['train'])}`, model overrides `{json.dumps(s['model'])}`.", "",
-             "| method | seed | steps | train CPU-h | final mse | seen | unseen | all | all vs previous point (paired) | per task |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "Rows with a variant are the same checkpoint at an inference-time setting; their last column is against the "
+             "milestone's own row (paired on the same episodes), the others' against the previous milestone.", "",
+             "| method | seed | steps | variant | train CPU-h | final mse | seen | unseen | all | paired difference | per task |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in s["rows"]:
-        vs = paired_text(r.get("vs_previous"))
+        vs = paired_text(r.get("vs_base") if "variant" in r else r.get("vs_previous"))
         per = ", ".join(f"{t} {100 * v:.0f}%" for t, v in r["per_task"].items())
         mse = f"{r['mse']:.5f}" if r.get("mse") is not None else "-"
-        lines.append(f"| {r['method']} | {r['seed']} | {r['step']} | {r['train_cpu_h']:.2f} | {mse} | "
+        lines.append(f"| {r['method']} | {r['seed']} | {r['step']} | {r.get('variant', '-')} | {r['train_cpu_h']:.2f} | {mse} | "
                      f"{100 * r.get('seen_rate', 0):.1f}% | {100 * r.get('unseen_rate', 0):.1f}% | {100 * r['all_rate']:.1f}% | {vs} | {per} |")
     return "\n".join(lines) + "\n"
 
@@ -214,13 +279,13 @@ def plot(s: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for (method, seed) in sorted({(r["method"], r["seed"]) for r in s["rows"]}):
-        rs = [r for r in s["rows"] if (r["method"], r["seed"]) == (method, seed)]
+    for (method, seed, variant) in sorted({(r["method"], r["seed"], r.get("variant", "")) for r in s["rows"]}):
+        rs = [r for r in s["rows"] if (r["method"], r["seed"], r.get("variant", "")) == (method, seed, variant)]
         for group, style in (("seen", "-"), ("unseen", "--")):
             if f"{group}_rate" not in rs[0]:
                 continue
             y = [100 * r[f"{group}_rate"] for r in rs]
-            label = f"{method} s{seed} {group}"
+            label = f"{method} s{seed} {variant + ' ' if variant else ''}{group}"
             axes[0].plot([r["step"] for r in rs], y, style, marker="o", label=label)
             axes[1].plot([r["train_cpu_h"] for r in rs], y, style, marker="o", label=label)
     axes[0].set_xscale("log")
@@ -268,14 +333,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     collect(cfg)
     jobs = [{"cfg": cfg.to_dict(), "method": m, "seed": s} for s in cfg.seeds for m in cfg.methods]
+    fn = run_variants if cfg.eval_only else run_curve
     if cfg.workers > 1 and len(jobs) > 1:
         with spawn_pool(min(cfg.workers, len(jobs))) as pool:
-            for r in tqdm(pool.imap_unordered(run_curve, jobs), total=len(jobs), desc="curve", unit="run"):
+            for r in tqdm(pool.imap_unordered(fn, jobs), total=len(jobs), desc="curve", unit="run"):
                 log.info("%s s%d: %d new point(s)", r["method"], r["seed"], r["points"])
                 summarise(cfg)
     else:
         for j in jobs:
-            run_curve(j)
+            fn(j)
             summarise(cfg)
     print(to_markdown(summarise(cfg)))
     return 0
