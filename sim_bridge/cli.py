@@ -29,7 +29,11 @@ with the ``--demonstrator-arg`` pairs.  For another environment ``--tasks`` are 
 ``set_task`` accepts (default: its own task), ``--split``, ``--env`` and ``--rrd`` are the
 tabletop's, and seeds are the same train/val/test ranges.
 
-Ctrl-C or SIGTERM stops a command with one line and status 130 / 143.  ``collect`` then keeps
+Exit status: 0 on success; 1 when the policy's memory refused a request, or no collection attempt
+of a task succeeded; 2 on bad usage or a bad value, a plug-in factory (policy, environment or
+demonstrator) that fails included, in this process or in a worker: one line naming the factory
+and its error (``policy 'pkg.mod:make' failed: TypeError: ...``), and the workers are stopped; 3
+when no memd answered.  Ctrl-C or SIGTERM stops a command with one line and status 130 / 143.  ``collect`` then keeps
 the tasks it finished and removes its cut-off ``.partial`` files; the same command again reuses
 every task whose file that request finished and records the rest (``--overwrite``: all anew).
 """
@@ -94,7 +98,7 @@ def cmd_collect(args) -> int:
     tasks = _tasks(args, factory is None)
     if factory is None and tasks is None:
         tasks = resolve_tasks("single")
-    stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise,
+    stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise, dart=args.dart,
                           env_overrides=overrides, env_factory=factory, env_args=env_args,
                           demonstrator=args.demonstrator,
                           demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
@@ -202,7 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--episodes", type=int, default=50, help="successful demos per task")
     c.add_argument("--out", required=True, help="output directory; one <object>-<receptacle>.mcap per task")
     c.add_argument("--seed-offset", type=int, default=0, help="first train seed to use")
-    c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity)")
+    c.add_argument("--noise", type=float, default=0.0, help="std of action noise added by the expert (diversity; the "
+                   "recorded label is the noisy action)")
+    c.add_argument("--dart", type=float, default=0.0, help="DART demos: std of noise on the executed dx, dy, dz only; the "
+                   "recorded label is the demonstrator's clean action from the perturbed state (default 0: off)")
     c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
     _add_env_flags(c)
     c.add_argument("--demonstrator", default=None, metavar="SPEC",

@@ -38,12 +38,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from skillmemo.protocol.contracts import FactorySpec
 from skillmemo.protocol.episodes import RECORDING_VERSION, EpisodeFormatError, EpisodeWriter, jsonable, read_metadata
 from skillmemo.protocol.rollout import run_episode
 
-from .workers import spawn_pool
-from .policy_api import DEFAULT_DEMONSTRATOR, DEMONSTRATOR_GROUP, EnvSpec, factory_name, load_demonstrator, load_factory, task_file_stem
+from .workers import portable, spawn_pool
+from .policy_api import DEFAULT_DEMONSTRATOR, EnvSpec, check_call, demonstrator_factory, factory_name, load_demonstrator, task_file_stem
 from .tasks import TRAIN_SEEDS, Task, check_seeds, parse_task
 
 
@@ -82,6 +84,8 @@ class _Job:
     demonstrator: "str | FactorySpec | Callable[..., Any] | None"  # None: the scripted expert
     demonstrator_args: dict
     max_attempts: int
+    dart: float = 0.0  # std of the noise on the executed (not the recorded) action dims dart_dims
+    dart_dims: tuple = (0, 1, 2)
 
 
 def _factory_id(factory, default: str) -> dict:
@@ -96,6 +100,8 @@ def _request(job: _Job) -> dict:
            "env": _factory_id(job.env.factory, "tabletop"), "env_settings": job.env.settings,
            "demonstrator": _factory_id(job.demonstrator, "expert"), "demonstrator_args": job.demonstrator_args,
            "recording_version": RECORDING_VERSION}
+    if job.dart:  # only when on, so that the files recorded before DART existed keep their request
+        req["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
     return json.loads(json.dumps(jsonable(req, strict=True), sort_keys=True))  # tuples as lists, as read back
 
 
@@ -124,20 +130,38 @@ def _finished(job: _Job) -> "tuple[str, int, int, int] | None":
     return (str(path), *counts)
 
 
+def _demonstrator_args(job: _Job) -> dict:
+    return {"noise": job.noise, **job.demonstrator_args} if job.demonstrator is None else dict(job.demonstrator_args)
+
+
 def _build_demonstrator(job: _Job, env):
-    d = job.demonstrator
-    if d is None:
-        return load_demonstrator(None, env, noise=job.noise, **job.demonstrator_args)
-    if isinstance(d, str):
-        return load_demonstrator(d, env, **job.demonstrator_args)
-    if isinstance(d, FactorySpec):
-        make = load_factory(d.spec, what="demonstrator", group=d.group or DEMONSTRATOR_GROUP)
-        return make(env, **{**d.kwargs, **job.demonstrator_args})
-    return d(env, **job.demonstrator_args)
+    return load_demonstrator(job.demonstrator, env, **_demonstrator_args(job))
+
+
+def _check_factories(job: _Job) -> None:
+    """Raise FactoryFailed now if the env or the demonstrator factory cannot take its arguments
+    (the parent's cheap check before its workers each build them)."""
+    job.env.check()
+    name, make, preset = demonstrator_factory(job.demonstrator)
+    check_call("demonstrator", name, make, None, **{**preset, **_demonstrator_args(job)})
 
 
 class _NoDemos(Exception):
     """No attempt succeeded: the task's partial file is discarded (a file with no episode is not one a reader takes)."""
+
+
+def _dart(job: _Job, seed: list[int]):
+    """The executed action of a DART demo: Gaussian noise of std ``job.dart`` on ``job.dart_dims``,
+    clipped to [-1, 1] (the normalised action range), from an rng fixed by the task and seed."""
+    rng = np.random.default_rng([*seed, 0xDA27])
+    dims = list(job.dart_dims)
+
+    def perturb(a: np.ndarray) -> np.ndarray:
+        out = np.array(a, dtype=np.float32, copy=True)
+        out[dims] = np.clip(out[dims] + rng.normal(0.0, job.dart, len(dims)), -1.0, 1.0)
+        return out
+
+    return perturb
 
 
 def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
@@ -158,12 +182,15 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
                 attempts += 1
                 if callable(reseed):  # noise depends on (task, seed) only
                     reseed([seed, *(int(t) for t in env.task_tokens)])
-                r = run_episode(env, demo, seed, policy_name=policy_name)
+                r = run_episode(env, demo, seed, policy_name=policy_name,
+                                perturb=_dart(job, [seed, *(int(t) for t in env.task_tokens)]) if job.dart else None)
                 steps += r.steps
                 if r.success:
                     r.episode.episode_id = f"{name}/train{seed}"
                     if job.demonstrator is None:
                         r.episode.meta["expert_noise"] = job.noise
+                    if job.dart:
+                        r.episode.meta["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
                     w.write(r.episode)
                     kept += 1
                     if bar is not None:
@@ -179,6 +206,13 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
     finally:
         env.close()
     return str(path), kept, attempts, steps
+
+
+def _collect_in_worker(job: _Job) -> tuple[str | None, int, int, int]:
+    try:
+        return _collect_task(job)
+    except Exception as exc:
+        raise portable(exc) from None
 
 
 def collect_demos(
@@ -197,6 +231,8 @@ def collect_demos(
     progress: bool = True,
     workers: int = 1,
     overwrite: bool = False,
+    dart: float = 0.0,
+    dart_dims: "tuple[int, ...]" = (0, 1, 2),
 ) -> CollectStats:
     """Collect demos for each task into ``out_dir`` (one MCAP file per task, see the module docstring).
 
@@ -205,6 +241,11 @@ def collect_demos(
     ``env_factory(**env_args)``; ``tasks`` are then names for its ``set_task`` (``None``: the
     env's own task).  ``demonstrator`` (``None``: the scripted expert with action noise
     ``noise``) is called as ``demonstrator(env, **demonstrator_args)``.
+
+    ``dart`` > 0 records DART-style demos (Laskey et al. 2017): the env executes the
+    demonstrator's action with Gaussian noise of that std on the action dims ``dart_dims`` (the
+    tabletop's dx, dy, dz by default), and the episode records the clean action, the demonstrator's
+    correction from the perturbed state, as the label (``noise`` instead perturbs the label itself).
 
     ``workers > 1`` collects that many tasks at once in separate processes (the factories must
     then be specs or module-level callables); the files are the same as a serial run's.
@@ -251,8 +292,10 @@ def collect_demos(
     out.mkdir(parents=True, exist_ok=True)
     stats = CollectStats()
     t0 = time.perf_counter()
+    if dart < 0 or not all(isinstance(d, int) and d >= 0 for d in dart_dims):
+        raise ValueError(f"dart={dart} must be >= 0 and dart_dims={dart_dims} action indices")
     jobs = [_Job(t, episodes_per_task, out, seed_offset, noise, env_spec, demonstrator, dict(demonstrator_args or {}),
-                 max_attempts) for t in task_list]
+                 max_attempts, float(dart), tuple(dart_dims)) for t in task_list]
     finished = {} if overwrite else {i: f for i, job in enumerate(jobs) if (f := _finished(job)) is not None}  # all checked first
     todo = [job for i, job in enumerate(jobs) if i not in finished]
     partials = [out / (task_filename(job.task) + ".partial") for job in jobs]
@@ -268,9 +311,10 @@ def collect_demos(
             finally:
                 bar.close()
         else:
+            _check_factories(todo[0])  # said once, here, rather than by every worker
             # the workers leave Ctrl-C to this process, whose pool terminates them: no traceback from each
             with spawn_pool(min(workers, len(todo))) as pool:
-                recorded = list(tqdm(pool.imap(_collect_task, todo), total=len(todo), desc="collect", unit="task",
+                recorded = list(tqdm(pool.imap(_collect_in_worker, todo), total=len(todo), desc="collect", unit="task",
                                      disable=not progress))
     finally:  # a finished task's file has its final name; after Ctrl-C, SIGTERM or an error the pool is down
         for p in partials:  # and its workers' files are cut off

@@ -16,7 +16,7 @@ from skillmemo.policy_client.diagnostics import BANK_ALL, BANK_KEEP, bootstrap_m
 from skillmemo.policy_client.model import EGTSPolicy  # noqa: E402
 from skillmemo.policy_client.trainer import train_policy  # noqa: E402
 from skillmemo.protocol.episodes import write_episodes  # noqa: E402
-from skillmemo.protocol.factory import open_memory  # noqa: E402
+from skillmemo.client.factory import open_memory  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -75,6 +75,7 @@ def test_precheck_reports_every_figure_with_an_interval():
     assert rep["P3"]["bank_segments_all"] == 10 * 5  # every training demo, 5 segments of 8 each
     # the report names the in-process banks it used, not MemoryBuildConfig's default "skills"
     assert "bank" not in rep["build"] and set(rep["banks"]) == {BANK_KEEP, BANK_ALL}
+    assert rep["build"]["kind"] == "gate"  # the kind of memory built, apart from the banks' names
     assert rep["P2"]["bank"] == rep["P3"]["held"]["bank"] == BANK_KEEP and u["bank"] == BANK_ALL
     assert rep["banks"][BANK_KEEP].startswith(f"the {rep['n_train'] - rep['n_held']} training demos")
     # lambda = 1: fusion is the identity, so memory changes nothing, exactly

@@ -762,7 +762,7 @@ def publish_static_scene(listen: str, scene: str = "tabletop", hz: float = 30.0)
     on ``skillmemo/v1/_perception/<scene>`` from a Zenoh session listening on ``listen``.
     Returns a stop() callable."""
     from skillmemo.protocol.arm import ObjectPose, PerceptionFrame, encode_frame, perception_key
-    from skillmemo.protocol.session import ZenohArgs
+    from skillmemo.client.session import ZenohArgs
 
     session = ZenohArgs(mode="peer", listen=[listen]).open()
     pub = session.declare_publisher(perception_key(scene))
