@@ -3,7 +3,7 @@ skillmemo-robot on the pybullet UR5e, then the same against the UR controller em
 the real ur-rtde.
 
 The blocks marked ``<!-- guide-test: sim -->`` are read from the guide and run line by line
-(a line ending in ``&`` is a server, started and waited for).  What the test changes, and only
+(a line whose comment says "leave it running" is a server, started and waited for).  What the test changes, and only
 that: the ports (free ones), the emulator's loopback address (one of its own), ``runs/`` (under
 a temporary directory), and the ``skillmemo-study`` line, whose output (the checkpoint
 ``runs/smoke/ckpt/comp1/egts-s0.pt`` and memd's data with the bank ``comp1-s0``) is made
@@ -97,8 +97,9 @@ def test_the_guides_simulation_sequence_runs(tmp_path):
         for cmd in cmds:
             if cmd.startswith("skillmemo-study"):
                 continue  # made above, in the same layout
-            background = cmd.endswith("&")
-            cmd = cmd.rstrip("&").strip()
+            cmd, _, comment = cmd.partition("#")
+            background = "leave it running" in comment
+            cmd = cmd.strip()
             for old, new in ports.items():
                 cmd = cmd.replace(f":{old}", f":{new}")
             cmd = cmd.replace("--host 127.0.0.1", f"--host {emu_host}").replace('"host": "127.0.0.1"', f'"host": "{emu_host}"')
