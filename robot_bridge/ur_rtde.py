@@ -33,7 +33,8 @@ Liveness, every servo cycle (``state``)::
     getTimestamp() unchanged for data_timeout_s      -> ArmFault("controller_silent")
         (default the RTDE watchdog's period, 20 ms at 50 Hz; seen at the next cycle after it, so a
         controller that stops sending is noticed within 2 servo periods + that: 36 ms at 125 Hz)
-    safety bits (getSafetyStatusBits, isProtectiveStopped, isEmergencyStopped)
+    safety bits (getSafetyStatusBits, isProtectiveStopped, isEmergencyStopped, and getSafetyMode's
+        stops: each read from the newest package, so any of them says a stop)
         a stop -> returned in ArmState.safety; the servo loop ends the episode with its reason
     isProgramRunning() false                         -> ArmFault("program_stopped")
     getRobotMode() != RUNNING (7)                    -> ArmFault("robot_mode")
@@ -85,7 +86,17 @@ import time
 
 import numpy as np
 
-from skillmemo.protocol.arm import BIT_EMERGENCY_STOP, BIT_PROTECTIVE_STOP, ArmState, SafetyStatus
+from skillmemo.protocol.arm import (
+    BIT_EMERGENCY_STOP,
+    BIT_FAULT,
+    BIT_PROTECTIVE_STOP,
+    BIT_ROBOT_EMERGENCY_STOP,
+    BIT_SAFEGUARD_STOP,
+    BIT_SYSTEM_EMERGENCY_STOP,
+    BIT_VIOLATION,
+    ArmState,
+    SafetyStatus,
+)
 
 from .faults import ArmFault
 
@@ -99,6 +110,9 @@ LOOKAHEAD_RANGE = (0.03, 0.2)  # s, servoL lookahead_time
 GAIN_RANGE = (100.0, 2000.0)  # servoL gain
 MAX_OPENING = 0.085  # m, Robotiq 2F-85
 ROBOT_MODE_RUNNING = 7
+# safety modes that are stops, as the safety bits that say the same (UR's safety_mode / safety_status_bits)
+_SAFETY_MODE_BITS = {3: 1 << BIT_PROTECTIVE_STOP, 5: 1 << BIT_SAFEGUARD_STOP, 6: 1 << BIT_SYSTEM_EMERGENCY_STOP,
+                     7: 1 << BIT_ROBOT_EMERGENCY_STOP, 8: 1 << BIT_VIOLATION, 9: 1 << BIT_FAULT}
 ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF", 4: "POWER_ON",
                5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
 SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -351,12 +365,15 @@ class URRtdeArm:
 
     # ------------------------------------------------------------------ liveness
     def _bits(self) -> int:
+        """The safety bits, with ur-rtde's own flags and the safety mode folded in (each is read
+        from the newest data package, which may change between the reads: any of them says a stop)."""
         r = self.rtde_r
         bits = int(r.getSafetyStatusBits())
-        if r.isProtectiveStopped():  # ur-rtde's own flags too, in case the bits lag
+        if r.isProtectiveStopped():
             bits |= 1 << BIT_PROTECTIVE_STOP
         if r.isEmergencyStopped():
             bits |= 1 << BIT_EMERGENCY_STOP
+        bits |= _SAFETY_MODE_BITS.get(int(r.getSafetyMode()), 0)
         return bits
 
     def _check_running(self) -> None:

@@ -363,6 +363,10 @@ def run(args, fusion, writes: RobotWrites, tasks, split, zargs, stop) -> int:
     try:
         try:
             env = load_env(args.env_factory, **parse_factory_args(args.env_arg, what="--env-arg"))
+        except ValueError as e:  # load_env reports a factory's error as a ValueError: an arm's own fault keeps its status
+            if isinstance(e.__cause__, (ArmFault, EnvFault)):
+                raise e.__cause__ from None
+            raise
         except TypeError as e:  # a factory that does not take a key
             raise ValueError(f"--env-arg: {e}") from None
         with open(log_path, "a") as f:

@@ -100,7 +100,7 @@ def test_ur5e_robot_follows_lerobots_interface_on_the_emulator():
 
     emu = start_emulator()
     try:
-        robot = UR5eRobot(arm="ur-rtde", arm_args={"host": emu.host, "gripper": False}, hold_after_s=5.0, stop_after_s=30.0)
+        robot = UR5eRobot(arm="ur-rtde", arm_args={"host": emu.host, "gripper": False, "data_timeout_s": 0.5}, hold_after_s=5.0, stop_after_s=30.0)
         assert not robot.is_connected and list(robot.action_features) == list(robot.observation_features)
         with pytest.raises(DeviceNotConnectedError):
             robot.get_observation()

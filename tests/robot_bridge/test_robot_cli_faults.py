@@ -55,7 +55,7 @@ def _argv(memd, tmp_path, host, perception, *, episodes=1, max_steps=30, extra_e
         build_memory(pol, _episodes(), client, MemoryBuildConfig(bank="fleet", segment_len=8, robot_id="demo"))
     finally:
         client.close()
-    env_args = ["arm=ur-rtde", json.dumps({"host": host, "gripper": False}, separators=(",", ":")).join(["arm_args=", ""]),
+    env_args = ["arm=ur-rtde", json.dumps({"host": host, "gripper": False, "data_timeout_s": 0.5}, separators=(",", ":")).join(["arm_args=", ""]),
                 f'connect=["{perception.endpoint}"]', f"max_steps={max_steps}", "hold_after_s=5.0", "stop_after_s=30.0",
                 "staleness_s=30.0", "perception_wait_s=60.0", "start_timeout_s=60.0", *extra_env]
     return (["--ckpt", str(ckpt), "--bank", "fleet", "--robot-id", "ur5e-e", "--log", str(tmp_path / "ur5e.jsonl"),
@@ -84,7 +84,8 @@ def test_unknown_env_key_is_one_line_exit_2_with_the_summary(memd, tmp_path, per
 @pytest.mark.timeout(300)
 def test_unknown_arm_key_is_one_line_exit_2(memd, tmp_path, perception, capsys):
     argv = _argv(memd, tmp_path, "127.0.0.1", perception)
-    argv[argv.index("arm_args=" + json.dumps({"host": "127.0.0.1", "gripper": False}, separators=(",", ":")))] = \
+    argv[argv.index("arm_args=" + json.dumps({"host": "127.0.0.1", "gripper": False, "data_timeout_s": 0.5},
+                                            separators=(",", ":")))] = \
         'arm_args={"hots":"127.0.0.1"}'
     code, err = _main(argv, capsys)
     assert code == EXIT_USAGE and "'hots'" in err and "it takes" in err and "0 episodes" in err

@@ -32,7 +32,7 @@ CHILD = textwrap.dedent("""
         def act(self, obs):
             print("stepping", flush=True)
             return np.zeros(5, np.float32)
-    env = UR5eEnv(arm="ur-rtde", arm_args={"host": sys.argv[2], "gripper": False}, connect=(perception.endpoint,),
+    env = UR5eEnv(arm="ur-rtde", arm_args={"host": sys.argv[2], "gripper": False, "data_timeout_s": 0.5}, connect=(perception.endpoint,),
                   max_steps=100000, hold_after_s=5.0, stop_after_s=30.0, staleness_s=30.0, perception_wait_s=60.0,
                   start_timeout_s=60.0)
     try:

@@ -29,6 +29,9 @@ from skillmemo.robot_bridge.servo import ServoLoop  # noqa: E402
 from skillmemo.robot_bridge.ur_rtde import RobotConnectionError, URRtdeArm  # noqa: E402
 
 HANG = 60.0  # s: only bounds a hang
+# the emulator is a Python process that a loaded machine can delay by tens of ms, which a real
+# controller never is: the tests that do not measure the silence bound allow it 0.5 s
+LATE_OK = {"data_timeout_s": 0.5}
 
 
 def start_emulator(**kw) -> EmulatorProcess:
@@ -61,7 +64,7 @@ class Run:
 
     def __init__(self, emu, **arm_kw):
         self.emu = emu
-        self.arm = URRtdeArm(emu.host, 125.0, **{"gripper": False, **arm_kw})
+        self.arm = URRtdeArm(emu.host, 125.0, **{"gripper": False, **LATE_OK, **arm_kw})
         self.loop = ServoLoop(self.arm, SafetyLimits(), hold_after_s=5.0, stop_after_s=30.0)
         self.loop.start()
         goal = self.loop.latest_state().tcp_pose.copy()
@@ -159,7 +162,7 @@ ISOLATED = textwrap.dedent("""
     emu = EmulatorProcess(**json.loads(sys.argv[2]))
     emu.start()
     try:
-        run = Run(emu)
+        run = Run(emu, data_timeout_s=None)  # the default bound, measured
         t0 = run.inject("go_silent")
         run.wait_stopped()
         out["noticed_s"] = run.loop.t_fault - t0

@@ -35,9 +35,13 @@ The control script's register protocol (ur-rtde's rtde_control.script)::
         run and leave 1; others run once, answer 2, and wait for the clear (0) to answer 1 again;
         255 ends the script (runtime_state STOPPED)
     setWatchdog(f): the register must be written at least every watchdog_grace/f s, or the
-        program stops (a real controller allows 1/f; the grace, 5 by default, keeps a test on a
-        loaded machine from tripping it by a late Python thread, while still stopping a client
-        whose kicks stopped)
+        program stops (a real controller allows 1/f; the grace, 25 by default, 0.5 s at 50 Hz,
+        keeps a test on a loaded machine from tripping it by a late Python thread, while still
+        stopping a client whose kicks stopped)
+
+This emulator is a Python process: on a loaded machine its data packages can come tens of ms
+late, which a real controller's never do, so the tests that do not measure the silence bound
+give the arm ``data_timeout_s=0.5``.
 
 Faults a test injects: ``remote_control=False`` (the pendant in local mode), :meth:`stop_program` (the pendant's stop button), :meth:`protective_stop`,
 :meth:`emergency_stop`, :meth:`go_silent` (no more data packages; TCP stays open; new connections
@@ -264,7 +268,7 @@ class URControllerEmulator:
 
     def __init__(self, *, rate_hz: float = 500.0, pose=(0.45, 0.0, 0.25, math.pi, 0.0, 0.0),
                  script_starts: bool = True, gripper: bool = True, gripper_delay_s: float = 0.0,
-                 watchdog_grace: float = 5.0, remote_control: bool = True, host: str = "127.0.0.1"):
+                 watchdog_grace: float = 25.0, remote_control: bool = True, host: str = "127.0.0.1"):
         self.host, self.rate_hz = host, float(rate_hz)
         self.controller_version = (5, 11, 1, 108318)
         self.script_starts = script_starts
