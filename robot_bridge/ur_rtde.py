@@ -397,10 +397,22 @@ class URRtdeArm:
             raise ArmFault("controller_silent", f"no new data from the controller for {(now - self._t_fresh) * 1e3:.0f} ms "
                            f"(data_timeout_s {self.data_timeout_s * 1e3:.0f} ms, the RTDE watchdog's period)")
 
+    def _late_stop_bits(self) -> int:
+        """The safety bits once the receive interface has caught up: the control and the receive
+        interfaces are two RTDE connections, so the control side can see the program stop a
+        package before the receive side sees the stop that ended it.  Waits up to 2 servo
+        periods for a stop to show (only on a fault's path); 0 when none does."""
+        t_end = time.monotonic() + 2.0 / self.control_hz
+        while True:
+            bits = self._bits()
+            if SafetyStatus(bits).stopped or time.monotonic() > t_end:
+                return bits if SafetyStatus(bits).stopped else 0
+            time.sleep(0.002)
+
     def _why_refused(self, what: str) -> tuple[str, str]:
         """The reason a command was refused, read from the controller's state."""
         try:
-            reason = SafetyStatus(self._bits()).reason
+            reason = SafetyStatus(self._late_stop_bits()).reason
             if reason:
                 return reason, f"{what} refused: the controller reports {reason}"
             self._check_running()
@@ -418,7 +430,13 @@ class URRtdeArm:
         bits = self._bits()
         safety = SafetyStatus(bits)
         if not safety.stopped:
-            self._check_running()
+            try:
+                self._check_running()
+            except ArmFault:
+                bits = self._late_stop_bits()  # a stop that stopped the program is the reason, if there is one
+                if not bits:
+                    raise
+                safety = SafetyStatus(bits)
         opening = 0.0
         if self._gripper is not None:
             if self._gripper.fault:
