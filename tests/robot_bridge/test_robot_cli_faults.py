@@ -116,7 +116,7 @@ def test_protective_stop_mid_run_then_reset_is_exit_4_with_the_summary(memd, tmp
     assert "ur5e-e: 1 episodes (0 successful)" in err and "arm fault: protective_stop" in err and "exit 4" in err
     (rec,) = [json.loads(ln) for ln in (tmp_path / "ur5e.jsonl").read_text().splitlines()]
     ended = rec["ended"]
-    assert ended["why"] == "safety" and ended["safety"] == "protective_stop"
+    assert ended["why"] == "safety" and ended["safety"].split(":")[0] == "protective_stop"
     assert ended["sent"] > 0 and ended["refused"] == 0 and ended["rate_hz"] > 0 and "jitter_ms_p99" in ended
     moves = [c for c in emu.sent if c != "kickWatchdog"]
     assert "servoL" not in moves[moves.index("servoStop"):]

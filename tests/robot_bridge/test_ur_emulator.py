@@ -132,7 +132,7 @@ def test_protective_stop_mid_run_stops_the_arm(emu):
     t0 = run.inject("protective_stop")
     run.wait_stopped()
     print(f"\nprotective stop: noticed after {(run.loop.t_fault - t0) * 1e3:.1f} ms")
-    assert run.loop.fault == "protective_stop"
+    assert run.loop.fault.split(":")[0] == "protective_stop"  # from the bits, or the refusal they caused
     run.close()
     after = emu.sent_after("protective stop")
     assert "servoStop" in after  # the loop's own stop reached the controller
@@ -144,7 +144,7 @@ def test_emergency_stop_mid_run_stops_the_loop(emu):
     run = Run(emu)
     run.inject("emergency_stop")
     run.wait_stopped()
-    assert run.loop.fault == "emergency_stop"
+    assert run.loop.fault.split(":")[0] == "emergency_stop"
     run.close()
     assert emu.sent_after("emergency stop").count("servoL") <= 2
 
