@@ -50,9 +50,11 @@ ArmFault (its reason read from the state: a stop, the program not running, else
 
 ``close`` has a deadline (``close_timeout_s``, 2 s): ``servoStop`` then ``stopScript`` on the
 worker, then both ``disconnect`` calls side by side.  Whatever has not returned by the deadline
-is abandoned, said in one log line and in ``close_report``: the Python objects are kept alive
-for the life of the process (their destructors would block in the same call), and the
-controller's RTDE watchdog stops the program once the kicks have stopped.  ``close`` first takes
+is abandoned, said in one log line and in ``close_report``; the controller's RTDE watchdog
+stops the program once the kicks have stopped.  The interfaces' Python objects are kept alive
+for the life of the process, closed or abandoned: ur-rtde's destructors call ``disconnect``
+again, which sleeps 0.5 s holding the GIL (every thread of the process stops with it) or, for an
+abandoned one, blocks in the call that did not return.  ``close`` first takes
 the command lock and marks the arm closed, so no servoL or kick can follow its servoStop,
 whichever thread or signal calls it.
 
@@ -244,8 +246,9 @@ def _call_within(fn, timeout: float, name: str) -> tuple[bool, object]:
 
 
 def _keep_alive(obj) -> None:
-    """Never free ``obj``: an abandoned ur-rtde interface's destructor calls disconnect(), which
-    would block the interpreter (with the GIL) in the very call that did not return."""
+    """Never free ``obj``: a ur-rtde interface's destructor calls disconnect(), which sleeps 0.5 s
+    with the GIL held (the whole interpreter stops), and for an abandoned one blocks in the very
+    call that did not return.  A closed arm's two interfaces are a few kB each."""
     if obj is not None:
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
         _ABANDONED.append(obj)
@@ -527,9 +530,11 @@ class URRtdeArm:
             if g is not None:
                 g.close()
             self._caller.close()
+            # never freed, abandoned or not: ur-rtde's destructors call disconnect() again, which sleeps
+            # 0.5 s holding the GIL (measured: another arm's servo loop and watchdog kicks froze with it)
+            _keep_alive(c)
+            _keep_alive(r)
             if report["abandoned"]:
-                _keep_alive(c)
-                _keep_alive(r)
                 log.error("URRtdeArm.close: %s did not finish within %.1f s; the ur-rtde interfaces are abandoned "
                           "(the controller's RTDE watchdog stops the program once the kicks have stopped)",
                           ", ".join(report["abandoned"]), self.close_timeout_s)
