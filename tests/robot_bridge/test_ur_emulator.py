@@ -120,9 +120,10 @@ def test_program_stopped_on_the_pendant_is_noticed_and_nothing_more_is_sent(emu)
     assert run.loop.fault.startswith("program_stopped")
     run.close()
     after = emu.sent_after("program stopped on the pendant")
-    assert after.count("servoL") <= 2, after  # at most what was in flight when it stopped
-    # "sent" counts what the controller took (issue 29: 1,254 counted against 344 that arrived)
-    assert 0 <= run.loop.stats.sent - run.servols_taken() <= 2
+    _nothing_moved_after(after)
+    # "sent" counts what the controller took (issue 29: 1,254 counted against 344 that arrived),
+    # besides the few ur-rtde still sent before the loop saw the stop (its cached state said running)
+    assert run.loop.stats.sent == run.servols_taken() + after.count("servoL")
     # ur-rtde itself refuses servoStop/stopScript to a stopped program: asked, not sent
     assert run.arm.close_report["servoStop"] is False and run.loop.stop_taken is False
 
@@ -146,7 +147,9 @@ def test_emergency_stop_mid_run_stops_the_loop(emu):
     run.wait_stopped()
     assert run.loop.fault.split(":")[0] == "emergency_stop"
     run.close()
-    assert emu.sent_after("emergency stop").count("servoL") <= 2
+    after = emu.sent_after("emergency stop")
+    _nothing_moved_after(after)
+    assert run.loop.stats.sent == run.servols_taken() + after.count("servoL")
 
 
 # A silent controller leaves ur-rtde threads behind (an abandoned interface still waiting on
