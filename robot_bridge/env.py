@@ -48,7 +48,6 @@ from __future__ import annotations
 import atexit
 import inspect
 import logging
-import threading
 import time
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
