@@ -178,6 +178,7 @@ class Trainer:
         self.policy, self.dataset, self.cfg = policy, dataset, cfg
         self.state_path = Path(state_path) if state_path is not None else None
         self._compiled = False
+        self._trained = False  # a call ran (only a state_path lets another call go on from it)
         self.n_tasks = max(dataset.n_tasks, 1)
         self.pairs = expert_pairs(policy.cfg.n_experts)
         self.route_info = cfg.route_info if policy.cfg.n_experts > 1 else "off"
@@ -253,6 +254,8 @@ class Trainer:
     # ------------------------------------------------------------------ the loop
     def _train(self, stop: int) -> TrainResult:
         c, policy, ds = self.cfg, self.policy, self.dataset
+        if self.state_path is None and self._trained:
+            raise ValueError("Trainer.train() was called before without a state_path: a second call has nothing to resume from")
         device = resolve_device(c.device)
         group = process_group(device)
         if c.precision == "bf16" and device.type != "cuda":
@@ -281,6 +284,9 @@ class Trainer:
             check_resumable(self.state_path, blob, policy.cfg.to_dict(), c.to_dict(), data_fingerprint(ds))
             self._restore(blob, opt, ema, sched, rng, gen)
             start, history = blob["step"], list(blob.get("history", []))
+            if start > stop:
+                raise TrainStateError(f"{self.state_path}: already at step {start}, past the {stop} asked for; "
+                                      "the weights of an earlier step are not in it")
             before, before_cpu = float(blob.get("seconds", 0.0)), float(blob.get("cpu_seconds", 0.0))
             if group.is_main:
                 log.info("resuming %s at step %d of %d (written by %d process(es))", self.state_path, start, c.steps,
@@ -387,6 +393,7 @@ class Trainer:
                 save(step + 1)
         bar.close()
         secs, cpu = time.perf_counter() - t0, time.process_time() - c0
+        self._trained = True
         if stop > start or (self.state_path is not None and not self.state_path.exists()):
             save(stop)
         group.barrier()
