@@ -5,6 +5,8 @@ The product study (what a user runs on their own policy and fleet):
 * :mod:`.experiment`        ``Experiment`` / ``ExperimentConfig`` / ``PRESETS``: the main study (no subcommand): demos,
                             training, banks in a real memd, the lambda/delta choice, evaluation, ablations, the fleet
 * :mod:`.memory_check`      ``skillmemo-study memory-check``: does memory help this policy? paired on/off on any env
+* :mod:`.curve`             ``skillmemo-study curve``: a learning curve, success on validation seeds against training
+                            steps and CPU-hours, with inference-time variants; resumable
 * :mod:`.common`            what the studies share: atomic JSON writes, chunk windows, fleet summary
 * :mod:`.layout`            where the main study keeps everything, and the typed records it writes and reads back
 * :mod:`.report`            ``report.md``, ``summary.json`` and plots from the result files

@@ -21,7 +21,7 @@ def test_help_lists_every_study_with_one_line(capsys):
     assert ei.value.code == 0
     out = capsys.readouterr().out
     lines = out.splitlines()
-    assert set(cli.STUDIES) == {"memory-check", "fewshot", "fewshot-study", "prechecks", "objective", "selffill"}
+    assert set(cli.STUDIES) == {"curve", "memory-check", "fewshot", "fewshot-study", "prechecks", "objective", "selffill"}
     for name, (_, line) in cli.STUDIES.items():
         [hit] = [x for x in lines if x.split()[:1] == [name]]  # exactly one line names it
         assert line in hit
