@@ -1,6 +1,6 @@
 """Run every benchmark, one after the other, and print their reports.
 
-    python bench/run_all.py            # memory service (hot path, kernel, fairness, shards, index, encoder keys), policy, few-shot, simulation, robot loop
+    python bench/run_all.py            # memory service (hot path, kernel, fairness, shards, index, encoder keys), policy, training, few-shot, simulation, robot loop
     python bench/run_all.py --quick    # fewer samples (passed to each script that takes it)
 
 Each script measures its own baseline in the same run and writes bench/results/<name>.json;
@@ -17,7 +17,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["bench_memory.py", "bench_kernel.py", "bench_fairness.py", "bench_shards.py", "bench_index.py", "bench_encoder_keys.py",
-           "bench_policy.py", "bench_fewshot.py", "bench_sim.py", "bench_robot.py"]
+           "bench_policy.py", "bench_train.py", "bench_fewshot.py", "bench_sim.py", "bench_robot.py"]
 
 
 def main(argv=None) -> int:
