@@ -13,7 +13,7 @@ value.  :func:`describe` prints the help of a config class (for CLIs and noteboo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from skillmemo.protocol import defaults, limits
 from skillmemo.protocol.config import Config, config_error, describe, opt, validate
@@ -130,6 +130,10 @@ class TrainConfig(Config):
                          choices=("fp32", "bf16"))
     compile: bool = opt(False, "torch.compile the encoder and denoiser (the first steps pay the compilation)")
     checkpoint_every: int = opt(0, "steps between resumable training-state files (0 = none; see train_state.py)", min=0)
+
+    def without_gate_losses(self) -> "TrainConfig":
+        """The same run for a model with no gate (the DP baseline, N = 1): no load-balancing, z or PID term."""
+        return replace(self, lb_weight=0.0, z_weight=0.0, pid_weight=0.0)
 
     def __post_init__(self):
         validate(self)

@@ -110,11 +110,9 @@ class CurveConfig(Config):
 def _train_cfg(cfg: CurveConfig, method: str, seed: int):
     from skillmemo.policy_client.config import TrainConfig
 
-    tc = dict(cfg.train, seed=seed, steps=max(cfg.milestones), progress=False, num_threads=1,
-              checkpoint_every=cfg.checkpoint_every)
-    if method == "dp":  # no gate, so no gate losses; everything else identical
-        tc.update(lb_weight=0.0, z_weight=0.0, pid_weight=0.0)
-    return TrainConfig(**tc)
+    tc = TrainConfig(**dict(cfg.train, seed=seed, steps=max(cfg.milestones), progress=False, num_threads=1,
+                            checkpoint_every=cfg.checkpoint_every))
+    return tc.without_gate_losses() if method == "dp" else tc  # no gate, so no gate losses; all else identical
 
 
 def _model_cfg(cfg: CurveConfig, method: str) -> dict:

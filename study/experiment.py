@@ -145,7 +145,7 @@ def _train_cfg(cfg: ExperimentConfig, seed: int, gated: bool):
     tc = TrainConfig(**{**cfg.train, "seed": seed, "steps": cfg.train_steps, "batch_size": cfg.batch_size, "progress": False,
                         "num_threads": 1, "checkpoint_every": cfg.checkpoint_every})
     if not gated:  # the DP baseline: no gate, so no gate losses; everything else identical
-        tc = replace(tc, lb_weight=0.0, z_weight=0.0, pid_weight=0.0)
+        tc = tc.without_gate_losses()
     return tc
 
 
