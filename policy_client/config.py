@@ -40,6 +40,11 @@ class ModelConfig(Config):
                          "of every block) or 'router' (the gate as the lever: only the router and the memory keys see h; the "
                          "FiLM blocks and experts see a second, task-free encoding of the observation; needs task_in_encoder)",
                          choices=("all", "router"))
+    fine_dims: tuple = opt((), "observation dimensions also fed to the encoder as tanh(x / fine_scale) of their raw value: a "
+                           "fine-resolution copy near zero. The min-max normalisation maps a feature's whole range to [-1, 1], "
+                           "so the last centimetres of a TCP-relative goal offset (the sim's 62-67) are about 1% of it; "
+                           "empty = none (the default model)", of="int", min=0)
+    fine_scale: float = opt(0.02, "scale of the fine-resolution copy, in the raw units of those dimensions (m for offsets)", gt=0.0)
     channels: int = opt(128, "denoiser channel width C", min=1)
     n_blocks: int = opt(3, "residual FiLM conv blocks in the denoiser", min=1, max=32)
     kernel_size: int = opt(5, "temporal conv kernel size (odd)", min=1)
@@ -71,6 +76,9 @@ class ModelConfig(Config):
             raise ValueError(f"ModelConfig.kernel_size={self.kernel_size} must be odd")
         if self.task_path == "router" and not self.task_in_encoder:
             raise ValueError("ModelConfig.task_path='router' needs task_in_encoder=True (the router sees the task through h)")
+        bad = [d for d in self.fine_dims if d >= self.obs_dim]
+        if bad or len(set(self.fine_dims)) != len(self.fine_dims):
+            raise ValueError(f"ModelConfig.fine_dims={self.fine_dims} must be distinct dimensions below obs_dim={self.obs_dim}")
         if self.ddim_steps > self.diffusion_steps:
             raise ValueError(f"ModelConfig.ddim_steps={self.ddim_steps} must be <= diffusion_steps={self.diffusion_steps}")
 

@@ -109,7 +109,11 @@ class ObsEncoder(nn.Module):
         with_task = cfg.task_in_encoder if with_task is None else with_task
         self.obs_norm = Normalizer(cfg.obs_dim)
         self.task = TaskEmbedding(cfg.task_vocab, cfg.task_embed_dim) if with_task else None
-        d_in = cfg.obs_steps * cfg.obs_dim + (self.task.out_dim if self.task is not None else 0)
+        # fine-resolution copy of some raw dimensions (ModelConfig.fine_dims), none by default
+        self.register_buffer("fine_idx", torch.tensor(cfg.fine_dims, dtype=torch.long), persistent=False)
+        self.fine_scale = float(cfg.fine_scale)
+        d_fine = cfg.obs_steps * len(cfg.fine_dims)
+        d_in = cfg.obs_steps * cfg.obs_dim + d_fine + (self.task.out_dim if self.task is not None else 0)
         layers: list[nn.Module] = []
         for i in range(cfg.encoder_layers):
             layers += [nn.Linear(d_in if i == 0 else cfg.encoder_hidden, cfg.encoder_hidden), nn.Mish()]
@@ -119,6 +123,9 @@ class ObsEncoder(nn.Module):
 
     def forward(self, obs: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         x = self.obs_norm.normalize(obs).flatten(1)  # (B, To*D_obs)
+        if self.fine_idx.numel():
+            fine = torch.tanh(obs.index_select(-1, self.fine_idx) / self.fine_scale).flatten(1)  # (B, To*F)
+            x = torch.cat([x, fine], dim=-1)  # (B, To*(D_obs+F))
         if self.task is not None:
             x = torch.cat([x, self.task(tokens)], dim=-1)  # (B, To*D_obs + K*E)
         return self.ln(self.mlp(x))  # (B, d)

@@ -146,3 +146,38 @@ def test_task_path_router_trains_saves_and_runs(tmp_path):
     rt = SkillMemoPolicy(back)  # memory off: the runtime plans with the same condition
     rt.reset(eps[0].task, eps[0].task_tokens)
     assert rt.act(eps[0].obs[0]).shape == (ACT_DIM,)
+
+
+def test_fine_dims_resolve_small_offsets_and_round_trip_through_a_checkpoint(tmp_path):
+    from policy_synth import make_episodes
+
+    from skillmemo.policy_client.checkpoint import load_checkpoint, save_checkpoint
+    from skillmemo.policy_client.config import TrainConfig
+    from skillmemo.policy_client.trainer import train_policy
+
+    with pytest.raises(ValueError, match="fine_dims"):
+        tiny(fine_dims=(0, OBS_DIM))
+    with pytest.raises(ValueError, match="fine_dims"):
+        tiny(fine_dims=(1, 1))
+    cfg = tiny(fine_dims=(0, 1), fine_scale=0.01)
+    pol = EGTSPolicy(cfg).eval()
+    assert pol.encoder.mlp[0].in_features == cfg.obs_steps * (OBS_DIM + 2) + 2 * cfg.task_embed_dim
+    # the copy is tanh(raw / scale): 5 mm on a fine dimension is tanh(0.5) = 0.46 of it, whatever
+    # the min-max range of that dimension
+    obs = torch.zeros(1, cfg.obs_steps, OBS_DIM)
+    near = obs.clone()
+    near[..., 0] = 0.005
+    x0 = torch.tanh(obs.index_select(-1, pol.encoder.fine_idx) / 0.01)
+    x1 = torch.tanh(near.index_select(-1, pol.encoder.fine_idx) / 0.01)
+    assert (x1 - x0)[..., 0].flatten().tolist() == pytest.approx([0.4621] * cfg.obs_steps, abs=1e-4)
+    tok = torch.zeros(1, 2, dtype=torch.long)
+    assert not torch.allclose(pol.encode(obs, tok), pol.encode(near, tok))
+
+    eps = make_episodes(2)
+    res, ds = train_policy(eps, {**cfg.to_dict(), "horizon": 8, "action_steps": 4}, TrainConfig(steps=3, batch_size=8, progress=False))
+    save_checkpoint(tmp_path / "f.pt", res.policy, task_names=ds.task_names)
+    back, meta = load_checkpoint(tmp_path / "f.pt")
+    assert meta.model_config.fine_dims == (0, 1) and meta.model_config.fine_scale == 0.01
+    o = torch.as_tensor(eps[0].obs[:cfg.obs_steps])[None]  # (1, To, D)
+    t = torch.as_tensor(eps[0].task_tokens)[None]
+    assert torch.equal(back.encode(o, t), res.policy.encode(o, t))
