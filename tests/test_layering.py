@@ -102,7 +102,7 @@ def private_uses(part):
 KNOWN: dict[str, set[str]] = {}
 
 
-@pytest.mark.parametrize("part", sorted(ALLOWED) + ["bench"])
+@pytest.mark.parametrize("part", sorted(ALLOWED) + ["bench", "tools"])
 def test_no_private_attributes_across_modules(part):
     bad = []
     for f, ln, what in private_uses(part):
