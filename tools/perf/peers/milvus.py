@@ -46,7 +46,11 @@ class MilvusLiteClient(PeerClient):
         from pymilvus import MilvusClient
 
         self.index = index
-        self.client = MilvusClient(uri=f"http://127.0.0.1:{port}")
+        # pymilvus pings every 10 s, idle or not; Milvus Lite's gRPC server keeps gRPC's defaults, which
+        # allow no pings without calls, and after a few answers GOAWAY (too_many_pings): the next call
+        # then reconnects. A client idle while another peer is measured would pay that in its next
+        # figure, so keepalive is off (gRPC's own default for clients).
+        self.client = MilvusClient(uri=f"http://127.0.0.1:{port}", grpc_options={"grpc.keepalive_time_ms": 2**31 - 1})
 
     def create(self, bank: BankSpec) -> None:
         from pymilvus import DataType
