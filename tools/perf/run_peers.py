@@ -287,11 +287,11 @@ def _single_insert_phase(args, peers, bank, m, rng_seed) -> dict:
 
 RATIO_FIELDS = [  # (label, path into a peer's results, higher is better)
     ("insert entries/s", ("insert", "entries_per_s"), True),
-    ("1-client p50 us", ("single_client", "p50_us"), False),
-    ("1-client p99 us", ("single_client", "p99_us"), False),
-    ("1-client qps", ("single_client", "qps"), True),
-    ("N-client qps", ("concurrent", "qps"), True),
-    ("N-client p99 us", ("concurrent", "p99_us"), False),
+    ("1 client p50 us", ("single_client", "p50_us"), False),
+    ("1 client p99 us", ("single_client", "p99_us"), False),
+    ("1 client qps", ("single_client", "qps"), True),
+    ("N concurrent qps", ("concurrent", "qps"), True),
+    ("N concurrent p99 us", ("concurrent", "p99_us"), False),
     ("single insert p50 us", ("single_insert", "p50_us"), False),
 ]
 
@@ -322,7 +322,9 @@ def format_table(m: int, per_peer: dict, rat: dict, clients: int) -> str:
     """One row per figure, one column per peer: its value and its ratio to memd."""
     names = list(per_peer)
     w = 22
-    lines = [f"M = {m}  (x: the peer's value / memd's, same run; a latency below 1 or a throughput above 1 beats memd)",
+    note = ("x: the peer's value / memd's, same run; a latency below 1 or a throughput above 1 beats memd" if rat
+            else "no memd in this run: no ratios")
+    lines = [f"M = {m}  ({note})",
              f"{'':<24}" + "".join(f"{n:>{w}}" for n in names)]
     for label, path, _ in RATIO_FIELDS:
         cells = []
@@ -330,7 +332,7 @@ def format_table(m: int, per_peer: dict, rat: dict, clients: int) -> str:
             v, x = _get(per_peer[n], path), rat.get(n, {}).get(label)
             cell = "-" if v is None else f"{v:,.0f}" + ("" if x is None or n == "memd" else f" (x{x:.2f})")
             cells.append(f"{cell:>{w}}")
-        lines.append(f"{label.replace('N-client', f'{clients}-client'):<24}" + "".join(cells))
+        lines.append(f"{label.replace('N concurrent', f'{clients} concurrent'):<24}" + "".join(cells))
     lines.append(f"{'recall@8 vs exact':<24}" + "".join(f"{per_peer[n]['recall']['recall_at_8']:>{w}.3f}" for n in names))
     return "\n".join(lines)
 
