@@ -175,9 +175,12 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str, defaul
 
 def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
     dm, dc, dl = ns._zenoh_defaults
-    # A config file is not overridden by our defaults, only by explicit flags.
+    # A config file is not overridden by our defaults, only by explicit flags.  A Zenoh client
+    # (memd behind a fleet's router: --mode client --connect ROUTER) gets no default listen
+    # endpoint: it would bind the router's usual port beside the router, and a second such memd
+    # on the machine would fail to start.
     mode = ns.mode if ns.mode is not None else (None if ns.config else dm)
     connect = ns.connect if ns.connect is not None else ([] if ns.config else dc)
-    listen = ns.listen if ns.listen is not None else ([] if ns.config else dl)
+    listen = ns.listen if ns.listen is not None else ([] if ns.config or mode == "client" else dl)
     return ZenohArgs(mode=mode, connect=connect, listen=listen, config=ns.config,
                      low_latency=bool(getattr(ns, "low_latency", False)))

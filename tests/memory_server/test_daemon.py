@@ -56,6 +56,16 @@ def test_default_listen_is_loopback():
     assert parse_args([]).data.endswith("skillmemo/memd")
 
 
+def test_a_memd_behind_a_router_listens_on_nothing_by_default():
+    """``--mode client --connect ROUTER`` (a memd or shard joining a fleet's router): no default
+    listen endpoint, which would take the router's usual port and stop a second such memd."""
+    from skillmemo.memory_server.daemon import parse_args
+
+    cfg = parse_args(["--data", "/tmp/x", "--mode", "client", "--connect", "tcp/127.0.0.1:7000"])
+    assert cfg.zenoh.mode == "client" and cfg.zenoh.connect == ["tcp/127.0.0.1:7000"] and cfg.zenoh.listen == []
+    assert parse_args(["--data", "/tmp/x", "--mode", "client", "--listen", "tcp/127.0.0.1:7001"]).zenoh.listen == ["tcp/127.0.0.1:7001"]
+
+
 def test_flags_are_derived_from_memd_config():
     from dataclasses import fields
 
