@@ -68,23 +68,32 @@ class MemdProcess:
     """Start, stop, kill and restart a memd on ``tcp/127.0.0.1:<port>`` with data in ``data_dir``."""
 
     def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None,
-                 env: dict[str, str] | None = None, shard: str | None = None):
+                 env: dict[str, str] | None = None, shard: str | None = None, router: str | None = None):
         """``env`` adds variables to the daemon's environment (e.g. ``SKILLMEMO_MAX_DB_PAGES``);
-        ``shard`` runs it as that shard (``--shard``), probed on the shard's own keys."""
+        ``shard`` runs it as that shard (``--shard``), probed on the shard's own keys.
+
+        ``router``: the endpoint of a Zenoh router (``tcp/127.0.0.1:PORT``) that memd joins as a
+        Zenoh client (``--mode client --connect ROUTER``, no ``--listen``), as a lab deploys it
+        behind one router; :attr:`endpoint` is then the router's, where clients connect and the
+        start-up probe goes.  Without it memd is the router itself, listening on ``port``."""
+        if router is not None and port is not None:
+            raise ValueError(f"MemdProcess: give port={port} or router={router!r}, not both (behind a router memd listens on nothing)")
         self.shard = shard
+        self.router = router
         self.data_dir = Path(data_dir)
         self.env = dict(env or {})
-        self.port = port or free_port()
-        self._pick_port = port is None  # a first start that finds the port taken retries on another
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.port = None if router is not None else (port or free_port())
+        self._pick_port = port is None and router is None  # a first start that finds the port taken retries on another
+        self.endpoint = router if router is not None else f"tcp/127.0.0.1:{self.port}"
         self.extra_args = tuple(extra_args)
         self.log_path = Path(log_path) if log_path else self.data_dir.with_name(self.data_dir.name + ".log")
         self.proc: subprocess.Popen | None = None
         self._clients: list[MemoryClient] = []
 
     def command(self) -> list[str]:
+        zenoh_flags = ("--mode", "client", "--connect", self.router) if self.router is not None else ("--listen", self.endpoint)
         return [sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(self.data_dir),
-                "--listen", self.endpoint, *(("--shard", self.shard) if self.shard else ()), *self.extra_args]
+                *zenoh_flags, *(("--shard", self.shard) if self.shard else ()), *self.extra_args]
 
     def start(self, wait: float = 60.0) -> "MemdProcess":
         """Start memd and wait until it answers (``RuntimeError`` with its log if it exits or is

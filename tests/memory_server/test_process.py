@@ -48,3 +48,22 @@ def test_a_port_given_by_the_caller_is_not_replaced(tmp_path):
             m.start()
         assert m.proc is None or m.proc.poll() is not None
         m.close()
+
+
+def test_a_memd_behind_a_router_joins_it_as_a_client_and_listens_on_nothing(tmp_path):
+    from skillmemo.client.session import ZenohArgs
+
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    router = ZenohArgs(mode="router", listen=[router_ep]).open()  # a bare router, as zenohd runs one
+    m = MemdProcess(tmp_path / "m", router=router_ep)
+    try:
+        assert m.endpoint == router_ep and m.port is None
+        assert m.command()[-4:] == ["--mode", "client", "--connect", router_ep] and "--listen" not in m.command()
+        m.start()
+        assert m.client(mode="client").list_banks() == []  # through the router
+        assert "listen=[]" in m.read_log()  # it took no port of its own
+    finally:
+        m.close()
+        router.close()
+    with pytest.raises(ValueError, match="not both"):
+        MemdProcess(tmp_path / "n", port=free_port(), router=router_ep)
