@@ -1,10 +1,15 @@
-"""Shared helpers for the benchmark scripts: percentiles, JSON results, a loopback memd."""
+"""Shared helpers for the benchmark scripts: percentiles, JSON results, a bare Zenoh router and
+the CPU / memory use of a process."""
 
 from __future__ import annotations
 
 import json
+import os
 import platform
+import select
+import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -23,15 +28,17 @@ def summary_us(xs) -> dict:
     return {"p50_us": pct(xs, 50), "p90_us": pct(xs, 90), "p99_us": pct(xs, 99), "n": int(xs.size)}
 
 
-def save(name: str, payload: dict) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
+def save(name: str, payload: dict, path: str | Path | None = None) -> Path:
+    """Write ``payload`` with the benchmark's name, the time and the machine, as JSON, to
+    ``path`` (default bench/results/<name>.json)."""
+    path = Path(path) if path is not None else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "benchmark": name,
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count(), "platform": platform.platform()},
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         **payload,
     }
-    path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2) + "\n")
     return path
 
@@ -118,3 +125,153 @@ def at_recall(points: list[dict], target: float, key: str) -> dict | None:
             return {"interp_us": float(interp), "next_us": float(p[key]), "next_param": p.get("nprobe", p.get("ef")),
                     "next_recall": p["recall_at_8"], "bound": i == 0}
     return None
+
+
+def read_line(proc: subprocess.Popen, timeout: float, what: str) -> str:
+    """The next line ``proc`` writes on its stdout (a pipe), within ``timeout`` s.  RuntimeError
+    naming ``what`` when the process exits first (its status) or stays silent that long."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise RuntimeError(f"{what}: no line on stdout within {timeout:g} s")
+        ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
+        if ready:
+            line = proc.stdout.readline()
+            if line:
+                return line.decode() if isinstance(line, bytes) else line
+        if proc.poll() is not None:
+            raise RuntimeError(f"{what}: exited with status {proc.returncode} before writing a line")
+
+
+_ROUTER = textwrap.dedent("""
+    import sys
+    from skillmemo.client.session import ZenohArgs
+    session = ZenohArgs(mode="router", listen=[sys.argv[1]]).open()  # multicast scouting off: endpoints are explicit
+    print("ready", flush=True)
+    sys.stdin.read()  # until the bench closes stdin
+    session.close()
+""")
+
+
+class ZenohRouter:
+    """A bare Zenoh router in its own process, as a lab runs ``zenohd``: a zenoh-python session
+    opened in mode ``router`` (the same routing code, without zenohd's plugins), listening on
+    ``tcp/127.0.0.1:<port>`` with multicast scouting off, until :meth:`close`.  memd and robots
+    connect to :attr:`endpoint` as Zenoh clients.  A port taken between :func:`free_port` and the
+    router's bind is replaced by another (up to 4 tries), as ``MemdProcess`` does.
+
+        with ZenohRouter(tmp / "router.log").start() as router:
+            print(router.endpoint, router.pid)
+    """
+
+    def __init__(self, log_path: str | Path, port: int | None = None):
+        self.log_path = Path(log_path)
+        self.port = port
+        self.endpoint: str | None = None
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def pid(self) -> int:
+        if self.proc is None:
+            raise RuntimeError("the router is not running")
+        return self.proc.pid
+
+    def start(self, wait: float = 30.0) -> "ZenohRouter":
+        from skillmemo.memory_server.process import free_port
+
+        given = self.port is not None
+        for attempt in range(1 if given else 4):
+            port = self.port if given else free_port()
+            self.endpoint = f"tcp/127.0.0.1:{port}"
+            log = open(self.log_path, "ab")
+            try:
+                self.proc = subprocess.Popen([sys.executable, "-c", _ROUTER, self.endpoint], stdin=subprocess.PIPE,
+                                             stdout=subprocess.PIPE, stderr=log)
+            finally:
+                log.close()  # the child holds its own descriptor
+            try:
+                if read_line(self.proc, wait, f"zenoh router on {self.endpoint}").strip() == "ready":
+                    self.port = port
+                    return self
+            except RuntimeError as exc:
+                why = exc
+            else:
+                why = RuntimeError(f"zenoh router on {self.endpoint}: unexpected first line")
+            self.close()
+            if given or "Address already in use" not in self.log_path.read_text(errors="replace"):
+                break
+        raise RuntimeError(f"{why}; its log {self.log_path}: {self.log_path.read_text(errors='replace')[-2000:]}")
+
+    def close(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.proc.stdin.close()
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        finally:
+            self.proc.stdout.close()
+            self.proc = None
+
+    def __enter__(self) -> "ZenohRouter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _hwm_mb(pid: int) -> float | None:
+    """The kernel's peak resident set of ``pid`` over its life (VmHWM, Linux), MB; None elsewhere."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+class ProcUsage:
+    """CPU time and resident memory of one process over a window, with psutil (the ``bench``
+    extra): :meth:`mark` starts the window, :meth:`sample` (call it every second or so) tracks
+    the resident set, :meth:`result` gives CPU seconds (user + system, every thread), the
+    window's wall seconds, their ratio (cores used), the peak resident set sampled in the
+    window and the kernel's peak over the process's life (VmHWM, start-up included)."""
+
+    def __init__(self, pid: int, name: str):
+        import psutil
+
+        self.name = name
+        self.proc = psutil.Process(pid)
+        self.mark()
+
+    def _cpu(self) -> float:
+        t = self.proc.cpu_times()
+        return t.user + t.system
+
+    def mark(self) -> None:
+        self.t0, self.cpu0 = time.monotonic(), self._cpu()
+        self.t1, self.cpu1 = self.t0, self.cpu0
+        self.peak_rss = self.proc.memory_info().rss
+        self.hwm = _hwm_mb(self.proc.pid)
+
+    def sample(self) -> None:
+        import psutil
+
+        try:
+            self.peak_rss = max(self.peak_rss, self.proc.memory_info().rss)
+            self.hwm = _hwm_mb(self.proc.pid)
+            self.cpu1, self.t1 = self._cpu(), time.monotonic()
+        except psutil.NoSuchProcess:
+            pass  # it exited: the last sample stands
+
+    def result(self) -> dict:
+        self.sample()
+        wall = self.t1 - self.t0
+        cpu = self.cpu1 - self.cpu0
+        return {"name": self.name, "pid": self.proc.pid, "cpu_s": cpu, "wall_s": wall, "cores": cpu / wall if wall > 0 else None,
+                "peak_rss_mb": self.peak_rss / 2**20, "hwm_rss_mb": self.hwm}
