@@ -4,6 +4,7 @@
     python bench/bench_memory.py --quick    # fewer samples
     python bench/bench_memory.py --quick --serve workers hybrid   # memd --serve modes to compare
     python bench/bench_memory.py --roundtrip-only                 # the interleaved round trips only (~1 min)
+    python bench/bench_memory.py --throughput-only                # 8 clients: memd against a bare echo served alike (~1 min)
 
 Bank: M = 1000, d = 256, N = 5, L = 16, top-8.  Prints one line per figure with its target and
 writes bench/results/memory.json.
@@ -15,7 +16,10 @@ writes bench/results/memory.json.
 * server-side retrieval latency (what memd's stats report) and the bare in-process compute;
 * server CPU per retrieval (memd's own thread-CPU count) and MemoryClient CPU per retrieval
   (the calling thread; a bare get of the echo beside it);
-* throughput with 8 concurrent client processes (and the server's and clients' CPU per query);
+* throughput with 8 concurrent client processes (and the server's and clients' CPU per query),
+  against a bare Zenoh echo served the same way (a router-mode queryable handing each query to a
+  worker thread, as memd does, with memd's request and reply sizes) in interleaved rounds: the
+  ratio memd / echo;
 * zenoh's low-latency transport (``--low-latency``, QoS off) side by side: a second memd and a
   second echo with it, interleaved in the same rounds as the ordinary ones;
 * ``session.get`` per call against a ``session.declare_querier`` declared once per key (the
@@ -84,15 +88,38 @@ ECHO_SERVER = textwrap.dedent(
 
 LOAD_CLIENT = textwrap.dedent(
     """
-    import sys, time, json, numpy as np
+    import sys, time, json, numpy as np, zenoh
     from skillmemo.client.client import MemoryClient
     from skillmemo.protocol.errors import MemoryUnavailable
-    ep, dur, d = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+    ep, dur, d, kind, req_size = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[5], int(sys.argv[6])
     rng = np.random.default_rng(int(sys.argv[4]))
     qs = rng.normal(size=(64, d)).astype(np.float32)
+    payload = b"q" * req_size
+    DROP = zenoh.CongestionControl.DROP
+
+    def echo(c, timeout):  # the bare echo: the same session, request size, deadline and congestion control
+        for rep in c.session.get("echo/bench", payload=payload, timeout=timeout, congestion_control=DROP):
+            if rep.ok is None:
+                raise MemoryUnavailable("echo: no answer within the deadline")
+            return rep.ok.payload.to_bytes()
+        raise MemoryUnavailable("echo: no route yet")
+
     with MemoryClient(ep, mode="peer", timeout=5) as c:
-        c.retrieve("bench", qs[0], 8, "fs")
-        c.timeout = RETRIEVE_TIMEOUT  # a robot's deadline (sent from the calling thread, CongestionControl.DROP)
+        if kind == "memd":
+            c.retrieve("bench", qs[0], 8, "fs")
+            c.timeout = RETRIEVE_TIMEOUT  # a robot's deadline (sent from the calling thread, CongestionControl.DROP)
+            call = lambda i: c.retrieve("bench", qs[i % 64], 8, "fs")
+        else:
+            t_end = time.monotonic() + 10
+            while True:  # until the route to the echo is known
+                try:
+                    echo(c, 5.0)
+                    break
+                except MemoryUnavailable:
+                    if time.monotonic() > t_end:
+                        raise
+                    time.sleep(0.01)
+            call = lambda i: echo(c, RETRIEVE_TIMEOUT)
         missed = 0
         print("ready", flush=True)
         sys.stdin.readline()
@@ -101,7 +128,7 @@ LOAD_CLIENT = textwrap.dedent(
         while time.perf_counter() - t0 < dur:
             t = time.perf_counter()
             try:
-                c.retrieve("bench", qs[n % 64], 8, "fs")
+                call(n)
             except MemoryUnavailable:
                 missed += 1
             lat.append(time.perf_counter() - t)
@@ -131,24 +158,77 @@ def time_calls(fn, n, warm=50):
     return out
 
 
-def throughput(endpoint: str, dur: float, n_clients: int = 8) -> dict:
-    """Closed-loop retrievals from ``n_clients`` processes for ``dur`` seconds."""
-    procs = [subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, endpoint, str(dur), str(D), str(s)],
+def _load(endpoint: str, dur: float, n_clients: int, kind: str, req_size: int) -> list[dict]:
+    """Closed-loop calls from ``n_clients`` processes for ``dur`` seconds: each client's counts."""
+    procs = [subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, endpoint, str(dur), str(D), str(s), kind, str(req_size)],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for s in range(n_clients)]
-    for p in procs:
-        assert p.stdout.readline().strip() == "ready"
-    for p in procs:
-        p.stdin.write("go\n")
-        p.stdin.flush()
-    outs = [json.loads(p.communicate(timeout=120)[0]) for p in procs]
+    try:
+        for p in procs:
+            if p.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"a load client of {endpoint} ({kind}) exited with {p.wait()} before it was ready")
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        return [json.loads(p.communicate(timeout=120)[0]) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _load_summary(rounds: list[list[dict]]) -> dict:
+    """One figure from one or more rounds of :func:`_load` (the rounds' calls over their wall times)."""
+    outs = [o for r in rounds for o in r]
     total = sum(o["n"] for o in outs)
-    el = max(o["elapsed"] for o in outs)
+    el = sum(max(o["elapsed"] for o in r) for r in rounds)
     return {"qps": total / el, "client_p50_us": float(np.median([o["p50"] for o in outs]) * 1e6),
             "client_p99_us": float(max(o["p99"] for o in outs) * 1e6),
             # CPU of the client processes (every thread, Zenoh's included) and of the calling threads
             "client_cpu_us_per_query": sum(o["cpu_s"] for o in outs) / total * 1e6,
             "client_thread_cpu_us_per_query": sum(o["thread_cpu_s"] for o in outs) / total * 1e6,
-            "missed_deadline": sum(o["missed"] for o in outs)}
+            "missed_deadline": sum(o["missed"] for o in outs), "rounds": len(rounds)}
+
+
+def throughput(endpoint: str, dur: float, n_clients: int = 8) -> dict:
+    """Closed-loop retrievals from ``n_clients`` processes for ``dur`` seconds."""
+    return _load_summary([_load(endpoint, dur, n_clients, "memd", 0)])
+
+
+def throughput_vs_echo(memd_endpoint: str, req_size: int, rep_size: int, dur: float, rounds: int = 2,
+                       n_clients: int = 8) -> dict:
+    """``n_clients`` throughput of memd against a bare Zenoh echo served the same way (a router-mode
+    session listening on its own port, the query handed to one of 4 worker threads as memd hands
+    it over, a reply of memd's reply size; its clients send the request size from the calling
+    thread with the same 100 ms deadline and CongestionControl.DROP), in ``rounds`` interleaved
+    rounds of ``dur / rounds`` s each, the order reversed every other round.  ``ratio``: memd's
+    retrievals per second over the echo's calls per second."""
+    eport = free_port()
+    echo_ep = f"tcp/127.0.0.1:{eport}"
+    proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, echo_ep, str(rep_size), "worker", "0"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        if proc.stdout.readline().strip() != "ready":
+            raise RuntimeError(f"the echo server on {echo_ep} exited with {proc.wait()} before it was ready")
+        got = {"memd": [], "echo": []}
+        for r in range(rounds):
+            for kind in (("echo", "memd") if r % 2 == 0 else ("memd", "echo")):
+                got[kind].append(_load(memd_endpoint if kind == "memd" else echo_ep, dur / rounds, n_clients, kind, req_size))
+    finally:
+        proc.stdin.close()
+        proc.terminate()
+        proc.wait(10)
+    memd, echo = _load_summary(got["memd"]), _load_summary(got["echo"])
+    return {"memd": memd, "echo_worker": echo, "ratio": memd["qps"] / echo["qps"], "clients": n_clients,
+            "request_bytes": req_size, "reply_bytes": rep_size}
+
+
+def message_sizes(client, q) -> tuple[int, int]:
+    """Bytes of one retrieval request (``q`` (d,), top-8) and of memd's reply to it."""
+    req = len(wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(q), top_n=TOP,
+                                               feature_space="fs", deadline_ms=5000.0, sent_at=time.time())))
+    [r] = client.retrieve("bench", q, TOP, "fs")
+    return req, len(wire.encode(wire.RetrieveReply(results=[wire.result_wire(r)])))
 
 
 def server_cpu(client) -> dict:
@@ -170,7 +250,15 @@ def main(argv=None) -> int:
     ap.add_argument("--roundtrip-only", action="store_true",
                     help="only the interleaved round trips (echo, get vs querier, retrieval); results in memory-roundtrip.json")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the round-trip measurement")
+    ap.add_argument("--throughput-only", action="store_true",
+                    help="only the 8-client throughput of memd against a bare echo served the same way, interleaved; "
+                         "results in memory-throughput.json")
+    ap.add_argument("--seconds", type=float, default=20.0,
+                    help="with --throughput-only: seconds of load on each side, split over --rounds rounds (default 20)")
+    ap.add_argument("--clients", type=int, default=8, help="with --throughput-only: client processes on each side (default 8)")
     args = ap.parse_args(argv)
+    if args.throughput_only:
+        return _throughput_only(args)
     res_load = {"loadavg_start": os.getloadavg()}
     n_rt = 500 if args.quick else 3000
     rng = np.random.default_rng(0)
@@ -211,11 +299,8 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         client.insert("bench", keys, vals, Provenance("bench"), "fs")
         res["batch_insert_1000_s"] = time.perf_counter() - t
-        req_size = len(wire.encode(wire.RetrieveRequest(v=wire.SCHEMA_VERSION, q=wire.array(queries[0]), top_n=TOP,
-                                                        feature_space="fs", deadline_ms=5000.0, sent_at=time.time())))
-        [r] = client.retrieve("bench", queries[0], TOP, "fs")
+        req_size, rep_size = message_sizes(client, queries[0])
         rclient.retrieve("bench", queries[0], TOP, "fs")
-        rep_size = len(wire.encode(wire.RetrieveReply(results=[wire.result_wire(r)])))
         res["sizes"] = {"request_bytes": req_size, "reply_bytes": rep_size}
 
         # bare echoes with the same sizes, in their own processes, measured now, interleaved with
@@ -322,8 +407,9 @@ def main(argv=None) -> int:
             return _report_roundtrip(res, args)
 
         cpu0 = server_cpu(client)
-        res["throughput_8_clients"] = throughput(memd.endpoint, 3.0 if args.quick else 6.0)
-        res["throughput_8_clients"]["server_cpu_us_per_query"] = cpu_per_request(cpu0, server_cpu(client))
+        tv = throughput_vs_echo(memd.endpoint, req_size, rep_size, 3.0 if args.quick else 6.0)
+        res["throughput_8_clients"] = {**tv["memd"], "server_cpu_us_per_query": cpu_per_request(cpu0, server_cpu(client)),
+                                       "echo_worker": tv["echo_worker"], "ratio_to_echo": tv["ratio"]}
 
         # durable single insert ack
         client.create_bank(BankSchema("ins", D, N, L, "fs", capacity=100_000))
@@ -399,7 +485,8 @@ def main(argv=None) -> int:
         f"8 client processes       {tp['qps']:.0f} retrievals/s (p50 {tp['client_p50_us']:.0f} us; server CPU {tp['server_cpu_us_per_query']:.0f} us/query, "
         f"client CPU {tp['client_cpu_us_per_query']:.0f} us/query all threads, {tp['client_thread_cpu_us_per_query']:.0f} calling thread; "
         f"{tp['missed_deadline']} past the 100 ms deadline)  "
-        f"[target >= 4000: {verdict(tp['qps'], 4000, False)}]",
+        f"[target >= 4000: {verdict(tp['qps'], 4000, False)}]; a bare echo served the same way {tp['echo_worker']['qps']:.0f}/s: "
+        f"memd / echo {tp['ratio_to_echo']:.2f}",
         f"durable single insert    p50 {res['single_insert_ack']['p50_us'] / 1e3:.2f} ms  p99 {res['single_insert_ack']['p99_us'] / 1e3:.2f} ms  "
         f"[target p50 <= 5 ms: {verdict(res['single_insert_ack']['p50_us'], 5000)}]",
         f"batched insert           {res['batch_insert_entries_per_s']:.0f} entries/s  [target >= 20000: {verdict(res['batch_insert_entries_per_s'], 20000, False)}]",
@@ -416,6 +503,40 @@ def main(argv=None) -> int:
     res["report"] = lines
     print("\n".join(lines))
     print(f"wrote {save('memory', res)}")
+    return 0
+
+
+def _throughput_only(args) -> int:
+    """The --throughput-only run: memd (the first --serve mode) with the bench bank, 8 client
+    processes against it and against a bare echo served the same way, in interleaved rounds."""
+    rng = np.random.default_rng(0)
+    keys, vals = bank_data(rng)
+    res: dict = {"bank": {"M": M, "d": D, "N": N, "L": L, "top_n": TOP}, "serve": args.serve[0], "loadavg_start": os.getloadavg()}
+    with tempfile.TemporaryDirectory(prefix="skillmemo-bench-") as tmp, \
+            MemdProcess(Path(tmp) / "memd", extra_args=("--serve", args.serve[0])).start() as memd:
+        client = memd.client()
+        client.create_bank(BankSchema("bench", D, N, L, "fs", capacity=M, delta=0.0))
+        client.insert("bench", keys, vals, Provenance("bench"), "fs")
+        req_size, rep_size = message_sizes(client, keys[0])
+        cpu0 = server_cpu(client)
+        tv = throughput_vs_echo(memd.endpoint, req_size, rep_size, args.seconds, rounds=args.rounds, n_clients=args.clients)
+        tv["memd"]["server_cpu_us_per_query"] = cpu_per_request(cpu0, server_cpu(client))
+    res.update(tv)
+    res["loadavg_end"] = os.getloadavg()
+    m, e = tv["memd"], tv["echo_worker"]
+    lines = [
+        f"load average at start {res['loadavg_start'][0]:.1f}, at end {res['loadavg_end'][0]:.1f}; memd --serve {args.serve[0]}; "
+        f"{args.rounds} interleaved rounds, {args.seconds:g} s of load on each side",
+        f"{args.clients} client processes, closed loop, 100 ms deadline ({req_size} B -> {rep_size} B):",
+        f"  memd (MemoryClient.retrieve)   {m['qps']:.0f} retrievals/s  (client p50 {m['client_p50_us']:.0f} us; server CPU "
+        f"{m['server_cpu_us_per_query']:.0f} us/query; {m['missed_deadline']} past the deadline)  "
+        f"[target >= 4000: {verdict(m['qps'], 4000, False)}]",
+        f"  bare Zenoh echo, served alike   {e['qps']:.0f} calls/s  (client p50 {e['client_p50_us']:.0f} us; {e['missed_deadline']} past the deadline)",
+        f"  memd / echo                     {tv['ratio']:.2f}",
+    ]
+    res["report"] = lines
+    print("\n".join(lines))
+    print(f"wrote {save('memory-throughput', res)}")
     return 0
 
 

@@ -34,7 +34,9 @@ def memory(d) -> list[str]:
         f"| retrieval round trip, MemoryClient -> memd | p50 {rt['p50_us']:.0f} us ({d['roundtrip_ratio_p50']:.2f}x echo), p99 {rt['p99_us']:.0f} us | p50 <= 1.25x echo; p99 <= 2 ms | {_ok(d['roundtrip_ratio_p50'], 1.25)}; {_ok(rt['p99_us'], 2000)} |",
         f"| server-side retrieval (queue + decode + search + encode + reply) | p50 {ss['p50']:.0f} us, p99 {ss['p99']:.0f} us | p50 <= 100 us | {_ok(ss['p50'], 100)} |",
         f"| same search in-process, no transport | p50 {d['inprocess_retrieve']['p50_us']:.0f} us, p99 {d['inprocess_retrieve']['p99_us']:.0f} us | | |",
-        f"| 8 concurrent client processes | {tp['qps']:.0f} retrievals/s (client p50 {tp['client_p50_us'] / 1e3:.1f} ms) | >= 3000/s | {_ok(tp['qps'], 3000, False)} |",
+        f"| 8 concurrent client processes | {tp['qps']:.0f} retrievals/s (client p50 {tp['client_p50_us'] / 1e3:.1f} ms)"
+        + (f"; a bare echo served alike {tp['echo_worker']['qps']:.0f}/s, memd / echo {tp['ratio_to_echo']:.2f}" if "ratio_to_echo" in tp else "")
+        + f" | >= 3000/s | {_ok(tp['qps'], 3000, False)} |",
         f"| durable single insert, acknowledged after commit | p50 {ins['p50_us'] / 1e3:.2f} ms, p99 {ins['p99_us'] / 1e3:.2f} ms | p50 <= 5 ms | {_ok(ins['p50_us'], 5000)} |",
         f"| batched insert over the wire (5 x 5000) | {d['batch_insert_entries_per_s']:.0f} entries/s | >= 20000/s | {_ok(d['batch_insert_entries_per_s'], 20000, False)} |",
         f"| start-up with 100,000 stored entries (process to first answer) | {st['process_to_ready']:.2f} s (store load {st['load_only']:.2f} s) | <= 3 s | {_ok(st['process_to_ready'], 3)} |",
