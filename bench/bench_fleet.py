@@ -487,7 +487,8 @@ def phase_lines(r: dict, per_robot: bool = True) -> list[str]:
     worst = p["worst_robot_p99_ms"]
     lines += [
         f"  pooled: {p['retrievals']} retrievals, p50 {_ms(p['p50_ms'])} ms, p99 {_ms(p['p99_ms'])} ms, max {_ms(p['max_ms'])} ms; "
-        f"{p['deadline_misses']} deadline misses ({p['unavailable']} unavailable, {p['rejected']} rejected), {p['partial']} partial, "
+        f"{p['deadline_misses']} deadline misses ({p['unavailable']} unavailable, {p['rejected']} rejected, "
+        f"{p['deadline_misses'] - p['unavailable'] - p['rejected']} answered after the deadline), {p['partial']} partial, "
         f"{p['skipped_chunks']} chunks skipped; every retrieval answered or a typed error: "
         f"{'yes' if p['answered_or_typed_error'] == p['retrievals'] else 'NO'}",
         f"  every robot's p99 under the {dl:g} ms deadline (worst {_ms(worst)} ms): {verdict(worst if worst is not None else math.inf, dl)}",
