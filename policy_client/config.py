@@ -43,7 +43,7 @@ class ModelConfig(Config):
     fine_dims: tuple = opt((), "observation dimensions also fed to the encoder as tanh(x / fine_scale) of their raw value: a "
                            "fine-resolution copy near zero. The min-max normalisation maps a feature's whole range to [-1, 1], "
                            "so the last centimetres of a TCP-relative goal offset (the sim's 62-67) are about 1% of it; "
-                           "empty = none (the default model)", of="int", min=0)
+                           "empty = none (the default model; on comp1 the sim's 62-67 gave no gain, -1.9 [-9.6, +5.8] at dp 12k, EXPERIMENTS.md)", of="int", min=0)
     fine_scale: float = opt(0.02, "scale of the fine-resolution copy, in the raw units of those dimensions (m for offsets)", gt=0.0)
     channels: int = opt(128, "denoiser channel width C", min=1)
     n_blocks: int = opt(3, "residual FiLM conv blocks in the denoiser", min=1, max=32)

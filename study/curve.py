@@ -74,6 +74,9 @@ class CurveConfig(Config):
                           "running curve, or after it)")
     report_only: bool = opt(False, "only rewrite curve.json, curve.md and curve.png from the points written so far "
                             "(safe beside a running curve)")
+    baseline: str = opt("", "results directory of another curve (the recipe this one is an ablation of): each point is "
+                        "also compared with that curve's point of the same method, seed, steps and variant, paired on the "
+                        "same validation episodes ('' = none)")
 
     def __post_init__(self):
         super().__post_init__()
@@ -213,6 +216,19 @@ def _episodes(point: dict) -> dict[tuple[str, int], bool]:
     return {(t["task"], sd): (t["task"], sd) not in failed for t in point["eval"]["tasks"] for sd in t.get("seeds", [])}
 
 
+def _against_baseline(cfg: CurveConfig, point: dict, method: str, seed: int, step: int, variant: str = "") -> dict | None:
+    """This point minus the baseline curve's point of the same method, seed, steps and variant, paired on the
+    validation episodes both ran; None without a baseline or without that point."""
+    if not cfg.baseline:
+        return None
+    other = Path(cfg.baseline) / cfg.split / f"{method}-s{seed}" / point_path(cfg, method, seed, step, variant).name
+    if not other.exists():
+        return None
+    a, b = _episodes(point), _episodes(json.loads(other.read_text()))
+    keys = sorted(set(a) & set(b))
+    return paired_difference([(a[k], b[k]) for k in keys]) if keys else None
+
+
 def summarise(cfg: CurveConfig) -> dict[str, Any]:
     rows = []
     for method in cfg.methods:
@@ -232,6 +248,7 @@ def summarise(cfg: CurveConfig) -> dict[str, Any]:
                     keys = sorted(set(a) & set(b))
                     if keys:
                         row["vs_previous"] = paired_difference([(b[k], a[k]) for k in keys])  # this point - the one before
+                row["vs_baseline"] = _against_baseline(cfg, d, method, seed, m)
                 rows.append(row)
                 for name in cfg.variants:  # each variant against the milestone's own evaluation, paired
                     vp = point_path(cfg, method, seed, m, name)
@@ -244,10 +261,11 @@ def summarise(cfg: CurveConfig) -> dict[str, Any]:
                     rows.append({**{k: row[k] for k in ("method", "seed", "step", "train_cpu_h", "mse")}, "variant": name,
                                  **{f"{g}_rate": x["rate"] for g, x in vs.items()}, **{f"{g}_n": x["episodes"] for g, x in vs.items()},
                                  "per_task": {t["task"]: t["successes"] / max(t["episodes"], 1) for t in v["eval"]["tasks"]},
-                                 "vs_base": paired_difference([(a[k], b[k]) for k in keys])})
+                                 "vs_base": paired_difference([(a[k], b[k]) for k in keys]),
+                                 "vs_baseline": _against_baseline(cfg, v, method, seed, m, name)})
                 prev = d
     out = {"split": cfg.split, "milestones": list(cfg.milestones), "train": cfg.train, "model": cfg.model,
-           "val_episodes": cfg.val_episodes, "rows": rows}
+           "demos_per_task": cfg.demos_per_task, "baseline": cfg.baseline, "val_episodes": cfg.val_episodes, "rows": rows}
     root = cfg.result_root
     write_json(root / "curve.json", out)
     (root / "curve.md").write_text(to_markdown(out))
@@ -260,11 +278,18 @@ def to_markdown(s: dict) -> str:
     lines = [f"# Learning curve, {s['split']} (validation seeds, {s['val_episodes']} episodes per task)", "",
              f"Recipe: `{json.dumps(s['train'])}`, model overrides `{json.dumps(s['model'])}`.", "",
              "Rows with a variant are the same checkpoint at an inference-time setting; their last column is against the "
-             "milestone's own row (paired on the same episodes), the others' against the previous milestone.", "",
-             "| method | seed | steps | variant | train CPU-h | final mse | seen | unseen | all | paired difference | per task |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "milestone's own row (paired on the same episodes), the others' against the previous milestone."]
+    base = s.get("baseline")
+    if base:
+        lines += [f"Against baseline: this row minus the same method, steps and variant of the curve in `{base}`, paired on "
+                  "the same validation episodes."]
+    lines += ["", "| method | seed | steps | variant | train CPU-h | final mse | seen | unseen | all | paired difference | "
+              + ("against baseline | " if base else "") + "per task |",
+              "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if base else "")]
     for r in s["rows"]:
         vs = paired_text(r.get("vs_base") if "variant" in r else r.get("vs_previous"))
+        if base:
+            vs += " | " + (paired_text(r["vs_baseline"]) if r.get("vs_baseline") else "-")
         per = ", ".join(f"{t} {100 * v:.0f}%" for t, v in r["per_task"].items())
         mse = f"{r['mse']:.5f}" if r.get("mse") is not None else "-"
         lines.append(f"| {r['method']} | {r['seed']} | {r['step']} | {r.get('variant', '-')} | {r['train_cpu_h']:.2f} | {mse} | "

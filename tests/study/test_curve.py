@@ -53,3 +53,34 @@ def test_curve_refuses_a_cosine_recipe_and_a_bad_variant(tmp_path):
     assert main(["--out", str(tmp_path), "--variants", '{"x": {"action_stepz": 4}}']) == 2
     assert main(["--out", str(tmp_path), "--milestones", "20,10"]) == 2
     assert not any(tmp_path.iterdir())
+
+
+def _point(path, failed: list[int], seeds=range(10)):
+    tasks = [{"task": "strawberry->bowl", "group": "seen", "episodes": len(seeds), "successes": len(seeds) - len(failed),
+              "seeds": list(seeds), "failed_seeds": failed}]
+    rate = (len(seeds) - len(failed)) / len(seeds)
+    summary = {g: {"rate": rate, "episodes": len(seeds)} for g in ("seen", "all")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"train_cpu_s": 36.0, "mse": 0.01, "eval": {"summary": summary, "tasks": tasks}}))
+
+
+def test_report_against_a_baseline_curve_is_paired_on_the_same_episodes(tmp_path):
+    from skillmemo.study.curve import CurveConfig, summarise
+
+    base, abl = tmp_path / "base", tmp_path / "abl"
+    _point(base / "comp1" / "dp-s0" / "step-10.json", failed=[7, 8, 9])
+    _point(base / "comp1" / "dp-s0" / "step-10-ta4.json", failed=[9])
+    _point(abl / "comp1" / "dp-s0" / "step-10.json", failed=[0])  # fails one the baseline won, wins 3 it lost
+    _point(abl / "comp1" / "dp-s0" / "step-10-ta4.json", failed=[])
+    _point(abl / "comp1" / "dp-s0" / "step-20.json", failed=[])  # the baseline has no 20: no comparison
+    cfg = CurveConfig(out=str(tmp_path / "w"), results=str(abl), methods=("dp",), milestones=(10, 20),
+                      variants={"ta4": {"action_steps": 4}}, baseline=str(base), report_only=True)
+    rows = summarise(cfg)["rows"]
+    assert [(r["step"], r.get("variant")) for r in rows] == [(10, None), (10, "ta4"), (20, None)]
+    vs = rows[0]["vs_baseline"]
+    assert vs["n"] == 10 and vs["diff"] == pytest.approx(0.2) and (vs["a_only"], vs["b_only"]) == (3, 1)
+    assert rows[1]["vs_baseline"]["diff"] == pytest.approx(0.1) and rows[2]["vs_baseline"] is None
+    md = (abl / "curve.md").read_text()
+    assert "against baseline" in md and "+20.0 [" in md
+    assert summarise(CurveConfig(out=str(tmp_path / "w"), results=str(abl), methods=("dp",), milestones=(10,),
+                                 report_only=True))["rows"][0]["vs_baseline"] is None
