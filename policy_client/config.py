@@ -30,7 +30,8 @@ class ModelConfig(Config):
     task_vocab: tuple = opt((5, 4), "vocabulary size of each task-token slot, e.g. (objects, receptacles)", min=1, min_len=1)
     obs_steps: int = opt(2, "To: observations the policy conditions on", min=1, max=64)
     horizon: int = opt(16, "H: actions predicted per chunk", min=1, max=256)
-    action_steps: int = opt(8, "Ta: actions executed per chunk before replanning", min=1)
+    action_steps: int = opt(4, "Ta: actions executed per chunk before replanning (4 beat 8 on every checkpoint of the comp1 "
+                            "learning curve, +4 to +13 points paired; EXPERIMENTS.md)", min=1)
     latent_dim: int = opt(256, "d: size of the observation latent h_t, which is the memory key space", min=1, max=limits.MAX_KEY_DIM)
     encoder_hidden: int = opt(256, "hidden width of the observation encoder MLP", min=1)
     encoder_layers: int = opt(2, "hidden layers of the observation encoder MLP", min=1, max=16)

@@ -57,7 +57,8 @@ def test_checkpoint_factory_runs_in_the_loop(tmp_path):
     rt = load_policy(str(tmp_path / "p.pt"), memory=mem, bank="b", delta=-1.0, lam=0.5, deadline_s=0.5)
     res = run_episode(ReachEnv(0, 1), rt, seed=3, max_steps=17)
     assert res.steps == 17 and res.episode.action.shape == (17, ACT_DIM)
-    assert [t["chunk"] for t in res.telemetry] == [0] * 8 + [1] * 8 + [2]
+    ta = pol.cfg.action_steps  # a new chunk every Ta steps
+    assert [t["chunk"] for t in res.telemetry] == [i // ta for i in range(17)]
     assert all(t["memory_used"] for t in res.telemetry)
     assert len(res.telemetry[0]["gates"]) == 5  # strict JSON: arrays as lists
     assert res.episode.meta["telemetry"] == res.telemetry
