@@ -2,7 +2,8 @@
 
 Examples::
 
-    skillmemo-study --out runs/smoke                        # the main study, preset smoke: about 2 minutes on 2 cores
+    skillmemo-study --out runs/quick                        # the main study, preset quick: a working policy, about 10 minutes on 2 cores
+    skillmemo-study --preset smoke --out runs/smoke         # the plumbing check the tests run: about 2 minutes
     skillmemo-study --preset paper --out runs/paper         # hours; resumable, finished steps are skipped
     skillmemo-study --preset paper --out runs/paper --results results/experiments/paper --report-only
     skillmemo-study --out runs/x --train-steps 40 --seeds 0,1 --model '{"latent_dim": 64}'
@@ -59,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = ArgumentParser(prog="skillmemo-study", usage="skillmemo-study [STUDY] [flags]   (no STUDY: the main study)",
                        description=f"{__doc__}\n{studies_help()}", formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick",
+                   help="quick (the default): a working policy, memory on and off, about 10 minutes on 2 cores; smoke: "
+                        "the plumbing check the tests run (minutes, no result); paper: the full grid (hours)")
     p.add_argument("--out", required=True, help="working directory (demos, checkpoints, memd data, results)")
     p.add_argument("--results", default=None, help="where result files go (default OUT/results)")
     p.add_argument("--report-only", action="store_true", help="only rewrite report.md, summary.json and the PNGs from the result files")

@@ -1,6 +1,7 @@
 """The end-to-end study: SkillMemo against Diffusion Policy on the pybullet UR5e suite.
 
-    skillmemo-study --preset smoke --out /tmp/smoke      # a few minutes; CI runs it
+    skillmemo-study --out runs/quick                     # the default preset: a working policy in about 10 minutes
+    skillmemo-study --preset smoke --out /tmp/smoke      # a few minutes; the tests run it
     skillmemo-study --preset paper --out runs/paper      # hours on 2 cores; resumable
 
 One command does everything, as a user would:
@@ -67,7 +68,7 @@ PRECHECK_SEED_OFFSET = 500_000  # unseen-pair demos for the pre-checks: train ra
 class ExperimentConfig(Config):
     """One study; every field is a ``skillmemo-study`` flag (on top of the preset's values)."""
 
-    preset: str = opt("smoke", "the preset these values started from", choices=("smoke", "paper"), cli=False)
+    preset: str = opt("smoke", "the preset these values started from", choices=("quick", "smoke", "paper"), cli=False)
     splits: tuple = opt(("comp1",), "task splits to run (sim_bridge.tasks.SPLITS)", of="name", min_len=1)
     seeds: tuple = opt((0,), "training seeds", of="int", min=0, min_len=1)
     demos_per_task: int = opt(6, "expert demonstrations per training task", min=1)
@@ -118,7 +119,19 @@ class ExperimentConfig(Config):
 SMALL_MODEL = dict(latent_dim=64, encoder_hidden=64, channels=32, n_blocks=2, expert_hidden=64, router_hidden=32,
                    task_embed_dim=16, diffusion_steps=50, ddim_steps=8)
 
+# The recipe the learning curve chose on validation seeds (EXPERIMENTS.md, issue 28): Diffusion
+# Policy's warm-up and EMA schedule, a constant lr after the warm-up, compiled on the CPU.
+RECIPE = dict(lr=1e-3, warmup_steps=500, lr_schedule="constant", ema_decay=0.9999, ema_power=0.75, compile=True)
+# The quick preset's model: the default architecture at half its widths (about 2x fewer CPU-seconds a step)
+COMPACT_MODEL = dict(latent_dim=128, encoder_hidden=128, channels=64, expert_hidden=128, router_hidden=64)
+
 PRESETS: dict[str, ExperimentConfig] = {
+    # the default of `skillmemo-study`: a policy that works, with memory on and off, in about 10 minutes on 2 cores
+    "quick": ExperimentConfig(
+        preset="quick", splits=("comp1",), seeds=(0,), demos_per_task=300, train_steps=7000, batch_size=64,
+        model=COMPACT_MODEL, train=RECIPE, checkpoint_every=1000, eval_episodes=20, val_episodes=5,
+    ),  # the rest (one lambda and delta, the two-robot fleet, 3 pre-check demos per unseen pair) as smoke
+    # the plumbing check the tests and CI run: minutes, and no result
     "smoke": ExperimentConfig(preset="smoke", model=SMALL_MODEL),
     "paper": ExperimentConfig(
         preset="paper", splits=("comp1", "comp2", "single"), seeds=(0, 1, 2), demos_per_task=100, train_steps=3000,

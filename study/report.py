@@ -406,9 +406,17 @@ SMOKE_BANNER = (
     "> **This is a smoke run: a plumbing check, not a result.** Each model trains {steps} steps on {demos} demos per "
     "task and is tested on {eps} episodes per task, so a success rate of 0% for every method is expected and no "
     "difference below is a finding. What it checks: demos, training, a real `skillmemo-memd`, evaluation with and "
-    "without memory, the fleet and this report all run end to end. A real run is `skillmemo-study --preset paper "
-    "--out runs/paper` (3000 steps, 100 demos per task, 40 test episodes per task and seed, 3 seeds; hours on 2 "
-    "cores, resumable); its results are in EXPERIMENTS.md.")
+    "without memory, the fleet and this report all run end to end. A working policy is the default preset, "
+    "`skillmemo-study --out runs/quick` (about 10 minutes on 2 cores); the full grid is `skillmemo-study --preset "
+    "paper --out runs/paper` (3 training seeds, 40 test episodes per task and seed; hours on 2 cores, resumable); "
+    "its results are in EXPERIMENTS.md.")
+
+
+QUICK_BANNER = (
+    "> **A small-scale run of the converged recipe: a working policy in minutes, not the verdict.** One training seed, "
+    "{demos} demos per task, {steps} steps of a half-width model, {eps} test episodes per task, so each rate below is "
+    "about +-20 points wide and a memory on/off difference this small is noise. The verdict, 3 training seeds and "
+    "240+ paired episodes per comparison, is in EXPERIMENTS.md; `skillmemo-study --preset paper` is the full grid.")
 
 
 def _pct0(x: float | None) -> str:
@@ -428,6 +436,8 @@ def to_markdown(s: dict, cfg, figs: list[Path]) -> str:
     L = [f"# SkillMemo vs Diffusion Policy: preset `{cfg.preset}`", ""]
     if cfg.preset == "smoke":
         L += [SMOKE_BANNER.format(steps=cfg.train_steps, demos=cfg.demos_per_task, eps=cfg.eval_episodes), ""]
+    elif cfg.preset == "quick":
+        L += [QUICK_BANNER.format(steps=cfg.train_steps, demos=cfg.demos_per_task, eps=cfg.eval_episodes), ""]
     L.append(f"Training seeds {list(cfg.seeds)}; {cfg.demos_per_task} demos per training task; {cfg.train_steps} steps of batch "
              f"{cfg.batch_size}; {cfg.eval_episodes} test episodes per task per seed (held-out test seed range). "
              f"Rates pool all seeds; brackets are 95% Wilson intervals; per-seed rates follow.")

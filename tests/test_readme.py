@@ -100,7 +100,7 @@ def test_cli_lines_parse(tmp_path):
 
 def test_fresh_machine_commands_point_at_real_files():
     root = Path(__file__).resolve().parent.parent
-    assert "bash scripts/setup.sh && .venv/bin/skillmemo-study --out runs/smoke" in README
+    assert "bash scripts/setup.sh && .venv/bin/skillmemo-study --out runs/quick" in README
     assert (root / "scripts" / "setup.sh").is_file()
     # .ci/run runs the README's test command exactly: the line after "bash scripts/setup.sh && "
     [test_cmd] = [ln.split(" && ", 1)[1] for ln in README.splitlines()

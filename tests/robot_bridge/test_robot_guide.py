@@ -6,7 +6,7 @@ The blocks marked ``<!-- guide-test: sim -->`` are read from the guide and run l
 (a line whose comment says "leave it running" is a server, started and waited for).  What the test changes, and only
 that: the ports (free ones), the emulator's loopback address (one of its own), ``runs/`` (under
 a temporary directory), and the ``skillmemo-study`` line, whose output (the checkpoint
-``runs/smoke/ckpt/comp1/egts-s0.pt`` and memd's data with the bank ``comp1-s0``) is made
+``runs/quick/ckpt/comp1/egts-s0.pt`` and memd's data with the bank ``comp1-s0``) is made
 small here in the same layout, since the study itself takes minutes."""
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ def guide_commands(text: str, marker: str = "<!-- guide-test: sim -->") -> list[
     return out
 
 
-def _make_study_output(smoke: Path) -> None:
-    """What ``skillmemo-study --out runs/smoke`` leaves that the guide uses, made small."""
+def _make_study_output(run: Path) -> None:
+    """What ``skillmemo-study --out runs/quick`` leaves that the guide uses, made small."""
     from test_policy_memd import MODEL, _episodes, _ready
 
     from skillmemo.policy_client.checkpoint import save_checkpoint
@@ -55,10 +55,10 @@ def _make_study_output(smoke: Path) -> None:
 
     torch.manual_seed(0)
     pol = EGTSPolicy(ModelConfig(**MODEL)).eval()
-    ckpt = smoke / "ckpt" / "comp1" / "egts-s0.pt"
+    ckpt = run / "ckpt" / "comp1" / "egts-s0.pt"
     ckpt.parent.mkdir(parents=True)
     save_checkpoint(ckpt, pol)
-    memd = MemdProcess(smoke / "memd").start()
+    memd = MemdProcess(run / "memd").start()
     try:
         client = memd.client(timeout=5.0)
         try:
@@ -89,7 +89,7 @@ def test_the_guides_simulation_sequence_runs(tmp_path):
     cmds = guide_commands(GUIDE.read_text())
     assert any(c.startswith("skillmemo-memd") for c in cmds) and sum(c.startswith("skillmemo-robot") for c in cmds) == 2
     assert all("--async-planning" in c for c in cmds if c.startswith("skillmemo-robot"))
-    _make_study_output(tmp_path / "runs" / "smoke")
+    _make_study_output(tmp_path / "runs" / "quick")
     ports = {p: str(free_port()) for p in ("7447", "7460", "7461")}
     emu_host = _free_loopback_host_with_port(30004)
     servers: list[tuple[str, subprocess.Popen]] = []

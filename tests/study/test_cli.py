@@ -72,8 +72,10 @@ def test_unknown_study_is_refused_with_the_list(capsys):
 
 
 def test_the_main_command_parses_as_before():
-    name, args = cli.parse_args(["--out", "runs/smoke"])  # README: skillmemo-study --out runs/smoke
-    assert name is None and args.out == "runs/smoke" and args.preset == "smoke" and not args.report_only
+    name, args = cli.parse_args(["--out", "runs/quick"])  # README: skillmemo-study --out runs/quick
+    assert name is None and args.out == "runs/quick" and args.preset == "quick" and not args.report_only
+    assert config_from_args(ExperimentConfig, args, **PRESETS[args.preset].to_dict()) == PRESETS["quick"]
+    name, args = cli.parse_args(["--preset", "smoke", "--out", "runs/smoke"])  # what the tests run
     assert config_from_args(ExperimentConfig, args, **PRESETS[args.preset].to_dict()) == PRESETS["smoke"]
     name, args = cli.parse_args(["--preset", "paper", "--out", "runs/paper", "--train-steps", "40"])
     cfg = config_from_args(ExperimentConfig, args, **PRESETS[args.preset].to_dict())

@@ -84,3 +84,4 @@ def test_report_against_a_baseline_curve_is_paired_on_the_same_episodes(tmp_path
     assert "against baseline" in md and "+20.0 [" in md
     assert summarise(CurveConfig(out=str(tmp_path / "w"), results=str(abl), methods=("dp",), milestones=(10,),
                                  report_only=True))["rows"][0]["vs_baseline"] is None
+

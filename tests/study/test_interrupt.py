@@ -24,7 +24,7 @@ def test_ctrl_c_in_the_study_keeps_the_finished_steps_and_says_how_to_resume(tmp
     pytest.importorskip("torch")
     pytest.importorskip("pybullet")
     out = tmp_path / "smoke"
-    run = Running([script("skillmemo-study"), "--out", out])
+    run = Running([script("skillmemo-study"), "--preset", "smoke", "--out", out])
     try:
         run.wait_for("stage train")  # collection finished, training (2 worker processes) under way
         rc, err = run.ctrl_c()
@@ -105,7 +105,7 @@ def test_sigterm_to_the_study_stops_its_memd_and_says_what_was_kept(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("pybullet")
     out = tmp_path / "tiny"
-    run = Running([script("skillmemo-study"), "--out", out, "--demos-per-task", "1", "--train-steps", "2",
+    run = Running([script("skillmemo-study"), "--preset", "smoke", "--out", out, "--demos-per-task", "1", "--train-steps", "2",
                    "--workers", "1", "--eval-episodes", "1", "--val-episodes", "1", "--precheck-unseen-demos", "0"])
     memd = []
     try:
