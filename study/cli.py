@@ -113,7 +113,15 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] and argv[0] in STUDIES:
-        return study_module(argv[0]).main(argv[1:])
+        # a subcommand's worker processes stop with it too (SIGTERM to the parent alone would orphan them)
+        stop = StopSignals(on_stop=_stop_workers)
+        try:
+            with stop:
+                return study_module(argv[0]).main(argv[1:])
+        except KeyboardInterrupt:
+            print(f"\nskillmemo-study {argv[0]}: {stop.what}; what it finished is kept; run the same command again to "
+                  "resume from it", file=sys.stderr)
+            return stop.status
     if argv[:1] and not argv[0].startswith("-"):
         print(f"skillmemo-study: error: unknown study {argv[0]!r}\n{studies_help()}", file=sys.stderr)
         return 2

@@ -85,3 +85,25 @@ def test_report_against_a_baseline_curve_is_paired_on_the_same_episodes(tmp_path
     assert summarise(CurveConfig(out=str(tmp_path / "w"), results=str(abl), methods=("dp",), milestones=(10,),
                                  report_only=True))["rows"][0]["vs_baseline"] is None
 
+
+@pytest.mark.slow
+def test_sigterm_to_the_curve_alone_stops_its_training_workers(tmp_path):
+    """`kill PID` of `skillmemo-study curve` (not of its group): the pool's training processes go
+    with it (they used to be orphaned and train on), and the resume line is printed."""
+    import signal
+
+    from running import Running, script
+
+    out = tmp_path / "c"
+    # TINY's later flags win: both methods at once, one pool worker each, a milestone never reached
+    run = Running([script("skillmemo-study"), "curve", "--out", out, *TINY, "--methods", "dp,egts", "--workers", "2",
+                   "--milestones", "100000", "--checkpoint-every", "1000"])
+    try:
+        run.wait_for("train: step")  # a worker is training (its progress line)
+        rc, err = run.stop(signal.SIGTERM, group=False)
+        gone = run.group_gone()
+    finally:
+        run.kill()
+    assert rc == 143, err[-3000:]
+    assert "skillmemo-study curve: terminated" in err and "run the same command again" in err
+    assert gone, "a training worker outlived the curve"
