@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import base64
 import os
-import signal
+import shutil
 import socket
 import subprocess
+import sys
 import time
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
@@ -29,6 +30,8 @@ from pathlib import Path
 from typing import Callable, ClassVar
 
 import numpy as np
+
+from skillmemo.memory_server.process import stop_process
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,15 @@ class Peer(ABC):
         self.stop()
 
 
+def console_script(name: str) -> str:
+    """The ``name`` console script of the interpreter running this (its venv), else on PATH."""
+    here = Path(sys.executable).with_name(name)
+    found = str(here) if here.exists() else shutil.which(name)
+    if found is None:
+        raise RuntimeError(f"no `{name}` command next to this Python or on PATH: pip install -e '.[peers]'")
+    return found
+
+
 def port_open(port: int, host: str = "127.0.0.1") -> bool:
     """Whether a TCP connect to ``host:port`` succeeds now."""
     try:
@@ -177,14 +189,7 @@ class ServerProcess:
     def stop(self, timeout: float = 20.0) -> int | None:
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        rc = self.proc.returncode
+        rc = stop_process(self.proc, timeout=timeout)
         self.proc = None
         if self._log is not None:
             self._log.close()

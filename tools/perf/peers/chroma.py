@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
-import shutil
-import sys
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -18,16 +16,7 @@ import numpy as np
 
 from skillmemo.memory_server.process import free_port
 
-from .base import BankSpec, Peer, PeerClient, ServerProcess, decode_values, encode_value
-
-
-def _chroma_exe() -> str:
-    """The ``chroma`` console script of the interpreter running this (its venv), else on PATH."""
-    here = Path(sys.executable).with_name("chroma")
-    found = str(here) if here.exists() else shutil.which("chroma")
-    if found is None:
-        raise RuntimeError("no `chroma` command next to this Python or on PATH: pip install -e '.[peers]'")
-    return found
+from .base import BankSpec, Peer, PeerClient, ServerProcess, console_script, decode_values, encode_value
 
 
 def _heartbeat(port: int) -> bool:
@@ -88,7 +77,7 @@ class ChromaPeer(Peer):
         workdir = Path(workdir)
         self.port = free_port()
         self.server = ServerProcess(
-            "chroma", [_chroma_exe(), "run", "--path", workdir / "chroma", "--host", "127.0.0.1", "--port", str(self.port)],
+            "chroma", [console_script("chroma"), "run", "--path", workdir / "chroma", "--host", "127.0.0.1", "--port", str(self.port)],
             workdir / "chroma.log", env={"ANONYMIZED_TELEMETRY": "False"})
         self.server.start(lambda: _heartbeat(self.port))
         return {"peer": self.name, "port": self.port}

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
-import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -30,15 +28,7 @@ import numpy as np
 
 from skillmemo.memory_server.process import free_port
 
-from .base import BankSpec, Peer, PeerClient, ServerProcess, decode_values, encode_value, port_open
-
-
-def _milvus_lite_exe() -> str:
-    here = Path(sys.executable).with_name("milvus-lite")
-    found = str(here) if here.exists() else shutil.which("milvus-lite")
-    if found is None:
-        raise RuntimeError("no `milvus-lite` command next to this Python or on PATH: pip install -e '.[peers]'")
-    return found
+from .base import BankSpec, Peer, PeerClient, ServerProcess, console_script, decode_values, encode_value, port_open
 
 
 class MilvusLiteClient(PeerClient):
@@ -106,7 +96,7 @@ class MilvusPeer(Peer):
         workdir = Path(workdir)
         self.port = free_port()
         self.server = ServerProcess(
-            "milvus-lite", [_milvus_lite_exe(), "server", "--data-dir", workdir / "milvus", "--host", "127.0.0.1",
+            "milvus-lite", [console_script("milvus-lite"), "server", "--data-dir", workdir / "milvus", "--host", "127.0.0.1",
                             "--port", str(self.port)], workdir / "milvus.log")
         self.server.start(lambda: port_open(self.port))
         return {"peer": self.name, "port": self.port, "index": self.index}
