@@ -8,7 +8,8 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-PAPER = Path(__file__).resolve().parents[2] / "results" / "experiments" / "paper"
+# the 3,000-step run, made before the converged recipe: its own config.json says how it ran
+PAPER = Path(__file__).resolve().parents[2] / "results" / "experiments" / "paper-3k"
 
 
 def test_paper_report_rerenders_identically(tmp_path):
@@ -16,6 +17,8 @@ def test_paper_report_rerenders_identically(tmp_path):
 
     res = tmp_path / "paper"
     shutil.copytree(PAPER, res)
-    assert main(["--preset", "paper", "--out", str(tmp_path / "work"), "--results", str(res), "--report-only"]) == 0
+    # the flags that ran it on the 3k recipe, on top of today's paper preset
+    flags = ["--demos-per-task", "100", "--train-steps", "3000", "--train", "{}", "--checkpoint-every", "500"]
+    assert main(["--preset", "paper", *flags, "--out", str(tmp_path / "work"), "--results", str(res), "--report-only"]) == 0
     for name in ("summary.json", "report.md"):
         assert (res / name).read_bytes() == (PAPER / name).read_bytes(), name
