@@ -37,6 +37,17 @@ def _ephemeral_range() -> tuple[int, int]:
         return 32768, 60999  # Linux's default
 
 
+def die_with_parent() -> None:
+    """``preexec_fn`` of a child that must not outlive the process that starts it: on Linux the
+    kernel sends it SIGTERM when that process dies, SIGKILL included (``prctl(PR_SET_PDEATHSIG)``);
+    elsewhere nothing.  Start such a child from a thread that lives as long as the child should:
+    the signal follows the thread that forked, not the process."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+
+
 def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
     """Send ``sig`` to a running ``proc``, wait up to ``timeout`` s, then SIGKILL it; its exit status."""
     if proc.poll() is None:
@@ -80,14 +91,18 @@ class MemdProcess:
     """Start, stop, kill and restart a memd on ``tcp/127.0.0.1:<port>`` with data in ``data_dir``."""
 
     def __init__(self, data_dir: str | Path, port: int | None = None, extra_args: tuple[str, ...] = (), log_path: str | Path | None = None,
-                 env: dict[str, str] | None = None, shard: str | None = None, router: str | None = None):
+                 env: dict[str, str] | None = None, shard: str | None = None, router: str | None = None,
+                 tied: bool = False):
         """``env`` adds variables to the daemon's environment (e.g. ``SKILLMEMO_MAX_DB_PAGES``);
         ``shard`` runs it as that shard (``--shard``), probed on the shard's own keys.
 
         ``router``: the endpoint of a Zenoh router (``tcp/127.0.0.1:PORT``) that memd joins as a
         Zenoh client (``--mode client --connect ROUTER``, no ``--listen``), as a lab deploys it
         behind one router; :attr:`endpoint` is then the router's, where clients connect and the
-        start-up probe goes.  Without it memd is the router itself, listening on ``port``."""
+        start-up probe goes.  Without it memd is the router itself, listening on ``port``.
+
+        ``tied``: memd dies with this process, however it ends (:func:`die_with_parent`; start it
+        from the main thread then), for a benchmark that must leave nothing behind when killed."""
         if router is not None and port is not None:
             raise ValueError(f"MemdProcess: give port={port} or router={router!r}, not both (behind a router memd listens on nothing)")
         self.shard = shard
@@ -98,6 +113,7 @@ class MemdProcess:
         self._pick_port = port is None and router is None  # a first start that finds the port taken retries on another
         self.endpoint = router if router is not None else f"tcp/127.0.0.1:{self.port}"
         self.extra_args = tuple(extra_args)
+        self.tied = tied
         self.log_path = Path(log_path) if log_path else self.data_dir.with_name(self.data_dir.name + ".log")
         self.proc: subprocess.Popen | None = None
         self._clients: list[MemoryClient] = []
@@ -128,7 +144,8 @@ class MemdProcess:
         self._pick_port = False
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.command(), stdout=self.log, stderr=subprocess.STDOUT,
-                                     env={**os.environ, **self.env} if self.env else None)
+                                     env={**os.environ, **self.env} if self.env else None,
+                                     preexec_fn=die_with_parent if self.tied else None)
         probe = Transport(self.endpoint, mode="peer", timeout=0.5)
         try:
             deadline = time.monotonic() + wait

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -130,6 +133,39 @@ def test_the_runner_end_to_end(tmp_path, other):
         assert all(v is not None and v > 0 for v in ratios.values())
     assert all(v == pytest.approx(1.0) for v in size["ratios_to_memd"]["memd"].values())
     assert size["peers"]["memd"]["recall"]["recall_at_8"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_a_killed_runner_leaves_no_server_behind(tmp_path, sig):
+    """`kill PID` unwinds the runner (every server stopped on the way out); SIGKILL, which no
+    handler sees, still takes the servers with it (they die with their parent)."""
+    cmd = [sys.executable, str(PERF / "run_peers.py"), "--sizes", "200", "--peers", "memd", "--clients", "1",
+           "--queries", "100000000", "--warmup", "1", "--workdir", str(tmp_path / "work"), "--out", str(tmp_path / "o.json"),
+           "--no-progress"]
+    runner = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        said = []
+        for line in runner.stdout:  # the runner is in its timed phase once memd is started and filled
+            said.append(line)
+            if line.strip().startswith("started memd:"):
+                break
+        match = re.search(r"tcp/127\.0\.0\.1:(\d+)", "".join(said))
+        assert match, f"the runner never started memd: {''.join(said)[-2000:]}"
+        port = int(match.group(1))
+        assert port_open(port)
+        runner.send_signal(sig)
+        runner.wait(120)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+        runner.stdout.close()
+    assert runner.returncode == (128 + sig if sig == signal.SIGTERM else -sig)
+    for _ in range(600):  # the kernel signals the orphan asynchronously: give it up to a minute to exit
+        if not port_open(port):
+            break
+        time.sleep(0.1)
+    assert not port_open(port), f"memd still listens on {port} after the runner got {sig!r}"
 
 
 def test_milvus_lite_serves_one_process_per_data_dir(tmp_path):

@@ -36,6 +36,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -44,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from skillmemo.memory_server.process import die_with_parent
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -221,7 +224,8 @@ def _concurrent_once(args, name, address, bank, qpath: Path, workdir: Path, roun
             log = open(workdir / f"client-{name}-{bank.name}-r{round_no}-{c}.log", "wb")
             logs.append(log)
             procs.append(subprocess.Popen([sys.executable, "-m", "peers.loadgen", json.dumps(spec)], env=env, cwd=str(HERE),
-                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True))
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
+                                          preexec_fn=die_with_parent))
         for c, p in enumerate(procs):
             line = p.stdout.readline().strip()
             if line != "ready":
@@ -394,8 +398,13 @@ def run(args) -> dict:
     return res
 
 
+def _terminated(signum, frame):
+    raise SystemExit(128 + signum)  # unwinds the stack: every server and client is stopped on the way out
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    signal.signal(signal.SIGTERM, _terminated)  # `kill PID` stops the servers as Ctrl-C does
     tmp = args.workdir is None
     if tmp:
         args.workdir = Path(tempfile.mkdtemp(prefix="skillmemo-peers-"))

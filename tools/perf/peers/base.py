@@ -31,7 +31,7 @@ from typing import Callable, ClassVar
 
 import numpy as np
 
-from skillmemo.memory_server.process import stop_process
+from skillmemo.memory_server.process import die_with_parent, stop_process
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,8 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
 class ServerProcess:
     """A server command run as a child process, its output in ``log_path``; :meth:`start` waits
     until ``ready()`` is true and raises ``RuntimeError`` with the log's tail if the process exits
-    first or is not ready within ``wait`` seconds (and then stops it)."""
+    first or is not ready within ``wait`` seconds (and then stops it).  The server dies with the
+    benchmark however the benchmark ends (``die_with_parent``)."""
 
     def __init__(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str] | None = None):
         self.name, self.cmd, self.log_path = name, [str(c) for c in cmd], Path(log_path)
@@ -165,7 +166,7 @@ class ServerProcess:
     def start(self, ready: Callable[[], bool], wait: float = 120.0) -> "ServerProcess":
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env={**os.environ, **self.env} if self.env else None)
+                                     env={**os.environ, **self.env} if self.env else None, preexec_fn=die_with_parent)
         deadline = time.monotonic() + wait
         while not ready():
             if self.proc.poll() is not None:

@@ -62,7 +62,7 @@ class MemdPeer(Peer):
         self.proc: MemdProcess | None = None
 
     def start(self, workdir: Path) -> dict:
-        self.proc = MemdProcess(Path(workdir) / "memd", extra_args=self.extra_args).start()
+        self.proc = MemdProcess(Path(workdir) / "memd", extra_args=self.extra_args, tied=True).start()
         return {"peer": self.name, "endpoint": self.proc.endpoint, "index": self.index, "timeout": self.timeout}
 
     def stop(self) -> None:
