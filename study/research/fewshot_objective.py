@@ -23,6 +23,9 @@ Arms (each trained once per training seed, one thread)::
     regent-goal-m-random   control: a random step of each pool episode instead of its nearest (does retrieval matter?)
     regent-goal-m-2x       control: regent-goal-m trained 6000 steps, against base-m-2x (does the objective still help
                            once base-m is trained long enough?)
+    base-m-recipe          base-m on the converged recipe (``study.experiment.RECIPE``: lr 1e-3 constant after a
+    regent-goal-m-recipe   500-step warm-up, Diffusion Policy's EMA, compiled; 12000 steps): the same question asked of
+                           policies that finished learning (``--arms base-m-recipe,regent-goal-m-recipe``)
 
 Episodes run in blocks of ``--block`` per pair.  The order is the core comparison (base-m and
 regent-goal-m, all training seeds) block by block up to ``--blocks``, then the controls in the
@@ -43,6 +46,7 @@ from pathlib import Path
 from skillmemo.protocol.config import Config, add_config_flags, config_error, opt
 
 from . import fewshot
+from ..experiment import RECIPE
 from ..common import parse_study, save_figure, write_json
 from ..stats import paired_text
 
@@ -50,6 +54,9 @@ log = logging.getLogger("skillmemo.fewshot_objective")
 
 CORE = ("base-m", "regent-goal-m")
 CONTROLS = ("regent-goal-m-drop1", "base-m-2x", "regent-goal-m-random", "regent-goal-m-2x")
+RECIPE_CORE = ("base-m-recipe", "regent-goal-m-recipe")  # the core pair on the converged recipe, also run block by block
+RECIPE_STEPS = 12000
+RECIPE_TRAIN = {**RECIPE, "steps": RECIPE_STEPS, "checkpoint_every": 1000}
 # arm: (fewshot.MODELS entry it starts from, TrainConfig fields on top)
 ARMS: dict[str, tuple[str, dict]] = {
     "base-m": ("base-m", {}),
@@ -58,6 +65,8 @@ ARMS: dict[str, tuple[str, dict]] = {
     "base-m-2x": ("base-m", {"steps": 6000}),
     "regent-goal-m-random": ("regent-goal-m", {"retrieval_neighbours": "random"}),
     "regent-goal-m-2x": ("regent-goal-m", {"steps": 6000}),
+    "base-m-recipe": ("base-m", RECIPE_TRAIN),
+    "regent-goal-m-recipe": ("regent-goal-m", RECIPE_TRAIN),
 }
 FACTORY = "skillmemo.study.research.fewshot_objective:arm_policy"
 
@@ -66,7 +75,7 @@ FACTORY = "skillmemo.study.research.fewshot_objective:arm_policy"
 class ObjectiveStudyConfig(Config):
     """The run's scale; every field is a flag of ``skillmemo-study objective``."""
 
-    arms: tuple = opt(CORE + CONTROLS, "arms, in priority order after the core (module docstring)", of="str", min_len=1)
+    arms: tuple = opt(CORE + CONTROLS, "arms, in priority order after the core pairs (module docstring)", of="str", min_len=1)
     seeds: tuple = opt((0, 1, 2), "training seeds", of="int", min=0, min_len=1)
     pairs: tuple = opt(fewshot.HELD, "held-out pairs evaluated (of study.fewshot.HELD)", of="str", min_len=1)
     block: int = opt(25, "episodes per pair in one result block", min=1)
@@ -127,9 +136,9 @@ def arm_policy(ckpt: str, seed: int = 0):
 
 
 def schedule(cfg: ObjectiveStudyConfig) -> list[tuple[str, int, int]]:
-    """(arm, seed, block) in run order: the core block by block over seeds, then each control."""
-    core = [a for a in cfg.arms if a in CORE]
-    ctrl = [a for a in cfg.arms if a not in CORE]
+    """(arm, seed, block) in run order: the core pairs block by block over seeds, then each control."""
+    core = [a for a in cfg.arms if a in CORE + RECIPE_CORE]
+    ctrl = [a for a in cfg.arms if a not in CORE + RECIPE_CORE]
     out = [(a, s, b) for b in range(cfg.blocks) for s in cfg.seeds for a in core]
     nb = cfg.control_blocks or cfg.blocks
     out += [(a, s, b) for a in ctrl for b in range(nb) for s in cfg.seeds]
@@ -259,12 +268,16 @@ def summarise(out: Path) -> dict:
                 comps[f"regent-goal-m - {a}"] = compare(arms["regent-goal-m"], arms[a])
     if "regent-goal-m-2x" in arms and "base-m-2x" in arms:  # the objective at the longer budget
         comps["regent-goal-m-2x - base-m-2x"] = compare(arms["regent-goal-m-2x"], arms["base-m-2x"])
-    core = comps.get("regent-goal-m - base-m", {}).get("pooled")
+    if all(a in arms for a in RECIPE_CORE):  # the objective on the converged recipe
+        comps["regent-goal-m-recipe - base-m-recipe"] = compare(arms["regent-goal-m-recipe"], arms["base-m-recipe"])
     verdict = None
-    if core and core["n"]:
-        holds = core["diff"] >= 0.10 and core["ci"][0] > 0
-        verdict = {"bar": "+10 points or more with the pooled paired interval above zero", "holds": holds,
-                   "diff": core["diff"], "ci": core["ci"], "n": core["n"]}
+    for name in ("regent-goal-m - base-m", "regent-goal-m-recipe - base-m-recipe"):  # the first core pair on disk
+        core = comps.get(name, {}).get("pooled")
+        if core and core["n"]:
+            holds = core["diff"] >= 0.10 and core["ci"][0] > 0
+            verdict = {"bar": "+10 points or more with the pooled paired interval above zero", "holds": holds,
+                       "diff": core["diff"], "ci": core["ci"], "n": core["n"], "comparison": name}
+            break
     s = {"rates": rates, "comparisons": comps, "verdict": verdict}
     write_json(out / "summary.json", s)
     (out / "summary.md").write_text(to_markdown(s))

@@ -121,7 +121,8 @@ def train_checkpoint(ckpt: Path, name: str, demos: Path, model: dict, train: dic
 
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     tc = TrainConfig(**{"steps": steps, "seed": seed, "progress": False, "num_threads": 1, "log_every": 100, **train})
-    res, ds = train_policy(str(demos), model, tc)
+    # with checkpoint_every, a stopped run resumes from the state file (kept beside the checkpoint)
+    res, ds = train_policy(str(demos), model, tc, state_path=ckpt.with_suffix(".state.pt") if tc.checkpoint_every else None)
     save_checkpoint(ckpt, res.policy, tc, ds.task_names, extra={"history": res.history, "seconds": res.seconds})
     log.info("trained %s in %.0fs (final mse %.4f)", name, res.seconds, res.history[-1]["mse"])
     return ckpt

@@ -64,3 +64,31 @@ def test_summary_pairs_on_training_seed_pair_and_test_seed(tmp_path):
     assert "regent-goal-m - base-m" in md and ("HOLDS" in md) == v["holds"]
     assert json.loads((tmp_path / "summary.json").read_text())["rates"]["base-m"]["n"] == 100
     assert (tmp_path / "objective.png").stat().st_size > 0
+
+
+def test_the_recipe_pair_runs_block_by_block_and_trains_on_the_converged_recipe():
+    from skillmemo.study.experiment import RECIPE
+
+    cfg = O.ObjectiveStudyConfig(seeds=(0,), blocks=2, arms=("base-m-recipe", "regent-goal-m-recipe", "base-m-2x"))
+    assert O.schedule(cfg) == [("base-m-recipe", 0, 0), ("regent-goal-m-recipe", 0, 0), ("base-m-recipe", 0, 1),
+                               ("regent-goal-m-recipe", 0, 1), ("base-m-2x", 0, 0), ("base-m-2x", 0, 1)]
+    for arm, base in (("base-m-recipe", "base-m"), ("regent-goal-m-recipe", "regent-goal-m")):
+        start, extra = O.ARMS[arm]
+        assert start == base and extra["steps"] == O.RECIPE_STEPS and extra["checkpoint_every"] > 0
+        assert {k: extra[k] for k in RECIPE} == RECIPE
+
+
+def test_the_recipe_pair_is_compared_and_carries_the_verdict(tmp_path):
+    pytest.importorskip("matplotlib")
+    rng = np.random.default_rng(1)
+    pair = "strawberry->plate"
+    truth = {}
+    for arm, p in (("base-m-recipe", 0.6), ("regent-goal-m-recipe", 0.62)):
+        oc = {pair: {str(2_001_000 + i): bool(rng.random() < p) for i in range(25)}}
+        _write_block(tmp_path, arm, 0, 0, oc)
+        truth[arm] = [oc[pair][s] for s in sorted(oc[pair])]
+    s = O.summarise(tmp_path)
+    ref = paired_difference(list(zip(truth["regent-goal-m-recipe"], truth["base-m-recipe"])))
+    got = s["comparisons"]["regent-goal-m-recipe - base-m-recipe"]["pooled"]
+    assert got["n"] == 25 and got["diff"] == pytest.approx(ref["diff"])
+    assert s["verdict"]["comparison"] == "regent-goal-m-recipe - base-m-recipe" and s["verdict"]["n"] == 25
