@@ -53,8 +53,8 @@ whose link an oversized message breaks).  An ``entries`` page is cut short to fi
 page is still a page: the next one starts after it); a reply that cannot shrink (a retrieval of
 too many queries sent as one request, bypassing the clients' split; one query's top-N of very
 large entries; one entry's arrays) is refused with ``payload_too_large`` naming its size and the
-limit.  A request above ``limits.MAX_PAYLOAD_BYTES`` is refused ``too_large`` before it is
-decoded.
+limit.  A request above ``limits.MAX_PAYLOAD_BYTES`` is refused ``too_large`` from Zenoh's
+callback, on the size Zenoh reports: never copied out of Zenoh, decoded or queued on a lane.
 
 Stats are answered as JSON (encoding ``application/json``), so any Zenoh tool can read them::
 
@@ -237,6 +237,9 @@ class MemoryService:
         t0 = time.perf_counter()
         p = query.payload
         n = 0 if p is None else len(p)
+        if n > limits.MAX_PAYLOAD_BYTES:  # answered too_large right here: never copied out of Zenoh, never queued
+            self._prepare(t0, query)
+            return
         if n > limits.LARGE_PAYLOAD_BYTES:
             self._to_large(n, (t0, query), query)
             return
@@ -447,6 +450,8 @@ class MemoryService:
             if p is None and op in _NO_PAYLOAD_OPS + ("stats*",):
                 msg = wire.EmptyRequest(v=wire.SCHEMA_VERSION)
             else:
+                if p is not None:
+                    wire.check_size(len(p))  # before the copy: an oversized payload costs its length, not its bytes
                 msg = wire.decode_request(op, p.to_bytes() if p is not None else None)
             ms, sent_at = msg.deadline_ms, msg.sent_at
             expires = None

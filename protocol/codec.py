@@ -58,8 +58,7 @@ def decode(data: bytes | bytearray | memoryview | None) -> dict:
     n = len(data)
     if n == 0:
         raise reject(ErrorCode.BAD_PAYLOAD, "empty payload")
-    if n > limits.MAX_PAYLOAD_BYTES:
-        raise reject(ErrorCode.TOO_LARGE, f"payload of {n} bytes exceeds the limit of {limits.MAX_PAYLOAD_BYTES}")
+    wire.check_size(n)
     try:
         msg = msgpack.unpackb(bytes(data), raw=False, ext_hook=_ext_hook, strict_map_key=True)
     except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:

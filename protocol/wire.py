@@ -364,11 +364,17 @@ def decode_as(kind: type, data):
     return msgspec.msgpack.decode(data, type=kind, ext_hook=_ext_view)
 
 
+def check_size(n: int) -> None:
+    """Refuse (``too_large``) a payload of ``n`` bytes above ``limits.MAX_PAYLOAD_BYTES``: memd asks
+    this of the size Zenoh reports before it copies the payload out."""
+    if n > limits.MAX_PAYLOAD_BYTES:
+        raise reject(ErrorCode.TOO_LARGE, f"payload of {n} bytes exceeds the limit of {limits.MAX_PAYLOAD_BYTES}")
+
+
 def _check_size(data) -> None:
     if data is None or len(data) == 0:
         raise reject(ErrorCode.BAD_PAYLOAD, "empty payload")
-    if len(data) > limits.MAX_PAYLOAD_BYTES:
-        raise reject(ErrorCode.TOO_LARGE, f"payload of {len(data)} bytes exceeds the limit of {limits.MAX_PAYLOAD_BYTES}")
+    check_size(len(data))
 
 
 def _why(data, what: str, exc: msgspec.ValidationError) -> MemoryRejected:

@@ -133,6 +133,54 @@ def test_oversized_request_refused_by_server(memd, bank):
     assert bank.retrieve("b", np.ones(D), 2, "fs", delta=-1)[0].reliable
 
 
+def test_an_oversized_request_is_refused_before_its_payload_is_copied(tmp_path):
+    """memd reads the size Zenoh reports and refuses ``too_large`` from Zenoh's callback: the 8 MB
+    payload is never copied into a Python object (none of its bytes in tracemalloc's peak, which
+    the copy ``ZBytes.to_bytes`` made before) and never queued on the large lane."""
+    import time
+    import tracemalloc
+
+    from skillmemo.memory_server.local import LocalMemory
+    from skillmemo.memory_server.process import free_port
+    from skillmemo.memory_server.service import MemoryService
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    memory = LocalMemory(tmp_path / "data")
+    server = ZenohArgs(mode="peer", listen=[ep]).open()
+    service = MemoryService(memory, server)
+    service.start()
+    client = ZenohArgs(mode="peer", connect=[ep]).open()
+    blob = b"\x00" * (limits.MAX_PAYLOAD_BYTES + 1)
+
+    def ask(key, payload):
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            for reply in client.get(key, payload=payload, timeout=10):
+                return reply
+            time.sleep(0.01)
+        raise AssertionError(f"no reply to {key}")
+
+    try:
+        ask(keys.admin_key("banks"), None)  # the link is up
+        for op in ("insert", "retrieve"):
+            tracemalloc.start()
+            try:
+                reply = ask(keys.bank_key("b", op), blob)
+                _, peak = tracemalloc.get_traced_memory()
+            finally:
+                tracemalloc.stop()
+            assert wire.decode_error(reply.err.payload.to_bytes()).code is ErrorCode.TOO_LARGE
+            assert peak < limits.MAX_PAYLOAD_BYTES // 4, f"{op}: {peak} bytes allocated in Python while refusing it"
+        assert service.large == 0 and service.lane.held == 0
+        assert service.rejected[ErrorCode.TOO_LARGE.value] == 2
+        assert ask(keys.admin_key("banks"), None).ok is not None  # still serving
+    finally:
+        client.close()
+        service.stop()
+        server.close()
+        memory.close()
+
+
 def test_a_batch_over_the_message_limit_is_checked_whole_before_it_is_split(bank):
     """Larger than one message, so the client would split it; but it breaks the bank's batch
     limit, so it is refused as the bank refuses it and no piece is sent."""
