@@ -19,8 +19,13 @@ most ``--large-lane-mb`` of payloads; what it cannot hold is refused ``busy`` (t
 * 0 small retrievals past their deadline (on a quiet machine; ``--burners N`` adds N CPU-bound
   processes to find the load at which that stops holding: the report says which load it ran at).
 
+``--oversized``: the same flood sent as a hostile client would, each request ONE message over the
+8 MB limit (32 MB retrievals, 60 MB inserts, raw ``session.get``, bypassing MemoryClient's split).
+memd must answer every one ``too_large`` and keep the small retrievals within their deadline.
+
     .venv/bin/python bench/chaos/flood.py                      # writes RELIABILITY.md
     .venv/bin/python bench/chaos/flood.py --burners 2 --no-report
+    .venv/bin/python bench/chaos/flood.py --oversized --no-report
 """
 
 from __future__ import annotations
@@ -99,6 +104,8 @@ def flood_main(args) -> int:
     from skillmemo.protocol.errors import MemoryBusy, MemoryRejected, MemoryUnavailable
     from skillmemo.protocol.schema import Provenance
 
+    if args.oversized:
+        return _oversized_flood(args)
     rng = np.random.default_rng(2)
     q = rng.normal(size=(RETRIEVE_Q, WIDE_D)).astype(np.float32)  # (1024, 8192): 32 MB
     k = rng.normal(size=(INSERT_ROWS, WIDE_D)).astype(np.float32)  # (1800, 8192): 59 MB
@@ -137,12 +144,50 @@ def flood_main(args) -> int:
     return 0
 
 
+def _oversized_flood(args) -> int:
+    """``--large`` requests of one message each over the limit, at once over ``--sessions`` raw sessions."""
+    from skillmemo.client.session import ZenohArgs
+    from skillmemo.protocol import keys, wire
+
+    sizes = (RETRIEVE_Q * WIDE_D * 4, INSERT_ROWS * (WIDE_D + WIDE_N * WIDE_L) * 4)  # 32 MB, 59 MB: as the flood's
+    blobs = [b"\x00" * n for n in sizes]
+    sessions = [ZenohArgs(mode="peer", connect=[args.endpoint]).open() for _ in range(args.sessions)]
+    counts = {"ok": 0, "busy": 0, "unavailable": 0, "rejected": 0, "too_large": 0, "samples": []}
+    lock = threading.Lock()
+
+    def one(i):
+        key = keys.bank_key("wide-r", "retrieve") if i % 2 == 0 else keys.bank_key("wide", "insert")
+        replies = list(sessions[i % len(sessions)].get(key, payload=blobs[i % 2], timeout=120.0))
+        if not replies:
+            out = "unavailable"
+        elif replies[0].err is None:
+            out = "ok"
+        else:
+            code = wire.decode_error(replies[0].err.payload.to_bytes()).code.value
+            out = code if code in ("busy", "too_large") else "rejected"
+            if out == "rejected":
+                counts["samples"].append(code)
+        with lock:
+            counts[out] += 1
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(args.large)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for z in sessions:
+        z.close()
+    print(json.dumps(counts))
+    return 0
+
+
 @dataclass
 class FloodResult:
     large: int
     cap_mb: int
     burners: int
     sessions: int = 4
+    oversized: bool = False  # every request one message over the limit (a hostile client)
     load_before: float = 0.0
     load_after: float = 0.0
     baseline_mb: float = 0.0
@@ -156,6 +201,8 @@ class FloodResult:
     to_bytes_60mb_ms: tuple = (0.0, 0.0)  # the same of 60 MB, an insert of the flood's as one message (before the limit)
 
     def ok(self) -> bool:
+        if self.oversized:  # every one refused too_large, none served, queued or lost
+            return self.flood.get("too_large", 0) == self.large and self.peak_mb <= self.bound_mb
         return (self.peak_mb <= self.bound_mb and self.flood.get("unavailable", 1) == 0 and self.flood.get("rejected", 1) == 0
                 and self.flood.get("ok", 0) > 0)
 
@@ -202,13 +249,13 @@ def _load() -> float:
 
 
 def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 0, settle_s: float = 4.0,
-              sessions: int = 4) -> FloodResult:
+              sessions: int = 4, oversized: bool = False) -> FloodResult:
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol import limits
     from skillmemo.protocol.schema import BankSchema, Provenance
 
     workdir.mkdir(parents=True, exist_ok=True)
-    res = FloodResult(large, cap_mb, burners, sessions)
+    res = FloodResult(large, cap_mb, burners, sessions, oversized)
     rng = np.random.default_rng(0)
     burn = []
     with MemdProcess(workdir / "data", extra_args=("--large-lane-mb", str(cap_mb))).start() as memd:
@@ -243,8 +290,8 @@ def run_flood(workdir: Path, large: int = 40, cap_mb: int = 128, burners: int = 
             time.sleep(settle_s)
             res.load_before = round(_load(), 2)
             t_flood = time.time()
-            flood = subprocess.Popen(me + ["flood", "--endpoint", memd.endpoint, "--large", str(large), "--sessions", str(sessions)],
-                                     stdout=subprocess.PIPE)
+            flood = subprocess.Popen(me + ["flood", "--endpoint", memd.endpoint, "--large", str(large), "--sessions", str(sessions),
+                                           *(["--oversized"] if oversized else [])], stdout=subprocess.PIPE)
             peak = 0.0
             while flood.poll() is None:
                 peak = max(peak, _rss_mb(memd.proc.pid))
@@ -282,9 +329,12 @@ def report_section(r: FloodResult, command: str) -> str:
         "",
         "| large-request flood | value |",
         "|---|---|",
-        f"| large requests (32 MB retrievals, 60 MB inserts) over {r.sessions} sessions / flood wall time | {r.large} / {r.flood_s} s |",
-        f"| served / refused `busy` / unavailable or other error | {r.flood.get('ok')} / {r.flood.get('busy')} / "
-        f"{r.flood.get('unavailable', 0) + r.flood.get('rejected', 0)} |",
+        f"| large requests (32 MB retrievals, 60 MB inserts{', each ONE message over the limit' if r.oversized else ''}) over "
+        f"{r.sessions} sessions / flood wall time | {r.large} / {r.flood_s} s |",
+        (f"| refused `too_large` / served / `busy` / unavailable or other error | **{r.flood.get('too_large')}** / {r.flood.get('ok')} / "
+         f"{r.flood.get('busy')} / {r.flood.get('unavailable', 0) + r.flood.get('rejected', 0)} |" if r.oversized else
+         f"| served / refused `busy` / unavailable or other error | {r.flood.get('ok')} / {r.flood.get('busy')} / "
+         f"{r.flood.get('unavailable', 0) + r.flood.get('rejected', 0)} |"),
         f"| memd RSS baseline / peak / bound (baseline + {r.cap_mb} MB cap + {SLACK_MB} MB) | "
         f"{r.baseline_mb:.0f} / **{r.peak_mb:.0f}** / {r.bound_mb:.0f} MB |",
         *(f"| small retrievals (50 ms deadline) {ph}: calls / past deadline / p99 / worst | {s[ph]['calls']} / "
@@ -308,10 +358,12 @@ def main(argv=None) -> int:
     fl.add_argument("--endpoint", required=True)
     fl.add_argument("--large", type=int, required=True)
     fl.add_argument("--sessions", type=int, required=True)
+    fl.add_argument("--oversized", action="store_true")
     p.add_argument("--large", type=int, default=40, help="large requests in the flood")
     p.add_argument("--cap-mb", type=int, default=128, help="memd --large-lane-mb")
     p.add_argument("--burners", type=int, default=0, help="extra CPU-bound processes during the run")
     p.add_argument("--sessions", type=int, default=4, help="Zenoh sessions the flood is sent over")
+    p.add_argument("--oversized", action="store_true", help="each request one message over the 8 MB limit (a hostile client)")
     add_report_args(p, ROOT / "RELIABILITY.md")
     args = p.parse_args(argv)
     if args.cmd == "probe":
@@ -319,7 +371,8 @@ def main(argv=None) -> int:
     if args.cmd == "flood":
         return flood_main(args)
     with tempfile.TemporaryDirectory(prefix="skillmemo-flood-") as tmp:
-        res = run_flood(Path(args.workdir or tmp), args.large, args.cap_mb, args.burners, sessions=args.sessions)
+        res = run_flood(Path(args.workdir or tmp), args.large, args.cap_mb, args.burners, sessions=args.sessions,
+                        oversized=args.oversized)
     ok = res.ok() and (args.burners > 0 or res.small["during"]["past_deadline"] == 0)
     return finish(res, report_section, "flood.py", argv, args.report, args.no_report, REPORT_BEGIN, REPORT_END, ok)
 
