@@ -18,6 +18,9 @@ and writes ``bench/results/policy.json``.
 * The same through a real ``skillmemo-memd`` on loopback (MemoryClient, worker thread, 50 ms
   deadline): the target figure is the chunk minus the time blocked on the answer, against memory
   off (paired median); the round trip itself is reported beside it.
+* Mid-episode chunks (``bench_remote_steady``): memory off, a real memd waited for, and a real
+  memd with ``FusionConfig.prefetch`` (the last chunk's answer, never waited for), round-robin in
+  one episode each: the chunk with memory against memory off, paired (target <= +10 %).
 * Training throughput: samples/s of the full loss (DDPM + load balancing + z + PID) at the
   default size, batch 64, 1 thread and 2 threads.
 """
@@ -261,6 +264,69 @@ def bench_remote(reps: int) -> dict:
     return out
 
 
+def bench_remote_steady(reps: int, gap_s: float) -> dict:
+    """Chunks in the middle of an episode, as a robot plans them: memory off, a real memd waited
+    for (the default), and a real memd with ``FusionConfig.prefetch`` (the answer to the last
+    chunk's query, never waited for), round-robin, ``gap_s`` between one runtime's chunks for the
+    robot executing its Ta actions (0.4 s at 10 Hz and Ta 4 in the simulation; shorter here).
+    Each chunk is the planning ``act()``; the other Ta - 1 ``act()`` calls pop the queue."""
+    import tempfile
+
+    from skillmemo.memory_server.process import MemdProcess
+    from skillmemo.protocol.errors import MemoryUnavailable
+
+    cfg = model_cfg()
+    pol = build_policy(cfg, seed=0).eval()
+    fs = pol.feature_space()
+    rng = np.random.default_rng(0)
+    obs = np.zeros(OBS_DIM, np.float32)
+    ta = cfg.action_steps
+    with tempfile.TemporaryDirectory() as tmp, MemdProcess(Path(tmp) / "memd").start() as memd:
+        mem = memd.client(timeout=1.0)
+        for _ in range(100):  # a fresh session may not have the route yet
+            try:
+                mem.list_banks()
+                break
+            except MemoryUnavailable:
+                time.sleep(0.05)
+        fill_bench_bank(mem, pol, cfg, fs, rng)
+        fc = dict(bank="bench", delta=-1.0, top_n=4, deadline_s=0.05)
+        rts = {"off": SkillMemoPolicy(pol, None, FusionConfig(use_memory=False)),
+               "memd": SkillMemoPolicy(pol, mem, FusionConfig(**fc)),
+               "memd_prefetch": SkillMemoPolicy(pol, mem, FusionConfig(**fc, prefetch=True))}
+        for rt in rts.values():
+            rt.reset("t", np.zeros(len(VOCAB), np.int64))
+        times: dict[str, list[float]] = {k: [] for k in rts}
+
+        def chunk(rt) -> float:
+            t0 = time.perf_counter()
+            rt.act(obs)  # plans the chunk
+            t = time.perf_counter() - t0
+            for _ in range(ta - 1):
+                rt.act(obs)
+            return t
+
+        for _ in range(5):
+            for rt in rts.values():
+                chunk(rt)
+        for r in range(reps):
+            for name in (list(rts) if r % 2 == 0 else list(rts)[::-1]):
+                times[name].append(chunk(rts[name]))
+                time.sleep(gap_s / len(rts))
+        counters = {k: dict(rt.counters) for k, rt in rts.items() if k != "off"}
+        lat = {k: list(rts[k].latencies_s) for k in counters}
+        for rt in rts.values():
+            rt.close()
+    p_off = pct(times["off"], 50)
+    out = {"gap_s": gap_s, "chunks": reps, "chunk": {k: summary(v) for k, v in times.items()}, "statuses": counters,
+           "retrieval_round_trip": {k: summary(v) for k, v in lat.items()}}
+    for k in counters:
+        out[f"overhead_{k}_paired_pct"] = 100 * float(np.median(np.subtract(times[k], times["off"]))) * 1e3 / p_off
+        print(f"  mid-episode chunk, {k}: p50 {pct(times[k], 50):.2f} ms against {p_off:.2f} ms off: "
+              f"{out[f'overhead_{k}_paired_pct']:+.1f} % (paired median; target <= +10 %)  statuses {counters[k]}")
+    return out
+
+
 def bench_training(steps: int) -> dict:
     eps = synthetic_episodes(24)
     cfg = model_cfg()
@@ -284,6 +350,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     ap.add_argument("--out", default=str(RESULTS), help="where to write the JSON figures")
+    ap.add_argument("--gap-ms", type=float, default=30.0, help="pause between one runtime's mid-episode chunks, the "
+                    "robot executing its actions (default 30 ms; the simulation's 4 actions at 10 Hz take 400)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     reps = 30 if args.quick else 200
@@ -295,11 +363,14 @@ def main(argv: list[str] | None = None) -> dict:
     }
     results["fusion"] = bench_fusion(reps)
     results["fusion_remote"] = bench_remote(reps)
+    results["fusion_remote_steady"] = bench_remote_steady(reps, args.gap_ms / 1e3)
     results["training"] = bench_training(10 if args.quick else 40)
     p50 = results["inference"]["N=5"]["p50_ms"]
     results["targets"] = {
         "chunk_p50_le_20ms": p50 <= 20.0,
         "fusion_overhead_le_5pct": results["fusion_remote"]["overhead_client_paired_pct"] <= 5.0,
+        "chunk_with_memd_le_10pct": results["fusion_remote_steady"]["overhead_memd_paired_pct"] <= 10.0,
+        "chunk_with_memd_prefetch_le_10pct": results["fusion_remote_steady"]["overhead_memd_prefetch_paired_pct"] <= 10.0,
     }
     print(f"  targets: chunk p50 {p50:.2f} ms <= 20 ms: {results['targets']['chunk_p50_le_20ms']}; "
           f"client-side overhead with memd, excluding network {results['fusion_remote']['overhead_client_paired_pct']:.1f} % <= 5 %: {results['targets']['fusion_overhead_le_5pct']}")

@@ -185,6 +185,9 @@ class FusionConfig(Config):
     align: str = opt("resample", "chunk step j -> segment step t': 'resample' (stretch L to H) or 'index' (t'=min(j, L-1))", choices=("resample", "index"))
     align_offset: int = opt(0, "segment step fused with chunk step 0: t'(j) = offset + j*(L-1-offset)/(H-1) ('resample') "
                             "or min(offset + j, L-1) ('index'); e.g. L//2 for centroid keys, whose best match is mid-segment", min=0)
+    prefetch: bool = opt(False, "a remote memory's answer is used one chunk later (sent with this chunk's latent, fused "
+                         "into the next chunk, aligned Ta steps on), so no chunk waits on the network; the first chunk "
+                         "of an episode waits as usual, and an answer not in by the next chunk is late")
     action_steps: int = opt(0, "Ta override: actions executed per chunk (0 = the model's)", min=0)
     ddim_steps: int = opt(0, "DDIM steps override (0 = the model's)", min=0)
     seed: int = opt(0, "seed of the sampling noise; each episode reseeds from it, the task tokens and its first observation", min=0)

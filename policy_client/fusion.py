@@ -66,6 +66,15 @@ def align_values(values: np.ndarray, horizon: int, align: str = "resample", offs
     return (1 - frac) * v[:, lo] + frac * v[:, hi]  # (n, H, N)
 
 
+def later_offset(offset: int, L: int, horizon: int, steps: int, align: str = "resample") -> int:
+    """The ``align_offset`` of chunk step ``steps`` (an answer one chunk old: its chunk step Ta is
+    this chunk's step 0), in segment steps and at most L - 1: ``offset + steps`` for 'index', the
+    same stretch as :func:`align_values` for 'resample'."""
+    if align == "index" or horizon == 1:
+        return min(offset + steps, L - 1)
+    return min(offset + int(round(steps * (L - 1 - offset) / (horizon - 1))), L - 1)
+
+
 def memory_prior(values: np.ndarray, horizon: int, align: str = "resample", offset: int = 0) -> np.ndarray:
     """mean_n v_n[t'(j)]: (n, L, N) -> (H, N)."""
     return align_values(values, horizon, align, offset).mean(axis=0)

@@ -32,6 +32,9 @@ Planning one chunk::
     wait <= deadline_s for the answer:
         reliable, with values -> g' = lam*g + (1-lam) * mean_n v_n[t'(j)]   (fusion.py)
         unreliable / late / unavailable / rejected / busy -> g' = g  (policy-only gating)
+    prefetch (FusionConfig.prefetch, a remote memory): fuse instead the answer to the LAST
+                       chunk's query if it is in (aligned Ta steps on), never waiting; the first
+                       chunk of an episode waits as above
     w = top-k renormalised g'                              (1, H, N)
     actions = DDIM(h, w)                                   (H, D_act); the first Ta are executed
 
@@ -76,13 +79,17 @@ from skillmemo.protocol.interface import Memory
 from skillmemo.protocol.schema import RetrievalResult
 
 from .config import FusionConfig
-from .fusion import fuse, memory_prior
+from .fusion import fuse, later_offset, memory_prior
 from .memory import episode_segments, insert_segments
 from .model import ChunkPlan, EGTSPolicy
 
 log = logging.getLogger(__name__)
 
 STATUSES = ("off", "ok", "unreliable", "late", "busy", "unavailable", "rejected", "error")
+
+
+def _stamp_done(fut: cf.Future) -> None:
+    fut.t1 = time.perf_counter()  # type: ignore[attr-defined]  # when the answer came: a prefetched one is read later
 
 
 @dataclass
@@ -145,6 +152,7 @@ class SkillMemoPolicy:
             self._pool.shutdown(wait=False)
             self._pool = None
         self._inflight = None
+        self._sent: cf.Future | None = None  # prefetch: the retrieval sent at the last chunk, fused into the next
         self._chunk_gate = None  # (H, N) fused (or own) gate of the current chunk
         self._chunk_weights = None  # (H, N) top-k combine weights
         self._chunk_own = None  # (H, N) the policy's own gate g, before fusion
@@ -339,6 +347,11 @@ class SkillMemoPolicy:
         timeout = self.cfg.deadline_s if self.cfg.deadline_s > 0 else None  # None: the memory's own default
         return self.memory.retrieve(self.cfg.bank, q, self.cfg.top_n, self.feature_space, self.cfg.delta, timeout=timeout)
 
+    def _prefetching(self) -> bool:
+        """Prefetch applies: a remote memory, queried with a deadline."""
+        return (self.cfg.prefetch and self.memory is not None and self.cfg.use_memory and self.memory.remote
+                and self.cfg.deadline_s > 0)
+
     def _submit(self, q: np.ndarray):
         """Start a retrieval; returns a future, a finished result, or a status string."""
         if self.memory is None or not self.cfg.use_memory:
@@ -352,6 +365,7 @@ class SkillMemoPolicy:
         t0 = time.perf_counter()
         fut = self._pool.submit(self._call_retrieve, q)
         fut.t0 = t0  # type: ignore[attr-defined]
+        fut.add_done_callback(_stamp_done)
         self._inflight = fut
         return fut
 
@@ -368,13 +382,21 @@ class SkillMemoPolicy:
         self.latencies_s.append(time.perf_counter() - t0)
         return res[0]
 
-    def _wait(self, pending) -> tuple[str, RetrievalResult | None]:
+    def _wait(self, pending, waits: bool = True) -> tuple[str, RetrievalResult | None]:
+        """The status and result of ``pending``: a future is waited for until the deadline, or
+        with ``waits=False`` (prefetch: sent a chunk ago) taken only if it is already answered."""
         if isinstance(pending, str):
             return pending, None
         if isinstance(pending, RetrievalResult):
             return ("ok" if pending.reliable else "unreliable"), pending
         fut: cf.Future = pending
-        remaining = self.cfg.deadline_s - (time.perf_counter() - fut.t0)  # type: ignore[attr-defined]
+        if not waits:
+            if not fut.done():
+                self._log("late", "the retrieval sent at the last chunk has not been answered yet")
+                return "late", None
+            remaining = 0.0
+        else:
+            remaining = self.cfg.deadline_s - (time.perf_counter() - fut.t0)  # type: ignore[attr-defined]
         try:
             res = fut.result(timeout=max(remaining, 0.0))
         except cf.TimeoutError:
@@ -389,7 +411,7 @@ class SkillMemoPolicy:
         except (OSError, RuntimeError, ValueError) as e:  # a transport bug must not stop the robot
             self._log("error", f"{type(e).__name__}: {e}")
             return "error", None
-        self.latencies_s.append(time.perf_counter() - fut.t0)  # type: ignore[attr-defined]
+        self.latencies_s.append(getattr(fut, "t1", time.perf_counter()) - fut.t0)  # type: ignore[attr-defined]
         r = res[0]
         return ("ok" if r.reliable else "unreliable"), r
 
@@ -401,18 +423,25 @@ class SkillMemoPolicy:
         with self._hist_lock:
             obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
         h = pol.encode(obs, self._tok_t)  # (1, d)
-        pending = self._submit(h[0].numpy().copy())
+        stale = self._sent is not None  # prefetch: fuse the answer to the last chunk's query, wait for nothing
+        pending = self._sent if stale else self._submit(h[0].numpy().copy())
+        sent = self._submit(h[0].numpy().copy()) if stale else pending  # this chunk's query, for the next chunk
         t1 = time.perf_counter()
         cond = pol.condition(obs, self._tok_t, h)  # (1, cond_dim)
         gate = pol.moe.gate(h)  # probs (1, H, N)
         t2 = time.perf_counter()
-        status, res = self._wait(pending)
+        status, res = self._wait(pending, waits=not stale)
         t3 = time.perf_counter()
+        # the next chunk fuses this query's answer (a future sent now, or the one just waited for)
+        self._sent = sent if self._prefetching() and isinstance(sent, cf.Future) else None
         self.counters[status] += 1
         fused = None
         ids = [int(i) for i in res.ids] if res is not None else []
         if status == "ok" and res is not None and res.values is not None and ids:
-            prior = memory_prior(res.values, self.horizon, self.cfg.align, self.cfg.align_offset)  # (H, N)
+            offset = self.cfg.align_offset
+            if stale:  # its chunk step Ta is this chunk's step 0
+                offset = later_offset(offset, res.values.shape[1], self.horizon, self.action_steps, self.cfg.align)
+            prior = memory_prior(res.values, self.horizon, self.cfg.align, offset)  # (H, N)
             fused = fuse(gate.probs, torch.from_numpy(prior), self.cfg.lam)  # (1, H, N)
             self._used_ids.update(ids)
         w = pol.moe.weights_for(gate, fused)  # (1, H, N)

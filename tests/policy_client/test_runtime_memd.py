@@ -232,3 +232,74 @@ def test_bank_is_checked_when_the_remote_memory_answers(memd, caplog):
     rt.act(e.obs[0])
     assert rt.telemetry()["memory_status"] in ("unavailable", "late")
     rt.close()
+
+
+@pytest.mark.timeout(120)
+def test_prefetch_fuses_the_last_chunks_answer_and_never_waits(memd):
+    """FusionConfig.prefetch: chunk c fuses the answer to chunk c-1's query, aligned Ta steps on
+    (the same hand fusion, with later_offset), and an answer that is not in yet is "late" at once:
+    the chunk runs on the policy's own gate, the actions a memory-less policy samples."""
+    from skillmemo.policy_client.fusion import later_offset
+
+    torch.manual_seed(0)
+    pol = EGTSPolicy(ModelConfig(**CFG)).eval()
+    eps = make_episodes(2)
+    client = _ready(memd.client(timeout=CALL_TIMEOUT))
+    build_memory(pol, eps, client, MemoryBuildConfig(bank="fleet", segment_len=8, robot_id="demo"))
+    e = eps[0]
+    fc = dict(bank="fleet", delta=-1.0, lam=0.25, top_n=3, deadline_s=DEADLINE, seed=11, log_every_s=0.0)
+    rt = SkillMemoPolicy(pol, client, FusionConfig(**fc, prefetch=True))
+    ref = SkillMemoPolicy(pol, None, FusionConfig(**fc))  # same noise, no memory
+    rt.reset(e.task, e.task_tokens)
+    ref.reset(e.task, e.task_tokens)
+
+    def answered():  # the query the last chunk sent has its answer (waited for here, not by the chunk)
+        assert rt._sent is not None
+        rt._sent.result(timeout=30)
+
+    try:
+        first = _chunks(rt, e.obs, 2)  # chunk 0 waits for its own answer; chunk 1 fuses chunk 0's
+        _chunks(ref, e.obs, 2)
+        assert [s for _, s, _, _ in first] == ["ok", "ok"], rt.counters
+        answered()
+        [(acts, status, _, tel)] = _chunks(rt, e.obs[8:], 1)  # chunk 2: fuses chunk 1's answer
+        _chunks(ref, e.obs[8:], 1)
+        assert status == "ok" and tel["memory_used"]
+        with torch.no_grad():
+            win = np.stack([e.obs[3], e.obs[4]])  # chunk 1's window: its query
+            h1 = pol.encode(torch.from_numpy(win[None]), torch.from_numpy(e.task_tokens[None]))
+            win = np.stack([e.obs[7], e.obs[8]])  # chunk 2's own gate
+            h2 = pol.encode(torch.from_numpy(win[None]), torch.from_numpy(e.task_tokens[None]))
+            g2 = pol.moe.gate(h2).probs[0].numpy()
+        [res] = client.retrieve("fleet", h1[0].numpy(), 3, pol.feature_space(), -1.0)
+        off = later_offset(0, 8, 8, 4, "resample")
+        assert off == 4
+        np.testing.assert_allclose(rt._chunk_gate, fuse(g2, memory_prior(res.values, 8, "resample", off), 0.25), atol=1e-5)
+        assert tel["retrieved_ids"] == [int(i) for i in res.ids]
+
+        answered()
+        memd.freeze()  # chunk 3 fuses chunk 2's answer (in); its own query is never answered
+        try:
+            [(_, s3, _, _)] = _chunks(rt, e.obs[12:], 1)
+            _chunks(ref, e.obs[12:], 1)
+            [(a4, s4, _, t4)] = _chunks(rt, e.obs[16:], 1)  # chunk 3's answer is not in: late, no wait
+            [(b4, *_)] = _chunks(ref, e.obs[16:], 1)
+        finally:
+            memd.thaw()
+        # late, or on a machine so loaded that the call's own 0.4 s timeout ran out first, unavailable
+        assert s3 == "ok" and s4 in ("late", "unavailable") and not t4["memory_used"]
+        np.testing.assert_array_equal(a4, b4)  # policy-only gating: the memory-less actions
+        assert rt.counters["late"] + rt.counters["unavailable"] == 1
+    finally:
+        rt.close()
+        ref.close()
+
+
+def test_later_offset_moves_the_alignment_by_the_executed_steps():
+    from skillmemo.policy_client.fusion import later_offset
+
+    assert later_offset(0, 16, 16, 4, "resample") == 4  # L = H: one segment step per chunk step
+    assert later_offset(0, 16, 16, 4, "index") == 4
+    assert later_offset(0, 8, 16, 4, "resample") == 2  # L = H / 2: stretched, 4 * 7 / 15 rounded
+    assert later_offset(14, 16, 16, 4, "index") == 15  # never past the segment's last step
+    assert later_offset(3, 16, 1, 4, "resample") == 7
