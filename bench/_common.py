@@ -68,11 +68,18 @@ def faiss_ivf(keys, nlist: int, rng, train_per_list: int = 32):
     return fi, time.perf_counter() - t
 
 
-def hnsw_index(keys, threads: int = 1, m_links: int = 16, ef_construction: int = 100):
+def hnsw_index(keys, threads: int = 1, m_links: int = 16, ef_construction: int = 100, cache_dir=None):
     """hnswlib HNSW over the unit-normalised ``keys`` (M, d), inner product, ``threads`` threads:
     the graph index the index benchmarks compare with.  Returns ``(index, build seconds)``;
-    raises ImportError without hnswlib (an optional benchmark dependency, never a runtime one)."""
+    raises ImportError without hnswlib (an optional benchmark dependency, never a runtime one).
+
+    ``cache_dir``: keep the built graph there, named by its parameters and a digest of the keys,
+    and load it instead of building when it is there (a 1e6 build takes many minutes; its search,
+    not its build, is what a quiet run times).  The build seconds are then the cached build's."""
+    import hashlib
+    import json
     import time
+    from pathlib import Path
 
     import hnswlib
     import numpy as np
@@ -80,12 +87,25 @@ def hnsw_index(keys, threads: int = 1, m_links: int = 16, ef_construction: int =
     m, d = keys.shape
     unit = keys / np.linalg.norm(keys, axis=1, keepdims=True)  # (M, d)
     h = hnswlib.Index(space="ip", dim=d)
+    path = None
+    if cache_dir is not None:
+        digest = hashlib.sha1(np.ascontiguousarray(keys[:: max(1, m // 4096)]).tobytes()).hexdigest()[:12]
+        path = Path(cache_dir) / f"hnsw-M{m}-d{d}-links{m_links}-efc{ef_construction}-{digest}.bin"
+        if path.exists() and path.with_suffix(".json").exists():
+            h.load_index(str(path), max_elements=m)
+            h.set_num_threads(1)
+            return h, json.loads(path.with_suffix(".json").read_text())["build_s"]
     t = time.perf_counter()
     h.init_index(max_elements=m, ef_construction=ef_construction, M=m_links, random_seed=0)
     h.set_num_threads(threads)
     h.add_items(unit, np.arange(m))
     h.set_num_threads(1)
-    return h, time.perf_counter() - t
+    built = time.perf_counter() - t
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        h.save_index(str(path))
+        path.with_suffix(".json").write_text(json.dumps({"build_s": built, "threads": threads}))
+    return h, built
 
 
 def p50_interleaved(fns, qs, n: int) -> list[float]:

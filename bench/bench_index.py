@@ -40,7 +40,8 @@ ef_construction 100, built on ``--hnsw-threads``, searched on 1) over ``--efs`` 
 ``--hnsw-max`` entries; with ``--rss``, the RSS of a fresh process holding a bulk-built bank of
 each size against the raw key + value bytes.  Then the latency of each at recall@8 0.95 and 0.99
 (linear in recall between the two measured points around the target; ``next`` is the measured
-point at or above it) and the ratio ours / faiss against the goals (1.25x, 1.5x).  Writes
+point at or above it) and the ratio ours / faiss against the goals (0.8x at 0.95, 1.0x at 0.99;
+a build at most 0.5x faiss's).  Writes
 bench/results/index-pareto.json and, when matplotlib imports, index-pareto.png.
 
 ``--grow M`` (only this): a bank grown by inserts of ``--batch`` entries (``auto`` index,
@@ -217,7 +218,7 @@ def crossover(rng, n_q: int) -> list[dict]:
 
 
 def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int], hnsw_max: int, rng,
-           faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1) -> dict:
+           faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1, hnsw_cache=None) -> dict:
     """Our IVF (built once per ``index.ASSIGN_TOP`` in ``assign_tops``; 0 = exact assignment),
     faiss IndexIVFFlat over ``nprobes`` (ours and faiss alternately per nprobe) and hnswlib over
     ``efs`` (when m <= hnsw_max) on one bank of m synthetic clustered keys."""
@@ -244,7 +245,7 @@ def pareto(m: int, n_q: int, nprobes: list[int], assign_tops: list[int], efs: li
     out["hnsw"] = None
     if m <= hnsw_max:
         try:
-            hi, hb = hnsw_index(keys, threads=hnsw_threads)
+            hi, hb = hnsw_index(keys, threads=hnsw_threads, cache_dir=hnsw_cache)
         except ImportError:
             print("  hnswlib not installed: no HNSW curve", flush=True)
         else:
@@ -418,7 +419,8 @@ def pareto_plot(results: list[dict], path: Path) -> Path | None:
 
 
 def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: list[int], efs: list[int],
-                hnsw_max: int, out_name: str, faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1) -> int:
+                hnsw_max: int, out_name: str, faiss_alt: bool = False, rss: bool = False, hnsw_threads: int = 1,
+                hnsw_cache=None) -> int:
     from _common import RESULTS
 
     rng = np.random.default_rng(0)
@@ -428,7 +430,7 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
     results = []
     with threadpool_limits(1):
         for m in sizes:
-            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng, faiss_alt, rss, hnsw_threads))
+            results.append(pareto(m, n_q, nprobes, assign_tops, efs, hnsw_max, rng, faiss_alt, rss, hnsw_threads, hnsw_cache))
     lines = []
 
     def fmt(x):
@@ -441,21 +443,21 @@ def main_pareto(sizes: list[int], n_q: int, nprobes: list[int], assign_tops: lis
         h = r["hnsw"]
         lines.append(f"M={r['M']}: faiss train + add {r['faiss_build_s']:.1f} s, nlist {r['faiss_nlist']}"
                      + (f"; hnswlib build {h['build_s']:.1f} s on {h['build_threads']} thread(s)" if h else "; hnswlib not run")
-                     + (f"; RSS {r['rss']['rss_ratio']:.2f}x raw [<= 1.5x: {verdict(r['rss']['rss_ratio'], 1.5)}]"
+                     + (f"; RSS {r['rss']['rss_ratio']:.2f}x raw [<= 1.1x: {verdict(r['rss']['rss_ratio'], 1.1)}]"
                         if r.get("rss") else "")
                      + f"; load {' '.join(r['load_start'])} -> {' '.join(r['load_end'])}")
         for run in r["runs"]:
             how = "exact assignment" if run["assign_top"] == 0 else f"ASSIGN_TOP {run['assign_top']}"
             lines.append(f"  ours, {how}" + (" (default)" if run["assign_top"] == r["default_assign_top"] else "")
                          + f": ivf build {run['ivf_build_s']:.1f} s ({run['ivf_build_s'] / r['faiss_build_s']:.2f}x "
-                         f"faiss's), nlist {run['ivf_info']['nlist']}")
+                         f"faiss's [<= 0.5x: {verdict(run['ivf_build_s'] / r['faiss_build_s'], 0.5)}]), nlist {run['ivf_info']['nlist']}")
             for t, row in run["at_recall"].items():
                 lines.append(f"    at recall@8 {t}: faiss {fmt(row['faiss'])}; hnswlib "
                              f"{fmt(row['hnsw']) if r['hnsw'] else 'not run'}; "
                              f"ours search {fmt(row['ours_search'])}; ours bank {fmt(row['ours_bank'])}")
                 if r.get("faiss4"):
                     lines.append(f"      faiss at nlist {r['faiss4']['nlist']}: {fmt(row['faiss4'])}")
-                goal = 1.25 if t == "0.95" else 1.5
+                goal = 0.8 if t == "0.95" else 1.0  # issue 31's goals
                 if row["ratio_search"] is not None:
                     lines.append(f"      ours / faiss (same nlist): search {row['ratio_search']:.2f}x "
                                  f"[<= {goal}x: {verdict(row['ratio_search'], goal)}], bank {row['ratio_bank']:.2f}x "
@@ -645,6 +647,9 @@ def main(argv=None) -> int:
                     "of each size, against the raw key + value bytes")
     ap.add_argument("--hnsw-threads", type=int, default=1, help="--pareto: threads of the hnswlib build (its searches "
                     "run on 1)")
+    ap.add_argument("--hnsw-cache", default=None, metavar="DIR", help="--pareto: keep each hnswlib graph in DIR and load it "
+                    "when its parameters and keys match (build it once, e.g. while the machine is busy; time its "
+                    "searches later on a quiet one); the build time reported is the cached build's")
     ap.add_argument("--grow", type=int, default=None, metavar="M", help="only the growth figure: a bank grown by "
                     "inserts to M entries against one bulk-built from the same keys")
     ap.add_argument("--batch", type=int, default=5000, help="--grow: entries per insert")
@@ -677,7 +682,8 @@ def main(argv=None) -> int:
         sizes = ints(args.sizes, "--sizes", 1000) if args.sizes else ([100_000] if args.quick else [100_000, 1_000_000])
         return main_pareto(sizes, 100 if args.quick else 300, sorted(set(ints(args.nprobes, "--nprobes", 1))),
                            ints(args.assign_top, "--assign-top", 0), sorted(set(ints(args.efs, "--efs", 1))),
-                           args.hnsw_max, args.out or "index-pareto", args.faiss_alt, args.rss, args.hnsw_threads)
+                           args.hnsw_max, args.out or "index-pareto", args.faiss_alt, args.rss, args.hnsw_threads,
+                           args.hnsw_cache)
     args.out = args.out or "index"
     max_m = args.max_m or (100_000 if args.quick else 1_000_000)
     st_m = args.startup_m if args.startup_m is not None else (100_000 if args.quick else 1_000_000)
