@@ -136,7 +136,9 @@ PRESETS: dict[str, ExperimentConfig] = {
     "paper": ExperimentConfig(
         preset="paper", splits=("comp1", "comp2", "single"), seeds=(0, 1, 2), demos_per_task=300, train_steps=12000,
         batch_size=64, train=RECIPE, checkpoint_every=1000, eval_episodes=40, val_episodes=20, sweep_lam=(0.25, 0.5, 0.75), sweep_delta=(0.0, 0.5, 0.8, 0.9),
-        expert_counts=(1, 2, 3, 5, 8), ablation_split="comp2", fleet_robots=2, fleet_episodes=60, fleet_capacity=150,
+        # the expert-count ablation shrunk to one extra N on the converged recipe: at 12k steps its N = 2, 3 and 8
+        # models would take about 1.75 h of the 2 cores (the 3,000-step run had 1, 2, 3, 5 and 8)
+        expert_counts=(1, 3, 5), ablation_split="comp2", fleet_robots=2, fleet_episodes=60, fleet_capacity=150,
         fleet_split="comp2", deadline_s=0.02, precheck_unseen_demos=20,
     ),
 }
