@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,11 @@ class ZenohArgs:
     low_latency: bool = field(default=False, metadata={
         "help": "zenoh's low-latency transport (QoS off; no fragmentation, so messages are limited to "
                 "message_limit() bytes); effective only when both ends set it"})
+    runtime: str = field(default="zenoh", metadata={
+        "help": "Zenoh's async runtimes in this process: 'zenoh' (its own: 2 rx threads, 1 each for tx, app, "
+                "acceptor and net) or 'compact' (all on one worker thread: fewer thread hand-offs per message, "
+                "BENCHMARKS.md); it takes effect at the process's first session, and ZENOH_RUNTIME set in the "
+                "environment wins over it"})
 
     def __post_init__(self):
         if self.mode is not None and self.mode not in MODES:
@@ -68,6 +74,8 @@ class ZenohArgs:
             raise ValueError(f"retry_max_ms={self.retry_max_ms} must be >= 10")
         if not isinstance(self.low_latency, bool):
             raise ValueError(f"low_latency={self.low_latency!r} must be True or False")
+        if self.runtime not in RUNTIMES:
+            raise ValueError(f"runtime={self.runtime!r} must be one of {sorted(RUNTIMES)}")
 
     def to_config(self) -> zenoh.Config:
         """Build the zenoh.Config: the file (if any), then these flags on top."""
@@ -100,6 +108,7 @@ class ZenohArgs:
         return message_limit(self.to_config())
 
     def open(self) -> zenoh.Session:
+        use_runtime(self.runtime)
         return zenoh.open(self.to_config())
 
     def open_now(self) -> zenoh.Session:
@@ -112,6 +121,25 @@ class ZenohArgs:
         except zenoh.ZError as exc:
             raise MemoryUnavailable(f"cannot connect to {', '.join(self.connect) or 'the config file endpoints'}: "
                                     f"{zenoh_error_text(exc)}") from None
+
+
+# Zenoh's tokio runtimes (zenoh-runtime's ZENOH_RUNTIME, RON): every one handed over to a single
+# one-thread "app" runtime.  On 2 cores it cut a retrieval's round trip by about 12% and memd's CPU
+# per retrieval by about 10%, and raised 8 clients' throughput by about 20% (BENCHMARKS.md).
+RUNTIMES = {
+    "zenoh": None,
+    "compact": "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app), "
+               "app: (worker_threads: 1))",
+}
+
+
+def use_runtime(name: str) -> None:
+    """Choose Zenoh's runtimes for this process (:data:`RUNTIMES`): sets ``ZENOH_RUNTIME`` unless
+    it is set already.  Zenoh reads it when it starts its runtimes, at the process's first
+    session, so a later call changes nothing."""
+    spec = RUNTIMES[name]
+    if spec is not None:
+        os.environ.setdefault("ZENOH_RUNTIME", spec)
 
 
 _RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+\.?\s*$")
@@ -170,6 +198,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str, defaul
                    help="zenoh's low-latency transport (QoS off); memd and its robots must all set it. It does not "
                         f"fragment, so a message is limited to {limits.LOW_LATENCY_MAX_PAYLOAD_BYTES} bytes: larger "
                         "requests are refused before sending, and bulk work (import, export) goes in smaller pages")
+    g.add_argument("--zenoh-runtime", choices=sorted(RUNTIMES), default="zenoh",
+                   help="Zenoh's async runtimes: zenoh (its own) or compact (one thread: about 12%% shorter round "
+                        "trips and 20%% more retrievals/s on 2 cores, BENCHMARKS.md); ZENOH_RUNTIME in the "
+                        "environment wins")
     parser.set_defaults(_zenoh_defaults=(default_mode, list(default_connect), list(default_listen)))
 
 
@@ -183,4 +215,4 @@ def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
     connect = ns.connect if ns.connect is not None else ([] if ns.config else dc)
     listen = ns.listen if ns.listen is not None else ([] if ns.config or mode == "client" else dl)
     return ZenohArgs(mode=mode, connect=connect, listen=listen, config=ns.config,
-                     low_latency=bool(getattr(ns, "low_latency", False)))
+                     low_latency=bool(getattr(ns, "low_latency", False)), runtime=getattr(ns, "zenoh_runtime", "zenoh"))
