@@ -46,7 +46,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from skillmemo.memory_server.process import die_with_parent
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -224,8 +223,7 @@ def _concurrent_once(args, name, address, bank, qpath: Path, workdir: Path, roun
             log = open(workdir / f"client-{name}-{bank.name}-r{round_no}-{c}.log", "wb")
             logs.append(log)
             procs.append(subprocess.Popen([sys.executable, "-m", "peers.loadgen", json.dumps(spec)], env=env, cwd=str(HERE),
-                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
-                                          preexec_fn=die_with_parent))
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True))
         for c, p in enumerate(procs):
             line = p.stdout.readline().strip()
             if line != "ready":
