@@ -28,6 +28,7 @@ and writes ``bench/results/policy.json``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -195,22 +196,14 @@ def bench_fusion(reps: int) -> dict:
     return out
 
 
-def bench_remote(reps: int) -> dict:
-    """The same bank behind a real skillmemo-memd on loopback, queried through MemoryClient.
-
-    ``wait`` is the time the control thread blocks on the answer (network + server); the
-    client-side overhead is the chunk minus that wait, against the memory-off chunk (paired).
-    """
+@contextlib.contextmanager
+def bench_memd(pol, cfg, fs, rng):
+    """A real skillmemo-memd on loopback holding fill_bench_bank's bank; yields its MemoryClient."""
     import tempfile
 
     from skillmemo.memory_server.process import MemdProcess
     from skillmemo.protocol.errors import MemoryUnavailable
 
-    cfg = model_cfg()
-    pol = build_policy(cfg, seed=0).eval()
-    fs = pol.feature_space()
-    rng = np.random.default_rng(0)
-    obs = np.zeros(OBS_DIM, np.float32)
     with tempfile.TemporaryDirectory() as tmp, MemdProcess(Path(tmp) / "memd").start() as memd:
         mem = memd.client(timeout=1.0)
         for _ in range(100):  # a fresh session may not have the route yet
@@ -220,6 +213,21 @@ def bench_remote(reps: int) -> dict:
             except MemoryUnavailable:
                 time.sleep(0.05)
         fill_bench_bank(mem, pol, cfg, fs, rng)
+        yield mem
+
+
+def bench_remote(reps: int) -> dict:
+    """The same bank behind a real skillmemo-memd on loopback, queried through MemoryClient.
+
+    ``wait`` is the time the control thread blocks on the answer (network + server); the
+    client-side overhead is the chunk minus that wait, against the memory-off chunk (paired).
+    """
+    cfg = model_cfg()
+    pol = build_policy(cfg, seed=0).eval()
+    fs = pol.feature_space()
+    rng = np.random.default_rng(0)
+    obs = np.zeros(OBS_DIM, np.float32)
+    with bench_memd(pol, cfg, fs, rng) as mem:
         off = SkillMemoPolicy(pol, None, FusionConfig(use_memory=False))
         remote = SkillMemoPolicy(pol, mem, FusionConfig(bank="bench", delta=-1.0, top_n=4, deadline_s=0.05))
         for rt in (off, remote):
@@ -270,26 +278,13 @@ def bench_remote_steady(reps: int, gap_s: float) -> dict:
     chunk's query, never waited for), round-robin, ``gap_s`` between one runtime's chunks for the
     robot executing its Ta actions (0.4 s at 10 Hz and Ta 4 in the simulation; shorter here).
     Each chunk is the planning ``act()``; the other Ta - 1 ``act()`` calls pop the queue."""
-    import tempfile
-
-    from skillmemo.memory_server.process import MemdProcess
-    from skillmemo.protocol.errors import MemoryUnavailable
-
     cfg = model_cfg()
     pol = build_policy(cfg, seed=0).eval()
     fs = pol.feature_space()
     rng = np.random.default_rng(0)
     obs = np.zeros(OBS_DIM, np.float32)
     ta = cfg.action_steps
-    with tempfile.TemporaryDirectory() as tmp, MemdProcess(Path(tmp) / "memd").start() as memd:
-        mem = memd.client(timeout=1.0)
-        for _ in range(100):  # a fresh session may not have the route yet
-            try:
-                mem.list_banks()
-                break
-            except MemoryUnavailable:
-                time.sleep(0.05)
-        fill_bench_bank(mem, pol, cfg, fs, rng)
+    with bench_memd(pol, cfg, fs, rng) as mem:
         fc = dict(bank="bench", delta=-1.0, top_n=4, deadline_s=0.05)
         rts = {"off": SkillMemoPolicy(pol, None, FusionConfig(use_memory=False)),
                "memd": SkillMemoPolicy(pol, mem, FusionConfig(**fc)),

@@ -423,9 +423,10 @@ class SkillMemoPolicy:
         with self._hist_lock:
             obs = torch.from_numpy(np.stack(self._obs_hist)[None])  # (1, To, D_obs)
         h = pol.encode(obs, self._tok_t)  # (1, d)
+        q = h[0].numpy().copy()  # (d,) this chunk's query
         stale = self._sent is not None  # prefetch: fuse the answer to the last chunk's query, wait for nothing
-        pending = self._sent if stale else self._submit(h[0].numpy().copy())
-        sent = self._submit(h[0].numpy().copy()) if stale else pending  # this chunk's query, for the next chunk
+        pending = self._sent if stale else self._submit(q)
+        sent = self._submit(q) if stale else pending  # this chunk's query, for the next chunk
         t1 = time.perf_counter()
         cond = pol.condition(obs, self._tok_t, h)  # (1, cond_dim)
         gate = pol.moe.gate(h)  # probs (1, H, N)

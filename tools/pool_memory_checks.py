@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from skillmemo.study.common import write_json
 from skillmemo.study.stats import paired_difference, paired_text
 
 
@@ -53,8 +54,7 @@ def main(argv=None) -> int:
     for k, v in res["per_task"].items():
         print(f"  {k}: {paired_text(v)}")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(res, indent=2) + "\n")
+        write_json(args.out, res)
         print(f"wrote {args.out}")
     return 0
 

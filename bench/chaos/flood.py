@@ -98,6 +98,15 @@ def probe_main(args) -> int:
     return 0
 
 
+def all_at_once(one, n: int) -> None:
+    """``one(i)`` for i in range(n), each on its own thread, all started before any is joined."""
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 def flood_main(args) -> int:
     """``--large`` large requests at once over ``--sessions`` sessions: counts of outcomes as JSON on stdout."""
     from skillmemo.client.client import MemoryClient
@@ -133,11 +142,7 @@ def flood_main(args) -> int:
         with lock:
             counts[out] += 1
 
-    threads = [threading.Thread(target=one, args=(i,)) for i in range(args.large)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    all_at_once(one, args.large)
     for c in clients:
         c.close()
     print(json.dumps(counts))
@@ -170,11 +175,7 @@ def _oversized_flood(args) -> int:
         with lock:
             counts[out] += 1
 
-    threads = [threading.Thread(target=one, args=(i,)) for i in range(args.large)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    all_at_once(one, args.large)
     for z in sessions:
         z.close()
     print(json.dumps(counts))
