@@ -45,6 +45,20 @@ def window_indices(T: int, t: np.ndarray, obs_steps: int, horizon: int) -> tuple
     return o, a
 
 
+def trainable_starts(episode: Episode, horizon: int) -> np.ndarray:
+    """Window start steps of ``episode`` to train on: every step, except those whose ``horizon``
+    actions overlap a recovery detour (``meta["detour"] = [start, end)``, recorded by
+    ``sim_bridge.collect``): the policy learns the recovery from the states a detour leaves, never
+    the detour nor a chunk that foresees it."""
+    T = len(episode)
+    t = np.arange(T)
+    span = episode.meta.get("detour") if isinstance(episode.meta, dict) else None
+    if span:
+        d0, d1 = int(span[0]), int(span[1])
+        t = t[(t + horizon - 1 < d0) | (t >= d1)]
+    return t
+
+
 class EpisodeDataset:
     """Windows over a list of episodes (also usable as a torch ``Dataset``: len and getitem)."""
 
@@ -83,10 +97,11 @@ class EpisodeDataset:
         start = 0
         for i, e in enumerate(eps):
             T = len(e)
-            o, a = window_indices(T, np.arange(T), obs_steps, horizon)
+            t = trainable_starts(e, horizon)  # (n_i,)
+            o, a = window_indices(T, t, obs_steps, horizon)
             obs_idx.append(o + start)
             act_idx.append(a + start)
-            ep_idx.append(np.full(T, i))
+            ep_idx.append(np.full(len(t), i))
             start += T
         self.obs_idx = np.concatenate(obs_idx)  # (n, To)
         self.act_idx = np.concatenate(act_idx)  # (n, H)

@@ -99,6 +99,7 @@ def cmd_collect(args) -> int:
     if factory is None and tasks is None:
         tasks = resolve_tasks("single")
     stats = collect_demos(tasks, args.episodes, args.out, seed_offset=args.seed_offset, noise=args.noise, dart=args.dart,
+                          detour=args.detour,
                           env_overrides=overrides, env_factory=factory, env_args=env_args,
                           demonstrator=args.demonstrator,
                           demonstrator_args=parse_factory_args(args.demonstrator_arg, what="--demonstrator-arg"),
@@ -210,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "recorded label is the noisy action)")
     c.add_argument("--dart", type=float, default=0.0, help="DART demos: std of noise on the executed dx, dy, dz only; the "
                    "recorded label is the demonstrator's clean action from the perturbed state (default 0: off)")
+    c.add_argument("--detour", type=float, default=0.0, help="fraction of demos with one recovery detour early on (a dive "
+                   "or a drift off the object, sometimes a grasp on nothing); training skips the windows that overlap it, "
+                   "so a policy learns the recovery (default 0: off)")
     c.add_argument("--env", action="append", metavar="KEY=VALUE", help="TabletopConfig override (repeatable)")
     _add_env_flags(c)
     c.add_argument("--demonstrator", default=None, metavar="SPEC",

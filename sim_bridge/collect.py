@@ -86,6 +86,7 @@ class _Job:
     max_attempts: int
     dart: float = 0.0  # std of the noise on the executed (not the recorded) action dims dart_dims
     dart_dims: tuple = (0, 1, 2)
+    detour: float = 0.0  # fraction of demos with one recovery detour (see _detour)
 
 
 def _factory_id(factory, default: str) -> dict:
@@ -102,6 +103,8 @@ def _request(job: _Job) -> dict:
            "recording_version": RECORDING_VERSION}
     if job.dart:  # only when on, so that the files recorded before DART existed keep their request
         req["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
+    if job.detour:  # likewise
+        req["detour"] = job.detour
     return json.loads(json.dumps(jsonable(req, strict=True), sort_keys=True))  # tuples as lists, as read back
 
 
@@ -164,6 +167,62 @@ def _dart(job: _Job, seed: list[int]):
     return perturb
 
 
+DETOUR_START = (1, 10)  # control steps: a detour starts in this range (inclusive), before the expert grasps
+DETOUR_LEN = (2, 6)  # control steps a detour lasts (inclusive)
+
+
+def _detour(job: _Job, seed: list[int]):
+    """``(perturb, span)`` for one demo: with probability ``job.detour`` the env executes, for a few
+    steps early in the episode, a detour instead of the demonstrator's action, then the
+    demonstrator takes over again and recovers; ``span`` is ``[start, end)`` of the detour once it
+    happened (empty otherwise).  Two kinds, the mistakes a learned policy makes on the way to a
+    grasp: ``dive`` (down at full speed with little of the xy move, so the hand reaches the grasp
+    height off the object) and ``drift`` (a random xy push at the demonstrator's height); in 30% of
+    detours the gripper also closes over their last two steps (a grasp on nothing).  The episode
+    records the demonstrator's own action at every step, and :class:`EpisodeDataset` trains on no
+    window whose actions overlap the detour (``meta["detour"]``), so the policy learns the recovery
+    from the states a detour leaves, never the detour itself: a DART for chunked policies."""
+    rng = np.random.default_rng([*seed, 0xDE70])
+    span: list[int] = []
+    if rng.random() >= job.detour:
+        return None, span
+    start = int(rng.integers(DETOUR_START[0], DETOUR_START[1] + 1))
+    end = start + int(rng.integers(DETOUR_LEN[0], DETOUR_LEN[1] + 1))
+    dive = bool(rng.random() < 0.5)
+    scale = float(rng.uniform(0.0, 0.3)) if dive else float(rng.uniform(0.3, 1.0))
+    ang = float(rng.uniform(0.0, 2 * np.pi))
+    close = bool(rng.random() < 0.3)
+    step = [0]
+
+    def perturb(a: np.ndarray) -> np.ndarray:
+        k = step[0]
+        step[0] += 1
+        if not start <= k < end:
+            return a
+        if not span:
+            span.extend([start, end])
+        out = np.array(a, dtype=np.float32, copy=True)
+        if dive:
+            out[0:2] *= scale
+            out[2] = -1.0
+        else:
+            out[0:2] = scale * np.cos(ang), scale * np.sin(ang)
+        if close and k >= end - 2:
+            out[4] = 1.0
+        return out
+
+    return perturb, span
+
+
+def _perturbation(job: _Job, seed: list[int]):
+    """The executed-action perturbation of one demo (DART noise, a detour, or None) and the detour's span."""
+    perturb, span = _detour(job, seed) if job.detour else (None, [])
+    if job.dart:
+        noisy = _dart(job, seed)
+        perturb = noisy if perturb is None else (lambda a, p=perturb: noisy(p(a)))
+    return perturb, span
+
+
 def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
     """Collect one task's file; returns (path, kept, attempts, control steps), path None if no
     attempt succeeded (then no file is written)."""
@@ -182,8 +241,8 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
                 attempts += 1
                 if callable(reseed):  # noise depends on (task, seed) only
                     reseed([seed, *(int(t) for t in env.task_tokens)])
-                r = run_episode(env, demo, seed, policy_name=policy_name,
-                                perturb=_dart(job, [seed, *(int(t) for t in env.task_tokens)]) if job.dart else None)
+                perturb, span = _perturbation(job, [seed, *(int(t) for t in env.task_tokens)])
+                r = run_episode(env, demo, seed, policy_name=policy_name, perturb=perturb)
                 steps += r.steps
                 if r.success:
                     r.episode.episode_id = f"{name}/train{seed}"
@@ -191,6 +250,8 @@ def _collect_task(job: _Job, bar=None) -> tuple[str | None, int, int, int]:
                         r.episode.meta["expert_noise"] = job.noise
                     if job.dart:
                         r.episode.meta["dart"] = {"std": job.dart, "dims": list(job.dart_dims)}
+                    if span:
+                        r.episode.meta["detour"] = list(span)
                     w.write(r.episode)
                     kept += 1
                     if bar is not None:
@@ -233,6 +294,7 @@ def collect_demos(
     overwrite: bool = False,
     dart: float = 0.0,
     dart_dims: "tuple[int, ...]" = (0, 1, 2),
+    detour: float = 0.0,
 ) -> CollectStats:
     """Collect demos for each task into ``out_dir`` (one MCAP file per task, see the module docstring).
 
@@ -246,6 +308,8 @@ def collect_demos(
     demonstrator's action with Gaussian noise of that std on the action dims ``dart_dims`` (the
     tabletop's dx, dy, dz by default), and the episode records the clean action, the demonstrator's
     correction from the perturbed state, as the label (``noise`` instead perturbs the label itself).
+    ``detour`` in (0, 1] gives that fraction of the demos one recovery detour early in the episode
+    (see :func:`_detour`): the windows a policy trains on start only from the states it leaves.
 
     ``workers > 1`` collects that many tasks at once in separate processes (the factories must
     then be specs or module-level callables); the files are the same as a serial run's.
@@ -294,8 +358,10 @@ def collect_demos(
     t0 = time.perf_counter()
     if dart < 0 or not all(isinstance(d, int) and d >= 0 for d in dart_dims):
         raise ValueError(f"dart={dart} must be >= 0 and dart_dims={dart_dims} action indices")
+    if not 0.0 <= detour <= 1.0:
+        raise ValueError(f"detour={detour} must be a fraction in [0, 1]")
     jobs = [_Job(t, episodes_per_task, out, seed_offset, noise, env_spec, demonstrator, dict(demonstrator_args or {}),
-                 max_attempts, float(dart), tuple(dart_dims)) for t in task_list]
+                 max_attempts, float(dart), tuple(dart_dims), float(detour)) for t in task_list]
     finished = {} if overwrite else {i: f for i, job in enumerate(jobs) if (f := _finished(job)) is not None}  # all checked first
     todo = [job for i, job in enumerate(jobs) if i not in finished]
     partials = [out / (task_filename(job.task) + ".partial") for job in jobs]

@@ -59,6 +59,8 @@ class CurveConfig(Config):
     demos_per_task: int = opt(100, "expert demonstrations per training task", min=1)
     dart: float = opt(0.0, "DART demos: std of the noise on the executed dx, dy, dz while the clean action is recorded "
                       "(sim_bridge.collect; 0 = plain expert demos)", min=0.0)
+    detour: float = opt(0.0, "fraction of demos with one recovery detour early on; training skips the windows that "
+                        "overlap it (sim_bridge.collect; 0 = plain expert demos)", min=0.0, max=1.0)
     n_experts: int = opt(5, "experts of the egts model", min=2)
     model: dict = opt({}, "ModelConfig overrides shared by every method (JSON object)")
     train: dict = opt({"lr": 1e-3, "batch_size": 64, "warmup_steps": 500, "lr_schedule": "constant", "ema_decay": 0.9999,
@@ -342,7 +344,7 @@ def collect(cfg: CurveConfig) -> None:
     if marker.exists():
         return
     stats = collect_demos(list(get_split(cfg.split).train), cfg.demos_per_task, d, progress=True, workers=cfg.workers,
-                          dart=cfg.dart)
+                          dart=cfg.dart, detour=cfg.detour)
     write_json(marker, {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time})
 
 

@@ -43,3 +43,23 @@ def test_dataset_loads_mcap_recordings(tmp_path):
         assert (b1[k] == b2[k]).all(), k
     ds_dir = EpisodeDataset(tmp_path, obs_steps=2, horizon=16)
     assert len(ds_dir) == len(ref)
+
+
+def test_no_window_overlaps_a_recovery_detour(episodes):
+    """An episode whose meta names a detour [start, end) contributes no window whose H actions touch
+    it: only windows that end before it or start at or after its end; the others are unchanged."""
+    import copy
+
+    import numpy as np
+
+    eps = copy.deepcopy(episodes)
+    T = len(eps[0])
+    eps[0].meta["detour"] = [20, 24]
+    ds = EpisodeDataset(eps, obs_steps=2, horizon=16)
+    ref = EpisodeDataset(episodes, obs_steps=2, horizon=16)
+    assert len(ds) == len(ref) - (24 - (20 - 15))  # starts 5 .. 23 are gone
+    first = ds.act_idx[ds.ep_idx == 0]  # (n, H) action rows of episode 0
+    starts = first[:, 0]
+    assert sorted(starts) == [t for t in range(T) if t + 15 < 20 or t >= 24]
+    assert not np.isin(first, np.arange(20, 24)).any()
+    np.testing.assert_array_equal(ds.act_idx[ds.ep_idx == 1], ref.act_idx[ref.ep_idx == 1])

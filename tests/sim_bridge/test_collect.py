@@ -125,3 +125,31 @@ def test_dart_demos_record_the_clean_action_from_the_states_noisy_execution_visi
     assert np.abs(c.obs[:n, :3] - d.obs[:n, :3]).max() > 0.01  # the noise moved the arm elsewhere (m)
     with pytest.raises(ValueError, match="holds another collection: dart None"):  # a file of the noise-free request is not reused for DART
         collect_demos(["lemon->bowl"], 1, tmp_path / "clean", progress=False, dart=0.2)
+
+
+def test_detour_demos_leave_the_expert_path_then_recover_and_record_the_expert_labels(tmp_path):
+    """A recovery detour: for a few early steps the env executes a dive or a drift instead of the
+    expert's action, then the expert takes over and still succeeds.  The span is in the episode's
+    meta, the labels are the expert's own actions (a fresh expert replays them exactly), the arm
+    visits states the plain demo of the same seed does not, and the request records the fraction."""
+    import numpy as np
+
+    from skillmemo.sim_bridge.collect import DETOUR_LEN, DETOUR_START
+    from skillmemo.sim_bridge.expert import ScriptedExpert
+
+    clean = collect_demos(["strawberry->bowl"], 2, tmp_path / "clean", progress=False)
+    det = collect_demos(["strawberry->bowl"], 2, tmp_path / "detour", progress=False, detour=1.0)
+    assert clean.kept == det.kept == {"strawberry->bowl": 2}
+    for c, d in zip(read_episodes(tmp_path / "clean"), read_episodes(tmp_path / "detour")):
+        assert d.success and "detour" not in c.meta
+        start, end = d.meta["detour"]
+        assert DETOUR_START[0] <= start <= DETOUR_START[1] and DETOUR_LEN[0] <= end - start <= DETOUR_LEN[1]
+        expert = ScriptedExpert()
+        expert.reset(d.task, d.task_tokens)
+        np.testing.assert_array_equal(np.stack([expert.act(o) for o in d.obs]), d.action)  # (T, 5) clean labels
+        assert np.abs(c.obs[end, :3] - d.obs[end, :3]).max() > 0.01  # the detour moved the arm elsewhere (m)
+    req = json.loads(read_metadata(tmp_path / "detour" / "strawberry-bowl.mcap")[COLLECT_RECORD]["request"])
+    assert req["detour"] == 1.0 and "detour" not in json.loads(
+        read_metadata(tmp_path / "clean" / "strawberry-bowl.mcap")[COLLECT_RECORD]["request"])
+    with pytest.raises(ValueError, match="detour=1.5 must be a fraction"):
+        collect_demos(["strawberry->bowl"], 1, tmp_path / "bad", progress=False, detour=1.5)
