@@ -72,6 +72,9 @@ class ExperimentConfig(Config):
     splits: tuple = opt(("comp1",), "task splits to run (sim_bridge.tasks.SPLITS)", of="name", min_len=1)
     seeds: tuple = opt((0,), "training seeds", of="int", min=0, min_len=1)
     demos_per_task: int = opt(6, "expert demonstrations per training task", min=1)
+    detour: float = opt(0.0, "fraction of the training demos with one recovery detour early on (sim_bridge.collect: a "
+                        "dive or drift off the object that the expert recovers from; training skips the windows that "
+                        "overlap it); 0 = plain expert demos", min=0.0, max=1.0)
     train_steps: int = opt(120, "optimiser steps per model", min=1)
     batch_size: int = opt(32, "training batch size", min=1)
     n_experts: int = opt(5, "experts of the EGTS model", min=1)
@@ -134,7 +137,8 @@ PRESETS: dict[str, ExperimentConfig] = {
     # the plumbing check the tests and CI run: minutes, and no result
     "smoke": ExperimentConfig(preset="smoke", model=SMALL_MODEL),
     "paper": ExperimentConfig(
-        preset="paper", splits=("comp1", "comp2", "single"), seeds=(0, 1, 2), demos_per_task=300, train_steps=12000,
+        # half the demos with a recovery detour: +13.1 [+7.7, +19.4] for dp on comp1's validation seeds (EXPERIMENTS.md)
+        preset="paper", splits=("comp1", "comp2", "single"), seeds=(0, 1, 2), demos_per_task=300, detour=0.5, train_steps=12000,
         batch_size=64, train=RECIPE, checkpoint_every=1000, eval_episodes=40, val_episodes=20, sweep_lam=(0.25, 0.5, 0.75), sweep_delta=(0.0, 0.5, 0.8, 0.9),
         # the expert-count ablation shrunk to one extra N on the converged recipe: at 12k steps its N = 2, 3 and 8
         # models would take about 1.75 h of the 2 cores (the 3,000-step run had 1, 2, 3, 5 and 8)
@@ -220,7 +224,7 @@ class Experiment:
             if done(marker):
                 continue
             stats = collect_demos(list(get_split(split).train), self.cfg.demos_per_task, self.work.demos(split),
-                                  progress=True, workers=self.cfg.workers)
+                                  progress=True, workers=self.cfg.workers, detour=self.cfg.detour)
             summary = {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time}
             write_json(marker, summary)
             write_json(self.results.demos(split), summary)

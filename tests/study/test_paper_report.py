@@ -19,7 +19,7 @@ def test_paper_report_rerenders_identically(tmp_path):
     shutil.copytree(PAPER, res)
     # the flags that ran it on the 3k recipe, on top of today's paper preset
     flags = ["--demos-per-task", "100", "--train-steps", "3000", "--train", "{}", "--checkpoint-every", "500",
-             "--expert-counts", "1,2,3,5,8"]
+             "--expert-counts", "1,2,3,5,8", "--detour", "0"]
     assert main(["--preset", "paper", *flags, "--out", str(tmp_path / "work"), "--results", str(res), "--report-only"]) == 0
     for name in ("summary.json", "report.md"):
         assert (res / name).read_bytes() == (PAPER / name).read_bytes(), name
