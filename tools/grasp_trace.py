@@ -20,6 +20,13 @@ from pathlib import Path
 import numpy as np
 
 
+def closes(steps: list[dict]) -> list[dict]:
+    """The gripper closes of one episode: the steps whose command is closed (> 0) after an open one
+    (or at the first step), with the TCP's xy distance and height there in cm and the expert's phase."""
+    return [{"step": i, "dxy_cm": round(100 * s["dxy"], 2), "dz_cm": round(100 * s["dz"], 2), "expert_phase": s["phase"]}
+            for i, s in enumerate(steps) if s["grip"] > 0 and (i == 0 or steps[i - 1]["grip"] <= 0)]
+
+
 def trace(ckpt: str, task: str, episodes: int, seeds: str, action_steps: int | None) -> dict:
     import torch
 
@@ -55,9 +62,7 @@ def trace(ckpt: str, task: str, episodes: int, seeds: str, action_steps: int | N
                               "dz": float(ee[2] - gz), "phase": int(expert.phase)})
 
             r = run_episode(env, pol, seed, on_step=on_step)
-            closes = [{"step": i, "dxy_cm": round(100 * s["dxy"], 2), "dz_cm": round(100 * s["dz"], 2), "expert_phase": s["phase"]}
-                      for i, s in enumerate(steps) if s["grip"] > 0 and (i == 0 or steps[i - 1]["grip"] <= 0)]
-            rows.append({"seed": int(seed), "success": bool(r.success), "steps": r.steps, "closes": closes})
+            rows.append({"seed": int(seed), "success": bool(r.success), "steps": r.steps, "closes": closes(steps)})
     finally:
         pol.reset = reset
         env.close()
