@@ -131,7 +131,7 @@ COMPACT_MODEL = dict(latent_dim=128, encoder_hidden=128, channels=64, expert_hid
 PRESETS: dict[str, ExperimentConfig] = {
     # the default of `skillmemo-study`: a policy that works, with memory on and off, in about 10 minutes on 2 cores
     "quick": ExperimentConfig(
-        preset="quick", splits=("comp1",), seeds=(0,), demos_per_task=300, train_steps=7000, batch_size=64,
+        preset="quick", splits=("comp1",), seeds=(0,), demos_per_task=300, detour=0.5, train_steps=7000, batch_size=64,
         model=COMPACT_MODEL, train=RECIPE, checkpoint_every=1000, eval_episodes=20, val_episodes=5,
     ),  # the rest (one lambda and delta, the two-robot fleet, 3 pre-check demos per unseen pair) as smoke
     # the plumbing check the tests and CI run: minutes, and no result
