@@ -52,7 +52,7 @@ def trainable_starts(episode: Episode, horizon: int) -> np.ndarray:
     the detour nor a chunk that foresees it."""
     T = len(episode)
     t = np.arange(T)
-    span = episode.meta.get("detour") if isinstance(episode.meta, dict) else None
+    span = episode.meta.get("detour")
     if span:
         d0, d1 = int(span[0]), int(span[1])
         t = t[(t + horizon - 1 < d0) | (t >= d1)]

@@ -341,10 +341,11 @@ def collect(cfg: CurveConfig) -> None:
 
     d = Path(cfg.out) / "demos" / cfg.split
     marker = d / "collect.json"
-    if marker.exists():
-        return
+    # always asked: the files of this request are kept, another request's (demos per task, dart, detour) refused by name
     stats = collect_demos(list(get_split(cfg.split).train), cfg.demos_per_task, d, progress=True, workers=cfg.workers,
                           dart=cfg.dart, detour=cfg.detour)
+    if marker.exists() and len(stats.reused) == len(stats.kept):  # nothing recorded now: the marker stands
+        return
     write_json(marker, {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time})
 
 

@@ -221,10 +221,12 @@ class Experiment:
         splits = sorted(set(self.cfg.splits) | {self.cfg.ablation_split if self.cfg.expert_counts else self.cfg.splits[0], self.cfg.fleet_split})
         for split in splits:
             marker = self.work.demos(split) / "collect.json"
-            if done(marker):
-                continue
+            # always asked: collect_demos keeps the files of this very request (demos per task, detour ...) and refuses
+            # another request's by name, so a run resumed with other demo settings stops here instead of training on stale demos
             stats = collect_demos(list(get_split(split).train), self.cfg.demos_per_task, self.work.demos(split),
                                   progress=True, workers=self.cfg.workers, detour=self.cfg.detour)
+            if done(marker) and len(stats.reused) == len(stats.kept):  # nothing recorded now: the marker stands
+                continue
             summary = {"kept": stats.kept, "attempts": stats.attempts, "steps": stats.steps, "wall_time": stats.wall_time}
             write_json(marker, summary)
             write_json(self.results.demos(split), summary)
