@@ -18,14 +18,18 @@ shards with ``ShardedMemory`` (``open_memory("zenoh-shards:tcp/router:7447#a,b,c
 directory belongs to one shard for good: memd refuses to start on a store with ids of another.
 
 SIGINT and SIGTERM stop it cleanly: no new queries, queued ones answered, usage flushed.
+A stop that takes longer than ``--stop-timeout`` (a wedged Zenoh link, say) writes every
+thread's stack to the log and exits at once, as a crash would: what was acknowledged is on
+disk already; at most the usage counters of the last flush interval are lost.
 
-Exit status: 0 after a clean stop, 2 on bad usage or a bad value (a flag, the Zenoh config)
-or when another memd holds the data directory.
+Exit status: 0 after a clean stop, 1 after a stop that overran ``--stop-timeout``, 2 on bad
+usage or a bad value (a flag, the Zenoh config) or when another memd holds the data directory.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import signal
@@ -77,6 +81,9 @@ class MemdConfig(Config):
                              "(one request is always admitted into an empty lane)", min=1, max=1 << 20, flag="--large-lane-mb")
     shard: str = opt(None, "serve one shard of sharded banks under this name (keys skillmemo/v1/_shard/NAME/**, "
                      "ids in its own id space); none: the one memd of its banks", kind="name")
+    stop_timeout_s: float = opt(30.0, "seconds a stop may take (queued queries answered, usage flushed, Zenoh closed); past it "
+                                "memd writes every thread's stack to its log and exits with status 1, as a crash would",
+                                gt=0.0, flag="--stop-timeout")
     log_level: str = opt("INFO", "log level", choices=LOG_LEVELS)
     zenoh: ZenohArgs = opt(factory=_default_zenoh, help="Zenoh session settings (the zenoh flags)", cli=False)
 
@@ -158,11 +165,24 @@ def run(cfg: MemdConfig, stop: threading.Event | None = None) -> int:
     while not stop.wait(0.5):
         pass
     log.info("stopping: finishing queued queries and flushing usage")
-    service.stop()
-    memory.close()
-    session.close()
+    stop_within(cfg.stop_timeout_s, service.stop, memory.close, session.close)
     log.info("stopped cleanly")
     return 0
+
+
+def stop_within(timeout_s: float, *steps) -> None:
+    """Run ``steps`` in order; if they have not all returned after ``timeout_s`` seconds, write
+    every thread's stack to stderr (memd's log) and end the process with status 1.
+
+    faulthandler's watchdog is a C thread: it fires even when the step that hangs holds the GIL
+    (as a call into Zenoh's Rust code may).  Ending the process is safe for the store, which
+    survives SIGKILL: every acknowledged write is committed before its reply."""
+    faulthandler.dump_traceback_later(timeout_s, exit=True, file=sys.stderr)
+    try:
+        for step in steps:
+            step()
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def main(argv=None) -> int:

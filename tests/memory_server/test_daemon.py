@@ -30,6 +30,32 @@ def test_sigint_and_sigterm_stop_cleanly_and_keep_data(tmp_path):
         m.close()
 
 
+_STOP = """
+import sys, threading, time
+from skillmemo.memory_server.daemon import stop_within
+
+def wedged_step():  # a stop step that never returns, as a wedged Zenoh close would
+    threading.Event().wait()
+
+done = []
+stop_within(float(sys.argv[2]), lambda: done.append(1), *([wedged_step] if sys.argv[1] == "wedged" else []))
+time.sleep(3 * float(sys.argv[2]))  # past the deadline: a watchdog left armed would end the process here
+print("returned", len(done))
+"""
+
+
+def test_a_stop_that_overruns_its_timeout_dumps_every_stack_and_exits_1():
+    """memd's stop runs under --stop-timeout: past it every thread's stack goes to the log
+    (stderr) and the process ends with status 1, so a wedged stop cannot keep the port; a stop
+    within the timeout returns and disarms the watchdog."""
+    wedged = subprocess.run([sys.executable, "-c", _STOP, "wedged", "0.5"], capture_output=True, text=True, timeout=120)
+    assert wedged.returncode == 1, wedged.stderr
+    assert "Timeout" in wedged.stderr and "wedged_step" in wedged.stderr  # the stack names the step that hung
+    assert "returned" not in wedged.stdout
+    fine = subprocess.run([sys.executable, "-c", _STOP, "fine", "0.5"], capture_output=True, text=True, timeout=120)
+    assert fine.returncode == 0 and fine.stdout.strip() == "returned 1", fine.stderr
+
+
 def test_second_memd_on_same_data_dir_fails_clearly(memd):
     other = subprocess.run(
         [sys.executable, "-m", "skillmemo.memory_server.daemon", "--data", str(memd.data_dir), "--listen", "tcp/127.0.0.1:0"],
@@ -73,9 +99,10 @@ def test_flags_are_derived_from_memd_config():
     from skillmemo.protocol import defaults
 
     cfg = parse_args(["--data", "/tmp/x", "--workers", "2", "--flush-interval", "0.25", "--half-life", "3600",
-                      "--blas-threads", "2", "--log-level", "debug", "--mode", "peer", "--connect", "tcp/127.0.0.1:7000"])
-    assert (cfg.data, cfg.workers, cfg.flush_interval_s, cfg.half_life_s, cfg.blas_threads, cfg.log_level) == (
-        "/tmp/x", 2, 0.25, 3600.0, 2, "DEBUG")
+                      "--blas-threads", "2", "--log-level", "debug", "--mode", "peer", "--connect", "tcp/127.0.0.1:7000",
+                      "--stop-timeout", "5"])
+    assert (cfg.data, cfg.workers, cfg.flush_interval_s, cfg.half_life_s, cfg.blas_threads, cfg.log_level, cfg.stop_timeout_s) == (
+        "/tmp/x", 2, 0.25, 3600.0, 2, "DEBUG", 5.0)
     assert cfg.zenoh.mode == "peer" and cfg.zenoh.connect == ["tcp/127.0.0.1:7000"]
     d = parse_args(["--data", "/tmp/x"])
     assert (d.flush_interval_s, d.half_life_s, d.workers) == (defaults.FLUSH_INTERVAL_S, defaults.HALF_LIFE_S, defaults.MEMD_WORKERS)
@@ -84,6 +111,6 @@ def test_flags_are_derived_from_memd_config():
     for f in fields(MemdConfig):
         if f.name != "zenoh":
             assert f.metadata["help"].split(",")[0] in " ".join(helptext.split()), f.name
-    for flag in ("--data", "--workers", "--flush-interval", "--half-life", "--blas-threads", "--log-level",
+    for flag in ("--data", "--workers", "--flush-interval", "--half-life", "--blas-threads", "--log-level", "--stop-timeout",
                  "--mode", "--connect", "--listen", "--config"):
         assert flag + " " in helptext

@@ -7,8 +7,10 @@ checked to be there."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
+import os
 import re
 import signal
 import subprocess
@@ -165,7 +167,12 @@ def test_a_killed_runner_leaves_no_server_behind(tmp_path, sig):
         if not port_open(port):
             break
         time.sleep(0.1)
-    assert not port_open(port), f"memd still listens on {port} after the runner got {sig!r}"
+    if port_open(port):  # say what memd was doing (its log ends with every thread's stack if its stop overran), then end it
+        logs = "".join(f.read_text(errors="replace")[-6000:] for f in (tmp_path / "work").rglob("*.log"))
+        for pid in re.findall(r"ready: .* pid=(\d+)", logs):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(pid), signal.SIGKILL)
+        pytest.fail(f"memd still listens on {port} after the runner got {sig!r}; its log:\n{logs}")
 
 
 def test_milvus_lite_serves_one_process_per_data_dir(tmp_path):
