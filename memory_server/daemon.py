@@ -21,6 +21,7 @@ SIGINT and SIGTERM stop it cleanly: no new queries, queued ones answered, usage 
 A stop that takes longer than ``--stop-timeout`` (a wedged Zenoh link, say) writes every
 thread's stack to the log and exits at once, as a crash would: what was acknowledged is on
 disk already; at most the usage counters of the last flush interval are lost.
+SIGUSR1 writes every thread's stack to the log and changes nothing else (what is it doing?).
 
 Exit status: 0 after a clean stop, 1 after a stop that overran ``--stop-timeout``, 2 on bad
 usage or a bad value (a flag, the Zenoh config) or when another memd holds the data directory.
@@ -191,6 +192,8 @@ def main(argv=None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID`: every thread's stack to the log, memd serving on (a C handler: no GIL needed)
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     return run(cfg, stop)
 
 

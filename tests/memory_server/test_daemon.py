@@ -3,6 +3,7 @@
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 
@@ -54,6 +55,24 @@ def test_a_stop_that_overruns_its_timeout_dumps_every_stack_and_exits_1():
     assert "returned" not in wedged.stdout
     fine = subprocess.run([sys.executable, "-c", _STOP, "fine", "0.5"], capture_output=True, text=True, timeout=120)
     assert fine.returncode == 0 and fine.stdout.strip() == "returned 1", fine.stderr
+
+
+def test_sigusr1_writes_every_stack_to_the_log_and_memd_serves_on(tmp_path):
+    m = MemdProcess(tmp_path / "d").start()
+    try:
+        c = m.client()
+        c.create_bank(BankSchema("b", 4, 2, 3, "fs"))
+        m.proc.send_signal(signal.SIGUSR1)
+        for _ in range(600):  # the dump is written by a C handler as the signal lands, thread by thread: poll the log
+            if "most recent call first" in (log := m.read_log()) and "daemon.py" in log:
+                break
+            time.sleep(0.1)
+        log = m.read_log()
+        assert "most recent call first" in log and "daemon.py" in log  # the main thread, waiting in run()
+        assert [b.name for b in c.list_banks()] == ["b"]  # still serving
+        assert m.stop(signal.SIGTERM) == 0 and "stopped cleanly" in m.read_log()
+    finally:
+        m.close()
 
 
 def test_second_memd_on_same_data_dir_fails_clearly(memd):

@@ -167,12 +167,17 @@ def test_a_killed_runner_leaves_no_server_behind(tmp_path, sig):
         if not port_open(port):
             break
         time.sleep(0.1)
-    if port_open(port):  # say what memd was doing (its log ends with every thread's stack if its stop overran), then end it
-        logs = "".join(f.read_text(errors="replace")[-6000:] for f in (tmp_path / "work").rglob("*.log"))
-        for pid in re.findall(r"ready: .* pid=(\d+)", logs):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(int(pid), signal.SIGKILL)
-        pytest.fail(f"memd still listens on {port} after the runner got {sig!r}; its log:\n{logs}")
+    if port_open(port):  # say what memd is doing (SIGUSR1: every thread's stack to its log), then end it
+        def logs():
+            return "".join(f.read_text(errors="replace")[-8000:] for f in (tmp_path / "work").rglob("*.log"))
+        pids = [int(p) for p in re.findall(r"ready: .* pid=(\d+)", logs())]
+        for how in (signal.SIGUSR1, signal.SIGKILL):
+            for pid in pids:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, how)
+            time.sleep(1.0)  # let the stacks reach the log
+        text = logs()
+        pytest.fail(f"memd still listens on {port} after the runner got {sig!r}; its log:\n{text}")
 
 
 def test_milvus_lite_serves_one_process_per_data_dir(tmp_path):
