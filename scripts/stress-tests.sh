@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 CORE="${CORE:-0}"
 THREADS="${THREADS:-1}"
 RUNS="${RUNS:-1}"
-PYTEST_ARGS="${PYTEST_ARGS:--q --durations=10}"  # the README's test command's
+PYTEST_ARGS="${PYTEST_ARGS:--q -n 2 --durations=10}"  # the README's test command's
 head=$(git rev-parse HEAD)
 vars=(OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS" OPENBLAS_NUM_THREADS="$THREADS")
 if [ "${OTHER_CPU:-0}" = 1 ]; then
