@@ -5,7 +5,7 @@
 Each run's ``eval/SPLIT/METHOD-sS.json`` holds one training seed's outcomes per task and test
 seed.  An episode of run A pairs with B's of the same method, training seed, task and test seed
 (the runs trained their own models, so this compares what made the models, such as their demos);
-the difference A - B per method and task group (seen, unseen) uses Newcombe's paired interval
+the difference A - B per method and task group (seen, unseen; all where a split has neither) uses Newcombe's paired interval
 (``study/stats.py``), pooled over the training seeds the two runs share.
 """
 
@@ -24,13 +24,14 @@ _FILE = re.compile(r"^(?P<method>[A-Za-z0-9_.-]+)-s(?P<seed>\d+)\.json$")
 
 
 def outcomes(path: Path) -> tuple[str, dict]:
-    """One eval file -> (its seed range, {(task, test seed): (group, success)})."""
+    """One eval file -> (its seed range, {(task, test seed): (group, success)}); a split without
+    seen and unseen tasks (single) has the one group "all"."""
     d = json.loads(path.read_text())
     out = {}
     for t in d["tasks"]:
         failed = set(t.get("failed_seeds", []))
         for s in t["seeds"]:
-            out[(t["task"], s)] = (t["group"], s not in failed)
+            out[(t["task"], s)] = (t.get("group") or "all", s not in failed)
     return d["seed_range"], out
 
 
@@ -49,7 +50,7 @@ def compare(a: Path, b: Path, split: str, methods: list[str] | None = None) -> d
         seeds = [s for m, s in shared if m == method]
         if not seeds:
             raise ValueError(f"method {method!r}: no training seed evaluated in both runs on {split}")
-        pairs = {"seen": [], "unseen": []}
+        pairs = {}
         for s in seeds:
             (ra, oa), (rb, ob) = outcomes(files[a][method, s]), outcomes(files[b][method, s])
             if ra != rb:
@@ -76,9 +77,8 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     print(f"{args.a} - {args.b}, {args.split}, paired on the same test episodes:")
     for method, r in res["methods"].items():
-        for group in ("seen", "unseen"):
-            if group in r:
-                print(f"  {method} {group}: {paired_text(r[group])} (training seeds {r['training_seeds']})")
+        for group in sorted((g for g in r if g != "training_seeds"), key=lambda g: (g != "seen", g != "unseen", g)):
+            print(f"  {method} {group}: {paired_text(r[group])} (training seeds {r['training_seeds']})")
     if args.out:
         write_json(args.out, res)
         print(f"wrote {args.out}")

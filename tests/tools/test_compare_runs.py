@@ -74,3 +74,5 @@ def test_the_committed_paper_runs_pair_240_episodes_a_cell():
     for m in ("dp", "egts"):
         assert res["methods"][m]["training_seeds"] == [0, 1, 2]
         assert res["methods"][m]["seen"]["n"] == 240 and res["methods"][m]["unseen"]["n"] == 240
+    single = C.compare(ROOT / "results/experiments/paper", ROOT / "results/experiments/paper-3k", "single", ["dp"])["methods"]["dp"]
+    assert set(single) == {"training_seeds", "all"} and single["all"]["n"] == 600  # no seen / unseen split: one group
