@@ -12,38 +12,34 @@ the difference A - B per method and task group (seen, unseen; all where a split 
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
 
+from skillmemo.sim_bridge.evaluate import EvalReport
 from skillmemo.study.common import write_json
+from skillmemo.study.layout import ResultLayout
 from skillmemo.study.stats import paired_difference, paired_text
 
 _FILE = re.compile(r"^(?P<method>[A-Za-z0-9_.-]+)-s(?P<seed>\d+)\.json$")
 
 
-def outcomes(path: Path) -> tuple[str, dict]:
-    """One eval file -> (its seed range, {(task, test seed): (group, success)}); a split without
-    seen and unseen tasks (single) has the one group "all"."""
-    d = json.loads(path.read_text())
-    out = {}
-    for t in d["tasks"]:
-        failed = set(t.get("failed_seeds", []))
-        for s in t["seeds"]:
-            out[(t["task"], s)] = (t.get("group") or "all", s not in failed)
-    return d["seed_range"], out
+def outcomes(rep: EvalReport) -> dict:
+    """One evaluation -> {(task, test seed): (group, success)}; a split without seen and unseen
+    tasks (single) has the one group "all"."""
+    return {(t.task, sd): (t.group or "all", ok) for t in rep.tasks for sd, ok in t.outcomes().items()}
 
 
 def compare(a: Path, b: Path, split: str, methods: list[str] | None = None) -> dict:
     """A - B per method and group, pooled over the training seeds both runs evaluated."""
-    files = {}
-    for run in (a, b):
-        d = run / "eval" / split
+    layouts = {run: ResultLayout(run) for run in (a, b)}
+    evaluated = {}
+    for run, lay in layouts.items():
+        d = lay.eval(split, "x", 0).parent
         if not d.is_dir():
             raise ValueError(f"{run}: no eval/{split} folder (is it a skillmemo-study results folder with split {split!r}?)")
-        files[run] = {(m["method"], int(m["seed"])): f for f in sorted(d.glob("*.json")) if (m := _FILE.match(f.name))}
-    shared = sorted(set(files[a]) & set(files[b]))
+        evaluated[run] = {(m["method"], int(m["seed"])) for f in d.glob("*.json") if (m := _FILE.match(f.name))}
+    shared = sorted(evaluated[a] & evaluated[b])
     wanted = methods or sorted({m for m, _ in shared})
     res = {"a": str(a), "b": str(b), "split": split, "methods": {}}
     for method in wanted:
@@ -52,14 +48,13 @@ def compare(a: Path, b: Path, split: str, methods: list[str] | None = None) -> d
             raise ValueError(f"method {method!r}: no training seed evaluated in both runs on {split}")
         pairs = {}
         for s in seeds:
-            (ra, oa), (rb, ob) = outcomes(files[a][method, s]), outcomes(files[b][method, s])
-            if ra != rb:
-                raise ValueError(f"{method} seed {s}: run A evaluated on {ra} seeds, run B on {rb}: nothing to pair")
-            for k in sorted(set(oa) & set(ob)):
-                group = oa[k][0]
-                pairs.setdefault(group, []).append((oa[k][1], ob[k][1]))
-        res["methods"][method] = {"training_seeds": seeds,
-                                  **{g: paired_difference(p) for g, p in pairs.items() if p}}
+            ra, rb = (layouts[run].load_eval(split, method, s) for run in (a, b))
+            if ra.seed_range != rb.seed_range:
+                raise ValueError(f"{method} seed {s}: run A evaluated on {ra.seed_range} seeds, run B on {rb.seed_range}: nothing to pair")
+            oa, ob = outcomes(ra), outcomes(rb)
+            for k in sorted(oa.keys() & ob.keys()):
+                pairs.setdefault(oa[k][0], []).append((oa[k][1], ob[k][1]))
+        res["methods"][method] = {"training_seeds": seeds, **{g: paired_difference(p) for g, p in pairs.items()}}
     return res
 
 

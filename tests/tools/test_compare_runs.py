@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skillmemo.sim_bridge.evaluate import EvalReport, TaskResult, wilson_interval
 from skillmemo.study.stats import paired_difference
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -18,11 +19,16 @@ TASKS = (("a->b", "seen"), ("c->d", "unseen"))
 
 
 def _eval(path: Path, outcomes: dict, seed_range: str = "test") -> None:
-    """An eval file as the study writes it: per task its test seeds and the failed ones."""
-    tasks = [{"task": t, "group": g, "seeds": sorted(outcomes[t]), "failed_seeds": sorted(s for s, ok in outcomes[t].items() if not ok)}
-             for t, g in TASKS]
+    """An eval file as the study writes it (``EvalReport.to_json``): per task its test seeds and the failed ones."""
+    tasks = []
+    for t, g in TASKS:
+        seeds = sorted(outcomes[t])
+        wins = sum(outcomes[t][sd] for sd in seeds)
+        lo, hi = wilson_interval(wins, len(seeds))
+        tasks.append(TaskResult(t, t, g, len(seeds), wins, wins / len(seeds), lo, hi, 50.0, 0.1, seeds,
+                                [sd for sd in seeds if not outcomes[t][sd]]))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"split": "comp1", "seed_range": seed_range, "tasks": tasks}))
+    path.write_text(json.dumps(EvalReport("dp", "comp1", seed_range, 0, tasks, 1.0).to_json()))
 
 
 def _runs(tmp_path: Path, rng) -> dict:
